@@ -1,0 +1,145 @@
+"""Configuration of the controller: one validated object, built from ROS parameters or YAML alike.
+
+Parameter names are those of the ROS node (`lambda`, `nominal.mass`, ...); per-joint values may
+be one number for all joints or a list with one entry per joint. Constructing a
+`ControllerConfig` validates it, so `dataclasses.replace(config, ...)` is also the check a
+parameter change must pass before it is applied.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from .control_law import ControllerCore
+from .estimator import RBFEstimator
+from .kernels import KERNEL_NAMES
+from .model import GravityLinks, LinkParameters
+from .params_file import node_parameters
+from .validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+
+POSITIVE = dict(low=0.0, low_open=True)
+NON_NEGATIVE = dict(low=0.0)
+
+# Per-joint numeric parameters: field name -> (ROS parameter name, checker, limits, description).
+PER_JOINT_PARAMETERS = {
+    "lam": ("lambda", check_real, POSITIVE, "Λ: error-dynamics bandwidth λ_i [1/s]"),
+    "eta": ("eta", check_real, NON_NEGATIVE, "η: adaptation gain (0 freezes the weights)"),
+    "mu": ("mu", check_real, POSITIVE, "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
+    "neurons": ("neurons", check_int, dict(low=2, high=1000), "n_i: neurons per joint"),
+    "gamma": ("gamma", check_real, POSITIVE, "γ: RBF width factor, σ = γ·2/(n-1)"),
+    "s_scale": ("s_scale", check_real, POSITIVE, "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
+    "torque_per_pwm": ("torque_per_pwm", check_real, POSITIVE, "estimate of motor torque per unit duty [N·m]"),
+    "pwm_limit": ("pwm_limit", check_real, dict(low=0.0, low_open=True, high=1.0), "PWM saturation [-]"),
+    "nominal_mass": ("nominal.mass", check_real, POSITIVE, "nominal link mass m [kg]"),
+    "nominal_com_distance": ("nominal.com_distance", check_real, NON_NEGATIVE, "nominal axis-to-COM distance r [m]"),
+    "nominal_link_length": ("nominal.link_length", check_real, POSITIVE, "nominal link length l [m]"),
+    "nominal_inertia": ("nominal.inertia", check_real, NON_NEGATIVE, "nominal inertia about the COM I [kg·m²]"),
+    "nominal_payload_mass": ("nominal.payload_mass", check_real, NON_NEGATIVE, "nominal payload at the tip [kg]"),
+    "gravity": ("nominal.gravity", check_real, NON_NEGATIVE, "gravity g [m/s²]"),
+}
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Validated controller settings; per-joint fields are tuples with one entry per joint."""
+
+    joints: tuple = ("shoulder_joint",)
+    kernel: str = "gaussian"
+    rate_hz: float = 500.0
+    lam: tuple | float = 30.0
+    eta: tuple | float = 10.0
+    mu: tuple | float = 100.0
+    neurons: tuple | int = 6
+    gamma: tuple | float = 1.0
+    s_scale: tuple | float = 1.0
+    torque_per_pwm: tuple | float = 40.0
+    pwm_limit: tuple | float = 1.0
+    nominal_mass: tuple | float = 5.0
+    nominal_com_distance: tuple | float = 0.35
+    nominal_link_length: tuple | float = 0.7
+    nominal_inertia: tuple | float = 0.051
+    nominal_payload_mass: tuple | float = 0.0
+    gravity: tuple | float = 9.81
+
+    def __post_init__(self) -> None:
+        joints = self.joints
+        if isinstance(joints, str) or not isinstance(joints, Sequence) or not joints:
+            raise ConfigError(f"joints = {joints!r} must be a non-empty list of joint names")
+        if not all(isinstance(j, str) and j for j in joints) or len(set(joints)) != len(joints):
+            raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
+        object.__setattr__(self, "joints", tuple(joints))
+        check_choice("kernel", self.kernel, KERNEL_NAMES)
+        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, low=0.0, low_open=True, high=10000.0))
+        for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
+            object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    @property
+    def dt(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+    @classmethod
+    def from_parameters(cls, parameters: dict, base: "ControllerConfig | None" = None) -> "ControllerConfig":
+        """A config from ROS-named parameters, each overriding `base` (the defaults if None)."""
+        by_ros_name = {"joints": "joints", "kernel": "kernel", "rate_hz": "rate_hz"}
+        by_ros_name.update({ros: field for field, (ros, *_) in PER_JOINT_PARAMETERS.items()})
+        refuse_unknown_keys("controller", parameters, by_ros_name)
+        changes = {by_ros_name[name]: value for name, value in parameters.items()}
+        base = base or cls()
+        if "joints" in changes and len(changes["joints"]) != base.n_joints:
+            # A new joint count re-broadcasts the per-joint values that were given as one for all.
+            base = dataclasses.replace(base, joints=changes["joints"], **{
+                f: getattr(base, f)[0] for f in PER_JOINT_PARAMETERS if len(set(getattr(base, f))) == 1
+            })
+        return dataclasses.replace(base, **changes)
+
+    @classmethod
+    def from_params_file(cls, path, node_name: str = "controller", **overrides) -> "ControllerConfig":
+        return cls.from_parameters({**node_parameters(path, node_name), **overrides})
+
+    def as_parameters(self) -> dict:
+        """The config as ROS-named parameters (scalars where every joint has the same value)."""
+        values = {"joints": list(self.joints), "kernel": self.kernel, "rate_hz": self.rate_hz}
+        for field, (name, *_) in PER_JOINT_PARAMETERS.items():
+            per = getattr(self, field)
+            values[name] = per[0] if len(set(per)) == 1 else list(per)
+        return values
+
+    def nominal_links(self) -> list[LinkParameters]:
+        return [
+            LinkParameters(m, r, l, i, p, g)
+            for m, r, l, i, p, g in zip(
+                self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
+                self.nominal_inertia, self.nominal_payload_mass, self.gravity,
+            )
+        ]
+
+
+def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
+    """The controller of the joints of `configs`, side by side (one config is one controller).
+
+    Several configs make a bank of independent controllers at one common rate; the offline
+    study runs its trials this way, each trial a one-joint config with its own kernel.
+    """
+    rates = {c.rate_hz for c in configs}
+    if len(rates) != 1:
+        raise ConfigError(f"controllers stacked together need one rate; got {sorted(rates)}")
+
+    def stacked(field):
+        return [value for c in configs for value in getattr(c, field)]
+
+    estimator = RBFEstimator(
+        kernels=[c.kernel for c in configs for _ in c.joints],
+        neurons=stacked("neurons"), gamma=stacked("gamma"), eta=stacked("eta"),
+        mu=stacked("mu"), s_scale=stacked("s_scale"),
+    )
+    model = GravityLinks([link for c in configs for link in c.nominal_links()])
+    return ControllerCore(
+        model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt
+    )

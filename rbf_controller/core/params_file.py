@@ -1,0 +1,44 @@
+"""Read ROS 2 parameter files (`--params-file` YAML) without ROS.
+
+The files under config/ are ordinary ROS parameter files, so the same file configures a node
+(`--params-file config/controller.yaml`) and the offline study. This reads the section of one
+node: `<node name>: ros__parameters: {...}`, merged over the wildcard section `/**` as rcl does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from .validation import ConfigError
+
+
+def node_parameters(path: str | Path, node_name: str) -> dict:
+    """The parameters the file gives node `node_name` (a plain dict; {} if it names none)."""
+    try:
+        document = yaml.safe_load(Path(path).read_text()) or {}
+    except OSError as error:
+        raise ConfigError(f"cannot read parameter file {path}: {error.strerror}") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"parameter file {path} is not valid YAML: {error}") from None
+    if not isinstance(document, dict):
+        raise ConfigError(f"parameter file {path} must map node names to ros__parameters")
+    merged: dict = {}
+    for key in ("/**", node_name, "/" + node_name.lstrip("/")):
+        section = document.get(key)
+        if isinstance(section, dict):
+            merged.update(_flatten(section.get("ros__parameters") or {}))
+    return merged
+
+
+def _flatten(parameters: dict, prefix: str = "") -> dict:
+    """Nested YAML maps become dotted names, as ROS declares them: {a: {b: 1}} -> {"a.b": 1}."""
+    flat = {}
+    for key, value in parameters.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat

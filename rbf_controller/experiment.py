@@ -1,0 +1,126 @@
+"""`experiment`: run the 12-trial kernel study and print and write its tables.
+
+    experiment --offline                      # core + simulated joint, no ROS
+    experiment --offline --kernels none,imq --references sine --duration 10 --out /tmp/study
+
+Writes into --out: tables.md (the three tables, the metric definitions and the configuration
+used) and one CSV per reference (<reference>.csv, full precision).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .core import metrics
+from .core.validation import ConfigError
+from .paths import config_file
+from .study import StudyConfig, simulate, tables
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="experiment", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--offline", action="store_true",
+                        help="run the study with the pure core and the simulated joint, without ROS")
+    parser.add_argument("--study", type=Path, default=None,
+                        help="study file (default: the package's config/study.yaml)")
+    parser.add_argument("--kernels", type=_names, default=None,
+                        help="comma-separated subset of the study's kernels, e.g. none,gaussian")
+    parser.add_argument("--references", type=_names, default=None,
+                        help="comma-separated subset of the study's references, e.g. square,sine")
+    parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
+    parser.add_argument("--out", type=Path, default=Path("results") / "offline",
+                        help="output folder for tables.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    return parser.parse_args(argv)
+
+
+def _progress_printer(total_trials: int, duration: float):
+    started = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        elapsed = time.perf_counter() - started
+        print(f"\r  {total_trials} trials: {done * duration / total:5.1f} / {duration:g} s simulated "
+              f"({100 * done // total:3d} %, {elapsed:4.1f} s)", end="" if done < total else "\n",
+              file=sys.stderr, flush=True)
+
+    return progress
+
+
+def write_tables(out: Path, study: StudyConfig, table_rows: dict[str, list[dict]]) -> list[Path]:
+    """Write tables.md and one CSV per reference into `out`; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    sections = ["# Kernel study: results\n"]
+    for name, rows in table_rows.items():
+        columns = table_columns(study.references[name].shape)
+        sections.append(metrics.format_markdown(rows, columns, title=f"{name} reference"))
+        csv_path = out / f"{name}.csv"
+        csv_path.write_text(metrics.format_csv(rows, columns))
+        written.append(csv_path)
+    sections.append(metrics.definitions_markdown(pwm_limit=study.controller.pwm_limit[0]))
+    sections.append(configuration_markdown(study))
+    md_path = out / "tables.md"
+    md_path.write_text("\n".join(sections))
+    return [md_path, *written]
+
+
+def table_columns(shape: str) -> tuple:
+    if shape == "square":
+        return metrics.SQUARE_COLUMNS + (metrics.UNSETTLED_STEPS_COLUMN,)
+    return metrics.SINE_TRIANGLE_COLUMNS
+
+
+def configuration_markdown(study: StudyConfig) -> str:
+    """The full configuration of the run, so a reader can repeat it."""
+    lines = ["## Configuration", "", f"- trial length: {study.duration:g} s at {study.controller.rate_hz:g} Hz "
+             f"({study.samples} samples); kernels: {', '.join(study.kernels)}"]
+    for name, reference in study.references.items():
+        lines.append(f"- reference `{name}`: shape {reference.shape}, amplitude {reference.amplitude:g} rad, "
+                     f"period {reference.period:g} s, offset {reference.offset:g} rad, "
+                     f"start delay {reference.start_delay:g} s")
+    controller = {k: v for k, v in study.controller.as_parameters().items() if k != "kernel"}
+    lines.append("- controller: " + ", ".join(f"{k} = {v}" for k, v in controller.items()))
+    lines.append("- plant: " + ", ".join(f"{k} = {v}" for k, v in vars(study.plant).items()))
+    return "\n".join(lines) + "\n"
+
+
+def run_offline(study: StudyConfig, out: Path, quiet: bool = False) -> dict[str, list[dict]]:
+    trials = study.trials()
+    if not quiet:
+        print(f"Offline study: {len(study.references)} reference(s) x {len(study.kernels)} controller(s), "
+              f"{study.duration:g} s each", file=sys.stderr)
+    progress = None if quiet else _progress_printer(len(trials), study.duration)
+    records = simulate(trials, study.plant, study.samples, progress)
+    table_rows = tables(records)
+    for name, rows in table_rows.items():
+        print(metrics.format_text(rows, table_columns(study.references[name].shape), title=f"{name} reference"))
+    for path in write_tables(out, study, table_rows):
+        print(f"wrote {path}", file=sys.stderr)
+    return table_rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_arguments(argv)
+    if not args.offline:
+        print("experiment: the study through ROS nodes is not available yet; run `experiment --offline`",
+              file=sys.stderr)
+        return 2
+    try:
+        study = StudyConfig.from_file(args.study or config_file("study.yaml"))
+        study = study.subset(args.kernels, args.references, args.duration)
+    except (ConfigError, FileNotFoundError) as error:
+        print(f"experiment: {error}", file=sys.stderr)
+        return 2
+    run_offline(study, args.out, args.quiet)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,35 @@
+"""Where the package's installed files are, in every layout it is used from.
+
+- the source tree (editable install in .venv): <repo>/config
+- a colcon install or a plain pip install: <prefix>/share/rbf_controller/config, where <prefix> is
+  four levels above this file (<prefix>/lib/python3.X/site-packages/rbf_controller/paths.py)
+- the running interpreter's prefix, for wheels installed into a virtual environment.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+PACKAGE = "rbf_controller"
+
+
+def config_dir() -> Path:
+    """The folder holding controller.yaml, plant.yaml and study.yaml."""
+    here = Path(__file__).resolve()
+    candidates = [
+        here.parents[1] / "config",
+        here.parents[4] / "share" / PACKAGE / "config" if len(here.parents) > 4 else None,
+        Path(sys.prefix) / "share" / PACKAGE / "config",
+    ]
+    for candidate in candidates:
+        if candidate is not None and (candidate / "study.yaml").is_file():
+            return candidate
+    raise FileNotFoundError(
+        f"cannot find the {PACKAGE} config folder; looked in: "
+        + ", ".join(str(c) for c in candidates if c is not None)
+    )
+
+
+def config_file(name: str) -> Path:
+    return config_dir() / name

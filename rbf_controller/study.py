@@ -1,0 +1,215 @@
+"""The kernel study of spec section 2, run offline: the core controller against the simulated joint.
+
+No ROS here. Trials are independent, so they are simulated side by side as lanes of one
+vectorised controller bank and one plant with as many copies: the arithmetic of each lane is
+exactly that of a single trial (same operations, same order, same noise), only numpy's
+per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds.
+
+Timing convention (the same as the nodes' lock-step mode): at t_k = k·dt the plant is measured,
+the controller computes PWM_k from that measurement and the reference at t_k, and the plant
+holds PWM_k over [t_k, t_k + dt).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sim_plant.joint import PlantConfig, SimulatedJoint
+
+from .core import metrics
+from .core.config import ControllerConfig, build_controller
+from .core.kernels import KERNEL_NAMES
+from .core.trajectories import SHAPES, ReferenceConfig, sample
+from .core.validation import ConfigError, check_real, refuse_unknown_keys
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One trial: a reference wave tracked by a controller that differs from the others only by kernel."""
+
+    reference_name: str
+    reference: ReferenceConfig
+    controller: ControllerConfig
+
+    @property
+    def kernel(self) -> str:
+        return self.controller.kernel
+
+    @property
+    def name(self) -> str:
+        return f"{self.reference_name}_{self.kernel}"
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """Everything a study run needs; validated on construction."""
+
+    controller: ControllerConfig
+    plant: PlantConfig
+    references: dict  # name -> ReferenceConfig, in table order
+    kernels: tuple
+    duration: float
+
+    def __post_init__(self) -> None:
+        if self.controller.n_joints != 1:
+            raise ConfigError("the study runs one joint; the controller config names "
+                              f"{self.controller.n_joints}: {', '.join(self.controller.joints)}")
+        if abs(self.controller.dt - self.plant.sample_period) > 1e-12:
+            raise ConfigError(f"controller rate_hz = {self.controller.rate_hz:g} and plant sample_period = "
+                              f"{self.plant.sample_period:g} s disagree; the study runs them in lock-step")
+        check_real("duration", self.duration, low=0.0, low_open=True)
+        if not self.kernels:
+            raise ConfigError(f"kernels is empty; choose from {', '.join(KERNEL_NAMES)}")
+        for name in self.kernels:
+            if name not in KERNEL_NAMES:
+                raise ConfigError(f"kernel {name!r} is not valid; allowed: {', '.join(KERNEL_NAMES)}")
+        if not self.references:
+            raise ConfigError(f"references is empty; choose from {', '.join(SHAPES)}")
+        for name, reference in self.references.items():
+            low, high = reference.limits()
+            if low < self.plant.position_min or high > self.plant.position_max:
+                raise ConfigError(
+                    f"reference {name} spans [{low:g}, {high:g}] rad, outside the joint limits "
+                    f"[{self.plant.position_min:g}, {self.plant.position_max:g}] rad")
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "StudyConfig":
+        path = Path(path)
+        try:
+            document = yaml.safe_load(path.read_text()) or {}
+        except OSError as error:
+            raise ConfigError(f"cannot read study file {path}: {error.strerror}") from None
+        refuse_unknown_keys("study", document, ("controller_file", "plant_file", "duration", "kernels", "references"))
+        references = {}
+        for name, values in (document.get("references") or {}).items():
+            values = dict(values)
+            references[name] = ReferenceConfig.from_mapping({"shape": values.pop("shape", name), **values})
+        return cls(
+            controller=ControllerConfig.from_params_file(path.parent / document.get("controller_file", "controller.yaml")),
+            plant=PlantConfig.from_params_file(path.parent / document.get("plant_file", "plant.yaml")),
+            references=references,
+            kernels=tuple(document.get("kernels", KERNEL_NAMES)),
+            duration=document.get("duration", 62.0),
+        )
+
+    def subset(self, kernels: Sequence[str] | None = None, references: Sequence[str] | None = None,
+               duration: float | None = None) -> "StudyConfig":
+        """The same study restricted to some kernels and references, or with another trial length."""
+        chosen = self.references
+        if references is not None:
+            unknown = [r for r in references if r not in self.references]
+            if unknown:
+                raise ConfigError(f"reference(s) {', '.join(unknown)} not in the study; "
+                                  f"allowed: {', '.join(self.references)}")
+            chosen = {name: self.references[name] for name in references}
+        return dataclasses.replace(
+            self, references=chosen,
+            kernels=tuple(kernels) if kernels is not None else self.kernels,
+            duration=duration if duration is not None else self.duration,
+        )
+
+    def trials(self) -> list[Trial]:
+        """Reference-major: every kernel on the first reference, then the next reference."""
+        return [
+            Trial(name, reference, dataclasses.replace(self.controller, kernel=kernel))
+            for name, reference in self.references.items()
+            for kernel in self.kernels
+        ]
+
+    @property
+    def samples(self) -> int:
+        return int(round(self.duration * self.controller.rate_hz))
+
+
+@dataclass
+class TrialRecord:
+    """What one trial produced, one value per control sample (arrays of shape (samples,)).
+
+    reference [rad]; position, velocity: what the driver reported [rad], [rad/s]; error e [rad];
+    combined_error s [rad/s]; disturbance_estimate d^ [rad/s²]; weight_norm ‖w‖; torque u [N·m];
+    pwm [-]. Errors are measured against the reported position, as they would be from a bag.
+    """
+
+    trial: Trial
+    time: np.ndarray
+    reference: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    error: np.ndarray
+    combined_error: np.ndarray
+    disturbance_estimate: np.ndarray
+    weight_norm: np.ndarray
+    torque: np.ndarray
+    pwm: np.ndarray
+
+    def metrics(self) -> "metrics.TrialMetrics":
+        return metrics.trial_metrics(
+            self.time, self.reference, self.position, self.pwm,
+            pwm_limit=self.trial.controller.pwm_limit[0], with_steps=self.trial.reference.shape == "square",
+        )
+
+
+RECORDED = ("position", "velocity", "error", "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm")
+
+
+def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
+             progress: Callable[[int, int], None] | None = None) -> list[TrialRecord]:
+    """Run `trials` side by side for `samples` control periods; one record per trial, in order.
+
+    `progress(done, total)` is called every 5 % of the samples.
+    """
+    # Lanes are ordered by kernel so that each kernel is evaluated on one contiguous block.
+    order = sorted(range(len(trials)), key=lambda i: KERNEL_NAMES.index(trials[i].kernel))
+    lanes = [trials[i] for i in order]
+    core = build_controller([t.controller for t in lanes])
+    plant = SimulatedJoint(plant_config, lanes=len(lanes))
+    dt = core.dt
+    time = np.arange(samples) * dt
+    reference_samples = [sample(t.reference, time) for t in lanes]
+    ref_position, ref_velocity, ref_acceleration = (
+        np.ascontiguousarray(np.stack([r[j] for r in reference_samples], axis=1)) for j in range(3)
+    )
+    log = {name: np.empty((samples, len(lanes))) for name in RECORDED}
+    state = plant.initial_state()
+    weights = core.estimator.initial_weights()
+    report_every = max(1, samples // 20)
+    for k in range(samples):
+        measured = plant.measure(state)
+        weights, out = core.step(weights, measured.position, measured.velocity,
+                                 ref_position[k], ref_velocity[k], ref_acceleration[k])
+        log["position"][k] = measured.position
+        log["velocity"][k] = measured.velocity
+        log["error"][k] = out.error
+        log["combined_error"][k] = out.combined_error
+        log["disturbance_estimate"][k] = out.disturbance_estimate
+        log["weight_norm"][k] = out.weight_norm
+        log["torque"][k] = out.torque
+        log["pwm"][k] = out.pwm
+        state = plant.step(state, out.pwm)
+        if progress is not None and (k + 1) % report_every == 0:
+            progress(k + 1, samples)
+    records: list[TrialRecord | None] = [None] * len(trials)
+    for lane, index in enumerate(order):
+        records[index] = TrialRecord(
+            trials[index], time, ref_position[:, lane].copy(),
+            **{name: log[name][:, lane].copy() for name in RECORDED},
+        )
+    return records
+
+
+def tables(records: Sequence[TrialRecord], baseline: str = "none") -> dict[str, list[dict]]:
+    """The study's tables: reference name -> one row per controller (spec section 3)."""
+    by_reference: dict[str, list] = {}
+    for record in records:
+        by_reference.setdefault(record.trial.reference_name, []).append((record.trial.kernel, record.metrics()))
+    shapes = {r.trial.reference_name: r.trial.reference.shape for r in records}
+    return {
+        name: metrics.metrics_table(rows, reference_shape=shapes[name], baseline=baseline)
+        for name, rows in by_reference.items()
+    }

@@ -1,0 +1,28 @@
+from glob import glob
+
+from setuptools import setup
+
+PACKAGE = "rbf_controller"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=[PACKAGE, f"{PACKAGE}.core", "sim_plant"],
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+    ],
+    install_requires=["setuptools", "numpy", "PyYAML"],
+    zip_safe=True,
+    maintainer="rbf_controller maintainers",
+    maintainer_email="rbf_controller@example.com",
+    description="Feedback linearization + online RBF estimator for robot joint tracking, with a kernel study",
+    license="Apache-2.0",
+    python_requires=">=3.12",
+    entry_points={
+        "console_scripts": [
+            f"experiment = {PACKAGE}.experiment:main",
+        ],
+    },
+)

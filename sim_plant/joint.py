@@ -1,0 +1,190 @@
+"""The simulated QArm joint (spec section 4): the rigid link plus what makes d non-zero.
+
+Continuous dynamics, per joint (q from upright [rad], q' [rad/s]):
+
+    M q'' = τ_motor + G sin(q) - b q' - F_c tanh(q' / v_s)
+    τ_motor = k_pwm · clip(PWM, -1, 1)
+
+with M = m r² + I + m_p l², G = (m r + m_p l) g: the spec's h = m r g sin(q), gravity pulling the
+link away from upright (q = 0). Coulomb friction is smoothed by tanh so that
+it is a continuous function of speed (v_s sets how sharp). The PWM is held over one control
+period (sample-and-hold) and the dynamics are integrated with `substeps` semi-implicit Euler
+steps inside it. The joint stops at its limits: the position is held at the limit and the
+velocity into the limit is removed (an inelastic end stop, checked once per control period).
+
+What the driver reports: position quantised to the encoder resolution plus optional seeded
+Gaussian noise; velocity as the true velocity plus optional noise (the vendor driver reports a
+filtered velocity estimate, not a finite difference); effort as the motor torque [N·m] applied
+over the last period.
+
+State is explicit (`JointState` tuples in and out, python-control style); only the measurement
+noise generator lives in the plant, seeded from the configuration so runs repeat exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
+
+from rbf_controller.core.model import GravityLinks, LinkParameters
+from rbf_controller.core.params_file import node_parameters
+from rbf_controller.core.validation import ConfigError, check_int, check_real, refuse_unknown_keys
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Every parameter of the simulated joint, SI units.
+
+    There are deliberately no defaults here: config/plant.yaml is the one place the values live,
+    each with a comment saying where it comes from.
+    """
+
+    joint_name: str
+    mass: float
+    com_distance: float
+    link_length: float
+    inertia: float
+    gravity: float
+    payload_mass: float
+    viscous_friction: float
+    coulomb_friction: float
+    friction_smoothing_velocity: float
+    torque_per_pwm: float
+    position_min: float
+    position_max: float
+    encoder_counts_per_rev: int
+    position_noise_std: float
+    velocity_noise_std: float
+    noise_seed: int
+    sample_period: float
+    substeps: int
+    home_position: float
+
+    def __post_init__(self) -> None:
+        positive = dict(low=0.0, low_open=True)
+        non_negative = dict(low=0.0)
+        checks = {
+            "mass": positive, "com_distance": non_negative, "link_length": positive, "inertia": non_negative,
+            "gravity": non_negative, "payload_mass": non_negative, "viscous_friction": non_negative,
+            "coulomb_friction": non_negative, "friction_smoothing_velocity": positive,
+            "torque_per_pwm": positive, "position_min": {}, "position_max": {},
+            "position_noise_std": non_negative, "velocity_noise_std": non_negative,
+            "sample_period": dict(low=0.0, low_open=True, high=1.0), "home_position": {},
+        }
+        for name, limits in checks.items():
+            object.__setattr__(self, name, check_real(name, getattr(self, name), **limits))
+        for name, low in (("encoder_counts_per_rev", 0), ("noise_seed", 0), ("substeps", 1)):
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low))
+        if not self.position_min < self.position_max:
+            raise ConfigError(f"position_min = {self.position_min:g} must be below position_max = {self.position_max:g}")
+        check_real("home_position", self.home_position, low=self.position_min, high=self.position_max)
+
+    @classmethod
+    def from_mapping(cls, values: dict) -> "PlantConfig":
+        names = [f.name for f in fields(cls)]
+        refuse_unknown_keys("plant", values, names)
+        missing = [name for name in names if name not in values]
+        if missing:
+            raise ConfigError(f"plant: missing parameter(s) {', '.join(missing)}")
+        return cls(**values)
+
+    @classmethod
+    def from_params_file(cls, path, node_name: str = "plant", **overrides) -> "PlantConfig":
+        return cls.from_mapping({**node_parameters(path, node_name), **overrides})
+
+    def link(self) -> LinkParameters:
+        return LinkParameters(self.mass, self.com_distance, self.link_length, self.inertia, self.payload_mass, self.gravity)
+
+
+class JointState(NamedTuple):
+    """True state of the joints: position [rad], velocity [rad/s], each shape (lanes,)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+
+
+class Measurement(NamedTuple):
+    """What the driver publishes: position [rad], velocity [rad/s], effort [N·m], shape (lanes,)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+
+
+class SimulatedJoint:
+    """The simulated joint, as `lanes` identical copies that do not interact.
+
+    Copies exist so that an experiment can run several trials side by side in one vectorised
+    simulation. Every copy receives the same measurement-noise sample at each period (common
+    random numbers), so copies differ only through their commands, exactly as separate trials
+    of one seeded plant would.
+    """
+
+    def __init__(self, config: PlantConfig, lanes: int = 1) -> None:
+        self.config = config
+        self.lanes = lanes
+        links = GravityLinks([config.link()] * lanes)
+        self._inverse_inertia = links.inverse_inertia(None)
+        self._gravity_peak = links.external_torque(np.full(lanes, math.pi / 2), None)
+        self._substep = config.sample_period / config.substeps
+        self._velocity_gain = self._substep * self._inverse_inertia
+        self._inverse_smoothing = 1.0 / config.friction_smoothing_velocity
+        self._gravity_buffer, self._friction_buffer = np.empty(lanes), np.empty(lanes)
+        self._resolution = 2.0 * math.pi / config.encoder_counts_per_rev if config.encoder_counts_per_rev else 0.0
+        self._rng = np.random.default_rng(config.noise_seed)
+        self._last_torque = np.zeros(lanes)
+
+    def initial_state(self) -> JointState:
+        """At rest at the home position: the state every trial starts from."""
+        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes))
+
+    def motor_torque(self, pwm: np.ndarray) -> np.ndarray:
+        """τ_motor [N·m] for a duty cycle; the amplifier saturates at |PWM| = 1. NaN counts as 0."""
+        duty = np.minimum(np.maximum(pwm, -1.0), 1.0)  # NaN survives min/max; it is zeroed next
+        duty[np.isnan(duty)] = 0.0
+        return self.config.torque_per_pwm * duty
+
+    def step(self, state: JointState, pwm: np.ndarray) -> JointState:
+        """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state."""
+        c = self.config
+        torque = self.motor_torque(pwm)
+        self._last_torque = torque
+        position, velocity = state.position.copy(), state.velocity.copy()
+        # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
+        # not per element, and this loop runs four times per control period.
+        gravity, friction = self._gravity_buffer, self._friction_buffer
+        for _ in range(c.substeps):
+            np.sin(position, out=gravity)
+            gravity *= self._gravity_peak
+            np.multiply(velocity, self._inverse_smoothing, out=friction)
+            np.tanh(friction, out=friction)
+            friction *= c.coulomb_friction
+            friction -= gravity  # h = +G sin(q) drives the link, friction opposes it
+            np.multiply(velocity, c.viscous_friction, out=gravity)
+            friction += gravity
+            np.subtract(torque, friction, out=friction)
+            friction *= self._velocity_gain
+            velocity += friction
+            np.multiply(velocity, self._substep, out=gravity)
+            position += gravity
+        below, above = position < c.position_min, position > c.position_max
+        if below.any() or above.any():
+            position = np.clip(position, c.position_min, c.position_max)
+            velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
+        return JointState(position, velocity)
+
+    def measure(self, state: JointState) -> Measurement:
+        """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded generator)."""
+        c = self.config
+        position = state.position
+        if c.position_noise_std:
+            position = position + c.position_noise_std * self._rng.standard_normal()
+        if self._resolution:
+            position = np.round(position / self._resolution) * self._resolution
+        velocity = state.velocity
+        if c.velocity_noise_std:
+            velocity = velocity + c.velocity_noise_std * self._rng.standard_normal()
+        return Measurement(position, velocity, self._last_torque)
