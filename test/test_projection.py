@@ -73,8 +73,9 @@ def test_on_the_boundary_an_outward_update_only_moves_along_the_sphere():
     updated, norm = estimator.adapt(tilted, s, phi, DT)
     assert norm[0] <= 1.0 and np.linalg.norm(updated) <= 1.0
     assert not np.allclose(updated, tilted)  # the tangential part still adapts
-    step = updated - tilted
-    assert abs(step @ tilted) < 1e-6 * np.linalg.norm(step)  # and nothing moves outward
+    # Only the O(step²) radial pull-back onto the sphere remains along w, and it points inward.
+    step, w = (updated - tilted).ravel(), tilted.ravel()
+    assert -(step @ step) <= step @ w <= 0.0
 
 
 def test_on_the_boundary_an_inward_update_is_applied_as_is():

@@ -1,0 +1,85 @@
+"""Configuration objects refuse bad values with a message naming parameter, value and range."""
+
+import dataclasses
+
+import pytest
+
+from rbf_controller.core.config import ControllerConfig
+from rbf_controller.core.validation import ConfigError
+from sim_plant.joint import PlantConfig
+
+from conftest import CONFIG
+
+
+@pytest.mark.parametrize(
+    "parameter, value, allowed",
+    [
+        ("lambda", 0.0, "> 0"), ("lambda", -30.0, "> 0"),
+        ("eta", -0.1, ">= 0"),
+        ("mu", 0.0, "> 0"), ("mu", -5.0, "> 0"),
+        ("neurons", 1, "integers [2, 1000]"), ("neurons", 0, "integers [2, 1000]"),
+        ("gamma", 0.0, "> 0"), ("gamma", -1.0, "> 0"),
+        ("pwm_limit", 0.0, "(0, 1]"), ("pwm_limit", 1.5, "(0, 1]"), ("pwm_limit", -0.5, "(0, 1]"),
+        ("s_scale", 0.0, "> 0"), ("torque_per_pwm", -40.0, "> 0"),
+    ],
+)
+def test_out_of_range_values_are_refused_with_name_value_and_range(parameter, value, allowed):
+    with pytest.raises(ConfigError) as refusal:
+        ControllerConfig.from_parameters({parameter: value})
+    message = str(refusal.value)
+    assert message.startswith(f"{parameter} = {value:g}")
+    assert allowed in message
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("parameter", ["lambda", "eta", "mu", "gamma", "pwm_limit", "nominal.mass"])
+def test_non_finite_numbers_are_refused(parameter, value):
+    with pytest.raises(ConfigError, match=f"{parameter} = .* is not finite"):
+        ControllerConfig.from_parameters({parameter: value})
+
+
+def test_unknown_kernel_is_refused_listing_the_valid_kernels():
+    with pytest.raises(ConfigError, match="kernel = 'rbf' is not valid; allowed: gaussian, laplacian, imq, none"):
+        ControllerConfig.from_parameters({"kernel": "rbf"})
+
+
+def test_a_per_joint_list_must_have_one_entry_per_joint_and_each_entry_is_checked():
+    with pytest.raises(ConfigError, match="lambda has 2 entries but there are 3 joints"):
+        ControllerConfig(joints=("a", "b", "c"), lam=[1.0, 2.0])
+    with pytest.raises(ConfigError, match=r"lambda\[1\] = -2 is out of range"):
+        ControllerConfig(joints=("a", "b"), lam=[1.0, -2.0])
+
+
+def test_misspelt_and_non_numeric_parameters_are_refused():
+    with pytest.raises(ConfigError, match="unknown key.*lamda"):
+        ControllerConfig.from_parameters({"lamda": 30.0})
+    with pytest.raises(ConfigError, match="eta = 'fast' is not a number"):
+        ControllerConfig.from_parameters({"eta": "fast"})
+    with pytest.raises(ConfigError, match="is not a number"):
+        ControllerConfig.from_parameters({"mu": True})
+
+
+def test_a_refused_change_leaves_the_config_it_was_applied_to_as_it_was():
+    config = ControllerConfig.from_parameters({"kernel": "imq", "lambda": 20.0})
+    with pytest.raises(ConfigError):
+        ControllerConfig.from_parameters({"lambda": -1.0}, base=config)
+    assert config.lam == (20.0,) and config.kernel == "imq"
+
+
+def test_shipped_controller_file_holds_the_study_settings():
+    config = ControllerConfig.from_params_file(CONFIG / "controller.yaml")
+    assert (config.lam, config.eta, config.mu, config.neurons) == ((30.0,), (10.0,), (100.0,), (6,))
+    assert config.joints == ("shoulder_joint",) and config.rate_hz == 500.0
+    # and the file round-trips through the ROS parameter names
+    assert ControllerConfig.from_parameters(config.as_parameters()) == config
+
+
+def test_plant_file_is_complete_and_refuses_bad_values():
+    plant = PlantConfig.from_params_file(CONFIG / "plant.yaml")
+    assert plant.mass == 5.0 and plant.sample_period == 0.002
+    with pytest.raises(ConfigError, match="coulomb_friction = -1 is out of range"):
+        dataclasses.replace(plant, coulomb_friction=-1.0)
+    with pytest.raises(ConfigError, match="missing parameter.*mass"):
+        PlantConfig.from_mapping({k: v for k, v in vars(plant).items() if k != "mass"})
+    with pytest.raises(ConfigError, match="position_min"):
+        dataclasses.replace(plant, position_min=1.0, position_max=0.5)

@@ -1,0 +1,34 @@
+"""The control core, the plant model and the offline study never import ROS."""
+
+import ast
+import subprocess
+import sys
+
+from conftest import REPO
+
+PURE_MODULES = [
+    "rbf_controller.core.kernels", "rbf_controller.core.estimator", "rbf_controller.core.control_law",
+    "rbf_controller.core.model", "rbf_controller.core.trajectories", "rbf_controller.core.metrics",
+    "rbf_controller.core.config", "rbf_controller.core.validation", "rbf_controller.core.params_file",
+    "sim_plant.joint", "rbf_controller.study", "rbf_controller.experiment",
+]
+
+
+def test_importing_the_core_loads_no_rclpy():
+    code = "import sys\n" + "".join(f"import {m}\n" for m in PURE_MODULES) + (
+        "ros = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces', 'sensor_msgs'))\n"
+        "print(ros)\nsys.exit(1 if ros else 0)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_no_core_source_file_mentions_an_rclpy_import():
+    for path in [*(REPO / "rbf_controller" / "core").glob("*.py"), REPO / "sim_plant" / "joint.py"]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            assert not any(name.split(".")[0] == "rclpy" for name in names), f"{path} imports rclpy"

@@ -1,0 +1,102 @@
+"""The offline study runs end to end, repeats exactly, and writes its tables."""
+
+import csv
+import io
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rbf_controller.experiment import main
+from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.core.validation import ConfigError
+
+from conftest import CONFIG
+
+
+@pytest.fixture(scope="module")
+def short_study():
+    return StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=7.0)
+
+
+def test_the_study_has_twelve_trials_identical_but_for_the_kernel():
+    study = StudyConfig.from_file(CONFIG / "study.yaml")
+    trials = study.trials()
+    assert len(trials) == 12 and study.samples == 31000
+    assert {(t.reference_name, t.kernel) for t in trials} == {
+        (r, k) for r in ("square", "triangle", "sine") for k in ("none", "gaussian", "laplacian", "imq")}
+    import dataclasses
+    baseline = dataclasses.replace(trials[0].controller, kernel="gaussian")
+    assert all(dataclasses.replace(t.controller, kernel="gaussian") == baseline for t in trials)
+
+
+def test_trials_side_by_side_give_the_numbers_of_trials_run_alone(short_study):
+    trials = short_study.trials()
+    together = simulate(trials, short_study.plant, short_study.samples)
+    for trial, record in zip(trials[::5], together[::5]):
+        alone = simulate([trial], short_study.plant, short_study.samples)[0]
+        np.testing.assert_array_equal(alone.error, record.error)
+        np.testing.assert_array_equal(alone.weight_norm, record.weight_norm)
+
+
+def test_the_estimator_beats_the_baseline_on_smooth_references(short_study):
+    records = simulate(short_study.trials(), short_study.plant, short_study.samples)
+    rms = {(r.trial.reference_name, r.trial.kernel): r.metrics().rms_error_deg for r in records}
+    for reference in ("sine", "triangle"):
+        for kernel in ("gaussian", "laplacian", "imq"):
+            assert rms[reference, kernel] < 0.95 * rms[reference, "none"]
+
+
+def _read_csv(path):
+    return list(csv.DictReader(io.StringIO(path.read_text())))
+
+
+def test_experiment_offline_writes_the_tables_and_repeats_exactly(tmp_path, capsys):
+    arguments = ["--offline", "--duration", "6", "--quiet"]
+    assert main(arguments + ["--out", str(tmp_path / "a")]) == 0
+    printed = capsys.readouterr().out
+    assert main(arguments + ["--out", str(tmp_path / "b")]) == 0
+    for reference in ("square", "triangle", "sine"):
+        assert f"{reference} reference" in printed
+        rows = _read_csv(tmp_path / "a" / f"{reference}.csv")
+        assert [row["controller"] for row in rows] == ["none", "gaussian", "laplacian", "imq"]
+        assert all(float(row["rms_e_deg"]) > 0 for row in rows)
+        assert (tmp_path / "a" / f"{reference}.csv").read_text() == (tmp_path / "b" / f"{reference}.csv").read_text()
+    square = _read_csv(tmp_path / "a" / "square.csv")
+    assert {"overshoot_pct", "settling_s", "sat_frac"} <= set(square[0])
+    tables = (tmp_path / "a" / "tables.md").read_text()
+    assert "Metric definitions" in tables and "## Configuration" in tables and "| imq |" in tables
+
+
+def test_experiment_runs_a_chosen_subset(tmp_path, capsys):
+    assert main(["--offline", "--duration", "2", "--quiet", "--kernels", "none,imq",
+                 "--references", "sine", "--out", str(tmp_path)]) == 0
+    assert [row["controller"] for row in _read_csv(tmp_path / "sine.csv")] == ["none", "imq"]
+    assert not (tmp_path / "square.csv").exists()
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--kernels", "gaussian,cauchy"], "kernel 'cauchy' is not valid"),
+    (["--references", "sawtooth"], "sawtooth not in the study"),
+    (["--duration", "-1"], "duration = -1 is out of range"),
+])
+def test_experiment_refuses_bad_options_with_a_reason(tmp_path, capsys, arguments, message):
+    assert main(["--offline", "--out", str(tmp_path)] + arguments) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_a_reference_outside_the_joint_limits_is_refused(short_study):
+    import dataclasses
+    too_wide = dataclasses.replace(short_study.references["sine"], amplitude=2.0)
+    with pytest.raises(ConfigError, match="outside the joint limits"):
+        dataclasses.replace(short_study, references={"sine": too_wide})
+
+
+def test_the_installed_experiment_executable_runs(tmp_path):
+    executable = [sys.executable, "-m", "rbf_controller.experiment"]
+    result = subprocess.run(executable + ["--offline", "--duration", "1", "--kernels", "none",
+                                          "--references", "sine", "--out", str(tmp_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "sine reference" in result.stdout and (tmp_path / "tables.md").is_file()
