@@ -37,7 +37,7 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
     parser.add_argument("--out", type=Path, default=Path("results") / "offline",
                         help="output folder for tables.md and the CSV files (default: %(default)s)")
-    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
     return parser.parse_args(argv)
 
 
@@ -102,7 +102,8 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False) -> dict[str,
     for name, rows in table_rows.items():
         print(metrics.format_text(rows, table_columns(study.references[name].shape), title=f"{name} reference"))
     for path in write_tables(out, study, table_rows):
-        print(f"wrote {path}", file=sys.stderr)
+        if not quiet:
+            print(f"wrote {path}", file=sys.stderr)
     return table_rows
 
 
