@@ -42,13 +42,22 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
 
 
 def _progress_printer(total_trials: int, duration: float):
+    """Progress on stderr: one updating line on a terminal, a line every 25 % in a log."""
     started = time.perf_counter()
+    interactive = sys.stderr.isatty()
+    last_quarter = [0]
 
     def progress(done: int, total: int) -> None:
-        elapsed = time.perf_counter() - started
-        print(f"\r  {total_trials} trials: {done * duration / total:5.1f} / {duration:g} s simulated "
-              f"({100 * done // total:3d} %, {elapsed:4.1f} s)", end="" if done < total else "\n",
-              file=sys.stderr, flush=True)
+        percent = 100 * done // total
+        if not interactive and percent < 25 * (last_quarter[0] + 1):
+            return
+        last_quarter[0] = percent // 25
+        text = (f"  {total_trials} trials: {done * duration / total:5.1f} / {duration:g} s simulated "
+                f"({percent:3d} %, {time.perf_counter() - started:4.1f} s)")
+        if interactive:
+            print("\r" + text, end="\n" if done >= total else "", file=sys.stderr, flush=True)
+        else:
+            print(text, file=sys.stderr, flush=True)
 
     return progress
 
