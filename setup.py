@@ -23,6 +23,11 @@ setup(
     entry_points={
         "console_scripts": [
             f"experiment = {PACKAGE}.experiment:main",
+            f"controller = {PACKAGE}.controller_node:main",
+            f"plant = sim_plant.plant_node:main",
+            f"reference = {PACKAGE}.reference_node:main",
+            f"recorder = {PACKAGE}.recorder:main",
+            f"metrics = {PACKAGE}.metrics_cli:main",
         ],
     },
 )
