@@ -1,0 +1,326 @@
+"""`controller`: the ROS 2 adapter around `ControllerCore`.
+
+    controller --ros-args -p kernel:=laplacian
+    controller --ros-args --params-file config/controller.yaml -p use_sim_time:=true
+
+Topics (all relative, so namespaces and remapping work):
+
+- subscribes `joint_states` (sensor_msgs/JointState): the controlled joints are picked by name
+  (parameter `joints`), so a driver publishing more joints works unchanged;
+- subscribes `reference` (trajectory_msgs/JointTrajectory, latched QoS accepted): a one-point
+  message is a setpoint used as is; a longer one is a trajectory sampled at the control time
+  τ = t − t0, where t0 is header.stamp, or the time of receipt when the stamp is zero (as
+  ros2_controllers' trajectory controller does). Between points the last point at or before τ
+  is held; after the last point its position is held at rest;
+- publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
+  order, in [-pwm_limit, pwm_limit];
+- publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis:
+  dim[0].label = the joint names, comma-separated; dim[1].label = the field names,
+  comma-separated (`STATE_FIELDS`); data[i·F + j] = field j of joint i;
+- publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second.
+
+Timing. With `trigger: joint_states` (default) one control step runs per JointState received: the
+driver's clock sets the rate (500 Hz for the QArm driver and the simulated joint), the command
+follows the measurement it was computed from as soon as possible, and lock-step simulation needs
+nothing else. The control time is the JointState's header stamp (the measurement time; the node
+clock if the stamp is zero). With `trigger: timer` the node runs its own `rate_hz` timer on the
+node clock and uses the latest JointState. Adaptation always integrates over dt = 1 / rate_hz.
+
+Faults. A JointState that lacks a controlled joint, has arrays of mismatched length, or carries
+non-finite values for a controlled joint is not used: PWM 0 is published in its place (no torque
+rather than a torque computed from nothing), the weights do not move, and the reason is counted
+in diagnostics. A repeated JointState (same stamp) re-sends the last command without a new step.
+When no JointState has arrived for `state_timeout` seconds (node clock), PWM 0 is published every
+state_timeout / 2 until data returns, so the command is 0 within 1.5 · state_timeout; control
+resumes with the next valid JointState. Without a reference no command is sent at all: the
+driver's own command timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
+
+Parameter changes at run time are validated by the same `ControllerConfig` as at start-up; a
+refused change leaves the running configuration as it was. An accepted change takes effect at
+the next step. Weights policy: a change of `kernel` or `neurons` resets the weights to zero (they
+were learned for other basis functions); a smaller `mu` scales them back into the new ball;
+any other change keeps them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory
+
+from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
+from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
+from .core.kernels import KERNEL_NAMES
+from .core.validation import ConfigError, check_choice, check_real
+from .node_runner import FastPath, run
+from .ros_common import (LATCHED, QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values, plain,
+                         stream_qos, time_ns)
+
+STATE_FIELDS = ("stamp", "reference", "reference_velocity", "position", "velocity", "error", "error_rate",
+                "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm")
+TRIGGERS = ("joint_states", "timer")
+RELIABILITIES = ("reliable", "best_effort")
+CONTROL_PARAMETERS = ("joints", "kernel", "rate_hz") + tuple(ros for ros, *_ in PER_JOINT_PARAMETERS.values())
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeOptions:
+    """Settings of the adapter itself (not of the control law); fixed for the node's life."""
+
+    trigger: str = "joint_states"
+    state_timeout: float = 0.01
+    state_reliability: str = "reliable"
+
+    def __post_init__(self) -> None:
+        check_choice("trigger", self.trigger, TRIGGERS)
+        check_real("state_timeout", self.state_timeout, low=0.0, low_open=True, high=10.0)
+        check_choice("state_reliability", self.state_reliability, RELIABILITIES)
+
+
+class Counters(dict):
+    def bump(self, key: str) -> None:
+        self[key] = self.get(key, 0) + 1
+
+
+class ControllerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("controller")
+        self._declare_parameters()
+        self.config = ControllerConfig.from_parameters(parameter_values(self, CONTROL_PARAMETERS))
+        self.options = NodeOptions(**parameter_values(self, ("trigger", "state_timeout", "state_reliability")))
+        self.core = build_controller([self.config])
+        self.weights = self.core.estimator.initial_weights()
+        self._pending_config: ControllerConfig | None = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        n = self.config.n_joints
+        self._selector = JointSelector(self.config.joints)
+        self._reference_selector = JointSelector(self.config.joints)
+        self._trajectory: SampledTrajectory | None = None
+        self._trajectory_start_ns = 0
+        self._latest_state: JointState | None = None
+        self._latest_state_received_ns: int | None = None
+        self._answered_stamp_ns: int | None = None
+        self._stale = False
+        self.counters = Counters()
+        self._compute_times: list[float] = []
+
+        # Messages are built once; each step only refills their data.
+        self._command = Float64MultiArray()
+        self._command.layout.dim = [MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n)]
+        self._command.data = [0.0] * n
+        self._zero_command = [0.0] * n
+        self._state = Float64MultiArray()
+        fields = len(STATE_FIELDS)
+        self._state.layout.dim = [
+            MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n * fields),
+            MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields),
+        ]
+        self._state_rows = np.zeros((n, fields))
+
+        quiet = dict(event_callbacks=QUIET_PUBLISHER)
+        self._command_pub = self.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10, **quiet)
+        self._state_pub = self.create_publisher(Float64MultiArray, "controller_state", 10, **quiet)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
+        self._state_sub = self.create_subscription(
+            JointState, "joint_states", self._on_joint_state, stream_qos(self.options.state_reliability),
+            event_callbacks=QUIET_SUBSCRIPTION)
+        # The reference keeps rclpy's default QoS-event handlers: a publisher with volatile QoS
+        # cannot feed this latched subscription, and the user should see the warning saying so.
+        self.create_subscription(JointTrajectory, "reference", self._on_reference, LATCHED)
+        self.create_timer(self.options.state_timeout / 2.0, self._watchdog)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        if self.options.trigger == "timer" and self._sim_time:
+            self.create_timer(self.config.dt, self._step)
+        self.get_logger().info(
+            f"controlling {', '.join(self.config.joints)} with kernel {self.config.kernel} at "
+            f"{self.config.rate_hz:g} Hz (trigger: {self.options.trigger})")
+
+    def fast_path(self) -> FastPath:
+        """The runner waits on joint_states alone; in timer mode on the wall clock it also keeps
+        the control period as an absolute deadline (on sim time the node clock's timer does)."""
+        if self.options.trigger == "timer" and not self._sim_time:
+            return FastPath([self._state_sub], period=self.config.dt, tick=self._step,
+                            housekeeping=self.options.state_timeout / 2.0)
+        return FastPath([self._state_sub], housekeeping=self.options.state_timeout / 2.0)
+
+    # -- parameters ---------------------------------------------------------------------------
+
+    def _declare_parameters(self) -> None:
+        defaults = ControllerConfig().as_parameters()
+        declare(self, "joints", defaults["joints"], "joints to control, picked by name from joint_states; "
+                "PWM is published in this order", read_only=True)
+        declare(self, "kernel", defaults["kernel"], "RBF activation kernel; none = baseline without estimator",
+                constraints="one of: " + ", ".join(KERNEL_NAMES))
+        declare(self, "rate_hz", defaults["rate_hz"], "control rate [Hz]; dt = 1/rate_hz for the adaptation",
+                read_only=True, constraints="(0, 10000]")
+        for ros_name, _, _, description in PER_JOINT_PARAMETERS.values():
+            declare(self, ros_name, defaults[ros_name], description + " (one value or one per joint)", dynamic=True)
+        declare(self, "trigger", NodeOptions.trigger, "joint_states: one step per JointState; timer: own "
+                "rate_hz timer on the node clock", read_only=True, constraints="one of: " + ", ".join(TRIGGERS))
+        declare(self, "state_timeout", NodeOptions.state_timeout, "[s] PWM 0 when no JointState for this long",
+                read_only=True, constraints="(0, 10]")
+        declare(self, "state_reliability", NodeOptions.state_reliability, "QoS reliability of the joint_states "
+                "subscription (best_effort also matches best-effort drivers)", read_only=True,
+                constraints="one of: " + ", ".join(RELIABILITIES))
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        changes = {p.name: plain(p.value) for p in parameters if p.name in CONTROL_PARAMETERS}
+        if not changes:
+            return SetParametersResult(successful=True)
+        base = self._pending_config or self.config
+        try:
+            candidate = ControllerConfig.from_parameters(changes, base=base)
+        except ConfigError as error:
+            self.get_logger().warning(f"refused parameter change: {error}")
+            return SetParametersResult(successful=False, reason=str(error))
+        self._pending_config = candidate
+        return SetParametersResult(successful=True)
+
+    def _apply_pending_config(self) -> None:
+        new, old = self._pending_config, self.config
+        self._pending_config = None
+        core = build_controller([new])
+        if new.kernel != old.kernel or new.neurons != old.neurons:
+            self.weights = core.estimator.initial_weights()
+        else:
+            norms = np.linalg.norm(self.weights, axis=1)
+            limit = core.estimator.mu * (1.0 - 1e-12)
+            shrink = np.where(norms > limit, limit / np.where(norms > 0, norms, 1.0), 1.0)
+            self.weights = self.weights * shrink[:, None]
+        self.core, self.config = core, new
+        self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
+                               f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def _on_joint_state(self, message: JointState) -> None:
+        self._latest_state = message
+        self._latest_state_received_ns = self.get_clock().now().nanoseconds
+        if self.options.trigger == "joint_states":
+            self._step()
+
+    def _on_reference(self, message: JointTrajectory) -> None:
+        points = [(time_ns(p.time_from_start), p.positions, p.velocities, p.accelerations) for p in message.points]
+        try:
+            trajectory = trajectory_from_points(message.joint_names, self._reference_selector, points)
+        except InputRejected as rejection:
+            self.counters.bump(f"rejected_reference_{rejection.reason}")
+            self.get_logger().warning(f"reference refused, keeping the previous one: {rejection}")
+            return
+        stamp = time_ns(message.header.stamp)
+        self._trajectory_start_ns = stamp if stamp else self.get_clock().now().nanoseconds
+        self._trajectory = trajectory
+        self.get_logger().info(f"new reference: {len(trajectory)} point(s)")
+        # A state that arrived before any reference has not been answered yet: answer it now, so
+        # a lock-step plant waiting on that state does not wait forever.
+        if self.options.trigger == "joint_states" and self._latest_state is not None \
+                and self._answered_stamp_ns != time_ns(self._latest_state.header.stamp):
+            self._step()
+
+    # -- the control step -----------------------------------------------------------------------
+
+    def _step(self) -> None:
+        message = self._latest_state
+        if message is None or self._trajectory is None:
+            return
+        started = time.perf_counter()
+        stamp_ns = time_ns(message.header.stamp)
+        if self.options.trigger == "joint_states":
+            if stamp_ns and stamp_ns == self._answered_stamp_ns:
+                self.counters.bump("repeated_states")
+                self._command_pub.publish(self._command)
+                return
+            self._answered_stamp_ns = stamp_ns
+            control_ns = stamp_ns or self.get_clock().now().nanoseconds
+        else:
+            if self._stale:
+                return
+            control_ns = self.get_clock().now().nanoseconds
+        if self._pending_config is not None:
+            self._apply_pending_config()
+        try:
+            q, q_dot = self._selector.state(message.name, message.position, message.velocity)
+        except InputRejected as rejection:
+            self.counters.bump(f"rejected_state_{rejection.reason}")
+            self._command.data = self._zero_command
+            self._command_pub.publish(self._command)
+            return
+        q_ref, qd_ref, qdd_ref = self._trajectory.at(control_ns - self._trajectory_start_ns)
+        self.weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref)
+        self._command.data = out.pwm.tolist()
+        self._command_pub.publish(self._command)
+        self.counters.bump("steps")
+
+        rows = self._state_rows
+        rows[:, 0] = control_ns * 1e-9
+        rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4] = q_ref, qd_ref, q, q_dot
+        rows[:, 5], rows[:, 6], rows[:, 7] = out.error, out.error_rate, out.combined_error
+        rows[:, 8], rows[:, 9], rows[:, 10], rows[:, 11] = (
+            out.disturbance_estimate, out.weight_norm, out.torque, out.pwm)
+        self._state.data = rows.ravel().tolist()
+        self._state_pub.publish(self._state)
+        self._compute_times.append(time.perf_counter() - started)
+
+    def _watchdog(self) -> None:
+        if self._latest_state_received_ns is None:
+            return
+        age = (self.get_clock().now().nanoseconds - self._latest_state_received_ns) * 1e-9
+        if age > self.options.state_timeout:
+            if not self._stale:
+                self.counters.bump("state_timeouts")
+                self.get_logger().warning(f"no joint_states for {age * 1e3:.1f} ms: commanding PWM 0")
+                self._stale = True
+            self._command.data = self._zero_command
+            self._command_pub.publish(self._command)
+        elif self._stale:
+            self._stale = False
+            self.get_logger().info("joint_states back: control resumes")
+
+    # -- diagnostics and shutdown ------------------------------------------------------------------
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}: rbf controller",
+                                  hardware_id=",".join(self.config.joints))
+        rejected = {k: v for k, v in self.counters.items() if k.startswith("rejected")}
+        if self._stale or self._latest_state is None:
+            status.level, status.message = DiagnosticStatus.ERROR, "no joint_states"
+        elif self._trajectory is None:
+            status.level, status.message = DiagnosticStatus.WARN, "no reference"
+        elif rejected:
+            status.level, status.message = DiagnosticStatus.WARN, "inputs rejected: " + ", ".join(
+                f"{k} {v}" for k, v in sorted(rejected.items()))
+        else:
+            status.level, status.message = DiagnosticStatus.OK, "controlling"
+        times = np.array(self._compute_times or [0.0]) * 1e6
+        self._compute_times = []
+        values = {"kernel": self.config.kernel, "compute_time_us_mean": f"{times.mean():.1f}",
+                  "compute_time_us_max": f"{times.max():.1f}",
+                  "weight_norm": ",".join(f"{v:.4g}" for v in np.linalg.norm(self.weights, axis=1))}
+        values.update({k: str(v) for k, v in sorted(self.counters.items())})
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(array)
+
+    def shutdown(self) -> None:
+        """Leave the joint unpowered: a last PWM 0."""
+        self._command.data = self._zero_command
+        self._command_pub.publish(self._command)
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run("controller", ControllerNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,271 @@
+"""`metrics`: score recorded bags with the study's metrics (spec section 3) and write the tables.
+
+    metrics BAG [BAG ...] [--topic /controller_state] [--joint NAME] [--baseline LABEL]
+            [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--label LABEL ...]
+
+Each BAG is a rosbag2 bag folder (with or without metadata.yaml) or a .mcap file holding the
+controller's state topic. Each bag is one row, labelled with the bag's folder or file name unless
+--label is given. With --shape auto (the default) a bag whose reference jumps is scored as a
+square-wave trial (with overshoot, settling time and saturation) and any other as a smooth one
+(sine or triangle); bags of each kind get their own table. Imp is relative to the --baseline row
+(default: the row labelled `none` if there is one, else the table's first row).
+
+Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
+metric definitions and which bag each row came from) and one CSV per table at full precision.
+Bad input gives one line `metrics: <reason>` on stderr and exit status 2. No ROS needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bag_reader import CONTROLLER_STATE_TOPIC, BagError, ControllerStateSeries, read_controller_state
+from .core import metrics
+
+# The fields the metrics need, by name, out of the controller state.
+METRIC_FIELDS = ("stamp", "reference", "position", "pwm")
+SHAPES = ("auto", "square", "triangle", "sine")
+# A square reference holds still between its jumps: at most this fraction of the sample-to-sample
+# changes are jumps. Sine and triangle references change at nearly every sample.
+SQUARE_MAX_CHANGE_FRACTION = 0.01
+DEFAULT_STEP_THRESHOLD = 1e-6  # [rad], the step threshold of metrics.step_response
+
+# One table per kind of trial; "smooth" is auto-detected sine or triangle (same columns).
+_TABLE_TITLES = {
+    "square": "square reference",
+    "triangle": "triangle reference",
+    "sine": "sine reference",
+    "smooth": "smooth reference (sine or triangle)",
+}
+_ROW_LABEL = metrics.Column("controller", "Bag", None)
+
+
+def detect_shape(reference: np.ndarray, *, step_threshold: float = DEFAULT_STEP_THRESHOLD) -> str:
+    """Return "square" if the reference (N,) [rad] jumps and holds, else "smooth".
+
+    A jump is a sample-to-sample change larger than step_threshold [rad], the same test
+    `metrics.step_response` uses to find the steps. A square wave has a few jumps and holds in
+    between (at most 1 % of the changes are jumps); a smooth reference changes at nearly every
+    sample, and a constant one has no steps to score.
+    """
+    changes = np.abs(np.diff(np.asarray(reference, dtype=float))) > step_threshold
+    jumps = int(changes.sum())
+    return "square" if 0 < jumps <= SQUARE_MAX_CHANGE_FRACTION * changes.size else "smooth"
+
+
+def series_metrics(
+    series: ControllerStateSeries, *, pwm_limit: float = 1.0, with_steps: bool
+) -> metrics.TrialMetrics:
+    """Score a controller-state series read from a bag (needs its stamp, reference, position, pwm).
+
+    Raises BagError (naming the bag) when the recorded signals cannot be scored, e.g. fewer than
+    2 samples, repeated stamps or non-finite values.
+    """
+    try:
+        return metrics.trial_metrics(
+            series["stamp"], series["reference"], series["position"], series["pwm"],
+            pwm_limit=pwm_limit, with_steps=with_steps,
+        )
+    except (ValueError, KeyError) as error:
+        reason = error.args[0] if error.args else error
+        raise BagError(f"{series.source}: {series.topic}, joint {series.joint}: {reason}") from None
+
+
+def bag_metrics(
+    path: str | Path,
+    *,
+    topic: str = CONTROLLER_STATE_TOPIC,
+    joint: str | None = None,
+    pwm_limit: float = 1.0,
+    with_steps: bool,
+) -> metrics.TrialMetrics:
+    """Compute the metrics of spec section 3 for the trial recorded in the bag at `path`.
+
+    path       a bag folder (with or without metadata.yaml) or a .mcap file
+    topic      the controller-state topic, std_msgs/msg/Float64MultiArray
+    joint      the joint to score, by name (default: the first, for one joint the only one)
+    pwm_limit  |PWM| at which the actuator saturates [-] > 0, for sat_frac
+    with_steps also score the steps (overshoot, settling time): True for a square reference
+
+    Raises BagError with a one-line reason on any bag that cannot be read or scored.
+    """
+    series = read_controller_state(path, topic=topic, joint=joint, fields=METRIC_FIELDS)
+    return series_metrics(series, pwm_limit=pwm_limit, with_steps=with_steps)
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+class _UsageError(Exception):
+    """Arguments that make sense to argparse but not together (labels, baseline)."""
+
+
+@dataclass(frozen=True)
+class _Row:
+    label: str
+    path: Path
+    table: str  # key of _TABLE_TITLES
+    series: ControllerStateSeries
+    trial: metrics.TrialMetrics
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="metrics", description=__doc__.split("\n\n")[0])
+    parser.add_argument("bags", nargs="+", type=Path, metavar="BAG",
+                        help="bag folder (with or without metadata.yaml) or .mcap file")
+    parser.add_argument("--topic", default=CONTROLLER_STATE_TOPIC,
+                        help="controller-state topic (default: %(default)s)")
+    parser.add_argument("--joint", default=None,
+                        help="joint to score, by name (default: the first joint of the controller)")
+    parser.add_argument("--baseline", default=None, metavar="LABEL",
+                        help="row that Imp is relative to (default: `none` if present, else the first)")
+    parser.add_argument("--shape", choices=SHAPES, default="auto",
+                        help="reference shape; auto tells square (the reference jumps) from smooth "
+                             "(default: %(default)s)")
+    parser.add_argument("--pwm-limit", type=_positive_float, default=1.0,
+                        help="|PWM| at which the actuator saturates, for sat_frac (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("metrics_out"),
+                        help="folder for metrics.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--label", nargs="+", action="extend", default=None, metavar="LABEL",
+                        help="row labels, one per BAG in order (default: the bag's folder or file name)")
+    return parser.parse_args(argv)
+
+
+def _default_label(bag: Path) -> str:
+    bag = bag.resolve() if bag.name in ("", ".", "..") else bag
+    if bag.name == "metadata.yaml":
+        bag = bag.parent
+    return bag.stem if bag.suffix == ".mcap" else bag.name
+
+
+def _labels(bags: Sequence[Path], given: Sequence[str] | None) -> list[str]:
+    if given is not None:
+        if len(given) != len(bags):
+            raise _UsageError(f"{len(given)} --label value(s) for {len(bags)} bag(s); give one per bag")
+        labels = list(given)
+    else:
+        labels = [_default_label(bag) for bag in bags]
+        # Bags of the same name in different folders (run1/bag, run2/bag): add the folder.
+        repeated = {label for label in labels if labels.count(label) > 1}
+        labels = [
+            f"{bag.resolve().parent.name}/{label}" if label in repeated else label
+            for bag, label in zip(bags, labels)
+        ]
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:
+        raise _UsageError(f"several bags have the label {', '.join(repeated)}; tell them apart with --label")
+    return labels
+
+
+def _table_baseline(labels: Sequence[str], requested: str | None) -> str | None:
+    if requested is not None:
+        return requested if requested in labels else None
+    return "none" if "none" in labels else labels[0]
+
+
+def _columns(table: str) -> tuple[metrics.Column, ...]:
+    if table == "square":
+        return (_ROW_LABEL, *metrics.SQUARE_COLUMNS[1:], metrics.UNSETTLED_STEPS_COLUMN)
+    return (_ROW_LABEL, *metrics.SINE_TRIANGLE_COLUMNS[1:])
+
+
+def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[_Row]:
+    rows = []
+    for bag, label in zip(bags, labels):
+        series = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=METRIC_FIELDS)
+        for file in series.truncated_files:
+            print(f"metrics: warning: {file} ends early (was the recorder killed?); "
+                  f"using the messages before the cut", file=sys.stderr)
+        shape = args.shape
+        if shape == "auto":
+            shape = detect_shape(series["reference"])
+        trial = series_metrics(series, pwm_limit=args.pwm_limit, with_steps=shape == "square")
+        rows.append(_Row(label, bag, shape, series, trial))
+    return rows
+
+
+def _tables(rows: Sequence[_Row], requested_baseline: str | None):
+    """Yield (table key, title, columns, table rows) for each kind of trial, in order of first row."""
+    for table in dict.fromkeys(row.table for row in rows):
+        members = [row for row in rows if row.table == table]
+        labels = [row.label for row in members]
+        baseline = _table_baseline(labels, requested_baseline)
+        table_rows = metrics.metrics_table(
+            [(row.label, row.trial) for row in members],
+            reference_shape="sine" if table == "smooth" else table,
+            baseline=baseline,
+        )
+        title = _TABLE_TITLES[table]
+        if table != "square":
+            title += f", Imp relative to {baseline}" if baseline else ", no baseline row: Imp undefined"
+        yield table, title, _columns(table), table_rows
+
+
+def _bags_markdown(rows: Sequence[_Row], args: argparse.Namespace) -> str:
+    lines = ["## Bags", "", f"Topic `{args.topic}`; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
+             "| Bag | Path | Table | Joint | Samples | Duration [s] |", "|:---|:---|:---|:---|---:|---:|"]
+    for row in rows:
+        stamp = row.series.stamp
+        lines.append(f"| {row.label} | `{row.path}` | {row.table} | {row.series.joint} | {stamp.size} | "
+                     f"{stamp[-1] - stamp[0]:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    labels = _labels(args.bags, args.label)
+    if args.baseline is not None and args.baseline not in labels:
+        raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
+    rows = _score(args.bags, labels, args)
+
+    sections = ["# Metrics of recorded bags\n"]
+    csv_files = {}
+    for table, title, columns, table_rows in _tables(rows, args.baseline):
+        print(metrics.format_text(table_rows, columns, title=title))
+        sections.append(metrics.format_markdown(table_rows, columns, title=title))
+        csv_files[args.out / f"{table}.csv"] = metrics.format_csv(table_rows, columns)
+    sections.append(metrics.definitions_markdown(pwm_limit=args.pwm_limit))
+    sections.append(_bags_markdown(rows, args))
+
+    markdown_path = args.out / "metrics.md"
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        markdown_path.write_text("\n".join(sections))
+        for path, text in csv_files.items():
+            path.write_text(text)
+    except OSError as error:
+        print(f"metrics: cannot write into {args.out}: {error.strerror or error}", file=sys.stderr)
+        return 1
+    for path in (markdown_path, *csv_files):
+        print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_arguments(argv)
+    try:
+        return run(args)
+    except (BagError, _UsageError) as error:
+        print(f"metrics: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""`plant`: the simulated QArm joint behind the interface of Quanser's driver.
+
+    plant                                        # real time, 500 Hz, wall clock
+    plant --ros-args -p lockstep:=true -p duration:=62.0
+
+From outside it looks like the vendor driver: it publishes `joint_states`
+(sensor_msgs/JointState) with the QArm's five joint names (`published_joints`; only `joint_name`
+moves, the others report 0), position [rad], velocity [rad/s] and effort = motor torque [N·m],
+and takes `joint_pwm_cmd` (std_msgs/Float64MultiArray), one duty cycle per joint of
+`command_joints`, in that order.
+
+Real time: a timer on the wall clock at 1 / sample_period; at each tick the joint advances one
+period holding the latest command, then the new state is published. A command counts as on time
+when it arrived after the previous state was published, i.e. within its 2 ms slot. A command
+older than `command_timeout` is replaced by zero torque, as a real driver stops a joint whose
+controller went silent. An invalid command (wrong length, non-finite) is counted and replaced by
+zero torque.
+
+Lock-step: the plant is the clock. It publishes `/clock` and the state at t = 0, then for every
+command it receives advances exactly one sample period with it and publishes the next `/clock`
+and state, stamped with the simulated time. Every node then runs on sim time and a trial takes as
+long as the messages take, with the numbers an ideal real-time run would give. Start-up waits
+until the state has a subscriber and the command a publisher (plus `startup_delay` for discovery
+to settle both ways). If no command comes for `resend_timeout` (wall clock), the current state is
+published again (the controller answers a repeated stamp with its last command). After
+`duration` seconds of simulated time (0: no end) the node stops by itself.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import fields
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMessage
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from rbf_controller.core.params_file import node_parameters
+from rbf_controller.core.validation import ConfigError, check_real
+from rbf_controller.node_runner import FastPath, run
+from rbf_controller.paths import config_file
+from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values,
+                                       set_time, stream_qos)
+
+from .joint import PlantConfig, SimulatedJoint
+
+QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
+NODE_DEFAULTS = {
+    "lockstep": (False, "advance one sample per command and publish /clock (faster than real time)"),
+    "duration": (0.0, "[s] simulated time after which the node stops by itself; 0 = never"),
+    "command_timeout": (0.02, "[s] zero torque when the last command is older than this (real time)"),
+    "published_joints": (QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them"),
+    "command_joints": (["shoulder_joint"], "joint order of the values in joint_pwm_cmd"),
+    "startup_delay": (0.5, "[s] lock-step: wait after discovery before the first state"),
+    "resend_timeout": (1.0, "[s] lock-step: publish the state again when no command came for this long"),
+    "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
+}
+
+
+class PlantNode(Node):
+    def __init__(self) -> None:
+        super().__init__("plant")
+        # Defaults of the physical parameters come from the package's plant.yaml, the one place
+        # their values live; --params-file / -p override them as usual.
+        shipped = node_parameters(config_file("plant.yaml"), "plant")
+        for field in fields(PlantConfig):
+            declare(self, field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
+                    read_only=True)
+        for name, (default, description) in NODE_DEFAULTS.items():
+            declare(self, name, default, description, read_only=True)
+        self.config = PlantConfig.from_mapping(parameter_values(self, [f.name for f in fields(PlantConfig)]))
+        options = parameter_values(self, NODE_DEFAULTS)
+        self.lockstep = bool(options["lockstep"])
+        self.duration = check_real("duration", options["duration"], low=0.0)
+        self.command_timeout = check_real("command_timeout", options["command_timeout"], low=0.0, low_open=True)
+        self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
+        self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0, low_open=True)
+        if self.config.joint_name not in options["published_joints"]:
+            raise ConfigError(f"joint_name {self.config.joint_name!r} is not in published_joints "
+                              f"{options['published_joints']}")
+        if self.config.joint_name not in options["command_joints"]:
+            raise ConfigError(f"joint_name {self.config.joint_name!r} is not in command_joints "
+                              f"{options['command_joints']}")
+        self._command_index = options["command_joints"].index(self.config.joint_name)
+        self._command_width = len(options["command_joints"])
+
+        self.joint = SimulatedJoint(self.config)
+        self.state = self.joint.initial_state()
+        self.step_count = 0
+        self.max_steps = int(round(self.duration / self.config.sample_period)) if self.duration else None
+        self.done = False
+        self.counters = {"commands": 0, "invalid_commands": 0, "on_time": 0, "missed_slot": 0,
+                         "command_timeouts": 0, "resends": 0}
+
+        self._pwm = np.zeros(1)
+        self._command_received_ns: int | None = None
+        self._state_published_ns = 0
+        self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+
+        self._message = JointState()
+        self._message.name = list(options["published_joints"])
+        width = len(self._message.name)
+        self._joint_index = self._message.name.index(self.config.joint_name)
+        self._positions, self._velocities, self._efforts = [0.0] * width, [0.0] * width, [0.0] * width
+        quiet = dict(event_callbacks=QUIET_PUBLISHER)
+        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos("reliable"), **quiet)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
+        self._command_sub = self.create_subscription(
+            Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options["command_reliability"]),
+            event_callbacks=QUIET_SUBSCRIPTION)
+        if self.lockstep:
+            self._clock_pub = self.create_publisher(ClockMessage, "/clock", 10, **quiet)
+            self._clock_message = ClockMessage()
+            self._started = False
+            self._last_progress_ns = 0
+            self.create_timer(0.05, self._lockstep_housekeeping, clock=self._wall)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
+        self.get_logger().info(f"simulating {self.config.joint_name} "
+                               f"({'lock-step' if self.lockstep else 'real time'}, {1 / self.config.sample_period:g} Hz)")
+
+    def fast_path(self) -> FastPath:
+        """Wait on commands alone; in real time also keep the sample period as an absolute deadline."""
+        if self.lockstep:
+            return FastPath([self._command_sub])
+        return FastPath([self._command_sub], period=self.config.sample_period, tick=self._realtime_tick)
+
+    @property
+    def sim_time_ns(self) -> int:
+        return int(round(self.step_count * self.config.sample_period * 1e9))
+
+    # -- commands -------------------------------------------------------------------------------
+
+    def _on_command(self, message: Float64MultiArray) -> None:
+        self.counters["commands"] += 1
+        data = message.data
+        value = data[self._command_index] if len(data) == self._command_width else float("nan")
+        if not np.isfinite(value):
+            self.counters["invalid_commands"] += 1
+            value = 0.0
+        self._pwm[0] = value
+        if self.lockstep:
+            if self._started and not self.done:
+                self._advance()
+        else:
+            now = self._wall.now().nanoseconds
+            if self._command_received_ns is None or self._command_received_ns <= self._state_published_ns:
+                self.counters["on_time"] += 1
+            self._command_received_ns = now
+
+    # -- time stepping --------------------------------------------------------------------------
+
+    def _advance(self) -> None:
+        """Apply the held command for one period, then publish the new time and state."""
+        self.state = self.joint.step(self.state, self._pwm)
+        self.step_count += 1
+        if self.max_steps is not None and self.step_count >= self.max_steps:
+            self.done = True
+            self.get_logger().info(f"{self.step_count} steps simulated: stopping")
+            return
+        self._publish_state()
+
+    def _publish_state(self) -> None:
+        stamp_ns = self.sim_time_ns if self.lockstep else self.get_clock().now().nanoseconds
+        if self.lockstep:
+            set_time(self._clock_message.clock, stamp_ns)
+            self._clock_pub.publish(self._clock_message)
+            self._last_progress_ns = self._wall.now().nanoseconds
+        measured = self.joint.measure(self.state)
+        i = self._joint_index
+        self._positions[i], self._velocities[i], self._efforts[i] = (
+            float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0]))
+        message = self._message
+        set_time(message.header.stamp, stamp_ns)
+        message.position, message.velocity, message.effort = self._positions, self._velocities, self._efforts
+        self._state_pub.publish(message)
+        self._state_published_ns = self._wall.now().nanoseconds
+
+    def _realtime_tick(self) -> None:
+        now = self._wall.now().nanoseconds
+        if self.step_count and self._command_received_ns is not None:
+            if self._command_received_ns <= self._state_published_ns:
+                self.counters["missed_slot"] += 1
+        if self._command_received_ns is None or (now - self._command_received_ns) * 1e-9 > self.command_timeout:
+            if self._command_received_ns is not None and self._pwm[0] != 0.0:
+                self.counters["command_timeouts"] += 1
+                self.get_logger().warning("no command within command_timeout: zero torque")
+            self._pwm[0] = 0.0
+        if self.step_count:
+            self.state = self.joint.step(self.state, self._pwm)
+        self.step_count += 1
+        self._publish_state()
+        if self.max_steps is not None and self.step_count > self.max_steps:
+            self.done = True
+
+    def _lockstep_housekeeping(self) -> None:
+        now = self._wall.now().nanoseconds
+        if not self._started:
+            if self._state_pub.get_subscription_count() == 0 or self._command_sub.get_publisher_count() == 0:
+                self._ready_since = None
+                return
+            if getattr(self, "_ready_since", None) is None:
+                self._ready_since = now
+            if (now - self._ready_since) * 1e-9 < self.startup_delay:
+                return
+            self._started = True
+            self.get_logger().info("controller found: starting lock-step simulation")
+            self._publish_state()
+        elif not self.done and (now - self._last_progress_ns) * 1e-9 > self.resend_timeout:
+            self.counters["resends"] += 1
+            self._publish_state()
+
+    # -- diagnostics ----------------------------------------------------------------------------
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}: simulated joint",
+                                  hardware_id=self.config.joint_name, level=DiagnosticStatus.OK,
+                                  message="lock-step" if self.lockstep else "real time")
+        if self.counters["invalid_commands"] or self.counters["command_timeouts"]:
+            status.level = DiagnosticStatus.WARN
+            status.message += ": invalid or missing commands"
+        values = {"steps": self.step_count, "sim_time_s": f"{self.step_count * self.config.sample_period:.3f}",
+                  **self.counters}
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        self._diagnostics_pub.publish(DiagnosticArray(status=[status]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run("plant", PlantNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

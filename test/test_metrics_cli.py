@@ -1,0 +1,221 @@
+"""The `metrics` command and `bag_metrics`: bag → spec section 3 metrics → tables and files."""
+
+from __future__ import annotations
+
+import csv
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import test_bag_reader as bags
+from rbf_controller.bag_reader import BagError
+from rbf_controller.core import metrics
+from rbf_controller.metrics_cli import bag_metrics, detect_shape, main
+
+# The executable the package installs next to the interpreter running the tests (.venv/bin).
+METRICS_EXECUTABLE = Path(sys.executable).parent / "metrics"
+FIXTURE_NAMES = ("talker", "wbag", "multiple_files", "cdr_test")
+
+
+def _assert_same_metrics(got: metrics.TrialMetrics, expected: metrics.TrialMetrics) -> None:
+    assert (got.rms_error_deg, got.iae_deg_s, got.rms_pwm, got.sat_frac) == (
+        expected.rms_error_deg, expected.iae_deg_s, expected.rms_pwm, expected.sat_frac)
+    assert (got.steps is None) == (expected.steps is None)
+    if expected.steps is not None:
+        for name in ("step_times_s", "amplitudes_deg", "overshoot_pct", "settling_time_s"):
+            np.testing.assert_array_equal(getattr(got.steps, name), getattr(expected.steps, name))
+
+
+def _write(tmp_path, name, signals, **options) -> Path:
+    return bags.write_bag(tmp_path, name, bags.as_rows([signals]), **options)
+
+
+def _run(argv, capsys):
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as stream:
+        return list(csv.DictReader(stream))
+
+
+# --------------------------------------------------------------------------------------------
+# bag_metrics
+
+
+@pytest.mark.parametrize("layout", bags.BAG_LAYOUTS)
+def test_bag_metrics_equal_trial_metrics_on_the_written_arrays(tmp_path, layout):
+    signals = bags.smooth_trial(4.0)
+    bag = _write(tmp_path, "sine", signals, layout=layout)
+    expected = metrics.trial_metrics(signals["stamp"], signals["reference"], signals["position"], signals["pwm"])
+    _assert_same_metrics(bag_metrics(bag, with_steps=False), expected)
+    # and against the known error e = 0.01 sin(3πt) + 0.003 rad: RMS = sqrt(0.01²/2 + 0.003²)
+    assert bag_metrics(bag, with_steps=False).rms_error_deg == pytest.approx(
+        math.degrees(math.sqrt(0.01**2 / 2 + 0.003**2)), rel=1e-3)
+
+
+def test_square_bag_metrics_reproduce_the_known_step_response(tmp_path):
+    signals = bags.square_trial(6.0, zeta=0.5)
+    bag = _write(tmp_path, "square", signals, layout="single_file", compression="lz4")
+    got = bag_metrics(bag, with_steps=True, pwm_limit=1.0)
+    expected = metrics.trial_metrics(signals["stamp"], signals["reference"], signals["position"],
+                                     signals["pwm"], with_steps=True)
+    _assert_same_metrics(got, expected)
+    assert got.steps.step_count == 6  # 0 → +A at 0.5 s, then ±2A every second
+    textbook = 100 * math.exp(-0.5 * math.pi / math.sqrt(1 - 0.5**2))  # 16.3 %
+    np.testing.assert_allclose(got.steps.overshoot_pct, textbook, atol=0.2)
+    assert got.steps.unsettled_count == 0
+    assert 0.0 < got.sat_frac < 1.0
+
+
+def test_bag_metrics_pick_the_joint_and_the_pwm_limit(tmp_path):
+    trials = [bags.smooth_trial(2.0, error_scale=1.0), bags.smooth_trial(2.0, error_scale=2.0)]
+    path = bags.write_state_mcap(tmp_path / "two.mcap", bags.as_rows(trials), joints=("a", "b"))
+    second = trials[1]
+    expected = metrics.trial_metrics(second["stamp"], second["reference"], second["position"], second["pwm"],
+                                     pwm_limit=0.5)
+    _assert_same_metrics(bag_metrics(path, joint="b", pwm_limit=0.5, with_steps=False), expected)
+    with pytest.raises(BagError, match="no joint 'c'"):
+        bag_metrics(path, joint="c", with_steps=False)
+
+
+def test_signals_that_cannot_be_scored_give_a_bag_error(tmp_path):
+    signals = bags.smooth_trial(0.1)
+    signals["stamp"] = np.full_like(signals["stamp"], 5.0)  # a clock that never advanced
+    with pytest.raises(BagError, match=r"one\.mcap: /controller_state, joint shoulder_joint: t must be strictly increasing"):
+        bag_metrics(_write(tmp_path, "one", signals, layout="single_file"), with_steps=False)
+
+
+def test_detect_shape_tells_a_square_from_smooth_references():
+    assert detect_shape(bags.square_trial(6.0)["reference"]) == "square"
+    assert detect_shape(bags.smooth_trial(6.0)["reference"]) == "smooth"
+    triangle = 0.35 * (2 / np.pi) * np.arcsin(np.sin(2 * np.pi * np.arange(3000) * bags.DT / 2))
+    assert detect_shape(triangle) == "smooth"
+    assert detect_shape(np.zeros(100)) == "smooth"  # no steps to score
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
+def test_several_bags_make_one_table_with_a_row_per_bag_and_imp_relative_to_the_baseline(tmp_path, capsys):
+    scales = {"gaussian": 0.5, "none": 1.0, "imq": 2.0}
+    paths = [_write(tmp_path, name, bags.smooth_trial(3.0, error_scale=scale)) for name, scale in scales.items()]
+    out = tmp_path / "out"
+
+    code, stdout, stderr = _run([*paths, "--out", out], capsys)
+    assert code == 0, stderr
+    assert "Imp relative to none" in stdout
+    rows = _read_csv(out / "smooth.csv")
+    assert [row["controller"] for row in rows] == list(scales)
+    for row, path in zip(rows, paths):
+        assert float(row["rms_e_deg"]) == bag_metrics(path, with_steps=False).rms_error_deg
+    # RMS_e scales with the error: half the error is +50 %, twice the error -100 %
+    assert [float(row["imp_pct"]) for row in rows] == pytest.approx([50.0, 0.0, -100.0])
+
+    code, stdout, _ = _run([*paths, "--out", out, "--baseline", "gaussian"], capsys)
+    assert code == 0 and "Imp relative to gaussian" in stdout
+    assert [float(row["imp_pct"]) for row in _read_csv(out / "smooth.csv")] == pytest.approx([0.0, -100.0, -300.0])
+    markdown = (out / "metrics.md").read_text()
+    assert "| gaussian | " in markdown and "**Metric definitions.**" in markdown
+    assert "Imp = 100 (1 − RMS_e / RMS_e(baseline))" in markdown
+
+
+def test_square_and_smooth_bags_get_their_own_tables(tmp_path, capsys):
+    square = _write(tmp_path, "square_none", bags.square_trial(6.0), layout="split_without_metadata")
+    sine = _write(tmp_path, "sine_none", bags.smooth_trial(3.0), compression="none")
+    out = tmp_path / "out"
+    code, stdout, stderr = _run([square, sine, "--out", out, "--label", "none", "gaussian"], capsys)
+    assert code == 0, stderr
+    assert "square reference" in stdout and "smooth reference (sine or triangle)" in stdout
+    square_rows = _read_csv(out / "square.csv")
+    assert [row["controller"] for row in square_rows] == ["none"]
+    assert set(square_rows[0]) == {column.key for column in metrics.SQUARE_COLUMNS} | {"unsettled_steps"}
+    expected = bag_metrics(square, with_steps=True)
+    assert float(square_rows[0]["overshoot_pct"]) == expected.steps.mean_overshoot_pct
+    assert float(square_rows[0]["sat_frac"]) == expected.sat_frac
+    smooth_rows = _read_csv(out / "smooth.csv")
+    assert [row["controller"] for row in smooth_rows] == ["gaussian"]
+    assert float(smooth_rows[0]["imp_pct"]) == 0.0  # the only row is its own baseline
+
+    # an explicit shape puts every bag in one table
+    code, _, _ = _run([sine, "--out", out, "--shape", "triangle"], capsys)
+    assert code == 0 and (out / "triangle.csv").is_file()
+
+
+def test_default_labels_are_the_bag_names(tmp_path, capsys):
+    folder = _write(tmp_path, "run_a", bags.smooth_trial(1.0))
+    single = _write(tmp_path, "run_b", bags.smooth_trial(1.0), layout="single_file")
+    code, _, stderr = _run([folder, single, "--out", tmp_path / "out"], capsys)
+    assert code == 0, stderr
+    assert [row["controller"] for row in _read_csv(tmp_path / "out" / "smooth.csv")] == ["run_a", "run_b"]
+    code, _, stderr = _run([folder, single, "--label", "x", "--out", tmp_path / "out"], capsys)
+    assert code == 2 and stderr.strip() == "metrics: 1 --label value(s) for 2 bag(s); give one per bag"
+    code, _, stderr = _run([folder, single, "--baseline", "nope", "--out", tmp_path / "out"], capsys)
+    assert code == 2 and "--baseline nope is not a bag label; labels: run_a, run_b" in stderr
+
+
+def _assert_one_line_error(code: int, stderr: str, *needles: str) -> None:
+    assert code == 2
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("metrics: "), stderr
+    assert "Traceback" not in stderr
+    for needle in needles:
+        assert needle in lines[0]
+
+
+def test_bad_input_gives_one_line_and_exit_status_2(tmp_path, capsys):
+    def check(argv, *needles):
+        code, _, stderr = _run(argv, capsys)
+        _assert_one_line_error(code, stderr, *needles)
+
+    check([tmp_path / "missing_bag"], "missing_bag", "no such file or folder")
+    (tmp_path / "notes.txt").write_text("not a bag")
+    check([tmp_path / "notes.txt"], "notes.txt", "not an MCAP file")
+    good = _write(tmp_path, "good", bags.smooth_trial(0.5))
+    check([good, "--joint", "wrist_joint"], "no joint 'wrist_joint'", "shoulder_joint")
+    check([good, "--topic", "/state"], "no topic /state", "/controller_state")
+
+
+def test_an_empty_bag_gives_one_line_through_the_installed_executable(tmp_path):
+    empty = tmp_path / "empty.mcap"
+    with open(empty, "wb") as stream:
+        writer = bags.McapWriter(stream)
+        writer.start(profile="ros2", library="test")
+        writer.finish()
+    result = subprocess.run([METRICS_EXECUTABLE, empty], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    _assert_one_line_error(result.returncode, result.stderr, "empty bag: no messages")
+    assert result.stdout == "" and not (tmp_path / "metrics_out").exists()
+
+
+@pytest.mark.parametrize("name", FIXTURE_NAMES)
+def test_real_rosbag2_bags_name_the_missing_topic_and_list_theirs(name, tmp_path):
+    result = subprocess.run([METRICS_EXECUTABLE, bags.FIXTURES / name], capture_output=True, text=True,
+                            timeout=60, cwd=tmp_path)
+    listed = bags.topics(bags.FIXTURES / name)
+    _assert_one_line_error(result.returncode, result.stderr, "/controller_state", *listed)
+    assert not (tmp_path / "metrics_out").exists()
+
+
+def test_the_installed_executable_writes_the_tables(tmp_path):
+    sine = _write(tmp_path, "none", bags.smooth_trial(2.0))
+    square = _write(tmp_path, "step", bags.square_trial(3.0), layout="single_file", compression="none")
+    result = subprocess.run([METRICS_EXECUTABLE, sine, square], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "RMS_e [deg]" in result.stdout and "Overshoot [%]" in result.stdout
+    written = sorted(path.name for path in (tmp_path / "metrics_out").iterdir())
+    assert written == ["metrics.md", "smooth.csv", "square.csv"]
+
+
+def test_the_offline_tools_load_no_ros():
+    code = ("import sys, rbf_controller.bag_reader, rbf_controller.metrics_cli\n"
+            "ros = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosbag2_py'))\n"
+            "print(ros); sys.exit(1 if ros else 0)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
