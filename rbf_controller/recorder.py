@@ -1,0 +1,453 @@
+"""The `recorder` node: records the topics it is told into a rosbag2 bag folder (MCAP storage).
+
+```
+recorder --ros-args -p topics:=[joint_states,joint_pwm_cmd] -p output:=run1 -p compression:=zstd
+```
+
+Messages are taken serialized (CDR bytes, no deserialization) and written as they arrive by
+`bag_writer.BagWriter`, so memory stays bounded whatever the length of the run. On SIGINT or
+SIGTERM the node first takes every message still waiting in its subscriptions, then closes the
+MCAP file and writes metadata.yaml: it loses no message that reached it.
+
+Topic types come from the ROS graph: the node polls until each topic has a publisher, then
+subscribes with QoS adapted to the publishers' offers, as rosbag2 does (reliable only if every
+publisher is reliable, transient_local only if every publisher offers it). A topic whose type is
+given in `types` is subscribed at once (reliable, volatile); when its first publishers appear it
+is subscribed again with the adapted QoS if that differs and nothing was received yet, and the
+publishers' offered QoS is stored in the bag with its first message.
+
+Parameters (all read-only: the bag's topics, file and compression are fixed once it is open):
+`topics` (required), `output` (default rosbag2_<YYYY_MM_DD-HH_MM_SS>), `compression`
+(none, zstd, lz4), `types`.
+
+Times: log_time is the node's clock at receipt, so with `use_sim_time:=true` the bag carries sim
+time, as `ros2 bag record --use-sim-time`. publish_time is the middleware's source timestamp
+when the node runs on system time, and log_time under sim time (one time base per file).
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from datetime import datetime
+from pathlib import Path
+
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from .bag_writer import (
+    COMPRESSIONS,
+    BagWriter,
+    BagWriterError,
+    QosOffer,
+    check_compression,
+    default_bag_name,
+    serialize_offered_qos_profiles,
+    split_type_name,
+)
+from .node_runner import StartupError, run
+
+NODE_NAME = "recorder"
+DISCOVERY_PERIOD = 0.1  # [s] between looks at the graph for topics that have no publisher yet
+DRAIN_TIME_LIMIT = 5.0  # [s] longest time spent taking queued messages at shutdown
+# [messages] most taken from one topic per executor callback, so other callbacks still run
+MAX_BATCH = 256
+
+
+def qos_offer_from_profile(profile: QoSProfile) -> QosOffer:
+    """An offered QoS profile from the ROS graph, with rosbag2's policy names."""
+    return QosOffer(
+        history=profile.history.short_key,
+        depth=int(profile.depth),
+        reliability=profile.reliability.short_key,
+        durability=profile.durability.short_key,
+        deadline_ns=profile.deadline.nanoseconds,
+        lifespan_ns=profile.lifespan.nanoseconds,
+        liveliness=profile.liveliness.short_key,
+        liveliness_lease_duration_ns=profile.liveliness_lease_duration.nanoseconds,
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
+    )
+
+
+def publisher_offers(publishers) -> list[QosOffer]:
+    """The offered QoS of `publishers` (TopicEndpointInfo from the graph)."""
+    return [qos_offer_from_profile(info.qos_profile) for info in publishers]
+
+
+def graph_type_hash(publishers) -> str | None:
+    """The RIHS01 type hash the publishers report (what rosbag2 stores), None if they report none
+    or disagree (the bag writer then reads it from the installed type description)."""
+    hashes = {str(info.topic_type_hash) for info in publishers}
+    if len(hashes) == 1 and (only := hashes.pop()).startswith("RIHS01_"):
+        return only
+    return None
+
+
+def adapted_subscription_qos(offers: list[QosOffer]) -> QoSProfile:
+    """The QoS to request from publishers offering `offers`, as rosbag2's adapt_request_to_offers.
+
+    Reliable only if all publishers are reliable (a reliable request does not match a best-effort
+    offer), transient_local only if all offer it (else volatile, which matches every offer).
+    With no offer known: reliable and volatile, what most publishers offer.
+
+    History is keep-all rather than keep-last: a keep-last queue of 1000 lost 776 of 3001
+    messages of a 20 kHz burst here (2 CPUs, the Python side briefly behind), keep-all lost none
+    of 200 000. The middleware then holds what Python has not taken yet, up to its resource
+    limits (Fast DDS: the recorder stayed under 80 MB with three publishers flooding it), and
+    reliable keep-all publishers are slowed down instead of losing messages; keep-last publishers
+    are never blocked by it.
+    """
+    all_reliable = all(offer.reliability == "reliable" for offer in offers)
+    all_transient_local = bool(offers) and all(offer.durability == "transient_local" for offer in offers)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_ALL,
+        reliability=ReliabilityPolicy.RELIABLE if all_reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if all_transient_local else DurabilityPolicy.VOLATILE,
+    )
+
+
+def import_message_type(type_name: str):
+    """The Python class of message type `pkg/msg/Type`; StartupError if it is not installed."""
+    try:
+        package, namespace, name = split_type_name(type_name)
+    except ValueError as error:
+        raise StartupError(str(error)) from None
+    try:
+        module = importlib.import_module(f"{package}.{namespace}")
+        return getattr(module, name)
+    except (ImportError, AttributeError):
+        raise StartupError(
+            f"message type {type_name} is not installed (no Python class {package}.{namespace}.{name})"
+        ) from None
+
+
+class _TopicRecording:
+    """One recorded topic: its subscription and its bag channel."""
+
+    def __init__(self, name: str, type_name: str | None):
+        self.name = name
+        self.type_name = type_name
+        self.subscription = None
+        self.channel_id: int | None = None  # registered in the bag once the offers are known
+        self.count = 0
+        self.qos_adapted = False  # subscribed with QoS adapted to publishers' offers
+        self.given_up = False  # its type cannot be imported: not retried
+        self.multiple_types_reported = False
+
+    @property
+    def waiting_for_publisher(self) -> bool:
+        """No subscription yet, or one made by the given type before any publisher was seen."""
+        return not self.given_up and (self.subscription is None or not self.qos_adapted)
+
+
+class Recorder(Node):
+    """Records `topics` into the bag folder `output` until it is shut down.
+
+    `node_options` go to rclpy's Node (context, namespace, parameter_overrides, ...), so the node
+    can also run inside another process, e.g. a test's.
+    """
+
+    def __init__(self, **node_options):
+        super().__init__(NODE_NAME, **node_options)
+        topics = self._string_array(
+            "topics",
+            "Topics to record (required). Relative names resolve in this node's namespace "
+            "(joint_states → /joint_states).",
+        )
+        if not topics:
+            raise StartupError(
+                "parameter topics is required: give the topics to record, e.g. -p topics:=[joint_states]"
+            )
+        output = self._declare(
+            "output", default_bag_name(datetime.now()),
+            "Bag folder to create; it must not exist or be empty. Default: rosbag2_<date-time>, "
+            "as ros2 bag record.",
+        )
+        compression = self._declare(
+            "compression", "none",
+            f"Chunk compression inside the MCAP file: {', '.join(COMPRESSIONS)}.",
+        )
+        types = self._string_array(
+            "types",
+            "Message types (pkg/msg/Type) parallel to topics, for topics that have no publisher "
+            "yet; '' for a topic whose type is to be found from the graph.",
+        )
+        self._recordings = self._check_topics(topics, types or [])
+        try:
+            check_compression(compression)
+        except ValueError as error:
+            raise StartupError(f"parameter compression: {error}") from None
+        if not output:
+            raise StartupError("parameter output: the bag folder name is empty")
+        # Message classes are needed for the type support even when taking raw bytes: import
+        # the given types now, so a wrong name is refused at start-up.
+        self._message_classes = {
+            r.type_name: import_message_type(r.type_name) for r in self._recordings if r.type_name
+        }
+        try:
+            self._bag = BagWriter(Path(output), compression=compression)
+        except BagWriterError as error:
+            raise StartupError(str(error)) from None
+        self._stopped = False
+        self.done = False  # set when writing fails: node_runner then shuts the node down
+
+        self.get_logger().info(
+            f"recording {', '.join(r.name for r in self._recordings)} into {self._bag.folder.resolve()} "
+            f"(compression {compression})"
+        )
+        for recording in self._recordings:
+            if recording.type_name:
+                # No publisher known yet: what most publishers offer. Adapted by _discover when
+                # the first publishers appear; the offers go into the bag with the first message.
+                self._subscribe(recording, adapted_subscription_qos([]))
+        self._discovery_timer = None
+        if any(r.waiting_for_publisher for r in self._recordings):
+            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover)
+            self._discover()
+
+    @property
+    def message_counts(self) -> dict[str, int]:
+        """Messages written so far per topic (topics registered in the bag)."""
+        return {topic.name: topic.message_count for topic in self._bag.topics}
+
+    # -- parameters -----------------------------------------------------------------------
+
+    def _descriptor(self, description: str) -> ParameterDescriptor:
+        # Every parameter is read-only: the bag's topics, file and compression are fixed once
+        # the file is open.
+        return ParameterDescriptor(description=description, read_only=True)
+
+    def _declare(self, name: str, default, description: str):
+        try:
+            return self.declare_parameter(name, default, self._descriptor(description)).value
+        except InvalidParameterTypeException as error:
+            raise StartupError(f"parameter {name}: {error}") from None
+
+    def _string_array(self, name: str, description: str) -> list[str] | None:
+        """The value of string-array parameter `name`, or None if it was not set."""
+        try:
+            self.declare_parameter(name, Parameter.Type.STRING_ARRAY, self._descriptor(description))
+            return list(self.get_parameter(name).value)
+        except ParameterUninitializedException:
+            return None
+        except InvalidParameterTypeException as error:
+            raise StartupError(
+                f"parameter {name} must be a list of strings, e.g. {name}:=[a,b]; {error}"
+            ) from None
+
+    def _check_topics(self, topics: list[str], types: list[str]) -> list[_TopicRecording]:
+        if types and len(types) != len(topics):
+            raise StartupError(
+                f"parameter types has {len(types)} entries but topics has {len(topics)}; "
+                "give one type per topic ('' to find it from the graph)"
+            )
+        recordings: dict[str, _TopicRecording] = {}
+        for index, topic in enumerate(topics):
+            try:
+                resolved = self.resolve_topic_name(topic)
+            except RuntimeError as error:  # rcl's reason, then ", at <source file>"
+                reason = str(error).removeprefix("failed to resolve name: ").split(", at ")[0]
+                raise StartupError(f"parameter topics: {topic!r} is not a valid topic name: {reason}") from None
+            if resolved in recordings:
+                raise StartupError(f"parameter topics: {resolved} is given twice")
+            type_name = types[index] if types else ""
+            if type_name:
+                try:
+                    package, namespace, short_name = split_type_name(type_name)
+                except ValueError as error:
+                    raise StartupError(f"parameter types: {error}") from None
+                type_name = f"{package}/{namespace}/{short_name}"
+            recordings[resolved] = _TopicRecording(resolved, type_name or None)
+        return list(recordings.values())
+
+    # -- subscriptions --------------------------------------------------------------------
+
+
+    def _discover(self) -> None:
+        """Look at the graph for the topics still waiting for a publisher; stop once none is."""
+        for recording in self._recordings:
+            if not recording.waiting_for_publisher:
+                continue
+            publishers = self.get_publishers_info_by_topic(recording.name)
+            if not publishers:
+                continue
+            types = sorted({info.topic_type for info in publishers})
+            if len(types) > 1:
+                # rosbag2 skips such a topic too: the bag can hold one type per topic.
+                if not recording.multiple_types_reported:
+                    self.get_logger().error(
+                        f"{recording.name} is published with several types ({', '.join(types)}); "
+                        "not recording it until only one is left"
+                    )
+                    recording.multiple_types_reported = True
+                continue
+            if recording.subscription is None:
+                self._subscribe_discovered(recording, types[0], publishers)
+            else:
+                self._adapt_given_subscription(recording, types[0], publishers)
+        if self._discovery_timer is not None and not any(r.waiting_for_publisher for r in self._recordings):
+            self.destroy_timer(self._discovery_timer)
+            self._discovery_timer = None
+
+    def _subscribe_discovered(self, recording: _TopicRecording, type_name: str, publishers) -> None:
+        recording.type_name = type_name
+        try:
+            if type_name not in self._message_classes:
+                self._message_classes[type_name] = import_message_type(type_name)
+        except StartupError as error:
+            self.get_logger().error(f"cannot record {recording.name}: {error}")
+            recording.given_up = True
+            return
+        self._add_channel(recording, publishers)
+        self._subscribe(recording, adapted_subscription_qos(publisher_offers(publishers)))
+        recording.qos_adapted = True
+
+    def _adapt_given_subscription(self, recording: _TopicRecording, type_name: str, publishers) -> None:
+        """The first publishers of a topic subscribed by its given type have appeared: if they
+        need another QoS (best effort, or transient local for their earlier messages) and
+        nothing was received yet, subscribe again with it."""
+        recording.qos_adapted = True
+        if type_name != recording.type_name:
+            self.get_logger().error(
+                f"{recording.name} is published as {type_name}, not {recording.type_name} as given in "
+                "parameter types: nothing will be recorded from it"
+            )
+            return
+        wanted = adapted_subscription_qos(publisher_offers(publishers))
+        current = recording.subscription.qos_profile
+        if (wanted.reliability, wanted.durability) == (current.reliability, current.durability):
+            return
+        self._take_queued(recording, MAX_BATCH)  # anything from compatible publishers first
+        if recording.count > 0:
+            return  # it works as it is; subscribing again would replay latched messages twice
+        self.destroy_subscription(recording.subscription)
+        self._subscribe(recording, wanted)
+
+    def _subscribe(self, recording: _TopicRecording, qos: QoSProfile) -> None:
+        """Subscribe to `recording` with `qos`, taking serialized messages."""
+
+        def on_message(data: bytes, info: dict) -> None:
+            self._record(recording, data, info)
+            # The executor costs far more per callback than recording a message does; taking
+            # what else is queued on this topic here keeps up with bursts (see _take_queued).
+            self._take_queued(recording, MAX_BATCH - 1)
+
+        recording.subscription = self.create_subscription(
+            self._message_classes[recording.type_name], recording.name, on_message, qos, raw=True
+        )
+        self.get_logger().info(
+            f"subscribed to {recording.name} ({recording.type_name}, {qos.reliability.short_key}, "
+            f"{qos.durability.short_key}, {qos.history.short_key})"
+        )
+
+    def _add_channel(self, recording: _TopicRecording, publishers) -> None:
+        """Put the topic in the bag, with what its `publishers` (graph endpoint infos) offer."""
+        recording.channel_id = self._bag.add_topic(
+            recording.name, recording.type_name, serialize_offered_qos_profiles(publisher_offers(publishers)),
+            type_description_hash=graph_type_hash(publishers),
+        )
+        definition = self._bag.definitions.get(recording.type_name)
+        if definition is not None and definition.encoding != "ros2msg":
+            self.get_logger().warning(
+                f"no .msg definition of {definition.missing or recording.type_name} found; the bag "
+                f"stores schema encoding {definition.encoding!r} for {recording.type_name}"
+            )
+
+    def _record(self, recording: _TopicRecording, data: bytes, info: dict) -> None:
+        if self._bag.closed:
+            return
+        clock = self.get_clock()
+        log_time_ns = clock.now().nanoseconds
+        # The source timestamp is wall-clock time: under sim time it would mix two time bases.
+        source_ns = info.get("source_timestamp") if info else None
+        publish_time_ns = int(source_ns) if source_ns and not clock.ros_time_is_active else log_time_ns
+        try:
+            if recording.channel_id is None:
+                # Subscribed before any publisher was known: the one that sent this is now.
+                self._add_channel(recording, self.get_publishers_info_by_topic(recording.name))
+            recording.count += 1
+            self._bag.write(recording.channel_id, data, log_time_ns, publish_time_ns, sequence=recording.count)
+        except (OSError, BagWriterError) as error:
+            self.get_logger().error(f"cannot write to {self._bag.mcap_path}: {error}; stopping")
+            self.done = True
+
+    # -- taking messages and stopping -----------------------------------------------------
+
+    def _take_queued(self, recording: _TopicRecording, limit: int) -> int:
+        """Take and record up to `limit` messages waiting in `recording`'s subscription.
+
+        Returns how many were taken; fewer than `limit` means the queue is empty. This is what
+        the executor does for one message (rclpy's Executor._take_subscription), repeated.
+        """
+        subscription = recording.subscription
+        taken_count = 0
+        while taken_count < limit and not self._bag.closed and not self.done:
+            with subscription.handle:
+                taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+            if taken is None:
+                break
+            data, info = taken
+            self._record(recording, data, info)
+            taken_count += 1
+        return taken_count
+
+    def _drain(self) -> int:
+        """Take every message already waiting in the subscriptions; returns how many.
+
+        Taken directly from each subscription until it has none left: an executor's spin_once
+        runs one callback of any kind and cannot tell "queue empty" from "ran something else".
+        Bounded by DRAIN_TIME_LIMIT in case publishers keep sending.
+        """
+        deadline = time.monotonic() + DRAIN_TIME_LIMIT
+        drained = 0
+        pending = [r for r in self._recordings if r.subscription is not None]
+        while pending and time.monotonic() < deadline:
+            still_pending = []
+            for recording in pending:
+                taken = self._take_queued(recording, MAX_BATCH)
+                drained += taken
+                if taken == MAX_BATCH:
+                    still_pending.append(recording)
+            pending = still_pending
+        return drained
+
+    def shutdown(self) -> None:
+        """Record what is still queued, then finish the MCAP file and write metadata.yaml."""
+        if self._stopped:
+            return
+        self._stopped = True
+        if self._discovery_timer is not None:
+            self.destroy_timer(self._discovery_timer)
+            self._discovery_timer = None
+        drained = self._drain() if not self._bag.closed else 0
+        try:
+            for recording in self._recordings:
+                if recording.subscription is not None and recording.channel_id is None:
+                    # Subscribed by its given type, never published: in the bag with 0 messages,
+                    # as rosbag2 lists every topic it subscribed to.
+                    self._add_channel(recording, self.get_publishers_info_by_topic(recording.name))
+            metadata = self._bag.close()
+        except (OSError, BagWriterError) as error:
+            self.get_logger().error(f"cannot finish {self._bag.mcap_path}: {error}")
+            return
+        counts = ", ".join(
+            f"{topic['topic_metadata']['name']}: {topic['message_count']}"
+            for topic in metadata["topics_with_message_count"]
+        )
+        not_seen = [r.name for r in self._recordings if r.subscription is None]
+        self.get_logger().info(
+            f"recorded {metadata['message_count']} messages ({counts or 'no topic had a publisher'}; "
+            f"{drained} taken from the queues at stop) into {self._bag.folder.resolve()}"
+            + (f"; no publisher ever seen on {', '.join(not_seen)}" if not_seen else "")
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(NODE_NAME, Recorder, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
