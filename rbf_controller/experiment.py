@@ -1,10 +1,14 @@
 """`experiment`: run the 12-trial kernel study and print and write its tables.
 
+    experiment                                # through the ROS nodes, lock-step, one bag per trial
+    experiment --realtime                     # through the nodes at 500 Hz on the wall clock
     experiment --offline                      # core + simulated joint, no ROS
     experiment --offline --kernels none,imq --references sine --duration 10 --out /tmp/study
 
 Writes into --out: tables.md (the three tables, the metric definitions and the configuration
-used) and one CSV per reference (<reference>.csv, full precision).
+used) and one CSV per reference (<reference>.csv, full precision). Through the nodes it also
+writes bags/<trial>/ (rosbag2 MCAP bags), params/<trial>.yaml (the exact parameter files the
+nodes ran with) and logs/, and the tables are computed from the bags by the `metrics` code.
 """
 
 from __future__ import annotations
@@ -35,8 +39,14 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--references", type=_names, default=None,
                         help="comma-separated subset of the study's references, e.g. square,sine")
     parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
-    parser.add_argument("--out", type=Path, default=Path("results") / "offline",
-                        help="output folder for tables.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="through the nodes at 500 Hz on the wall clock instead of lock-step")
+    parser.add_argument("--parallel", type=int, default=3,
+                        help="lock-step trials run at the same time, each in its own ROS domain (default: 3)")
+    parser.add_argument("--domain-base", type=int, default=100,
+                        help="ROS_DOMAIN_ID of the first trial; trial i uses base + i (default: 100)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: results/offline or results/nodes)")
     parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
     return parser.parse_args(argv)
 
@@ -108,27 +118,74 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False) -> dict[str,
     progress = None if quiet else _progress_printer(len(trials), study.duration)
     records = simulate(trials, study.plant, study.samples, progress)
     table_rows = tables(records)
+    _print_and_write(study, out, table_rows, quiet)
+    return table_rows
+
+
+def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, domain_base: int,
+              quiet: bool = False) -> dict[str, list[dict]]:
+    """The study through the nodes, then the tables from the bags."""
+    from .metrics_cli import bag_metrics  # the bag reader: no ROS import
+    from .node_study import run_trials
+
+    trials = study.trials()
+    mode = "real time (500 Hz wall clock)" if realtime else f"lock-step, {max(1, parallel)} at a time"
+    if not quiet:
+        print(f"Study through the nodes: {len(trials)} trials of {study.duration:g} s, {mode}", file=sys.stderr)
+    started = time.perf_counter()
+
+    def progress(result, done, total):
+        if not quiet:
+            print(f"  [{done:2d}/{total}] {result.trial.name:20s} {result.steps} steps in {result.wall_seconds:6.1f} s "
+                  f"({result.steps / result.wall_seconds:5.0f} steps/s)", file=sys.stderr, flush=True)
+
+    results = run_trials(study, out, realtime=realtime, parallel=parallel, domain_base=domain_base,
+                         progress=progress)
+    if not quiet:
+        print(f"  all trials in {time.perf_counter() - started:.1f} s; scoring the bags", file=sys.stderr)
+    by_reference: dict[str, list] = {}
+    for result in results:
+        trial = result.trial
+        scored = bag_metrics(result.bag, pwm_limit=trial.controller.pwm_limit[0],
+                             with_steps=trial.reference.shape == "square")
+        by_reference.setdefault(trial.reference_name, []).append((trial.kernel, scored))
+    table_rows = {name: metrics.metrics_table(rows, reference_shape=study.references[name].shape)
+                  for name, rows in by_reference.items()}
+    _print_and_write(study, out, table_rows, quiet)
+    return table_rows
+
+
+def _print_and_write(study: StudyConfig, out: Path, table_rows: dict[str, list[dict]], quiet: bool) -> None:
     for name, rows in table_rows.items():
         print(metrics.format_text(rows, table_columns(study.references[name].shape), title=f"{name} reference"))
     for path in write_tables(out, study, table_rows):
         if not quiet:
             print(f"wrote {path}", file=sys.stderr)
-    return table_rows
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_arguments(argv)
-    if not args.offline:
-        print("experiment: the study through ROS nodes is not available yet; run `experiment --offline`",
-              file=sys.stderr)
-        return 2
     try:
         study = StudyConfig.from_file(args.study or config_file("study.yaml"))
         study = study.subset(args.kernels, args.references, args.duration)
     except (ConfigError, FileNotFoundError) as error:
         print(f"experiment: {error}", file=sys.stderr)
         return 2
-    run_offline(study, args.out, args.quiet)
+    if args.offline and args.realtime:
+        print("experiment: --offline and --realtime exclude each other", file=sys.stderr)
+        return 2
+    out = args.out or Path("results") / ("offline" if args.offline else "nodes")
+    if args.offline:
+        run_offline(study, out, args.quiet)
+        return 0
+    from .node_study import TrialFailed  # imported here: the offline path must not need ROS
+
+    try:
+        run_nodes(study, out, realtime=args.realtime, parallel=args.parallel, domain_base=args.domain_base,
+                  quiet=args.quiet)
+    except TrialFailed as error:
+        print(f"experiment: {error}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -20,7 +20,7 @@ Lock-step: the plant is the clock. It publishes `/clock` and the state at t = 0,
 command it receives advances exactly one sample period with it and publishes the next `/clock`
 and state, stamped with the simulated time. Every node then runs on sim time and a trial takes as
 long as the messages take, with the numbers an ideal real-time run would give. Start-up waits
-until the state has a subscriber and the command a publisher (plus `startup_delay` for discovery
+until the state has `expected_state_subscribers` subscribers and the command a publisher (plus `startup_delay` for discovery
 to settle both ways). If no command comes for `resend_timeout` (wall clock), the current state is
 published again (the controller answers a repeated stamp with its last command). After
 `duration` seconds of simulated time (0: no end) the node stops by itself.
@@ -41,7 +41,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.params_file import node_parameters
-from rbf_controller.core.validation import ConfigError, check_real
+from rbf_controller.core.validation import ConfigError, check_int, check_real
 from rbf_controller.node_runner import FastPath, run
 from rbf_controller.paths import config_file
 from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values,
@@ -59,6 +59,8 @@ NODE_DEFAULTS = {
     "startup_delay": (0.5, "[s] lock-step: wait after discovery before the first state"),
     "resend_timeout": (1.0, "[s] lock-step: publish the state again when no command came for this long"),
     "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
+    "expected_state_subscribers": (1, "lock-step: start once joint_states has this many subscribers "
+                                      "(the controller, plus a recorder that must not miss the start)"),
 }
 
 
@@ -80,6 +82,8 @@ class PlantNode(Node):
         self.command_timeout = check_real("command_timeout", options["command_timeout"], low=0.0, low_open=True)
         self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
         self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0, low_open=True)
+        self.expected_state_subscribers = check_int("expected_state_subscribers",
+                                                    options["expected_state_subscribers"], low=1)
         if self.config.joint_name not in options["published_joints"]:
             raise ConfigError(f"joint_name {self.config.joint_name!r} is not in published_joints "
                               f"{options['published_joints']}")
@@ -200,7 +204,8 @@ class PlantNode(Node):
     def _lockstep_housekeeping(self) -> None:
         now = self._wall.now().nanoseconds
         if not self._started:
-            if self._state_pub.get_subscription_count() == 0 or self._command_sub.get_publisher_count() == 0:
+            if (self._state_pub.get_subscription_count() < self.expected_state_subscribers
+                    or self._command_sub.get_publisher_count() == 0):
                 self._ready_since = None
                 return
             if getattr(self, "_ready_since", None) is None:

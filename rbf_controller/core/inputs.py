@@ -61,7 +61,7 @@ class SampledTrajectory:
     times_ns: (M,) int64, non-decreasing, nanoseconds from the trajectory's start; positions,
     velocities, accelerations: (M, n) [rad, rad/s, rad/s²]. Integer times make the lookup exact,
     so a trajectory sampled at the control period gives the controller exactly those samples.
-    Before the first sample the first is held; after the last, its position is held at rest.
+    Before the first sample the first is held; past the last, its position is held at rest.
     """
 
     def __init__(self, times_ns, positions, velocities, accelerations) -> None:
@@ -78,8 +78,8 @@ class SampledTrajectory:
         index = int(np.searchsorted(self.times_ns, tau_ns, side="right")) - 1
         if index < 0:
             index = 0
-        if index == len(self.times_ns) - 1 and len(self.times_ns) > 1:
-            return self.positions[index], self._rest, self._rest
+        if tau_ns > self.times_ns[-1] and len(self.times_ns) > 1:
+            return self.positions[-1], self._rest, self._rest
         return self.positions[index], self.velocities[index], self.accelerations[index]
 
 

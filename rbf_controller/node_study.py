@@ -1,0 +1,171 @@
+"""The kernel study through the real nodes: one set of processes per trial, talking over DDS.
+
+For each trial the runner writes the exact parameter files it uses into `<out>/params/`, then
+starts `recorder`, `reference`, `controller` and `plant` as separate processes, each with
+`--params-file`. In lock-step (default) the plant is the clock: it waits until the controller
+and the recorder subscribe to `joint_states`, advances one sample per command, and exits after
+the trial's duration; then the others are stopped with SIGINT and the recorder finishes the bag.
+With `realtime=True` the plant runs on the wall clock at 500 Hz and the trial lasts its duration
+in real time.
+
+Trials run `parallel` at a time, each in its own ROS domain (`domain_base + index`), so they never
+see each other; every process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from .study import StudyConfig, Trial
+
+RECORDED_TOPICS = {
+    "controller_state": "std_msgs/msg/Float64MultiArray",
+    "joint_states": "sensor_msgs/msg/JointState",
+    "joint_pwm_cmd": "std_msgs/msg/Float64MultiArray",
+    "reference": "trajectory_msgs/msg/JointTrajectory",
+}
+STOP_TIMEOUT = 20.0  # [s] for a node to exit after SIGINT before it is killed
+
+
+class TrialFailed(RuntimeError):
+    """A trial did not complete; the message says which process failed and how."""
+
+
+@dataclass
+class TrialResult:
+    trial: Trial
+    bag: Path
+    wall_seconds: float
+    steps: int
+
+
+def executable(name: str) -> str:
+    """The package's executable `name`, next to the running interpreter (the venv's bin/)."""
+    beside = Path(sys.executable).parent / name
+    found = str(beside) if beside.exists() else shutil.which(name)
+    if not found:
+        raise FileNotFoundError(f"executable {name!r} not found beside {sys.executable} or on PATH")
+    return found
+
+
+def ros_environment(domain_id: int) -> dict:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    # Unbuffered output, so a failing node's last words reach its log before it is killed.
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool) -> dict:
+    """The parameter file of one trial: one section per node, as `--params-file` takes it."""
+    sim_time = not realtime
+    reference = trial.reference
+    return {
+        "controller": {"ros__parameters": {**trial.controller.as_parameters(), "use_sim_time": sim_time}},
+        "plant": {"ros__parameters": {
+            **vars(study.plant), "lockstep": not realtime, "duration": study.duration,
+            "command_joints": list(trial.controller.joints),
+            # lock-step starts once both the controller and the recorder listen to joint_states
+            "expected_state_subscribers": 2,
+        }},
+        "reference": {"ros__parameters": {
+            "shape": reference.shape, "amplitude": reference.amplitude, "period": reference.period,
+            "offset": reference.offset, "start_delay": reference.start_delay,
+            "joints": list(trial.controller.joints), "mode": "trajectory", "duration": study.duration,
+            "sample_period": trial.controller.dt, "use_sim_time": sim_time,
+        }},
+        "recorder": {"ros__parameters": {
+            "topics": list(RECORDED_TOPICS), "types": list(RECORDED_TOPICS.values()), "output": str(bag),
+            "use_sim_time": sim_time,
+        }},
+    }
+
+
+def _stop(process: subprocess.Popen, name: str) -> int:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            raise TrialFailed(f"{name} did not stop within {STOP_TIMEOUT:g} s of SIGINT") from None
+    return process.returncode
+
+
+def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realtime: bool = False,
+              timeout: float | None = None) -> TrialResult:
+    """Run one trial through the nodes; returns where its bag is."""
+    bag = out / "bags" / trial.name
+    if bag.exists():
+        shutil.rmtree(bag)
+    params_dir = out / "params"
+    logs_dir = out / "logs"
+    params_dir.mkdir(parents=True, exist_ok=True)
+    logs_dir.mkdir(parents=True, exist_ok=True)
+    (out / "bags").mkdir(parents=True, exist_ok=True)
+    params_file = params_dir / f"{trial.name}.yaml"
+    params_file.write_text(yaml.safe_dump(trial_parameters(study, trial, bag, realtime), sort_keys=False))
+    env = ros_environment(domain_id)
+    processes: dict[str, subprocess.Popen] = {}
+    logs = {}
+    started = time.perf_counter()
+    # A lock-step trial normally runs at over 1,000 steps/s; far slower means something hangs.
+    timeout = timeout or (study.duration * (1.5 if realtime else 1.0) + 120.0)
+    try:
+        for name in ("recorder", "reference", "controller", "plant"):
+            logs[name] = open(logs_dir / f"{trial.name}.{name}.log", "w")
+            processes[name] = subprocess.Popen(
+                [executable(name), "--ros-args", "--params-file", str(params_file)],
+                stdout=logs[name], stderr=subprocess.STDOUT, env=env)
+        plant = processes["plant"]
+        try:
+            plant.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise TrialFailed(f"trial {trial.name}: the plant did not finish within {timeout:.0f} s "
+                              f"(see {logs_dir})") from None
+        if plant.returncode != 0:
+            raise TrialFailed(f"trial {trial.name}: plant exited with code {plant.returncode} (see {logs_dir})")
+        wall = time.perf_counter() - started
+        for name in ("controller", "reference", "recorder"):
+            code = _stop(processes[name], name)
+            if code != 0:
+                raise TrialFailed(f"trial {trial.name}: {name} exited with code {code} (see {logs_dir})")
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        for log in logs.values():
+            log.close()
+    return TrialResult(trial, bag, wall, study.samples)
+
+
+def run_trials(study: StudyConfig, out: Path, *, realtime: bool = False, parallel: int = 3,
+               domain_base: int = 100, progress=None) -> list[TrialResult]:
+    """All trials of `study`, `parallel` at a time; results in trial order."""
+    trials = study.trials()
+    parallel = 1 if realtime else max(1, parallel)  # real-time trials must not compete for the CPU
+    results: list[TrialResult | None] = [None] * len(trials)
+
+    def one(index: int) -> None:
+        result = run_trial(study, trials[index], out, domain_base + index, realtime)
+        results[index] = result
+        if progress is not None:
+            progress(result, sum(r is not None for r in results), len(trials))
+
+    with ThreadPoolExecutor(parallel) as pool:
+        for future in [pool.submit(one, i) for i in range(len(trials))]:
+            future.result()
+    return results
