@@ -113,18 +113,20 @@ class ControllerNode(Node):
         self.counters = Counters()
         self._compute_times: list[float] = []
 
-        # Messages are built once; each step only refills their data.
+        # Messages are built once. Each step writes into their data arrays in place, through numpy
+        # views of the arrays' buffers: no per-step conversion of Python lists into messages.
         self._command = Float64MultiArray()
         self._command.layout.dim = [MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n)]
         self._command.data = [0.0] * n
-        self._zero_command = [0.0] * n
+        self._command_values = np.frombuffer(self._command.data, dtype=np.float64)
         self._state = Float64MultiArray()
         fields = len(STATE_FIELDS)
         self._state.layout.dim = [
             MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n * fields),
             MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields),
         ]
-        self._state_rows = np.zeros((n, fields))
+        self._state.data = [0.0] * (n * fields)
+        self._state_rows = np.frombuffer(self._state.data, dtype=np.float64).reshape(n, fields)
 
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._command_pub = self.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10, **quiet)
@@ -136,7 +138,6 @@ class ControllerNode(Node):
         # The reference keeps rclpy's default QoS-event handlers: a publisher with volatile QoS
         # cannot feed this latched subscription, and the user should see the warning saying so.
         self.create_subscription(JointTrajectory, "reference", self._on_reference, LATCHED)
-        self.create_timer(self.options.state_timeout / 2.0, self._watchdog)
         self.create_timer(1.0, self._publish_diagnostics)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         if self.options.trigger == "timer" and self._sim_time:
@@ -146,12 +147,15 @@ class ControllerNode(Node):
             f"{self.config.rate_hz:g} Hz (trigger: {self.options.trigger})")
 
     def fast_path(self) -> FastPath:
-        """The runner waits on joint_states alone; in timer mode on the wall clock it also keeps
-        the control period as an absolute deadline (on sim time the node clock's timer does)."""
+        """The runner waits on joint_states alone and runs the watchdog check every
+        state_timeout / 2 of steady time (the check itself measures the age of the last
+        JointState on the node clock, so on sim time it never fires while the clock stands).
+        In timer mode on the wall clock the control period is an absolute deadline too; on sim
+        time the node clock's timer paces the steps."""
+        timers = [(self.options.state_timeout / 2.0, self._watchdog)]
         if self.options.trigger == "timer" and not self._sim_time:
-            return FastPath([self._state_sub], period=self.config.dt, tick=self._step,
-                            housekeeping=self.options.state_timeout / 2.0)
-        return FastPath([self._state_sub], housekeeping=self.options.state_timeout / 2.0)
+            timers.insert(0, (self.config.dt, self._step))
+        return FastPath([self._state_sub], timers)
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -252,12 +256,11 @@ class ControllerNode(Node):
             q, q_dot = self._selector.state(message.name, message.position, message.velocity)
         except InputRejected as rejection:
             self.counters.bump(f"rejected_state_{rejection.reason}")
-            self._command.data = self._zero_command
-            self._command_pub.publish(self._command)
+            self._publish_zero()
             return
         q_ref, qd_ref, qdd_ref = self._trajectory.at(control_ns - self._trajectory_start_ns)
         self.weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref)
-        self._command.data = out.pwm.tolist()
+        self._command_values[:] = out.pwm
         self._command_pub.publish(self._command)
         self.counters.bump("steps")
 
@@ -267,7 +270,6 @@ class ControllerNode(Node):
         rows[:, 5], rows[:, 6], rows[:, 7] = out.error, out.error_rate, out.combined_error
         rows[:, 8], rows[:, 9], rows[:, 10], rows[:, 11] = (
             out.disturbance_estimate, out.weight_norm, out.torque, out.pwm)
-        self._state.data = rows.ravel().tolist()
         self._state_pub.publish(self._state)
         self._compute_times.append(time.perf_counter() - started)
 
@@ -280,8 +282,7 @@ class ControllerNode(Node):
                 self.counters.bump("state_timeouts")
                 self.get_logger().warning(f"no joint_states for {age * 1e3:.1f} ms: commanding PWM 0")
                 self._stale = True
-            self._command.data = self._zero_command
-            self._command_pub.publish(self._command)
+            self._publish_zero()
         elif self._stale:
             self._stale = False
             self.get_logger().info("joint_states back: control resumes")
@@ -312,10 +313,13 @@ class ControllerNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics_pub.publish(array)
 
+    def _publish_zero(self) -> None:
+        self._command_values[:] = 0.0
+        self._command_pub.publish(self._command)
+
     def shutdown(self) -> None:
         """Leave the joint unpowered: a last PWM 0."""
-        self._command.data = self._zero_command
-        self._command_pub.publish(self._command)
+        self._publish_zero()
 
 
 def main(argv: list[str] | None = None) -> int:

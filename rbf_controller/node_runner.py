@@ -10,16 +10,17 @@ The fast path. rclpy's SingleThreadedExecutor rebuilds its wait set in Python at
 at a cost that grows with the node's entities (parameter services, timers, QoS-event handlers):
 measured here, a two-process ping-pong ran 1,300 round trips/s through it and 4,200/s through a
 wait set holding only the subscription. A node may therefore name the few subscriptions its
-hot path depends on, and optionally one periodic deadline (`FastPath`). The runner then waits on
-those alone, with rclpy's own wait-set and take primitives, and serves everything else
-(parameters, timers, other topics) through the ordinary executor once per `housekeeping`
-period. The periodic deadline is kept on the steady clock with absolute deadlines, so it does not
-drift and its jitter is the scheduler's wake-up latency.
+hot path depends on, and periodic calls (`FastPath`). The runner then waits on those alone,
+with rclpy's own wait-set and take primitives, and serves everything else (parameters, timers,
+other topics) through the ordinary executor once per `housekeeping` period. Periodic calls are
+kept on the steady clock with absolute deadlines, so they do not drift and their jitter is the
+scheduler's wake-up latency.
 """
 
 from __future__ import annotations
 
 import contextlib
+import resource
 import signal
 import sys
 import time
@@ -31,6 +32,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 
 from .core.validation import ConfigError
 
@@ -43,49 +45,73 @@ class StartupError(Exception):
 
 @dataclass
 class FastPath:
-    """What a node's hot path waits on: subscriptions, and optionally a periodic tick [s]."""
+    """What a node's hot path waits on: subscriptions, and periodic calls on the steady clock.
 
-    subscriptions: Sequence = ()
-    period: float | None = None
-    tick: Callable[[], None] | None = None
-    housekeeping: float = 0.005  # [s] how often the executor serves everything else
-    overruns: int = field(default=0)  # ticks that started a whole period late (deadline re-based)
+    `subscriptions` is a sequence, or a callable returning the current ones for a node that
+    subscribes while it runs (the recorder discovers its topics). `timers` are (period [s],
+    callback) pairs kept as absolute deadlines: a late call does not shift the next one, and a
+    call that falls a whole period behind is re-based (counted in `overruns`) instead of bursting.
+    Everything else (parameter services, rclpy timers, other subscriptions, /clock) is served by
+    the executor every `housekeeping` seconds.
+    """
+
+    subscriptions: Sequence | Callable[[], Sequence] = ()
+    timers: Sequence[tuple[float, Callable[[], None]]] = ()
+    housekeeping: float = 0.05  # [s]
+    overruns: int = field(default=0)
+
+    def current_subscriptions(self) -> list:
+        return list(self.subscriptions() if callable(self.subscriptions) else self.subscriptions)
+
+
+def _deliver(subscription) -> None:
+    """Take one message from `subscription` and run its callback, as rclpy's executor would."""
+    with subscription.handle:
+        taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    if taken is None:
+        return
+    if subscription._callback_type is Subscription.CallbackType.WithMessageInfo:
+        subscription.callback(*taken)
+    else:
+        subscription.callback(taken[0])
 
 
 def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
-    subscriptions = list(fast.subscriptions)
-    wait_set = _rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, node.context.handle)
-    period_ns = int(round(fast.period * 1e9)) if fast.period else None
-    housekeeping_ns = int(round(fast.housekeeping * 1e9))
     now = time.monotonic_ns()
-    next_tick = now + period_ns if period_ns else None
+    periods = [int(round(period * 1e9)) for period, _ in fast.timers]
+    callbacks = [callback for _, callback in fast.timers]
+    deadlines = [now + period for period in periods]
+    housekeeping_ns = int(round(fast.housekeeping * 1e9))
     next_housekeeping = now
-    with contextlib.ExitStack() as handles:
-        for subscription in subscriptions:
-            handles.enter_context(subscription.handle)
-        while not stop_requested and not getattr(node, "done", False):
-            now = time.monotonic_ns()
-            if next_tick is not None and now >= next_tick:
-                fast.tick()
-                next_tick += period_ns
-                if next_tick <= now:  # a whole period was lost: re-base instead of bursting
-                    fast.overruns += 1
-                    next_tick = now + period_ns
-                continue
-            if now >= next_housekeeping:
-                executor.spin_once(timeout_sec=0)
-                next_housekeeping = time.monotonic_ns() + housekeeping_ns
-                continue
-            deadline = next_housekeeping if next_tick is None else min(next_tick, next_housekeeping)
+    wait_set, wait_set_size = None, -1
+    while not stop_requested and not getattr(node, "done", False):
+        now = time.monotonic_ns()
+        due = next((i for i, deadline in enumerate(deadlines) if now >= deadline), None)
+        if due is not None:
+            callbacks[due]()
+            deadlines[due] += periods[due]
+            if deadlines[due] <= now:
+                fast.overruns += 1
+                deadlines[due] = now + periods[due]
+            continue
+        if now >= next_housekeeping:
+            executor.spin_once(timeout_sec=0)
+            next_housekeeping = time.monotonic_ns() + housekeeping_ns
+            continue
+        subscriptions = fast.current_subscriptions()
+        if len(subscriptions) != wait_set_size:
+            wait_set_size = len(subscriptions)
+            wait_set = _rclpy.WaitSet(wait_set_size, 0, 0, 0, 0, 0, node.context.handle)
+        deadline = min([next_housekeeping, *deadlines])
+        with contextlib.ExitStack() as handles:
             wait_set.clear_entities()
             for subscription in subscriptions:
+                handles.enter_context(subscription.handle)
                 wait_set.add_subscription(subscription.handle)
             wait_set.wait(max(0, deadline - now))
-            for index, subscription in enumerate(subscriptions):
-                if wait_set.is_ready("subscription", index):
-                    taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
-                    if taken is not None:
-                        subscription.callback(taken[0])
+            ready = [s for i, s in enumerate(subscriptions) if wait_set.is_ready("subscription", i)]
+        for subscription in ready:
+            _deliver(subscription)
 
 
 def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str] | None = None) -> int:
@@ -114,6 +140,9 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         shutdown = getattr(node, "shutdown", None)
         if shutdown is not None:
             shutdown()
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        node.get_logger().info(f"stopping: {usage.ru_utime + usage.ru_stime:.2f} s CPU, "
+                               f"peak resident memory {usage.ru_maxrss / 1024:.0f} MiB")
         return 0
     finally:
         if node is not None:

@@ -28,11 +28,13 @@ import yaml
 
 from .study import StudyConfig, Trial
 
+# The controller's state holds everything the metrics and figures need (reference, position,
+# velocity, e, s, d^, ‖w‖, u, PWM) once per step; joint_states and joint_pwm_cmd repeat part of it
+# and would triple the recorder's load, so a study bag holds these (add more with `topics`).
 RECORDED_TOPICS = {
     "controller_state": "std_msgs/msg/Float64MultiArray",
-    "joint_states": "sensor_msgs/msg/JointState",
-    "joint_pwm_cmd": "std_msgs/msg/Float64MultiArray",
     "reference": "trajectory_msgs/msg/JointTrajectory",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
 STOP_TIMEOUT = 20.0  # [s] for a node to exit after SIGINT before it is killed
 
@@ -76,20 +78,30 @@ def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool
         "plant": {"ros__parameters": {
             **vars(study.plant), "lockstep": not realtime, "duration": study.duration,
             "command_joints": list(trial.controller.joints),
-            # lock-step starts once both the controller and the recorder listen to joint_states
-            "expected_state_subscribers": 2,
         }},
         "reference": {"ros__parameters": {
             "shape": reference.shape, "amplitude": reference.amplitude, "period": reference.period,
             "offset": reference.offset, "start_delay": reference.start_delay,
             "joints": list(trial.controller.joints), "mode": "trajectory", "duration": study.duration,
-            "sample_period": trial.controller.dt, "use_sim_time": sim_time,
+            # publishes once at start: it needs no clock (and /clock would cost it a callback each)
+            "sample_period": trial.controller.dt,
         }},
         "recorder": {"ros__parameters": {
             "topics": list(RECORDED_TOPICS), "types": list(RECORDED_TOPICS.values()), "output": str(bag),
             "use_sim_time": sim_time,
         }},
     }
+
+
+def _wait_for_line(log_path: Path, text: str, process: subprocess.Popen, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in log_path.read_text():
+        if process.poll() is not None:
+            raise TrialFailed(f"{log_path.stem} exited with code {process.returncode} before it was ready "
+                              f"(see {log_path})")
+        if time.monotonic() > deadline:
+            raise TrialFailed(f"{log_path.stem} not ready after {timeout:g} s (see {log_path})")
+        time.sleep(0.05)
 
 
 def _stop(process: subprocess.Popen, name: str) -> int:
@@ -125,10 +137,15 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
     timeout = timeout or (study.duration * (1.5 if realtime else 1.0) + 120.0)
     try:
         for name in ("recorder", "reference", "controller", "plant"):
-            logs[name] = open(logs_dir / f"{trial.name}.{name}.log", "w")
+            log_path = logs_dir / f"{trial.name}.{name}.log"
+            logs[name] = open(log_path, "w")
             processes[name] = subprocess.Popen(
                 [executable(name), "--ros-args", "--params-file", str(params_file)],
                 stdout=logs[name], stderr=subprocess.STDOUT, env=env)
+            if name == "recorder":
+                # The plant starts the trial as soon as the controller listens; the recorder
+                # must already be subscribed then, or the bag would miss the first samples.
+                _wait_for_line(log_path, "subscribed to /controller_state", processes[name], 60.0)
         plant = processes["plant"]
         try:
             plant.wait(timeout)

@@ -48,7 +48,7 @@ from .bag_writer import (
     serialize_offered_qos_profiles,
     split_type_name,
 )
-from .node_runner import StartupError, run
+from .node_runner import FastPath, StartupError, run
 
 NODE_NAME = "recorder"
 DISCOVERY_PERIOD = 0.1  # [s] between looks at the graph for topics that have no publisher yet
@@ -207,6 +207,10 @@ class Recorder(Node):
         if any(r.waiting_for_publisher for r in self._recordings):
             self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover)
             self._discover()
+
+    def fast_path(self) -> FastPath:
+        """Wait on the recorded topics alone; discovery, /clock and parameters are housekeeping."""
+        return FastPath(lambda: [r.subscription for r in self._recordings if r.subscription is not None])
 
     @property
     def message_counts(self) -> dict[str, int]:

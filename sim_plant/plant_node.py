@@ -17,8 +17,10 @@ controller went silent. An invalid command (wrong length, non-finite) is counted
 zero torque.
 
 Lock-step: the plant is the clock. It publishes `/clock` and the state at t = 0, then for every
-command it receives advances exactly one sample period with it and publishes the next `/clock`
-and state, stamped with the simulated time. Every node then runs on sim time and a trial takes as
+command it receives advances exactly one sample period with it and publishes the state, stamped
+with the simulated time, and `/clock` whenever simulated time crosses a multiple of
+`clock_period` (10 ms by default: each /clock message costs every sim-time node a callback, and
+the controller takes its control time from the JointState stamps, which carry every sample). Every node then runs on sim time and a trial takes as
 long as the messages take, with the numbers an ideal real-time run would give. Start-up waits
 until the state has `expected_state_subscribers` subscribers and the command a publisher (plus `startup_delay` for discovery
 to settle both ways). If no command comes for `resend_timeout` (wall clock), the current state is
@@ -59,6 +61,9 @@ NODE_DEFAULTS = {
     "startup_delay": (0.5, "[s] lock-step: wait after discovery before the first state"),
     "resend_timeout": (1.0, "[s] lock-step: publish the state again when no command came for this long"),
     "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
+    "clock_period": (0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of this; "
+                           "every node on sim time pays for each /clock message, the JointState stamps "
+                           "carry every sample anyway"),
     "expected_state_subscribers": (1, "lock-step: start once joint_states has this many subscribers "
                                       "(the controller, plus a recorder that must not miss the start)"),
 }
@@ -82,6 +87,7 @@ class PlantNode(Node):
         self.command_timeout = check_real("command_timeout", options["command_timeout"], low=0.0, low_open=True)
         self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
         self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0, low_open=True)
+        self.clock_period_ns = int(round(1e9 * check_real("clock_period", options["clock_period"], low=0.0)))
         self.expected_state_subscribers = check_int("expected_state_subscribers",
                                                     options["expected_state_subscribers"], low=1)
         if self.config.joint_name not in options["published_joints"]:
@@ -110,7 +116,8 @@ class PlantNode(Node):
         self._message.name = list(options["published_joints"])
         width = len(self._message.name)
         self._joint_index = self._message.name.index(self.config.joint_name)
-        self._positions, self._velocities, self._efforts = [0.0] * width, [0.0] * width, [0.0] * width
+        # Allocated once; each sample writes into the message's arrays in place.
+        self._message.position, self._message.velocity, self._message.effort = [0.0] * width, [0.0] * width, [0.0] * width
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos("reliable"), **quiet)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
@@ -122,6 +129,7 @@ class PlantNode(Node):
             self._clock_message = ClockMessage()
             self._started = False
             self._last_progress_ns = 0
+            self._next_clock_ns = 0
             self.create_timer(0.05, self._lockstep_housekeeping, clock=self._wall)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
         self.get_logger().info(f"simulating {self.config.joint_name} "
@@ -131,7 +139,7 @@ class PlantNode(Node):
         """Wait on commands alone; in real time also keep the sample period as an absolute deadline."""
         if self.lockstep:
             return FastPath([self._command_sub])
-        return FastPath([self._command_sub], period=self.config.sample_period, tick=self._realtime_tick)
+        return FastPath([self._command_sub], [(self.config.sample_period, self._realtime_tick)])
 
     @property
     def sim_time_ns(self) -> int:
@@ -171,16 +179,16 @@ class PlantNode(Node):
     def _publish_state(self) -> None:
         stamp_ns = self.sim_time_ns if self.lockstep else self.get_clock().now().nanoseconds
         if self.lockstep:
-            set_time(self._clock_message.clock, stamp_ns)
-            self._clock_pub.publish(self._clock_message)
+            if self.clock_period_ns <= 0 or stamp_ns >= self._next_clock_ns:
+                set_time(self._clock_message.clock, stamp_ns)
+                self._clock_pub.publish(self._clock_message)
+                self._next_clock_ns = stamp_ns + self.clock_period_ns
             self._last_progress_ns = self._wall.now().nanoseconds
         measured = self.joint.measure(self.state)
-        i = self._joint_index
-        self._positions[i], self._velocities[i], self._efforts[i] = (
+        message, i = self._message, self._joint_index
+        message.position[i], message.velocity[i], message.effort[i] = (
             float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0]))
-        message = self._message
         set_time(message.header.stamp, stamp_ns)
-        message.position, message.velocity, message.effort = self._positions, self._velocities, self._efforts
         self._state_pub.publish(message)
         self._state_published_ns = self._wall.now().nanoseconds
 
