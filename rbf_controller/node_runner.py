@@ -24,6 +24,7 @@ import resource
 import signal
 import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -99,10 +100,13 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
             next_housekeeping = time.monotonic_ns() + housekeeping_ns
             continue
         subscriptions = fast.current_subscriptions()
+        deadline = min([next_housekeeping, *deadlines])
+        if not subscriptions:  # rcl refuses to wait on an empty wait set
+            time.sleep(max(0, deadline - now) * 1e-9)
+            continue
         if len(subscriptions) != wait_set_size:
             wait_set_size = len(subscriptions)
             wait_set = _rclpy.WaitSet(wait_set_size, 0, 0, 0, 0, 0, node.context.handle)
-        deadline = min([next_housekeeping, *deadlines])
         with contextlib.ExitStack() as handles:
             wait_set.clear_entities()
             for subscription in subscriptions:
@@ -133,17 +137,22 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         fast = node.fast_path() if hasattr(node, "fast_path") else None
-        if fast is not None:
-            _spin_fast(executor, node, fast, stop_requested)
-        while not stop_requested and not getattr(node, "done", False):
-            executor.spin_once(timeout_sec=STOP_LATENCY)
+        exit_code = 0
+        try:
+            if fast is not None:
+                _spin_fast(executor, node, fast, stop_requested)
+            while not stop_requested and not getattr(node, "done", False):
+                executor.spin_once(timeout_sec=STOP_LATENCY)
+        except Exception:  # a bug: say so, but still run shutdown (a recorder still closes its bag)
+            node.get_logger().fatal("unexpected error, shutting down:\n" + traceback.format_exc())
+            exit_code = 1
         shutdown = getattr(node, "shutdown", None)
         if shutdown is not None:
             shutdown()
         usage = resource.getrusage(resource.RUSAGE_SELF)
         node.get_logger().info(f"stopping: {usage.ru_utime + usage.ru_stime:.2f} s CPU, "
                                f"peak resident memory {usage.ru_maxrss / 1024:.0f} MiB")
-        return 0
+        return exit_code
     finally:
         if node is not None:
             node.destroy_node()
