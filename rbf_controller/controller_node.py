@@ -30,7 +30,8 @@ Faults. A JointState that lacks a controlled joint, has arrays of mismatched len
 non-finite values for a controlled joint is not used: PWM 0 is published in its place (no torque
 rather than a torque computed from nothing), the weights do not move, and the reason is counted
 in diagnostics. A repeated JointState (same stamp) re-sends the last command without a new step.
-When no JointState has arrived for `state_timeout` seconds (node clock), PWM 0 is published every
+When no JointState has arrived for `state_timeout` seconds (node clock: on sim time, measured
+from the JointState stamps, so a lock-step run never times out), PWM 0 is published every
 state_timeout / 2 until data returns, so the command is 0 within 1.5 · state_timeout; control
 resumes with the next valid JointState. Without a reference no command is sent at all: the
 driver's own command timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
@@ -108,6 +109,7 @@ class ControllerNode(Node):
         self._trajectory_start_ns = 0
         self._latest_state: JointState | None = None
         self._latest_state_received_ns: int | None = None
+        self._latest_state_received_steady_ns = 0
         self._answered_stamp_ns: int | None = None
         self._stale = False
         self.counters = Counters()
@@ -210,6 +212,7 @@ class ControllerNode(Node):
     def _on_joint_state(self, message: JointState) -> None:
         self._latest_state = message
         self._latest_state_received_ns = self.get_clock().now().nanoseconds
+        self._latest_state_received_steady_ns = time.monotonic_ns()
         if self.options.trigger == "joint_states":
             self._step()
 
@@ -273,10 +276,26 @@ class ControllerNode(Node):
         self._state_pub.publish(self._state)
         self._compute_times.append(time.perf_counter() - started)
 
+    def state_age(self) -> float | None:
+        """Seconds since the latest JointState, on the node clock; None before the first.
+
+        On the wall clock it is measured from the arrival (steady clock), whatever the driver
+        stamps. On sim time it is measured from the JointState's stamp, the simulated time of
+        the measurement: this node's view of /clock lags the simulation, and a lagging clock
+        that jumps forward must not look like silence, or a lock-step run would get a spurious
+        PWM 0 as an extra command.
+        """
+        if self._latest_state is None:
+            return None
+        if not self._sim_time:
+            return (time.monotonic_ns() - self._latest_state_received_steady_ns) * 1e-9
+        since = time_ns(self._latest_state.header.stamp) or self._latest_state_received_ns
+        return (self.get_clock().now().nanoseconds - since) * 1e-9
+
     def _watchdog(self) -> None:
-        if self._latest_state_received_ns is None:
+        age = self.state_age()
+        if age is None:
             return
-        age = (self.get_clock().now().nanoseconds - self._latest_state_received_ns) * 1e-9
         if age > self.options.state_timeout:
             if not self._stale:
                 self.counters.bump("state_timeouts")

@@ -142,10 +142,12 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
             processes[name] = subprocess.Popen(
                 [executable(name), "--ros-args", "--params-file", str(params_file)],
                 stdout=logs[name], stderr=subprocess.STDOUT, env=env)
-            if name == "recorder":
+            if name == "controller":
                 # The plant starts the trial as soon as the controller listens; the recorder
-                # must already be subscribed then, or the bag would miss the first samples.
-                _wait_for_line(log_path, "subscribed to /controller_state", processes[name], 60.0)
+                # must already receive the controller's state then, or the bag would miss the
+                # first samples (discovery can take longer than a short trial).
+                _wait_for_line(logs_dir / f"{trial.name}.recorder.log", "publisher(s) matched on /controller_state",
+                               processes["recorder"], 60.0)
         plant = processes["plant"]
         try:
             plant.wait(timeout)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -203,9 +204,14 @@ class Recorder(Node):
                 # No publisher known yet: what most publishers offer. Adapted by _discover when
                 # the first publishers appear; the offers go into the bag with the first message.
                 self._subscribe(recording, adapted_subscription_qos([]))
+        self._matched: set[str] = set()
+        # Graph polling runs on the steady clock: under use_sim_time the node clock stands still
+        # until /clock arrives, and a lock-step clock only starts once the recorder is ready.
+        self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        self._match_timer = self.create_timer(DISCOVERY_PERIOD, self._report_matches, clock=self._steady_clock)
         self._discovery_timer = None
         if any(r.waiting_for_publisher for r in self._recordings):
-            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover)
+            self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=self._steady_clock)
             self._discover()
 
     def fast_path(self) -> FastPath:
@@ -269,6 +275,20 @@ class Recorder(Node):
 
     # -- subscriptions --------------------------------------------------------------------
 
+
+    def _report_matches(self) -> None:
+        """Log, once per topic, when its subscription is matched with a publisher: whoever starts
+        the publishers' data flow (a lock-step trial) can wait for this line."""
+        for recording in self._recordings:
+            subscription = recording.subscription
+            if recording.name in self._matched or subscription is None:
+                continue
+            count = subscription.get_publisher_count()
+            if count:
+                self._matched.add(recording.name)
+                self.get_logger().info(f"{count} publisher(s) matched on {recording.name}")
+        if len(self._matched) == len(self._recordings):
+            self.destroy_timer(self._match_timer)
 
     def _discover(self) -> None:
         """Look at the graph for the topics still waiting for a publisher; stop once none is."""

@@ -1,0 +1,574 @@
+"""Fault behaviour of the `controller` and `plant` nodes, over real DDS.
+
+Each test starts the node(s) under test as subprocesses (the executables of the venv) in its own
+ROS_DOMAIN_ID (1-30, one per test) with discovery kept on this machine, and drives and observes
+them from the test process through a `Probe` node in its own rclpy context (test/ros_helpers.py).
+
+The per-message tests (invalid joint states, extra joints, refused references) start the
+controller with `state_timeout:=5.0`, so that its watchdog (tested on its own, with the default
+10 ms, in test_controller_commands_zero_when_joint_states_stop) does not add PWM 0 messages of
+its own: every JointState sent is then answered by exactly one command, which the test checks.
+Commands of valid steps are compared with what the pure core computes from the same valid
+inputs, starting from the same initial weights: equality shows both that the step is the normal
+one and that the refused messages left the weights untouched.
+
+Timing assertions are orders of magnitude above the documented figures (the machine is shared);
+the measured figures are printed (pytest -s shows them).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import statistics
+import time
+
+import numpy as np
+import pytest
+
+from ros_helpers import (QARM_JOINTS, NodeProcess, Probe, all_finite, counter, describe, joint_state, key_values,
+                         latched, setpoint, values, wait_for_status, wait_matched, wait_until)
+
+JOINT = "shoulder_joint"
+SETPOINT = 0.2  # [rad] the reference of the controller tests
+CONTROLLER_STATUS = "rbf controller"  # part of the name of the controller's DiagnosticStatus
+PLANT_STATUS = "simulated joint"
+ISOLATED = ["state_timeout:=5.0"]  # the watchdog out of the way of the per-message tests
+
+
+def ros_types():
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from trajectory_msgs.msg import JointTrajectory
+
+    return JointState, JointTrajectory, Float64MultiArray, DiagnosticArray
+
+
+class CoreReplay:
+    """What the controller should command: the pure core with default parameters, fed the valid
+    joint states only, from the initial weights."""
+
+    def __init__(self) -> None:
+        from rbf_controller.core.config import ControllerConfig, build_controller
+
+        self.core = build_controller([ControllerConfig()])
+        self.weights = self.core.estimator.initial_weights()
+        self.steps = 0
+
+    def step(self, q: float, q_dot: float, reference: float = SETPOINT) -> float:
+        zero = np.zeros(1)
+        self.weights, out = self.core.step(self.weights, np.array([q]), np.array([q_dot]), np.array([reference]),
+                                           zero, zero)
+        self.steps += 1
+        return float(out.pwm[0])
+
+
+def state_fields(message) -> dict[str, float]:
+    """controller_state of a one-joint controller as {field name: value} (layout dim[1].label)."""
+    names = message.layout.dim[1].label.split(",")
+    return dict(zip(names, list(message.data)))
+
+
+class ControllerBench:
+    """A controller subprocess, and a probe that sends it joint states and a reference and
+    records its commands, its state and /diagnostics."""
+
+    def __init__(self, domain: int, folder, parameters=()) -> None:
+        JointState, JointTrajectory, Float64MultiArray, DiagnosticArray = ros_types()
+        self.probe = Probe(domain)
+        node = self.probe
+        self.commands = node.record(Float64MultiArray, "joint_pwm_cmd")
+        self.states = node.record(Float64MultiArray, "controller_state")
+        self.diagnostics = node.record(DiagnosticArray, "/diagnostics")
+        self.state_pub = node.publisher(JointState, "joint_states")
+        self.reference_pub = node.publisher(JointTrajectory, "reference", latched())
+        self.controller = NodeProcess("controller", domain, folder, parameters)
+        self.sent = 0
+        self._stamp_ns = 1_000_000_000
+
+    def close(self) -> None:
+        try:
+            self.controller.stop()
+        finally:
+            self.probe.close()
+
+    def details(self) -> str:
+        return describe(self.controller)
+
+    def connect(self) -> None:
+        wait_matched([self.state_pub, self.reference_pub, self.commands.subscription, self.states.subscription],
+                     details=self.details)
+
+    def next_stamp(self) -> int:
+        self._stamp_ns += 2_000_000  # a new stamp for every JointState: no repeated-state answers
+        return self._stamp_ns
+
+    def state(self, names=QARM_JOINTS, positions=None, velocities=None, efforts=()):
+        """A JointState with a new stamp; by default the QArm's five joints, shoulder at q = 0.19."""
+        if positions is None:
+            positions = [0.19 if n == JOINT else 0.0 for n in names]
+        if velocities is None:
+            velocities = [0.0 for _ in names]
+        return joint_state(self.next_stamp(), names, positions, velocities, efforts)
+
+    def publish_reference(self, message) -> None:
+        self.reference_pub.publish(message)
+
+    def exchange(self, message, valid: bool, timeout: float = 5.0) -> list[float]:
+        """Send one JointState; return the one command that answers it (and, for a valid one,
+        check that a controller_state came with it)."""
+        commands, states = len(self.commands), len(self.states)
+        self.state_pub.publish(message)
+        self.sent += 1
+        wait_until(lambda: len(self.commands) > commands, timeout, f"the command answering JointState "
+                   f"#{self.sent}", self.details)
+        if valid:
+            wait_until(lambda: len(self.states) > states, timeout, "controller_state of a valid step", self.details)
+        time.sleep(0.02)  # an extra answer, if the controller sent one, would arrive by now
+        assert len(self.commands) == commands + 1, "one JointState must be answered by exactly one command"
+        if not valid:
+            assert len(self.states) == states, "a refused JointState must not produce a control step"
+        return values(self.commands.messages()[-1])
+
+    def last_state(self) -> dict[str, float]:
+        return state_fields(self.states.messages()[-1])
+
+    def prime(self, replay: CoreReplay, reference: float = SETPOINT) -> None:
+        """Discovery, the reference, and a first valid step (answered once the reference is in)."""
+        self.connect()
+        self.publish_reference(setpoint([JOINT], [reference], [0.0], [0.0]))
+        command = self.exchange(self.state(), valid=True, timeout=10.0)
+        assert command == pytest.approx([replay.step(0.19, 0.0, reference)], rel=1e-9, abs=1e-12)
+
+    def stop_with_sigint(self) -> None:
+        self.controller.signal(signal.SIGINT)
+        code = self.controller.wait()
+        assert code == 0, f"controller exit code {code} on SIGINT\n{self.details()}"
+
+
+@pytest.fixture
+def bench_factory(tmp_path):
+    benches = []
+
+    def make(domain: int, parameters=()) -> ControllerBench:
+        bench = ControllerBench(domain, tmp_path, parameters)
+        benches.append(bench)
+        return bench
+
+    yield make
+    for bench in benches:
+        bench.close()
+
+
+# -- 1. invalid joint states ---------------------------------------------------------------------------
+
+INVALID_STATES = [
+    # (reason counted, names, positions, velocities)
+    ("missing_joint", ["base_joint", "arm_joint", "wrist_joint"], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+    ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0], [0.0] * 5),
+    ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], []),
+    ("non_finite", QARM_JOINTS, [0.0, math.nan, 0.0, 0.0, 0.0], [0.0] * 5),
+    ("non_finite", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, math.nan, 0.0, 0.0, 0.0]),
+    ("non_finite", QARM_JOINTS, [0.0, math.inf, 0.0, 0.0, 0.0], [0.0] * 5),
+    ("non_finite", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, -math.inf, 0.0, 0.0, 0.0]),
+]
+
+
+def test_invalid_joint_states_give_pwm_zero_are_counted_and_leave_the_weights_untouched(bench_factory):
+    bench = bench_factory(1, ISOLATED)
+    replay = CoreReplay()
+    bench.prime(replay)
+    command = bench.exchange(bench.state(), valid=True)
+    assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
+    assert command[0] != 0.0
+
+    for reason, names, positions, velocities in INVALID_STATES:
+        command = bench.exchange(bench.state(names, positions, velocities), valid=False)
+        assert command == [0.0], f"a JointState refused for {reason} must be answered by exactly PWM 0, got {command}"
+    assert bench.controller.alive(), bench.details()
+
+    expected = {f"rejected_state_{reason}": sum(1 for r, *_ in INVALID_STATES if r == reason)
+                for reason, *_ in INVALID_STATES}
+    sent_all = time.monotonic()
+    status = wait_for_status(
+        bench.diagnostics, CONTROLLER_STATUS,
+        lambda s: all(counter(s, k) == v for k, v in expected.items()), timeout=3.0,
+        what=f"diagnostics counting {expected}", since=sent_all, details=bench.details)
+    print(f"controller diagnostics after the invalid states: level {status.level!r}, {status.message!r}, "
+          f"{key_values(status)}")
+    from diagnostic_msgs.msg import DiagnosticStatus
+    assert status.level == DiagnosticStatus.WARN
+    assert counter(status, "steps") == replay.steps
+
+    # A valid JointState again: the normal command, computed from weights the refusals did not move.
+    command = bench.exchange(bench.state(), valid=True)
+    assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
+    assert command[0] != 0.0
+    assert bench.last_state()["pwm"] == command[0]
+
+    every = [v for m in bench.commands.messages() for v in values(m)]
+    assert all_finite(every), f"a non-finite command went on the wire: {every}"
+    assert all(-1.0 <= v <= 1.0 for v in every)
+    assert len(bench.commands) == bench.sent
+    bench.stop_with_sigint()
+
+
+# -- 2. extra joints, NaN in a joint that is not controlled ------------------------------------------------
+
+def test_extra_joints_and_nan_in_an_uncontrolled_joint_give_the_normal_command(bench_factory):
+    bench = bench_factory(2, ISOLATED)
+    replay = CoreReplay()
+    bench.prime(replay)
+    cases = [
+        # the QArm driver's five joints, NaN/inf in joints that are not controlled, no effort at all
+        ("nan in base_joint, inf in gripper_joint",
+         QARM_JOINTS, [math.nan, 0.18, 0.3, -0.2, math.inf], [0.0, 0.05, math.nan, 0.0, -math.inf], ()),
+        # another order: the joint is picked by name, not by index
+        ("other order", ["gripper_joint", "wrist_joint", "shoulder_joint"], [math.nan, 1.0, 0.21], [0.0, 2.0, -0.1],
+         (1.0, 2.0, 3.0)),
+        ("only the controlled joint", [JOINT], [0.19], [0.02], ()),
+        ("the five joints again", QARM_JOINTS, [0.0, 0.185, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0], [0.0] * 5),
+    ]
+    for label, names, positions, velocities, efforts in cases:
+        i = names.index(JOINT)
+        command = bench.exchange(bench.state(names, positions, velocities, efforts), valid=True)
+        expected = replay.step(positions[i], velocities[i])
+        print(f"{label}: PWM {command[0]:.6f} (core: {expected:.6f})")
+        assert command == pytest.approx([expected], rel=1e-9, abs=1e-12), label
+        assert command[0] != 0.0, label
+        state = bench.last_state()
+        assert (state["position"], state["velocity"]) == (positions[i], velocities[i]), label
+    assert bench.controller.alive(), bench.details()
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") == replay.steps,
+                             timeout=3.0, what=f"diagnostics with {replay.steps} steps", details=bench.details)
+    assert not [k for k in key_values(status) if k.startswith("rejected")], key_values(status)
+    bench.stop_with_sigint()
+
+
+# -- 3. joint_states stop: the watchdog ----------------------------------------------------------------------
+
+def stream_states(bench: ControllerBench, duration: float, period: float = 0.002) -> tuple[float, float, int]:
+    """Publish valid JointStates every `period` s for `duration` s (absolute deadlines).
+    Returns (monotonic time of the first, of the last publication, count)."""
+    first = time.monotonic()
+    end = first + duration
+    deadline, last, count = first, first, 0
+    while True:
+        now = time.monotonic()
+        if now >= end:
+            break
+        if now < deadline:
+            time.sleep(deadline - now)
+            continue
+        bench.state_pub.publish(bench.state(positions=[0.0] * 5))
+        last = time.monotonic()
+        count += 1
+        deadline += period
+        if deadline < now:
+            deadline = now + period
+    return first, last, count
+
+
+def is_zero(message) -> bool:
+    return values(message) == [0.0]
+
+
+def test_controller_commands_zero_when_joint_states_stop(bench_factory):
+    bench = bench_factory(3)  # default state_timeout: 0.01 s
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    _, _, count = stream_states(bench, 1.0)
+    stopped = time.monotonic()
+    time.sleep(0.5)
+    commands = bench.commands.items[:]
+    during = [m for t, m in commands if stopped - 0.5 <= t < stopped]
+    assert sum(not is_zero(m) for m in during) >= 10, (
+        f"{count} JointStates sent in 1 s, {len(commands)} commands, of which in the last 0.5 s "
+        f"{sum(not is_zero(m) for m in during)} non-zero\n{bench.details()}")
+
+    nonzero_after = [t for t, m in commands if t >= stopped and not is_zero(m)]
+    last_nonzero = max(nonzero_after, default=stopped)
+    assert last_nonzero - stopped < 0.2, "non-zero commands went on after joint_states stopped"
+    zeros = [t for t, m in commands if t >= last_nonzero and is_zero(m)]
+    assert zeros, f"no PWM 0 after joint_states stopped\n{bench.details()}"
+    latency = zeros[0] - stopped
+    gaps = np.diff(zeros)
+    print(f"watchdog: first PWM 0 {latency * 1e3:.1f} ms after the last JointState (state_timeout 10 ms, "
+          f"documented ≤ 15 ms); then {len(zeros)} zeros in {commands[-1][0] - stopped:.2f} s, median interval "
+          f"{statistics.median(gaps) * 1e3 if len(gaps) else float('nan'):.1f} ms (documented 5 ms)")
+    assert latency < 0.2
+    late = [t for t in zeros if t >= stopped + 0.1]
+    assert len(late) >= 10, f"only {len(late)} PWM 0 in the 0.4 s after the first 0.1 s without data"
+    assert late[-1] >= stopped + 0.3, "the PWM 0 commands did not keep coming"
+    assert statistics.median(gaps) < 0.05
+
+    # Data again: control resumes with the next valid JointState.
+    resumed, resume_end, _ = stream_states(bench, 0.4)
+    time.sleep(0.05)
+    after = [(t, m) for t, m in bench.commands.since(resumed) if t < resume_end + 0.01]
+    nonzero = [t for t, m in after if not is_zero(m)]
+    assert len(nonzero) >= 10, f"{len(nonzero)} non-zero commands after joint_states came back\n{bench.details()}"
+    print(f"control resumed {(nonzero[0] - resumed) * 1e3:.1f} ms after the first new JointState")
+    assert nonzero[0] - resumed < 0.2
+
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "state_timeouts") >= 2,
+                             timeout=3.0, what="diagnostics counting both outages as state_timeouts",
+                             since=resume_end, details=bench.details)
+    print(f"controller diagnostics: {key_values(status)}")
+    every = [v for m in bench.commands.messages() for v in values(m)]
+    assert all_finite(every)
+    bench.stop_with_sigint()
+
+
+# -- 4, 5. plant and controller together: either one dies -------------------------------------------------------
+
+class Loop:
+    """plant + controller subprocesses, the probe publishing the reference and recording the
+    commands, the joint states and /diagnostics."""
+
+    def __init__(self, domain: int, folder) -> None:
+        JointState, JointTrajectory, Float64MultiArray, DiagnosticArray = ros_types()
+        self.probe = Probe(domain)
+        self.commands = self.probe.record(Float64MultiArray, "joint_pwm_cmd")
+        self.joint_states = self.probe.record(JointState, "joint_states")
+        self.diagnostics = self.probe.record(DiagnosticArray, "/diagnostics")
+        self.reference_pub = self.probe.publisher(JointTrajectory, "reference", latched())
+        self.reference_pub.publish(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+        self.plant = NodeProcess("plant", domain, folder)
+        self.controller = NodeProcess("controller", domain, folder)
+
+    def close(self) -> None:
+        try:
+            self.controller.stop()
+            self.plant.stop()
+        finally:
+            self.probe.close()
+
+    def details(self) -> str:
+        return describe(self.plant, self.controller)
+
+    def wait_controlling(self) -> None:
+        """Until the controller has sent 100 non-zero commands and the plant applied torque."""
+        wait_until(lambda: sum(not is_zero(m) for m in self.commands.messages()) >= 100, 15.0,
+                   "the controller to control the plant", self.details)
+        wait_until(lambda: any(effort(m) != 0.0 for m in self.joint_states.messages()[-50:]), 5.0,
+                   "non-zero effort in joint_states", self.details)
+
+
+def effort(message) -> float:
+    return message.effort[list(message.name).index(JOINT)]
+
+
+@pytest.fixture
+def loop_factory(tmp_path):
+    loops = []
+
+    def make(domain: int) -> Loop:
+        loop = Loop(domain, tmp_path)
+        loops.append(loop)
+        return loop
+
+    yield make
+    for loop in loops:
+        loop.close()
+
+
+def test_controller_commands_zero_when_the_plant_is_killed(loop_factory):
+    loop = loop_factory(4)
+    loop.wait_controlling()
+    killed = time.monotonic()
+    loop.plant.kill()
+    time.sleep(0.5)
+    last_state = loop.joint_states.items[-1][0]
+    commands = loop.commands.items[:]
+    last_nonzero = max((t for t, m in commands if t >= killed and not is_zero(m)), default=killed)
+    assert last_nonzero - killed < 0.2, "non-zero commands went on after the plant died"
+    zeros = [t for t, m in commands if t >= last_nonzero and is_zero(m)]
+    assert zeros, f"no PWM 0 after the plant died\n{loop.details()}"
+    print(f"plant killed: first PWM 0 {(zeros[0] - killed) * 1e3:.1f} ms after SIGKILL, "
+          f"{(zeros[0] - last_state) * 1e3:.1f} ms after the last joint_states received by the test; "
+          f"{len(zeros)} zeros in 0.5 s")
+    assert zeros[0] - killed < 0.2
+    assert len([t for t in zeros if t >= killed + 0.1]) >= 10, "the PWM 0 commands did not keep coming"
+    assert loop.controller.alive(), loop.details()
+    loop.controller.signal(signal.SIGINT)
+    assert loop.controller.wait() == 0, loop.details()
+    assert is_zero(loop.commands.messages()[-1])
+
+
+@pytest.mark.parametrize("signum, domain", [(signal.SIGKILL, 5), (signal.SIGINT, 6), (signal.SIGTERM, 7)],
+                         ids=["SIGKILL", "SIGINT", "SIGTERM"])
+def test_plant_torque_goes_to_zero_when_the_controller_stops(loop_factory, signum, domain):
+    loop = loop_factory(domain)
+    loop.wait_controlling()
+    stopped = time.monotonic()
+    loop.controller.signal(signum)
+    code = loop.controller.wait()
+    exited = time.monotonic()
+    time.sleep(0.5)
+    states = loop.joint_states.items[:]
+    last_nonzero = max((t for t, m in states if t >= stopped and effort(m) != 0.0), default=stopped)
+    zeros = [t for t, m in states if t >= last_nonzero and effort(m) == 0.0]
+    assert zeros, f"the plant's effort never went to 0\n{loop.details()}"
+    latency = zeros[0] - stopped
+    print(f"controller stopped by {signal.Signals(signum).name}: exited after {(exited - stopped) * 1e3:.0f} ms, "
+          f"plant effort 0 after {latency * 1e3:.1f} ms (command_timeout 20 ms), "
+          f"{len(zeros)} joint_states with effort 0 in the next 0.5 s")
+    assert latency < 0.3
+    assert len(zeros) >= 25, "the plant must keep publishing joint_states"
+    assert all(effort(m) == 0.0 for t, m in states if t >= zeros[0]), "the effort must stay 0"
+    assert loop.plant.alive(), loop.details()
+    if signum == signal.SIGKILL:
+        status = wait_for_status(loop.diagnostics, PLANT_STATUS, lambda s: counter(s, "command_timeouts") >= 1,
+                                 timeout=3.0, what="plant diagnostics counting the command timeout",
+                                 details=loop.details)
+        print(f"plant diagnostics: {key_values(status)}")
+    else:
+        assert code == 0, f"controller exit code {code} on {signal.Signals(signum).name}\n{loop.details()}"
+        last = values(loop.commands.messages()[-1])
+        assert last == [0.0], f"the controller's last command was {last}"
+        assert "stopping" in loop.controller.output()
+    plant_signal = signal.SIGINT if signum == signal.SIGKILL else signum
+    loop.plant.signal(plant_signal)
+    code = loop.plant.wait()
+    assert code == 0, f"plant exit code {code} on {signal.Signals(plant_signal).name}\n{loop.details()}"
+
+
+# -- 6. the plant refuses invalid commands ---------------------------------------------------------------
+
+def test_plant_refuses_invalid_commands_with_zero_torque_and_counts_them(tmp_path):
+    JointState, _, Float64MultiArray, DiagnosticArray = ros_types()
+    domain = 8
+    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant:
+        states = probe.record(JointState, "joint_states")
+        diagnostics = probe.record(DiagnosticArray, "/diagnostics")
+        command_pub = probe.publisher(Float64MultiArray, "joint_pwm_cmd")
+        wait_matched([command_pub, states.subscription], details=lambda: describe(plant))
+        valid = [0.1]
+        torque = 0.1 * 40.0  # torque_per_pwm of config/plant.yaml
+
+        def stream(data, duration, period=0.01):
+            """Commands every 10 ms (half the plant's command_timeout); returns (start, end, count)."""
+            message = Float64MultiArray(data=[float(v) for v in data])
+            start = time.monotonic()
+            count = 0
+            while time.monotonic() < start + duration:
+                command_pub.publish(message)
+                count += 1
+                time.sleep(period)
+            return start, time.monotonic(), count
+
+        deadline = time.monotonic() + 10.0
+        while not any(effort(m) == pytest.approx(torque) for m in states.messages()[-20:]):
+            assert time.monotonic() < deadline, f"the plant never applied the valid command\n{describe(plant)}"
+            stream(valid, 0.05)
+
+        invalid = [("two values for one joint", [0.1, 0.1]), ("no value", []), ("NaN", [math.nan]),
+                   ("inf", [math.inf]), ("three values", [0.1, 0.1, 0.1])]
+        sent = 0
+        for label, data in invalid:
+            start, end, count = stream(data, 0.15)
+            sent += count
+            window = [m for t, m in states.between(start + 0.05, end)]
+            efforts = [effort(m) for m in window]
+            print(f"{label}: {count} commands, efforts {sorted(set(efforts))}")
+            assert len(window) >= 10, describe(plant)
+            assert all(e == 0.0 for e in efforts), f"{label}: the plant applied torque {set(efforts)}"
+            start, end, _ = stream(valid, 0.15)
+            efforts = [effort(m) for t, m in states.between(start + 0.05, end)]
+            assert any(e == pytest.approx(torque) for e in efforts), (
+                f"after {label}: a valid command must be applied again, efforts {set(efforts)}")
+        assert all(all_finite(m.effort) and all_finite(m.position) for m in states.messages())
+
+        status = wait_for_status(diagnostics, PLANT_STATUS, lambda s: counter(s, "invalid_commands") >= sent,
+                                 timeout=3.0, what=f"plant diagnostics counting {sent} invalid commands",
+                                 since=time.monotonic(), details=lambda: describe(plant))
+        print(f"plant diagnostics: {key_values(status)}")
+        assert counter(status, "invalid_commands") == sent
+        from diagnostic_msgs.msg import DiagnosticStatus
+        assert status.level == DiagnosticStatus.WARN
+        plant.signal(signal.SIGTERM)
+        assert plant.wait() == 0, describe(plant)
+
+
+# -- 7. refused references ---------------------------------------------------------------------------
+
+def test_refused_references_keep_the_previous_one(bench_factory):
+    bench = bench_factory(9, ISOLATED)
+    replay = CoreReplay()
+    bench.prime(replay)
+    assert bench.last_state()["reference"] == SETPOINT
+    refused = [
+        ("non_finite", setpoint([JOINT], [math.nan], [0.0], [0.0])),
+        ("length_mismatch", setpoint([JOINT, "arm_joint"], [0.5], [0.0], [0.0])),
+        ("missing_joint", setpoint(["arm_joint", "wrist_joint"], [0.5, 0.5], [0.0, 0.0], [0.0, 0.0])),
+    ]
+    for reason, message in refused:
+        published = time.monotonic()
+        bench.publish_reference(message)
+        key = f"rejected_reference_{reason}"
+        status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, key) == 1, timeout=3.0,
+                                 what=f"diagnostics counting {key}", since=published, details=bench.details)
+        from diagnostic_msgs.msg import DiagnosticStatus
+        assert status.level == DiagnosticStatus.WARN, key_values(status)
+        command = bench.exchange(bench.state(), valid=True)
+        state = bench.last_state()
+        assert (state["reference"], state["reference_velocity"]) == (SETPOINT, 0.0), (
+            f"after a reference refused for {reason} the controller tracks {state['reference']}")
+        assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
+        assert all_finite(command)
+    print(f"controller diagnostics: {key_values(status)}")
+
+    # A valid reference is taken: the refusals above were not a deaf subscription.
+    bench.publish_reference(setpoint([JOINT], [0.3], [0.0], [0.0]))
+    deadline = time.monotonic() + 3.0
+    while bench.last_state()["reference"] != 0.3:
+        assert time.monotonic() < deadline, f"the new reference was not taken\n{bench.details()}"
+        bench.exchange(bench.state(), valid=True)
+        time.sleep(0.05)
+    bench.stop_with_sigint()
+
+
+# -- no reference, stale data ----------------------------------------------------------------------------
+
+def test_without_a_reference_no_command_is_sent_even_when_joint_states_stop(bench_factory):
+    """Contract: without any reference the controller publishes no command at all (the driver's
+    own command timeout keeps the joint unpowered) -- neither while joint states arrive nor when
+    they stop."""
+    bench = bench_factory(10)  # default state_timeout: 0.01 s
+    bench.connect()
+    _, stopped, count = stream_states(bench, 0.3)
+    time.sleep(0.3)
+    streaming = [m for t, m in bench.commands.items if t < stopped]
+    after = [values(m) for t, m in bench.commands.items if t >= stopped]
+    print(f"no reference: {count} JointStates, {len(streaming)} commands while they came, "
+          f"{len(after)} commands in the 0.3 s after they stopped (first: {after[:3]})")
+    assert not streaming, "a command was sent without a reference"
+    assert not after, (f"{len(after)} commands {after[:3]}... were sent without a reference after joint_states "
+                       f"stopped: the watchdog publishes PWM 0 even when no reference was ever received")
+
+
+def test_a_reference_arriving_after_joint_states_stopped_commands_nothing_from_the_old_state(bench_factory):
+    """Contract: no JointState for state_timeout -> PWM 0 until data returns. A reference that
+    arrives during the outage must not make the controller compute and send a command from the
+    last, stale JointState (received before the reference)."""
+    bench = bench_factory(11)  # default state_timeout: 0.01 s
+    bench.connect()
+    _, stopped, _ = stream_states(bench, 0.3)  # no reference yet: nothing is answered
+    time.sleep(0.2)  # joint_states have been missing for 20 state_timeouts
+    published = time.monotonic()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    time.sleep(0.5)
+    during_outage = [values(m) for t, m in bench.commands.since(published)]
+    nonzero = [c for c in during_outage if c != [0.0]]
+    steps = [state_fields(m) for t, m in bench.states.items if t >= published]
+    print(f"reference {(published - stopped) * 1e3:.0f} ms after the last JointState: {len(during_outage)} commands "
+          f"during the outage, non-zero: {nonzero[:3]}; control steps: {len(steps)}")
+    assert not nonzero, (f"the controller sent {nonzero} {published - stopped:.2f} s after the last JointState: "
+                         f"a command computed from a stale measurement")
+    assert not steps, "a control step ran on a JointState older than state_timeout"
+
+    resumed, _, _ = stream_states(bench, 0.3)
+    time.sleep(0.05)
+    assert any(not is_zero(m) for t, m in bench.commands.since(resumed)), "control must resume with fresh data"

@@ -1,0 +1,174 @@
+"""The nodes over real DDS: they add nothing to the core, and refuse bad parameters with a reason.
+
+ROS domain ids 31–39 belong to this file.
+"""
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rbf_controller.bag_reader import read_controller_state
+from rbf_controller.node_study import run_trial
+from rbf_controller.study import StudyConfig, simulate
+
+from conftest import CONFIG
+
+BIN = Path(sys.executable).parent
+
+
+def ros_env(domain_id):
+    return {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain_id)}
+
+
+@pytest.mark.parametrize("kernel, reference", [("gaussian", "square"), ("imq", "sine")])
+def test_a_lock_step_trial_through_the_nodes_equals_the_offline_trial(tmp_path, kernel, reference):
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset([kernel], [reference], duration=3.0)
+    trial = study.trials()[0]
+    result = run_trial(study, trial, tmp_path, domain_id=31 if kernel == "gaussian" else 32)
+    recorded = read_controller_state(result.bag)
+    offline = simulate([trial], study.plant, study.samples)[0]
+    assert len(recorded) == study.samples
+    np.testing.assert_allclose(recorded["stamp"], offline.time, atol=1e-12)
+    for field in ("error", "combined_error", "disturbance_estimate", "weight_norm", "pwm", "position"):
+        np.testing.assert_allclose(recorded[field], getattr(offline, field), rtol=0, atol=1e-12, err_msg=field)
+    assert np.abs(offline.weight_norm).max() > 0  # the estimator did adapt: the comparison means something
+
+
+def _start_refusal(executable, *arguments, domain_id=33):
+    return subprocess.run([str(BIN / executable), "--ros-args", *arguments], capture_output=True, text=True,
+                          timeout=60, env=ros_env(domain_id))
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["-p", "kernel:=cauchy"], "kernel = 'cauchy' is not valid; allowed: gaussian, laplacian, imq, none"),
+    (["-p", "lambda:=-30.0"], "lambda = -30 is out of range; allowed: > 0"),
+    (["-p", "pwm_limit:=1.5"], "pwm_limit = 1.5 is out of range; allowed: (0, 1]"),
+    (["-p", "neurons:=1"], "neurons = 1 is out of range; allowed: integers [2, 1000]"),
+    (["-p", "trigger:=sometimes"], "trigger = 'sometimes' is not valid"),
+    (["-p", "kernel:=3"], "kernel"),
+])
+def test_the_controller_refuses_to_start_with_a_bad_parameter(arguments, message):
+    result = _start_refusal("controller", *arguments)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_the_plant_refuses_to_start_with_a_bad_parameter():
+    result = _start_refusal("plant", "-p", "coulomb_friction:=-1.0", domain_id=34)
+    assert result.returncode == 2 and "coulomb_friction = -1 is out of range" in result.stderr
+
+
+@pytest.fixture
+def running_controller():
+    """A controller process and a test node that feeds it a reference and joint states."""
+    import rclpy
+    from rclpy.parameter_client import AsyncParameterClient
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+    from rbf_controller.ros_common import LATCHED
+
+    domain_id = 35
+    process = subprocess.Popen([str(BIN / "controller")], env=ros_env(domain_id),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node("test_driver", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    states = []
+    node.create_subscription(Float64MultiArray, "controller_state", lambda m: states.append(list(m.data)), 100)
+    state_pub = node.create_publisher(JointState, "joint_states", 10)
+    reference_pub = node.create_publisher(JointTrajectory, "reference", LATCHED)
+    reference_pub.publish(JointTrajectory(joint_names=["shoulder_joint"],
+                                          points=[JointTrajectoryPoint(positions=[0.2])]))
+    client = AsyncParameterClient(node, "controller")
+
+    class Driver:
+        stamp = 0
+
+        def spin_until(self, condition, timeout=10.0):
+            deadline = time.monotonic() + timeout
+            while not condition() and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.01)
+            return condition()
+
+        def send_state(self, position=0.0):
+            self.stamp += 2_000_000
+            message = JointState(name=["shoulder_joint"], position=[position], velocity=[0.0], effort=[0.0])
+            message.header.stamp.sec, message.header.stamp.nanosec = divmod(self.stamp, 1_000_000_000)
+            state_pub.publish(message)
+
+        def step(self, position=0.0):
+            """One JointState; returns the controller_state row it produced."""
+            count = len(states)
+            self.send_state(position)
+            assert self.spin_until(lambda: len(states) > count, 5.0), "no controller_state"
+            return dict(zip(FIELDS, states[-1]))
+
+        def set(self, **values):
+            future = client.set_parameters([rclpy.parameter.Parameter(k, value=v) for k, v in values.items()])
+            assert self.spin_until(future.done, 10.0)
+            return future.result().results
+
+        def get(self, name):
+            future = client.get_parameters([name])
+            assert self.spin_until(future.done, 10.0)
+            return rclpy.parameter.parameter_value_to_python(future.result().values[0])
+
+    from rbf_controller.controller_node import STATE_FIELDS as FIELDS
+
+    driver = Driver()
+    try:
+        assert client.wait_for_services(timeout_sec=20.0)
+        assert driver.spin_until(lambda: state_pub.get_subscription_count() > 0 and
+                                 reference_pub.get_subscription_count() > 0, 20.0)
+        driver.spin_until(lambda: False, 0.5)  # let the latched reference arrive
+        yield driver
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        process.terminate()
+        output = process.communicate(timeout=20)[0]
+        assert process.returncode == 0, output
+
+
+def test_a_bad_change_at_run_time_is_refused_and_changes_nothing(running_controller):
+    driver = running_controller
+    before = [driver.step() for _ in range(20)][-1]
+    for change, reason in [({"kernel": "cauchy"}, "kernel = 'cauchy' is not valid"),
+                           ({"lambda": -1.0}, "lambda = -1 is out of range"),
+                           ({"mu": 0.0}, "mu = 0 is out of range"),
+                           ({"eta": float("nan")}, "eta = nan is not finite")]:
+        (result,) = driver.set(**change)
+        assert not result.successful and reason in result.reason
+    (result,) = driver.set(rate_hz=100.0)  # read-only
+    assert not result.successful
+    assert driver.get("kernel") == "gaussian" and driver.get("lambda") == 30.0
+    after = driver.step()
+    assert after["weight_norm"] > before["weight_norm"] > 0  # still adapting, with the old kernel
+
+
+def test_a_kernel_change_takes_effect_at_the_next_step_and_resets_the_weights(running_controller):
+    driver = running_controller
+    learned = [driver.step() for _ in range(50)][-1]
+    assert learned["weight_norm"] > 0 and learned["disturbance_estimate"] != 0
+    (result,) = driver.set(kernel="none")
+    assert result.successful
+    first = driver.step()
+    assert first["disturbance_estimate"] == 0.0 and first["weight_norm"] == 0.0
+    assert all(r.successful for r in driver.set(kernel="imq", eta=20.0))
+    first = driver.step()
+    # weights start from zero with the new kernel, then adapt with the new gain
+    assert first["disturbance_estimate"] == 0.0 and 0.0 < first["weight_norm"]
+    (result,) = driver.set(mu=1e-3)  # a smaller bound scales the weights into it, keeps them
+    assert result.successful
+    assert 0.0 < driver.step()["weight_norm"] <= 1e-3
