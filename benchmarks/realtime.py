@@ -64,6 +64,12 @@ def cpu_ticks(pid: int) -> int:
     return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc(5)
 
 
+def machine_busy_ticks() -> int:
+    """Busy time of all CPUs (user, nice, system, irq, softirq, steal) in clock ticks."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return fields[0] + fields[1] + fields[2] + fields[5] + fields[6] + fields[7]
+
+
 def rss_kib(pid: int) -> int:
     match = re.search(r"^VmRSS:\s+(\d+) kB", Path(f"/proc/{pid}/status").read_text(), re.MULTILINE)
     return int(match.group(1)) if match else 0
@@ -237,6 +243,7 @@ def main() -> None:
         pids["monitor (this process)"] = os.getpid()
         window_start = time.monotonic_ns()
         cpu_start = {name: cpu_ticks(pid) for name, pid in pids.items()}
+        busy_start = machine_busy_ticks()
         rss_series = {name: [rss_kib(pid)] for name, pid in pids.items()}
         plant_start = monitor.last_diagnostics("simulated joint", window_start)
         window_end = window_start + int(args.seconds * 1e9)
@@ -251,6 +258,7 @@ def main() -> None:
             next_sample += 10_000_000_000
         window_end = time.monotonic_ns()
         cpu_end = {name: cpu_ticks(pid) for name, pid in pids.items()}
+        busy_end = machine_busy_ticks()
         for name, pid in pids.items():
             rss_series[name].append(rss_kib(pid))
         window_seconds = (window_end - window_start) / 1e9
@@ -270,19 +278,22 @@ def main() -> None:
 
     states = monitor.arrays("joint_states", window_start, window_end)
     commands = monitor.arrays("joint_pwm_cmd", window_start, window_end)
+    answers = monitor.arrays("controller_state", window_start, window_end)
     print()
     print(f"window: {window_seconds:.2f} s; exit codes after SIGINT: "
           + ", ".join(f"{n} {c}" for n, c in codes.items()))
 
     # -- the monitor's own health
     print("\nmonitor (does it keep up?)")
-    for name, data in (("joint_states", states), ("joint_pwm_cmd", commands)):
+    for name, data in (("joint_states", states), ("joint_pwm_cmd", commands), ("controller_state", answers)):
         sequence = data[:, 3]
         gaps = int(np.sum(np.clip(np.diff(sequence) - 1, 0, None))) if len(sequence) > 1 else 0
         # reception stamps are system time: moved onto the monotonic clock by the offset of the two
         lag = data[:, 0] - (data[:, 2] - monitor.clock_offset_ns)
         print(f"  {name:14s} {len(data):7d} messages = {len(data) / window_seconds:7.1f} /s (needs ~500); "
               f"lost (sequence gaps): {gaps}; pickup lag after reception [µs]: {stats_us(lag)}")
+    print(f"  (the monitor's RSS below grows with the arrival times it keeps: {3 * 5 * 8} bytes of data per "
+          "message in Python tuples)")
 
     # -- rate and jitter
     def rate(times_ns: np.ndarray) -> float:
@@ -297,6 +308,11 @@ def main() -> None:
     print(f"  rate, monitor arrival times      {rate(states[:, 0]):10.3f} Hz")
     print(f"  |period − 2 ms|, arrival [µs]      {stats_us(np.abs(np.diff(states[:, 0]) - PERIOD_NS))}")
     print(f"  |period − 2 ms|, published [µs]    {stats_us(np.abs(np.diff(states[:, 1]) - PERIOD_NS))}")
+    periods = np.diff(states[:, 1])
+    print("  gaps between published states: " + ", ".join(
+        f"> {limit} ms: {int(np.sum(periods > limit * 1_000_000))}" for limit in (3, 5, 10, 20, 50))
+        + f"; sum of the excess over 2 ms in gaps > 3 ms: "
+          f"{np.sum(periods[periods > 3_000_000] - PERIOD_NS) / 1e6:.1f} ms")
 
     # -- latency: for each command, the time since the latest JointState
     def latency(state_times: np.ndarray, command_times: np.ndarray) -> np.ndarray:
@@ -311,6 +327,29 @@ def main() -> None:
     print(f"  monitor arrival times [µs]       {stats_us(by_arrival)}    target p99 < 1000 µs")
     print(f"  publisher timestamps [µs]        {stats_us(by_source)}    (plant publish → controller publish)")
     print(f"  commands later than 2 ms (arrival): {int(np.sum(by_arrival > PERIOD_NS))}")
+
+    # -- the same, matched exactly: controller_state carries the stamp of the state it answered
+    order = np.argsort(states[:, 4])
+    stamps, published = states[order, 4], states[order, 1]
+    if len(stamps) > 1 and len(answers):
+        where = np.clip(np.searchsorted(stamps, answers[:, 4]), 0, len(stamps) - 1)
+        below = np.clip(where - 1, 0, len(stamps) - 1)
+        nearest = np.where(np.abs(stamps[below] - answers[:, 4]) < np.abs(stamps[where] - answers[:, 4]), below, where)
+        matched = np.abs(stamps[nearest] - answers[:, 4]) <= 2_000  # float64 seconds: ±0.25 µs
+        index, answer_published = nearest[matched], answers[matched, 1]
+        # first answer per state
+        first = {}
+        for i, t in zip(index.tolist(), answer_published.tolist()):
+            first.setdefault(i, t)
+        slots = len(stamps) - 1  # every state but the last has a next state to beat
+        answered = np.array([first.get(i, np.iinfo(np.int64).max) for i in range(slots)], dtype=np.int64)
+        in_slot = answered < published[1:]
+        reaction = np.array([first[i] - published[i] for i in range(slots) if i in first], dtype=np.int64)
+        print("matched by stamp (controller_state names the JointState each step answered; "
+              "publisher timestamps)")
+        print(f"  reaction, state published → its answer published [µs]: {stats_us(reaction)}")
+        print(f"  states answered before the plant published the next one: {int(in_slot.sum())} / {slots} "
+              f"= {100 * in_slot.mean():.3f} %  (unanswered in the window: {slots - len(reaction)})")
 
     # -- the plant's slot counters over the window
     print("\nplant slot counters (/diagnostics, differenced over the window)")
@@ -336,7 +375,11 @@ def main() -> None:
               + ", ".join(f"{k} {v}" for k, v in last.items() if not k.startswith(("compute", "weight"))))
 
     # -- CPU and memory
-    print(f"\nCPU over the window (% of one core; machine has {os.cpu_count()} cores) and resident memory [MiB]")
+    ours = sum(cpu_end[name] - cpu_start[name] for name in pids)
+    print(f"\nmachine during the window: {100 * (busy_end - busy_start) / CLK_TCK / window_seconds:.0f} % of one core "
+          f"busy in all, of which {100 * (busy_end - busy_start - ours) / CLK_TCK / window_seconds:.0f} % "
+          f"by processes other than these (of {100 * os.cpu_count()} %)")
+    print(f"CPU over the window (% of one core; machine has {os.cpu_count()} cores) and resident memory [MiB]")
     print(f"  {'process':24s} {'CPU %':>7s} {'RSS start':>10s} {'RSS end':>9s} {'change':>8s}   every 10 s")
     for name in pids:
         cpu = 100 * (cpu_end[name] - cpu_start[name]) / CLK_TCK / window_seconds

@@ -2,7 +2,7 @@
 # Set up the project's virtual environment (.venv, Python 3.12 with the ROS 2 Jazzy wheels and
 # every other dependency) if it is missing or out of date, then run one job in it:
 #
-#   bash scripts/setup.sh study [experiment options]   # the kernel study; prints the tables
+#   bash scripts/setup.sh study [experiment options]   # the kernel study through the nodes; prints the tables
 #   bash scripts/setup.sh test  [pytest options]       # the whole test suite
 #   bash scripts/setup.sh env                          # only the set-up
 set -euo pipefail
@@ -54,7 +54,7 @@ fi
 
 cd "$repo"
 case "$job" in
-  study) exec "$venv/bin/experiment" --offline "$@" ;;
+  study) exec "$venv/bin/experiment" "$@" ;;
   test)  exec "$venv/bin/python" -m pytest "$@" ;;
   env)   echo "setup: $venv is ready" >&2 ;;
   *)     echo "usage: bash scripts/setup.sh study|test|env [options]" >&2; exit 2 ;;
