@@ -229,9 +229,12 @@ class ControllerNode(Node):
         self._trajectory = trajectory
         self.get_logger().info(f"new reference: {len(trajectory)} point(s)")
         # A state that arrived before any reference has not been answered yet: answer it now, so
-        # a lock-step plant waiting on that state does not wait forever.
-        if self.options.trigger == "joint_states" and self._latest_state is not None \
-                and self._answered_stamp_ns != time_ns(self._latest_state.header.stamp):
+        # a lock-step plant waiting on that state does not wait forever. Only a fresh one: a
+        # command computed from a measurement older than the timeout is worse than none.
+        message = self._latest_state
+        if (self.options.trigger == "joint_states" and message is not None
+                and self._answered_stamp_ns != time_ns(message.header.stamp)
+                and self.state_age() <= self.options.state_timeout):
             self._step()
 
     # -- the control step -----------------------------------------------------------------------
@@ -294,8 +297,8 @@ class ControllerNode(Node):
 
     def _watchdog(self) -> None:
         age = self.state_age()
-        if age is None:
-            return
+        if age is None or self._trajectory is None:
+            return  # nothing commanded yet: stay silent, as without a reference
         if age > self.options.state_timeout:
             if not self._stale:
                 self.counters.bump("state_timeouts")
