@@ -84,18 +84,27 @@ def main() -> None:
 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     started = time.perf_counter()
-    result = subprocess.run(command, env=env, capture_output=True, text=True)
-    wall = time.perf_counter() - started
+    # experiment's progress (stderr, a line per trial) is shown as it comes and kept for parsing
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "experiment.stdout", "w+") as stdout:
+        process = subprocess.Popen(command, env=env, stdout=stdout, stderr=subprocess.PIPE, text=True)
+        stderr_lines = []
+        for line in process.stderr:
+            stderr_lines.append(line)
+            print("  | " + line, end="", flush=True)
+        returncode = process.wait()
+        wall = time.perf_counter() - started
+        stdout.seek(0)
+        tables_text = stdout.read()
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    (out / "experiment.stdout").write_text(result.stdout)
-    (out / "experiment.stderr").write_text(result.stderr)
-    if result.returncode != 0:
-        print(f"experiment exited with code {result.returncode}; stderr:\n{result.stderr[-4000:]}")
-        sys.exit(1)
+    stderr_text = "".join(stderr_lines)
+    (out / "experiment.stderr").write_text(stderr_text)
+    if returncode != 0:  # still report what the trials did: the failure may be in the scoring
+        print(f"\nEXPERIMENT FAILED: exit code {returncode}; the figures below are of the trials that ran")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
     trials = []
-    for match in TRIAL_LINE.finditer(result.stderr):
+    for match in TRIAL_LINE.finditer(stderr_text):
         trials.append((match.group(3), int(match.group(4)), float(match.group(5))))
     total_steps = sum(steps for _, steps, _ in trials)
 
@@ -147,8 +156,11 @@ def main() -> None:
         print(f"\nstepping rate per trial: min {min(rates):.0f}, mean {sum(rates) / len(rates):.0f}, "
               f"max {max(rates):.0f} steps/s ({len(rates)} trials, {args.parallel or 3} at a time)")
     print(f"\noutput (tables, bags, params, logs): {out}")
+    if returncode != 0:
+        print("experiment's last words:\n" + stderr_text.split("scoring the bags")[-1].strip()[-2500:])
+        sys.exit(1)
     if args.print_tables:
-        print("\n" + result.stdout)
+        print("\n" + tables_text)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,11 @@ with the targets beside them; it asserts nothing (timing targets live in benchma
 - the monitor's own health: messages per second per topic (must be ~500), gaps in the
   publishers' sequence numbers (messages it lost), and its pickup lag (take time − reception);
 - command rate [Hz]; command period jitter |period − 2 ms| (p50, p99, max) [µs];
-- JointState → command latency: for each command, the time since the latest JointState;
+- JointState → command latency: for each command, the time since the latest JointState; and
+  the same matched exactly, through `controller_state` (whose first field is the stamp of the
+  JointState the step answered): the reaction time per state, and the share of states whose
+  command was published before the plant's next state (the plant's own counters cannot tell a
+  late command from an on-time one: a command is credited to whichever slot it lands in);
 - cycles whose command missed its 2 ms slot, from the plant's /diagnostics counters
   (`on_time`, `missed_slot`, differenced over the window);
 - CPU of each node (utime + stime from /proc/<pid>/stat over the window, % of one core) and its
@@ -62,12 +66,6 @@ def cpu_ticks(pid: int) -> int:
     text = Path(f"/proc/{pid}/stat").read_text()
     fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) "; fields[0] is field 3 (state)
     return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc(5)
-
-
-def machine_busy_ticks() -> int:
-    """Busy time of all CPUs (user, nice, system, irq, softirq, steal) in clock ticks."""
-    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-    return fields[0] + fields[1] + fields[2] + fields[5] + fields[6] + fields[7]
 
 
 def rss_kib(pid: int) -> int:
@@ -243,7 +241,6 @@ def main() -> None:
         pids["monitor (this process)"] = os.getpid()
         window_start = time.monotonic_ns()
         cpu_start = {name: cpu_ticks(pid) for name, pid in pids.items()}
-        busy_start = machine_busy_ticks()
         rss_series = {name: [rss_kib(pid)] for name, pid in pids.items()}
         plant_start = monitor.last_diagnostics("simulated joint", window_start)
         window_end = window_start + int(args.seconds * 1e9)
@@ -258,7 +255,6 @@ def main() -> None:
             next_sample += 10_000_000_000
         window_end = time.monotonic_ns()
         cpu_end = {name: cpu_ticks(pid) for name, pid in pids.items()}
-        busy_end = machine_busy_ticks()
         for name, pid in pids.items():
             rss_series[name].append(rss_kib(pid))
         window_seconds = (window_end - window_start) / 1e9
@@ -336,7 +332,12 @@ def main() -> None:
         below = np.clip(where - 1, 0, len(stamps) - 1)
         nearest = np.where(np.abs(stamps[below] - answers[:, 4]) < np.abs(stamps[where] - answers[:, 4]), below, where)
         matched = np.abs(stamps[nearest] - answers[:, 4]) <= 2_000  # float64 seconds: ±0.25 µs
-        index, answer_published = nearest[matched], answers[matched, 1]
+        # the command of a step is published just before its controller_state
+        command_times = np.sort(commands[:, 1])
+        command_before = np.searchsorted(command_times, answers[:, 1], side="right") - 1
+        matched &= command_before >= 0
+        index = nearest[matched]
+        answer_published = command_times[np.clip(command_before, 0, None)][matched]
         # first answer per state
         first = {}
         for i, t in zip(index.tolist(), answer_published.tolist()):
@@ -347,7 +348,10 @@ def main() -> None:
         reaction = np.array([first[i] - published[i] for i in range(slots) if i in first], dtype=np.int64)
         print("matched by stamp (controller_state names the JointState each step answered; "
               "publisher timestamps)")
-        print(f"  reaction, state published → its answer published [µs]: {stats_us(reaction)}")
+        print(f"  reaction, state published → its command published [µs]: {stats_us(reaction)}"
+              "    target p99 < 1000 µs")
+        print(f"  (a step's controller_state follows its command by [µs]: "
+              f"{stats_us(answers[matched, 1] - answer_published)})")
         print(f"  states answered before the plant published the next one: {int(in_slot.sum())} / {slots} "
               f"= {100 * in_slot.mean():.3f} %  (unanswered in the window: {slots - len(reaction)})")
 
@@ -375,10 +379,6 @@ def main() -> None:
               + ", ".join(f"{k} {v}" for k, v in last.items() if not k.startswith(("compute", "weight"))))
 
     # -- CPU and memory
-    ours = sum(cpu_end[name] - cpu_start[name] for name in pids)
-    print(f"\nmachine during the window: {100 * (busy_end - busy_start) / CLK_TCK / window_seconds:.0f} % of one core "
-          f"busy in all, of which {100 * (busy_end - busy_start - ours) / CLK_TCK / window_seconds:.0f} % "
-          f"by processes other than these (of {100 * os.cpu_count()} %)")
     print(f"CPU over the window (% of one core; machine has {os.cpu_count()} cores) and resident memory [MiB]")
     print(f"  {'process':24s} {'CPU %':>7s} {'RSS start':>10s} {'RSS end':>9s} {'change':>8s}   every 10 s")
     for name in pids:

@@ -217,9 +217,12 @@ class ControllerNode(Node):
             self._step()
 
     def _on_reference(self, message: JointTrajectory) -> None:
-        points = [(time_ns(p.time_from_start), p.positions, p.velocities, p.accelerations) for p in message.points]
+        points = message.points
         try:
-            trajectory = trajectory_from_points(message.joint_names, self._reference_selector, points)
+            trajectory = trajectory_from_points(
+                message.joint_names, self._reference_selector,
+                [p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec for p in points],
+                [p.positions for p in points], [p.velocities for p in points], [p.accelerations for p in points])
         except InputRejected as rejection:
             self.counters.bump(f"rejected_reference_{rejection.reason}")
             self.get_logger().warning(f"reference refused, keeping the previous one: {rejection}")
@@ -246,7 +249,9 @@ class ControllerNode(Node):
         started = time.perf_counter()
         stamp_ns = time_ns(message.header.stamp)
         if self.options.trigger == "joint_states":
-            if stamp_ns and stamp_ns == self._answered_stamp_ns:
+            # A zero stamp is t = 0 on sim time (the first lock-step sample) but "unstamped" on
+            # the wall clock, where it cannot tell a repeat from a new measurement.
+            if stamp_ns == self._answered_stamp_ns and (stamp_ns or self._sim_time):
                 self.counters.bump("repeated_states")
                 self._command_pub.publish(self._command)
                 return

@@ -20,6 +20,7 @@ scheduler's wake-up latency.
 from __future__ import annotations
 
 import contextlib
+import gc
 import resource
 import signal
 import sys
@@ -38,6 +39,7 @@ from rclpy.subscription import Subscription
 from .core.validation import ConfigError
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
+CATCH_UP_LIMIT = 10  # periods a periodic call may fall behind before its schedule is re-based
 
 
 class StartupError(Exception):
@@ -50,8 +52,9 @@ class FastPath:
 
     `subscriptions` is a sequence, or a callable returning the current ones for a node that
     subscribes while it runs (the recorder discovers its topics). `timers` are (period [s],
-    callback) pairs kept as absolute deadlines: a late call does not shift the next one, and a
-    call that falls a whole period behind is re-based (counted in `overruns`) instead of bursting.
+    callback) pairs kept as absolute deadlines: a late call does not shift the next one, and
+    missed calls are made up, unless `CATCH_UP_LIMIT` periods were lost (then the schedule is
+    re-based and counted in `overruns`).
     Everything else (parameter services, rclpy timers, other subscriptions, /clock) is served by
     the executor every `housekeeping` seconds.
     """
@@ -91,7 +94,10 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
         if due is not None:
             callbacks[due]()
             deadlines[due] += periods[due]
-            if deadlines[due] <= now:
+            # A late call is made up at once, so the average rate stays exact (a simulated joint
+            # keeps its time in step with the wall clock); only after falling CATCH_UP_LIMIT
+            # periods behind is the schedule re-based, counted as an overrun.
+            if now - deadlines[due] > CATCH_UP_LIMIT * periods[due]:
                 fast.overruns += 1
                 deadlines[due] = now + periods[due]
             continue
@@ -136,6 +142,11 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        # The start-up objects never die: move them out of the collector's sight, and collect
+        # the young generation rarely. A full collection inside a 2 ms period is a missed slot.
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(50_000, 50, 1000)
         fast = node.fast_path() if hasattr(node, "fast_path") else None
         exit_code = 0
         try:

@@ -23,8 +23,11 @@ with the simulated time, and `/clock` whenever simulated time crosses a multiple
 the controller takes its control time from the JointState stamps, which carry every sample). Every node then runs on sim time and a trial takes as
 long as the messages take, with the numbers an ideal real-time run would give. Start-up waits
 until the state has `expected_state_subscribers` subscribers and the command a publisher (plus `startup_delay` for discovery
-to settle both ways). If no command comes for `resend_timeout` (wall clock), the current state is
-published again (the controller answers a repeated stamp with its last command). After
+to settle both ways). The state is published once per step: on reliable QoS nothing is lost, and
+the controller answers a state that came before its reference as soon as the reference arrives.
+For lossy links `resend_timeout` (wall clock) publishes the state again when no command came;
+the controller answers a repeated stamp with its last command, so a resend while that command
+was merely late would advance the plant twice: it is off by default. After
 `duration` seconds of simulated time (0: no end) the node stops by itself.
 """
 
@@ -59,7 +62,9 @@ NODE_DEFAULTS = {
     "published_joints": (QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them"),
     "command_joints": (["shoulder_joint"], "joint order of the values in joint_pwm_cmd"),
     "startup_delay": (0.5, "[s] lock-step: wait after discovery before the first state"),
-    "resend_timeout": (1.0, "[s] lock-step: publish the state again when no command came for this long"),
+    "resend_timeout": (0.0, "[s] lock-step: publish the state again when no command came for this long; "
+                            "0 = never. Only for lossy (best-effort) links: a resend while the command "
+                            "was merely late makes two commands for one state"),
     "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
     "clock_period": (0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of this; "
                            "every node on sim time pays for each /clock message, the JointState stamps "
@@ -86,7 +91,7 @@ class PlantNode(Node):
         self.duration = check_real("duration", options["duration"], low=0.0)
         self.command_timeout = check_real("command_timeout", options["command_timeout"], low=0.0, low_open=True)
         self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
-        self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0, low_open=True)
+        self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0)
         self.clock_period_ns = int(round(1e9 * check_real("clock_period", options["clock_period"], low=0.0)))
         self.expected_state_subscribers = check_int("expected_state_subscribers",
                                                     options["expected_state_subscribers"], low=1)
@@ -223,7 +228,7 @@ class PlantNode(Node):
             self._started = True
             self.get_logger().info("controller found: starting lock-step simulation")
             self._publish_state()
-        elif not self.done and (now - self._last_progress_ns) * 1e-9 > self.resend_timeout:
+        elif self.resend_timeout and not self.done and (now - self._last_progress_ns) * 1e-9 > self.resend_timeout:
             self.counters["resends"] += 1
             self._publish_state()
 

@@ -83,31 +83,32 @@ class SampledTrajectory:
         return self.positions[index], self.velocities[index], self.accelerations[index]
 
 
-def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, points) -> SampledTrajectory:
+def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, times_ns, positions, velocities,
+                           accelerations) -> SampledTrajectory:
     """Check and convert JointTrajectory points for the controlled joints.
 
-    `points` is a sequence of (time_from_start_ns, positions, velocities, accelerations), the
-    arrays indexed like `joint_names`; empty velocities/accelerations mean zero.
+    times_ns: one time_from_start [ns] per point; positions, velocities, accelerations: one array
+    per point, indexed like `joint_names` (empty velocities/accelerations mean zero). Converted
+    in bulk: a 62 s trajectory at 500 Hz has 31,000 points, and the controller's loop waits.
     """
-    if not points:
+    count = len(times_ns)
+    if count == 0:
         raise InputRejected("empty_reference", "reference has no points")
     index = selector.indices(list(joint_names))
     width = len(joint_names)
-    count = len(points)
-    times = np.empty(count, dtype=np.int64)
-    arrays = [np.empty((count, len(index))) for _ in range(3)]
-    for k, (time_ns, *values) in enumerate(points):
-        times[k] = time_ns
-        for field, (target, data) in enumerate(zip(arrays, values)):
-            if len(data) == 0 and field > 0:
-                target[k] = 0.0
-            elif len(data) != width:
-                raise InputRejected("length_mismatch", f"reference point {k} has {len(data)} values "
-                                                       f"for {width} joint names")
-            else:
-                target[k] = np.asarray(data, dtype=float)[index]
-    if not all(np.isfinite(a).all() for a in arrays):
+    columns = []
+    for field, per_point in (("positions", positions), ("velocities", velocities), ("accelerations", accelerations)):
+        lengths = {len(values) for values in per_point}
+        if field != "positions" and lengths == {0}:
+            columns.append(np.zeros((count, len(index))))
+            continue
+        if lengths != {width}:
+            raise InputRejected("length_mismatch", f"reference {field} have {sorted(lengths)} values "
+                                                   f"for {width} joint names")
+        columns.append(np.array(per_point, dtype=float).reshape(count, width)[:, index])
+    if not all(np.isfinite(c).all() for c in columns):
         raise InputRejected("non_finite", "reference has non-finite values")
+    times = np.asarray(times_ns, dtype=np.int64)
     if (np.diff(times) < 0).any():
         raise InputRejected("unordered", "reference times_from_start decrease")
-    return SampledTrajectory(times, *arrays)
+    return SampledTrajectory(times, *columns)
