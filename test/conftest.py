@@ -15,6 +15,18 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "config"
 
 
+def _rosbag2_fixtures() -> Path:
+    """Real rosbag2 bags, in shared/ beside the checkout (as CI lays it) or this workplace's."""
+    for candidate in (REPO.parent / "shared" / "fixtures" / "rosbag2", Path("/work/shared/fixtures/rosbag2")):
+        if candidate.is_dir():
+            return candidate
+    # Not a skip: the tests that read them must fail loudly when the fixtures are missing.
+    return REPO.parent / "shared" / "fixtures" / "rosbag2"
+
+
+FIXTURES = _rosbag2_fixtures()
+
+
 @pytest.fixture
 def plant_config():
     from sim_plant.joint import PlantConfig

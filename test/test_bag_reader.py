@@ -29,7 +29,7 @@ from rbf_controller.bag_reader import (
     topics,
 )
 
-FIXTURES = Path("/work/shared/fixtures/rosbag2")
+from conftest import FIXTURES  # noqa: E402
 STATE_TOPIC = "/controller_state"
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"
 # The controller's fields today, in its order; the reader must find them by name.

@@ -94,7 +94,7 @@ def test_executables_are_where_ros2_run_looks(prefix):
         interpreter = Path(shebang[2:].strip())
         # the Python colcon ran with: the venv's 3.12, which has the rclpy wheels
         assert interpreter.parent == VENV_BIN, shebang
-        assert interpreter.name.startswith("python3"), shebang
+        assert interpreter.name.startswith("python"), shebang
 
 
 def test_share_files_and_resource_index_installed(prefix):

@@ -38,7 +38,7 @@ from rbf_controller.bag_writer import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = REPO.parent / "shared" / "fixtures" / "rosbag2"
+from conftest import FIXTURES  # noqa: E402
 RECORDER = Path(sys.executable).parent / "recorder"
 DOMAIN_IDS = itertools.cycle(range(40, 60))  # this test file's share of the ROS domains
 # RIHS01 hash of sensor_msgs/msg/JointState as the ROS graph reports it (Jazzy).
@@ -253,7 +253,7 @@ def test_definition_text_is_byte_for_byte_what_rosbag2_writes(tmp_path):
     MCAP writer stored in the cdr_test fixture: same text, dependency order and separators."""
     fixture = FIXTURES / "cdr_test" / "cdr_test_0.mcap"
     if not fixture.exists():
-        pytest.skip(f"rosbag2 fixture {fixture} is not there to compare with")
+        pytest.fail(f"rosbag2 fixture {fixture} is missing: the comparison with rosbag2 cannot run")
     _header, summary, _metadata = mcap_summary(fixture)
     schema = next(s for s in summary.schemas.values() if s.name == "test_msgs/msg/Arrays")
     rosbag2_text = schema.data.decode()
@@ -403,7 +403,7 @@ def test_metadata_yaml_has_the_fields_of_rosbag2_in_its_order(tmp_path):
     `ros_distro`, which version 8 added."""
     fixture = FIXTURES / "cdr_test" / "metadata.yaml"
     if not fixture.exists():
-        pytest.skip(f"rosbag2 fixture {fixture} is not there to compare with")
+        pytest.fail(f"rosbag2 fixture {fixture} is missing: the comparison with rosbag2 cannot run")
     reference = yaml.safe_load(fixture.read_text())["rosbag2_bagfile_information"]
     with BagWriter(tmp_path / "bag") as bag:
         channel = bag.add_topic("/joint_states", "sensor_msgs/msg/JointState", RELIABLE_VOLATILE)

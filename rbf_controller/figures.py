@@ -1,0 +1,654 @@
+"""Figures of the kernel study, as in a controls paper: PNG files readable without zooming.
+
+    reference_figure    one reference: q and q_d [deg], tracking error e [deg] and PWM [-] over
+                        the trial, every controller overlaid
+    weight_norm_figure  ‖w‖ over time, one line per kernel, one panel per reference
+    step_zoom_figure    one step of a square reference: overshoot and settling into the ±2 % band,
+                        annotated with the numbers of `metrics.step_response`
+    study_figures       all of them for a study
+
+Input is `TrialSeries`, built from an offline `TrialRecord` or from a bag's controller state, so
+live runs and simulations are drawn by the same code. Signals are SI (s, rad); angles are drawn
+in degrees. Each controller keeps its colour in every figure (`controller_color`).
+
+Long series are decimated for drawing by a min/max envelope (`envelope_indices`): every bucket
+of samples keeps its smallest and largest value, so a spike is never lost and a line looks as the
+full series would at the figure's resolution. Metrics are always computed on the full series.
+
+matplotlib is used through its object API with the Agg canvas (no pyplot, no global figure
+state, no display needed). No ROS import here.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display; before anything that could pick an interactive backend
+
+import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+from .core import metrics  # noqa: E402
+from .core.kernels import KERNEL_NAMES  # noqa: E402
+
+FIGSIZE = (10.0, 7.0)  # [in]
+DPI = 120  # 1200 × 840 pixels
+DEFAULT_MAX_POINTS = 4000  # drawn points per line, at most
+BAND_FRACTION = 0.02  # settling band, as in metrics.step_response
+
+# The fields of /controller_state the figures need (stamp first, as read_controller_state keeps).
+FIGURE_FIELDS = ("stamp", "reference", "position", "error", "pwm", "weight_norm")
+
+# Fixed colours, the same in every figure: the baseline grey, each kernel its own.
+CONTROLLER_COLORS = {
+    "none": "#6e6e6e",
+    "gaussian": "#1f77b4",
+    "laplacian": "#ff7f0e",
+    "imq": "#2ca02c",
+}
+REFERENCE_COLOR = "black"
+_EXTRA_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728")
+_LINESTYLES = ("-", "--", "-.", ":")
+_LINEWIDTHS = (2.2, 1.75, 1.35, 1.0, 0.8)
+
+_STYLE = {
+    "font.size": 11,
+    "axes.titlesize": 11,
+    "axes.labelsize": 11,
+    "legend.fontsize": 10,
+    "xtick.labelsize": 10,
+    "ytick.labelsize": 10,
+    "figure.titlesize": 13,
+    "axes.grid": True,
+    "grid.alpha": 0.35,
+    "lines.linewidth": 1.3,
+    "savefig.dpi": DPI,
+}
+
+
+# --------------------------------------------------------------------------------------------
+# Input
+
+
+def _readonly(name: str, values: object) -> np.ndarray:
+    array = np.array(values, dtype=float)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be 1-D, got shape {array.shape}")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class TrialSeries:
+    """One trial as the figures need it; every array (N,), N >= 2, on the same time base.
+
+    label           controller label shown in legends, e.g. "gaussian" (colours by kernel name)
+    reference_name  the reference it tracked, e.g. "square"; figures group trials by it
+    shape           the reference's shape ("square" gets a step zoom; any other is smooth)
+    time [s], reference q_d [rad], position q [rad], error e = q − q_d [rad], pwm [-]
+    weight_norm     ‖w‖ [rad/s²], or None when not recorded
+    pwm_limit       |PWM| of saturation [-], drawn when given
+    weight_bound    μ, the projection bound on ‖w‖ [rad/s²], drawn when given
+    """
+
+    label: str
+    reference_name: str
+    shape: str
+    time: np.ndarray
+    reference: np.ndarray
+    position: np.ndarray
+    error: np.ndarray
+    pwm: np.ndarray
+    weight_norm: np.ndarray | None = None
+    pwm_limit: float | None = None
+    weight_bound: float | None = None
+
+    def __post_init__(self) -> None:
+        names = ["time", "reference", "position", "error", "pwm"]
+        if self.weight_norm is not None:
+            names.append("weight_norm")
+        for name in names:
+            object.__setattr__(self, name, _readonly(name, getattr(self, name)))
+        size = self.time.size
+        if size < 2:
+            raise ValueError(f"trial {self.label!r}: need at least 2 samples, got {size}")
+        for name in names[1:]:
+            if getattr(self, name).size != size:
+                raise ValueError(f"trial {self.label!r}: {name} has {getattr(self, name).size} samples, "
+                                 f"time has {size}")
+
+    @property
+    def duration(self) -> float:
+        """Record length T = N·dt [s]."""
+        return float(self.time.size * np.median(np.diff(self.time)))
+
+    @classmethod
+    def from_record(cls, record, label: str | None = None) -> "TrialSeries":
+        """From a `study.TrialRecord` of the offline study; label defaults to the kernel."""
+        trial = record.trial
+        return cls(
+            label=label or trial.kernel,
+            reference_name=trial.reference_name,
+            shape=trial.reference.shape,
+            time=record.time,
+            reference=record.reference,
+            position=record.position,
+            error=record.error,
+            pwm=record.pwm,
+            weight_norm=record.weight_norm,
+            pwm_limit=float(trial.controller.pwm_limit[0]),
+            weight_bound=float(trial.controller.mu[0]),
+        )
+
+    @classmethod
+    def from_controller_state(cls, series, label: str, reference_name: str, shape: str, *,
+                              pwm_limit: float | None = None,
+                              weight_bound: float | None = None) -> "TrialSeries":
+        """From a `bag_reader.ControllerStateSeries` (needs stamp, reference, position, pwm).
+
+        Time is the stamp minus the first stamp, so a real-time bag (stamped with the wall clock)
+        starts at 0 like a lock-step one (which already does). Without an `error` field e is
+        position − reference; without `weight_norm` the trial is left out of the weights figure.
+        """
+        stamp = np.asarray(series["stamp"], dtype=float)
+        position = np.asarray(series["position"], dtype=float)
+        reference = np.asarray(series["reference"], dtype=float)
+        error = series["error"] if "error" in series else position - reference
+        return cls(
+            label=label,
+            reference_name=reference_name,
+            shape=shape,
+            time=stamp - stamp[0] if stamp.size else stamp,
+            reference=reference,
+            position=position,
+            error=error,
+            pwm=series["pwm"],
+            weight_norm=series["weight_norm"] if "weight_norm" in series else None,
+            pwm_limit=pwm_limit,
+            weight_bound=weight_bound,
+        )
+
+
+_TRIAL_NAME = re.compile(r"^(?P<reference>.+)_(?P<kernel>" + "|".join(KERNEL_NAMES) + r")$")
+
+
+def name_trials(labels: Sequence[str], default_references: Sequence[str]) -> list[tuple[str, str]]:
+    """Return (reference name, controller label) per bag label, e.g. "square_imq" -> (square, imq).
+
+    Bags of the study are named <reference>_<kernel>. When every label has that form (after any
+    folder prefix) and the pairs are distinct, they are split; otherwise each label is kept whole
+    with its default reference (e.g. the table it was scored in).
+    """
+    if len(labels) != len(default_references):
+        raise ValueError(f"{len(labels)} labels but {len(default_references)} default references")
+    matches = [_TRIAL_NAME.match(label.rsplit("/", 1)[-1]) for label in labels]
+    if all(matches):
+        pairs = [(m["reference"], m["kernel"]) for m in matches]
+        if len(set(pairs)) == len(pairs):
+            return pairs
+    return list(zip(default_references, labels))
+
+
+# --------------------------------------------------------------------------------------------
+# Colours and decimation
+
+
+def kernel_of(label: str) -> str | None:
+    """The kernel named in a controller label ("imq", "square_imq", "run2/none"), or None."""
+    for token in reversed(re.split(r"[^a-z0-9]+", label.lower())):
+        if token in KERNEL_NAMES:
+            return token
+    return None
+
+
+def controller_color(label: str) -> str:
+    """The colour of a controller, fixed per kernel; other labels get a stable colour of their own."""
+    kernel = kernel_of(label)
+    if kernel in CONTROLLER_COLORS:
+        return CONTROLLER_COLORS[kernel]
+    checksum = sum((i + 1) * ord(c) for i, c in enumerate(label))  # stable across runs, unlike hash()
+    return _EXTRA_COLORS[checksum % len(_EXTRA_COLORS)]
+
+
+def _styles(labels: Sequence[str]) -> list[dict]:
+    """Colour, line style and width per label, in drawing order.
+
+    Each line is a little thinner than the one drawn before it, so that a controller whose
+    response nearly coincides with another's still shows at its edges. A colour repeated within
+    one figure (two bags of one kernel) changes line style.
+    """
+    seen: dict[str, int] = {}
+    styles = []
+    for i, label in enumerate(labels):
+        color = controller_color(label)
+        count = seen.get(color, 0)
+        seen[color] = count + 1
+        styles.append({"color": color, "linestyle": _LINESTYLES[count % len(_LINESTYLES)],
+                       "linewidth": _LINEWIDTHS[min(i, len(_LINEWIDTHS) - 1)]})
+    return styles
+
+
+def envelope_indices(values: np.ndarray, max_points: int = DEFAULT_MAX_POINTS) -> np.ndarray:
+    """Indices (sorted, unique) of at most `max_points` samples that keep the min/max envelope.
+
+    The series is cut into (max_points − 2) / 2 equal buckets; each keeps the index of its
+    smallest and of its largest value, plus the first and last sample. So the drawn line reaches
+    every extreme of the full series (a one-sample spike stays), at a fraction of the points.
+    """
+    values = np.asarray(values, dtype=float)
+    n = values.size
+    if max_points < 4:
+        raise ValueError(f"max_points must be >= 4, got {max_points}")
+    if n <= max_points:
+        return np.arange(n)
+    buckets = (max_points - 2) // 2
+    size = math.ceil(n / buckets)
+    padded = np.pad(values, (0, buckets * size - n), mode="edge").reshape(buckets, size)
+    offsets = np.arange(buckets) * size
+    lows = np.minimum(offsets + padded.argmin(axis=1), n - 1)
+    highs = np.minimum(offsets + padded.argmax(axis=1), n - 1)
+    return np.unique(np.concatenate(([0], lows, highs, [n - 1])))
+
+
+def decimate(time: np.ndarray, values: np.ndarray,
+             max_points: int = DEFAULT_MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(time, values) reduced to their min/max envelope of at most `max_points` samples."""
+    keep = envelope_indices(values, max_points)
+    return np.asarray(time)[keep], np.asarray(values)[keep]
+
+
+# --------------------------------------------------------------------------------------------
+# Figure plumbing
+
+
+def _new_figure(rows: int, height_ratios: Sequence[float] | None = None) -> tuple[Figure, list]:
+    figure = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(rows, 1, sharex=True, squeeze=False,
+                           gridspec_kw={"height_ratios": height_ratios} if height_ratios else None)
+    return figure, list(axes[:, 0])
+
+
+def _figure_legend(figure: Figure, handles: list, ncols: int | None = None) -> None:
+    figure.legend(handles=handles, loc="outside lower center", ncols=ncols or min(len(handles), 6),
+                  frameon=False, handlelength=2.2)
+
+
+def save_figure(figure: Figure, path: str | Path) -> Path:
+    """Write `figure` as PNG at the figure's size (10 × 7 in at 120 dpi); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with matplotlib.rc_context(_STYLE):
+        figure.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
+    return path
+
+
+def _group(trials: Sequence[TrialSeries]) -> dict[str, list[TrialSeries]]:
+    groups: dict[str, list[TrialSeries]] = {}
+    for trial in trials:
+        groups.setdefault(trial.reference_name, []).append(trial)
+    return groups
+
+
+def _one_reference(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
+    trials = list(trials)
+    if not trials:
+        raise ValueError("no trials to draw")
+    names = sorted({t.reference_name for t in trials})
+    if len(names) > 1:
+        raise ValueError(f"trials of one reference expected, got {', '.join(names)}")
+    labels = [t.label for t in trials]
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:
+        raise ValueError(f"reference {names[0]}: several trials labelled {', '.join(repeated)}")
+    return trials
+
+
+def _pwm_limit(trials: Sequence[TrialSeries]) -> float | None:
+    limits = {t.pwm_limit for t in trials if t.pwm_limit is not None}
+    return limits.pop() if len(limits) == 1 else None
+
+
+# --------------------------------------------------------------------------------------------
+# Reference figure
+
+
+def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
+                           max_points: int = DEFAULT_MAX_POINTS) -> Figure:
+    """q vs q_d [deg], e [deg] and PWM [-] over time for every controller on one reference."""
+    trials = _one_reference(trials)
+    with matplotlib.rc_context(_STYLE):
+        figure, (ax_q, ax_e, ax_u) = _new_figure(3, (1.4, 1.0, 1.0))
+        styles = _styles([t.label for t in trials])
+        handles = []
+        for trial, style in zip(trials, styles):
+            t = trial.time
+            (line,) = ax_q.plot(*decimate(t, np.degrees(trial.position), max_points), label=trial.label, **style)
+            ax_e.plot(*decimate(t, np.degrees(trial.error), max_points), label=trial.label, **style)
+            ax_u.plot(*decimate(t, trial.pwm, max_points), label=trial.label, **style)
+            handles.append(line)
+        first = trials[0]
+        (ref_line,) = ax_q.plot(*decimate(first.time, np.degrees(first.reference), max_points),
+                                color=REFERENCE_COLOR, linestyle=(0, (4, 3)), linewidth=1.2,
+                                label="reference $q_d$", zorder=5)
+        handles.insert(0, ref_line)
+        limit = _pwm_limit(trials)
+        if limit is not None:
+            for sign in (1, -1):
+                ax_u.axhline(sign * limit, color="0.35", linestyle=":", linewidth=1.0)
+            handles.append(Line2D([], [], color="0.35", linestyle=":", linewidth=1.0,
+                                  label=f"PWM limit ±{limit:g}"))
+        ax_q.set_ylabel("position $q$ [deg]")
+        ax_e.set_ylabel("error $e = q - q_d$ [deg]")
+        ax_u.set_ylabel("PWM [-]")
+        ax_u.set_xlabel("time $t$ [s]")
+        ax_q.set_title("joint position and reference", loc="left")
+        ax_e.set_title("tracking error", loc="left")
+        ax_u.set_title("PWM command", loc="left")
+        ax_u.set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
+        figure.suptitle(title)
+        _figure_legend(figure, handles)
+    return figure
+
+
+def reference_figure(trials_of_one_reference: Sequence[TrialSeries], path: str | Path, title: str, *,
+                     max_points: int = DEFAULT_MAX_POINTS) -> Path:
+    """Write the reference figure (see `build_reference_figure`) to `path`; returns the path."""
+    return save_figure(build_reference_figure(trials_of_one_reference, title, max_points=max_points), path)
+
+
+# --------------------------------------------------------------------------------------------
+# Weight norm figure
+
+
+def _adaptive(trial: TrialSeries) -> bool:
+    return trial.weight_norm is not None and bool(np.any(trial.weight_norm != 0.0))
+
+
+def build_weight_norm_figure(trials: Sequence[TrialSeries], title: str, *,
+                             max_points: int = DEFAULT_MAX_POINTS) -> Figure:
+    """‖w‖ over time, a panel per reference, a line per controller whose weights moved.
+
+    The baseline (`none`, no estimator) keeps ‖w‖ = 0 and is left out. The bound μ is drawn when
+    it is on the scale of the data, else stated in the panel.
+    """
+    groups = _group(trials)
+    if not groups:
+        raise ValueError("no trials to draw")
+    with matplotlib.rc_context(_STYLE):
+        figure, axes = _new_figure(len(groups))
+        handles: dict[str, Line2D] = {}
+        all_labels = list(dict.fromkeys(t.label for t in trials if _adaptive(t)))
+        style_of = dict(zip(all_labels, _styles(all_labels)))
+        for ax, (name, group) in zip(axes, groups.items()):
+            drawn = [t for t in group if _adaptive(t)]
+            for trial in drawn:
+                (line,) = ax.plot(*decimate(trial.time, trial.weight_norm, max_points),
+                                  label=trial.label, **style_of[trial.label])
+                handles.setdefault(trial.label, line)
+            if not drawn:
+                ax.text(0.5, 0.5, "no adaptive controller on this reference", transform=ax.transAxes,
+                        ha="center", va="center", color="0.4")
+            bounds = {t.weight_bound for t in drawn if t.weight_bound is not None}
+            if len(bounds) == 1:
+                bound = bounds.pop()
+                peak = max(float(np.max(t.weight_norm)) for t in drawn)
+                if peak >= 0.3 * bound:
+                    ax.axhline(bound, color="0.3", linestyle="--", linewidth=1.0)
+                    ax.text(0.99, bound, f"projection bound μ = {bound:g}", transform=ax.get_yaxis_transform(),
+                            ha="right", va="top", color="0.3")
+                    ax.set_ylim(top=1.08 * bound)
+                else:
+                    ax.text(0.99, 0.05, f"projection bound μ = {bound:g} (off scale)", transform=ax.transAxes,
+                            ha="right", va="bottom", color="0.3")
+            ax.set_ylim(bottom=0.0)
+            ax.set_ylabel("‖w‖ [rad/s²]")
+            ax.set_title(f"{name} reference", loc="left")
+        axes[-1].set_xlabel("time $t$ [s]")
+        axes[-1].set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
+        figure.suptitle(title)
+        if handles:
+            _figure_legend(figure, list(handles.values()))
+    return figure
+
+
+def weight_norm_figure(trials: Sequence[TrialSeries], path: str | Path, title: str, *,
+                       max_points: int = DEFAULT_MAX_POINTS) -> Path:
+    """Write the weight-norm figure (see `build_weight_norm_figure`) to `path`; returns the path."""
+    return save_figure(build_weight_norm_figure(trials, title, max_points=max_points), path)
+
+
+# --------------------------------------------------------------------------------------------
+# Step zoom
+
+
+@dataclass(frozen=True)
+class StepAnnotation:
+    """What the zoom shows for one controller: the per-step values of `metrics.step_response`."""
+
+    label: str
+    overshoot_pct: float
+    settling_time_s: float  # NaN: did not settle before the next step
+    peak_time_s: float  # where the overshoot peak is marked [s]
+    peak_position_deg: float
+
+    @property
+    def text(self) -> str:
+        settling = "not settled" if math.isnan(self.settling_time_s) else f"{self.settling_time_s:.3f} s"
+        return f"{self.label}: overshoot {self.overshoot_pct:.2f} %, settling {settling}"
+
+
+@dataclass(frozen=True)
+class StepZoom:
+    """The step shown and its numbers (also drawn in the figure).
+
+    step_index (0-based) of step_count; step_time_s t[k]; amplitude_deg A (signed);
+    reference_before_deg / reference_after_deg; band_deg the half-width band_fraction·|A|;
+    window_s the x range drawn; annotations one per controller, in the trials' order.
+    """
+
+    reference_name: str
+    step_index: int
+    step_count: int
+    step_time_s: float
+    amplitude_deg: float
+    reference_before_deg: float
+    reference_after_deg: float
+    band_fraction: float
+    band_deg: float
+    window_s: tuple[float, float]
+    annotations: tuple[StepAnnotation, ...] = field(default=())
+
+
+def step_zoom_data(square_trials: Sequence[TrialSeries], step_index: int = 1, *,
+                   band_fraction: float = BAND_FRACTION) -> StepZoom:
+    """Pick the step and compute what the zoom shows, with `metrics.step_response` on each trial.
+
+    step_index counts from 0; past the last step, the last step is shown. The window runs from a
+    little before the step to the latest settling time plus a margin, at most to the next step
+    (the step's evaluation window); if a controller does not settle, to the next step.
+    Raises ValueError when the reference has no step.
+    """
+    trials = _one_reference(square_trials)
+    responses = [metrics.step_response(t.time, t.reference, t.position, band_fraction=band_fraction)
+                 for t in trials]
+    count = min(r.step_count for r in responses)
+    if count == 0:
+        raise ValueError(f"reference {trials[0].reference_name}: no step in the record")
+    index = min(max(int(step_index), 0), count - 1)
+    first, response = trials[0], responses[0]
+    step_time = float(response.step_times_s[index])
+    k = int(np.searchsorted(first.time, step_time))
+    amplitude = float(response.amplitudes_deg[index])
+    after = math.degrees(first.reference[k])
+    next_step = float(response.step_times_s[index + 1]) if index + 1 < response.step_count else float(first.time[-1])
+    settling = [float(r.settling_time_s[index]) for r in responses]
+    if any(math.isnan(s) for s in settling):
+        end = next_step
+    else:
+        latest = max(settling)
+        end = min(next_step, step_time + latest + max(0.3, 0.6 * latest))
+    start = step_time - max(0.1, 0.08 * (end - step_time))
+
+    annotations = []
+    for trial, r in zip(trials, responses):
+        k_i = int(np.searchsorted(trial.time, r.step_times_s[index]))
+        next_i = (int(np.searchsorted(trial.time, r.step_times_s[index + 1]))
+                  if index + 1 < r.step_count else trial.time.size)
+        beyond = np.sign(amplitude) * (trial.position[k_i:next_i] - trial.reference[k_i])
+        peak = k_i + int(np.argmax(beyond))
+        annotations.append(StepAnnotation(
+            label=trial.label,
+            overshoot_pct=float(r.overshoot_pct[index]),
+            settling_time_s=float(r.settling_time_s[index]),
+            peak_time_s=float(trial.time[peak]),
+            peak_position_deg=math.degrees(trial.position[peak]),
+        ))
+    return StepZoom(
+        reference_name=first.reference_name, step_index=index, step_count=count, step_time_s=step_time,
+        amplitude_deg=amplitude, reference_before_deg=after - amplitude, reference_after_deg=after,
+        band_fraction=band_fraction, band_deg=band_fraction * abs(amplitude), window_s=(start, end),
+        annotations=tuple(annotations),
+    )
+
+
+def build_step_zoom_figure(square_trials: Sequence[TrialSeries], title: str, step_index: int = 1, *,
+                           band_fraction: float = BAND_FRACTION,
+                           max_points: int = DEFAULT_MAX_POINTS) -> tuple[Figure, StepZoom]:
+    """Zoom on one step: q and q_d with the band (top), q − q_d(new) around the band (bottom).
+
+    Each controller's overshoot peak is marked and its settling time drawn as a vertical line;
+    the legend states both, as `metrics.step_response` computes them for this step.
+    """
+    trials = _one_reference(square_trials)
+    zoom = step_zoom_data(trials, step_index, band_fraction=band_fraction)
+    start, end = zoom.window_s
+    after, band = zoom.reference_after_deg, zoom.band_deg
+    with matplotlib.rc_context(_STYLE):
+        figure, (ax_q, ax_d) = _new_figure(2, (1.3, 1.0))
+        band_style = {"color": "0.55", "alpha": 0.25, "linewidth": 0}
+        band_label = f"±{100 * band_fraction:g} % band (±{band:.2f}°)"
+        ax_q.axhspan(after - band, after + band, **band_style)
+        ax_d.axhspan(-band, band, **band_style)
+        for sign in (1, -1):
+            ax_d.axhline(sign * band, color="0.35", linestyle="--", linewidth=0.9)
+        styles = _styles([t.label for t in trials])
+        handles = []
+        peak_deviation = 0.0
+        for trial, style, note in zip(trials, styles, zoom.annotations):
+            inside = (trial.time >= start) & (trial.time <= end)
+            t = trial.time[inside]
+            q = np.degrees(trial.position[inside])
+            (line,) = ax_q.plot(*decimate(t, q, max_points), label=note.text, **style)
+            ax_d.plot(*decimate(t, q - after, max_points), **style)
+            handles.append(line)
+            marker = "^" if zoom.amplitude_deg > 0 else "v"
+            if note.overshoot_pct > 0:
+                for ax, y in ((ax_q, note.peak_position_deg), (ax_d, note.peak_position_deg - after)):
+                    ax.plot([note.peak_time_s], [y], marker=marker, color=style["color"], markersize=8,
+                            markeredgecolor="black", markeredgewidth=0.6, linestyle="none", zorder=6)
+            if not math.isnan(note.settling_time_s):
+                for ax in (ax_q, ax_d):
+                    ax.axvline(zoom.step_time_s + note.settling_time_s, color=style["color"],
+                               linestyle=":", linewidth=1.4)
+            peak_deviation = max(peak_deviation, abs(note.peak_position_deg - after))
+        inside = (trials[0].time >= start) & (trials[0].time <= end)
+        (ref_line,) = ax_q.plot(trials[0].time[inside], np.degrees(trials[0].reference[inside]),
+                                color=REFERENCE_COLOR, linestyle=(0, (4, 3)), linewidth=1.2,
+                                label="reference $q_d$", zorder=5)
+        handles = [ref_line, Patch(facecolor="0.55", alpha=0.4, label=band_label), *handles,
+                   Line2D([], [], color="0.3", linestyle=":", linewidth=1.4, label="settling time (per controller)")]
+        limit = max(6.0 * band, min(1.2 * peak_deviation, 0.6 * abs(zoom.amplitude_deg)))
+        ax_d.set_ylim(-limit, limit)
+        ax_d.set_xlim(start, end)
+        ax_q.set_ylabel("position $q$ [deg]")
+        ax_d.set_ylabel("$q - q_d$ after the step [deg]")
+        ax_d.set_xlabel("time $t$ [s]")
+        ax_q.set_title(
+            f"step {zoom.step_index + 1} of {zoom.step_count} at t = {zoom.step_time_s:g} s: "
+            f"{zoom.reference_before_deg:+.1f}° → {zoom.reference_after_deg:+.1f}° "
+            f"(A = {zoom.amplitude_deg:+.1f}°)", loc="left")
+        ax_d.set_title(f"around the new reference, band ±{100 * band_fraction:g} % of |A|; "
+                       "values for this step (the table averages over the steps)", loc="left")
+        figure.suptitle(title)
+        _figure_legend(figure, handles, ncols=2)
+    return figure, zoom
+
+
+def step_zoom_figure(square_trials: Sequence[TrialSeries], path: str | Path, title: str, step_index: int = 1, *,
+                     band_fraction: float = BAND_FRACTION, max_points: int = DEFAULT_MAX_POINTS) -> Path:
+    """Write the step zoom (see `build_step_zoom_figure`) to `path`; returns the path."""
+    figure, _ = build_step_zoom_figure(square_trials, title, step_index, band_fraction=band_fraction,
+                                       max_points=max_points)
+    return save_figure(figure, path)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole study
+
+
+def _file_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "reference"
+
+
+def study_figures(trials: Sequence[TrialSeries], out_dir: str | Path, *, step_index: int = 1,
+                  max_points: int = DEFAULT_MAX_POINTS) -> list[Path]:
+    """Write every figure of a study into out_dir; returns the paths, in report order.
+
+    reference_<name>.png per reference, weight_norm.png (if any controller adapts), and
+    step_zoom_<name>.png per square reference that has a step in the record.
+    """
+    out_dir = Path(out_dir)
+    groups = _group(trials)
+    written = []
+    for name, group in groups.items():
+        labels = ", ".join(t.label for t in group)
+        written.append(reference_figure(
+            group, out_dir / f"reference_{_file_name(name)}.png",
+            f"{name} reference ({group[0].duration:g} s trial): {labels}", max_points=max_points))
+    if any(_adaptive(t) for t in trials):
+        written.append(weight_norm_figure(
+            trials, out_dir / "weight_norm.png", "RBF weight norm ‖w‖ of each kernel, per reference",
+            max_points=max_points))
+    for name, group in groups.items():
+        if group[0].shape != "square":
+            continue
+        if min(metrics.step_response(t.time, t.reference, t.position).step_count for t in group) == 0:
+            continue
+        zoom = step_zoom_data(group, step_index)
+        written.append(step_zoom_figure(
+            group, out_dir / f"step_zoom_{_file_name(name)}.png",
+            f"{name} reference: step {zoom.step_index + 1}, overshoot and settling into the "
+            f"±{100 * BAND_FRACTION:g} % band", step_index, max_points=max_points))
+    return written
+
+
+FIGURE_CAPTIONS = {
+    "reference": "{name} reference: joint position q against the reference q_d, tracking error e = q − q_d "
+                 "(degrees) and PWM command of every controller over the trial.",
+    "weight_norm": "Norm ‖w‖ of the RBF weights over time, one line per kernel, one panel per reference "
+                   "(the baseline has no weights).",
+    "step_zoom": "{name} reference, zoom on one step: response of every controller with the ±2 % settling "
+                 "band around the new reference; markers at the overshoot peaks, dotted lines at the settling "
+                 "times, values in the legend as computed by the metrics for this step.",
+}
+
+
+def figure_caption(path: str | Path) -> str:
+    """A caption for a figure written by `study_figures`, from its file name."""
+    stem = Path(path).stem
+    for kind in ("reference", "step_zoom"):
+        if stem.startswith(kind + "_"):
+            return FIGURE_CAPTIONS[kind].format(name=stem[len(kind) + 1:])
+    if stem == "weight_norm":
+        return FIGURE_CAPTIONS["weight_norm"]
+    return stem.replace("_", " ")

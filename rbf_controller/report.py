@@ -1,0 +1,400 @@
+"""The study's report: one Markdown file with the figures beside it, and one self-contained HTML.
+
+    write_report(out_dir, tables_markdown=..., definitions_markdown=..., configuration_markdown=...,
+                 figures=[...], title=..., sources=[...])
+
+writes `report.md`, which links the figures by relative path, and `report.html`, which embeds
+them as base64 PNG data URIs and renders the Markdown tables as HTML tables, so it can be mailed
+or archived as one file. Sections: results (the tables), figures, metric definitions,
+configuration, sources (e.g. the bags) and versions (package, Python, ROS, libraries, command
+line), so a reader can tell what produced the numbers and re-run it.
+
+The HTML comes from a small converter for the Markdown these modules write (headings, pipe
+tables, lists, paragraphs, fenced code, images, `code`, **bold**, *emphasis*, links); no
+dependency. No ROS import: versions come from package metadata.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import importlib.metadata
+import os
+import platform
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from .figures import figure_caption
+
+REPORT_MARKDOWN = "report.md"
+REPORT_HTML = "report.html"
+PACKAGE = "rbf_controller"
+# Distributions whose name carries the ROS distro, most likely first.
+_ROS_DISTROS = ("jazzy", "kilted", "rolling", "humble", "iron")
+_LIBRARIES = ("numpy", "matplotlib", "PyYAML", "mcap")
+
+
+# --------------------------------------------------------------------------------------------
+# Versions
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _git_revision(folder: Path) -> str | None:
+    """`<short hash>` (with `, modified` when the work tree differs), or None outside git."""
+    try:
+        head = subprocess.run(["git", "-C", str(folder), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=3)
+        if head.returncode != 0:
+            return None
+        status = subprocess.run(["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=3)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    revision = head.stdout.strip()
+    return revision + (", modified" if status.returncode == 0 and status.stdout.strip() else "")
+
+
+def versions(command: Sequence[str] | None = None) -> dict[str, str]:
+    """What produced the report, as {name: value}, for the Versions section.
+
+    command  the command line (default sys.argv)
+    """
+    result = {}
+    package = _version(PACKAGE) or "unknown (not installed)"
+    revision = _git_revision(Path(__file__).resolve().parent)
+    result[PACKAGE] = package + (f" (git {revision})" if revision else "")
+    result["Python"] = f"{platform.python_version()} ({platform.python_implementation()}, {sys.executable})"
+
+    distro = os.environ.get("ROS_DISTRO") or None
+    rclpy = None
+    for name in _ROS_DISTROS:
+        rclpy = _version(f"ros-{name}-rclpy")
+        if rclpy:
+            distro = distro or name
+            rclpy = f"{rclpy} (ros-{name}-rclpy)"
+            break
+    if rclpy is None:
+        for name in ("ros-rclpy", "rclpy"):
+            if _version(name):
+                rclpy = f"{_version(name)} ({name})"
+                break
+    result["ROS 2"] = (distro or "unknown distro") + (f", rclpy {rclpy}" if rclpy else ", rclpy not installed")
+    for library in _LIBRARIES:
+        result[library] = _version(library) or "not installed"
+    result["platform"] = platform.platform()
+    arguments = list(sys.argv if command is None else command)
+    result["command"] = shlex.join(arguments) if arguments else "(unknown)"
+    result["working directory"] = os.getcwd()
+    return result
+
+
+def versions_markdown(command: Sequence[str] | None = None) -> str:
+    lines = ["## Versions", ""]
+    for name, value in versions(command).items():
+        lines.append(f"- {name}: `{value}`")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# Parameter files beside bags
+
+
+def parameter_files_markdown(bags: Sequence[str | Path]) -> str:
+    """The parameter files the nodes ran with, for bags written by `experiment`, as YAML blocks.
+
+    `experiment` writes <out>/bags/<trial>/ and <out>/params/<trial>.yaml; a bag without such a
+    file is listed as having none. Returns "" when no bag has one.
+    """
+    blocks = []
+    missing = []
+    for bag in bags:
+        bag = Path(bag)
+        folder = bag.parent if bag.suffix in (".mcap", ".yaml") else bag
+        params = folder.parent.parent / "params" / f"{folder.name}.yaml"
+        if params.is_file():
+            blocks.append(f"`{params}`:\n\n```yaml\n{params.read_text().rstrip()}\n```\n")
+        else:
+            missing.append(str(bag))
+    if not blocks:
+        return ""
+    text = "## Parameter files of the nodes\n\n" + "\n".join(blocks)
+    if missing:
+        text += "\nNo parameter file found for: " + ", ".join(f"`{m}`" for m in missing) + "\n"
+    return text
+
+
+# --------------------------------------------------------------------------------------------
+# Markdown
+
+
+def _section(markdown: str, heading: str) -> str:
+    """`markdown` under `## heading`, unless it starts with a heading of its own."""
+    text = markdown.strip("\n")
+    if re.match(r"#{1,6} ", text):
+        return text + "\n"
+    return f"## {heading}\n\n{text}\n"
+
+
+def _place_figures(out_dir: Path, figures: Sequence[str | Path]) -> list[tuple[str, Path]]:
+    """(relative link, file) for each figure that exists; one outside out_dir is copied in."""
+    placed = []
+    root = out_dir.resolve()
+    for figure in figures:
+        path = Path(figure)
+        if not path.is_file():
+            continue
+        resolved = path.resolve()
+        if not resolved.is_relative_to(root):
+            target = out_dir / "figures" / path.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, target)
+            resolved = target.resolve()
+        placed.append((resolved.relative_to(root).as_posix(), resolved))
+    return placed
+
+
+def report_markdown(*, title: str, tables_markdown: str, definitions_markdown: str, configuration_markdown: str,
+                    figure_links: Sequence[str], sources: Sequence[str] | None = None,
+                    command: Sequence[str] | None = None) -> str:
+    """The report as Markdown; figure_links are paths relative to the report."""
+    sections = [f"# {title}\n"]
+    sections.append(_section(tables_markdown, "Results"))
+    if figure_links:
+        lines = ["## Figures", ""]
+        for number, link in enumerate(figure_links, 1):
+            lines += [f"![Figure {number}: {Path(link).stem}]({link})", "",
+                      f"*Figure {number}. {figure_caption(link)}*", ""]
+        sections.append("\n".join(lines))
+    sections.append(_section(definitions_markdown, "Metric definitions"))
+    sections.append(_section(configuration_markdown, "Configuration"))
+    if sources:
+        sections.append("## Sources\n\n" + "\n".join(f"- `{source}`" for source in sources) + "\n")
+    sections.append(versions_markdown(command))
+    return "\n".join(sections)
+
+
+# --------------------------------------------------------------------------------------------
+# Markdown to HTML (the subset this package writes)
+
+_INLINE_CODE = re.compile(r"`([^`]+)`")
+_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
+_BOLD = re.compile(r"\*\*(.+?)\*\*")
+_EMPHASIS = re.compile(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])")
+_HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")
+_LIST_ITEM = re.compile(r"^(\s*)([-*+]|\d+[.)])\s+(.*)$")
+_IMAGE = re.compile(r"^!\[([^\]]*)\]\(([^)\s]+)\)\s*$")
+_TABLE_RULE = re.compile(r"^\|?\s*:?-{3,}:?\s*(\|\s*:?-{3,}:?\s*)*\|?\s*$")
+
+
+def _inline(text: str) -> str:
+    """Inline Markdown to HTML: code spans are kept literal, everything else escaped."""
+    parts = _INLINE_CODE.split(text)
+    out = []
+    for i, part in enumerate(parts):
+        if i % 2:
+            out.append(f"<code>{html.escape(part)}</code>")
+            continue
+        part = html.escape(part.replace("\\|", "|"), quote=False)
+        part = _LINK.sub(lambda m: f'<a href="{html.escape(m[2])}">{m[1]}</a>', part)
+        part = _BOLD.sub(r"<strong>\1</strong>", part)
+        part = _EMPHASIS.sub(r"<em>\1</em>", part)
+        out.append(part)
+    return "".join(out)
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "section"
+
+
+def _split_row(line: str) -> list[str]:
+    line = line.strip()
+    if line.startswith("|"):
+        line = line[1:]
+    if line.endswith("|") and not line.endswith("\\|"):
+        line = line[:-1]
+    return [cell.strip() for cell in re.split(r"(?<!\\)\|", line)]
+
+
+def _table(lines: list[str]) -> str:
+    header, rule, body = _split_row(lines[0]), _split_row(lines[1]), [_split_row(line) for line in lines[2:]]
+    aligns = []
+    for cell in rule:
+        if cell.startswith(":") and cell.endswith(":"):
+            aligns.append("center")
+        elif cell.endswith(":"):
+            aligns.append("right")
+        else:
+            aligns.append("left")
+
+    def row(cells: list[str], tag: str) -> str:
+        return "<tr>" + "".join(
+            f'<{tag} style="text-align:{aligns[i] if i < len(aligns) else "left"}">{_inline(cell)}</{tag}>'
+            for i, cell in enumerate(cells)) + "</tr>"
+
+    return ("<table>\n<thead>" + row(header, "th") + "</thead>\n<tbody>\n"
+            + "\n".join(row(cells, "td") for cells in body) + "\n</tbody>\n</table>")
+
+
+def _list(lines: list[str]) -> str:
+    """A (possibly nested, by indentation) list; lines not starting an item continue the last one."""
+    items: list[tuple[int, bool, str]] = []  # indent, ordered, text
+    for line in lines:
+        match = _LIST_ITEM.match(line)
+        if match:
+            items.append((len(match[1]), match[2][0].isdigit(), match[3]))
+        elif items:
+            indent, ordered, text = items[-1]
+            items[-1] = (indent, ordered, text + " " + line.strip())
+    out: list[str] = []
+    stack: list[tuple[int, str]] = []  # indent, tag
+    for indent, ordered, text in items:
+        while stack and indent < stack[-1][0]:
+            out.append(f"</li></{stack.pop()[1]}>")
+        if stack and indent == stack[-1][0]:
+            out.append("</li>")
+        if not stack or indent > stack[-1][0]:
+            tag = "ol" if ordered else "ul"
+            stack.append((indent, tag))
+            out.append(f"<{tag}>")
+        out.append(f"<li>{_inline(text)}")
+    while stack:
+        out.append(f"</li></{stack.pop()[1]}>")
+    return "\n".join(out)
+
+
+def markdown_to_html(markdown: str, image_source: Callable[[str], str] | None = None) -> str:
+    """Convert the Markdown subset to an HTML fragment; image_source maps an image link to a src."""
+    lines = markdown.splitlines()
+    out: list[str] = []
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        stripped = line.strip()
+        if not stripped:
+            i += 1
+            continue
+        if stripped.startswith("```"):
+            language = stripped[3:].strip()
+            block = []
+            i += 1
+            while i < len(lines) and not lines[i].strip().startswith("```"):
+                block.append(lines[i])
+                i += 1
+            i += 1
+            css = f' class="language-{html.escape(language)}"' if language else ""
+            out.append(f"<pre><code{css}>{html.escape(chr(10).join(block))}</code></pre>")
+            continue
+        heading = _HEADING.match(line)
+        if heading:
+            level, text = len(heading[1]), heading[2]
+            out.append(f'<h{level} id="{_slug(text)}">{_inline(text)}</h{level}>')
+            i += 1
+            continue
+        image = _IMAGE.match(stripped)
+        if image:
+            alt, link = image[1], image[2]
+            source = image_source(link) if image_source else link
+            out.append(f'<figure><img src="{html.escape(source)}" alt="{html.escape(alt)}"></figure>')
+            i += 1
+            continue
+        if stripped.startswith("|") and i + 1 < len(lines) and _TABLE_RULE.match(lines[i + 1].strip()):
+            block = [line, lines[i + 1]]
+            i += 2
+            while i < len(lines) and lines[i].strip().startswith("|"):
+                block.append(lines[i])
+                i += 1
+            out.append(_table(block))
+            continue
+        if _LIST_ITEM.match(line):
+            block = []
+            while i < len(lines) and lines[i].strip() and (
+                    _LIST_ITEM.match(lines[i]) or lines[i].startswith((" ", "\t"))):
+                block.append(lines[i])
+                i += 1
+            out.append(_list(block))
+            continue
+        block = []
+        while i < len(lines) and lines[i].strip() and not (
+                _HEADING.match(lines[i]) or lines[i].strip().startswith(("```", "|"))
+                or _IMAGE.match(lines[i].strip()) or _LIST_ITEM.match(lines[i])):
+            block.append(lines[i].strip())
+            i += 1
+        if not block:  # a line no rule took (e.g. a lone "|"): keep it as text
+            block = [stripped]
+            i += 1
+        out.append(f"<p>{_inline(' '.join(block))}</p>")
+    return "\n".join(out)
+
+
+_CSS = """
+body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; max-width: 1240px;
+       margin: 2em auto; padding: 0 1.5em; line-height: 1.45; color: #1a1a1a; }
+h1 { border-bottom: 2px solid #ccc; padding-bottom: .3em; }
+h2 { border-bottom: 1px solid #ddd; padding-bottom: .2em; margin-top: 2em; }
+table { border-collapse: collapse; margin: .8em 0 1.4em; font-variant-numeric: tabular-nums; }
+th, td { border: 1px solid #c8c8c8; padding: .3em .7em; }
+thead th { background: #f0f0f0; }
+tbody tr:nth-child(even) { background: #fafafa; }
+code { background: #f3f3f3; padding: 0 .25em; border-radius: 3px; font-size: 92%; }
+pre { background: #f6f6f6; padding: .8em; overflow-x: auto; }
+pre code { background: none; padding: 0; }
+figure { margin: 1em 0 .2em; }
+figure img { max-width: 100%; height: auto; border: 1px solid #e0e0e0; }
+"""
+
+
+def report_html(markdown: str, title: str, base: Path) -> str:
+    """A self-contained HTML page: images under `base` are embedded as data URIs."""
+
+    def embed(link: str) -> str:
+        path = base / link
+        if path.is_file() and path.suffix.lower() == ".png":
+            return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+        return link
+
+    body = markdown_to_html(markdown, embed)
+    return (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+            f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n{body}\n</body>\n</html>\n")
+
+
+# --------------------------------------------------------------------------------------------
+# Entry point
+
+
+def write_report(out_dir: str | Path, *, tables_markdown: str, definitions_markdown: str,
+                 configuration_markdown: str, figures: Sequence[str | Path], title: str,
+                 sources: Sequence[str] | None = None, command: Sequence[str] | None = None) -> list[Path]:
+    """Write report.md and report.html into out_dir; returns [report.md, report.html].
+
+    tables_markdown         the results tables (Markdown, e.g. from metrics.format_markdown)
+    definitions_markdown    the metric definitions (metrics.definitions_markdown)
+    configuration_markdown  the full configuration (controller, plant, references)
+    figures                 PNG files; those that exist are linked (copied into out_dir/figures
+                            first if they lie outside out_dir), in this order
+    title                   the report's title
+    sources                 what the numbers came from (e.g. bag paths), listed; None for none
+    command                 the command line to state (default sys.argv)
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    placed = _place_figures(out_dir, figures)
+    markdown = report_markdown(
+        title=title, tables_markdown=tables_markdown, definitions_markdown=definitions_markdown,
+        configuration_markdown=configuration_markdown, figure_links=[link for link, _ in placed],
+        sources=sources, command=command)
+    markdown_path = out_dir / REPORT_MARKDOWN
+    markdown_path.write_text(markdown, encoding="utf-8")
+    html_path = out_dir / REPORT_HTML
+    html_path.write_text(report_html(markdown, title, out_dir), encoding="utf-8")
+    return [markdown_path, html_path]

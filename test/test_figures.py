@@ -1,0 +1,295 @@
+"""The study's figures: valid PNGs of the right size, every controller in the legend with its own
+colour, a step zoom that shows the numbers of metrics.step_response, decimation that keeps spikes."""
+
+from __future__ import annotations
+
+import math
+import struct
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+import pytest
+
+from rbf_controller import figures
+from rbf_controller.bag_reader import ControllerStateSeries, read_controller_state
+from rbf_controller.core import metrics
+from rbf_controller.figures import TrialSeries
+from rbf_controller.study import StudyConfig, simulate
+
+import test_bag_reader as bags
+from conftest import CONFIG
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+CONTROLLERS = ("none", "gaussian", "laplacian", "imq")
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk, after checking the PNG signature."""
+    data = Path(path).read_bytes()
+    assert data[:8] == PNG_SIGNATURE, f"{path} is not a PNG"
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+@pytest.fixture(scope="module")
+def records():
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=4)
+    return simulate(study.trials(), study.plant, study.samples)
+
+
+@pytest.fixture(scope="module")
+def trials(records):
+    return [TrialSeries.from_record(record) for record in records]
+
+
+@pytest.fixture(scope="module")
+def square_trials():
+    """Square only, 7 s: two steps (up by A at 1 s, down by 2A at 6 s), so step index 1 exists."""
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(references=["square"], duration=7)
+    return [TrialSeries.from_record(r) for r in simulate(study.trials(), study.plant, study.samples)]
+
+
+def of_reference(trials, name):
+    return [t for t in trials if t.reference_name == name]
+
+
+def legend_labels(figure) -> list[str]:
+    return [text.get_text() for legend in figure.legends for text in legend.get_texts()]
+
+
+def line_colors(ax) -> dict[str, str]:
+    from matplotlib.colors import to_hex
+    return {line.get_label(): to_hex(line.get_color()) for line in ax.get_lines()}
+
+
+# --------------------------------------------------------------------------------------------
+# The study's set of figures
+
+
+def test_study_figures_are_one_png_per_reference_plus_weights_and_step_zoom(trials, tmp_path):
+    paths = figures.study_figures(trials, tmp_path / "figs")
+    assert [p.name for p in paths] == [
+        "reference_square.png", "reference_triangle.png", "reference_sine.png",
+        "weight_norm.png", "step_zoom_square.png"]
+    for path in paths:
+        assert path.is_file() and path.parent == tmp_path / "figs"
+        assert png_size(path) == (1200, 840)  # 10 × 7 in at 120 dpi
+
+
+def test_no_square_reference_means_no_step_zoom(trials, tmp_path):
+    smooth = [t for t in trials if t.shape != "square"]
+    names = [p.name for p in figures.study_figures(smooth, tmp_path)]
+    assert names == ["reference_triangle.png", "reference_sine.png", "weight_norm.png"]
+
+
+def test_reference_figure_overlays_every_controller_with_units_and_title(trials, tmp_path):
+    sine = of_reference(trials, "sine")
+    figure = figures.build_reference_figure(sine, "sine reference, trial X")
+    labels = legend_labels(figure)
+    assert set(CONTROLLERS) <= set(labels)
+    assert any("reference" in label for label in labels)
+    assert figure._suptitle.get_text() == "sine reference, trial X"
+    ax_q, ax_e, ax_u = figure.axes
+    assert "[deg]" in ax_q.get_ylabel() and "[deg]" in ax_e.get_ylabel() and "[-]" in ax_u.get_ylabel()
+    assert "[s]" in ax_u.get_xlabel()
+    for ax in (ax_q, ax_e, ax_u):
+        assert any(line.get_visible() for line in ax.get_xgridlines() + ax.get_ygridlines())
+    # Angles drawn in degrees: the reference line's extreme is the amplitude in degrees.
+    reference = [line for line in ax_q.get_lines() if "reference" in line.get_label()][0]
+    assert np.max(reference.get_ydata()) == pytest.approx(np.degrees(np.max(sine[0].reference)))
+    # Every text of the figure is at least 10 pt.
+    from matplotlib.text import Text
+    sizes = [text.get_fontsize() for text in figure.findobj(Text) if text.get_text()]
+    assert sizes and min(sizes) >= 10
+    path = figures.reference_figure(sine, tmp_path / "sine.png", "sine")
+    assert path == tmp_path / "sine.png" and png_size(path) == (1200, 840)
+
+
+def test_each_controller_keeps_its_colour_in_every_figure(trials):
+    expected = {name: figures.CONTROLLER_COLORS[name] for name in CONTROLLERS}
+    for name in ("square", "sine"):
+        colours = line_colors(figures.build_reference_figure(of_reference(trials, name), name).axes[0])
+        assert {k: colours[k] for k in CONTROLLERS} == expected
+    weights = figures.build_weight_norm_figure(trials, "weights")
+    for ax in weights.axes:
+        colours = line_colors(ax)
+        assert {k: colours[k] for k in ("gaussian", "laplacian", "imq")} == {
+            k: expected[k] for k in ("gaussian", "laplacian", "imq")}
+    # A bag label naming the kernel gets the kernel's colour.
+    assert figures.controller_color("run2/square_imq") == expected["imq"]
+    assert figures.controller_color("my_controller") == figures.controller_color("my_controller")
+
+
+def test_weight_figure_has_a_panel_per_reference_and_a_line_per_kernel(trials):
+    figure = figures.build_weight_norm_figure(trials, "weights of trial X")
+    assert len(figure.axes) == 3
+    assert [ax.get_title(loc="left") for ax in figure.axes] == [
+        "square reference", "triangle reference", "sine reference"]
+    assert legend_labels(figure) == ["gaussian", "laplacian", "imq"]  # the baseline has no weights
+    for ax, name in zip(figure.axes, ("square", "triangle", "sine")):
+        assert "‖w‖" in ax.get_ylabel()
+        drawn = {line.get_label(): line for line in ax.get_lines() if not line.get_label().startswith("_")}
+        for trial in of_reference(trials, name):
+            if trial.label == "none":
+                continue
+            assert np.max(drawn[trial.label].get_ydata()) == np.max(trial.weight_norm)
+    assert "[s]" in figure.axes[-1].get_xlabel()
+
+
+# --------------------------------------------------------------------------------------------
+# Step zoom
+
+
+def test_step_zoom_draws_the_band_and_annotates_the_numbers_of_step_response(square_trials):
+    figure, zoom = figures.build_step_zoom_figure(square_trials, "square, step 2", step_index=1)
+    first = square_trials[0]
+    response = metrics.step_response(first.time, first.reference, first.position)
+    assert response.step_count == 2 and zoom.step_index == 1 and zoom.step_count == 2
+    assert zoom.step_time_s == response.step_times_s[1]
+    assert zoom.amplitude_deg == response.amplitudes_deg[1]
+    k = int(np.searchsorted(first.time, zoom.step_time_s))
+    new_reference = math.degrees(first.reference[k])
+    band = 0.02 * abs(response.amplitudes_deg[1])
+    assert zoom.reference_after_deg == pytest.approx(new_reference, abs=1e-12)
+    assert zoom.band_deg == pytest.approx(band, rel=1e-12)
+
+    ax_q, ax_d = figure.axes
+    spans = [patch for patch in ax_q.patches]
+    assert len(spans) == 1
+    y0, y1 = spans[0].get_y(), spans[0].get_y() + spans[0].get_height()
+    assert (y0, y1) == (pytest.approx(new_reference - band), pytest.approx(new_reference + band))
+    dashed = sorted(line.get_ydata()[0] for line in ax_d.get_lines() if line.get_linestyle() == "--")
+    assert dashed == [pytest.approx(-band), pytest.approx(band)]
+
+    labels = legend_labels(figure)
+    for trial, note in zip(square_trials, zoom.annotations):
+        expected = metrics.step_response(trial.time, trial.reference, trial.position)
+        assert note.label == trial.label
+        assert note.overshoot_pct == expected.overshoot_pct[1]
+        assert note.settling_time_s == expected.settling_time_s[1] or (
+            math.isnan(note.settling_time_s) and math.isnan(expected.settling_time_s[1]))
+        legend = [label for label in labels if label.startswith(trial.label + ":")]
+        assert len(legend) == 1
+        assert f"{expected.overshoot_pct[1]:.2f} %" in legend[0]
+        if not math.isnan(expected.settling_time_s[1]):
+            assert f"{expected.settling_time_s[1]:.3f} s" in legend[0]
+    # The window starts before the step and ends at or before the next step (the metric's window).
+    start, end = zoom.window_s
+    assert start < zoom.step_time_s < end <= first.time[-1]
+    assert ax_d.get_xlim() == pytest.approx((start, end))
+    assert "[deg]" in ax_q.get_ylabel() and "[s]" in ax_d.get_xlabel()
+
+
+def test_step_zoom_past_the_last_step_shows_the_last_and_no_step_is_an_error(square_trials, trials):
+    _, zoom = figures.build_step_zoom_figure(square_trials, "last", step_index=9)
+    assert zoom.step_index == zoom.step_count - 1 == 1
+    flat = [TrialSeries(t.label, "flat", "square", t.time, np.zeros_like(t.time), t.position, t.error, t.pwm)
+            for t in square_trials]
+    with pytest.raises(ValueError, match="no step"):
+        figures.step_zoom_data(flat)
+
+
+def test_step_zoom_file(square_trials, tmp_path):
+    path = figures.step_zoom_figure(square_trials, tmp_path / "zoom.png", "zoom")
+    assert png_size(path) == (1200, 840)
+
+
+# --------------------------------------------------------------------------------------------
+# Decimation
+
+
+def test_decimation_keeps_the_min_max_envelope_and_a_single_spike():
+    rng = np.random.default_rng(3)
+    values = rng.normal(0.0, 0.01, 31000)
+    values[12345] = 5.0
+    values[23456] = -3.0
+    keep = figures.envelope_indices(values, 4000)
+    assert keep.size <= 4000
+    assert np.all(np.diff(keep) > 0) and keep[0] == 0 and keep[-1] == values.size - 1
+    assert 12345 in keep and 23456 in keep
+    # A sample that is the extreme of its ±32-sample neighbourhood (wider than a bucket of
+    # 31000 / 1999 samples) is its bucket's extreme, so it is kept: the envelope is the data's.
+    radius = 32
+    windows = np.lib.stride_tricks.sliding_window_view(values, 2 * radius + 1)
+    centre = np.arange(radius, values.size - radius)
+    local_max = centre[windows.max(axis=1) == values[centre]]
+    local_min = centre[windows.min(axis=1) == values[centre]]
+    assert local_max.size > 100 and local_min.size > 100
+    assert np.isin(local_max, keep).all() and np.isin(local_min, keep).all()
+    assert np.array_equal(figures.envelope_indices(values[:3000], 4000), np.arange(3000))
+
+
+def test_a_pwm_spike_is_still_drawn_in_a_long_trial():
+    n = 31000
+    time = np.arange(n) * 0.002
+    pwm = np.zeros(n)
+    pwm[17777] = 0.9
+    long = TrialSeries("gaussian", "sine", "sine", time, np.zeros(n), np.zeros(n), np.zeros(n), pwm,
+                       weight_norm=np.zeros(n))
+    figure = figures.build_reference_figure([long], "spike")
+    (line,) = [line for line in figure.axes[2].get_lines() if line.get_label() == "gaussian"]
+    assert len(line.get_xdata()) <= figures.DEFAULT_MAX_POINTS
+    assert np.max(line.get_ydata()) == 0.9 and time[17777] in line.get_xdata()
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+
+
+FULL_FIELDS = bags.FIELDS
+
+
+def _rows_of(record) -> np.ndarray:
+    signals = {name: np.zeros_like(record.time) for name in FULL_FIELDS}
+    signals.update(stamp=record.time, reference=record.reference, position=record.position,
+                   velocity=record.velocity, error=record.error, combined_error=record.combined_error,
+                   disturbance_estimate=record.disturbance_estimate, weight_norm=record.weight_norm,
+                   torque=record.torque, pwm=record.pwm)
+    return bags.as_rows([signals])
+
+
+def test_a_trial_read_from_a_bag_is_the_trial_simulated(records, tmp_path):
+    record = next(r for r in records if r.trial.name == "square_imq")
+    bag = bags.write_bag(tmp_path, "square_imq", _rows_of(record))
+    series = read_controller_state(bag, fields=figures.FIGURE_FIELDS)
+    from_bag = TrialSeries.from_controller_state(series, "imq", "square", "square")
+    simulated = TrialSeries.from_record(record)
+    for name in ("time", "reference", "position", "error", "pwm", "weight_norm"):
+        np.testing.assert_array_equal(getattr(from_bag, name), getattr(simulated, name))
+    assert (from_bag.label, from_bag.reference_name, from_bag.shape) == ("imq", "square", "square")
+
+
+def test_from_controller_state_without_error_or_weights_and_with_wall_clock_stamps():
+    n = 500
+    stamp = 1.7e9 + np.arange(n) * 0.002
+    reference = np.full(n, 0.1)
+    position = np.linspace(0.0, 0.1, n)
+    arrays = {"stamp": stamp, "reference": reference, "position": position, "pwm": np.zeros(n)}
+    series = ControllerStateSeries(source=Path("bag"), topic="/controller_state", joint="j", joints=("j",),
+                                   available_fields=tuple(arrays), arrays=MappingProxyType(arrays), files=())
+    trial = TrialSeries.from_controller_state(series, "bag", "step", "square")
+    assert trial.time[0] == 0.0 and trial.time[-1] == pytest.approx((n - 1) * 0.002)
+    np.testing.assert_array_equal(trial.error, position - reference)
+    assert trial.weight_norm is None
+    figure = figures.build_weight_norm_figure([trial], "weights")
+    assert legend_labels(figure) == []  # nothing to draw, and no failure
+
+
+def test_trial_series_refuses_mismatched_lengths_and_mixed_references(trials):
+    t = trials[0]
+    with pytest.raises(ValueError, match="samples"):
+        TrialSeries("x", "r", "sine", t.time, t.reference[:-1], t.position, t.error, t.pwm)
+    with pytest.raises(ValueError, match="one reference"):
+        figures.build_reference_figure(trials, "mixed")
+
+
+def test_bag_labels_of_the_study_are_split_into_reference_and_controller():
+    labels = ["square_none", "square_imq", "sine_laplacian"]
+    assert figures.name_trials(labels, ["square", "square", "smooth"]) == [
+        ("square", "none"), ("square", "imq"), ("sine", "laplacian")]
+    # Other names, or names that would collide once split, are kept whole.
+    assert figures.name_trials(["a", "square_imq"], ["square", "square"]) == [
+        ("square", "a"), ("square", "square_imq")]
+    assert figures.name_trials(["r1/square_imq", "r2/square_imq"], ["square", "square"]) == [
+        ("square", "r1/square_imq"), ("square", "r2/square_imq")]
