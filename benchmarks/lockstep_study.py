@@ -23,7 +23,6 @@ import argparse
 import os
 import re
 import resource
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -32,6 +31,8 @@ from collections import defaultdict
 from pathlib import Path
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from rbf_controller.node_study import executable  # noqa: E402
 
 NODES = ("plant", "controller", "recorder", "reference")
 TRIAL_LINE = re.compile(r"\[\s*(\d+)/(\d+)\]\s+(\S+)\s+(\d+) steps in\s+([\d.]+) s")
@@ -39,12 +40,6 @@ STOPPING = re.compile(r"stopping: ([\d.]+) s CPU, peak resident memory ([\d.]+) 
 LOG_TIME = re.compile(r"^\[\w+\] \[(\d+\.\d+)\]")
 
 
-def executable(name: str) -> str:
-    beside = Path(sys.executable).parent / name
-    found = str(beside) if beside.exists() else shutil.which(name)
-    if not found:
-        raise SystemExit(f"executable {name!r} not found beside {sys.executable} or on PATH")
-    return found
 
 
 def log_time(log: str, marker: str) -> float | None:

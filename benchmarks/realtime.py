@@ -47,18 +47,14 @@ from pathlib import Path
 import numpy as np
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from rbf_controller.node_study import executable  # noqa: E402
 
 PERIOD_NS = 2_000_000  # the control period, 500 Hz
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 STOP_TIMEOUT = 20.0  # [s]
 
 
-def executable(name: str) -> str:
-    beside = Path(sys.executable).parent / name
-    found = str(beside) if beside.exists() else shutil.which(name)
-    if not found:
-        raise SystemExit(f"executable {name!r} not found beside {sys.executable} or on PATH")
-    return found
 
 
 def cpu_ticks(pid: int) -> int:

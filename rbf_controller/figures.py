@@ -56,6 +56,9 @@ CONTROLLER_COLORS = {
     "imq": "#2ca02c",
 }
 REFERENCE_COLOR = "black"
+# Drawing and legend order of the controllers (the study's table order), and of the references.
+CONTROLLER_ORDER = ("none", "gaussian", "laplacian", "imq")
+REFERENCE_ORDER = ("square", "triangle", "sine")
 _EXTRA_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728")
 _LINESTYLES = ("-", "--", "-.", ":")
 _LINEWIDTHS = (2.2, 1.75, 1.35, 1.0, 0.8)
@@ -219,6 +222,28 @@ def controller_color(label: str) -> str:
     return _EXTRA_COLORS[checksum % len(_EXTRA_COLORS)]
 
 
+def _controller_rank(label: str) -> int:
+    kernel = kernel_of(label)
+    order = CONTROLLER_ORDER + tuple(k for k in KERNEL_NAMES if k not in CONTROLLER_ORDER)
+    return order.index(kernel) if kernel in order else len(order)
+
+
+def in_controller_order(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
+    """The trials with the controllers in CONTROLLER_ORDER (other labels last, as given)."""
+    return sorted(trials, key=lambda t: _controller_rank(t.label))
+
+
+def sort_trials(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
+    """Study order: references as in REFERENCE_ORDER (others after, in order of first appearance),
+    then controllers in CONTROLLER_ORDER. For bags given in any order (e.g. alphabetical)."""
+    seen = list(dict.fromkeys(t.reference_name for t in trials))
+
+    def reference_rank(name: str) -> tuple[int, int]:
+        return (REFERENCE_ORDER.index(name), 0) if name in REFERENCE_ORDER else (len(REFERENCE_ORDER), seen.index(name))
+
+    return sorted(trials, key=lambda t: (reference_rank(t.reference_name), _controller_rank(t.label)))
+
+
 def _styles(labels: Sequence[str]) -> list[dict]:
     """Colour, line style and width per label, in drawing order.
 
@@ -310,7 +335,7 @@ def _one_reference(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
     repeated = sorted({label for label in labels if labels.count(label) > 1})
     if repeated:
         raise ValueError(f"reference {names[0]}: several trials labelled {', '.join(repeated)}")
-    return trials
+    return in_controller_order(trials)
 
 
 def _pwm_limit(trials: Sequence[TrialSeries]) -> float | None:
@@ -387,10 +412,10 @@ def build_weight_norm_figure(trials: Sequence[TrialSeries], title: str, *,
     with matplotlib.rc_context(_STYLE):
         figure, axes = _new_figure(len(groups))
         handles: dict[str, Line2D] = {}
-        all_labels = list(dict.fromkeys(t.label for t in trials if _adaptive(t)))
+        all_labels = list(dict.fromkeys(t.label for t in in_controller_order(trials) if _adaptive(t)))
         style_of = dict(zip(all_labels, _styles(all_labels)))
         for ax, (name, group) in zip(axes, groups.items()):
-            drawn = [t for t in group if _adaptive(t)]
+            drawn = [t for t in in_controller_order(group) if _adaptive(t)]
             for trial in drawn:
                 (line,) = ax.plot(*decimate(trial.time, trial.weight_norm, max_points),
                                   label=trial.label, **style_of[trial.label])

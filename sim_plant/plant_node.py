@@ -34,7 +34,6 @@ was merely late would advance the plant twice: it is off by default. After
 from __future__ import annotations
 
 import sys
-import time
 from dataclasses import fields
 
 import numpy as np

@@ -112,13 +112,9 @@ class ControllerConfig:
         return values
 
     def nominal_links(self) -> list[LinkParameters]:
-        return [
-            LinkParameters(m, r, l, i, p, g)
-            for m, r, l, i, p, g in zip(
-                self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
-                self.nominal_inertia, self.nominal_payload_mass, self.gravity,
-            )
-        ]
+        per_joint = zip(self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
+                        self.nominal_inertia, self.nominal_payload_mass, self.gravity, strict=True)
+        return [LinkParameters(*values) for values in per_joint]
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:

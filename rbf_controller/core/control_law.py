@@ -76,7 +76,9 @@ class ControllerCore:
         combined_error = error_rate + self.lam * error
         phi = self.estimator.features(combined_error)
         disturbance_estimate = self.estimator.estimate(weights, phi)
-        torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error, disturbance_estimate)
+        torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error,
+                                disturbance_estimate)
         pwm = torque_to_pwm(torque, self.torque_per_pwm, self.pwm_limit)
         next_weights, weight_norm = self.estimator.adapt(weights, combined_error, phi, self.dt)
-        return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm, torque, pwm)
+        return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm,
+                                         torque, pwm)
