@@ -46,13 +46,14 @@ def main() -> None:
     metrics_seconds, _ = best_of(3, lambda: tables(records))
     print(f"metrics of the 12 trials:   {metrics_seconds:10.3f} s")
 
-    with tempfile.TemporaryDirectory() as out:
-        started = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "rbf_controller.experiment", "--offline", "--quiet", "--out", out],
-                       check=True, cwd=REPO, stdout=subprocess.DEVNULL, env=os.environ.copy())
-        cli_seconds = time.perf_counter() - started
-    print(f"`experiment --offline` end to end (process start, 372,000 steps, tables, files): "
-          f"{cli_seconds:.2f} s  (target < 5 s)")
+    for label, extra in (("tables only (--no-report)", ["--no-report"]), ("with figures and report", [])):
+        with tempfile.TemporaryDirectory() as out:
+            started = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "rbf_controller.experiment", "--offline", "--quiet", "--out", out,
+                            *extra], check=True, cwd=REPO, stdout=subprocess.DEVNULL, env=os.environ.copy())
+            cli_seconds = time.perf_counter() - started
+        print(f"`experiment --offline` end to end, {label}: {cli_seconds:.2f} s"
+              + ("  (target < 5 s)" if extra else ""))
     print(f"ratio study / single-trial step cost: {bank_seconds / steps / single_seconds * 5000:.3f} "
           "(cost per trial-step relative to one trial alone)")
 

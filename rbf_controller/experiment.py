@@ -6,7 +6,9 @@
     experiment --offline --kernels none,imq --references sine --duration 10 --out /tmp/study
 
 Writes into --out: tables.md (the three tables, the metric definitions and the configuration
-used) and one CSV per reference (<reference>.csv, full precision). Through the nodes it also
+used), one CSV per reference (<reference>.csv, full precision), and, unless --no-report,
+figures/*.png with report.md and a self-contained report.html (tables, definitions, figures,
+configuration, versions). Through the nodes it also
 writes bags/<trial>/ (rosbag2 MCAP bags), params/<trial>.yaml (the exact parameter files the
 nodes ran with) and logs/, and the tables are computed from the bags by the `metrics` code.
 """
@@ -48,6 +50,8 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default: results/offline or results/nodes)")
     parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
+    parser.add_argument("--no-report", action="store_true",
+                        help="tables only: no figures, no report.md / report.html")
     return parser.parse_args(argv)
 
 
@@ -110,7 +114,7 @@ def configuration_markdown(study: StudyConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_offline(study: StudyConfig, out: Path, quiet: bool = False) -> dict[str, list[dict]]:
+def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> dict[str, list[dict]]:
     trials = study.trials()
     if not quiet:
         print(f"Offline study: {len(study.references)} reference(s) x {len(study.kernels)} controller(s), "
@@ -119,13 +123,19 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False) -> dict[str,
     records = simulate(trials, study.plant, study.samples, progress)
     table_rows = tables(records)
     _print_and_write(study, out, table_rows, quiet)
+    if with_report:
+        from . import figures  # matplotlib: imported only when figures are drawn
+
+        _write_report(study, out, table_rows, [figures.TrialSeries.from_record(r) for r in records], quiet)
     return table_rows
 
 
 def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, domain_base: int,
-              quiet: bool = False) -> dict[str, list[dict]]:
-    """The study through the nodes, then the tables from the bags."""
-    from .metrics_cli import bag_metrics  # the bag reader: no ROS import
+              quiet: bool = False, with_report: bool = True) -> dict[str, list[dict]]:
+    """The study through the nodes, then the tables (and the report) from the bags."""
+    from . import figures, report
+    from .bag_reader import read_controller_state  # the bag reader: no ROS import
+    from .metrics_cli import series_metrics
     from .node_study import run_trials
 
     trials = study.trials()
@@ -144,14 +154,23 @@ def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, d
     if not quiet:
         print(f"  all trials in {time.perf_counter() - started:.1f} s; scoring the bags", file=sys.stderr)
     by_reference: dict[str, list] = {}
+    trial_series = []
     for result in results:
         trial = result.trial
-        scored = bag_metrics(result.bag, pwm_limit=trial.controller.pwm_limit[0],
-                             with_steps=trial.reference.shape == "square")
+        series = read_controller_state(result.bag, fields=figures.FIGURE_FIELDS)
+        scored = series_metrics(series, pwm_limit=trial.controller.pwm_limit[0],
+                                with_steps=trial.reference.shape == "square")
         by_reference.setdefault(trial.reference_name, []).append((trial.kernel, scored))
+        trial_series.append(figures.TrialSeries.from_controller_state(
+            series, trial.kernel, trial.reference_name, trial.reference.shape,
+            pwm_limit=trial.controller.pwm_limit[0], weight_bound=trial.controller.mu[0]))
     table_rows = {name: metrics.metrics_table(rows, reference_shape=study.references[name].shape)
                   for name, rows in by_reference.items()}
     _print_and_write(study, out, table_rows, quiet)
+    bags = [result.bag for result in results]
+    if with_report:
+        _write_report(study, out, table_rows, trial_series, quiet, sources=[str(bag) for bag in bags],
+                      extra_configuration=report.parameter_files_markdown(bags))
     return table_rows
 
 
@@ -161,6 +180,30 @@ def _print_and_write(study: StudyConfig, out: Path, table_rows: dict[str, list[d
     for path in write_tables(out, study, table_rows):
         if not quiet:
             print(f"wrote {path}", file=sys.stderr)
+
+
+def tables_markdown(study: StudyConfig, table_rows: dict[str, list[dict]]) -> str:
+    """The tables as Markdown, one `### <reference> reference` section each (as in tables.md)."""
+    return "\n".join(metrics.format_markdown(rows, table_columns(study.references[name].shape),
+                                             title=f"{name} reference")
+                     for name, rows in table_rows.items())
+
+
+def _write_report(study: StudyConfig, out: Path, table_rows: dict[str, list[dict]], trial_series: list,
+                  quiet: bool, sources: list[str] | None = None, extra_configuration: str = "") -> list[Path]:
+    """The figures into <out>/figures and report.md / report.html into <out>."""
+    from . import figures, report
+
+    figure_paths = figures.study_figures(trial_series, out / "figures")
+    written = report.write_report(
+        out, tables_markdown=tables_markdown(study, table_rows),
+        definitions_markdown=metrics.definitions_markdown(pwm_limit=study.controller.pwm_limit[0]),
+        configuration_markdown=configuration_markdown(study) + (f"\n{extra_configuration}" if extra_configuration else ""),
+        figures=figure_paths, title="Kernel study: results", sources=sources)
+    if not quiet:
+        for path in (*figure_paths, *written):
+            print(f"wrote {path}", file=sys.stderr)
+    return written
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -176,13 +219,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = args.out or Path("results") / ("offline" if args.offline else "nodes")
     if args.offline:
-        run_offline(study, out, args.quiet)
+        run_offline(study, out, args.quiet, with_report=not args.no_report)
         return 0
     from .node_study import TrialFailed  # imported here: the offline path must not need ROS
 
     try:
         run_nodes(study, out, realtime=args.realtime, parallel=args.parallel, domain_base=args.domain_base,
-                  quiet=args.quiet)
+                  quiet=args.quiet, with_report=not args.no_report)
     except TrialFailed as error:
         print(f"experiment: {error}", file=sys.stderr)
         return 1

@@ -21,24 +21,28 @@ state, no display needed). No ROS import here.
 
 from __future__ import annotations
 
+import functools
 import math
+import multiprocessing
+import os
 import re
+import threading
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+# Figures are drawn on an Agg canvas of their own: no pyplot, so no backend is selected and a
+# process's interactive backend (if any) is left alone; nothing needs a display.
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")  # no display; before anything that could pick an interactive backend
-
-import numpy as np  # noqa: E402
-from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
-
-from .core import metrics  # noqa: E402
-from .core.kernels import KERNEL_NAMES  # noqa: E402
+from .core import metrics
+from .core.kernels import KERNEL_NAMES
 
 FIGSIZE = (10.0, 7.0)  # [in]
 DPI = 120  # 1200 × 840 pixels
@@ -291,6 +295,45 @@ def decimate(time: np.ndarray, values: np.ndarray,
     return np.asarray(time)[keep], np.asarray(values)[keep]
 
 
+@dataclass(frozen=True)
+class Envelope:
+    """A series summarised per bucket of consecutive samples: time [s] at the bucket's mean, and
+    the bucket's smallest, largest and mean value, each of shape (buckets,)."""
+
+    time: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    mean: np.ndarray
+
+
+def envelope(time: np.ndarray, values: np.ndarray, max_points: int = DEFAULT_MAX_POINTS) -> Envelope:
+    """Per-bucket min, max and mean of `values`, in about max_points / 2 buckets (every sample
+    its own bucket if the series is short). The band low..high holds every sample, spikes too."""
+    time, values = np.asarray(time, dtype=float), np.asarray(values, dtype=float)
+    size = max(1, math.ceil(values.size / max(1, max_points // 2)))
+    starts = np.arange(0, values.size, size)
+    counts = np.diff(np.append(starts, values.size))
+    return Envelope(
+        time=np.add.reduceat(time, starts) / counts,
+        low=np.minimum.reduceat(values, starts),
+        high=np.maximum.reduceat(values, starts),
+        mean=np.add.reduceat(values, starts) / counts,
+    )
+
+
+def _draw_band(ax, time: np.ndarray, values: np.ndarray, max_points: int, label: str, style: dict) -> None:
+    """A signal that chatters sample to sample (e.g. the error on a quantised encoder): drawn as
+    its min/max band, pale, with the bucket mean as a line, so that overlaid controllers stay
+    apart. A series short enough to draw whole is drawn as a line."""
+    if values.size <= max_points:
+        ax.plot(time, values, label=label, **style)
+        return
+    summary = envelope(time, values, max_points)
+    ax.fill_between(summary.time, summary.low, summary.high, color=style["color"], alpha=0.22, linewidth=0,
+                    label=f"_{label} min/max")
+    ax.plot(summary.time, summary.mean, label=label, **style)
+
+
 # --------------------------------------------------------------------------------------------
 # Figure plumbing
 
@@ -338,6 +381,12 @@ def _one_reference(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
     return in_controller_order(trials)
 
 
+def _bucket_seconds(trials: Sequence[TrialSeries], max_points: int) -> float:
+    longest = max(trials, key=lambda t: t.time.size)
+    size = math.ceil(longest.time.size / max(1, max_points // 2))
+    return size * float(np.median(np.diff(longest.time)))
+
+
 def _pwm_limit(trials: Sequence[TrialSeries]) -> float | None:
     limits = {t.pwm_limit for t in trials if t.pwm_limit is not None}
     return limits.pop() if len(limits) == 1 else None
@@ -358,8 +407,8 @@ def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
         for trial, style in zip(trials, styles):
             t = trial.time
             (line,) = ax_q.plot(*decimate(t, np.degrees(trial.position), max_points), label=trial.label, **style)
-            ax_e.plot(*decimate(t, np.degrees(trial.error), max_points), label=trial.label, **style)
-            ax_u.plot(*decimate(t, trial.pwm, max_points), label=trial.label, **style)
+            _draw_band(ax_e, t, np.degrees(trial.error), max_points, trial.label, style)
+            _draw_band(ax_u, t, trial.pwm, max_points, trial.label, style)
             handles.append(line)
         first = trials[0]
         (ref_line,) = ax_q.plot(*decimate(first.time, np.degrees(first.reference), max_points),
@@ -377,8 +426,11 @@ def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
         ax_u.set_ylabel("PWM [-]")
         ax_u.set_xlabel("time $t$ [s]")
         ax_q.set_title("joint position and reference", loc="left")
-        ax_e.set_title("tracking error", loc="left")
-        ax_u.set_title("PWM command", loc="left")
+        banded = (": min/max band (pale) and mean over "
+                  f"{_bucket_seconds(trials, max_points) * 1e3:.0f} ms (line)"
+                  if max(t.time.size for t in trials) > max_points else "")
+        ax_e.set_title("tracking error" + banded, loc="left")
+        ax_u.set_title("PWM command" + banded, loc="left")
         ax_u.set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
         figure.suptitle(title)
         _figure_legend(figure, handles)
@@ -458,18 +510,26 @@ def weight_norm_figure(trials: Sequence[TrialSeries], path: str | Path, title: s
 
 @dataclass(frozen=True)
 class StepAnnotation:
-    """What the zoom shows for one controller: the per-step values of `metrics.step_response`."""
+    """What the zoom shows for one controller, from `metrics.step_response` on its whole trial:
+    the values of the step shown, and the trial's means over all steps (the table's numbers)."""
 
     label: str
-    overshoot_pct: float
-    settling_time_s: float  # NaN: did not settle before the next step
+    overshoot_pct: float  # this step [%]
+    settling_time_s: float  # this step [s]; NaN: did not settle before the next step
     peak_time_s: float  # where the overshoot peak is marked [s]
     peak_position_deg: float
+    mean_overshoot_pct: float  # over all steps of the trial, as in the table [%]
+    mean_settling_time_s: float  # over the steps that settled, as in the table [s]; NaN if none
+    unsettled_steps: int
 
     @property
     def text(self) -> str:
-        settling = "not settled" if math.isnan(self.settling_time_s) else f"{self.settling_time_s:.3f} s"
-        return f"{self.label}: overshoot {self.overshoot_pct:.2f} %, settling {settling}"
+        def settling(value: float) -> str:
+            return "not settled" if math.isnan(value) else f"{value:.3f} s"
+
+        unsettled = f", {self.unsettled_steps} unsettled" if self.unsettled_steps else ""
+        return (f"{self.label}: overshoot {self.overshoot_pct:.2f} %, settling {settling(self.settling_time_s)}\n"
+                f"    trial mean: {self.mean_overshoot_pct:.2f} %, {settling(self.mean_settling_time_s)}{unsettled}")
 
 
 @dataclass(frozen=True)
@@ -478,7 +538,7 @@ class StepZoom:
 
     step_index (0-based) of step_count; step_time_s t[k]; amplitude_deg A (signed);
     reference_before_deg / reference_after_deg; band_deg the half-width band_fraction·|A|;
-    window_s the x range drawn; annotations one per controller, in the trials' order.
+    window_s the x range drawn; annotations one per controller, in CONTROLLER_ORDER (others last).
     """
 
     reference_name: str
@@ -537,6 +597,9 @@ def step_zoom_data(square_trials: Sequence[TrialSeries], step_index: int = 1, *,
             settling_time_s=float(r.settling_time_s[index]),
             peak_time_s=float(trial.time[peak]),
             peak_position_deg=math.degrees(trial.position[peak]),
+            mean_overshoot_pct=r.mean_overshoot_pct,
+            mean_settling_time_s=r.mean_settling_time_s,
+            unsettled_steps=r.unsettled_count,
         ))
     return StepZoom(
         reference_name=first.reference_name, step_index=index, step_count=count, step_time_s=step_time,
@@ -602,8 +665,8 @@ def build_step_zoom_figure(square_trials: Sequence[TrialSeries], title: str, ste
             f"step {zoom.step_index + 1} of {zoom.step_count} at t = {zoom.step_time_s:g} s: "
             f"{zoom.reference_before_deg:+.1f}° → {zoom.reference_after_deg:+.1f}° "
             f"(A = {zoom.amplitude_deg:+.1f}°)", loc="left")
-        ax_d.set_title(f"around the new reference, band ±{100 * band_fraction:g} % of |A|; "
-                       "values for this step (the table averages over the steps)", loc="left")
+        ax_d.set_title(f"around the new reference, band ±{100 * band_fraction:g} % of |A|; legend: this step, "
+                       "and the mean over the trial's steps (the table)", loc="left")
         figure.suptitle(title)
         _figure_legend(figure, handles, ncols=2)
     return figure, zoom
@@ -634,27 +697,38 @@ def study_figures(trials: Sequence[TrialSeries], out_dir: str | Path, *, step_in
     """
     out_dir = Path(out_dir)
     groups = _group(trials)
-    written = []
+    jobs = []
     for name, group in groups.items():
-        labels = ", ".join(t.label for t in group)
-        written.append(reference_figure(
-            group, out_dir / f"reference_{_file_name(name)}.png",
-            f"{name} reference ({group[0].duration:g} s trial): {labels}", max_points=max_points))
+        labels = ", ".join(t.label for t in in_controller_order(group))
+        jobs.append((reference_figure, group, out_dir / f"reference_{_file_name(name)}.png",
+                     f"{name} reference ({group[0].duration:g} s trial): {labels}"))
     if any(_adaptive(t) for t in trials):
-        written.append(weight_norm_figure(
-            trials, out_dir / "weight_norm.png", "RBF weight norm ‖w‖ of each kernel, per reference",
-            max_points=max_points))
+        jobs.append((weight_norm_figure, trials, out_dir / "weight_norm.png",
+                     "RBF weight norm ‖w‖ of each kernel, per reference"))
     for name, group in groups.items():
         if group[0].shape != "square":
             continue
         if min(metrics.step_response(t.time, t.reference, t.position).step_count for t in group) == 0:
             continue
         zoom = step_zoom_data(group, step_index)
-        written.append(step_zoom_figure(
-            group, out_dir / f"step_zoom_{_file_name(name)}.png",
-            f"{name} reference: step {zoom.step_index + 1}, overshoot and settling into the "
-            f"±{100 * BAND_FRACTION:g} % band", step_index, max_points=max_points))
-    return written
+        jobs.append((functools.partial(step_zoom_figure, step_index=step_index), group,
+                     out_dir / f"step_zoom_{_file_name(name)}.png",
+                     f"{name} reference: step {zoom.step_index + 1}, overshoot and settling into the "
+                     f"±{100 * BAND_FRACTION:g} % band"))
+    jobs = [(function, group, path, title, max_points) for function, group, path, title in jobs]
+    # Rendering PNGs is most of the cost (about 0.4 s a figure) and the figures are independent:
+    # render them on every core. Forked workers start with matplotlib already imported; a process
+    # with other threads (a DDS participant, say) is not forked, since fork copies their locks.
+    workers = min(len(jobs), os.cpu_count() or 1)
+    if workers < 2 or threading.active_count() > 1:
+        return [_render(job) for job in jobs]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        return list(pool.map(_render, jobs))
+
+
+def _render(job) -> Path:
+    function, group, path, title, max_points = job
+    return function(group, path, title, max_points=max_points)
 
 
 FIGURE_CAPTIONS = {

@@ -144,6 +144,9 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
                         help="|PWM| at which the actuator saturates, for sat_frac (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=Path("metrics_out"),
                         help="folder for metrics.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--report", type=Path, default=None, metavar="DIR",
+                        help="also write report.md and report.html (tables, figures in DIR/figures, "
+                             "definitions, parameter files found beside the bags, versions) into DIR")
     parser.add_argument("--label", nargs="+", action="extend", default=None, metavar="LABEL",
                         help="row labels, one per BAG in order (default: the bag's folder or file name)")
     return parser.parse_args(argv)
@@ -190,7 +193,10 @@ def _columns(table: str) -> tuple[metrics.Column, ...]:
 def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[_Row]:
     rows = []
     for bag, label in zip(bags, labels):
-        series = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=METRIC_FIELDS)
+        # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
+        # still gets its figures, e from position − reference, no ‖w‖ line).
+        fields = None if args.report is not None else METRIC_FIELDS
+        series = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
         for file in series.truncated_files:
             print(f"metrics: warning: {file} ends early (was the recorder killed?); "
                   f"using the messages before the cut", file=sys.stderr)
@@ -237,10 +243,12 @@ def run(args: argparse.Namespace) -> int:
 
     sections = ["# Metrics of recorded bags\n"]
     csv_files = {}
+    table_sections = []
     for table, title, columns, table_rows in _tables(rows, args.baseline):
         print(metrics.format_text(table_rows, columns, title=title))
-        sections.append(metrics.format_markdown(table_rows, columns, title=title))
+        table_sections.append(metrics.format_markdown(table_rows, columns, title=title))
         csv_files[args.out / f"{table}.csv"] = metrics.format_csv(table_rows, columns)
+    sections += table_sections
     sections.append(metrics.definitions_markdown(pwm_limit=args.pwm_limit))
     sections.append(_bags_markdown(rows, args))
 
@@ -255,7 +263,33 @@ def run(args: argparse.Namespace) -> int:
         return 1
     for path in (markdown_path, *csv_files):
         print(f"wrote {path}", file=sys.stderr)
+    if args.report is not None:
+        try:
+            written = _write_report(rows, table_sections, args)
+        except OSError as error:
+            print(f"metrics: cannot write the report into {args.report}: {error.strerror or error}", file=sys.stderr)
+            return 1
+        for path in written:
+            print(f"wrote {path}", file=sys.stderr)
     return 0
+
+
+def _write_report(rows: Sequence[_Row], table_sections: Sequence[str], args: argparse.Namespace) -> list[Path]:
+    from . import figures, report  # matplotlib is imported only when a report is asked for
+
+    names = figures.name_trials([row.label for row in rows], [row.table for row in rows])
+    trial_series = figures.sort_trials([
+        figures.TrialSeries.from_controller_state(row.series, label, reference, row.table, pwm_limit=args.pwm_limit)
+        for row, (reference, label) in zip(rows, names)])
+    figure_paths = figures.study_figures(trial_series, args.report / "figures")
+    parameters = report.parameter_files_markdown(args.bags)
+    written = report.write_report(
+        args.report, tables_markdown="\n".join(table_sections),
+        definitions_markdown=metrics.definitions_markdown(pwm_limit=args.pwm_limit),
+        configuration_markdown=_bags_markdown(rows, args) + ("\n" + parameters if parameters else ""),
+        figures=figure_paths, title="Metrics of recorded bags",
+        sources=[f"{row.label}: {row.path}" for row in rows])
+    return [*figure_paths, *written]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

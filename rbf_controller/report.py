@@ -29,6 +29,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import yaml
+
 from .figures import figure_caption
 
 REPORT_MARKDOWN = "report.md"
@@ -110,28 +112,91 @@ def versions_markdown(command: Sequence[str] | None = None) -> str:
 # Parameter files beside bags
 
 
-def parameter_files_markdown(bags: Sequence[str | Path]) -> str:
-    """The parameter files the nodes ran with, for bags written by `experiment`, as YAML blocks.
+def _parameter_file(bag: Path) -> Path:
+    folder = bag.parent if bag.suffix in (".mcap", ".yaml") else bag
+    return folder.parent.parent / "params" / f"{folder.name}.yaml"
 
-    `experiment` writes <out>/bags/<trial>/ and <out>/params/<trial>.yaml; a bag without such a
-    file is listed as having none. Returns "" when no bag has one.
+
+def _flatten(tree: object, prefix: str = "") -> dict[str, object]:
+    if isinstance(tree, dict) and tree:
+        flat: dict[str, object] = {}
+        for key, value in tree.items():
+            flat.update(_flatten(value, f"{prefix}{key}/"))
+        return flat
+    return {prefix.rstrip("/"): tree}
+
+
+def _unflatten(flat: dict[str, object]) -> dict:
+    tree: dict = {}
+    for key, value in flat.items():
+        *parents, leaf = key.split("/")
+        node = tree
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = value
+    return tree
+
+
+def _cell(value: object) -> str:
+    text = yaml.safe_dump(value, default_flow_style=True).strip()
+    text = text[:-4].strip() if text.endswith("...") else text
+    return "`" + text.replace("|", "\\|") + "`"
+
+
+def parameter_files_markdown(bags: Sequence[str | Path]) -> str:
+    """The parameter files the nodes ran with, for bags written by `experiment`.
+
+    `experiment` writes <out>/bags/<trial>/ and <out>/params/<trial>.yaml. The values every file
+    shares are shown once, as YAML, and a table gives, per file, the values that differ (the
+    kernel, the reference, the bag's path...), so the section stays short and complete. Bags
+    without such a file are listed. Returns "" when no bag has one.
     """
-    blocks = []
+    found: dict[Path, dict] = {}
+    verbatim: list[Path] = []
     missing = []
     for bag in bags:
-        bag = Path(bag)
-        folder = bag.parent if bag.suffix in (".mcap", ".yaml") else bag
-        params = folder.parent.parent / "params" / f"{folder.name}.yaml"
-        if params.is_file():
-            blocks.append(f"`{params}`:\n\n```yaml\n{params.read_text().rstrip()}\n```\n")
-        else:
+        params = _parameter_file(Path(bag))
+        if not params.is_file():
             missing.append(str(bag))
-    if not blocks:
+            continue
+        try:
+            document = yaml.safe_load(params.read_text())
+        except yaml.YAMLError:
+            document = None
+        if isinstance(document, dict):
+            found[params] = _flatten(document)
+        else:
+            verbatim.append(params)
+    if not found and not verbatim:
         return ""
-    text = "## Parameter files of the nodes\n\n" + "\n".join(blocks)
+    lines = ["## Parameter files of the nodes", ""]
+    if found:
+        keys = list(dict.fromkeys(key for flat in found.values() for key in flat))
+        sentinel = object()
+        shared = {key: next(iter(found.values())).get(key, sentinel) for key in keys}
+        shared = {key: value for key, value in shared.items() if value is not sentinel and all(
+            flat.get(key, sentinel) == value for flat in found.values())}
+        differing = [key for key in keys if key not in shared]
+        lines += [f"{len(found)} file(s), in `{_common_folder(list(found))}`. Values shared by all of them:", "",
+                  "```yaml", yaml.safe_dump(_unflatten(shared), sort_keys=False).rstrip(), "```", ""]
+        if differing:
+            columns = [key.replace("/ros__parameters/", ".") for key in differing]
+            lines += ["Values that differ between the files:", "",
+                      "| File | " + " | ".join(f"`{c}`" for c in columns) + " |",
+                      "|:---|" + "|".join(":---" for _ in columns) + "|"]
+            for path, flat in found.items():
+                cells = [_cell(flat[key]) if key in flat else "—" for key in differing]
+                lines.append(f"| `{path.name}` | " + " | ".join(cells) + " |")
+            lines.append("")
+    for path in verbatim:
+        lines += [f"`{path}`:", "", "```yaml", path.read_text().rstrip(), "```", ""]
     if missing:
-        text += "\nNo parameter file found for: " + ", ".join(f"`{m}`" for m in missing) + "\n"
-    return text
+        lines.append("No parameter file found for: " + ", ".join(f"`{m}`" for m in missing))
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _common_folder(paths: Sequence[Path]) -> str:
+    return os.path.commonpath([str(p.parent) for p in paths])
 
 
 # --------------------------------------------------------------------------------------------
@@ -139,9 +204,9 @@ def parameter_files_markdown(bags: Sequence[str | Path]) -> str:
 
 
 def _section(markdown: str, heading: str) -> str:
-    """`markdown` under `## heading`, unless it starts with a heading of its own."""
+    """`markdown` under `## heading`, unless it starts with a section heading (# or ##) of its own."""
     text = markdown.strip("\n")
-    if re.match(r"#{1,6} ", text):
+    if re.match(r"#{1,2} ", text):
         return text + "\n"
     return f"## {heading}\n\n{text}\n"
 

@@ -50,6 +50,12 @@ def square_trials():
     return [TrialSeries.from_record(r) for r in simulate(study.trials(), study.plant, study.samples)]
 
 
+def trial_metrics(trial: TrialSeries) -> metrics.TrialMetrics:
+    """What the study's table is computed from (TrialRecord.metrics)."""
+    return metrics.trial_metrics(trial.time, trial.reference, trial.position, trial.pwm,
+                                 pwm_limit=trial.pwm_limit, with_steps=True)
+
+
 def of_reference(trials, name):
     return [t for t in trials if t.reference_name == name]
 
@@ -174,6 +180,14 @@ def test_step_zoom_draws_the_band_and_annotates_the_numbers_of_step_response(squ
         assert f"{expected.overshoot_pct[1]:.2f} %" in legend[0]
         if not math.isnan(expected.settling_time_s[1]):
             assert f"{expected.settling_time_s[1]:.3f} s" in legend[0]
+        # ... and the trial's means, the numbers of the square table.
+        table = trial_metrics(trial)
+        assert note.mean_overshoot_pct == table.steps.mean_overshoot_pct
+        assert note.unsettled_steps == table.steps.unsettled_count
+        assert f"trial mean: {table.steps.mean_overshoot_pct:.2f} %" in legend[0]
+        if not math.isnan(table.steps.mean_settling_time_s):
+            assert note.mean_settling_time_s == table.steps.mean_settling_time_s
+            assert f"{table.steps.mean_settling_time_s:.3f} s" in legend[0].split("trial mean")[1]
     # The window starts before the step and ends at or before the next step (the metric's window).
     start, end = zoom.window_s
     assert start < zoom.step_time_s < end <= first.time[-1]
@@ -227,10 +241,39 @@ def test_a_pwm_spike_is_still_drawn_in_a_long_trial():
     pwm[17777] = 0.9
     long = TrialSeries("gaussian", "sine", "sine", time, np.zeros(n), np.zeros(n), np.zeros(n), pwm,
                        weight_norm=np.zeros(n))
+    pwm_long = pwm.copy()
     figure = figures.build_reference_figure([long], "spike")
-    (line,) = [line for line in figure.axes[2].get_lines() if line.get_label() == "gaussian"]
+    ax_q, ax_e, ax_u = figure.axes
+    # The PWM chatters in a long trial, so it is drawn as its min/max band (which reaches the
+    # spike) around the bucket mean.
+    (band,) = ax_u.collections
+    vertices = np.concatenate([path.vertices for path in band.get_paths()])
+    assert vertices[:, 1].max() == 0.9 and vertices[:, 1].min() == 0.0
+    assert len(vertices) <= 2 * figures.DEFAULT_MAX_POINTS + 10
+    spike_time = vertices[np.argmax(vertices[:, 1]), 0]
+    assert abs(spike_time - time[17777]) < 0.05
+    (line,) = [line for line in ax_u.get_lines() if line.get_label() == "gaussian"]
     assert len(line.get_xdata()) <= figures.DEFAULT_MAX_POINTS
-    assert np.max(line.get_ydata()) == 0.9 and time[17777] in line.get_xdata()
+    # The position is drawn as a decimated line, which keeps the spike itself.
+    position = np.zeros(n)
+    position[4321] = -0.5
+    spiky = TrialSeries("gaussian", "sine", "sine", time, np.zeros(n), position, position, pwm_long)
+    (q_line,) = [line for line in figures.build_reference_figure([spiky], "q").axes[0].get_lines()
+                 if line.get_label() == "gaussian"]
+    assert len(q_line.get_xdata()) <= figures.DEFAULT_MAX_POINTS
+    assert np.min(q_line.get_ydata()) == np.degrees(-0.5) and time[4321] in q_line.get_xdata()
+
+
+def test_envelope_band_holds_every_sample_and_the_mean_is_the_bucket_mean():
+    rng = np.random.default_rng(5)
+    time = np.arange(31001) * 0.002
+    values = rng.normal(size=time.size)
+    summary = figures.envelope(time, values, 4000)
+    assert summary.low.size <= 2000
+    size = math.ceil(time.size / 2000)
+    assert summary.high.max() == values.max() and summary.low.min() == values.min()
+    np.testing.assert_allclose(summary.mean[0], values[:size].mean())
+    np.testing.assert_allclose(summary.mean[-1], values[(summary.mean.size - 1) * size:].mean())
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,3 +336,12 @@ def test_bag_labels_of_the_study_are_split_into_reference_and_controller():
         ("square", "a"), ("square", "square_imq")]
     assert figures.name_trials(["r1/square_imq", "r2/square_imq"], ["square", "square"]) == [
         ("square", "r1/square_imq"), ("square", "r2/square_imq")]
+
+
+def test_controllers_are_drawn_in_study_order_whatever_the_input_order(trials):
+    sine = of_reference(trials, "sine")[::-1]
+    figure = figures.build_reference_figure(sine, "sine")
+    assert [label for label in legend_labels(figure) if label in CONTROLLERS] == list(CONTROLLERS)
+    shuffled = sorted(trials, key=lambda t: (t.label, t.reference_name))
+    assert [(t.reference_name, t.label) for t in figures.sort_trials(shuffled)] == [
+        (r, k) for r in ("square", "triangle", "sine") for k in CONTROLLERS]

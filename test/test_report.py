@@ -53,7 +53,7 @@ def test_report_md_links_every_figure_that_exists_by_relative_path(study_run):
         assert not Path(link).is_absolute() and (out / link).is_file()
     assert "never_written" not in text
     assert text.startswith(f"# {TITLE}\n")
-    for heading in ("## Figures", "## Metric definitions", "## Configuration", "## Sources", "## Versions"):
+    for heading in ("## Results", "## Figures", "## Metric definitions", "## Configuration", "## Sources", "## Versions"):
         assert heading in text
     assert "`bags/square_none`" in text
 
@@ -139,12 +139,22 @@ key: <value>
     assert '<pre><code class="language-yaml">key: &lt;value&gt;</code></pre>' in page
 
 
-def test_parameter_files_beside_experiment_bags_are_embedded(tmp_path):
-    (tmp_path / "bags" / "sine_imq").mkdir(parents=True)
+def test_parameter_files_beside_experiment_bags_show_shared_values_once_and_the_differences(tmp_path):
+    for name, kernel in (("sine_imq", "imq"), ("sine_none", "none")):
+        (tmp_path / "bags" / name).mkdir(parents=True)
+        (tmp_path / "params").mkdir(exist_ok=True)
+        (tmp_path / "params" / f"{name}.yaml").write_text(
+            f"controller:\n  ros__parameters:\n    kernel: {kernel}\n    mu: 100.0\n    joints: [a]\n"
+            f"reference:\n  ros__parameters:\n    shape: sine\n")
     (tmp_path / "bags" / "other").mkdir()
-    (tmp_path / "params").mkdir()
-    (tmp_path / "params" / "sine_imq.yaml").write_text("controller:\n  ros__parameters:\n    kernel: imq\n")
-    text = report.parameter_files_markdown([tmp_path / "bags" / "sine_imq", tmp_path / "bags" / "other"])
-    assert "```yaml\ncontroller:\n  ros__parameters:\n    kernel: imq\n```" in text
+    bag_paths = [tmp_path / "bags" / name for name in ("sine_imq", "sine_none", "other")]
+    text = report.parameter_files_markdown(bag_paths)
+    shared = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    assert shared == ("controller:\n  ros__parameters:\n    mu: 100.0\n    joints:\n    - a\n"
+                      "reference:\n  ros__parameters:\n    shape: sine\n")
+    assert "| File | `controller.kernel` |" in text
+    assert "| `sine_imq.yaml` | `imq` |" in text and "| `sine_none.yaml` | `none` |" in text
     assert "No parameter file found for" in text and "other" in text
     assert report.parameter_files_markdown([tmp_path / "bags" / "other"]) == ""
+    page = report.markdown_to_html(text)
+    assert page.count("<table>") == 1 and "<pre><code" in page
