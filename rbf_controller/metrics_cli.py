@@ -18,7 +18,9 @@ Bad input gives one line `metrics: <reason>` on stderr and exit status 2. No ROS
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
+import re
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -28,6 +30,7 @@ import numpy as np
 
 from .bag_reader import CONTROLLER_STATE_TOPIC, BagError, ControllerStateSeries, read_controller_state
 from .core import metrics
+from .core.kernels import KERNEL_NAMES
 
 # The fields the metrics need, by name, out of the controller state.
 METRIC_FIELDS = ("stamp", "reference", "position", "pwm")
@@ -208,6 +211,24 @@ def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace
     return rows
 
 
+# Bags named as the study names them: <reference>_<kernel> (bags/sine_imq, ...).
+_STUDY_BAG = re.compile(r"^(?P<reference>square|triangle|sine)_(?P<kernel>" + "|".join(KERNEL_NAMES) + r")$")
+
+
+def _group_study_bags(rows: list[_Row]) -> list[_Row]:
+    """Bags of a study get one table per reference, a row per kernel (Imp against `none`).
+
+    Only when every label has the study's form, the pairs are distinct and the detected shape
+    agrees with the name (a square name on a square reference); otherwise rows stay as they are.
+    """
+    matches = [_STUDY_BAG.match(row.label) for row in rows]
+    if not all(matches) or len({m.groups() for m in matches}) != len(rows):
+        return rows
+    if any((m["reference"] == "square") != (row.table == "square") for row, m in zip(rows, matches)):
+        return rows
+    return [dataclasses.replace(row, label=m["kernel"], table=m["reference"]) for row, m in zip(rows, matches)]
+
+
 def _tables(rows: Sequence[_Row], requested_baseline: str | None):
     """Yield (table key, title, columns, table rows) for each kind of trial, in order of first row."""
     for table in dict.fromkeys(row.table for row in rows):
@@ -240,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
     if args.baseline is not None and args.baseline not in labels:
         raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
     rows = _score(args.bags, labels, args)
+    if not args.label and args.shape == "auto":
+        rows = _group_study_bags(rows)
 
     sections = ["# Metrics of recorded bags\n"]
     csv_files = {}

@@ -219,3 +219,22 @@ def test_the_offline_tools_load_no_ros():
             "print(ros); sys.exit(1 if ros else 0)\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_bags_named_as_the_study_names_them_give_one_table_per_reference(tmp_path, capsys):
+    """bags/<reference>_<kernel> of an `experiment` run: a table per reference, a row per kernel."""
+    paths = [_write(tmp_path, f"sine_{kernel}", bags.smooth_trial(3.0, error_scale=scale))
+             for kernel, scale in (("none", 1.0), ("imq", 0.5))]
+    paths += [_write(tmp_path, f"triangle_{kernel}", bags.smooth_trial(3.0, error_scale=scale))
+              for kernel, scale in (("none", 1.0), ("gaussian", 0.25))]
+    paths.append(_write(tmp_path, "square_none", bags.square_trial(6.0)))
+    out = tmp_path / "out"
+    code, stdout, stderr = _run([*paths, "--out", out], capsys)
+    assert code == 0, stderr
+    assert "sine reference" in stdout and "triangle reference" in stdout and "square reference" in stdout
+    sine = _read_csv(out / "sine.csv")
+    assert [row["controller"] for row in sine] == ["none", "imq"]
+    assert [float(row["imp_pct"]) for row in sine] == pytest.approx([0.0, 50.0])
+    triangle = _read_csv(out / "triangle.csv")
+    assert [float(row["imp_pct"]) for row in triangle] == pytest.approx([0.0, 75.0])
+    assert [row["controller"] for row in _read_csv(out / "square.csv")] == ["none"]
