@@ -226,7 +226,10 @@ def _group_study_bags(rows: list[_Row]) -> list[_Row]:
         return rows
     if any((m["reference"] == "square") != (row.table == "square") for row, m in zip(rows, matches)):
         return rows
-    return [dataclasses.replace(row, label=m["kernel"], table=m["reference"]) for row, m in zip(rows, matches)]
+    grouped = [dataclasses.replace(row, label=m["kernel"], table=m["reference"]) for row, m in zip(rows, matches)]
+    # the study's order, not the shell's alphabetical one
+    references, kernels = ("square", "triangle", "sine"), ("none", "gaussian", "laplacian", "imq")
+    return sorted(grouped, key=lambda row: (references.index(row.table), kernels.index(row.label)))
 
 
 def _tables(rows: Sequence[_Row], requested_baseline: str | None):
