@@ -79,6 +79,10 @@ class BagError(Exception):
     """A bag that cannot be read as asked; the message is one line and names the bag."""
 
 
+class NothingReadable(BagError):
+    """A bag whose files were all cut short before a single complete message (a crash at start)."""
+
+
 # --------------------------------------------------------------------------------------------
 # Which files make up a bag
 
@@ -296,6 +300,8 @@ class _FileScan:
     message_count: int = 0
     wanted_message_count: int = 0
     truncated: bool = False
+    lost_bytes: int = 0  # bytes after the last complete record of a truncated file
+    size: int = 0
 
     def topics(self) -> dict[str, str]:
         return {info.topic: info.schema_name for info in self.channels.values()}
@@ -455,6 +461,7 @@ class _Scanner:
         with stream:
             _read_magic(self.file, stream)
             size = stream.seek(0, 2)
+            self.scan.size = size
             position = stream.seek(len(MCAP_MAGIC))
             try:
                 while True:
@@ -462,11 +469,11 @@ class _Scanner:
                     # Every complete file has DataEnd before its summary and footer; a file that
                     # stops first, or inside a record, is one whose writer stopped early.
                     if len(head) < 9:
-                        self.scan.truncated = True
+                        self.scan.truncated, self.scan.lost_bytes = True, size - position
                         break
                     opcode, length = _RECORD_HEAD.unpack(head)
                     if position + 9 + length > size:
-                        self.scan.truncated = True
+                        self.scan.truncated, self.scan.lost_bytes = True, size - position
                         break
                     position += 9 + length
                     if opcode == _OP_CHUNK:
@@ -545,6 +552,7 @@ class ControllerStateSeries:
                       published: stamp [s], angles [rad], rates [rad/s], torque [N·m], pwm [-]
     files             the MCAP files read, in order
     truncated_files   the files that ended early and were read up to the cut
+    lost_bytes        per truncated file: (bytes after its last complete record, file size)
     """
 
     source: Path
@@ -555,6 +563,7 @@ class ControllerStateSeries:
     arrays: Mapping[str, np.ndarray]
     files: tuple[Path, ...]
     truncated_files: tuple[Path, ...] = ()
+    lost_bytes: Mapping[Path, tuple[int, int]] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -679,7 +688,7 @@ class _StateCollector:
             pending[matching] = False
         self.received += starts.size
 
-    def series(self, files: Sequence[Path], truncated: Sequence[Path]) -> ControllerStateSeries:
+    def series(self, files: Sequence[Path], truncated: Mapping[Path, tuple[int, int]]) -> ControllerStateSeries:
         assert self.fields is not None and self.joint is not None
         values = np.concatenate(self.blocks) if len(self.blocks) > 1 else self.blocks[0]
         stamps = values[:, 0]
@@ -701,6 +710,7 @@ class _StateCollector:
             arrays=MappingProxyType(arrays),
             files=tuple(files),
             truncated_files=tuple(truncated),
+            lost_bytes=MappingProxyType(dict(truncated)),
         )
 
 
@@ -736,7 +746,7 @@ def read_controller_state(
     collector = _StateCollector(source, topic, joint, wanted_fields)
     found_topics: dict[str, str] = {}
     total_messages = wanted_messages = 0
-    truncated = []
+    truncated: dict[Path, tuple[int, int]] = {}
     for file in files:
         scan = _Scanner(file, topic, collector.add_batch, partial(_check_state_channel, source)).run()
         for channel in scan.channels.values():
@@ -744,10 +754,12 @@ def read_controller_state(
         total_messages += scan.message_count
         wanted_messages += scan.wanted_message_count
         if scan.truncated:
-            truncated.append(file)
+            truncated[file] = (scan.lost_bytes, scan.size)
     if total_messages == 0:
-        cut = " (its files end early: was the recorder killed?)" if truncated else ""
-        raise BagError(f"{source}: empty bag: no messages in {len(files)} file(s){cut}")
+        if truncated:
+            raise NothingReadable(f"{source}: nothing readable: {len(truncated)} of {len(files)} file(s) end "
+                                  "before their first complete message (was the recorder killed at start?)")
+        raise BagError(f"{source}: empty bag: no messages in {len(files)} file(s)")
     if topic not in found_topics:
         similar = [name for name in found_topics if name.rsplit("/", 1)[-1] == topic.rsplit("/", 1)[-1]]
         hint = f" (did you mean --topic {similar[0]}?)" if similar else ""

@@ -12,7 +12,9 @@ square-wave trial (with overshoot, settling time and saturation) and any other a
 
 Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
 metric definitions and which bag each row came from) and one CSV per table at full precision.
-Bad input gives one line `metrics: <reason>` on stderr and exit status 2. No ROS needed.
+Bad input gives one line `metrics: <reason>` on stderr and exit status 2; a bag cut short before
+its first complete message (nothing readable) exit status 3. A bag cut short later is read up to
+the cut, with a warning saying how much was lost. No ROS needed.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag_reader import CONTROLLER_STATE_TOPIC, BagError, ControllerStateSeries, read_controller_state
+from .bag_reader import CONTROLLER_STATE_TOPIC, BagError, ControllerStateSeries, NothingReadable, read_controller_state
 from .core import metrics
 from .core.kernels import KERNEL_NAMES
 
@@ -39,6 +41,8 @@ SHAPES = ("auto", "square", "triangle", "sine")
 # changes are jumps. Sine and triangle references change at nearly every sample.
 SQUARE_MAX_CHANGE_FRACTION = 0.01
 DEFAULT_STEP_THRESHOLD = 1e-6  # [rad], the step threshold of metrics.step_response
+
+EXIT_NOTHING_READABLE = 3
 
 # One table per kind of trial; "smooth" is auto-detected sine or triangle (same columns).
 _TABLE_TITLES = {
@@ -200,9 +204,10 @@ def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace
         # still gets its figures, e from position − reference, no ‖w‖ line).
         fields = None if args.report is not None else METRIC_FIELDS
         series = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
-        for file in series.truncated_files:
-            print(f"metrics: warning: {file} ends early (was the recorder killed?); "
-                  f"using the messages before the cut", file=sys.stderr)
+        for file, (lost, size) in series.lost_bytes.items():
+            print(f"metrics: warning: {file} ends early (was the recorder killed?): read every complete "
+                  f"record, lost the last {lost} of {size} bytes ({100 * lost / size:.1f} %), "
+                  f"{len(series)} messages kept", file=sys.stderr)
         shape = args.shape
         if shape == "auto":
             shape = detect_shape(series["reference"])
@@ -322,6 +327,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_arguments(argv)
     try:
         return run(args)
+    except NothingReadable as error:
+        print(f"metrics: {error}", file=sys.stderr)
+        return EXIT_NOTHING_READABLE
     except (BagError, _UsageError) as error:
         print(f"metrics: {error}", file=sys.stderr)
         return 2

@@ -23,6 +23,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 
 from rbf_controller.bag_reader import (
     BagError,
+    NothingReadable,
     bag_files,
     decode_float64_multiarray,
     read_controller_state,
@@ -484,10 +485,20 @@ def test_a_file_cut_short_is_read_up_to_the_cut(tmp_path):
     cut.write_bytes(whole[: len(whole) * 2 // 3])
     series = read_controller_state(cut)
     assert series.truncated_files == (cut,)
+    lost, size = series.lost_bytes[cut]
+    assert size == len(whole) * 2 // 3 and 0 < lost < size  # the incomplete last record
     assert 0 < len(series) < rows.shape[0]
     for name, written in fields_of(rows).items():
         np.testing.assert_array_equal(series[name], written[: len(series)])
     assert topics(cut) == {STATE_TOPIC: STATE_TYPE, "/joint_pwm_cmd": STATE_TYPE, "/notes": "std_msgs/msg/String"}
+
+
+def test_a_file_cut_before_its_first_message_is_nothing_readable(tmp_path):
+    whole = write_state_mcap(tmp_path / "whole.mcap", as_rows([smooth_trial(4.0)])).read_bytes()
+    cut = tmp_path / "crashed_at_start.mcap"
+    cut.write_bytes(whole[:200])  # magic, header, a schema or two: no complete chunk
+    with pytest.raises(NothingReadable, match="nothing readable"):
+        read_controller_state(cut)
 
 
 def _one_line_bag_error(path, **options) -> str:

@@ -238,3 +238,15 @@ def test_bags_named_as_the_study_names_them_give_one_table_per_reference(tmp_pat
     triangle = _read_csv(out / "triangle.csv")
     assert [float(row["imp_pct"]) for row in triangle] == pytest.approx([0.0, 75.0])
     assert [row["controller"] for row in _read_csv(out / "square.csv")] == ["none"]
+
+
+def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_path, capsys):
+    whole = bags.write_state_mcap(tmp_path / "whole.mcap", bags.as_rows([bags.smooth_trial(4.0)])).read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])
+    code, stdout, stderr = _run([cut, "--out", tmp_path / "out"], capsys)
+    assert code == 0 and "ends early" in stderr and "bytes" in stderr and "messages kept" in stderr
+    dead = tmp_path / "dead.mcap"
+    dead.write_bytes(whole[:200])
+    code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
+    assert code == 3 and stderr.count("\n") == 1 and "nothing readable" in stderr
