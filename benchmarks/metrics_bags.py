@@ -1,0 +1,142 @@
+"""Benchmark: `metrics` on the 12 bags of a study, and on a one-hour bag.
+
+    .venv/bin/python benchmarks/metrics_bags.py                          # synthetic study-sized bags
+    .venv/bin/python benchmarks/metrics_bags.py --bags results/nodes/bags # the bags `experiment` wrote
+
+Prints, asserting nothing:
+- decoding speed of the bag reader (controller_state messages/s, in this process);
+- wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
+  included); target: under 10 s;
+- peak resident memory of `metrics` on a one-hour bag (1.8 million controller_state messages);
+  target: under 1 GiB.
+
+Synthetic bags are written with the package's BagWriter, as the recorder writes them: one
+serialised Float64MultiArray is used as a template and only its 12 doubles change per message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from rbf_controller.bag_reader import read_controller_state  # noqa: E402
+from rbf_controller.bag_writer import BagWriter  # noqa: E402
+from rbf_controller.controller_node import STATE_FIELDS  # noqa: E402
+from rbf_controller.study import StudyConfig, simulate  # noqa: E402
+
+STATE_TYPE = "std_msgs/msg/Float64MultiArray"
+QOS = "- history: keep_last\n  depth: 10\n  reliability: reliable\n  durability: volatile\n"
+
+
+def state_template() -> bytes:
+    """CDR of a controller_state message (one joint) up to its data: the 12 doubles are appended."""
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    message = Float64MultiArray()
+    message.layout.dim = [MultiArrayDimension(label="shoulder_joint", size=1, stride=len(STATE_FIELDS)),
+                          MultiArrayDimension(label=",".join(STATE_FIELDS), size=len(STATE_FIELDS),
+                                              stride=len(STATE_FIELDS))]
+    message.data = [0.0] * len(STATE_FIELDS)
+    return bytes(serialize_message(message))[: -8 * len(STATE_FIELDS)]
+
+
+def write_state_bag(folder: Path, rows: np.ndarray, repeat: int = 1) -> int:
+    """A bag of `rows` (N, 12) controller_state messages, repeated `repeat` times; returns the count."""
+    prefix = state_template()
+    stamps = rows[:, 0].copy()
+    duration = stamps[-1] - stamps[0] + (stamps[1] - stamps[0])
+    with BagWriter(folder, compression="zstd") as bag:
+        channel = bag.add_topic("/controller_state", STATE_TYPE, QOS)
+        count = 0
+        for block in range(repeat):
+            shifted = rows.copy()
+            shifted[:, 0] = stamps + block * duration
+            payloads = [prefix + row.tobytes() for row in shifted]
+            for stamp, payload in zip(shifted[:, 0], payloads):
+                time_ns = int(round(stamp * 1e9))
+                bag.write(channel, payload, time_ns, time_ns)
+                count += 1
+    return count
+
+
+def synthetic_bags(out: Path) -> list[Path]:
+    """The 12 trials of the study, simulated offline and written as recorder-like bags."""
+    study = StudyConfig.from_file(REPO / "config" / "study.yaml")
+    trials = study.trials()
+    bags = []
+    for trial, record in zip(trials, simulate(trials, study.plant, study.samples)):
+        rows = np.column_stack([record.time, record.reference, np.zeros_like(record.time), record.position,
+                                record.velocity, record.error, np.zeros_like(record.time), record.combined_error,
+                                record.disturbance_estimate, record.weight_norm, record.torque, record.pwm])
+        write_state_bag(out / trial.name, rows)
+        bags.append(out / trial.name)
+    return bags
+
+
+def timed_metrics(arguments: list[str]) -> tuple[float, float]:
+    """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
+    code = ("import resource, sys\nfrom rbf_controller.metrics_cli import main\n"
+            f"code = main({arguments!r})\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(code)\n")
+    started = time.perf_counter()
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                            env=os.environ.copy())
+    wall = time.perf_counter() - started
+    if result.returncode != 0:
+        raise SystemExit(f"metrics failed: {result.stderr}")
+    return wall, int(result.stderr.strip().splitlines()[-1]) / 1024
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--bags", type=Path, help="folder of study bags (default: write synthetic ones)")
+    parser.add_argument("--hours", type=float, default=1.0, help="length of the long bag [h] (default 1)")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as scratch:
+        scratch = Path(scratch)
+        if args.bags:
+            bags = sorted(p for p in args.bags.iterdir() if p.is_dir())
+        else:
+            started = time.perf_counter()
+            bags = synthetic_bags(scratch / "bags")
+            print(f"wrote 12 synthetic study bags in {time.perf_counter() - started:.1f} s")
+
+        started = time.perf_counter()
+        count = sum(len(read_controller_state(bag, fields=("stamp", "reference", "position", "pwm"))) for bag in bags)
+        seconds = time.perf_counter() - started
+        print(f"bag reader: {count:,} controller_state messages in {seconds:.2f} s = {count / seconds:,.0f} msg/s "
+              "(4 fields kept; mcap-ros2-support's decoder: ~39,000/s, rosbags: ~137,000/s here)")
+
+        tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
+        report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),
+                                                                 "--report", str(scratch / "report")])
+        print(f"metrics on the {len(bags)} bags, tables only: {tables:.2f} s; with the report and figures: "
+              f"{report:.2f} s (target < 10 s); peak memory {memory:.0f} MiB")
+
+        one_trial = read_controller_state(bags[0])
+        rows = np.column_stack([one_trial[name] for name in STATE_FIELDS])
+        repeat = max(1, int(round(args.hours * 3600 / (len(rows) * 0.002))))
+        started = time.perf_counter()
+        long_bag = scratch / "one_hour"
+        messages = write_state_bag(long_bag, rows, repeat)
+        size = sum(f.stat().st_size for f in long_bag.glob("*.mcap"))
+        print(f"long bag: {messages:,} messages ({messages * 0.002 / 3600:.2f} h at 500 Hz, "
+              f"{size / 2**20:.0f} MiB) written in {time.perf_counter() - started:.1f} s")
+        wall, memory = timed_metrics([str(long_bag), "--out", str(scratch / "long")])
+        print(f"metrics on the long bag: {wall:.1f} s, {messages / wall:,.0f} msg/s, "
+              f"peak resident memory {memory:.0f} MiB (target < 1024 MiB)")
+
+
+if __name__ == "__main__":
+    main()
