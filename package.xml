@@ -21,9 +21,14 @@
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- bag writing and reading: the `mcap` library from PyPI (requirements.txt installs it) -->
+  <exec_depend>python3-mcap</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <!-- the tests check the decoder against mcap-ros2-support's (PyPI) -->
+  <test_depend>python3-mcap-ros2-support</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

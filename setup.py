@@ -13,7 +13,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
     ],
-    install_requires=["setuptools", "numpy", "PyYAML"],
+    install_requires=["setuptools", "numpy", "PyYAML", "mcap", "matplotlib"],
     zip_safe=True,
     maintainer="rbf_controller maintainers",
     maintainer_email="rbf_controller@example.com",
