@@ -9,8 +9,8 @@ Topics (all relative, so namespaces and remapping work):
   (parameter `joints`), so a driver publishing more joints works unchanged;
 - subscribes `reference` (trajectory_msgs/JointTrajectory, latched QoS accepted): a one-point
   message is a setpoint used as is; a longer one is a trajectory sampled at the control time
-  τ = t − t0, where t0 is header.stamp, or the time of receipt when the stamp is zero (as
-  ros2_controllers' trajectory controller does). Between points the last point at or before τ
+  τ = t − t0, where t0 is header.stamp, or, when the stamp is zero, the control time of the
+  first step that uses it (the trajectory starts when control does). Between points the last point at or before τ
   is held; after the last point its position is held at rest;
 - publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
   order, in [-pwm_limit, pwm_limit];
@@ -106,7 +106,7 @@ class ControllerNode(Node):
         self._selector = JointSelector(self.config.joints)
         self._reference_selector = JointSelector(self.config.joints)
         self._trajectory: SampledTrajectory | None = None
-        self._trajectory_start_ns = 0
+        self._trajectory_start_ns: int | None = None
         self._latest_state: JointState | None = None
         self._latest_state_received_ns: int | None = None
         self._latest_state_received_steady_ns = 0
@@ -228,7 +228,9 @@ class ControllerNode(Node):
             self.get_logger().warning(f"reference refused, keeping the previous one: {rejection}")
             return
         stamp = time_ns(message.header.stamp)
-        self._trajectory_start_ns = stamp if stamp else self.get_clock().now().nanoseconds
+        # Zero stamp: the trajectory starts at the first control step that uses it, so a run
+        # whose clock starts with its first sample (lock-step) or late (a slow start) begins at τ = 0.
+        self._trajectory_start_ns = stamp or None
         self._trajectory = trajectory
         self.get_logger().info(f"new reference: {len(trajectory)} point(s)")
         # A state that arrived before any reference has not been answered yet: answer it now, so
@@ -269,6 +271,8 @@ class ControllerNode(Node):
             self.counters.bump(f"rejected_state_{rejection.reason}")
             self._publish_zero()
             return
+        if self._trajectory_start_ns is None:
+            self._trajectory_start_ns = control_ns
         q_ref, qd_ref, qdd_ref = self._trajectory.at(control_ns - self._trajectory_start_ns)
         self.weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref)
         self._command_values[:] = out.pwm

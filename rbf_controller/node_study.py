@@ -78,6 +78,7 @@ def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool
         "plant": {"ros__parameters": {
             **vars(study.plant), "lockstep": not realtime, "duration": study.duration,
             "command_joints": list(trial.controller.joints),
+            "wait_for_controller": True,  # real time: the trial starts when the controller listens
         }},
         "reference": {"ros__parameters": {
             "shape": reference.shape, "amplitude": reference.amplitude, "period": reference.period,

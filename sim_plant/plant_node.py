@@ -68,6 +68,8 @@ NODE_DEFAULTS = {
     "clock_period": (0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of this; "
                            "every node on sim time pays for each /clock message, the JointState stamps "
                            "carry every sample anyway"),
+    "wait_for_controller": (False, "real time: start the 500 Hz loop only once a controller listens and commands "
+                                   "(lock-step always does)"),
     "expected_state_subscribers": (1, "lock-step: start once joint_states has this many subscribers "
                                       "(the controller, plus a recorder that must not miss the start)"),
 }
@@ -128,13 +130,16 @@ class PlantNode(Node):
         self._command_sub = self.create_subscription(
             Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options["command_reliability"]),
             event_callbacks=QUIET_SUBSCRIPTION)
+        # Lock-step always waits for its controller; real time only when asked (a trial must not
+        # run its first seconds before the controller has discovered the plant).
+        self._started = not (self.lockstep or options["wait_for_controller"])
+        self._ready_since: int | None = None
         if self.lockstep:
             self._clock_pub = self.create_publisher(ClockMessage, "/clock", 10, **quiet)
             self._clock_message = ClockMessage()
-            self._started = False
             self._last_progress_ns = 0
             self._next_clock_ns = 0
-            self.create_timer(0.05, self._lockstep_housekeeping, clock=self._wall)
+        self.create_timer(0.05, self._housekeeping, clock=self._wall)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
         self.get_logger().info(f"simulating {self.config.joint_name} "
                                f"({'lock-step' if self.lockstep else 'real time'}, {1 / self.config.sample_period:g} Hz)")
@@ -197,6 +202,8 @@ class PlantNode(Node):
         self._state_published_ns = self._wall.now().nanoseconds
 
     def _realtime_tick(self) -> None:
+        if not self._started:
+            return
         now = self._wall.now().nanoseconds
         if self.step_count and self._command_received_ns is not None:
             if self._command_received_ns <= self._state_published_ns:
@@ -213,21 +220,23 @@ class PlantNode(Node):
         if self.max_steps is not None and self.step_count > self.max_steps:
             self.done = True
 
-    def _lockstep_housekeeping(self) -> None:
+    def _housekeeping(self) -> None:
         now = self._wall.now().nanoseconds
         if not self._started:
             if (self._state_pub.get_subscription_count() < self.expected_state_subscribers
                     or self._command_sub.get_publisher_count() == 0):
                 self._ready_since = None
                 return
-            if getattr(self, "_ready_since", None) is None:
+            if self._ready_since is None:
                 self._ready_since = now
             if (now - self._ready_since) * 1e-9 < self.startup_delay:
                 return
             self._started = True
-            self.get_logger().info("controller found: starting lock-step simulation")
-            self._publish_state()
-        elif self.resend_timeout and not self.done and (now - self._last_progress_ns) * 1e-9 > self.resend_timeout:
+            self.get_logger().info(f"controller found: starting {'lock-step' if self.lockstep else 'real-time'} "
+                                   "simulation")
+            if self.lockstep:
+                self._publish_state()
+        elif self.lockstep and self.resend_timeout and not self.done and (now - self._last_progress_ns) * 1e-9 > self.resend_timeout:
             self.counters["resends"] += 1
             self._publish_state()
 

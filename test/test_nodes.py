@@ -172,3 +172,18 @@ def test_a_kernel_change_takes_effect_at_the_next_step_and_resets_the_weights(ru
     (result,) = driver.set(mu=1e-3)  # a smaller bound scales the weights into it, keeps them
     assert result.successful
     assert 0.0 < driver.step()["weight_norm"] <= 1e-3
+
+
+def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(tmp_path):
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["gaussian"], ["sine"], duration=3.0)
+    trial = study.trials()[0]
+    result = run_trial(study, trial, tmp_path, domain_id=36, realtime=True)
+    recorded = read_controller_state(result.bag)
+    # the plant waited for the controller, so no sample of the trial was lost to discovery
+    assert len(recorded) >= 0.98 * study.samples
+    span = recorded["stamp"][-1] - recorded["stamp"][0]
+    assert span == pytest.approx(study.duration, abs=0.05)
+    offline = simulate([trial], study.plant, study.samples)[0]
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    # wall-clock timing moves the numbers a little, not the behaviour
+    assert rms(recorded["error"]) == pytest.approx(rms(offline.error), rel=0.2)
