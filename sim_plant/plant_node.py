@@ -14,7 +14,9 @@ period holding the latest command, then the new state is published. A command co
 when it arrived after the previous state was published, i.e. within its 2 ms slot. A command
 older than `command_timeout` is replaced by zero torque, as a real driver stops a joint whose
 controller went silent. An invalid command (wrong length, non-finite) is counted and replaced by
-zero torque.
+zero torque. With `wait_for_controller` the loop starts only once a controller subscribes and
+publishes commands (the study's real-time trials use it, so no sample of a trial is lost to
+discovery, which took up to 2 s here).
 
 Lock-step: the plant is the clock. It publishes `/clock` and the state at t = 0, then for every
 command it receives advances exactly one sample period with it and publishes the state, stamped
