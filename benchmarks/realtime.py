@@ -37,7 +37,6 @@ import contextlib
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -48,11 +47,11 @@ import numpy as np
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from rbf_controller.node_study import executable  # noqa: E402
+from rbf_controller.node_study import STOP_TIMEOUT, executable  # noqa: E402
+from rbf_controller.node_study import stop as stop_process  # noqa: E402
 
 PERIOD_NS = 2_000_000  # the control period, 500 Hz
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-STOP_TIMEOUT = 20.0  # [s]
 
 
 
@@ -172,18 +171,6 @@ def start(name: str, arguments: list[str], env: dict, logs: Path) -> tuple[subpr
     return process, log_path
 
 
-def stop(process: subprocess.Popen) -> int | str:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            return f"killed after {STOP_TIMEOUT:g} s"
-    return process.returncode
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=60.0, help="measurement window [s] (default 60)")
@@ -265,7 +252,8 @@ def main() -> None:
         codes = {}
         for name in ("reference", "controller", "plant", "recorder"):
             if name in processes:
-                codes[name] = stop(processes[name][0])
+                code = stop_process(processes[name][0])
+                codes[name] = f"killed after {STOP_TIMEOUT:g} s" if code is None else code
         monitor.close()
 
     states = monitor.arrays("joint_states", window_start, window_end)

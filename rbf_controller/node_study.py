@@ -105,15 +105,16 @@ def _wait_for_line(log_path: Path, text: str, process: subprocess.Popen, timeout
         time.sleep(0.05)
 
 
-def _stop(process: subprocess.Popen, name: str) -> int:
+def stop(process: subprocess.Popen, timeout: float = STOP_TIMEOUT) -> int | None:
+    """SIGINT `process` and wait for it; its exit code, or None if it had to be killed."""
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
         try:
-            process.wait(STOP_TIMEOUT)
+            process.wait(timeout)
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
-            raise TrialFailed(f"{name} did not stop within {STOP_TIMEOUT:g} s of SIGINT") from None
+            return None
     return process.returncode
 
 
@@ -159,7 +160,9 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
             raise TrialFailed(f"trial {trial.name}: plant exited with code {plant.returncode} (see {logs_dir})")
         wall = time.perf_counter() - started
         for name in ("controller", "reference", "recorder"):
-            code = _stop(processes[name], name)
+            code = stop(processes[name])
+            if code is None:
+                raise TrialFailed(f"trial {trial.name}: {name} did not stop within {STOP_TIMEOUT:g} s of SIGINT")
             if code != 0:
                 raise TrialFailed(f"trial {trial.name}: {name} exited with code {code} (see {logs_dir})")
     finally:

@@ -11,12 +11,16 @@ PURE_MODULES = [
     "rbf_controller.core.model", "rbf_controller.core.trajectories", "rbf_controller.core.metrics",
     "rbf_controller.core.config", "rbf_controller.core.validation", "rbf_controller.core.params_file",
     "sim_plant.joint", "rbf_controller.study", "rbf_controller.experiment",
+    # the offline bag tools and the report: they run where no ROS is installed
+    "rbf_controller.bag_writer", "rbf_controller.bag_reader", "rbf_controller.metrics_cli",
+    "rbf_controller.figures", "rbf_controller.report",
 ]
+ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
 
 def test_importing_the_core_loads_no_rclpy():
     code = "import sys\n" + "".join(f"import {m}\n" for m in PURE_MODULES) + (
-        "ros = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces', 'sensor_msgs'))\n"
+        f"ros = sorted(m for m in sys.modules if m.split('.')[0] in {ROS_PACKAGES!r})\n"
         "print(ros)\nsys.exit(1 if ros else 0)\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr

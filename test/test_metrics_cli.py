@@ -213,13 +213,6 @@ def test_the_installed_executable_writes_the_tables(tmp_path):
     assert written == ["metrics.md", "smooth.csv", "square.csv"]
 
 
-def test_the_offline_tools_load_no_ros():
-    code = ("import sys, rbf_controller.bag_reader, rbf_controller.metrics_cli\n"
-            "ros = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rosbag2_py'))\n"
-            "print(ros); sys.exit(1 if ros else 0)\n")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stdout + result.stderr
-
 
 def test_bags_named_as_the_study_names_them_give_one_table_per_reference(tmp_path, capsys):
     """bags/<reference>_<kernel> of an `experiment` run: a table per reference, a row per kernel."""

@@ -240,13 +240,6 @@ RELIABLE_VOLATILE = serialize_offered_qos_profiles([QosOffer(reliability="reliab
 # Bag writer: format (no DDS)
 
 
-def test_bag_writer_loads_no_ros_module():
-    code = ("import sys\nimport rbf_controller.bag_writer\n"
-            "ros = sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces', 'rosidl_parser'))\n"
-            "print(ros)\nsys.exit(1 if ros else 0)\n")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stdout + result.stderr
-
 
 def test_definition_text_is_byte_for_byte_what_rosbag2_writes(tmp_path):
     """Rebuild test_msgs/msg/Arrays from its .msg files and compare with the schema rosbag2's C++
