@@ -10,7 +10,11 @@ and takes `joint_pwm_cmd` (std_msgs/Float64MultiArray), one duty cycle per joint
 `command_joints`, in that order.
 
 Real time: a timer on the wall clock at 1 / sample_period; at each tick the joint advances one
-period holding the latest command, then the new state is published. A command counts as on time
+period holding the latest command, then the new state is published, stamped with its sample time
+(start + k · sample_period). The joint keeps time with the wall clock: when the loop falls behind
+(a stalled machine), the next tick advances it through every period that passed and publishes
+the latest state only, as a real joint keeps moving while its driver is late; the skipped samples
+are counted as `lost_samples` in diagnostics, and the trial still ends `duration` after it began. A command counts as on time
 when it arrived after the previous state was published, i.e. within its 2 ms slot. A command
 older than `command_timeout` is replaced by zero torque, as a real driver stops a joint whose
 controller went silent. An invalid command (wrong length, non-finite) is counted and replaced by
@@ -113,12 +117,14 @@ class PlantNode(Node):
         self.max_steps = int(round(self.duration / self.config.sample_period)) if self.duration else None
         self.done = False
         self.counters = {"commands": 0, "invalid_commands": 0, "on_time": 0, "missed_slot": 0,
-                         "command_timeouts": 0, "resends": 0}
+                         "command_timeouts": 0, "resends": 0, "lost_samples": 0}
 
         self._pwm = np.zeros(1)
         self._command_received_ns: int | None = None
         self._state_published_ns = 0
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self._period_ns = int(round(self.config.sample_period * 1e9))
+        self._realtime_origin: tuple[int, int] | None = None  # (steady, ROS) time of sample 0 [ns]
 
         self._message = JointState()
         self._message.name = list(options["published_joints"])
@@ -187,8 +193,9 @@ class PlantNode(Node):
             return
         self._publish_state()
 
-    def _publish_state(self) -> None:
-        stamp_ns = self.sim_time_ns if self.lockstep else self.get_clock().now().nanoseconds
+    def _publish_state(self, stamp_ns: int | None = None) -> None:
+        """Publish the state, stamped `stamp_ns` (default: the simulated time, in lock-step)."""
+        stamp_ns = self.sim_time_ns if stamp_ns is None else stamp_ns
         if self.lockstep:
             if self.clock_period_ns <= 0 or stamp_ns >= self._next_clock_ns:
                 set_time(self._clock_message.clock, stamp_ns)
@@ -207,6 +214,18 @@ class PlantNode(Node):
         if not self._started:
             return
         now = self._wall.now().nanoseconds
+        if self._realtime_origin is None:
+            self._realtime_origin = (now, self.get_clock().now().nanoseconds)
+        # The joint keeps time with the wall clock, as a real one does: the sample due is the
+        # number of periods since the start (rounded, so wake-up jitter does not skip one). A
+        # late tick advances the joint through every period that passed, holding the command,
+        # and publishes one state; a catch-up call for a sample already published does nothing.
+        wall_origin, ros_origin = self._realtime_origin
+        due = round((now - wall_origin) / self._period_ns)
+        if self.max_steps is not None:
+            due = min(due, self.max_steps)
+        if self.step_count and due < self.step_count:
+            return
         if self.step_count and self._command_received_ns is not None:
             if self._command_received_ns <= self._state_published_ns:
                 self.counters["missed_slot"] += 1
@@ -216,9 +235,12 @@ class PlantNode(Node):
                 self.get_logger().warning("no command within command_timeout: zero torque")
             self._pwm[0] = 0.0
         if self.step_count:
-            self.state = self.joint.step(self.state, self._pwm)
+            self.counters["lost_samples"] += due - self.step_count
+            for _ in range(due - self.step_count + 1):
+                self.state = self.joint.step(self.state, self._pwm)
+            self.step_count = due
+        self._publish_state(ros_origin + self.step_count * self._period_ns)
         self.step_count += 1
-        self._publish_state()
         if self.max_steps is not None and self.step_count > self.max_steps:
             self.done = True
 

@@ -492,6 +492,34 @@ def test_plant_refuses_invalid_commands_with_zero_torque_and_counts_them(tmp_pat
         assert plant.wait() == 0, describe(plant)
 
 
+def test_a_stalled_real_time_plant_keeps_time_with_the_wall_clock(tmp_path):
+    """A plant process stopped for 0.3 s (a stalled machine) resumes on the wall clock: the next
+    state is stamped one stall later, on the 2 ms sample grid, and the skipped samples are counted."""
+    JointState, _, _, DiagnosticArray = ros_types()
+    domain = 12
+    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant:
+        states = probe.record(JointState, "joint_states")
+        diagnostics = probe.record(DiagnosticArray, "/diagnostics")
+        wait_until(lambda: len(states) >= 100, 10.0, "joint_states from the plant", lambda: describe(plant))
+        plant.signal(signal.SIGSTOP)
+        stalled = time.monotonic()
+        time.sleep(0.3)
+        plant.signal(signal.SIGCONT)
+        wait_until(lambda: len(states.since(stalled + 0.4)) >= 100, 10.0, "joint_states after the stall",
+                   lambda: describe(plant))
+        stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in states.messages()])
+        gaps = np.diff(stamps)
+        assert np.all(gaps > 0), "stamps must increase"
+        assert np.all(gaps % 2_000_000 == 0), "every stamp is a sample time: start + k · 2 ms"
+        assert gaps.max() >= 290_000_000, f"largest stamp gap {gaps.max() * 1e-6:.1f} ms after a 300 ms stall"
+        status = wait_for_status(diagnostics, PLANT_STATUS, lambda s: counter(s, "lost_samples") >= 140,
+                                 timeout=3.0, what="plant diagnostics counting the skipped samples",
+                                 since=time.monotonic(), details=lambda: describe(plant))
+        print(f"stall of 300 ms: largest stamp gap {gaps.max() * 1e-6:.1f} ms; plant diagnostics {key_values(status)}")
+        plant.signal(signal.SIGINT)
+        assert plant.wait() == 0, describe(plant)
+
+
 # -- 7. refused references ---------------------------------------------------------------------------
 
 def test_refused_references_keep_the_previous_one(bench_factory):

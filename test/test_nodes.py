@@ -179,10 +179,12 @@ def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(
     trial = study.trials()[0]
     result = run_trial(study, trial, tmp_path, domain_id=36, realtime=True)
     recorded = read_controller_state(result.bag)
-    # the plant waited for the controller, so no sample of the trial was lost to discovery
-    assert len(recorded) >= 0.98 * study.samples
+    # States are stamped with their sample time, so a span of the whole duration means the
+    # controller answered the first sample (the plant waited for it: nothing lost to discovery)
+    # and the last, even if a stalled machine made the plant skip samples in between.
     span = recorded["stamp"][-1] - recorded["stamp"][0]
-    assert span == pytest.approx(study.duration, abs=0.05)
+    assert span == pytest.approx(study.duration, abs=0.01)
+    assert len(recorded) >= 0.5 * study.samples  # a loaded machine skips samples; most remain
     offline = simulate([trial], study.plant, study.samples)[0]
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
     # wall-clock timing moves the numbers a little, not the behaviour
