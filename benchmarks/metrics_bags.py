@@ -31,7 +31,7 @@ sys.path.insert(0, str(REPO))
 
 from rbf_controller.bag_reader import read_controller_state  # noqa: E402
 from rbf_controller.bag_writer import BagWriter  # noqa: E402
-from rbf_controller.controller_node import STATE_FIELDS  # noqa: E402
+from rbf_controller.state_layout import STATE_FIELDS  # noqa: E402
 from rbf_controller.study import StudyConfig, simulate  # noqa: E402
 
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"

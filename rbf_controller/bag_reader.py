@@ -12,14 +12,9 @@ Chunks may be compressed with zstd or lz4, or not at all. A file that ends early
 was killed mid-write has no footer and may have a partial last record) is read up to the cut and
 reported in `ControllerStateSeries.truncated_files`.
 
-The controller state (`/controller_state`, std_msgs/msg/Float64MultiArray, one message per
-control step) is laid out as
-
-    layout.dim[0]: label = comma-separated joint names, size = n joints, stride = n·F
-    layout.dim[1]: label = comma-separated field names, size = F, stride = F
-    data[data_offset + dim[1].stride·i + j] = field j of joint i
-
-and fields are looked up by name, never by position, so fields can be added later.
+The controller state (`/controller_state`, std_msgs/msg/Float64MultiArray) has the layout of
+`state_layout`: one control step per message, or B steps per message under an outer `sample`
+dimension; fields are looked up by name, never by position, so fields can be added later.
 
 Why the records and the CDR are decoded here by hand: the mcap readers and mcap_ros2's generic
 decoder build Python objects per message and per index entry, about 20,000 decoded messages/s
@@ -48,6 +43,8 @@ import numpy as np
 import yaml
 from mcap.reader import make_reader
 
+from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
+
 try:  # The same optional codecs the mcap library itself uses for chunk compression.
     import zstandard
 except ImportError:  # pragma: no cover - both are installed by requirements.txt via mcap
@@ -60,7 +57,6 @@ except ImportError:  # pragma: no cover
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 CONTROLLER_STATE_TOPIC = "/controller_state"
 CONTROLLER_STATE_TYPE = "std_msgs/msg/Float64MultiArray"
-STAMP_FIELD = "stamp"
 
 # Record opcodes of the MCAP spec used here.
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
@@ -596,8 +592,9 @@ class ControllerStateSeries:
 class _StateColumns:
     """How to pull the kept fields of one joint out of messages with one CDR layout."""
 
-    byte_offsets: np.ndarray  # (K,) offset of each kept field from the payload start [bytes]
+    byte_offsets: np.ndarray  # (B·K,) offset of each kept field of each sample from the payload start [bytes]
     prefix: np.ndarray  # (P,) uint8, layout.prefix
+    samples: int  # B, control steps per message
 
 
 def _names(label: str) -> list[str]:
@@ -625,16 +622,21 @@ class _StateCollector:
         if columns is not None:
             return columns
         where = f"{self.source}: {self.topic} in {file.name}"
-        if len(layout.dims) < 2:
+        dims = layout.dims
+        sample_dim = dims[0] if len(dims) == 3 and dims[0].label == SAMPLE_DIMENSION else None
+        if sample_dim is not None:
+            dims = dims[1:]
+        if len(dims) != 2:
             raise BagError(
                 f"{where}: layout has {len(layout.dims)} dimension(s); the controller state has "
-                f"2 (dim[0] joints, dim[1] fields)"
+                f"2 (dim[0] joints, dim[1] fields), or 3 with an outer '{SAMPLE_DIMENSION}' dimension"
             )
-        joints, names = _names(layout.dims[0].label), _names(layout.dims[1].label)
-        if len(joints) != layout.dims[0].size or len(names) != layout.dims[1].size:
+        joint_dim, field_dim = dims
+        joints, names = _names(joint_dim.label), _names(field_dim.label)
+        if len(joints) != joint_dim.size or len(names) != field_dim.size:
             raise BagError(
                 f"{where}: layout labels name {len(joints)} joint(s) and {len(names)} field(s) but "
-                f"the sizes say {layout.dims[0].size} and {layout.dims[1].size}"
+                f"the sizes say {joint_dim.size} and {field_dim.size}"
             )
         if not self.joints:
             self.joints, self.available_fields = tuple(joints), tuple(names)
@@ -650,15 +652,21 @@ class _StateCollector:
                 f"{where}: no field(s) {', '.join(missing)} in the layout; its fields: {', '.join(names)}"
             )
         joint_index = joints.index(self.joint)
-        indices = np.array(
-            [layout.data_offset + layout.dims[1].stride * joint_index + names.index(name) for name in self.fields],
+        in_sample = np.array(
+            [layout.data_offset + field_dim.stride * joint_index + names.index(name) for name in self.fields],
             dtype=np.int64,
         )
+        samples = 1 if sample_dim is None else sample_dim.size
+        if not 1 <= samples <= MAX_SAMPLES_PER_MESSAGE:
+            raise BagError(f"{where}: layout holds {samples} samples per message; "
+                           f"readable: 1 to {MAX_SAMPLES_PER_MESSAGE}")
+        sample_stride = joint_dim.stride  # MultiArrayLayout: index k of dim d steps by dim[d + 1].stride
+        indices = (sample_stride * np.arange(samples, dtype=np.int64)[:, None] + in_sample).ravel()
         if indices.max() >= layout.count:
             raise BagError(
                 f"{where}: layout points at element {int(indices.max())} but the message has {layout.count}"
             )
-        columns = _StateColumns(layout.data_start + 8 * indices, np.frombuffer(layout.prefix, np.uint8))
+        columns = _StateColumns(layout.data_start + 8 * indices, np.frombuffer(layout.prefix, np.uint8), samples)
         self.columns_by_layout[key] = columns
         return columns
 
@@ -682,9 +690,12 @@ class _StateCollector:
             prefix_bytes = raw[starts[candidates, None] + np.arange(columns.prefix.size)]
             matching = candidates[(prefix_bytes == columns.prefix).all(axis=1)]
             gathered = raw[starts[matching, None, None] + columns.byte_offsets[None, :, None] + byte_lane]
-            values = gathered.view(layout.float_dtype).reshape(matching.size, columns.byte_offsets.size)
+            samples = columns.samples
+            values = gathered.view(layout.float_dtype).reshape(matching.size * samples, len(self.fields))
             self.blocks.append(values.astype(np.float64))
-            self.sequences.append(self.received + matching)
+            # arrival order, then order within the message
+            self.sequences.append(((self.received + matching)[:, None] * MAX_SAMPLES_PER_MESSAGE
+                                   + np.arange(samples)).ravel())
             pending[matching] = False
         self.received += starts.size
 
@@ -780,14 +791,14 @@ def _check_state_channel(source: Path, file: Path, channel: _ChannelInfo) -> Non
 
 
 __all__ = [
-    "BagError",
-    "ArrayDimension",
-    "Float64MultiArray",
-    "ControllerStateSeries",
     "CONTROLLER_STATE_TOPIC",
     "CONTROLLER_STATE_TYPE",
+    "ArrayDimension",
+    "BagError",
+    "ControllerStateSeries",
+    "Float64MultiArray",
     "bag_files",
-    "topics",
     "decode_float64_multiarray",
     "read_controller_state",
+    "topics",
 ]

@@ -14,9 +14,13 @@ Topics (all relative, so namespaces and remapping work):
   is held; after the last point its position is held at rest;
 - publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
   order, in [-pwm_limit, pwm_limit];
-- publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis:
-  dim[0].label = the joint names, comma-separated; dim[1].label = the field names,
-  comma-separated (`STATE_FIELDS`); data[i·F + j] = field j of joint i;
+- publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis
+  (layout in `state_layout`): dim[0].label = the joint names, comma-separated; dim[1].label =
+  the field names, comma-separated (`STATE_FIELDS`); data[i·F + j] = field j of joint i. With
+  `state_batch` B > 1 one message carries B consecutive steps, with an outer dimension labelled
+  `sample`: data[b·n·F + i·F + j]; a batch that is not full is sent when steps pause for 50 ms
+  (steady clock) and on shutdown, with dim[0].size the samples it holds. Batching saves one
+  publication (and one recorded message) per step, which the lock-step study uses;
 - publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second.
 
 Timing. With `trigger: joint_states` (default) one control step runs per JointState received: the
@@ -60,15 +64,15 @@ from trajectory_msgs.msg import JointTrajectory
 from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
 from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
 from .core.kernels import KERNEL_NAMES
-from .core.validation import ConfigError, check_choice, check_real
+from .core.validation import ConfigError, check_choice, check_int, check_real
 from .node_runner import FastPath, run
 from .ros_common import (LATCHED, QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values, plain,
                          stream_qos, time_ns)
+from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 
-STATE_FIELDS = ("stamp", "reference", "reference_velocity", "position", "velocity", "error", "error_rate",
-                "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm")
 TRIGGERS = ("joint_states", "timer")
 RELIABILITIES = ("reliable", "best_effort")
+BATCH_FLUSH_AFTER_NS = 50_000_000  # a partial controller_state batch waits at most this long after its last step
 CONTROL_PARAMETERS = ("joints", "kernel", "rate_hz") + tuple(ros for ros, *_ in PER_JOINT_PARAMETERS.values())
 
 
@@ -79,11 +83,26 @@ class NodeOptions:
     trigger: str = "joint_states"
     state_timeout: float = 0.01
     state_reliability: str = "reliable"
+    state_batch: int = 1
 
     def __post_init__(self) -> None:
         check_choice("trigger", self.trigger, TRIGGERS)
         check_real("state_timeout", self.state_timeout, low=0.0, low_open=True, high=10.0)
         check_choice("state_reliability", self.state_reliability, RELIABILITIES)
+        check_int("state_batch", self.state_batch, low=1, high=MAX_SAMPLES_PER_MESSAGE)
+
+
+def state_message(joints, samples: int) -> Float64MultiArray:
+    """An empty controller_state message for `samples` steps (zeros; layout as documented above)."""
+    n, fields = len(joints), len(STATE_FIELDS)
+    dims = [MultiArrayDimension(label=",".join(joints), size=n, stride=n * fields),
+            MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields)]
+    if samples > 1:
+        dims.insert(0, MultiArrayDimension(label=SAMPLE_DIMENSION, size=samples, stride=samples * n * fields))
+    message = Float64MultiArray()
+    message.layout.dim = dims
+    message.data = [0.0] * (samples * n * fields)
+    return message
 
 
 class Counters(dict):
@@ -96,7 +115,8 @@ class ControllerNode(Node):
         super().__init__("controller")
         self._declare_parameters()
         self.config = ControllerConfig.from_parameters(parameter_values(self, CONTROL_PARAMETERS))
-        self.options = NodeOptions(**parameter_values(self, ("trigger", "state_timeout", "state_reliability")))
+        self.options = NodeOptions(**parameter_values(
+            self, ("trigger", "state_timeout", "state_reliability", "state_batch")))
         self.core = build_controller([self.config])
         self.weights = self.core.estimator.initial_weights()
         self._pending_config: ControllerConfig | None = None
@@ -121,14 +141,12 @@ class ControllerNode(Node):
         self._command.layout.dim = [MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n)]
         self._command.data = [0.0] * n
         self._command_values = np.frombuffer(self._command.data, dtype=np.float64)
-        self._state = Float64MultiArray()
-        fields = len(STATE_FIELDS)
-        self._state.layout.dim = [
-            MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n * fields),
-            MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields),
-        ]
-        self._state.data = [0.0] * (n * fields)
-        self._state_rows = np.frombuffer(self._state.data, dtype=np.float64).reshape(n, fields)
+        batch = self.options.state_batch
+        self._state = state_message(self.config.joints, batch)
+        # (batch, n, F) view of the message's data; _batched counts the samples filled
+        self._state_samples = np.frombuffer(self._state.data, dtype=np.float64).reshape(batch, n, len(STATE_FIELDS))
+        self._batched = 0
+        self._batched_steady_ns = 0
 
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._command_pub = self.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10, **quiet)
@@ -178,6 +196,9 @@ class ControllerNode(Node):
         declare(self, "state_reliability", NodeOptions.state_reliability, "QoS reliability of the joint_states "
                 "subscription (best_effort also matches best-effort drivers)", read_only=True,
                 constraints="one of: " + ", ".join(RELIABILITIES))
+        declare(self, "state_batch", NodeOptions.state_batch, "steps per controller_state message (1: one "
+                "message per step, 2-D layout; more: an outer 'sample' dimension)", read_only=True,
+                constraints=f"[1, {MAX_SAMPLES_PER_MESSAGE}]")
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         changes = {p.name: plain(p.value) for p in parameters if p.name in CONTROL_PARAMETERS}
@@ -279,14 +300,26 @@ class ControllerNode(Node):
         self._command_pub.publish(self._command)
         self.counters.bump("steps")
 
-        rows = self._state_rows
+        rows = self._state_samples[self._batched]
         rows[:, 0] = control_ns * 1e-9
         rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4] = q_ref, qd_ref, q, q_dot
         rows[:, 5], rows[:, 6], rows[:, 7] = out.error, out.error_rate, out.combined_error
         rows[:, 8], rows[:, 9], rows[:, 10], rows[:, 11] = (
             out.disturbance_estimate, out.weight_norm, out.torque, out.pwm)
-        self._state_pub.publish(self._state)
+        self._batched += 1
+        self._batched_steady_ns = time.monotonic_ns()
+        if self._batched == len(self._state_samples):
+            self._state_pub.publish(self._state)
+            self._batched = 0
         self._compute_times.append(time.perf_counter() - started)
+
+    def _flush_state(self) -> None:
+        """Publish the samples of a batch that is not full (rare: a pause, or shutdown)."""
+        if self._batched:
+            partial = state_message(self.config.joints, self._batched)
+            partial.data = self._state_samples[:self._batched].ravel().tolist()
+            self._state_pub.publish(partial)
+            self._batched = 0
 
     def state_age(self) -> float | None:
         """Seconds since the latest JointState, on the node clock; None before the first.
@@ -305,6 +338,8 @@ class ControllerNode(Node):
         return (self.get_clock().now().nanoseconds - since) * 1e-9
 
     def _watchdog(self) -> None:
+        if self._batched and time.monotonic_ns() - self._batched_steady_ns > BATCH_FLUSH_AFTER_NS:
+            self._flush_state()
         age = self.state_age()
         if age is None or self._trajectory is None:
             return  # nothing commanded yet: stay silent, as without a reference
@@ -349,8 +384,9 @@ class ControllerNode(Node):
         self._command_pub.publish(self._command)
 
     def shutdown(self) -> None:
-        """Leave the joint unpowered: a last PWM 0."""
+        """Leave the joint unpowered: a last PWM 0; publish the steps still batched."""
         self._publish_zero()
+        self._flush_state()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,6 +36,9 @@ RECORDED_TOPICS = {
     "reference": "trajectory_msgs/msg/JointTrajectory",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
 }
+# Steps per controller_state message: one publication and one recorded message per 20 steps
+# instead of per step (the publication is the costliest part of a lock-step, with DDS's own work).
+STATE_BATCH = 20
 STOP_TIMEOUT = 20.0  # [s] for a node to exit after SIGINT before it is killed
 
 
@@ -74,7 +77,8 @@ def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool
     sim_time = not realtime
     reference = trial.reference
     return {
-        "controller": {"ros__parameters": {**trial.controller.as_parameters(), "use_sim_time": sim_time}},
+        "controller": {"ros__parameters": {**trial.controller.as_parameters(), "use_sim_time": sim_time,
+                                           "state_batch": STATE_BATCH}},
         "plant": {"ros__parameters": {
             **vars(study.plant), "lockstep": not realtime, "duration": study.duration,
             "command_joints": list(trial.controller.joints),

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import FIXTURES
 from mcap.reader import make_reader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -30,7 +31,6 @@ from rbf_controller.bag_reader import (
     topics,
 )
 
-from conftest import FIXTURES  # noqa: E402
 STATE_TOPIC = "/controller_state"
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"
 # The controller's fields today, in its order; the reader must find them by name.
@@ -471,6 +471,47 @@ def test_data_offset_and_strides_follow_the_multiarray_layout(tmp_path):
     assert series.joints == joints and series.available_fields == fields
     np.testing.assert_array_equal(series["position"], 20.0 + np.arange(5))
     np.testing.assert_array_equal(series.stamp, stamps)
+
+
+def test_batched_messages_give_every_step_in_order(tmp_path):
+    # A controller with state_batch 4: full batches under an outer "sample" dimension, then what
+    # it flushes when steps pause: a partial batch of 3 and a single step (2-D layout).
+    joints = ("a", "b")
+    signals = [smooth_trial(0.1), smooth_trial(0.1, shift=0.3)]  # 50 steps, 2 joints
+    rows = as_rows(signals)  # (50, 2, F)
+    n, f = rows.shape[1], rows.shape[2]
+    batches = [(k, 4) for k in range(0, 44, 4)] + [(44, 3), (47, 1), (48, 2)]
+    with open(tmp_path / "batched.mcap", "wb") as stream:
+        writer = McapWriter(stream, chunk_size=1024)
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema(STATE_TYPE, "ros2msg", float64_multiarray_schema().encode())
+        channel = writer.register_channel(STATE_TOPIC, "cdr", schema)
+        for first, size in batches:
+            dims = state_dims(joints, FIELDS)
+            if size > 1:
+                dims = [("sample", size, size * n * f), *dims]
+            payload = encode_float64_multiarray(dims, 0, rows[first:first + size].ravel().tolist())
+            log_time = int(rows[first, 0, 0] * 1e9)
+            writer.add_message(channel, log_time, payload, log_time)
+        writer.finish()
+    for joint, expected in zip(joints, signals):
+        series = read_controller_state(tmp_path / "batched.mcap", joint=joint)
+        assert len(series) == 50
+        for name in FIELDS:
+            np.testing.assert_array_equal(series[name], expected[name])
+
+
+def test_a_batch_larger_than_readers_accept_is_refused(tmp_path):
+    dims = [("sample", 1001, 1001 * len(FIELDS)), *state_dims(("j",), FIELDS)]
+    with open(tmp_path / "huge.mcap", "wb") as stream:
+        writer = McapWriter(stream)
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema(STATE_TYPE, "ros2msg", float64_multiarray_schema().encode())
+        channel = writer.register_channel(STATE_TOPIC, "cdr", schema)
+        writer.add_message(channel, 0, encode_float64_multiarray(dims, 0, [0.0] * (1001 * len(FIELDS))), 0)
+        writer.finish()
+    with pytest.raises(BagError, match="1001 samples per message; readable: 1 to 1000"):
+        read_controller_state(tmp_path / "huge.mcap")
 
 
 # --------------------------------------------------------------------------------------------

@@ -123,7 +123,7 @@ def running_controller():
             assert self.spin_until(future.done, 10.0)
             return rclpy.parameter.parameter_value_to_python(future.result().values[0])
 
-    from rbf_controller.controller_node import STATE_FIELDS as FIELDS
+    from rbf_controller.state_layout import STATE_FIELDS as FIELDS
 
     driver = Driver()
     try:
