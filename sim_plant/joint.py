@@ -149,6 +149,8 @@ class SimulatedJoint:
 
     def step(self, state: JointState, pwm: np.ndarray) -> JointState:
         """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state."""
+        if self.lanes == 1:
+            return self._step_one_lane(state, float(pwm[0]))
         c = self.config
         torque = self.motor_torque(pwm)
         self._last_torque = torque
@@ -175,6 +177,30 @@ class SimulatedJoint:
             position = np.clip(position, c.position_min, c.position_max)
             velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
         return JointState(position, velocity)
+
+    def _step_one_lane(self, state: JointState, pwm: float) -> JointState:
+        """`step` for one lane (the plant node) in Python floats, ten times cheaper: at one lane
+        a numpy call costs far more than its arithmetic. The operations and their order are those
+        of the vectorised loop, and sin and tanh are numpy's own (numpy's tanh kernel differs
+        from libm's in the last bit), so the result is bit-identical to the lane of a
+        vectorised run, which keeps node runs equal to the offline study."""
+        c = self.config
+        duty = 0.0 if math.isnan(pwm) else min(max(pwm, -1.0), 1.0)  # as motor_torque
+        torque = c.torque_per_pwm * duty
+        self._last_torque = np.array([torque])
+        gravity_peak, velocity_gain = float(self._gravity_peak[0]), float(self._velocity_gain[0])
+        position, velocity = float(state.position[0]), float(state.velocity[0])
+        for _ in range(c.substeps):
+            gravity = float(np.sin(position)) * gravity_peak
+            friction = float(np.tanh(velocity * self._inverse_smoothing)) * c.coulomb_friction
+            friction = friction - gravity + velocity * c.viscous_friction
+            velocity += (torque - friction) * velocity_gain
+            position += velocity * self._substep
+        if position < c.position_min:  # the inelastic stop of the vectorised loop
+            position, velocity = c.position_min, 0.0 if velocity < 0 else velocity
+        elif position > c.position_max:
+            position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
+        return JointState(np.array([position]), np.array([velocity]))
 
     def measure(self, state: JointState) -> Measurement:
         """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded generator)."""

@@ -103,3 +103,25 @@ def test_copies_of_the_joint_do_not_interact(plant_config):
         bank_state = bank.step(bank_state, np.array([0.2, -0.4, 0.9]))
         single_state = single.step(single_state, np.array([-0.4]))
     assert bank_state.position[1] == single_state.position[0]
+
+
+def test_one_lane_is_bit_identical_to_a_lane_of_the_vectorised_joint(plant_config):
+    # The plant node simulates one lane, the offline study twelve at once: their equality is
+    # what makes node runs reproduce the offline tables. Random duty cycles beyond saturation,
+    # NaN, and long pushes into both stops exercise every branch.
+    rng = np.random.default_rng(7)
+    pwm = rng.uniform(-1.5, 1.5, 6000)
+    pwm[1000:1800], pwm[3000:3800] = 1.0, -1.0  # drive into the upper, then the lower stop
+    pwm[rng.integers(0, pwm.size, 20)] = math.nan
+    single, bank = SimulatedJoint(plant_config), SimulatedJoint(plant_config, lanes=4)
+    single_state, bank_state = single.initial_state(), bank.initial_state()
+    positions = []
+    for duty in pwm:
+        single_state = single.step(single_state, np.array([duty]))
+        bank_state = bank.step(bank_state, np.array([0.3, duty, -0.7, 1.0]))
+        assert single_state.position[0] == bank_state.position[1]
+        assert single_state.velocity[0] == bank_state.velocity[1]
+        positions.append(single_state.position[0])
+    assert max(positions) == plant_config.position_max and min(positions) == plant_config.position_min
+    measured_single, measured_bank = single.measure(single_state), bank.measure(bank_state)
+    assert measured_single.effort[0] == measured_bank.effort[1]
