@@ -66,8 +66,8 @@ from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajec
 from .core.kernels import KERNEL_NAMES
 from .core.validation import ConfigError, check_choice, check_int, check_real
 from .node_runner import FastPath, run
-from .ros_common import (LATCHED, QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values, plain,
-                         stream_qos, time_ns)
+from .ros_common import (LATCHED, QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
+                         parameter_values, plain, stream_qos, time_ns)
 from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 
 TRIGGERS = ("joint_states", "timer")
@@ -135,12 +135,15 @@ class ControllerNode(Node):
         self.counters = Counters()
         self._compute_times: list[float] = []
 
-        # Messages are built once. Each step writes into their data arrays in place, through numpy
-        # views of the arrays' buffers: no per-step conversion of Python lists into messages.
-        self._command = Float64MultiArray()
-        self._command.layout.dim = [MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n)]
-        self._command.data = [0.0] * n
-        self._command_values = np.frombuffer(self._command.data, dtype=np.float64)
+        # Messages are built once. The command is serialized once and each step patches its
+        # values; the state is written in place through a numpy view of the message's data.
+        command = Float64MultiArray()
+        command.layout.dim = [MultiArrayDimension(label=",".join(self.config.joints), size=n, stride=n)]
+        command.data = [0.0] * n
+        self._command_payload = PayloadTemplate(
+            command, [("d", lambda m, v, i=i: m.data.__setitem__(i, v)) for i in range(n)])
+        self._zero_command = self._command_payload.payload(*[0.0] * n)
+        self._last_command = self._zero_command
         batch = self.options.state_batch
         self._state = state_message(self.config.joints, batch)
         # (batch, n, F) view of the message's data; _batched counts the samples filled
@@ -276,7 +279,7 @@ class ControllerNode(Node):
             # the wall clock, where it cannot tell a repeat from a new measurement.
             if stamp_ns == self._answered_stamp_ns and (stamp_ns or self._sim_time):
                 self.counters.bump("repeated_states")
-                self._command_pub.publish(self._command)
+                self._command_pub.publish(self._last_command)
                 return
             self._answered_stamp_ns = stamp_ns
             control_ns = stamp_ns or self.get_clock().now().nanoseconds
@@ -296,8 +299,8 @@ class ControllerNode(Node):
             self._trajectory_start_ns = control_ns
         q_ref, qd_ref, qdd_ref = self._trajectory.at(control_ns - self._trajectory_start_ns)
         self.weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref)
-        self._command_values[:] = out.pwm
-        self._command_pub.publish(self._command)
+        self._last_command = self._command_payload.payload(*out.pwm)
+        self._command_pub.publish(self._last_command)
         self.counters.bump("steps")
 
         rows = self._state_samples[self._batched]
@@ -380,8 +383,8 @@ class ControllerNode(Node):
         self._diagnostics_pub.publish(array)
 
     def _publish_zero(self) -> None:
-        self._command_values[:] = 0.0
-        self._command_pub.publish(self._command)
+        self._last_command = self._zero_command
+        self._command_pub.publish(self._zero_command)
 
     def shutdown(self) -> None:
         """Leave the joint unpowered: a last PWM 0; publish the steps still batched."""

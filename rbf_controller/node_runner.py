@@ -54,7 +54,8 @@ class FastPath:
     subscribes while it runs (the recorder discovers its topics). `timers` are (period [s],
     callback) pairs kept as absolute deadlines: a late call does not shift the next one, and
     missed calls are made up, unless `CATCH_UP_LIMIT` periods were lost (then the schedule is
-    re-based and counted in `overruns`).
+    re-based and counted in `overruns`). While a periodic call runs, `deadline_ns` holds the
+    steady-clock time (time.monotonic_ns) it was due at.
     Everything else (parameter services, rclpy timers, other subscriptions, /clock) is served by
     the executor every `housekeeping` seconds.
     """
@@ -63,6 +64,7 @@ class FastPath:
     timers: Sequence[tuple[float, Callable[[], None]]] = ()
     housekeeping: float = 0.05  # [s]
     overruns: int = field(default=0)
+    deadline_ns: int = field(default=0)
 
     def current_subscriptions(self) -> list:
         return list(self.subscriptions() if callable(self.subscriptions) else self.subscriptions)
@@ -92,6 +94,7 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
         now = time.monotonic_ns()
         due = next((i for i, deadline in enumerate(deadlines) if now >= deadline), None)
         if due is not None:
+            fast.deadline_ns = deadlines[due]
             callbacks[due]()
             deadlines[due] += periods[due]
             # A late call is made up at once, so the average rate stays exact (a simulated joint

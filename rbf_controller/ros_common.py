@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import array
+import struct
+from collections.abc import Callable, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.serialization import serialize_message
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -64,3 +67,45 @@ def time_ns(stamp) -> int:
 
 def set_time(stamp, nanoseconds: int) -> None:
     stamp.sec, stamp.nanosec = divmod(int(nanoseconds), 1_000_000_000)
+
+
+class PayloadTemplate:
+    """A message serialized once, whose numeric fields are patched in the bytes before each publish.
+
+    Why by hand: rclpy converts the Python message to C and serializes it at every publish, about
+    15 of the 40 µs CPU one JointState publication costs here (measured with a subscriber in
+    another process); the hot messages keep their shape (names, layout) and change in a few
+    numbers. The byte offset of each field is found once by serializing sentinel values with
+    rclpy's own serializer, so the CDR alignment is rclpy's, not re-derived here.
+
+    fields: (kind, setter) per patched field, kind "d" (float64), "i" (int32) or "I" (uint32);
+    setter(message, value) writes the field into the message (used once, for the sentinels).
+    """
+
+    def __init__(self, message, fields: Sequence[tuple[str, Callable[[object, float], None]]]) -> None:
+        packers = []
+        for index, (kind, setter) in enumerate(fields):
+            sentinel = _sentinel(kind, index)
+            setter(message, sentinel)
+            packers.append((struct.Struct("=" + kind), struct.pack("=" + kind, sentinel)))
+        self.buffer = bytearray(serialize_message(message))
+        self._packers = []
+        for packer, pattern in packers:
+            offset = self.buffer.find(pattern)
+            if offset < 0 or self.buffer.find(pattern, offset + 1) >= 0:
+                raise RuntimeError(f"cannot locate a field of {type(message).__name__} in its serialization")
+            self._packers.append((packer.pack_into, offset))
+
+    def payload(self, *values) -> bytes:
+        """The serialized message with the fields set to `values`, in the order of `fields`."""
+        buffer = self.buffer
+        for (pack_into, offset), value in zip(self._packers, values):
+            pack_into(buffer, offset, value)
+        return bytes(buffer)
+
+
+def _sentinel(kind: str, index: int):
+    """A value whose packed bytes occur nowhere else in a small message."""
+    if kind == "d":
+        return struct.unpack("<d", bytes([0xA5, index, 0x5A, 0xC3, 0x3C, index, 0x96, 0x49]))[0]
+    return 0x5AC30000 + 0x101 * index  # fits int32 and uint32

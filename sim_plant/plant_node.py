@@ -40,6 +40,7 @@ was merely late would advance the plant twice: it is off by default. After
 from __future__ import annotations
 
 import sys
+import time
 from dataclasses import fields
 
 import numpy as np
@@ -54,8 +55,8 @@ from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_int, check_real
 from rbf_controller.node_runner import FastPath, run
 from rbf_controller.paths import config_file
-from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, declare, parameter_values,
-                                       set_time, stream_qos)
+from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
+                                       parameter_values, set_time, stream_qos)
 
 from .joint import PlantConfig, SimulatedJoint
 
@@ -126,12 +127,17 @@ class PlantNode(Node):
         self._period_ns = int(round(self.config.sample_period * 1e9))
         self._realtime_origin: tuple[int, int] | None = None  # (steady, ROS) time of sample 0 [ns]
 
-        self._message = JointState()
-        self._message.name = list(options["published_joints"])
-        width = len(self._message.name)
-        self._joint_index = self._message.name.index(self.config.joint_name)
-        # Allocated once; each sample writes into the message's arrays in place.
-        self._message.position, self._message.velocity, self._message.effort = [0.0] * width, [0.0] * width, [0.0] * width
+        message = JointState()
+        message.name = list(options["published_joints"])
+        width = len(message.name)
+        joint = message.name.index(self.config.joint_name)
+        message.position, message.velocity, message.effort = [0.0] * width, [0.0] * width, [0.0] * width
+        # Serialized once; each sample patches the stamp and the joint's three values in place.
+        self._state_payload = PayloadTemplate(message, [
+            ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
+            ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
+            *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v))
+              for field in ("position", "velocity", "effort")]])
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos("reliable"), **quiet)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
@@ -156,7 +162,8 @@ class PlantNode(Node):
         """Wait on commands alone; in real time also keep the sample period as an absolute deadline."""
         if self.lockstep:
             return FastPath([self._command_sub])
-        return FastPath([self._command_sub], [(self.config.sample_period, self._realtime_tick)])
+        self._fast = FastPath([self._command_sub], [(self.config.sample_period, self._realtime_tick)])
+        return self._fast
 
     @property
     def sim_time_ns(self) -> int:
@@ -203,25 +210,26 @@ class PlantNode(Node):
                 self._next_clock_ns = stamp_ns + self.clock_period_ns
             self._last_progress_ns = self._wall.now().nanoseconds
         measured = self.joint.measure(self.state)
-        message, i = self._message, self._joint_index
-        message.position[i], message.velocity[i], message.effort[i] = (
-            float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0]))
-        set_time(message.header.stamp, stamp_ns)
-        self._state_pub.publish(message)
+        sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+        self._state_pub.publish(self._state_payload.payload(
+            sec, nanosec, float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0])))
         self._state_published_ns = self._wall.now().nanoseconds
 
     def _realtime_tick(self) -> None:
         if not self._started:
             return
-        now = self._wall.now().nanoseconds
+        now = time.monotonic_ns()  # the clock of the runner's deadlines
         if self._realtime_origin is None:
-            self._realtime_origin = (now, self.get_clock().now().nanoseconds)
+            # sample 0 is due at this call's deadline (its wake-up latency must not shift the grid)
+            deadline = self._fast.deadline_ns
+            self._realtime_origin = (deadline, self.get_clock().now().nanoseconds - (now - deadline))
         # The joint keeps time with the wall clock, as a real one does: the sample due is the
-        # number of periods since the start (rounded, so wake-up jitter does not skip one). A
-        # late tick advances the joint through every period that passed, holding the command,
-        # and publishes one state; a catch-up call for a sample already published does nothing.
+        # number of whole periods since sample 0 (a call wakes up after its deadline, less than
+        # a period late when on time). A late call advances the joint through every period that
+        # passed, holding the command, and publishes one state; a catch-up call for a sample
+        # already published does nothing.
         wall_origin, ros_origin = self._realtime_origin
-        due = round((now - wall_origin) / self._period_ns)
+        due = (now - wall_origin) // self._period_ns
         if self.max_steps is not None:
             due = min(due, self.max_steps)
         if self.step_count and due < self.step_count:
