@@ -65,6 +65,7 @@ from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controlle
 from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
 from .core.kernels import KERNEL_NAMES
 from .core.validation import ConfigError, check_choice, check_int, check_real
+from .joint_state_cdr import DecodedJointState, JointStateDecoder, MalformedJointState
 from .node_runner import FastPath, run
 from .ros_common import (LATCHED, QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
                          parameter_values, plain, stream_qos, time_ns)
@@ -127,8 +128,9 @@ class ControllerNode(Node):
         self._reference_selector = JointSelector(self.config.joints)
         self._trajectory: SampledTrajectory | None = None
         self._trajectory_start_ns: int | None = None
-        self._latest_state: JointState | None = None
-        self._latest_state_received_ns: int | None = None
+        self._decoder = JointStateDecoder()
+        self._latest_state: DecodedJointState | None = None
+        self._latest_state_received_ns: int | None = None  # node clock; kept only for unstamped states on sim time
         self._latest_state_received_steady_ns = 0
         self._answered_stamp_ns: int | None = None
         self._stale = False
@@ -157,7 +159,7 @@ class ControllerNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self._state_sub = self.create_subscription(
             JointState, "joint_states", self._on_joint_state, stream_qos(self.options.state_reliability),
-            event_callbacks=QUIET_SUBSCRIPTION)
+            event_callbacks=QUIET_SUBSCRIPTION, raw=True)  # decoded by JointStateDecoder
         # The reference keeps rclpy's default QoS-event handlers: a publisher with volatile QoS
         # cannot feed this latched subscription, and the user should see the warning saying so.
         self.create_subscription(JointTrajectory, "reference", self._on_reference, LATCHED)
@@ -233,10 +235,19 @@ class ControllerNode(Node):
 
     # -- inputs -------------------------------------------------------------------------------
 
-    def _on_joint_state(self, message: JointState) -> None:
+    def _on_joint_state(self, payload: bytes) -> None:
+        try:
+            message = self._decoder.decode(payload)
+        except MalformedJointState:
+            # Not a measurement at all: treated as an invalid one, it does not refresh the watchdog.
+            self.counters.bump("rejected_state_malformed")
+            if self._trajectory is not None:
+                self._publish_zero()
+            return
         self._latest_state = message
-        self._latest_state_received_ns = self.get_clock().now().nanoseconds
         self._latest_state_received_steady_ns = time.monotonic_ns()
+        if self._sim_time and not message.stamp_ns:
+            self._latest_state_received_ns = self.get_clock().now().nanoseconds
         if self.options.trigger == "joint_states":
             self._step()
 
@@ -262,7 +273,7 @@ class ControllerNode(Node):
         # command computed from a measurement older than the timeout is worse than none.
         message = self._latest_state
         if (self.options.trigger == "joint_states" and message is not None
-                and self._answered_stamp_ns != time_ns(message.header.stamp)
+                and self._answered_stamp_ns != message.stamp_ns
                 and self.state_age() <= self.options.state_timeout):
             self._step()
 
@@ -273,7 +284,7 @@ class ControllerNode(Node):
         if message is None or self._trajectory is None:
             return
         started = time.perf_counter()
-        stamp_ns = time_ns(message.header.stamp)
+        stamp_ns = message.stamp_ns
         if self.options.trigger == "joint_states":
             # A zero stamp is t = 0 on sim time (the first lock-step sample) but "unstamped" on
             # the wall clock, where it cannot tell a repeat from a new measurement.
@@ -290,7 +301,7 @@ class ControllerNode(Node):
         if self._pending_config is not None:
             self._apply_pending_config()
         try:
-            q, q_dot = self._selector.state(message.name, message.position, message.velocity)
+            q, q_dot = self._selector.state(message.names, message.position, message.velocity)
         except InputRejected as rejection:
             self.counters.bump(f"rejected_state_{rejection.reason}")
             self._publish_zero()
@@ -337,7 +348,7 @@ class ControllerNode(Node):
             return None
         if not self._sim_time:
             return (time.monotonic_ns() - self._latest_state_received_steady_ns) * 1e-9
-        since = time_ns(self._latest_state.header.stamp) or self._latest_state_received_ns
+        since = self._latest_state.stamp_ns or self._latest_state_received_ns
         return (self.get_clock().now().nanoseconds - since) * 1e-9
 
     def _watchdog(self) -> None:

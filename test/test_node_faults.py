@@ -186,10 +186,19 @@ def test_invalid_joint_states_give_pwm_zero_are_counted_and_leave_the_weights_un
     for reason, names, positions, velocities in INVALID_STATES:
         command = bench.exchange(bench.state(names, positions, velocities), valid=False)
         assert command == [0.0], f"a JointState refused for {reason} must be answered by exactly PWM 0, got {command}"
+    # Bytes that are no JointState at all (the controller decodes the serialized message itself):
+    # cut in the middle of the arrays, only a CDR header, not CDR.
+    from rclpy.serialization import serialize_message
+    whole = bytes(serialize_message(bench.state()))
+    malformed = [whole[:len(whole) - 20], b"\x00\x01\x00\x00", b"garbage!"]
+    for payload in malformed:
+        command = bench.exchange(payload, valid=False)
+        assert command == [0.0], f"a malformed JointState must be answered by exactly PWM 0, got {command}"
     assert bench.controller.alive(), bench.details()
 
     expected = {f"rejected_state_{reason}": sum(1 for r, *_ in INVALID_STATES if r == reason)
                 for reason, *_ in INVALID_STATES}
+    expected["rejected_state_malformed"] = len(malformed)
     sent_all = time.monotonic()
     status = wait_for_status(
         bench.diagnostics, CONTROLLER_STATUS,

@@ -29,17 +29,18 @@ class JointSelector:
 
     def __init__(self, joints: Sequence[str]) -> None:
         self.joints = tuple(joints)
-        self._names: list[str] | None = None
+        self._names: tuple[str, ...] | None = None
         self._index: np.ndarray | None = None
 
     def indices(self, names: Sequence[str]) -> np.ndarray:
-        if names != self._names:
+        # A decoder that hands out the same tuple for the same names is matched by identity.
+        if names is not self._names and tuple(names) != self._names:
             position = {name: i for i, name in enumerate(names)}
             missing = [j for j in self.joints if j not in position]
             if missing:
                 raise InputRejected("missing_joint", f"message lacks joint(s) {', '.join(missing)}; "
                                                      f"it has: {', '.join(names) or 'none'}")
-            self._names, self._index = list(names), np.array([position[j] for j in self.joints])
+            self._names, self._index = tuple(names), np.array([position[j] for j in self.joints])
         return self._index
 
     def state(self, names: Sequence[str], position, velocity) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,78 @@
+"""The controller's JointState decoder reads what rclpy's serializer writes, and refuses the rest."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+
+from rbf_controller.joint_state_cdr import JointStateDecoder, MalformedJointState
+
+names = st.lists(st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=12), max_size=6)
+values = st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=7)
+
+
+@st.composite
+def joint_states(draw):
+    message = JointState(name=draw(names), position=draw(values), velocity=draw(values), effort=draw(values))
+    message.header.stamp.sec = draw(st.integers(-(2**31), 2**31 - 1))
+    message.header.stamp.nanosec = draw(st.integers(0, 2**32 - 1))
+    message.header.frame_id = draw(st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=9))
+    return message
+
+
+def same_floats(decoded: np.ndarray, sent) -> bool:
+    return [repr(float(v)) for v in decoded] == [repr(float(v)) for v in sent]  # NaN and -0.0 too
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(joint_states(), min_size=1, max_size=4))
+def test_decoded_fields_equal_the_serialized_message(messages):
+    decoder = JointStateDecoder()  # one decoder for a stream: its name cache must not leak
+    for message in messages:
+        decoded = decoder.decode(bytes(serialize_message(message)))
+        assert decoded.stamp_ns == message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
+        assert decoded.names == tuple(message.name)
+        assert same_floats(decoded.position, message.position)
+        assert same_floats(decoded.velocity, message.velocity)
+        assert same_floats(decoded.effort, message.effort)
+
+
+def test_the_same_names_are_the_same_tuple():
+    decoder = JointStateDecoder()
+    message = JointState(name=["a", "b"], position=[1.0, 2.0], velocity=[0.0, 0.0])
+    first = decoder.decode(bytes(serialize_message(message)))
+    message.position = [3.0, math.pi]
+    second = decoder.decode(bytes(serialize_message(message)))
+    assert second.names is first.names and list(second.position) == [3.0, math.pi]
+
+
+@settings(max_examples=300, deadline=None)
+@given(joint_states(), st.data())
+def test_cut_or_damaged_payloads_are_refused_or_decoded_never_crash(message, data):
+    payload = bytearray(serialize_message(message))
+    if data.draw(st.booleans()):
+        payload = payload[:data.draw(st.integers(0, len(payload) - 1))]
+    else:
+        for _ in range(data.draw(st.integers(1, 4))):
+            payload[data.draw(st.integers(0, len(payload) - 1))] = data.draw(st.integers(0, 255))
+    try:
+        decoded = JointStateDecoder().decode(bytes(payload))
+    except MalformedJointState:
+        return
+    assert all(isinstance(name, str) for name in decoded.names)
+    assert all(array.dtype.kind == "f" for array in (decoded.position, decoded.velocity, decoded.effort))
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"", "not plain CDR"), (b"\x00\x01\x00", "not plain CDR"), (b"\x00\x07\x00\x00" + bytes(40), "not plain CDR"),
+    (b"\x00\x01\x00\x00\x01\x00\x00\x00", "ends inside the stamp"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00" + bytes(4) + b"\xff\xff\xff\x7f", "names cannot fit"),
+    (b"\x00\x01\x00\x00" + bytes(8) + b"\x01\x00\x00\x00", "ends before a length field"),
+])
+def test_refusals_say_where_the_payload_breaks(payload, reason):
+    with pytest.raises(MalformedJointState, match=reason):
+        JointStateDecoder().decode(payload)
