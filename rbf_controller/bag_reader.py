@@ -43,6 +43,7 @@ import numpy as np
 import yaml
 from mcap.reader import make_reader
 
+from .multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
 from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
 
 try:  # The same optional codecs the mcap library itself uses for chunk compression.
@@ -147,15 +148,6 @@ def bag_files(path: str | Path) -> list[Path]:
 # CDR decoding of std_msgs/msg/Float64MultiArray
 
 
-@dataclass(frozen=True)
-class ArrayDimension:
-    """std_msgs/msg/MultiArrayDimension: label, size and stride (in elements)."""
-
-    label: str
-    size: int
-    stride: int
-
-
 @dataclass(frozen=True, eq=False)
 class Float64MultiArray:
     """A decoded std_msgs/msg/Float64MultiArray.
@@ -170,93 +162,6 @@ class Float64MultiArray:
     data: np.ndarray
 
 
-@dataclass(frozen=True)
-class _CdrLayout:
-    """Where things are in one serialized Float64MultiArray message.
-
-    prefix        the payload bytes before the first data element: encapsulation header, layout,
-                  element count and alignment padding. Messages with the same prefix and length
-                  have the same layout, so their data can be gathered in one numpy operation.
-    data_start    offset of data[0] from the start of the payload [bytes]
-    payload_size  size of the payload it was parsed from [bytes]
-    """
-
-    little_endian: bool
-    dims: tuple[ArrayDimension, ...]
-    data_offset: int
-    count: int
-    data_start: int
-    payload_size: int
-    prefix: bytes
-
-    @property
-    def float_dtype(self) -> np.dtype:
-        return np.dtype("<f8" if self.little_endian else ">f8")
-
-
-class _Malformed(Exception):
-    """A payload that is not a plain-CDR Float64MultiArray; turned into BagError by callers."""
-
-
-def _parse_cdr_layout(buffer: bytes | memoryview, start: int, size: int) -> _CdrLayout:
-    """Parse the layout of the Float64MultiArray payload buffer[start:start + size].
-
-    Plain CDR (XCDR1, what ROS 2 middlewares write): a 4-byte encapsulation header (0x00 0x01
-    little-endian, 0x00 0x00 big-endian, 2 option bytes), then the fields, each primitive aligned
-    to its own size counted from the end of the header:
-        uint32 dim count; per dim: uint32 label length incl. NUL, label bytes, uint32 size,
-        uint32 stride; uint32 data_offset; uint32 element count; float64 elements (aligned to 8).
-    """
-    if size < 4:
-        raise _Malformed(f"payload of {size} bytes is shorter than the 4-byte CDR header")
-    kind = (buffer[start] << 8) | buffer[start + 1]
-    if kind not in (0x0000, 0x0001):
-        raise _Malformed(
-            f"CDR encapsulation 0x{kind:04x} is not plain CDR (0x0000 big-endian, 0x0001 little-endian)"
-        )
-    little_endian = kind == 0x0001
-    u32 = struct.Struct("<I" if little_endian else ">I").unpack_from
-    origin, end = start + 4, start + size
-    position = 0  # relative to origin: CDR alignment is counted from the end of the header
-
-    def read_u32() -> int:
-        nonlocal position
-        position = (position + 3) & ~3
-        if origin + position + 4 > end:
-            raise _Malformed(f"payload of {size} bytes ends inside the layout")
-        (value,) = u32(buffer, origin + position)
-        position += 4
-        return value
-
-    dim_count = read_u32()
-    if dim_count * 12 > end - origin:  # each dimension takes at least 12 bytes
-        raise _Malformed(f"layout claims {dim_count} dimensions in a {size}-byte payload")
-    dims = []
-    for _ in range(dim_count):
-        label_size = read_u32()
-        if origin + position + label_size > end:
-            raise _Malformed(f"payload of {size} bytes ends inside a dimension label")
-        label = bytes(buffer[origin + position : origin + position + label_size])
-        position += label_size
-        dims.append(ArrayDimension(label.rstrip(b"\0").decode("utf-8", "replace"), read_u32(), read_u32()))
-    data_offset = read_u32()
-    count = read_u32()
-    if count:
-        position = (position + 7) & ~7
-        if origin + position + 8 * count > end:
-            raise _Malformed(f"payload of {size} bytes is too short for {count} float64 values")
-    data_start = 4 + position
-    return _CdrLayout(
-        little_endian=little_endian,
-        dims=tuple(dims),
-        data_offset=data_offset,
-        count=count,
-        data_start=data_start,
-        payload_size=size,
-        prefix=bytes(buffer[start : start + data_start]),
-    )
-
-
 def decode_float64_multiarray(payload: bytes | memoryview) -> Float64MultiArray:
     """Decode one CDR-serialized std_msgs/msg/Float64MultiArray (little- or big-endian).
 
@@ -264,8 +169,8 @@ def decode_float64_multiarray(payload: bytes | memoryview) -> Float64MultiArray:
     with the same layout parser. Raises BagError on a payload that is not one.
     """
     try:
-        layout = _parse_cdr_layout(payload, 0, len(payload))
-    except _Malformed as error:
+        layout = parse_cdr_layout(payload, 0, len(payload))
+    except MalformedMultiArray as error:
         raise BagError(f"not a plain-CDR Float64MultiArray: {error}") from None
     data = np.frombuffer(payload, dtype=layout.float_dtype, count=layout.count, offset=layout.data_start)
     return Float64MultiArray(layout.dims, layout.data_offset, data.astype(np.float64))
@@ -616,7 +521,7 @@ class _StateCollector:
         self.sequences: list[np.ndarray] = []  # (M,) arrival order, to break stamp ties stably
         self.received = 0
 
-    def _columns_for(self, layout: _CdrLayout, file: Path) -> _StateColumns:
+    def _columns_for(self, layout: CdrLayout, file: Path) -> _StateColumns:
         key = (layout.prefix, layout.payload_size)
         columns = self.columns_by_layout.get(key)
         if columns is not None:
@@ -681,8 +586,8 @@ class _StateCollector:
                 break
             first = int(waiting[0])
             try:
-                layout = _parse_cdr_layout(buffer, int(starts[first]), int(sizes[first]))
-            except _Malformed as error:
+                layout = parse_cdr_layout(buffer, int(starts[first]), int(sizes[first]))
+            except MalformedMultiArray as error:
                 raise BagError(f"{self.source}: {self.topic} in {file.name}: {error}") from None
             columns = self._columns_for(layout, file)
             # Same size and byte-identical prefix => same layout, same element positions.

@@ -39,6 +39,8 @@ was merely late would advance the plant twice: it is off by default. After
 
 from __future__ import annotations
 
+import math
+import struct
 import sys
 import time
 from dataclasses import fields
@@ -53,6 +55,7 @@ from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_int, check_real
+from rbf_controller.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
 from rbf_controller.node_runner import FastPath, run
 from rbf_controller.paths import config_file
 from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
@@ -60,6 +63,7 @@ from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, Payl
 
 from .joint import PlantConfig, SimulatedJoint
 
+_LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
 NODE_DEFAULTS = {
     "lockstep": (False, "advance one sample per command and publish /clock (faster than real time)"),
@@ -143,7 +147,8 @@ class PlantNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self._command_sub = self.create_subscription(
             Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options["command_reliability"]),
-            event_callbacks=QUIET_SUBSCRIPTION)
+            event_callbacks=QUIET_SUBSCRIPTION, raw=True)
+        self._command_layout: CdrLayout | None = None
         # Lock-step always waits for its controller; real time only when asked (a trial must not
         # run its first seconds before the controller has discovered the plant).
         self._started = not (self.lockstep or options["wait_for_controller"])
@@ -171,11 +176,29 @@ class PlantNode(Node):
 
     # -- commands -------------------------------------------------------------------------------
 
-    def _on_command(self, message: Float64MultiArray) -> None:
+    def _command_value(self, payload: bytes) -> float:
+        """This joint's duty from a serialized command; NaN unless it holds one value per command joint.
+
+        Decoded here rather than by rclpy: a command arrives every sample and differs from the
+        previous one only in its values, so once its layout is known (same size, same bytes
+        before the data) the value is read at its offset.
+        """
+        layout = self._command_layout
+        if layout is None or len(payload) != layout.payload_size or not payload.startswith(layout.prefix):
+            try:
+                layout = parse_cdr_layout(payload, 0, len(payload))
+            except MalformedMultiArray:
+                return math.nan
+            self._command_layout = layout
+        if layout.count != self._command_width:
+            return math.nan
+        return (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from(
+            payload, layout.data_start + 8 * self._command_index)[0]
+
+    def _on_command(self, payload: bytes) -> None:
         self.counters["commands"] += 1
-        data = message.data
-        value = data[self._command_index] if len(data) == self._command_width else float("nan")
-        if not np.isfinite(value):
+        value = self._command_value(payload)
+        if not math.isfinite(value):
             self.counters["invalid_commands"] += 1
             value = 0.0
         self._pwm[0] = value

@@ -458,8 +458,9 @@ def test_plant_refuses_invalid_commands_with_zero_torque_and_counts_them(tmp_pat
         torque = 0.1 * 40.0  # torque_per_pwm of config/plant.yaml
 
         def stream(data, duration, period=0.01):
-            """Commands every 10 ms (half the plant's command_timeout); returns (start, end, count)."""
-            message = Float64MultiArray(data=[float(v) for v in data])
+            """Commands every 10 ms (half the plant's command_timeout); returns (start, end, count).
+            `data` is the command's values, or bytes sent as the serialized message."""
+            message = data if isinstance(data, bytes) else Float64MultiArray(data=[float(v) for v in data])
             start = time.monotonic()
             count = 0
             while time.monotonic() < start + duration:
@@ -474,7 +475,8 @@ def test_plant_refuses_invalid_commands_with_zero_torque_and_counts_them(tmp_pat
             stream(valid, 0.05)
 
         invalid = [("two values for one joint", [0.1, 0.1]), ("no value", []), ("NaN", [math.nan]),
-                   ("inf", [math.inf]), ("three values", [0.1, 0.1, 0.1])]
+                   ("inf", [math.inf]), ("three values", [0.1, 0.1, 0.1]),
+                   ("not CDR", b"garbage!"), ("cut short", b"\x00\x01\x00\x00\x00\x00\x00\x00\x01\x00")]
         sent = 0
         for label, data in invalid:
             start, end, count = stream(data, 0.15)
