@@ -56,6 +56,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -73,6 +74,7 @@ from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELD
 
 TRIGGERS = ("joint_states", "timer")
 RELIABILITIES = ("reliable", "best_effort")
+SHUTDOWN_ACK_TIMEOUT = 0.5  # [s]
 BATCH_FLUSH_AFTER_NS = 50_000_000  # a partial controller_state batch waits at most this long after its last step
 CONTROL_PARAMETERS = ("joints", "kernel", "rate_hz") + tuple(ros for ros, *_ in PER_JOINT_PARAMETERS.values())
 
@@ -398,9 +400,16 @@ class ControllerNode(Node):
         self._command_pub.publish(self._zero_command)
 
     def shutdown(self) -> None:
-        """Leave the joint unpowered: a last PWM 0; publish the steps still batched."""
+        """Leave the joint unpowered: a last PWM 0; publish the steps still batched.
+
+        Both are waited for until every matched reader acknowledged them (at most
+        SHUTDOWN_ACK_TIMEOUT each): a process that exits right after publishing can take its
+        last samples with it before the readers fetched them.
+        """
         self._publish_zero()
         self._flush_state()
+        for publisher in (self._command_pub, self._state_pub):
+            publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_TIMEOUT))
 
 
 def main(argv: list[str] | None = None) -> int:

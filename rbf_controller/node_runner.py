@@ -74,6 +74,10 @@ def _deliver(subscription) -> None:
     """Take one message from `subscription` and run its callback, as rclpy's executor would."""
     with subscription.handle:
         taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+    _dispatch(subscription, taken)
+
+
+def _dispatch(subscription, taken) -> None:
     if taken is None:
         return
     if subscription._callback_type is Subscription.CallbackType.WithMessageInfo:
@@ -116,6 +120,18 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
         if len(subscriptions) != wait_set_size:
             wait_set_size = len(subscriptions)
             wait_set = _rclpy.WaitSet(wait_set_size, 0, 0, 0, 0, 0, node.context.handle)
+        if wait_set_size == 1:
+            # The nodes' usual case, once per message: wait and take under one hold of the handle.
+            subscription = subscriptions[0]
+            handle = subscription.handle
+            with handle:
+                wait_set.clear_entities()
+                wait_set.add_subscription(handle)
+                wait_set.wait(max(0, deadline - now))
+                taken = (handle.take_message(subscription.msg_type, subscription.raw)
+                         if wait_set.is_ready("subscription", 0) else None)
+            _dispatch(subscription, taken)
+            continue
         with contextlib.ExitStack() as handles:
             wait_set.clear_entities()
             for subscription in subscriptions:

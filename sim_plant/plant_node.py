@@ -274,6 +274,8 @@ class PlantNode(Node):
         self.step_count += 1
         if self.max_steps is not None and self.step_count > self.max_steps:
             self.done = True
+            self.get_logger().info(f"{self.step_count} samples in real time, {self.counters['lost_samples']} lost "
+                                   "to late wake-ups: stopping")
 
     def _housekeeping(self) -> None:
         now = self._wall.now().nanoseconds

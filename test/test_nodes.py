@@ -4,6 +4,7 @@ ROS domain ids 31–39 belong to this file.
 """
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -184,8 +185,17 @@ def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(
     # and the last, even if a stalled machine made the plant skip samples in between.
     span = recorded["stamp"][-1] - recorded["stamp"][0]
     assert span == pytest.approx(study.duration, abs=0.01)
-    assert len(recorded) >= 0.5 * study.samples  # a loaded machine skips samples; most remain
+    # Every sample was answered, or counted by the plant as lost to a late wake-up.
+    plant_log = (tmp_path / "logs" / f"{trial.name}.plant.log").read_text()
+    lost = int(re.search(r"(\d+) lost to late wake-ups", plant_log).group(1))
+    assert len(recorded) + lost == study.samples + 1, plant_log
+    # Until the first lost sample the run is the offline one, up to commands that came a sample
+    # late: wall-clock timing moves the numbers a little, not the behaviour. (After a stall the
+    # joint has moved on without control, as a real one would, and the runs part.)
+    gaps = np.flatnonzero(np.diff(recorded["stamp"]) > 1.5 * trial.controller.dt)
+    until = int(gaps[0]) + 1 if gaps.size else len(recorded)
     offline = simulate([trial], study.plant, study.samples)[0]
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
-    # wall-clock timing moves the numbers a little, not the behaviour
-    assert rms(recorded["error"]) == pytest.approx(rms(offline.error), rel=0.2)
+    print(f"real time: {len(recorded)} samples, {lost} lost; RMS error over the first {until}: "
+          f"{rms(recorded['error'][:until]):.3g} rad, offline {rms(offline.error[:until]):.3g} rad")
+    assert rms(recorded["error"][:until]) == pytest.approx(rms(offline.error[:until]), rel=0.2, abs=1e-9)

@@ -7,6 +7,8 @@ and a human-readable message.
 
 from __future__ import annotations
 
+import bisect
+
 from collections.abc import Sequence
 
 import numpy as np
@@ -71,15 +73,17 @@ class SampledTrajectory:
         self.velocities = np.asarray(velocities, dtype=float)
         self.accelerations = np.asarray(accelerations, dtype=float)
         self._rest = np.zeros(self.positions.shape[1])
+        self._times = self.times_ns.tolist()  # bisect on a list: a tenth of np.searchsorted's cost per call
+        self._last_time = self._times[-1]
 
     def __len__(self) -> int:
         return len(self.times_ns)
 
     def at(self, tau_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        index = int(np.searchsorted(self.times_ns, tau_ns, side="right")) - 1
+        index = bisect.bisect_right(self._times, tau_ns) - 1
         if index < 0:
             index = 0
-        if tau_ns > self.times_ns[-1] and len(self.times_ns) > 1:
+        if tau_ns > self._last_time and len(self._times) > 1:
             return self.positions[-1], self._rest, self._rest
         return self.positions[index], self.velocities[index], self.accelerations[index]
 
