@@ -75,6 +75,7 @@ from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELD
 TRIGGERS = ("joint_states", "timer")
 RELIABILITIES = ("reliable", "best_effort")
 SHUTDOWN_ACK_TIMEOUT = 0.5  # [s]
+STATE_HISTORY = 1000  # controller_state messages kept for slow readers (2 s of steps unbatched; 40 s at 20 per message)
 BATCH_FLUSH_AFTER_NS = 50_000_000  # a partial controller_state batch waits at most this long after its last step
 CONTROL_PARAMETERS = ("joints", "kernel", "rate_hz") + tuple(ros for ros, *_ in PER_JOINT_PARAMETERS.values())
 
@@ -157,7 +158,9 @@ class ControllerNode(Node):
 
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._command_pub = self.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10, **quiet)
-        self._state_pub = self.create_publisher(Float64MultiArray, "controller_state", 10, **quiet)
+        # A deep history: a recorder that falls behind for a while (a stalled process, a slow
+        # disk) gets the messages later rather than losing them to a 10-deep queue.
+        self._state_pub = self.create_publisher(Float64MultiArray, "controller_state", STATE_HISTORY, **quiet)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self._state_sub = self.create_subscription(
             JointState, "joint_states", self._on_joint_state, stream_qos(self.options.state_reliability),

@@ -158,6 +158,11 @@ def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, d
     for result in results:
         trial = result.trial
         series = read_controller_state(result.bag, fields=figures.FIGURE_FIELDS)
+        if len(series) < study.samples:
+            # Lock-step loses nothing by design; in real time a stalled machine skips samples.
+            print(f"warning: {result.bag} holds {len(series)} of {study.samples} control steps "
+                  f"({study.samples - len(series)} missing); its metrics cover only the recorded ones",
+                  file=sys.stderr)
         scored = series_metrics(series, pwm_limit=trial.controller.pwm_limit[0],
                                 with_steps=trial.reference.shape == "square")
         by_reference.setdefault(trial.reference_name, []).append((trial.kernel, scored))
