@@ -14,13 +14,13 @@ period holding the latest command, then the new state is published, stamped with
 (start + k · sample_period). The joint keeps time with the wall clock: when the loop falls behind
 (a stalled machine), the next tick advances it through every period that passed and publishes
 the latest state only, as a real joint keeps moving while its driver is late; the skipped samples
-are counted as `lost_samples` in diagnostics, and the trial still ends `duration` after it began. A command counts as on time
-when it arrived after the previous state was published, i.e. within its 2 ms slot. A command
-older than `command_timeout` is replaced by zero torque, as a real driver stops a joint whose
-controller went silent. An invalid command (wrong length, non-finite) is counted and replaced by
-zero torque. With `wait_for_controller` the loop starts only once a controller subscribes and
-publishes commands (the study's real-time trials use it, so no sample of a trial is lost to
-discovery, which took up to 2 s here).
+are counted as `lost_samples` in diagnostics, and the trial still ends `duration` after it began.
+A command counts as on time when it arrived after the previous state was published, i.e. within
+its 2 ms slot. A command older than `command_timeout` is replaced by zero torque, as a real
+driver stops a joint whose controller went silent. An invalid command (wrong length,
+non-finite, not CDR) is counted and replaced by zero torque. With `wait_for_controller` the
+loop starts only once a controller subscribes and publishes commands (the study's real-time
+trials use it, so no sample of a trial is lost to discovery, which took up to 2 s here).
 
 Lock-step: the plant is the clock. It publishes `/clock` and the state at t = 0, then for every
 command it receives advances exactly one sample period with it and publishes the state, stamped
@@ -206,7 +206,7 @@ class PlantNode(Node):
             if self._started and not self.done:
                 self._advance()
         else:
-            now = self._wall.now().nanoseconds
+            now = time.monotonic_ns()
             if self._command_received_ns is None or self._command_received_ns <= self._state_published_ns:
                 self.counters["on_time"] += 1
             self._command_received_ns = now
@@ -231,17 +231,17 @@ class PlantNode(Node):
                 set_time(self._clock_message.clock, stamp_ns)
                 self._clock_pub.publish(self._clock_message)
                 self._next_clock_ns = stamp_ns + self.clock_period_ns
-            self._last_progress_ns = self._wall.now().nanoseconds
+            self._last_progress_ns = time.monotonic_ns()
         measured = self.joint.measure(self.state)
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         self._state_pub.publish(self._state_payload.payload(
             sec, nanosec, float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0])))
-        self._state_published_ns = self._wall.now().nanoseconds
+        self._state_published_ns = time.monotonic_ns()
 
     def _realtime_tick(self) -> None:
         if not self._started:
             return
-        now = time.monotonic_ns()  # the clock of the runner's deadlines
+        now = time.monotonic_ns()
         if self._realtime_origin is None:
             # sample 0 is due at this call's deadline (its wake-up latency must not shift the grid)
             deadline = self._fast.deadline_ns
@@ -278,7 +278,7 @@ class PlantNode(Node):
                                    "to late wake-ups: stopping")
 
     def _housekeeping(self) -> None:
-        now = self._wall.now().nanoseconds
+        now = time.monotonic_ns()
         if not self._started:
             if (self._state_pub.get_subscription_count() < self.expected_state_subscribers
                     or self._command_sub.get_publisher_count() == 0):
