@@ -14,6 +14,9 @@ PURE_MODULES = [
     # the offline bag tools and the report: they run where no ROS is installed
     "rbf_controller.bag_writer", "rbf_controller.bag_reader", "rbf_controller.metrics_cli",
     "rbf_controller.figures", "rbf_controller.report",
+    # the message formats and the decoders the nodes use, testable without ROS
+    "rbf_controller.state_layout", "rbf_controller.multiarray_cdr", "rbf_controller.joint_state_cdr",
+    "rbf_controller.core.inputs",
 ]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
