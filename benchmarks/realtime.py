@@ -33,7 +33,6 @@ Targets: rate 500 ± 0.5 Hz, ≥ 99.9 % of cycles on time, latency p99 < 1 ms, R
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import re
 import shutil
@@ -115,6 +114,8 @@ class Monitor:
         self.clock_offset_ns = time.time_ns() - time.monotonic_ns()  # system − monotonic
 
     def spin_until(self, deadline_ns: int, stop_condition=None) -> None:
+        from rbf_controller.node_runner import wait_for_ready  # imports rclpy, like __init__
+
         subscriptions = self.subscriptions
         wait_set = self._wait_set
         monotonic_ns = time.monotonic_ns
@@ -122,14 +123,7 @@ class Monitor:
             now = monotonic_ns()
             if now >= deadline_ns or (stop_condition is not None and stop_condition()):
                 return
-            with contextlib.ExitStack() as handles:
-                wait_set.clear_entities()
-                for subscription in subscriptions:
-                    handles.enter_context(subscription.handle)
-                    wait_set.add_subscription(subscription.handle)
-                wait_set.wait(min(deadline_ns - now, 100_000_000))
-                ready = [i for i in range(len(subscriptions)) if wait_set.is_ready("subscription", i)]
-            for index in ready:
+            for index in wait_for_ready(wait_set, subscriptions, min(deadline_ns - now, 100_000_000)):
                 self._take_all(index)
 
     def _take_all(self, index: int) -> None:

@@ -70,6 +70,19 @@ class FastPath:
         return list(self.subscriptions() if callable(self.subscriptions) else self.subscriptions)
 
 
+def wait_for_ready(wait_set, subscriptions: Sequence, timeout_ns: int) -> list[int]:
+    """Wait up to `timeout_ns` on `subscriptions` with `wait_set` (an `_rclpy.WaitSet` sized for
+    them); the indices of those with a message. Their handles are held while waiting, as
+    rclpy's executor does."""
+    with contextlib.ExitStack() as handles:
+        wait_set.clear_entities()
+        for subscription in subscriptions:
+            handles.enter_context(subscription.handle)
+            wait_set.add_subscription(subscription.handle)
+        wait_set.wait(timeout_ns)
+        return [i for i in range(len(subscriptions)) if wait_set.is_ready("subscription", i)]
+
+
 def _deliver(subscription) -> None:
     """Take one message from `subscription` and run its callback, as rclpy's executor would."""
     with subscription.handle:
@@ -132,15 +145,8 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
                          if wait_set.is_ready("subscription", 0) else None)
             _dispatch(subscription, taken)
             continue
-        with contextlib.ExitStack() as handles:
-            wait_set.clear_entities()
-            for subscription in subscriptions:
-                handles.enter_context(subscription.handle)
-                wait_set.add_subscription(subscription.handle)
-            wait_set.wait(max(0, deadline - now))
-            ready = [s for i, s in enumerate(subscriptions) if wait_set.is_ready("subscription", i)]
-        for subscription in ready:
-            _deliver(subscription)
+        for index in wait_for_ready(wait_set, subscriptions, max(0, deadline - now)):
+            _deliver(subscriptions[index])
 
 
 def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str] | None = None) -> int:
