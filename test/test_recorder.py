@@ -18,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
@@ -567,6 +567,23 @@ def ros_context(domain: int):
         rclpy.try_shutdown(context=context)
 
 
+@contextmanager
+def sender_and_recorder_context(domain: int):
+    """(recorder context, `sender` node in a context of its own, owned): both contexts on
+    `domain`; `owned(node)` returns the node and destroys it when the block ends, as the sender."""
+    import rclpy
+
+    with ros_context(domain) as recorder_context, ros_context(domain) as publisher_context, ExitStack() as nodes:
+        sender = rclpy.create_node("sender", context=publisher_context)
+        nodes.callback(sender.destroy_node)
+
+        def owned(node):
+            nodes.callback(node.destroy_node)
+            return node
+
+        yield recorder_context, sender, owned
+
+
 def make_recorder(context, output: Path, topics: list[str], types: list[str] | None = None, **extra):
     from rclpy.parameter import Parameter
 
@@ -603,25 +620,18 @@ def test_stop_takes_every_message_still_queued(tmp_path, domain_id):
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    import rclpy
-
     count = 800
-    with ros_context(domain_id) as recorder_context, ros_context(domain_id) as publisher_context:
-        recorder = make_recorder(recorder_context, tmp_path / "queued", ["joint_states"],
-                                 ["sensor_msgs/msg/JointState"])
-        sender = rclpy.create_node("sender", context=publisher_context)
-        try:
-            qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-            publisher = sender.create_publisher(JointState, "joint_states", qos)
-            wait_for_subscriber(publisher)
-            for i in range(count):
-                publisher.publish(joint_state(i))
-            # Acknowledged = in the recorder's subscription queue.
-            assert publisher.wait_for_all_acked(Duration(seconds=10))
-            recorder.shutdown()
-        finally:
-            sender.destroy_node()
-            recorder.destroy_node()
+    with sender_and_recorder_context(domain_id) as (recorder_context, sender, owned):
+        recorder = owned(make_recorder(recorder_context, tmp_path / "queued", ["joint_states"],
+                                       ["sensor_msgs/msg/JointState"]))
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+        publisher = sender.create_publisher(JointState, "joint_states", qos)
+        wait_for_subscriber(publisher)
+        for i in range(count):
+            publisher.publish(joint_state(i))
+        # Acknowledged = in the recorder's subscription queue.
+        assert publisher.wait_for_all_acked(Duration(seconds=10))
+        recorder.shutdown()
 
     metadata, mcap_path = read_bag(tmp_path / "queued")
     assert metadata["message_count"] == count
@@ -653,7 +663,6 @@ def test_subscription_qos_adapts_to_the_publishers(tmp_path, domain_id):
     """Transient-local publishers' earlier messages are recorded (latched) and best-effort
     publishers are matched, whether the type is found from the graph or given by parameter
     (then subscribed at once, and again with the adapted QoS once the publisher appears)."""
-    import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
@@ -667,41 +676,34 @@ def test_subscription_qos_adapts_to_the_publishers(tmp_path, domain_id):
                     "/latched_given": (ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL),
                     "/best_effort": (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE),
                     "/best_effort_given": (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)}
-    with ros_context(domain_id) as recorder_context, ros_context(domain_id) as publisher_context:
-        sender = rclpy.create_node("sender", context=publisher_context)
-        recorder = None
-        try:
-            publishers = {topic: sender.create_publisher(Float64MultiArray, topic, latched_qos)
-                          for topic in ("latched", "latched_given")}
-            for i in range(5):  # before the recorder exists
-                publishers["latched"].publish(Float64MultiArray(data=[float(i)]))
-                publishers["latched_given"].publish(Float64MultiArray(data=[10.0 + i]))
-            recorder = make_recorder(recorder_context, tmp_path / "qos", topics, types)
-            executor = SingleThreadedExecutor(context=recorder_context)
-            executor.add_node(recorder)
-            # The given types are subscribed at once, the best-effort one before its publisher exists.
-            assert {"/latched_given", "/best_effort_given"} <= {s.topic_name for s in recorder.subscriptions}
-            for topic in ("best_effort", "best_effort_given"):
-                publishers[topic] = sender.create_publisher(Float64MultiArray, topic, best_effort_qos)
+    with sender_and_recorder_context(domain_id) as (recorder_context, sender, owned):
+        publishers = {topic: sender.create_publisher(Float64MultiArray, topic, latched_qos)
+                      for topic in ("latched", "latched_given")}
+        for i in range(5):  # before the recorder exists
+            publishers["latched"].publish(Float64MultiArray(data=[float(i)]))
+            publishers["latched_given"].publish(Float64MultiArray(data=[10.0 + i]))
+        recorder = owned(make_recorder(recorder_context, tmp_path / "qos", topics, types))
+        executor = SingleThreadedExecutor(context=recorder_context)
+        executor.add_node(recorder)
+        # The given types are subscribed at once, the best-effort one before its publisher exists.
+        assert {"/latched_given", "/best_effort_given"} <= {s.topic_name for s in recorder.subscriptions}
+        for topic in ("best_effort", "best_effort_given"):
+            publishers[topic] = sender.create_publisher(Float64MultiArray, topic, best_effort_qos)
 
-            def subscription_qos():
-                return {s.topic_name: (s.qos_profile.reliability, s.qos_profile.durability)
-                        for s in recorder.subscriptions}
+        def subscription_qos():
+            return {s.topic_name: (s.qos_profile.reliability, s.qos_profile.durability)
+                    for s in recorder.subscriptions}
 
-            spin_until(executor, lambda: subscription_qos() == expected_qos)
-            for topic in ("best_effort", "best_effort_given"):
-                wait_for_subscriber(publishers[topic])
-            for i in range(20):
-                publishers["best_effort"].publish(Float64MultiArray(data=[100.0 + i]))
-                publishers["best_effort_given"].publish(Float64MultiArray(data=[200.0 + i]))
-                time.sleep(0.002)
-            spin_until(executor, lambda: recorder.message_counts == {
-                "/latched": 5, "/best_effort": 20, "/latched_given": 5, "/best_effort_given": 20})
-            recorder.shutdown()
-        finally:
-            sender.destroy_node()
-            if recorder is not None:
-                recorder.destroy_node()
+        spin_until(executor, lambda: subscription_qos() == expected_qos)
+        for topic in ("best_effort", "best_effort_given"):
+            wait_for_subscriber(publishers[topic])
+        for i in range(20):
+            publishers["best_effort"].publish(Float64MultiArray(data=[100.0 + i]))
+            publishers["best_effort_given"].publish(Float64MultiArray(data=[200.0 + i]))
+            time.sleep(0.002)
+        spin_until(executor, lambda: recorder.message_counts == {
+            "/latched": 5, "/best_effort": 20, "/latched_given": 5, "/best_effort_given": 20})
+        recorder.shutdown()
 
     metadata, mcap_path = read_bag(tmp_path / "qos")
     offered = {t["topic_metadata"]["name"]: yaml.safe_load(t["topic_metadata"]["offered_qos_profiles"])
@@ -725,31 +727,24 @@ def test_with_sim_time_the_bag_carries_sim_time(tmp_path, domain_id):
     from std_msgs.msg import Float64MultiArray
 
     sim_start_ns = 1_000 * 10**9  # sim time 1000 s, far from the wall clock
-    with ros_context(domain_id) as recorder_context, ros_context(domain_id) as publisher_context:
-        sender = rclpy.create_node("sender", context=publisher_context)
-        recorder = None
-        try:
-            clock = sender.create_publisher(Clock, "/clock", 10)
-            commands = sender.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10)
-            recorder = make_recorder(recorder_context, tmp_path / "sim", ["joint_pwm_cmd"],
-                                     ["std_msgs/msg/Float64MultiArray"], use_sim_time=True)
-            executor = SingleThreadedExecutor(context=recorder_context)
-            executor.add_node(recorder)
-            wait_for_subscriber(clock)
-            wait_for_subscriber(commands)
-            for i in range(3):
-                now_ns = sim_start_ns + i * 2_000_000
-                tick = Clock(clock=rclpy.time.Time(nanoseconds=now_ns).to_msg())
-                # The clock subscription is best effort: sent again until the recorder has it.
-                spin_until(executor, lambda: recorder.get_clock().now().nanoseconds == now_ns,
-                           between=lambda: clock.publish(tick))
-                commands.publish(Float64MultiArray(data=[float(i)]))
-                spin_until(executor, lambda: recorder.message_counts.get("/joint_pwm_cmd") == i + 1)
-            recorder.shutdown()
-        finally:
-            sender.destroy_node()
-            if recorder is not None:
-                recorder.destroy_node()
+    with sender_and_recorder_context(domain_id) as (recorder_context, sender, owned):
+        clock = sender.create_publisher(Clock, "/clock", 10)
+        commands = sender.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10)
+        recorder = owned(make_recorder(recorder_context, tmp_path / "sim", ["joint_pwm_cmd"],
+                                       ["std_msgs/msg/Float64MultiArray"], use_sim_time=True))
+        executor = SingleThreadedExecutor(context=recorder_context)
+        executor.add_node(recorder)
+        wait_for_subscriber(clock)
+        wait_for_subscriber(commands)
+        for i in range(3):
+            now_ns = sim_start_ns + i * 2_000_000
+            tick = Clock(clock=rclpy.time.Time(nanoseconds=now_ns).to_msg())
+            # The clock subscription is best effort: sent again until the recorder has it.
+            spin_until(executor, lambda: recorder.get_clock().now().nanoseconds == now_ns,
+                       between=lambda: clock.publish(tick))
+            commands.publish(Float64MultiArray(data=[float(i)]))
+            spin_until(executor, lambda: recorder.message_counts.get("/joint_pwm_cmd") == i + 1)
+        recorder.shutdown()
 
     metadata, mcap_path = read_bag(tmp_path / "sim")
     records = [record for _, record, _ in decoded_messages(mcap_path)]
