@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.serialization import serialize_message
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
 
 # Streams that lock-step runs depend on: nothing may be dropped, and one message at a time is in
 # flight, so a short history is enough.
@@ -20,6 +20,10 @@ BEST_EFFORT_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 # A whole reference trajectory is published once and kept for late subscribers, like a latched topic.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# The same for publishers that do not latch (`ros2 topic pub` by default): a latched subscription
+# cannot match them, this one can (and then misses what was published before it joined).
+VOLATILE_REFERENCE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.VOLATILE)
 
 
 # rclpy's executor rebuilds its wait set in Python at every wake-up, at a cost per entity; the
@@ -31,6 +35,41 @@ QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 def stream_qos(reliability: str) -> QoSProfile:
     return RELIABLE_STREAM if reliability == "reliable" else BEST_EFFORT_STREAM
+
+
+class IncompatibleQosReport:
+    """QoS-event callbacks that say, once per topic and policy, that an endpoint cannot match and
+    what to change. Without them DDS silently never connects (a best-effort driver and a reliable
+    subscription), which on a robot looks like a dead driver.
+
+    `advice` maps a policy name (RELIABILITY, DURABILITY, ...) to the sentence telling the user
+    what to change; `reported` holds (topic, policy) pairs already logged.
+    """
+
+    def __init__(self, logger) -> None:
+        self._logger = logger
+        self.reported: set[tuple[str, str]] = set()
+
+    def _callback(self, topic: str, side: str, advice: dict[str, str]):
+        def report(status) -> None:
+            try:
+                policy = QoSPolicyKind(status.last_policy_kind).name
+            except ValueError:
+                policy = str(status.last_policy_kind)
+            if (topic, policy) in self.reported:
+                return
+            self.reported.add((topic, policy))
+            self._logger.error(f"{topic}: {side} with incompatible QoS ({policy}); no messages will flow. "
+                               + advice.get(policy, "Make both sides use the same QoS policy."))
+        return report
+
+    def subscription(self, topic: str, advice: dict[str, str]) -> SubscriptionEventCallbacks:
+        return SubscriptionEventCallbacks(incompatible_qos=self._callback(topic, "a publisher offers data", advice),
+                                          use_default_callbacks=False)
+
+    def publisher(self, topic: str, advice: dict[str, str]) -> PublisherEventCallbacks:
+        return PublisherEventCallbacks(incompatible_qos=self._callback(topic, "a subscriber requests data", advice),
+                                       use_default_callbacks=False)
 
 
 def declare(node, name: str, default, description: str, *, read_only: bool = False, dynamic: bool = False,

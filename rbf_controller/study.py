@@ -27,6 +27,7 @@ from .core.config import ControllerConfig, build_controller
 from .core.kernels import KERNEL_NAMES
 from .core.trajectories import SHAPES, ReferenceConfig, sample
 from .core.validation import ConfigError, check_real, refuse_unknown_keys
+from .core.velocity import FilteredDifference
 
 
 @dataclass(frozen=True)
@@ -159,10 +160,14 @@ RECORDED = ("position", "velocity", "error", "combined_error", "disturbance_esti
 
 
 def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
-             progress: Callable[[int, int], None] | None = None) -> list[TrialRecord]:
+             progress: Callable[[int, int], None] | None = None,
+             velocity_cutoff_hz: float | None = None) -> list[TrialRecord]:
     """Run `trials` side by side for `samples` control periods; one record per trial, in order.
 
-    `progress(done, total)` is called every 5 % of the samples.
+    `progress(done, total)` is called every 5 % of the samples. With `velocity_cutoff_hz` the
+    controller does not see the plant's velocity but estimates it from the measured positions
+    (`core.velocity.FilteredDifference`), as the controller node does for a position-only driver;
+    the recorded velocity is then that estimate.
     """
     # Lanes are ordered by kernel so that each kernel is evaluated on one contiguous block.
     order = sorted(range(len(trials)), key=lambda i: KERNEL_NAMES.index(trials[i].kernel))
@@ -178,13 +183,18 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
     log = {name: np.empty((samples, len(lanes))) for name in RECORDED}
     state = plant.initial_state()
     weights = core.estimator.initial_weights()
+    estimator = FilteredDifference(velocity_cutoff_hz) if velocity_cutoff_hz is not None else None
+    velocity_state = estimator.initial_state(len(lanes)) if estimator is not None else None
     report_every = max(1, samples // 20)
     for k in range(samples):
         measured = plant.measure(state)
-        weights, out = core.step(weights, measured.position, measured.velocity,
+        velocity = measured.velocity
+        if estimator is not None:
+            velocity_state, velocity = estimator.update(velocity_state, measured.position, dt)
+        weights, out = core.step(weights, measured.position, velocity,
                                  ref_position[k], ref_velocity[k], ref_acceleration[k])
         log["position"][k] = measured.position
-        log["velocity"][k] = measured.velocity
+        log["velocity"][k] = velocity
         log["error"][k] = out.error
         log["combined_error"][k] = out.combined_error
         log["disturbance_estimate"][k] = out.disturbance_estimate

@@ -54,7 +54,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.params_file import node_parameters
-from rbf_controller.core.validation import ConfigError, check_int, check_real
+from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
 from rbf_controller.node_runner import FastPath, run
 from rbf_controller.paths import config_file
@@ -76,6 +76,10 @@ NODE_DEFAULTS = {
                             "0 = never. Only for lossy (best-effort) links: a resend while the command "
                             "was merely late makes two commands for one state"),
     "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
+    "state_reliability": ("reliable", "QoS reliability of the joint_states publisher (best_effort: as many "
+                                      "drivers publish sensor data)"),
+    "publish_velocity": (True, "publish the velocity in joint_states; false: an empty velocity array, "
+                               "as a position-only driver sends"),
     "clock_period": (0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of this; "
                            "every node on sim time pays for each /clock message, the JointState stamps "
                            "carry every sample anyway"),
@@ -107,6 +111,11 @@ class PlantNode(Node):
         self.clock_period_ns = int(round(1e9 * check_real("clock_period", options["clock_period"], low=0.0)))
         self.expected_state_subscribers = check_int("expected_state_subscribers",
                                                     options["expected_state_subscribers"], low=1)
+        check_choice("state_reliability", options["state_reliability"], ("reliable", "best_effort"))
+        check_choice("command_reliability", options["command_reliability"], ("reliable", "best_effort"))
+        if self.lockstep and options["state_reliability"] != "reliable":
+            raise ConfigError("state_reliability = best_effort cannot run lock-step: a lost state would stall "
+                              "the loop; use reliable")
         if self.config.joint_name not in options["published_joints"]:
             raise ConfigError(f"joint_name {self.config.joint_name!r} is not in published_joints "
                               f"{options['published_joints']}")
@@ -135,15 +144,18 @@ class PlantNode(Node):
         message.name = list(options["published_joints"])
         width = len(message.name)
         joint = message.name.index(self.config.joint_name)
-        message.position, message.velocity, message.effort = [0.0] * width, [0.0] * width, [0.0] * width
-        # Serialized once; each sample patches the stamp and the joint's three values in place.
+        self._publish_velocity = bool(options["publish_velocity"])
+        published = ("position", "velocity", "effort") if self._publish_velocity else ("position", "effort")
+        for field in published:
+            setattr(message, field, [0.0] * width)
+        # Serialized once; each sample patches the stamp and the joint's values in place.
         self._state_payload = PayloadTemplate(message, [
             ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
             ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
-            *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v))
-              for field in ("position", "velocity", "effort")]])
+            *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v)) for field in published]])
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
-        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos("reliable"), **quiet)
+        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options["state_reliability"]),
+                                                **quiet)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self._command_sub = self.create_subscription(
             Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options["command_reliability"]),
@@ -160,8 +172,11 @@ class PlantNode(Node):
             self._next_clock_ns = 0
         self.create_timer(0.05, self._housekeeping, clock=self._wall)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
-        self.get_logger().info(f"simulating {self.config.joint_name} "
-                               f"({'lock-step' if self.lockstep else 'real time'}, {1 / self.config.sample_period:g} Hz)")
+        self.get_logger().info(
+            f"simulating {self.config.joint_name} ({'lock-step' if self.lockstep else 'real time'}, "
+            f"{1 / self.config.sample_period:g} Hz): {self._state_pub.topic_name} ({options['state_reliability']}, "
+            f"{'with' if self._publish_velocity else 'without'} velocity) for [{', '.join(message.name)}], "
+            f"commands on {self._command_sub.topic_name} for [{', '.join(options['command_joints'])}]")
 
     def fast_path(self) -> FastPath:
         """Wait on commands alone; in real time also keep the sample period as an absolute deadline."""
@@ -234,8 +249,12 @@ class PlantNode(Node):
             self._last_progress_ns = time.monotonic_ns()
         measured = self.joint.measure(self.state)
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        self._state_pub.publish(self._state_payload.payload(
-            sec, nanosec, float(measured.position[0]), float(measured.velocity[0]), float(measured.effort[0])))
+        if self._publish_velocity:
+            payload = self._state_payload.payload(sec, nanosec, float(measured.position[0]),
+                                                  float(measured.velocity[0]), float(measured.effort[0]))
+        else:
+            payload = self._state_payload.payload(sec, nanosec, float(measured.position[0]), float(measured.effort[0]))
+        self._state_pub.publish(payload)
         self._state_published_ns = time.monotonic_ns()
 
     def _realtime_tick(self) -> None:

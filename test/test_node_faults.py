@@ -56,10 +56,11 @@ class CoreReplay:
         self.weights = self.core.estimator.initial_weights()
         self.steps = 0
 
-    def step(self, q: float, q_dot: float, reference: float = SETPOINT) -> float:
+    def step(self, q: float, q_dot: float, reference: float = SETPOINT, dt: float = 0.002) -> float:
+        """dt: the interval between this JointState's stamp and the previous decodable one's [s]."""
         zero = np.zeros(1)
         self.weights, out = self.core.step(self.weights, np.array([q]), np.array([q_dot]), np.array([reference]),
-                                           zero, zero)
+                                           zero, zero, dt)
         self.steps += 1
         return float(out.pwm[0])
 
@@ -167,7 +168,8 @@ INVALID_STATES = [
     # (reason counted, names, positions, velocities)
     ("missing_joint", ["base_joint", "arm_joint", "wrist_joint"], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
     ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0], [0.0] * 5),
-    ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], []),
+    ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, 0.0]),
+    ("duplicate_joint", QARM_JOINTS + [JOINT], [0.0, 0.19, 0.0, 0.0, 0.0, 0.2], [0.0] * 6),
     ("non_finite", QARM_JOINTS, [0.0, math.nan, 0.0, 0.0, 0.0], [0.0] * 5),
     ("non_finite", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, math.nan, 0.0, 0.0, 0.0]),
     ("non_finite", QARM_JOINTS, [0.0, math.inf, 0.0, 0.0, 0.0], [0.0] * 5),
@@ -207,14 +209,26 @@ def test_invalid_joint_states_give_pwm_zero_are_counted_and_leave_the_weights_un
     print(f"controller diagnostics after the invalid states: level {status.level!r}, {status.message!r}, "
           f"{key_values(status)}")
     from diagnostic_msgs.msg import DiagnosticStatus
-    assert status.level == DiagnosticStatus.WARN
+    # The latest JointState was refused: no control now, and the status names why.
+    assert status.level == DiagnosticStatus.ERROR and "malformed" in status.message, status.message
     assert counter(status, "steps") == replay.steps
 
     # A valid JointState again: the normal command, computed from weights the refusals did not move.
+    # Its stamp is 4 ms after the last decodable one (the cut payload used up a stamp), and the
+    # adaptation integrates over that measured interval.
     command = bench.exchange(bench.state(), valid=True)
-    assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
+    assert command == pytest.approx([replay.step(0.19, 0.0, dt=0.004)], rel=1e-9, abs=1e-12)
     assert command[0] != 0.0
     assert bench.last_state()["pwm"] == command[0]
+    recovered = time.monotonic()
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") == replay.steps,
+                             timeout=3.0, what="diagnostics after the valid state", since=recovered,
+                             details=bench.details)
+    assert status.level == DiagnosticStatus.WARN and "rejected" in status.message, status.message
+    log = bench.controller.output()
+    for reason in expected:
+        assert f"refused ({reason.removeprefix('rejected_state_')})" in log, f"no log line for {reason}\n{log}"
+    assert "control resumes" in log
 
     every = [v for m in bench.commands.messages() for v in values(m)]
     assert all_finite(every), f"a non-finite command went on the wire: {every}"

@@ -65,10 +65,11 @@ class ControllerCore:
         self.estimator = estimator
         self.dt = float(dt)
 
-    def step(self, weights, q, q_dot, q_ref, qd_ref, qdd_ref) -> tuple[np.ndarray, ControlStep]:
+    def step(self, weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt: float | None = None) -> tuple[np.ndarray, ControlStep]:
         """One sample: returns (weights for the next sample, what was computed now).
 
-        d^ uses the current weights; the weights then adapt with this sample's s and φ, so the
+        d^ uses the current weights; the weights then adapt with this sample's s and φ over
+        `dt` [s] (default: the nominal period; the node passes the measured interval), so the
         update takes effect at the next sample, as a causal discrete implementation must.
         """
         error = q - q_ref
@@ -79,6 +80,6 @@ class ControllerCore:
         torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error,
                                 disturbance_estimate)
         pwm = torque_to_pwm(torque, self.torque_per_pwm, self.pwm_limit)
-        next_weights, weight_norm = self.estimator.adapt(weights, combined_error, phi, self.dt)
+        next_weights, weight_norm = self.estimator.adapt(weights, combined_error, phi, self.dt if dt is None else dt)
         return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm,
                                          torque, pwm)

@@ -37,25 +37,86 @@ class JointSelector:
     def indices(self, names: Sequence[str]) -> np.ndarray:
         # A decoder that hands out the same tuple for the same names is matched by identity.
         if names is not self._names and tuple(names) != self._names:
-            position = {name: i for i, name in enumerate(names)}
+            position = {}
+            duplicated = set()
+            for i, name in enumerate(names):
+                if name in position:
+                    duplicated.add(name)
+                position[name] = i
             missing = [j for j in self.joints if j not in position]
             if missing:
                 raise InputRejected("missing_joint", f"message lacks joint(s) {', '.join(missing)}; "
                                                      f"it has: {', '.join(names) or 'none'}")
+            ambiguous = [j for j in self.joints if j in duplicated]
+            if ambiguous:
+                # Which of the two values is the joint's? Neither can be trusted.
+                raise InputRejected("duplicate_joint", f"message names joint(s) {', '.join(ambiguous)} more "
+                                                       f"than once: {', '.join(names)}")
             self._names, self._index = tuple(names), np.array([position[j] for j in self.joints])
         return self._index
 
-    def state(self, names: Sequence[str], position, velocity) -> tuple[np.ndarray, np.ndarray]:
-        """(q [rad], q' [rad/s]) of the controlled joints from a JointState's arrays."""
-        if len(position) != len(names) or len(velocity) != len(names):
+    def state(self, names: Sequence[str], position, velocity) -> tuple[np.ndarray, np.ndarray | None]:
+        """(q [rad], q' [rad/s]) of the controlled joints from a JointState's arrays.
+
+        An empty `velocity` is allowed (JointState allows it: a position-only driver); q' is then
+        None and the caller estimates it.
+        """
+        if len(position) != len(names) or len(velocity) not in (0, len(names)):
             raise InputRejected("length_mismatch", f"{len(names)} names but {len(position)} positions and "
                                                    f"{len(velocity)} velocities")
         index = self.indices(names)
         q = np.asarray(position, dtype=float)[index]
-        q_dot = np.asarray(velocity, dtype=float)[index]
-        if not (np.isfinite(q).all() and np.isfinite(q_dot).all()):
+        q_dot = np.asarray(velocity, dtype=float)[index] if len(velocity) else None
+        if not (np.isfinite(q).all() and (q_dot is None or np.isfinite(q_dot).all())):
             raise InputRejected("non_finite", f"non-finite position or velocity: q = {q}, q' = {q_dot}")
         return q, q_dot
+
+
+class SampleClock:
+    """The time between measurements, from their stamps, and the rate they actually arrive at.
+
+    The control law adapts over the interval since the previous measurement, whatever rate the
+    driver runs at (the QArm driver's 200 Hz as well as the simulated joint's 500 Hz). An interval
+    is refused when it cannot be true: a stamp at or before the previous one (`stamp_backwards`:
+    a driver restarted, or a clock stepped back) or more than `jump_limit_s` after it
+    (`stamp_jump`). A refused stamp becomes the new time base, so the next measurement after it
+    is accepted again: control resumes by itself. An accepted interval is used up to `max_dt`
+    (the caller's state timeout): after an outage the weights do not take one huge step.
+
+    `measured_period` is the median of the last `history` accepted intervals [s], once
+    `MIN_INTERVALS` are known (None before): robust to jitter and to the odd late sample.
+    """
+
+    MIN_INTERVALS = 8
+    _REFRESH_EVERY = 16  # intervals between two medians: the median is not needed at every step
+
+    def __init__(self, jump_limit_s: float, history: int = 64) -> None:
+        self.jump_limit_ns = int(round(jump_limit_s * 1e9))
+        self._intervals = np.zeros(history)
+        self._count = 0
+        self._last_ns: int | None = None
+        self.measured_period: float | None = None
+
+    def interval(self, stamp_ns: int) -> float | None:
+        """Seconds since the previous stamp (None for the first one); InputRejected when absurd."""
+        last, self._last_ns = self._last_ns, stamp_ns
+        if last is None:
+            return None
+        if stamp_ns <= last:
+            raise InputRejected("stamp_backwards", f"stamp {stamp_ns * 1e-9:.6f} s is not after the previous one "
+                                                   f"({last * 1e-9:.6f} s): time base restarted")
+        if stamp_ns - last > self.jump_limit_ns:
+            raise InputRejected("stamp_jump", f"stamp jumped {(stamp_ns - last) * 1e-9:.3f} s forward "
+                                              f"(limit {self.jump_limit_ns * 1e-9:g} s): time base restarted")
+        # Integer nanoseconds divided once: an exact 2 ms interval gives exactly the double 1/500.
+        seconds = (stamp_ns - last) / 1e9
+        history = len(self._intervals)
+        self._intervals[self._count % history] = seconds
+        self._count += 1
+        if self._count >= self.MIN_INTERVALS and (self._count == self.MIN_INTERVALS
+                                                  or self._count % self._REFRESH_EVERY == 0):
+            self.measured_period = float(np.median(self._intervals[:min(self._count, history)]))
+        return seconds
 
 
 class SampledTrajectory:
