@@ -72,11 +72,14 @@ def ros_environment(domain_id: int) -> dict:
     return env
 
 
-def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool) -> dict:
-    """The parameter file of one trial: one section per node, as `--params-file` takes it."""
+def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool,
+                     overrides: dict[str, dict] | None = None) -> dict:
+    """The parameter file of one trial: one section per node, as `--params-file` takes it.
+
+    `overrides` maps a node name to parameters that replace or add to its section."""
     sim_time = not realtime
     reference = trial.reference
-    return {
+    sections = {
         "controller": {"ros__parameters": {**trial.controller.as_parameters(), "use_sim_time": sim_time,
                                            "state_batch": STATE_BATCH}},
         "plant": {"ros__parameters": {
@@ -96,6 +99,9 @@ def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool
             "use_sim_time": sim_time,
         }},
     }
+    for node, parameters in (overrides or {}).items():
+        sections[node]["ros__parameters"].update(parameters)
+    return sections
 
 
 def _wait_for_line(log_path: Path, text: str, process: subprocess.Popen, timeout: float) -> None:
@@ -123,8 +129,8 @@ def stop(process: subprocess.Popen, timeout: float = STOP_TIMEOUT) -> int | None
 
 
 def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realtime: bool = False,
-              timeout: float | None = None) -> TrialResult:
-    """Run one trial through the nodes; returns where its bag is."""
+              timeout: float | None = None, overrides: dict[str, dict] | None = None) -> TrialResult:
+    """Run one trial through the nodes; returns where its bag is. `overrides`: see trial_parameters."""
     bag = out / "bags" / trial.name
     if bag.exists():
         shutil.rmtree(bag)
@@ -134,7 +140,7 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
     logs_dir.mkdir(parents=True, exist_ok=True)
     (out / "bags").mkdir(parents=True, exist_ok=True)
     params_file = params_dir / f"{trial.name}.yaml"
-    params_file.write_text(yaml.safe_dump(trial_parameters(study, trial, bag, realtime), sort_keys=False))
+    params_file.write_text(yaml.safe_dump(trial_parameters(study, trial, bag, realtime, overrides), sort_keys=False))
     env = ros_environment(domain_id)
     processes: dict[str, subprocess.Popen] = {}
     logs = {}

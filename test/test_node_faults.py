@@ -269,6 +269,72 @@ def test_extra_joints_and_nan_in_an_uncontrolled_joint_give_the_normal_command(b
     bench.stop_with_sigint()
 
 
+# -- 2b. a driver whose stamps jump, whose joint set changes, that sends no velocity ---------------------
+
+def test_stamp_jumps_are_refused_once_and_control_resumes_with_the_next_good_state(bench_factory):
+    bench = bench_factory(13, ISOLATED)
+    replay = CoreReplay()
+    bench.prime(replay)
+    for label, jump_ns, reason in [("forward by 5 s", 5_000_000_000, "stamp_jump"),
+                                   ("backwards by 10 s", -10_000_000_000, "stamp_backwards")]:
+        bench._stamp_ns += jump_ns
+        command = bench.exchange(bench.state(), valid=False)
+        assert command == [0.0], f"a JointState whose stamp jumped {label} must be answered by PWM 0"
+        # The jumped stamp is the new time base: the next sample, 2 ms later, is controlled again.
+        command = bench.exchange(bench.state(), valid=True)
+        assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12), label
+        assert command[0] != 0.0
+    # The driver changes its joint set (and order) while running: joints are picked by name.
+    three = ["wrist_joint", JOINT, "base_joint"]
+    command = bench.exchange(bench.state(three, [0.0, 0.19, 0.0], [0.0, 0.0, 0.0]), valid=True)
+    assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS,
+                             lambda s: counter(s, "steps") == replay.steps, timeout=3.0,
+                             what="diagnostics after the jumps", details=bench.details)
+    assert counter(status, "rejected_state_stamp_jump") == 1
+    assert counter(status, "rejected_state_stamp_backwards") == 1
+    log = bench.controller.output()
+    assert log.count("refused (stamp_jump)") == 1 and log.count("refused (stamp_backwards)") == 1, log
+    assert "joint_states now carry [wrist_joint, shoulder_joint, base_joint]" in log, log
+    bench.stop_with_sigint()
+
+
+def test_a_position_only_driver_gets_its_velocity_estimated(bench_factory):
+    from rbf_controller.core.velocity import FilteredDifference
+
+    bench = bench_factory(14, ISOLATED)
+    replay = CoreReplay()
+    estimator = FilteredDifference(50.0)  # the controller's default cut-off
+    velocity = estimator.initial_state(1)
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    first = True
+    for q in (0.19, 0.1905, 0.1915, 0.1930, 0.1950):
+        velocity, q_dot = estimator.update(velocity, np.array([q]), 0.002)
+        positions = [q if n == JOINT else 0.0 for n in QARM_JOINTS]
+        command = bench.exchange(bench.state(QARM_JOINTS, positions, []), valid=True, timeout=10.0 if first else 5.0)
+        first = False
+        assert command == pytest.approx([replay.step(q, float(q_dot[0]))], rel=1e-9, abs=1e-12)
+        assert bench.last_state()["velocity"] == pytest.approx(float(q_dot[0]), rel=1e-12, abs=1e-15)
+    assert bench.last_state()["velocity"] > 0.1  # the joint moves up: the estimate says so
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") == replay.steps,
+                             timeout=3.0, what="diagnostics of the position-only steps", details=bench.details)
+    assert key_values(status)["velocity_source"] == "estimated"
+    assert "velocity estimated from joint_states positions" in bench.controller.output()
+    bench.stop_with_sigint()
+
+
+def test_velocity_source_measured_refuses_position_only_states(bench_factory):
+    bench = bench_factory(15, [*ISOLATED, "velocity_source:=measured"])
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    positions = [0.19 if n == JOINT else 0.0 for n in QARM_JOINTS]
+    command = bench.exchange(bench.state(QARM_JOINTS, positions, []), valid=False, timeout=10.0)
+    assert command == [0.0]
+    assert "refused (no_velocity)" in bench.controller.output()
+    bench.stop_with_sigint()
+
+
 # -- 3. joint_states stop: the watchdog ----------------------------------------------------------------------
 
 def stream_states(bench: ControllerBench, duration: float, period: float = 0.002) -> tuple[float, float, int]:

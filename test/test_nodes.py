@@ -40,6 +40,29 @@ def test_a_lock_step_trial_through_the_nodes_equals_the_offline_trial(tmp_path, 
     assert np.abs(offline.weight_norm).max() > 0  # the estimator did adapt: the comparison means something
 
 
+def test_a_lock_step_trial_at_200_hz_without_velocity_equals_the_offline_trial(tmp_path):
+    """The QArm driver's rate and a position-only driver: the controller adapts over the stamps'
+    5 ms and estimates the velocity, exactly as the offline study does at 200 Hz with the same
+    estimator."""
+    import dataclasses
+
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["imq"], ["triangle"], duration=3.0)
+    study = dataclasses.replace(study, controller=dataclasses.replace(study.controller, rate_hz=200.0),
+                                plant=dataclasses.replace(study.plant, sample_period=0.005))
+    trial = study.trials()[0]
+    result = run_trial(study, trial, tmp_path, domain_id=37, overrides={"plant": {"publish_velocity": False}})
+    recorded = read_controller_state(result.bag)
+    offline = simulate([trial], study.plant, study.samples, velocity_cutoff_hz=50.0)[0]
+    assert len(recorded) == study.samples == 600
+    np.testing.assert_allclose(recorded["stamp"], offline.time, atol=1e-12)
+    for field in ("velocity", "error", "combined_error", "weight_norm", "pwm", "position"):
+        np.testing.assert_allclose(recorded[field], getattr(offline, field), rtol=0, atol=1e-12, err_msg=field)
+    assert np.abs(offline.velocity).max() > 0.1 and np.abs(offline.weight_norm).max() > 0
+    log = (tmp_path / "logs" / f"{trial.name}.controller.log").read_text()
+    assert "velocity estimated from joint_states positions" in log
+    assert "joint_states arrive at 200.0 Hz" in log
+
+
 def _start_refusal(executable, *arguments, domain_id=33):
     return subprocess.run([str(BIN / executable), "--ros-args", *arguments], capture_output=True, text=True,
                           timeout=60, env=ros_env(domain_id))
