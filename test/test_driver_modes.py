@@ -1,0 +1,166 @@
+"""The README's commands, run as a user pastes them, against the plant standing in for a driver.
+
+The bash blocks of README.md marked `<!-- tested: ... -->` are taken from the README itself and
+run in bash with only three substitutions: `.venv/bin/` and `config/` become absolute paths (the
+test runs in a temporary folder) and `sleep N` is shortened. For the real-QArm recipe the
+simulated joint stands in for the driver (the README's own stand-in command), in each mode a
+real driver may have: 200 or 500 Hz, reliable or best-effort QoS, with or without velocity,
+the /qarm topic names, and another joint in another order. The controller's command is the
+README's, unchanged, in every mode. Each run must track as well as the offline study run at the
+same rate (with the same velocity estimate where the driver sends none).
+
+ROS domain ids 80–89 belong to this file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rbf_controller.bag_reader import read_controller_state
+from rbf_controller.core.config import ControllerConfig
+from rbf_controller.core.trajectories import ReferenceConfig
+from rbf_controller.study import Trial, simulate
+from sim_plant.joint import PlantConfig
+
+from conftest import CONFIG, REPO
+
+BIN = Path(sys.executable).parent
+RUN_SECONDS = 8  # in place of the README's `sleep`: long enough for discovery plus 5 s of tracking
+
+
+def readme_block(marker: str) -> str:
+    """The bash block of README.md that follows `<!-- tested: marker -->`."""
+    text = (REPO / "README.md").read_text()
+    found = re.search(rf"<!-- tested: {re.escape(marker)} -->\s*```bash\n(.*?)```", text, re.S)
+    assert found, f"README.md has no bash block marked 'tested: {marker}'"
+    return found.group(1)
+
+
+def runnable(script: str, seconds: int = RUN_SECONDS) -> str:
+    script = script.replace(".venv/bin/", f"{BIN}/").replace(" config/", f" {CONFIG}/")
+    return re.sub(r"\bsleep \d+", f"sleep {seconds}", script)
+
+
+def run_script(script: str, folder: Path, domain: int, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain),
+           "ROS_LOG_DIR": str(folder / "ros_log"), "PYTHONUNBUFFERED": "1"}
+    # Its own process group, so a failed run leaves no node behind.
+    process = subprocess.Popen(["bash", "-c", script], cwd=folder, env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        output, _ = process.communicate(timeout=timeout)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, 9)
+            process.wait()
+    (folder / "script.log").write_text(output)
+    return subprocess.CompletedProcess(process.args, process.returncode, output, "")
+
+
+def rms_deg(values) -> float:
+    return float(np.degrees(np.sqrt(np.mean(np.square(values)))))
+
+
+def tracking_against_offline(bag: Path, controller: ControllerConfig, plant: PlantConfig, reference: ReferenceConfig,
+                             velocity_cutoff_hz: float | None) -> tuple[float, float, int]:
+    """(RMS error of the run [deg], of its offline twin over the same trajectory times [deg], samples).
+
+    The recorder may join after the first control steps, so the trajectory time of the recorded
+    samples is found from the reference itself: it is `offset` until `start_delay`, then moves.
+    """
+    recorded = read_controller_state(bag)
+    stamps, reference_values = recorded["stamp"], recorded["reference"]
+    moving = np.flatnonzero(reference_values != reference.offset)
+    assert moving.size and moving[0] > 0, "the recording must hold the start of the wave"
+    # The first moving sample is the first control step after start_delay.
+    start = stamps[moving[0]] - reference.start_delay
+    tau = stamps - start
+    window = tau >= reference.start_delay  # the wave itself, on both sides
+    period = plant.sample_period
+    samples = int(np.ceil(tau[-1] / period)) + 1
+    twin = simulate([Trial("sine", reference, controller)], plant, samples, velocity_cutoff_hz=velocity_cutoff_hz)[0]
+    offline_window = twin.time >= reference.start_delay - 1e-9
+    offline_window &= twin.time <= tau[-1] + 1e-9
+    return rms_deg(recorded["error"][window]), rms_deg(twin.error[offline_window]), int(window.sum())
+
+
+# The README's stand-in makes the hardest driver: 200 Hz, best effort, no velocity. The other modes
+# append parameters to the stand-in's command (never to the controller's).
+DRIVER_MODES = {
+    "200Hz-best_effort-no_velocity": [],
+    "200Hz-reliable-velocity": ["state_reliability:=reliable", "publish_velocity:=true"],
+    "500Hz-best_effort-no_velocity": ["sample_period:=0.002"],
+    "500Hz-reliable-velocity": ["sample_period:=0.002", "state_reliability:=reliable", "publish_velocity:=true"],
+}
+
+
+@pytest.mark.parametrize("mode, domain", [(mode, 80 + i) for i, mode in enumerate(DRIVER_MODES)])
+def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mode, domain):
+    extra = DRIVER_MODES[mode]
+    stand_in = readme_block("driver stand-in").rstrip().removesuffix("&").rstrip()
+    stand_in += "".join(f" -p {p}" for p in extra) + " &\n"
+    recipe = readme_block("qarm recipe")
+    result = run_script(runnable(stand_in + recipe), tmp_path, domain)
+    output = result.stdout
+    assert result.returncode == 0, output[-6000:]
+    assert "RMS_e" in output, output[-6000:]  # metrics printed its table
+
+    plant_parameters = dict(p.split(":=") for p in extra)
+    plant = dataclasses.replace(PlantConfig.from_params_file(CONFIG / "plant.yaml"),
+                                sample_period=float(plant_parameters.get("sample_period", 0.005)))
+    with_velocity = plant_parameters.get("publish_velocity") == "true"
+    controller = dataclasses.replace(ControllerConfig.from_params_file(CONFIG / "qarm.yaml"),
+                                     rate_hz=1.0 / plant.sample_period)
+    reference = ReferenceConfig.from_mapping({"shape": "sine", "amplitude": 0.35, "period": 10.0, "offset": 0.0,
+                                              "start_delay": 1.0})  # the reference node's defaults
+    node_rms, offline_rms, samples = tracking_against_offline(tmp_path / "qarm_run", controller, plant, reference,
+                                                              None if with_velocity else 50.0)
+    rate = 1.0 / plant.sample_period
+    print(f"{mode}: {samples} samples of the wave, RMS error {node_rms:.4f} deg (offline at {rate:g} Hz: "
+          f"{offline_rms:.4f} deg)")
+    assert samples >= 2.5 * rate, f"only {samples} samples tracked\n{output[-6000:]}"
+    assert node_rms == pytest.approx(offline_rms, rel=0.3), output[-6000:]
+    # The controller measured the driver's rate and said how it got its velocity.
+    assert re.search(rf"joint_states arrive at {rate:.0f}\.\d Hz", output), output[-6000:]
+    assert ("velocity taken from joint_states" if with_velocity else "velocity estimated") in output
+    assert "refused" not in output and "no joint_states for" not in output, output[-6000:]
+
+
+def test_another_joint_in_another_order_is_picked_by_name(tmp_path):
+    """The README's commands plus `-p joints:=[arm_joint]` for the controller and the reference (as the
+    README says), against a driver that publishes its joints in another order and wants a value for
+    each in its command."""
+    order = "[gripper_joint,wrist_joint,arm_joint,shoulder_joint,base_joint]"
+    stand_in = readme_block("driver stand-in").rstrip().removesuffix("&").rstrip()
+    stand_in += f" -p joint_name:=arm_joint -p published_joints:={order} -p command_joints:={order} &\n"
+    recipe = readme_block("qarm recipe").replace("--params-file config/qarm.yaml $qarm",
+                                                 f"--params-file config/qarm.yaml $qarm -p joints:=[arm_joint] "
+                                                 f"-p command_joints:={order}")
+    recipe = recipe.replace("-p shape:=sine", "-p shape:=sine -p joints:=[arm_joint]")
+    assert recipe.count("joints:=[arm_joint]") == 2
+    result = run_script(runnable(stand_in + recipe), tmp_path, 85)
+    output = result.stdout
+    assert result.returncode == 0, output[-6000:]
+    recorded = read_controller_state(tmp_path / "qarm_run")
+    moving = recorded["reference"] != 0.0
+    assert moving.sum() > 500
+    error = rms_deg(recorded["error"][moving])
+    print(f"arm_joint in another order: RMS error {error:.4f} deg over {moving.sum()} samples")
+    assert error < 0.5, output[-6000:]
+
+
+def test_the_readme_manual_pipeline_runs_as_pasted(tmp_path):
+    result = run_script(runnable(readme_block("manual pipeline")), tmp_path, 86)
+    output = result.stdout
+    assert result.returncode == 0, output[-6000:]
+    assert "RMS_e" in output and "Overshoot" in output, output[-6000:]
+    recorded = read_controller_state(tmp_path / "mybag")
+    assert len(recorded) > 2000  # 500 Hz for several seconds
