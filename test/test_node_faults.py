@@ -335,6 +335,58 @@ def test_velocity_source_measured_refuses_position_only_states(bench_factory):
     bench.stop_with_sigint()
 
 
+# -- 2c. QoS: any driver connects, and a mismatch is said once with what to change -----------------------
+
+def best_effort(depth: int = 10):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def test_a_best_effort_driver_connects_and_an_unlatched_reference_is_explained(tmp_path):
+    JointState, JointTrajectory, Float64MultiArray, _ = ros_types()
+    domain = 16
+    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, ISOLATED) as controller:
+        commands = probe.record(Float64MultiArray, "joint_pwm_cmd")
+        states = probe.publisher(JointState, "joint_states", best_effort())
+        unlatched = probe.publisher(JointTrajectory, "reference")  # reliable, volatile: `ros2 topic pub`
+        unlatched.publish(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))  # never arrives
+        details = lambda: describe(controller)  # noqa: E731
+        wait_until(lambda: "reference: a publisher offers data with incompatible QoS (DURABILITY)" in
+                   controller.output(), 10.0, "the controller to explain the unlatched reference", details)
+        assert "reference_durability:=volatile" in controller.output()
+        latched_reference = probe.publisher(JointTrajectory, "reference", latched())
+        latched_reference.publish(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+        wait_matched([states, commands.subscription], details=details)
+        stamp = 1_000_000_000
+        for _ in range(100):  # best effort may drop one; enough arrive
+            stamp += 2_000_000
+            states.publish(joint_state(stamp, QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0] * 5))
+            time.sleep(0.003)
+        wait_until(lambda: sum(values(m) != [0.0] for m in commands.messages()) >= 50, 5.0,
+                   "commands answering a best-effort driver", details)
+        assert controller.output().count("incompatible QoS") == 1, controller.output()  # said once
+
+
+def test_a_reliable_subscription_to_a_best_effort_driver_is_explained(tmp_path):
+    JointState, JointTrajectory, _, _ = ros_types()
+    domain = 17
+    parameters = [*ISOLATED, "state_reliability:=reliable"]
+    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, parameters) as controller:
+        states = probe.publisher(JointState, "joint_states", best_effort())
+        probe.publisher(JointTrajectory, "reference", latched()).publish(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+        details = lambda: describe(controller)  # noqa: E731
+        expected = ["joint_states: a publisher offers data with incompatible QoS (RELIABILITY)",
+                    "state_reliability:=best_effort",
+                    # no command reader and no matched state writer: the two open-loop cases, with their remaps
+                    "nobody subscribes to the commands: remap joint_pwm_cmd:=",
+                    "nobody publishes joint states: remap joint_states:="]
+        wait_until(lambda: all(line in controller.output() for line in expected), 15.0,
+                   f"the controller to log {expected}", details)
+        assert states.get_subscription_count() == 0  # indeed never matched
+
+
 # -- 3. joint_states stop: the watchdog ----------------------------------------------------------------------
 
 def stream_states(bench: ControllerBench, duration: float, period: float = 0.002) -> tuple[float, float, int]:
