@@ -7,7 +7,11 @@ From outside it looks like the vendor driver: it publishes `joint_states`
 (sensor_msgs/JointState) with the QArm's five joint names (`published_joints`; only `joint_name`
 moves, the others report 0), position [rad], velocity [rad/s] and effort = motor torque [N·m],
 and takes `joint_pwm_cmd` (std_msgs/Float64MultiArray), one duty cycle per joint of
-`command_joints`, in that order.
+`command_joints`, in that order. To stand in for another driver: remap the topics, set
+`published_joints` (names and order), `sample_period` (the rate, e.g. 0.005 for the QArm driver's
+200 Hz), `state_reliability` (best_effort, as many drivers publish sensor data) and
+`publish_velocity: false` (an empty velocity array, as a position-only driver sends);
+config/qarm.yaml holds the QArm driver's set.
 
 Real time: a timer on the wall clock at 1 / sample_period; at each tick the joint advances one
 period holding the latest command, then the new state is published, stamped with its sample time
