@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -49,20 +50,25 @@ def runnable(script: str, seconds: int = RUN_SECONDS) -> str:
     return re.sub(r"\bsleep \d+", f"sleep {seconds}", script)
 
 
-def run_script(script: str, folder: Path, domain: int, timeout: float = 120.0) -> subprocess.CompletedProcess:
+def run_script(script: str, folder: Path, domain: int, timeout: float = 90.0) -> subprocess.CompletedProcess:
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain),
            "ROS_LOG_DIR": str(folder / "ros_log"), "PYTHONUNBUFFERED": "1"}
-    # Its own process group, so a failed run leaves no node behind.
-    process = subprocess.Popen(["bash", "-c", script], cwd=folder, env=env, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True, start_new_session=True)
-    try:
-        output, _ = process.communicate(timeout=timeout)
-    finally:
-        if process.poll() is None:
-            os.killpg(process.pid, 9)
+    log_path = folder / "script.log"
+    # Its own process group, so a failed run leaves no node behind; output to a file, so that a
+    # run that hangs still shows what it printed.
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(["bash", "-c", script], cwd=folder, env=env, stdout=log,
+                                   stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        try:
+            process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            left = subprocess.run(["ps", "-o", "pid,args", "--no-headers", "-g", str(process.pid)],
+                                  capture_output=True, text=True).stdout
+            os.killpg(process.pid, signal.SIGKILL)
             process.wait()
-    (folder / "script.log").write_text(output)
-    return subprocess.CompletedProcess(process.args, process.returncode, output, "")
+            raise AssertionError(f"the README's commands did not finish within {timeout:g} s; still running:\n"
+                                 f"{left}\n{log_path.read_text()[-6000:]}") from None
+    return subprocess.CompletedProcess(process.args, process.returncode, log_path.read_text(), "")
 
 
 def rms_deg(values) -> float:
