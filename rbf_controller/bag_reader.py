@@ -1,4 +1,5 @@
-"""Read what the controller recorded from MCAP bags, offline and without ROS (no rclpy).
+"""Read what the controller recorded from MCAP bags, offline and without ROS (no rclpy); or
+rebuild the same trial from a robot's own topics (`read_raw_trial`).
 
 A "bag" is whatever a user has on disk:
 
@@ -8,7 +9,12 @@ A "bag" is whatever a user has on disk:
   files are read in the order of their `_<index>` suffix, compared as numbers (`_2` before `_10`);
 - a single `.mcap` file (a `metadata.yaml` path stands for its folder).
 
-Chunks may be compressed with zstd or lz4, or not at all. A file that ends early (a recorder that
+Chunks may be compressed with zstd or lz4, or not at all. Message payloads may be compressed one
+by one (`ros2 bag record --compression-mode message`: each payload one whole zstd or lz4 frame):
+metadata.yaml's `compression_mode: MESSAGE` and `compression_format` say so, and without that a
+payload starting with the zstd (28 b5 2f fd) or lz4 frame magic (04 22 4d 18) is decompressed,
+which a plain CDR payload (00 00 or 00 01) cannot be mistaken for. A "not plain CDR" error names
+compression as a possible cause. A file that ends early (a recorder that
 was killed mid-write has no footer and may have a partial last record) is read up to the cut and
 reported in `ControllerStateSeries.truncated_files`.
 
@@ -26,11 +32,20 @@ its messages at once with numpy. Messages with another layout are parsed on thei
 Only the requested fields of the requested joint are kept, so memory grows with
 N·(fields kept), not with the size of the messages.
 
+Raw robot topics (`read_raw_trial`: sensor_msgs/JointState, trajectory_msgs/JointTrajectory,
+std_msgs/Float64MultiArray commands) are decoded by hand for the same reason and in the same
+way: JointStates with `joint_state_cdr.JointStateDecoder` for the first message of each layout
+and numpy gathers for the rest, commands like the controller state, the few references with
+`decode_joint_trajectory` (why not mcap_ros2: see there). The reference is sampled with the
+controller's own `core.inputs.SampledTrajectory`. A 62 s, 500 Hz three-topic bag (62,001
+messages) reads in 0.13 s, about 460,000 messages/s (0.18 s with zstd per message).
+
 Errors are `BagError` with a one-line message that names the bag, so a command can print it as is.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -38,11 +53,15 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from types import MappingProxyType
+from typing import NamedTuple
 
 import numpy as np
 import yaml
 from mcap.reader import make_reader
 
+from .core import metrics
+from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
+from .joint_state_cdr import JointStateDecoder, MalformedJointState
 from .multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
 from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
 
@@ -57,7 +76,9 @@ except ImportError:  # pragma: no cover
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 CONTROLLER_STATE_TOPIC = "/controller_state"
-CONTROLLER_STATE_TYPE = "std_msgs/msg/Float64MultiArray"
+CONTROLLER_STATE_TYPE = "std_msgs/msg/Float64MultiArray"  # also the type of the PWM commands
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+JOINT_TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
 
 # Record opcodes of the MCAP spec used here.
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
@@ -80,6 +101,19 @@ class NothingReadable(BagError):
     """A bag whose files were all cut short before a single complete message (a crash at start)."""
 
 
+class MissingTopic(BagError):
+    """A bag without a topic that was asked for, or with no message on it.
+
+    topic         the topic asked for
+    found_topics  {topic: type} of what the bag has
+    """
+
+    def __init__(self, topic: str, found_topics: Mapping[str, str], message: str) -> None:
+        super().__init__(message)
+        self.topic = topic
+        self.found_topics = dict(found_topics)
+
+
 # --------------------------------------------------------------------------------------------
 # Which files make up a bag
 
@@ -92,7 +126,20 @@ def _split_sort_key(file: Path) -> tuple[str, int, str]:
     return (match["stem"], int(match["index"]), file.name)
 
 
-def _files_from_metadata(folder: Path, metadata_path: Path) -> list[Path]:
+@dataclass(frozen=True)
+class _BagLayout:
+    """The files of a bag, in recording order, and how its message payloads are compressed.
+
+    message_compression  "zstd" or "lz4" when metadata.yaml says `compression_mode: MESSAGE`
+                         (every payload is one compressed frame); "" otherwise, when payloads
+                         are recognised by their frame magic instead (see `_MessageInflater`)
+    """
+
+    files: list[Path]
+    message_compression: str = ""
+
+
+def _files_from_metadata(folder: Path, metadata_path: Path) -> _BagLayout:
     try:
         document = yaml.safe_load(metadata_path.read_text())
         info = document["rosbag2_bagfile_information"]
@@ -104,11 +151,21 @@ def _files_from_metadata(folder: Path, metadata_path: Path) -> list[Path]:
             f"{folder}: the bag is stored as {storage!r}, not MCAP; record with "
             f"`ros2 bag record -s mcap` or convert it with `ros2 bag convert`"
         )
-    if str(info.get("compression_mode") or "").upper() == "FILE":
+    mode = str(info.get("compression_mode") or "").upper()
+    if mode == "FILE":
         raise BagError(
             f"{folder}: the bag's files are compressed as whole files "
             f"({info.get('compression_format')}); decompress it with `ros2 bag decompress` first"
         )
+    message_compression = ""
+    if mode == "MESSAGE":
+        message_compression = str(info.get("compression_format") or "").lower()
+        if message_compression not in _MESSAGE_CODECS:
+            raise BagError(
+                f"{folder}: metadata.yaml says every message is compressed with "
+                f"{info.get('compression_format')!r}; readable: {', '.join(_MESSAGE_CODECS)} "
+                f"(or decompress it with `ros2 bag decompress`)"
+            )
     files = []
     for relative in info.get("relative_file_paths") or []:
         # Old rosbag2 versions wrote paths relative to the bag folder's parent.
@@ -117,7 +174,26 @@ def _files_from_metadata(folder: Path, metadata_path: Path) -> list[Path]:
         if found is None:
             raise BagError(f"{folder}: metadata.yaml lists {relative!r}, which is not in the folder")
         files.append(found)
-    return files
+    return _BagLayout(files, message_compression)
+
+
+def _bag_layout(path: str | Path) -> _BagLayout:
+    bag = Path(path)
+    if not bag.exists():
+        raise BagError(f"{bag}: no such file or folder")
+    if bag.is_file() and bag.name != "metadata.yaml":
+        return _BagLayout([bag])
+    folder = bag.parent if bag.is_file() else bag
+    metadata_path = folder / "metadata.yaml"
+    layout = _files_from_metadata(folder, metadata_path) if metadata_path.is_file() else _BagLayout([])
+    if not layout.files:
+        files = sorted((f for f in folder.glob("*.mcap") if f.is_file()), key=_split_sort_key)
+        layout = _BagLayout(files, layout.message_compression)
+    if not layout.files:
+        other = sorted(f.name for f in folder.iterdir() if f.suffix in (".db3", ".zstd"))
+        hint = f" (found {', '.join(other)}: not MCAP storage)" if other else ""
+        raise BagError(f"{folder}: no .mcap files in this folder{hint}")
+    return layout
 
 
 def bag_files(path: str | Path) -> list[Path]:
@@ -127,21 +203,7 @@ def bag_files(path: str | Path) -> list[Path]:
 
     Raises BagError if the path does not exist or holds no MCAP file.
     """
-    bag = Path(path)
-    if not bag.exists():
-        raise BagError(f"{bag}: no such file or folder")
-    if bag.is_file() and bag.name != "metadata.yaml":
-        return [bag]
-    folder = bag.parent if bag.is_file() else bag
-    metadata_path = folder / "metadata.yaml"
-    files = _files_from_metadata(folder, metadata_path) if metadata_path.is_file() else []
-    if not files:
-        files = sorted((f for f in folder.glob("*.mcap") if f.is_file()), key=_split_sort_key)
-    if not files:
-        other = sorted(f.name for f in folder.iterdir() if f.suffix in (".db3", ".zstd"))
-        hint = f" (found {', '.join(other)}: not MCAP storage)" if other else ""
-        raise BagError(f"{folder}: no .mcap files in this folder{hint}")
-    return files
+    return _bag_layout(path).files
 
 
 # --------------------------------------------------------------------------------------------
@@ -171,7 +233,7 @@ def decode_float64_multiarray(payload: bytes | memoryview) -> Float64MultiArray:
     try:
         layout = parse_cdr_layout(payload, 0, len(payload))
     except MalformedMultiArray as error:
-        raise BagError(f"not a plain-CDR Float64MultiArray: {error}") from None
+        raise BagError(f"not a plain-CDR Float64MultiArray: {error}{_not_cdr_hint(payload[:2])}") from None
     data = np.frombuffer(payload, dtype=layout.float_dtype, count=layout.count, offset=layout.data_start)
     return Float64MultiArray(layout.dims, layout.data_offset, data.astype(np.float64))
 
@@ -187,9 +249,10 @@ class _ChannelInfo:
     message_encoding: str
 
 
-# Called with (buffer, payload starts (M,) int64, payload sizes (M,) int64, file) for the
-# messages of the wanted topic found in one chunk, or in one batch of unchunked messages.
-_BatchSink = Callable[[bytes, np.ndarray, np.ndarray, Path], None]
+# Called with (buffer, payload starts (M,) int64, payload sizes (M,) int64, log times (M,) int64
+# [ns], file) for the messages of one wanted topic found in one chunk, or in one batch of
+# unchunked messages. Payloads compressed per message arrive decompressed.
+_BatchSink = Callable[[bytes, np.ndarray, np.ndarray, np.ndarray, Path], None]
 
 
 @dataclass
@@ -199,7 +262,7 @@ class _FileScan:
     channels: dict[int, _ChannelInfo] = field(default_factory=dict)
     schemas: dict[int, str] = field(default_factory=dict)
     message_count: int = 0
-    wanted_message_count: int = 0
+    wanted_message_counts: dict[str, int] = field(default_factory=dict)  # per wanted topic
     truncated: bool = False
     lost_bytes: int = 0  # bytes after the last complete record of a truncated file
     size: int = 0
@@ -250,6 +313,80 @@ def _decompress(compression: str, compressed: bytes, uncompressed_size: int, fil
     return data
 
 
+# Per-message compression (`ros2 bag record --compression-mode message`): each payload is one
+# whole zstd or lz4 frame. The frame magics, read as little-endian uint32 from the first 4 bytes,
+# cannot start a plain CDR payload, whose first two bytes are 00 00 or 00 01.
+_ZSTD_FRAME_MAGIC = 0xFD2FB528  # bytes 28 b5 2f fd
+_LZ4_FRAME_MAGIC = 0x184D2204  # bytes 04 22 4d 18
+_MESSAGE_CODECS = {"zstd": _ZSTD_FRAME_MAGIC, "lz4": _LZ4_FRAME_MAGIC}
+_CODEC_OF_MAGIC = {magic: name for name, magic in _MESSAGE_CODECS.items()}
+_COMPRESSION_HINT = ("; a bag recorded with `--compression-mode message` has compressed payloads: "
+                     "zstd and lz4 frames are read, other formats are not")
+
+
+def _not_cdr_hint(payload_head: bytes | memoryview) -> str:
+    """The compression hint for a payload that does not start like plain CDR, else ""."""
+    head = bytes(payload_head[:2])
+    return "" if head in (b"\x00\x00", b"\x00\x01") else _COMPRESSION_HINT
+
+
+class _MessageInflater:
+    """Decompresses the payloads of a batch that are compressed per message.
+
+    `compression` comes from metadata.yaml ("zstd" or "lz4": every payload is a frame of that
+    format) or is "" (no metadata, or metadata without message compression): then a payload is
+    decompressed when it starts with the zstd or lz4 frame magic, and passed on as is otherwise.
+    """
+
+    def __init__(self, compression: str, file: Path) -> None:
+        self.compression = compression
+        self.file = file
+        self._zstd = zstandard.ZstdDecompressor() if zstandard is not None else None
+
+    def _inflate(self, codec: str, payload: bytes, topic: str) -> bytes:
+        try:
+            if codec == "zstd":
+                if self._zstd is None:
+                    raise BagError(f"{self.file}: {topic}: zstd-compressed messages need the `zstandard` package")
+                try:
+                    return self._zstd.decompress(payload)
+                except zstandard.ZstdError as error:
+                    if "content size" not in str(error):
+                        raise
+                    # a frame written without its content size (not what rosbag2 writes)
+                    return self._zstd.decompressobj().decompress(payload)
+            if lz4_frame is None:
+                raise BagError(f"{self.file}: {topic}: lz4-compressed messages need the `lz4` package")
+            return lz4_frame.decompress(payload)
+        except BagError:
+            raise
+        except Exception as error:  # the codecs raise their own error types on corrupt input
+            raise BagError(f"{self.file}: {topic}: a message does not decompress as {codec} ({error}); "
+                           f"is the bag compressed per message with another format?") from None
+
+    def __call__(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, topic: str
+                 ) -> tuple[bytes, np.ndarray, np.ndarray]:
+        """(buffer, starts, sizes) with every compressed payload replaced by its content."""
+        if self.compression:
+            codecs = [self.compression] * starts.size
+        else:
+            raw = np.frombuffer(buffer, dtype=np.uint8)
+            long_enough = starts[sizes >= 4]
+            heads = raw[long_enough[:, None] + np.arange(4)].view("<u4").ravel()
+            framed = np.isin(heads, list(_CODEC_OF_MAGIC))
+            if not framed.any():
+                return buffer, starts, sizes  # the usual case: plain CDR, nothing to copy
+            codec_of = dict(zip(long_enough[framed].tolist(), (_CODEC_OF_MAGIC[h] for h in heads[framed].tolist())))
+            codecs = [codec_of.get(start) for start in starts.tolist()]
+        pieces = []
+        for start, size, codec in zip(starts.tolist(), sizes.tolist(), codecs):
+            payload = buffer[start : start + size]
+            pieces.append(payload if codec is None else self._inflate(codec, payload, topic))
+        new_sizes = np.fromiter((len(piece) for piece in pieces), dtype=np.int64, count=len(pieces))
+        new_starts = np.concatenate(([0], np.cumsum(new_sizes)[:-1])).astype(np.int64)
+        return b"".join(pieces), new_starts, new_sizes
+
+
 def _prefixed_string(buffer: bytes, position: int) -> tuple[str, int]:
     (size,) = _U32.unpack_from(buffer, position)
     start = position + 4
@@ -258,30 +395,44 @@ def _prefixed_string(buffer: bytes, position: int) -> tuple[str, int]:
     return buffer[start : start + size].decode("utf-8", "replace"), start + size
 
 
+def _log_times(buffer: bytes, starts: np.ndarray) -> np.ndarray:
+    """(M,) int64 log times [ns] of the message records whose payloads start at `starts`."""
+    # The record body is channel u16, sequence u32, log_time u64, publish_time u64, payload.
+    offsets = starts - (_MESSAGE_HEADER_SIZE - 6)
+    raw = np.frombuffer(buffer, dtype=np.uint8)
+    return raw[offsets[:, None] + np.arange(8)].view("<u8").ravel().astype(np.int64)
+
+
 class _Scanner:
-    """One linear pass over an MCAP file, handing the wanted topic's payloads to a sink.
+    """One linear pass over an MCAP file, handing each wanted topic's payloads to its sink.
 
     The records (spec: https://mcap.dev/spec) are walked here with struct rather than with the
     mcap library's readers: those build a Python object per message and per message-index entry,
     which is what makes them slow (about 90,000 messages/s before any decoding). The pass skips
     index records, stops at DataEnd so the summary is never parsed, and needs no footer, so a
     file whose recorder was killed is read up to the cut.
+
+    sinks                {topic: sink}; the topics wanted (none: only channels are listed)
+    check_channel        called with (file, channel) for each channel of a wanted topic
+    message_compression  the bag's per-message compression ("" to recognise frames by magic)
     """
 
     def __init__(
         self,
         file: Path,
-        wanted_topic: str | None,
-        sink: _BatchSink | None,
+        sinks: Mapping[str, _BatchSink] | None = None,
         check_channel: Callable[[Path, _ChannelInfo], None] | None = None,
+        message_compression: str = "",
     ) -> None:
         self.file = file
-        self.wanted_topic = wanted_topic
-        self.sink = sink
+        self.sinks = dict(sinks or {})
         self.check_channel = check_channel
-        self.scan = _FileScan()
-        self.wanted_ids: set[int] = set()
-        self.loose_payloads: list[bytes] = []
+        self.inflate = _MessageInflater(message_compression, file)
+        self.scan = _FileScan(wanted_message_counts={topic: 0 for topic in self.sinks})
+        self.wanted_topics: dict[int, str] = {}  # channel id -> wanted topic
+        # unchunked messages waiting for a batch: per topic (payloads, log times [ns])
+        self.loose: dict[str, tuple[list[bytes], list[int]]] = {topic: ([], []) for topic in self.sinks}
+        self.loose_count = 0
 
     def _add_channel(self, record: bytes, body: int) -> None:
         # Channel: id u16, schema_id u16, topic string, message_encoding string, metadata map.
@@ -291,15 +442,21 @@ class _Scanner:
         schema_name = self.scan.schemas.get(schema_id, "") if schema_id else ""
         info = _ChannelInfo(topic, schema_name, encoding)
         self.scan.channels[channel_id] = info
-        if topic == self.wanted_topic:
+        if topic in self.sinks:
             if self.check_channel is not None:
                 self.check_channel(self.file, info)
-            self.wanted_ids.add(channel_id)
+            self.wanted_topics[channel_id] = topic
 
     def _add_schema(self, record: bytes, body: int) -> None:
         # Schema: id u16, name string, encoding string, data bytes.
         (schema_id,) = _U16.unpack_from(record, body)
         self.scan.schemas[schema_id], _ = _prefixed_string(record, body + 2)
+
+    def _deliver(self, topic: str, buffer: bytes, starts: np.ndarray, sizes: np.ndarray,
+                 log_times: np.ndarray) -> None:
+        self.scan.wanted_message_counts[topic] += starts.size
+        buffer, starts, sizes = self.inflate(buffer, starts, sizes, topic)
+        self.sinks[topic](buffer, starts, sizes, log_times, self.file)
 
     def _scan_chunk(self, record: bytes) -> None:
         # Chunk: start u64, end u64, uncompressed_size u64, uncompressed_crc u32,
@@ -309,9 +466,11 @@ class _Scanner:
         (records_size,) = struct.unpack_from("<Q", record, after)
         compressed = record[after + 8 : after + 8 + records_size]
         data = _decompress(compression, compressed, uncompressed_size, self.file)
-        record_head, u16, wanted = _RECORD_HEAD.unpack_from, _U16.unpack_from, self.wanted_ids
-        starts: list[int] = []
-        sizes: list[int] = []
+        record_head, u16 = _RECORD_HEAD.unpack_from, _U16.unpack_from
+        # per wanted topic, the message records found in this chunk: body offset, body length, ...
+        found: dict[str, list[int]] = {topic: [] for topic in self.sinks}
+        wanted = {channel: found[topic] for channel, topic in self.wanted_topics.items()}
+        lookup = wanted.get
         messages = 0
         position, end = 0, len(data)
         while position + 9 <= end:
@@ -322,37 +481,45 @@ class _Scanner:
                 raise BagError(f"{self.file}: corrupt chunk: a record runs past the chunk's end")
             if opcode == _OP_MESSAGE:
                 messages += 1
-                if wanted and u16(data, body)[0] in wanted:
-                    starts.append(body + _MESSAGE_HEADER_SIZE)
-                    sizes.append(length - _MESSAGE_HEADER_SIZE)
+                if wanted:
+                    hit = lookup(u16(data, body)[0])
+                    if hit is not None:
+                        hit += body, length
             elif opcode == _OP_CHANNEL:
                 self._add_channel(data, body)
-                wanted = self.wanted_ids
+                wanted = {channel: found[topic] for channel, topic in self.wanted_topics.items()}
+                lookup = wanted.get
             elif opcode == _OP_SCHEMA:
                 self._add_schema(data, body)
         self.scan.message_count += messages
-        if starts:
-            self.scan.wanted_message_count += len(starts)
-            if self.sink is not None:
-                self.sink(data, np.array(starts, dtype=np.int64), np.array(sizes, dtype=np.int64), self.file)
+        for topic, records in found.items():
+            if records:
+                bodies, lengths = np.array(records, dtype=np.int64).reshape(-1, 2).T
+                starts = bodies + _MESSAGE_HEADER_SIZE
+                self._deliver(topic, data, starts, lengths - _MESSAGE_HEADER_SIZE, _log_times(data, starts))
 
     def _add_loose_message(self, record: bytes) -> None:
         self.scan.message_count += 1
-        if _U16.unpack_from(record, 0)[0] in self.wanted_ids:
-            self.scan.wanted_message_count += 1
-            self.loose_payloads.append(record[_MESSAGE_HEADER_SIZE:])
-            if len(self.loose_payloads) >= _LOOSE_BATCH:
+        topic = self.wanted_topics.get(_U16.unpack_from(record, 0)[0])
+        if topic is not None:
+            payloads, log_times = self.loose[topic]
+            payloads.append(record[_MESSAGE_HEADER_SIZE:])
+            log_times.append(struct.unpack_from("<Q", record, 6)[0])
+            self.loose_count += 1
+            if self.loose_count >= _LOOSE_BATCH:
                 self._flush_loose()
 
     def _flush_loose(self) -> None:
-        if not self.loose_payloads:
-            return
-        sizes = np.array([len(payload) for payload in self.loose_payloads], dtype=np.int64)
-        starts = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
-        buffer = b"".join(self.loose_payloads)
-        self.loose_payloads = []
-        if self.sink is not None:
-            self.sink(buffer, starts, sizes, self.file)
+        for topic, (payloads, log_times) in self.loose.items():
+            if not payloads:
+                continue
+            sizes = np.array([len(payload) for payload in payloads], dtype=np.int64)
+            starts = np.concatenate(([0], np.cumsum(sizes)[:-1])).astype(np.int64)
+            buffer = b"".join(payloads)
+            times = np.array(log_times, dtype=np.uint64).astype(np.int64)
+            self.loose[topic] = ([], [])
+            self._deliver(topic, buffer, starts, sizes, times)
+        self.loose_count = 0
 
     def run(self) -> _FileScan:
         try:
@@ -409,7 +576,7 @@ def _file_topics(file: Path) -> dict[str, str]:
     except Exception:  # no footer (truncated file) or damaged summary: fall back to a full pass
         summary = None
     if summary is None or not summary.channels:
-        return _Scanner(file, None, None).run().topics()
+        return _Scanner(file).run().topics()
     return {
         channel.topic: summary.schemas[channel.schema_id].name if channel.schema_id in summary.schemas else ""
         for channel in summary.channels.values()
@@ -440,12 +607,34 @@ def _describe_topics(found: Mapping[str, str]) -> str:
 # The controller state
 
 
+@dataclass(frozen=True)
+class RawTopics:
+    """The robot's own topics a trial is rebuilt from (`read_raw_trial`).
+
+    state       sensor_msgs/msg/JointState, the measured joints
+    reference   trajectory_msgs/msg/JointTrajectory, what the controller tracked
+    pwm         std_msgs/msg/Float64MultiArray, one command per joint; None: not recorded
+    pwm_joints  the joint of each PWM value, for commands whose layout does not name them
+    """
+
+    state: str
+    reference: str
+    pwm: str | None = None
+    pwm_joints: tuple[str, ...] | None = None
+
+    def describe(self) -> str:
+        pwm = self.pwm or "no PWM"
+        return f"{self.state} + {self.reference} + {pwm}"
+
+
 @dataclass(frozen=True, eq=False)
 class ControllerStateSeries:
     """The controller state of one joint, as recorded in a bag, sorted by stamp.
 
+    Also what `read_raw_trial` rebuilds from a robot's own topics (then `raw_topics` is set).
+
     source            the bag as given
-    topic             the topic read, e.g. "/controller_state"
+    topic             the topic read, e.g. "/controller_state" (raw: the JointState topic)
     joint             the joint whose fields were kept
     joints            every joint in the messages, in the controller's order
     available_fields  every field name in the messages' layout (first layout seen)
@@ -454,6 +643,10 @@ class ControllerStateSeries:
     files             the MCAP files read, in order
     truncated_files   the files that ended early and were read up to the cut
     lost_bytes        per truncated file: (bytes after its last complete record, file size)
+    raw_topics        the topics a raw trial was rebuilt from; None for the controller state
+    stamp_origin_ns   raw trial: the JointState stamp [ns] of its first sample, stamp = 0 s
+    notes             raw trial: one line per thing left out or assumed (dropped states,
+                      refused references), for the user to see
     """
 
     source: Path
@@ -465,6 +658,9 @@ class ControllerStateSeries:
     files: tuple[Path, ...]
     truncated_files: tuple[Path, ...] = ()
     lost_bytes: Mapping[Path, tuple[int, int]] = field(default_factory=dict)
+    raw_topics: RawTopics | None = None
+    stamp_origin_ns: int | None = None
+    notes: tuple[str, ...] = ()
 
     def __getitem__(self, name: str) -> np.ndarray:
         try:
@@ -575,7 +771,8 @@ class _StateCollector:
         self.columns_by_layout[key] = columns
         return columns
 
-    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, file: Path) -> None:
+    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                  file: Path) -> None:
         """Decode the messages buffer[starts[m]:starts[m] + sizes[m]], m < M, of one chunk."""
         raw = np.frombuffer(buffer, dtype=np.uint8)
         pending = np.ones(starts.size, dtype=bool)
@@ -588,7 +785,8 @@ class _StateCollector:
             try:
                 layout = parse_cdr_layout(buffer, int(starts[first]), int(sizes[first]))
             except MalformedMultiArray as error:
-                raise BagError(f"{self.source}: {self.topic} in {file.name}: {error}") from None
+                hint = _not_cdr_hint(buffer[int(starts[first]) : int(starts[first]) + 2])
+                raise BagError(f"{self.source}: {self.topic} in {file.name}: {error}{hint}") from None
             columns = self._columns_for(layout, file)
             # Same size and byte-identical prefix => same layout, same element positions.
             candidates = waiting[sizes[waiting] == layout.payload_size]
@@ -657,53 +855,642 @@ def read_controller_state(
     """
     source = Path(path)
     topic = _absolute_topic(topic)
-    files = bag_files(source)
     wanted_fields = None if fields is None else list(fields)
     collector = _StateCollector(source, topic, joint, wanted_fields)
+    check = partial(_check_types, source, {topic: CONTROLLER_STATE_TYPE})
+    scans = _scan_bag(source, {topic: collector.add_batch}, check)
+    scans.require(topic, "--topic")
+    return collector.series(scans.files, scans.truncated)
+
+
+@dataclass
+class _BagScan:
+    """What the passes over every file of a bag found."""
+
+    source: Path
+    files: list[Path]
+    found_topics: dict[str, str]  # {topic: type}, in order of first appearance
+    wanted_counts: dict[str, int]  # messages per wanted topic
+    truncated: dict[Path, tuple[int, int]]  # per truncated file: (bytes lost, file size)
+
+    def require(self, topic: str, option: str) -> None:
+        """Raise BagError naming `topic` (and the bag's topics) if it is missing or empty.
+
+        option  the command-line option that names the topic, for the "did you mean" hint
+        """
+        found = self.found_topics
+        if topic not in found:
+            leaf = topic.rsplit("/", 1)[-1]
+            similar = [name for name in found if name.rsplit("/", 1)[-1] == leaf]
+            hint = f" (did you mean {option} {similar[0]}?)" if similar else ""
+            raise MissingTopic(topic, found, f"{self.source}: no topic {topic} in the bag{hint}; "
+                                             f"{_describe_topics(found)}")
+        if self.wanted_counts.get(topic, 0) == 0:
+            raise MissingTopic(topic, found, f"{self.source}: topic {topic} has no messages; "
+                                             f"{_describe_topics(found)}")
+
+
+def _scan_bag(source: Path, sinks: Mapping[str, _BatchSink], check_channel) -> _BagScan:
+    """Run one `_Scanner` pass over each file of the bag at `source`, in recording order.
+
+    Raises NothingReadable if every file was cut before its first message, BagError for an
+    empty bag or a damaged file.
+    """
+    layout = _bag_layout(source)
     found_topics: dict[str, str] = {}
-    total_messages = wanted_messages = 0
+    wanted_counts = dict.fromkeys(sinks, 0)
+    total_messages = 0
     truncated: dict[Path, tuple[int, int]] = {}
-    for file in files:
-        scan = _Scanner(file, topic, collector.add_batch, partial(_check_state_channel, source)).run()
+    for file in layout.files:
+        scan = _Scanner(file, sinks, check_channel, layout.message_compression).run()
         for channel in scan.channels.values():
             found_topics.setdefault(channel.topic, channel.schema_name)
         total_messages += scan.message_count
-        wanted_messages += scan.wanted_message_count
+        for topic, count in scan.wanted_message_counts.items():
+            wanted_counts[topic] += count
         if scan.truncated:
             truncated[file] = (scan.lost_bytes, scan.size)
     if total_messages == 0:
         if truncated:
-            raise NothingReadable(f"{source}: nothing readable: {len(truncated)} of {len(files)} file(s) end "
-                                  "before their first complete message (was the recorder killed at start?)")
-        raise BagError(f"{source}: empty bag: no messages in {len(files)} file(s)")
-    if topic not in found_topics:
-        similar = [name for name in found_topics if name.rsplit("/", 1)[-1] == topic.rsplit("/", 1)[-1]]
-        hint = f" (did you mean --topic {similar[0]}?)" if similar else ""
-        raise BagError(f"{source}: no topic {topic} in the bag{hint}; {_describe_topics(found_topics)}")
-    if wanted_messages == 0:
-        raise BagError(f"{source}: topic {topic} has no messages; {_describe_topics(found_topics)}")
-    return collector.series(files, truncated)
+            raise NothingReadable(f"{source}: nothing readable: {len(truncated)} of {len(layout.files)} file(s) "
+                                  "end before their first complete message (was the recorder killed at start?)")
+        raise BagError(f"{source}: empty bag: no messages in {len(layout.files)} file(s)")
+    return _BagScan(source, layout.files, found_topics, wanted_counts, truncated)
 
 
-def _check_state_channel(source: Path, file: Path, channel: _ChannelInfo) -> None:
+def _check_types(source: Path, expected: Mapping[str, str], file: Path, channel: _ChannelInfo) -> None:
+    """Refuse a wanted channel that is not CDR or not of the type expected for its topic."""
     if channel.message_encoding != "cdr":
         raise BagError(f"{source}: {channel.topic} in {file.name} is encoded as {channel.message_encoding!r}, not cdr")
     # An empty schema name (a channel without schema) is given the benefit of the doubt.
-    if channel.schema_name and channel.schema_name != CONTROLLER_STATE_TYPE:
-        raise BagError(
-            f"{source}: {channel.topic} has type {channel.schema_name}, expected {CONTROLLER_STATE_TYPE}"
-        )
+    wanted_type = expected[channel.topic]
+    if channel.schema_name and channel.schema_name != wanted_type:
+        raise BagError(f"{source}: {channel.topic} has type {channel.schema_name}, expected {wanted_type}")
+
+
+# --------------------------------------------------------------------------------------------
+# Raw robot topics: JointState + JointTrajectory reference + Float64MultiArray PWM
+
+
+class MalformedTrajectory(ValueError):
+    """A payload that is not a plain-CDR trajectory_msgs/msg/JointTrajectory."""
+
+
+class DecodedJointTrajectory(NamedTuple):
+    """One JointTrajectory: header stamp [ns], joint names, and its M points.
+
+    times_ns    (M,) int64 time_from_start of each point [ns]
+    positions, velocities, accelerations
+                (M, n) float64 arrays [rad, rad/s, rad/s²] when every point has n values of
+                that field (n = 0: the field is empty), else one (n_m,) array per point
+    """
+
+    stamp_ns: int
+    joint_names: tuple[str, ...]
+    times_ns: np.ndarray
+    positions: np.ndarray | list[np.ndarray]
+    velocities: np.ndarray | list[np.ndarray]
+    accelerations: np.ndarray | list[np.ndarray]
+
+
+def decode_joint_trajectory(payload: bytes) -> DecodedJointTrajectory:
+    """Decode one CDR-serialized trajectory_msgs/msg/JointTrajectory (little- or big-endian).
+
+    Plain CDR (XCDR1), each primitive aligned to its size counted from the end of the 4-byte
+    header: int32 stamp.sec, uint32 stamp.nanosec, string frame_id, sequence<string>
+    joint_names, then sequence<JointTrajectoryPoint> points, each: sequence<double> positions,
+    velocities, accelerations, effort, and int32 sec + uint32 nanosec time_from_start.
+
+    By hand rather than with mcap_ros2's generic decoder: the reference node sends the whole
+    62 s wave as one message of 31,000 points, which mcap_ros2 turns into 31,000 Python objects
+    in 0.35 s, longer than reading the rest of the bag. Here, when every point has the first
+    point's lengths (a driver's or our reference node's trajectory), the lengths are checked and
+    the values gathered with numpy (about 15 ms); otherwise the points are walked one by one
+    (about 100 ms).
+    Raises MalformedTrajectory, saying where the payload breaks.
+    """
+    size = len(payload)
+    if size < 4 or payload[0] != 0 or payload[1] not in (0, 1):
+        raise MalformedTrajectory(f"not plain CDR: header {bytes(payload[:4]).hex() or 'missing'}")
+    order = "<" if payload[1] == 1 else ">"
+    u32 = struct.Struct(order + "I").unpack_from
+    sec_nanosec = struct.Struct(order + "iI").unpack_from
+    end = size - 4  # positions below are relative to the end of the header
+
+    def count_at(position: int, what: str) -> tuple[int, int]:
+        """(uint32 at the next 4-aligned position, position after it)."""
+        position = (position + 3) & ~3
+        if position + 4 > end:
+            raise MalformedTrajectory(f"payload of {size} bytes ends before the length of {what}")
+        return u32(payload, 4 + position)[0], position + 4
+
+    def walk_point(position: int) -> tuple[int, list[int], list[int], list[int], int]:
+        """One point from `position`: (position after it, where its 4 lengths are, where its
+        positions, velocities and accelerations start, the 4 lengths, where its time is)."""
+        length_at, values_at, lengths = [], [], []
+        for field_index in range(4):  # positions, velocities, accelerations, effort
+            position = (position + 3) & ~3
+            if position + 4 > end:
+                raise MalformedTrajectory(f"payload of {size} bytes ends inside a point")
+            length_at.append(position)
+            (values,) = u32(payload, 4 + position)
+            position += 4
+            if values:
+                position = (position + 7) & ~7
+                if position + 8 * values > end:
+                    raise MalformedTrajectory(f"payload of {size} bytes is too short for {values} values of a point")
+            if field_index < 3:
+                values_at.append(position)
+            lengths.append(values)
+            position += 8 * values
+        position = (position + 3) & ~3
+        if position + 8 > end:
+            raise MalformedTrajectory(f"payload of {size} bytes ends inside a point's time_from_start")
+        return position + 8, length_at, values_at, lengths, position
+
+    if end < 8:
+        raise MalformedTrajectory(f"payload of {size} bytes ends inside the stamp")
+    sec, nanosec = sec_nanosec(payload, 4)
+    length, position = count_at(8, "frame_id")
+    position += length
+    count, position = count_at(position, "joint_names")
+    if count > end:  # each name takes at least 4 bytes
+        raise MalformedTrajectory(f"{count} joint names cannot fit in {size} bytes")
+    names = []
+    for _ in range(count):
+        length, position = count_at(position, "a joint name")
+        if length == 0 or position + length > end:
+            raise MalformedTrajectory(f"payload of {size} bytes ends inside a joint name")
+        names.append(bytes(payload[4 + position : 4 + position + length - 1]).decode("utf-8", "replace"))
+        position += length
+    points, position = count_at(position, "points")
+    if 24 * points > end - position:  # a point takes at least 4 lengths and a Duration
+        raise MalformedTrajectory(f"{points} points cannot fit in {size} bytes")
+    raw = np.frombuffer(payload, dtype=np.uint8)
+    float_dtype = np.dtype(order + "f8")
+    lane = np.arange(8)
+
+    def gathered(starts: np.ndarray, width: int) -> np.ndarray:
+        """(M, width) float64 from the values at payload offsets starts (M,) (header included)."""
+        offsets = starts[:, None] + 8 * np.arange(width)
+        return raw[offsets[..., None] + lane].view(float_dtype).reshape(starts.size, width).astype(np.float64)
+
+    def times_at(starts: np.ndarray) -> np.ndarray:
+        at = starts[:, None] + lane[:4]
+        point_sec = raw[at].view(order + "i4").ravel().astype(np.int64)
+        point_nanosec = raw[at + 4].view(order + "u4").ravel().astype(np.int64)
+        return point_sec * 1_000_000_000 + point_nanosec
+
+    stamp_ns = sec * 1_000_000_000 + nanosec
+    # Fast path. A point's layout (where its lengths, values and time are, and its size) follows
+    # from its 4 lengths and its start modulo 8, 0 or 4, since doubles align to 8. The layout of
+    # each start class is learnt by walking the first point that has it; if every point then has
+    # the first point's lengths at the places these layouts predict (checked below), by
+    # induction every point is where predicted, and the values are gathered at once.
+    if points:
+        layouts: dict[int, tuple[int, list[int], list[int], int]] = {}  # class: size, lengths at, values at, time at
+        first_lengths = None
+        point_start = []
+        start = position
+        for _ in range(points):
+            layout = layouts.get(start & 7)
+            if layout is None:
+                after, length_at, values_at, lengths, time_at = walk_point(start)
+                if first_lengths is None:
+                    first_lengths = lengths
+                elif lengths != first_lengths:
+                    break
+                layout = layouts[start & 7] = (after - start, [at - start for at in length_at],
+                                               [at - start for at in values_at], time_at - start)
+            point_start.append(start)
+            start += layout[0]
+        else:
+            if start <= end:  # the last point ends inside the payload
+                starts_at = np.array(point_start, dtype=np.int64)
+                classes = sorted(layouts)
+                which = np.searchsorted(classes, starts_at & 7)
+
+                def offsets(item: int) -> np.ndarray:
+                    per_class = np.array([layouts[c][item] for c in classes], dtype=np.int64)
+                    return 4 + starts_at.reshape((-1,) + (1,) * (per_class.ndim - 1)) + per_class[which]
+
+                length_fields = offsets(1)
+                lengths = raw[length_fields[..., None] + lane[:4]].view(order + "u4").reshape(points, 4)
+                if (lengths == np.array(first_lengths)).all():
+                    values_start = offsets(2)
+                    return DecodedJointTrajectory(
+                        stamp_ns=stamp_ns,
+                        joint_names=tuple(names),
+                        times_ns=times_at(offsets(3)),
+                        positions=gathered(values_start[:, 0], first_lengths[0]),
+                        velocities=gathered(values_start[:, 1], first_lengths[1]),
+                        accelerations=gathered(values_start[:, 2], first_lengths[2]),
+                    )
+    # Points of different lengths: one by one.
+    values_start: list[list[int]] = []
+    lengths_of: list[list[int]] = []
+    time_start: list[int] = []
+    for _ in range(points):
+        position, _, values_at, lengths, time_at = walk_point(position)
+        values_start.append(values_at)
+        lengths_of.append(lengths)
+        time_start.append(time_at)
+    starts = 4 + np.array(values_start, dtype=np.int64).reshape(points, 3)
+    widths = np.array(lengths_of, dtype=np.int64).reshape(points, 4)
+
+    def field_values(field_index: int) -> np.ndarray | list[np.ndarray]:
+        column = widths[:, field_index]
+        if points and (column == column[0]).all():
+            return gathered(starts[:, field_index], int(column[0]))
+        return [np.frombuffer(payload, float_dtype, int(n), int(at)).astype(np.float64)
+                for at, n in zip(starts[:, field_index], column)]
+
+    return DecodedJointTrajectory(
+        stamp_ns=stamp_ns,
+        joint_names=tuple(names),
+        times_ns=times_at(4 + np.array(time_start, dtype=np.int64)),
+        positions=field_values(0),
+        velocities=field_values(1),
+        accelerations=field_values(2),
+    )
+
+
+class _JointStateCollector:
+    """Keeps stamp, log time, position and velocity of one joint from each JointState.
+
+    JointStateDecoder parses the first message of each layout. A driver sends the same names
+    every time, so its messages differ only in the stamp and the float values: the messages of a
+    batch with the first one's size and the same bytes everywhere else (names, lengths, padding)
+    have its layout, and the joint's values are gathered from all of them at once with numpy.
+    """
+
+    def __init__(self, source: Path, topic: str, joint: str | None) -> None:
+        self.source = source
+        self.topic = topic
+        self.joint = joint
+        self.joints: tuple[str, ...] = ()
+        self.decoder = JointStateDecoder()
+        # per group of one layout: stamps [ns], log times [ns], position, velocity, arrival order
+        self.blocks: list[tuple[np.ndarray, ...]] = []
+        self.received = 0
+        self.skipped = {"missing_joint": 0, "length_mismatch": 0}
+
+    def _joint_index(self, names: tuple[str, ...]) -> int | None:
+        if not self.joints:
+            self.joints = names
+            if self.joint is None and len(names) == 1:
+                self.joint = names[0]
+        # Several joints and no --joint: refused after the pass (`check_joint`), so that a
+        # missing topic is reported first.
+        return names.index(self.joint) if self.joint in names else None
+
+    def check_joint(self) -> None:
+        if self.joint is None:
+            raise BagError(f"{self.source}: {self.topic} carries {len(self.joints)} joints "
+                           f"({', '.join(self.joints) or 'none'}); choose one with --joint")
+
+    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                  file: Path) -> None:
+        raw = np.frombuffer(buffer, dtype=np.uint8)
+        pending = np.ones(starts.size, dtype=bool)
+        lane = np.arange(8)
+        while pending.any():
+            waiting = np.flatnonzero(pending)
+            start, size = int(starts[waiting[0]]), int(sizes[waiting[0]])
+            payload = buffer[start : start + size]
+            try:
+                message = self.decoder.decode(payload)
+            except MalformedJointState as error:
+                raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointState: {error}"
+                               f"{_not_cdr_hint(payload)}") from None
+            # Where the decoder's array views start in the payload [bytes]; the bytes that are
+            # neither the stamp nor those values fix the layout.
+            base = np.frombuffer(payload, dtype=np.uint8).__array_interface__["data"][0]
+            offsets = [array.__array_interface__["data"][0] - base
+                       for array in (message.position, message.velocity, message.effort)]
+            structural = np.ones(size, dtype=bool)
+            structural[4:12] = False  # stamp.sec, stamp.nanosec
+            for offset, array in zip(offsets, (message.position, message.velocity, message.effort)):
+                structural[offset : offset + 8 * array.size] = False
+            layout_bytes = np.flatnonzero(structural)
+            candidates = waiting[sizes[waiting] == size]
+            same = (raw[starts[candidates, None] + layout_bytes] == raw[start + layout_bytes]).all(axis=1)
+            matching = candidates[same]
+            pending[matching] = False
+            names = message.names
+            index = self._joint_index(names)
+            if index is None:
+                self.skipped["missing_joint"] += matching.size
+                continue
+            if message.position.size != len(names):
+                self.skipped["length_mismatch"] += matching.size
+                continue
+            order = "<" if payload[1] == 1 else ">"
+            at = starts[matching, None]
+            sec = raw[at + 4 + lane[:4]].view(order + "i4").ravel().astype(np.int64)
+            nanosec = raw[at + 8 + lane[:4]].view(order + "u4").ravel().astype(np.int64)
+            position = raw[at + offsets[0] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
+            if message.velocity.size == len(names):
+                velocity = raw[at + offsets[1] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
+            else:  # a position-only driver sends no velocities
+                velocity = np.full(matching.size, math.nan)
+            self.blocks.append((sec * 1_000_000_000 + nanosec, log_times[matching], position, velocity,
+                                self.received + matching))
+        self.received += starts.size
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """(stamps [ns], log times [ns], position [rad], velocity [rad/s]) in arrival order."""
+        if not self.blocks:
+            return tuple(np.empty(0, dtype) for dtype in (np.int64, np.int64, float, float))
+        stamps, log_times, position, velocity, arrival = (np.concatenate(parts) for parts in zip(*self.blocks))
+        order = np.argsort(arrival, kind="stable")
+        return stamps[order], log_times[order], position[order], velocity[order]
+
+
+class _TrajectoryCollector:
+    """Keeps every JointTrajectory with its log time, in arrival order (references are few)."""
+
+    def __init__(self, source: Path, topic: str) -> None:
+        self.source = source
+        self.topic = topic
+        self.messages: list[tuple[int, DecodedJointTrajectory]] = []
+
+    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                  file: Path) -> None:
+        for start, size, log_time in zip(starts.tolist(), sizes.tolist(), log_times.tolist()):
+            payload = buffer[start : start + size]
+            try:
+                self.messages.append((log_time, decode_joint_trajectory(payload)))
+            except MalformedTrajectory as error:
+                raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointTrajectory: {error}"
+                               f"{_not_cdr_hint(payload)}") from None
+
+
+class _CommandCollector:
+    """Keeps every value of each PWM command with its log time; the joint's column is chosen at
+    the end (`column`), when the JointStates have said which joint is scored."""
+
+    def __init__(self, source: Path, topic: str) -> None:
+        self.source = source
+        self.topic = topic
+        # per layout: (layout, log times (M,) int64, values (M, count) float64, arrival (M,) int64)
+        self.blocks: list[tuple[CdrLayout, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.received = 0
+
+    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                  file: Path) -> None:
+        # As _StateCollector: messages with the first one's size and byte-identical prefix have
+        # its layout, so their values are gathered at once.
+        raw = np.frombuffer(buffer, dtype=np.uint8)
+        pending = np.ones(starts.size, dtype=bool)
+        while pending.any():
+            first = int(np.flatnonzero(pending)[0])
+            try:
+                layout = parse_cdr_layout(buffer, int(starts[first]), int(sizes[first]))
+            except MalformedMultiArray as error:
+                hint = _not_cdr_hint(buffer[int(starts[first]) : int(starts[first]) + 2])
+                raise BagError(f"{self.source}: {self.topic} in {file.name}: {error}{hint}") from None
+            waiting = np.flatnonzero(pending)
+            candidates = waiting[sizes[waiting] == layout.payload_size]
+            prefix = np.frombuffer(layout.prefix, dtype=np.uint8)
+            matching = candidates[(raw[starts[candidates, None] + np.arange(prefix.size)] == prefix).all(axis=1)]
+            offsets = layout.data_start + 8 * np.arange(layout.count)
+            values = raw[starts[matching, None, None] + offsets[None, :, None] + np.arange(8)]
+            values = values.view(layout.float_dtype).reshape(matching.size, layout.count).astype(np.float64)
+            self.blocks.append((layout, log_times[matching], values, self.received + matching))
+            pending[matching] = False
+        self.received += starts.size
+
+    def _index(self, layout: CdrLayout, joint: str, pwm_joints: tuple[str, ...] | None, notes: list[str]) -> int:
+        """Which element of the data is `joint`'s command (see `read_raw_trial`)."""
+        label = layout.dims[0].label if layout.dims else ""
+        values = layout.count - layout.data_offset
+        where = f"{self.source}: {self.topic}"
+        names = _names(label) if label else []
+        if joint in names:
+            index = names.index(joint)
+        elif pwm_joints is not None:
+            if joint not in pwm_joints:
+                raise BagError(f"{where}: --pwm-joints {','.join(pwm_joints)} does not name joint {joint!r}")
+            if len(pwm_joints) != values:
+                raise BagError(f"{where}: --pwm-joints names {len(pwm_joints)} joint(s) but the commands "
+                               f"carry {values} value(s)")
+            index = pwm_joints.index(joint)
+        elif values == 1:
+            index = 0
+            if label:
+                notes.append(f"{self.topic}: took the only value of each command as {joint}'s "
+                             f"(its layout label {label!r} does not name {joint})")
+        else:
+            described = f"dim[0].label {label!r}" if label else "no dim[0].label"
+            raise BagError(f"{where}: commands carry {values} values and their layout ({described}) does not "
+                           f"name joint {joint!r}; say which value is which with --pwm-joints a,b,c")
+        if layout.data_offset + index >= layout.count:
+            raise BagError(f"{where}: the layout puts {joint} at element {layout.data_offset + index} but "
+                           f"the message has {layout.count}")
+        return layout.data_offset + index
+
+    def column(self, joint: str, pwm_joints: tuple[str, ...] | None, notes: list[str]
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """(log times (C,) int64 [ns], joint's PWM (C,) [-]), sorted by log time, ties in arrival order."""
+        indices: dict[bytes, int] = {}
+        log_times, values, arrivals = [], [], []
+        for layout, times, block, arrival in self.blocks:
+            key = layout.prefix
+            if key not in indices:
+                indices[key] = self._index(layout, joint, pwm_joints, notes)
+            log_times.append(times)
+            values.append(block[:, indices[key]])
+            arrivals.append(arrival)
+        times, command, arrival = (np.concatenate(parts) for parts in (log_times, values, arrivals))
+        order = np.lexsort((arrival, times))
+        return times[order], command[order]
+
+
+RAW_FIELDS = ("stamp", "reference", "reference_velocity", "position", "velocity", "error", "pwm")
+
+
+def read_raw_trial(
+    path: str | Path,
+    *,
+    state_topic: str,
+    reference_topic: str,
+    pwm_topic: str | None = None,
+    joint: str | None = None,
+    pwm_joints: Sequence[str] | None = None,
+) -> ControllerStateSeries:
+    """Rebuild one joint's trial from a robot's own topics, as the controller saw it.
+
+    path             a bag folder (with or without metadata.yaml), a .mcap file, or a metadata.yaml
+    state_topic      sensor_msgs/msg/JointState topic, e.g. /qarm/joint_states
+    reference_topic  trajectory_msgs/msg/JointTrajectory topic, e.g. /reference
+    pwm_topic        std_msgs/msg/Float64MultiArray commands, one value per joint; None if not recorded
+    joint            the joint to score; needed when the JointStates carry several
+    pwm_joints       the joint of each command value, for commands whose layout does not name them
+
+    Returns a ControllerStateSeries with RAW_FIELDS (pwm only with pwm_topic), one sample per
+    JointState, sorted by stamp; stamp [s] counts from the first sample (`stamp_origin_ns`):
+
+    - stamp: the JointState header stamp, exact in integer ns until the first is subtracted (a
+      bag whose states are all unstamped is timed by log time). A repeated stamp is dropped (the
+      controller makes no new step for it), as are states without the joint or with arrays of
+      mismatched length (the controller refuses them).
+    - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`.
+      A reference applies to the states logged at or after it, until the next one; states logged
+      before the first are dropped (nothing was tracked yet). A one-point trajectory is a
+      setpoint. A longer one is sampled at τ = t − t0, t0 its header stamp or, when zero, the
+      stamp of the first state it applies to; between points the last point at or before τ is
+      held, past the end its position at rest. A reference the controller would refuse (no such
+      joint, bad lengths, NaN, decreasing times) is skipped and the previous one kept.
+    - error: position − reference (the controller's e).
+    - pwm: the latest command logged at or before each state's log time, i.e. the command in
+      force when the joint was measured (the one computed from that measurement comes after
+      it). Float64MultiArray has no header, so log time is the only time it has. PWM 0 before
+      the first command: a driver applies no torque until commanded (a note says so when more
+      than the first state has no command). The joint's value is found
+      by the layout's dim[0].label if it names the joint (comma-separated, as our controller
+      writes it), else by `pwm_joints`, else it is the only value.
+
+    What was dropped or assumed is listed in `notes`. Raises BagError as `read_controller_state`
+    does (a missing topic is a MissingTopic naming it and listing the bag's topics), and when
+    --joint is needed, the joint is not in the messages or no state follows a usable reference.
+    """
+    source = Path(path)
+    topics = RawTopics(_absolute_topic(state_topic), _absolute_topic(reference_topic),
+                       _absolute_topic(pwm_topic) if pwm_topic else None,
+                       tuple(pwm_joints) if pwm_joints else None)
+    named = [topic for topic in (topics.state, topics.reference, topics.pwm) if topic]
+    if len(set(named)) != len(named):
+        raise BagError(f"{source}: the state, reference and PWM topics must differ, got {', '.join(named)}")
+    states = _JointStateCollector(source, topics.state, joint)
+    references = _TrajectoryCollector(source, topics.reference)
+    sinks: dict[str, _BatchSink] = {topics.state: states.add_batch, topics.reference: references.add_batch}
+    expected = {topics.state: JOINT_STATE_TYPE, topics.reference: JOINT_TRAJECTORY_TYPE}
+    commands = None
+    if topics.pwm:
+        commands = _CommandCollector(source, topics.pwm)
+        sinks[topics.pwm] = commands.add_batch
+        expected[topics.pwm] = CONTROLLER_STATE_TYPE
+    scans = _scan_bag(source, sinks, partial(_check_types, source, expected))
+    scans.require(topics.state, "--state-topic")
+    scans.require(topics.reference, "--reference-topic")
+    if topics.pwm:
+        scans.require(topics.pwm, "--pwm-topic")
+    states.check_joint()
+    return _raw_series(source, topics, scans, states, references, commands)
+
+
+def _raw_series(source: Path, topics: RawTopics, scans: _BagScan, states: _JointStateCollector,
+                references: _TrajectoryCollector, commands: _CommandCollector | None) -> ControllerStateSeries:
+    notes: list[str] = []
+    joint = states.joint
+    stamps, log_times, position, velocity = states.arrays()
+    if stamps.size == 0:
+        if states.skipped["missing_joint"]:
+            raise BagError(f"{source}: no joint {joint!r} in {topics.state}; its joints: {', '.join(states.joints)}")
+        raise BagError(f"{source}: no usable JointState on {topics.state}: every one has fewer positions than names")
+    if not stamps.any():
+        stamps = log_times.copy()
+        notes.append(f"{topics.state}: the JointStates are unstamped (zero): timed by log time")
+    order = np.argsort(stamps, kind="stable")  # ties stay in arrival order
+    stamps, log_times, position, velocity = stamps[order], log_times[order], position[order], velocity[order]
+    first_of_stamp = np.concatenate(([True], np.diff(stamps) > 0))
+
+    accepted: list[tuple[int, int, SampledTrajectory]] = []  # (log time, header stamp, trajectory)
+    selector = JointSelector([joint])
+    for log_time, message in sorted(references.messages, key=lambda item: item[0]):
+        try:
+            trajectory = trajectory_from_points(message.joint_names, selector, message.times_ns, message.positions,
+                                                message.velocities, message.accelerations)
+        except InputRejected as rejection:
+            notes.append(f"{topics.reference}: skipped a reference logged at {log_time * 1e-9:.6f} s, as the "
+                         f"controller would: {rejection}")
+            continue
+        accepted.append((log_time, message.stamp_ns, trajectory))
+    if not accepted:
+        raise BagError(f"{source}: no usable reference on {topics.reference} for joint {joint}: {notes[-1]}")
+    reference_logs = np.array([log_time for log_time, _, _ in accepted], dtype=np.int64)
+    which = np.searchsorted(reference_logs, log_times, side="right") - 1
+    scored = np.flatnonzero(first_of_stamp & (which >= 0))
+    if scored.size == 0:
+        raise BagError(f"{source}: no JointState on {topics.state} is logged after the first reference on "
+                       f"{topics.reference}; nothing was tracked")
+
+    # The reference at each scored state, by the controller's own lookup. States are in stamp
+    # order; a stable sort by reference keeps that order within each reference.
+    by_reference = scored[np.argsort(which[scored], kind="stable")]
+    groups = np.split(by_reference, np.flatnonzero(np.diff(which[by_reference])) + 1)
+    reference = np.empty(stamps.size)
+    reference_velocity = np.empty(stamps.size)
+    for members in groups:
+        _, start_ns, trajectory = accepted[int(which[members[0]])]
+        t0 = start_ns or int(stamps[members[0]])
+        at = trajectory.at
+        for k, stamp in zip(members.tolist(), stamps[members].tolist()):
+            q_ref, qd_ref, _ = at(stamp - t0)
+            reference[k] = q_ref[0]
+            reference_velocity[k] = qd_ref[0]
+
+    arrays = {
+        "stamp": metrics.elapsed_seconds(stamps[scored]),
+        "reference": reference[scored],
+        "reference_velocity": reference_velocity[scored],
+        "position": position[scored],
+        "velocity": velocity[scored],
+    }
+    arrays["error"] = arrays["position"] - arrays["reference"]
+    if commands is not None:
+        command_logs, command_values = commands.column(joint, topics.pwm_joints, notes)
+        latest = np.searchsorted(command_logs, log_times[scored], side="right") - 1
+        arrays["pwm"] = np.where(latest >= 0, command_values[np.maximum(latest, 0)], 0.0)
+        # The first state always precedes the first command (computed from it): only more is news.
+        if (latest < 0).sum() > 1:
+            notes.append(f"{topics.pwm}: PWM 0 for the {int((latest < 0).sum())} state(s) before the first command")
+    dropped = {
+        "logged before the first reference": int(((which < 0) & first_of_stamp).sum()),
+        "with a repeated stamp": int((~first_of_stamp).sum()),
+        f"without joint {joint}": states.skipped["missing_joint"],
+        "with fewer positions than names": states.skipped["length_mismatch"],
+    }
+    dropped_text = ", ".join(f"{count} {why}" for why, count in dropped.items() if count)
+    if dropped_text:
+        notes.insert(0, f"{topics.state}: scored {scored.size} JointStates; left out {dropped_text}")
+    for column in arrays.values():
+        column.setflags(write=False)
+    return ControllerStateSeries(
+        source=source,
+        topic=topics.state,
+        joint=joint,
+        joints=states.joints,
+        available_fields=tuple(arrays),
+        arrays=MappingProxyType(arrays),
+        files=tuple(scans.files),
+        truncated_files=tuple(scans.truncated),
+        lost_bytes=MappingProxyType(dict(scans.truncated)),
+        raw_topics=topics,
+        stamp_origin_ns=int(stamps[scored[0]]),
+        notes=tuple(notes),
+    )
 
 
 __all__ = [
     "CONTROLLER_STATE_TOPIC",
     "CONTROLLER_STATE_TYPE",
+    "JOINT_STATE_TYPE",
+    "JOINT_TRAJECTORY_TYPE",
+    "RAW_FIELDS",
     "ArrayDimension",
     "BagError",
     "ControllerStateSeries",
+    "DecodedJointTrajectory",
     "Float64MultiArray",
+    "MissingTopic",
+    "NothingReadable",
+    "RawTopics",
     "bag_files",
     "decode_float64_multiarray",
+    "decode_joint_trajectory",
     "read_controller_state",
+    "read_raw_trial",
     "topics",
 ]

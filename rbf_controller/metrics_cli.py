@@ -2,6 +2,8 @@
 
     metrics BAG [BAG ...] [--topic /controller_state] [--joint NAME] [--baseline LABEL]
             [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--label LABEL ...]
+            [--state-topic TOPIC --reference-topic TOPIC [--pwm-topic TOPIC [--pwm-joints a,b,c]]]
+            [--steps]
 
 Each BAG is a rosbag2 bag folder (with or without metadata.yaml) or a .mcap file holding the
 controller's state topic. Each bag is one row, labelled with the bag's folder or file name unless
@@ -10,8 +12,24 @@ square-wave trial (with overshoot, settling time and saturation) and any other a
 (sine or triangle); bags of each kind get their own table. Imp is relative to the --baseline row
 (default: the row labelled `none` if there is one, else the table's first row).
 
+Raw robot bags (`ros2 bag record -s mcap /qarm/joint_states /reference /qarm/joint_pwm_cmd`, e.g.
+of the vendor's controller) have no controller state. --state-topic (sensor_msgs/JointState) and
+--reference-topic (trajectory_msgs/JointTrajectory), with --pwm-topic (std_msgs/Float64MultiArray)
+if the commands were recorded, rebuild the trial as the controller saw it
+(`bag_reader.read_raw_trial`: the reference sampled at the JointState stamps by the controller's
+own lookup, the latest command at each state) and score it with the same metrics. The rule when
+they are given: a bag that has the state topic is read from the raw topics; a bag without it but
+with the controller state (--topic) is scored from that, with one line saying so; any other bag
+is an error naming the state topic. So our bag and the vendor's go in one table. --joint names
+the joint when the JointStates carry several. Without --pwm-topic, RMS_PWM and sat_frac are "–"
+(NaN in CSV): not recorded, not made up.
+
+--steps also prints and writes the per-step table of square-reference trials: per bag and step,
+step time (from the bag's first scored sample), amplitude, overshoot and settling time.
+
 Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
-metric definitions and which bag each row came from) and one CSV per table at full precision.
+metric definitions and which bag each row came from) and one CSV per table at full precision
+(steps.csv with --steps).
 Bad input gives one line `metrics: <reason>` on stderr and exit status 2; a bag cut short before
 its first complete message (nothing readable) exit status 3. A bag cut short later is read up to
 the cut, with a warning saying how much was lost. No ROS needed.
@@ -30,7 +48,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag_reader import CONTROLLER_STATE_TOPIC, BagError, ControllerStateSeries, NothingReadable, read_controller_state
+from .bag_reader import (
+    CONTROLLER_STATE_TOPIC,
+    BagError,
+    ControllerStateSeries,
+    NothingReadable,
+    read_controller_state,
+    read_raw_trial,
+    topics,
+)
 from .core import metrics
 from .core.kernels import KERNEL_NAMES
 
@@ -70,14 +96,16 @@ def detect_shape(reference: np.ndarray, *, step_threshold: float = DEFAULT_STEP_
 def series_metrics(
     series: ControllerStateSeries, *, pwm_limit: float = 1.0, with_steps: bool
 ) -> metrics.TrialMetrics:
-    """Score a controller-state series read from a bag (needs its stamp, reference, position, pwm).
+    """Score a controller-state series read from a bag (needs its stamp, reference, position,
+    and pwm unless it is a raw trial recorded without its commands: RMS_PWM, sat_frac NaN).
 
     Raises BagError (naming the bag) when the recorded signals cannot be scored, e.g. fewer than
     2 samples, repeated stamps or non-finite values.
     """
+    pwm = series["pwm"] if "pwm" in series or series.raw_topics is None else None
     try:
         return metrics.trial_metrics(
-            series["stamp"], series["reference"], series["position"], series["pwm"],
+            series["stamp"], series["reference"], series["position"], pwm,
             pwm_limit=pwm_limit, with_steps=with_steps,
         )
     except (ValueError, KeyError) as error:
@@ -156,7 +184,44 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
                              "definitions, parameter files found beside the bags, versions) into DIR")
     parser.add_argument("--label", nargs="+", action="extend", default=None, metavar="LABEL",
                         help="row labels, one per BAG in order (default: the bag's folder or file name)")
+    parser.add_argument("--steps", action="store_true",
+                        help="also print and write (steps.csv, metrics.md) the per-step table of square trials")
+    raw = parser.add_argument_group(
+        "raw robot topics", "score bags without the controller state from the robot's own topics; a bag "
+        "without --state-topic but with --topic is scored from --topic (one line says so)")
+    raw.add_argument("--state-topic", default=None, metavar="TOPIC",
+                     help="sensor_msgs/msg/JointState topic, e.g. /qarm/joint_states")
+    raw.add_argument("--reference-topic", default=None, metavar="TOPIC",
+                     help="trajectory_msgs/msg/JointTrajectory topic the controller tracked, e.g. /reference")
+    raw.add_argument("--pwm-topic", default=None, metavar="TOPIC",
+                     help="std_msgs/msg/Float64MultiArray commands, one value per joint (without it "
+                          "RMS_PWM and sat_frac are not recorded: –)")
+    raw.add_argument("--pwm-joints", type=_joint_list, default=None, metavar="a,b,c",
+                     help="the joint of each command value, for commands whose layout's dim[0].label "
+                          "does not name the joints (one value needs none)")
     return parser.parse_args(argv)
+
+
+def _joint_list(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(","))
+    if not all(names) or len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"want distinct joint names separated by commas, got {text!r}")
+    return names
+
+
+def _check_raw_options(args: argparse.Namespace) -> None:
+    if args.state_topic is None:
+        given = [option for option, value in (("--reference-topic", args.reference_topic),
+                                              ("--pwm-topic", args.pwm_topic),
+                                              ("--pwm-joints", args.pwm_joints)) if value is not None]
+        if given:
+            raise _UsageError(f"{given[0]} needs --state-topic (and --reference-topic): "
+                              "the raw robot topics go together")
+        return
+    if args.reference_topic is None:
+        raise _UsageError("--state-topic needs --reference-topic: a JointState carries no reference")
+    if args.pwm_joints is not None and args.pwm_topic is None:
+        raise _UsageError("--pwm-joints needs --pwm-topic")
 
 
 def _default_label(bag: Path) -> str:
@@ -197,13 +262,30 @@ def _columns(table: str) -> tuple[metrics.Column, ...]:
     return (_ROW_LABEL, *metrics.SINE_TRIANGLE_COLUMNS[1:])
 
 
+def _read_bag(bag: Path, args: argparse.Namespace) -> ControllerStateSeries:
+    """The bag's series: from the raw topics if asked for and present, else the controller state."""
+    # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
+    # still gets its figures, e from position − reference, no ‖w‖ line).
+    fields = None if args.report is not None else METRIC_FIELDS
+    if args.state_topic is not None:
+        found = topics(bag)
+        state_topic = "/" + args.state_topic.lstrip("/")
+        controller_topic = "/" + args.topic.lstrip("/")
+        if state_topic in found or controller_topic not in found:
+            # (without either, this names the state topic and lists what the bag has)
+            series = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
+                                    pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
+            for note in series.notes:
+                print(f"metrics: note: {bag}: {note}", file=sys.stderr)
+            return series
+        print(f"metrics: {bag}: no {state_topic}; scoring its {controller_topic} instead", file=sys.stderr)
+    return read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+
+
 def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[_Row]:
     rows = []
     for bag, label in zip(bags, labels):
-        # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
-        # still gets its figures, e from position − reference, no ‖w‖ line).
-        fields = None if args.report is not None else METRIC_FIELDS
-        series = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+        series = _read_bag(bag, args)
         for file, (lost, size) in series.lost_bytes.items():
             print(f"metrics: warning: {file} ends early (was the recorder killed?): read every complete "
                   f"record, lost the last {lost} of {size} bytes ({100 * lost / size:.1f} %), "
@@ -255,16 +337,38 @@ def _tables(rows: Sequence[_Row], requested_baseline: str | None):
 
 
 def _bags_markdown(rows: Sequence[_Row], args: argparse.Namespace) -> str:
-    lines = ["## Bags", "", f"Topic `{args.topic}`; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
-             "| Bag | Path | Table | Joint | Samples | Duration [s] |", "|:---|:---|:---|:---|---:|---:|"]
+    read = f"Topic `{args.topic}`"
+    if args.state_topic is not None:
+        read = (f"Raw robot topics where the bag has `{args.state_topic}`: the trial rebuilt from the "
+                f"JointStates, the reference `{args.reference_topic}` sampled at their stamps as the controller "
+                f"samples it, and " + (f"the latest command on `{args.pwm_topic}` at each state (by log time)"
+                                       if args.pwm_topic else "no PWM (RMS_PWM and sat_frac: –, not recorded)")
+                + f"; other bags: `{args.topic}`")
+    lines = ["## Bags", "", f"{read}; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
+             "| Bag | Path | Topics | Table | Joint | Samples | Duration [s] |",
+             "|:---|:---|:---|:---|:---|---:|---:|"]
     for row in rows:
         stamp = row.series.stamp
-        lines.append(f"| {row.label} | `{row.path}` | {row.table} | {row.series.joint} | {stamp.size} | "
+        read_from = row.series.raw_topics.describe() if row.series.raw_topics else row.series.topic
+        lines.append(f"| {row.label} | `{row.path}` | {read_from} | {row.table} | {row.series.joint} | {stamp.size} | "
                      f"{stamp[-1] - stamp[0]:.3f} |")
+    notes = [f"- {row.label}: {note}" for row in rows for note in row.series.notes]
+    if notes:
+        lines += ["", "Left out or assumed while rebuilding raw trials:", "", *notes]
     return "\n".join(lines) + "\n"
 
 
+_STEPS_TITLE = "per-step response of square-reference trials (step time from each bag's first sample)"
+
+
+def _step_rows(rows: Sequence[_Row]) -> list[dict]:
+    square = [row for row in rows if row.trial.steps is not None]
+    return metrics.step_table([(row.label, row.trial.steps) for row in square],
+                              origins_s=[float(row.series.stamp[0]) for row in square])
+
+
 def run(args: argparse.Namespace) -> int:
+    _check_raw_options(args)
     labels = _labels(args.bags, args.label)
     if args.baseline is not None and args.baseline not in labels:
         raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
@@ -279,7 +383,17 @@ def run(args: argparse.Namespace) -> int:
         print(metrics.format_text(table_rows, columns, title=title))
         table_sections.append(metrics.format_markdown(table_rows, columns, title=title))
         csv_files[args.out / f"{table}.csv"] = metrics.format_csv(table_rows, columns)
+    if args.steps:
+        step_rows = _step_rows(rows)
+        if step_rows:
+            print(metrics.format_text(step_rows, metrics.STEP_COLUMNS, title=_STEPS_TITLE))
+            table_sections.append(metrics.format_markdown(step_rows, metrics.STEP_COLUMNS, title=_STEPS_TITLE))
+            csv_files[args.out / "steps.csv"] = metrics.format_csv(step_rows, metrics.STEP_COLUMNS)
+        else:
+            print("metrics: --steps: no square-reference bag, so no per-step table", file=sys.stderr)
     sections += table_sections
+    if any(not row.trial.pwm_recorded for row in rows):
+        sections.append("–: not recorded (the bag has no PWM topic).\n")
     sections.append(metrics.definitions_markdown(pwm_limit=args.pwm_limit))
     sections.append(_bags_markdown(rows, args))
 
@@ -310,7 +424,8 @@ def _write_report(rows: Sequence[_Row], table_sections: Sequence[str], args: arg
 
     names = figures.name_trials([row.label for row in rows], [row.table for row in rows])
     trial_series = figures.sort_trials([
-        figures.TrialSeries.from_controller_state(row.series, label, reference, row.table, pwm_limit=args.pwm_limit)
+        figures.TrialSeries.from_controller_state(_with_pwm(row.series), label, reference, row.table,
+                                                  pwm_limit=args.pwm_limit)
         for row, (reference, label) in zip(rows, names)])
     figure_paths = figures.study_figures(trial_series, args.report / "figures")
     parameters = report.parameter_files_markdown(args.bags)
@@ -321,6 +436,14 @@ def _write_report(rows: Sequence[_Row], table_sections: Sequence[str], args: arg
         figures=figure_paths, title="Metrics of recorded bags",
         sources=[f"{row.label}: {row.path}" for row in rows])
     return [*figure_paths, *written]
+
+
+def _with_pwm(series: ControllerStateSeries):
+    """The series for the figures, which draw a PWM panel: a raw trial without its commands gets
+    a NaN line there (nothing drawn), not zeros."""
+    if "pwm" in series:
+        return series
+    return {**series.arrays, "pwm": np.full(len(series), np.nan)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -11,6 +11,12 @@ nominally uniform. The sample period is dt = median(diff(t)), so that timestamp 
 does not bias the integrals. Integrals use the rectangle rule over the record length T = N·dt.
 The tracking error is e = r - y; its sign never matters, every metric uses |e| or e².
 
+Time base. Give t as seconds since the first sample when the stamps are wall-clock times:
+float64 seconds near 1.8e9 s (the epoch today) resolve only 2.4e-7 s, so each 2 ms interval is
+off by up to 1.2e-7 s and median(diff(t)), hence IAE, by up to 6e-5 relative. `elapsed_seconds`
+converts integer nanosecond stamps after subtracting the first, in integers, which keeps the
+intervals exact to float64 rounding of a few seconds' value (~1e-16 relative).
+
 Definitions.
 
     RMS_e    = sqrt((1/T) ∫ e² dt)   = sqrt(mean(e²))     [deg]
@@ -18,6 +24,9 @@ Definitions.
     RMS_PWM  = sqrt((1/T) ∫ u² dt)   = sqrt(mean(u²))     [-]
     Imp      = 100 (1 - RMS_e / RMS_e(baseline))          [%]
     sat_frac = fraction of samples with |u| >= pwm_limit·(1 - 1e-9)    [-]
+
+A trial recorded without its PWM (a bag without the command topic) has RMS_PWM and sat_frac NaN
+(`TrialMetrics.pwm_recorded` False); tables show them as "–" (NaN in CSV), never a made-up 0.
 
 Step metrics (square reference only).
 
@@ -113,6 +122,21 @@ def sample_period(t: object) -> float:
     """Return dt [s] = median(diff(t)) of sample times t, shape (N,) [s], N >= 2, increasing."""
     (time,) = _trial_series(t)
     return float(np.median(np.diff(time)))
+
+
+def elapsed_seconds(stamps_ns: object) -> np.ndarray:
+    """Return (N,) float64 seconds since the first stamp from (N,) integer stamps [ns].
+
+    The first stamp is subtracted in int64, before the conversion to float, so the sample
+    intervals keep nanosecond resolution whatever the clock's epoch (see "Time base" above).
+    Raises ValueError on anything but a non-empty 1-D integer array.
+    """
+    stamps = np.asarray(stamps_ns)
+    if stamps.ndim != 1 or stamps.size == 0 or not np.issubdtype(stamps.dtype, np.integer):
+        raise ValueError(f"stamps_ns must be a non-empty 1-D integer array [ns], got {stamps.dtype} "
+                         f"of shape {stamps.shape}")
+    stamps = stamps.astype(np.int64)
+    return (stamps - stamps[0]) * 1e-9
 
 
 def rms(samples: object) -> float:
@@ -283,9 +307,10 @@ class TrialMetrics:
 
     rms_error_deg  RMS_e [deg]
     iae_deg_s      IAE [deg·s]
-    rms_pwm        RMS_PWM [-]
-    sat_frac       fraction of samples at the PWM limit [-]
+    rms_pwm        RMS_PWM [-]; NaN when the PWM was not recorded
+    sat_frac       fraction of samples at the PWM limit [-]; NaN when the PWM was not recorded
     steps          per-step results, only when asked for (square reference), else None
+    pwm_recorded   False for a trial scored without its PWM
     """
 
     rms_error_deg: float
@@ -293,6 +318,7 @@ class TrialMetrics:
     rms_pwm: float
     sat_frac: float
     steps: StepResponse | None = None
+    pwm_recorded: bool = True
 
 
 def trial_metrics(
@@ -311,14 +337,21 @@ def trial_metrics(
     t          (N,) sample times [s], strictly increasing, nominally uniform, N >= 2
     reference  (N,) reference position r [rad]
     position   (N,) measured position y [rad]
-    pwm        (N,) PWM command u [-]
+    pwm        (N,) PWM command u [-], or None when it was not recorded: RMS_PWM and sat_frac
+               are then NaN and `pwm_recorded` is False
     pwm_limit  |u| at which the actuator saturates [-] > 0, default 1.0
     with_steps also run `step_response` (square reference); band_fraction and step_threshold
                are passed to it
 
     Raises ValueError on invalid input.
     """
-    time, ref, pos, command = _trial_series(t, reference=reference, position=position, pwm=pwm)
+    if pwm is None:
+        time, ref, pos = _trial_series(t, reference=reference, position=position)
+        _positive("pwm_limit", pwm_limit)
+        rms_pwm = sat_frac = math.nan
+    else:
+        time, ref, pos, command = _trial_series(t, reference=reference, position=position, pwm=pwm)
+        rms_pwm, sat_frac = rms(command), saturation_fraction(command, pwm_limit=pwm_limit)
     error_deg = np.degrees(ref - pos)
     dt = float(np.median(np.diff(time)))
     steps = None
@@ -329,9 +362,10 @@ def trial_metrics(
     return TrialMetrics(
         rms_error_deg=rms(error_deg),
         iae_deg_s=integral_abs(error_deg, dt),
-        rms_pwm=rms(command),
-        sat_frac=saturation_fraction(command, pwm_limit=pwm_limit),
+        rms_pwm=rms_pwm,
+        sat_frac=sat_frac,
         steps=steps,
+        pwm_recorded=pwm is not None,
     )
 
 
@@ -372,6 +406,19 @@ SQUARE_COLUMNS = (
 # column wherever a reader could otherwise mistake that mean for one over all steps.
 UNSETTLED_STEPS_COLUMN = Column("unsettled_steps", "Unsettled steps", 0)
 
+# A cell of this value was not measured (a trial without its PWM): "–" in text and Markdown,
+# NaN in CSV. It is not NaN itself, which a table uses for "measured but undefined".
+NOT_RECORDED = None
+
+STEP_COLUMNS = (
+    Column("trial", "Trial", None),
+    Column("step", "Step", 0),
+    Column("step_time_s", "Step time [s]", 3),
+    Column("amplitude_deg", "Amplitude [deg]", 3),
+    Column("overshoot_pct", "Overshoot [%]", 2),
+    Column("settling_s", "Settling [s]", 3),
+)
+
 
 def metrics_table(
     rows: Sequence[tuple[str, TrialMetrics]],
@@ -386,6 +433,7 @@ def metrics_table(
     square rows: controller, rms_e_deg, iae_deg_s, rms_pwm, overshoot_pct (mean over steps),
     settling_s (mean over settled steps), sat_frac, plus step_count and unsettled_steps; every
     TrialMetrics must then carry steps. `baseline` is not used for square rows.
+    rms_pwm and sat_frac are NOT_RECORDED for a trial without its PWM.
 
     Raises ValueError on an unknown shape, duplicate controller names or missing step results.
     """
@@ -407,10 +455,10 @@ def metrics_table(
                 "controller": name,
                 "rms_e_deg": metrics.rms_error_deg,
                 "iae_deg_s": metrics.iae_deg_s,
-                "rms_pwm": metrics.rms_pwm,
+                "rms_pwm": metrics.rms_pwm if metrics.pwm_recorded else NOT_RECORDED,
                 "overshoot_pct": metrics.steps.mean_overshoot_pct,
                 "settling_s": metrics.steps.mean_settling_time_s,
-                "sat_frac": metrics.sat_frac,
+                "sat_frac": metrics.sat_frac if metrics.pwm_recorded else NOT_RECORDED,
                 "step_count": metrics.steps.step_count,
                 "unsettled_steps": metrics.steps.unsettled_count,
             })
@@ -424,12 +472,40 @@ def metrics_table(
             "rms_e_deg": metrics.rms_error_deg,
             "imp_pct": improvement_pct(metrics.rms_error_deg, baseline_rms),
             "iae_deg_s": metrics.iae_deg_s,
-            "rms_pwm": metrics.rms_pwm,
+            "rms_pwm": metrics.rms_pwm if metrics.pwm_recorded else NOT_RECORDED,
         })
     return table
 
 
+def step_table(trials: Sequence[tuple[str, StepResponse]], *, origins_s: Sequence[float] | None = None
+               ) -> list[dict[str, str | float | int]]:
+    """One row per step of each trial, for STEP_COLUMNS: trial, step (1-based), step_time_s,
+    amplitude_deg, overshoot_pct, settling_s (NaN: the step did not settle).
+
+    trials     (trial name, StepResponse) pairs, in table order
+    origins_s  per trial, the time [s] subtracted from its step times (e.g. its first sample),
+               so trials stamped on different clocks line up; default 0
+    """
+    origins = [0.0] * len(trials) if origins_s is None else [float(origin) for origin in origins_s]
+    if len(origins) != len(trials):
+        raise ValueError(f"{len(origins)} origins for {len(trials)} trials")
+    table: list[dict[str, str | float | int]] = []
+    for (name, steps), origin in zip(trials, origins):
+        for k in range(steps.step_count):
+            table.append({
+                "trial": name,
+                "step": k + 1,
+                "step_time_s": float(steps.step_times_s[k]) - origin,
+                "amplitude_deg": float(steps.amplitudes_deg[k]),
+                "overshoot_pct": float(steps.overshoot_pct[k]),
+                "settling_s": float(steps.settling_time_s[k]),
+            })
+    return table
+
+
 def _format_cell(value: object, decimals: int | None) -> str:
+    if value is NOT_RECORDED:
+        return "–"
     if isinstance(value, str) or decimals is None:
         return str(value)
     if isinstance(value, numbers.Integral):
@@ -455,7 +531,8 @@ def format_markdown(
     columns: Sequence[Column],
     title: str | None = None,
 ) -> str:
-    """Render rows as a GitHub Markdown table under an optional `### title`; NaN shows as NaN."""
+    """Render rows as a GitHub Markdown table under an optional `### title`; NaN shows as NaN,
+    NOT_RECORDED as "–"."""
     header = "| " + " | ".join(column.header for column in columns) + " |"
     alignments = (":---" if column.decimals is None else "---:" for column in columns)
     rule = "|" + "|".join(alignments) + "|"
@@ -469,10 +546,11 @@ def format_markdown(
 
 
 def format_csv(table_rows: Sequence[Mapping[str, object]], columns: Sequence[Column]) -> str:
-    """Render rows as CSV with the column keys as header and floats at full (repr) precision."""
+    """Render rows as CSV with the column keys as header and floats at full (repr) precision;
+    NaN and NOT_RECORDED are written NaN."""
 
     def cell(value: object) -> object:
-        if isinstance(value, float) and math.isnan(value):
+        if value is NOT_RECORDED or (isinstance(value, float) and math.isnan(value)):
             return "NaN"
         # repr, not a format, so that float(cell) gives back the very same number.
         return repr(float(value)) if isinstance(value, float) else value
