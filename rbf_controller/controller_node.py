@@ -11,7 +11,9 @@ Topics (all relative, so namespaces and remapping work):
   message is a setpoint used as is; a longer one is a trajectory sampled at the control time
   τ = t − t0, where t0 is header.stamp, or, when the stamp is zero, the control time of the
   first step that uses it (the trajectory starts when control does). Between points the last point at or before τ
-  is held; after the last point its position is held at rest;
+  is held; after the last point its position is held at rest. It is taken raw and decoded and
+  checked on a thread of its own (`reference_loader`: 1.2 ms for 31,000 points), so a long
+  trajectory arriving mid-run never stalls the loop; the switch happens between two steps;
 - publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
   order (or `command_joints` order), in [-pwm_limit, pwm_limit]; dim[0].label names the joints;
 - publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis
@@ -77,14 +79,15 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
 from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
-from .core.inputs import InputRejected, JointSelector, SampleClock, SampledTrajectory, trajectory_from_points
+from .core.inputs import InputRejected, JointSelector, SampleClock, SampledTrajectory
 from .core.kernels import KERNEL_NAMES
 from .core.validation import ConfigError, check_choice, check_int, check_real
 from .core.velocity import FilteredDifference
 from .joint_state_cdr import DecodedJointState, JointStateDecoder, MalformedJointState
 from .node_runner import FastPath, run
+from .reference_loader import RECOMMENDED_SWITCH_INTERVAL, ReferenceLoader
 from .ros_common import (LATCHED, QUIET_PUBLISHER, VOLATILE_REFERENCE, IncompatibleQosReport, PayloadTemplate,
-                         declare, parameter_values, plain, stream_qos, time_ns)
+                         declare, parameter_values, plain, stream_qos)
 from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 
 
@@ -94,6 +97,7 @@ DURABILITIES = ("transient_local", "volatile")
 VELOCITY_SOURCES = ("auto", "measured", "estimated")
 TIMEOUT_PERIODS = 5  # the automatic state timeout, in periods of the measured rate
 WATCHDOG_CHECKS_PER_TIMEOUT = 4  # PWM 0 at most a quarter of a timeout after it expired
+WATCHDOG_PERIOD_MAX = 0.005  # [s]
 STAMP_JUMP_LIMIT = 1.0  # [s] a JointState stamped later than this after the previous one is a jump, not a sample
 PEER_WARNING_AFTER = 3.0  # [s] of commanding before a missing driver (no reader, no writer) is reported
 RATE_LOG_CHANGE = 0.1  # the measured rate is logged again when it moves by this fraction
@@ -172,7 +176,8 @@ class ControllerNode(Node):
 
         n = self.config.n_joints
         self._selector = JointSelector(self.config.joints)
-        self._reference_selector = JointSelector(self.config.joints)
+        # Received raw, decoded and checked on the loader's thread, taken at a step.
+        self._reference_loader = ReferenceLoader(self.config.joints)
         self._trajectory: SampledTrajectory | None = None
         self._trajectory_start_ns: int | None = None
         self._decoder = JointStateDecoder()
@@ -239,13 +244,14 @@ class ControllerNode(Node):
             raw=True)  # decoded by JointStateDecoder
         latched = self.options.reference_durability == "transient_local"
         self._reference_sub = self.create_subscription(
-            JointTrajectory, "reference", self._on_reference, LATCHED if latched else VOLATILE_REFERENCE,
+            JointTrajectory, "reference", self._reference_loader.submit, LATCHED if latched else VOLATILE_REFERENCE,
             event_callbacks=qos.subscription("reference", {
                 "DURABILITY": "The reference publisher is not latched (volatile durability): publish it with "
                               "transient_local durability (ros2 topic pub --qos-durability transient_local), "
                               "or start the controller with -p reference_durability:=volatile.",
                 "RELIABILITY": "The reference publisher is best effort: a whole trajectory must arrive "
-                               "intact; publish it reliably."}))
+                               "intact; publish it reliably."}),
+            raw=True)  # decoded by the loader, off the control path
         self.create_timer(1.0, self._publish_diagnostics)
         if self.options.trigger == "timer" and self._sim_time:
             self.create_timer(self.config.dt, self._step)
@@ -259,11 +265,12 @@ class ControllerNode(Node):
 
     def fast_path(self) -> FastPath:
         """The runner waits on joint_states alone and runs the watchdog check every quarter of
-        the state timeout at start-up on steady time (the check itself measures the age of the
+        the state timeout at start-up (at most 5 ms) on steady time (the check itself measures the age of the
         last JointState on the node clock, so on sim time it never fires while the clock stands).
         In timer mode on the wall clock the control period is an absolute deadline too; on sim
         time the node clock's timer paces the steps."""
-        timers = [(self.state_timeout() / WATCHDOG_CHECKS_PER_TIMEOUT, self._watchdog)]
+        # At least every WATCHDOG_PERIOD_MAX: the watchdog also picks up a decoded reference.
+        timers = [(min(self.state_timeout() / WATCHDOG_CHECKS_PER_TIMEOUT, WATCHDOG_PERIOD_MAX), self._watchdog)]
         if self.options.trigger == "timer" and not self._sim_time:
             timers.insert(0, (self.config.dt, self._step))
         return FastPath([self._state_sub], timers)
@@ -348,26 +355,30 @@ class ControllerNode(Node):
         if self.options.trigger == "joint_states":
             self._step()
 
-    def _on_reference(self, message: JointTrajectory) -> None:
-        points = message.points
-        try:
-            trajectory = trajectory_from_points(
-                message.joint_names, self._reference_selector,
-                [p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec for p in points],
-                [p.positions for p in points], [p.velocities for p in points], [p.accelerations for p in points])
-        except InputRejected as rejection:
-            self.counters.bump(f"rejected_reference_{rejection.reason}")
-            self.get_logger().warning(f"reference refused, keeping the previous one: {rejection}")
-            return
-        stamp = time_ns(message.header.stamp)
+    def _take_reference(self) -> bool:
+        """Switch to a reference the loader finished, if any (on the control thread, between
+        steps, so a step never mixes two references); True when it switched."""
+        loaded = self._reference_loader.take()
+        if loaded is None:
+            return False
+        if loaded.rejection is not None:
+            self.counters.bump(f"rejected_reference_{loaded.rejection.reason}")
+            self.get_logger().warning(f"reference refused, keeping the previous one: {loaded.rejection}")
+            return False
+        self._reference_loader.retire(self._trajectory)  # a large one is freed off the control thread
+        self._trajectory = loaded.trajectory
         # Zero stamp: the trajectory starts at the first control step that uses it, so a run
         # whose clock starts with its first sample (lock-step) or late (a slow start) begins at τ = 0.
-        self._trajectory_start_ns = stamp or None
-        self._trajectory = trajectory
-        self.get_logger().info(f"new reference: {len(trajectory)} point(s)")
-        # A state that arrived before any reference has not been answered yet: answer it now, so
-        # a lock-step plant waiting on that state does not wait forever. Only a fresh one: a
-        # command computed from a measurement older than the timeout is worse than none.
+        self._trajectory_start_ns = loaded.stamp_ns or None
+        self.get_logger().info(f"new reference: {loaded.point_count} point(s), decoded in "
+                               f"{loaded.decode_seconds * 1e3:.1f} ms")
+        return True
+
+    def _answer_waiting_state(self) -> None:
+        """A state that arrived before any reference has not been answered yet: answer it once
+        the reference is in, so a lock-step plant waiting on that state does not wait forever.
+        Only a fresh one: a command computed from a measurement older than the timeout is worse
+        than none."""
         message = self._latest_state
         if (self.options.trigger == "joint_states" and message is not None
                 and self._answered_stamp_ns != message.stamp_ns
@@ -431,6 +442,7 @@ class ControllerNode(Node):
     # -- the control step -----------------------------------------------------------------------
 
     def _step(self) -> None:
+        self._take_reference()
         message = self._latest_state
         if message is None or self._trajectory is None:
             return
@@ -519,6 +531,8 @@ class ControllerNode(Node):
         return 1.0 / period if period else None
 
     def _watchdog(self) -> None:
+        if self._take_reference():
+            self._answer_waiting_state()
         if self._batched and time.monotonic_ns() - self._batched_steady_ns > BATCH_FLUSH_AFTER_NS:
             self._flush_state()
         rate = self.measured_rate_hz()
@@ -617,9 +631,13 @@ class ControllerNode(Node):
         self._flush_state()
         for publisher in (self._command_pub, self._state_pub):
             publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_TIMEOUT))
+        self._reference_loader.close()
 
 
 def main(argv: list[str] | None = None) -> int:
+    # The reference loader's thread decodes while this one controls: hand the GIL over within
+    # 0.5 ms instead of 5 (see reference_loader).
+    sys.setswitchinterval(RECOMMENDED_SWITCH_INTERVAL)
     return run("controller", ControllerNode, argv)
 
 

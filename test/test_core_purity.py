@@ -16,7 +16,8 @@ PURE_MODULES = [
     "rbf_controller.figures", "rbf_controller.report",
     # the message formats and the decoders the nodes use, testable without ROS
     "rbf_controller.state_layout", "rbf_controller.multiarray_cdr", "rbf_controller.joint_state_cdr",
-    "rbf_controller.core.inputs", "rbf_controller.core.velocity",
+    "rbf_controller.core.inputs", "rbf_controller.core.velocity", "rbf_controller.trajectory_cdr",
+    "rbf_controller.reference_loader",
 ]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 

@@ -84,7 +84,11 @@ class ControllerBench:
         self.diagnostics = node.record(DiagnosticArray, "/diagnostics")
         self.state_pub = node.publisher(JointState, "joint_states")
         self.reference_pub = node.publisher(JointTrajectory, "reference", latched())
-        self.controller = NodeProcess("controller", domain, folder, parameters)
+        # Reliable, although the controller's default on the wall clock is best effort: these
+        # tests send one JointState and wait for its one answer, and a best-effort sample sent
+        # right after discovery can be lost (seen here about once in ten runs). Best effort has
+        # its own tests (a best-effort driver, and the driver modes of test_driver_modes.py).
+        self.controller = NodeProcess("controller", domain, folder, ["state_reliability:=reliable", *parameters])
         self.sent = 0
         self._stamp_ns = 1_000_000_000
 
