@@ -21,8 +21,9 @@ Sections:
 - `memory`: growth of peak resident memory (VmHWM, what ru_maxrss gives for a process started
   from a shell) for the 600 s case, from when the payload has been received, in a fresh process
   per path, and tracemalloc's peak and size of the loader's result. Target: well under 100 MiB.
-- `end-to-end`: the largest command gap of the controller node while a trajectory arrives over
-  DDS. Added once the controller uses the loader (see `end_to_end`).
+- `end-to-end`: the controller node against the real-time plant; the largest interval between
+  its commands while trajectories of 31,000 and 300,000 points arrive over DDS mid-run, and its
+  resident memory. Target: no gap above 2 periods (4 ms); memory under 100 MiB for 600 s.
 """
 
 from __future__ import annotations
@@ -295,11 +296,75 @@ def section_memory() -> None:
 
 # -- end to end ------------------------------------------------------------------------------------
 
+def _memory_mib(pid: int) -> tuple[float, float]:
+    """(VmRSS, VmHWM) of process `pid` [MiB]."""
+    fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines() if ":" in line)
+    return tuple(int(fields[key].split()[0]) / 1024 for key in ("VmRSS", "VmHWM"))
+
+
 def section_end_to_end() -> None:
-    """The controller node (plant real time), a trajectory published over DDS mid-run: largest
-    interval between joint_pwm_cmd messages. To be written once controller_node uses the loader
-    (ROS_DOMAIN_ID from the environment, default 121)."""
-    print("end to end: not measured yet (the controller does not use the loader yet)")
+    """The controller node against the real-time plant (500 Hz); trajectories of 31,000 and
+    300,000 points published over DDS mid-run (as serialized bytes: building a 300,000-point
+    message in rclpy takes seconds in this process, not in the controller). Figures: the
+    largest interval between joint_pwm_cmd messages around each arrival, against the same run
+    before it, and the controller's resident memory. ROS_DOMAIN_ID from the environment."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+    from trajectory_msgs.msg import JointTrajectory
+
+    from rbf_controller.node_study import executable
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    folder = Path(tempfile.mkdtemp(prefix="reference_switch_"))
+    processes = [subprocess.Popen([executable(name)], env=env, stdout=open(folder / f"{name}.log", "w"),
+                                  stderr=subprocess.STDOUT) for name in ("plant", "controller")]
+    rclpy.init()
+    node = rclpy.create_node("reference_switch_probe")
+    arrivals: list[int] = []
+    node.create_subscription(Float64MultiArray, "joint_pwm_cmd", lambda _: arrivals.append(time.monotonic_ns()),
+                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    reference = node.create_publisher(JointTrajectory, "reference", latched)
+
+    def spin(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.01)
+
+    def largest_gap_ms(since: int, until: int) -> float:
+        window = [t for t in arrivals if since <= t < until]
+        return max(np.diff(window)) * 1e-6 if len(window) > 1 else float("nan")
+
+    try:
+        reference.publish(sine_payload(500))  # a first, short reference: control starts
+        spin(4.0)
+        controller_pid = processes[1].pid
+        print(f"end to end: controller at rest with a 500-point reference: RSS {_memory_mib(controller_pid)[0]:.0f} MiB")
+        for count in SIZES:
+            payload = sine_payload(count, phase=0.5)
+            before = time.monotonic_ns()
+            spin(2.0)
+            published = time.monotonic_ns()
+            reference.publish(payload)
+            spin(3.0)
+            after = time.monotonic_ns()
+            rss, peak = _memory_mib(controller_pid)
+            print(f"  {count:7d} points ({len(payload) / 1e6:.1f} MB): largest command gap "
+                  f"{largest_gap_ms(published, after):.2f} ms in the 3 s after publishing, "
+                  f"{largest_gap_ms(before, published):.2f} ms in the 2 s before; controller RSS {rss:.0f} MiB, "
+                  f"peak {peak:.0f} MiB")
+        log = (folder / "controller.log").read_text()
+        print("  controller log: " + " | ".join(line.split("]: ", 1)[-1] for line in log.splitlines()
+                                               if "new reference" in line))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for process in processes:
+            process.send_signal(2)
+        for process in processes:
+            process.wait(timeout=10)
 
 
 SECTIONS = {"decode": section_decode, "gaps": section_gaps, "memory": section_memory,
