@@ -41,7 +41,7 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
-from .core.inputs import InputRejected, JointSelector, SampledTrajectory
+from .core.inputs import InputRejected, JointSelector, SampledTrajectory, checked_reference
 
 #: Per-point values of one field: an (M, L) float64 array when all M points carry L values, else
 #: a list of M 1-D float64 arrays (lengths differ between points).
@@ -305,73 +305,24 @@ def _stack(column: list[np.ndarray], length: int, pause: Callable[[], None] | No
     return stacked
 
 
-def _lengths(values: PointValues) -> set[int]:
-    if isinstance(values, np.ndarray):
-        return {values.shape[1]} if len(values) else set()
-    return {len(point) for point in values}
-
-
 def sampled_trajectory(decoded: DecodedTrajectory, selector: JointSelector,
                        pause: Callable[[], None] | None = None) -> SampledTrajectory:
-    """Check and convert a decoded trajectory for the controlled joints.
-
-    The same checks, in the same order and with the same reason keys and messages, as
-    `core.inputs.trajectory_from_points` (empty_reference, missing_joint, length_mismatch,
-    non_finite, unordered → InputRejected), done on whole arrays. `selector` is the caller's
-    JointSelector (its cache is not thread-safe: one per thread). `pause`, if given, is called
-    between chunks of building SampledTrajectory's bisect list, which is one long GIL hold
-    otherwise (≈13 ms for 300,000 points here).
+    """Check and convert a decoded trajectory for the controlled joints, with the checks of
+    `core.inputs.checked_reference` (the controller's, the same reason keys and messages).
+    `selector` is the caller's JointSelector (its cache is not thread-safe: one per thread).
+    `pause`, if given, is called between chunks of building SampledTrajectory's bisect list,
+    which is one long GIL hold otherwise (≈13 ms for 300,000 points here).
     """
-    count = decoded.point_count
-    if count == 0:
-        raise InputRejected("empty_reference", "reference has no points")
-    index = selector.indices(list(decoded.joint_names))
-    width = len(decoded.joint_names)
-    columns = []
-    for field in ("positions", "velocities", "accelerations"):
-        values = getattr(decoded, field)
-        lengths = _lengths(values)
-        if field != "positions" and lengths == {0}:
-            columns.append(np.zeros((count, len(index))))
-            continue
-        if lengths != {width}:
-            raise InputRejected("length_mismatch", f"reference {field} have {sorted(lengths)} values "
-                                                   f"for {width} joint names")
-        columns.append(np.asarray(values, dtype=float)[:, index])  # (a ragged list never gets here)
-    if not all(np.isfinite(c).all() for c in columns):
-        raise InputRejected("non_finite", "reference has non-finite values")
-    times = decoded.times_ns
-    if (times[1:] < times[:-1]).any():
-        raise InputRejected("unordered", "reference times_from_start decrease")
-    return _build_sampled_trajectory(times, *columns, pause=pause)
-
-
-# What SampledTrajectory.__init__ sets; if inputs.py changes it, the chunked build below is
-# skipped (correct, one longer GIL hold) and test_reference_loader says so.
-_SAMPLED_TRAJECTORY_ATTRIBUTES = {"times_ns", "positions", "velocities", "accelerations", "_rest", "_times",
-                                  "_last_time"}
-
-
-def _build_sampled_trajectory(times: np.ndarray, positions: np.ndarray, velocities: np.ndarray,
-                              accelerations: np.ndarray, pause: Callable[[], None] | None) -> SampledTrajectory:
-    """SampledTrajectory(times, positions, velocities, accelerations), its bisect list (M Python
-    ints, which `tolist()` makes in one call) built in chunks with `pause` between them."""
+    times, positions, velocities, accelerations = checked_reference(
+        decoded.joint_names, selector, decoded.times_ns, decoded.positions, decoded.velocities,
+        decoded.accelerations)
     if pause is None or len(times) <= CHUNK_POINTS:
-        return SampledTrajectory(times, positions, velocities, accelerations)
-    # Initialised by its own __init__ on the first point (so every attribute is what the class
-    # makes), then given the whole arrays and the list built chunk by chunk.
-    trajectory = SampledTrajectory(times[:1], positions[:1], velocities[:1], accelerations[:1])
-    if set(vars(trajectory)) != _SAMPLED_TRAJECTORY_ATTRIBUTES:
         return SampledTrajectory(times, positions, velocities, accelerations)
     bisect_times: list[int] = []
     for start in range(0, len(times), CHUNK_POINTS):
         pause()
         bisect_times.extend(times[start:start + CHUNK_POINTS].tolist())
-    trajectory.times_ns = np.asarray(times, dtype=np.int64)
-    trajectory.positions, trajectory.velocities, trajectory.accelerations = positions, velocities, accelerations
-    trajectory._times = bisect_times
-    trajectory._last_time = bisect_times[-1]
-    return trajectory
+    return SampledTrajectory(times, positions, velocities, accelerations, times_list=bisect_times)
 
 
 def trajectory_from_payload(payload: bytes, selector: JointSelector,

@@ -93,13 +93,12 @@ def test_the_result_equals_rclpys_path(loader):
 
 
 def test_the_chunked_build_makes_what_sampled_trajectory_makes(loader):
-    """The loader builds the bisect list of a long trajectory in chunks, setting SampledTrajectory's
-    attributes itself; if core/inputs.py changes them, this fails (and the loader falls back to
-    the plain constructor, correct but holding the GIL longer)."""
+    """The loader builds the bisect list of a long trajectory in chunks and hands it to
+    SampledTrajectory: the result is what the plain constructor makes."""
     payload = sine_payload(40_000)
     loader.submit(payload)
     result = wait_for(loader)
-    assert set(vars(result.trajectory)) == trajectory_cdr._SAMPLED_TRAJECTORY_ATTRIBUTES
+    assert set(vars(result.trajectory)) == set(vars(current_path(payload)))
     expected = current_path(payload)
     for name, value in vars(expected).items():
         assert np.array_equal(getattr(result.trajectory, name), value), name

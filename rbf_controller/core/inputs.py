@@ -126,15 +126,18 @@ class SampledTrajectory:
     velocities, accelerations: (M, n) [rad, rad/s, rad/s²]. Integer times make the lookup exact,
     so a trajectory sampled at the control period gives the controller exactly those samples.
     Before the first sample the first is held; past the last, its position is held at rest.
+    `times_list`: times_ns as a list of ints, when the caller built it already (the reference
+    loader builds it in chunks, so that no single call holds the GIL for long).
     """
 
-    def __init__(self, times_ns, positions, velocities, accelerations) -> None:
+    def __init__(self, times_ns, positions, velocities, accelerations, times_list: list[int] | None = None) -> None:
         self.times_ns = np.asarray(times_ns, dtype=np.int64)
         self.positions = np.asarray(positions, dtype=float)
         self.velocities = np.asarray(velocities, dtype=float)
         self.accelerations = np.asarray(accelerations, dtype=float)
         self._rest = np.zeros(self.positions.shape[1])
-        self._times = self.times_ns.tolist()  # bisect on a list: a tenth of np.searchsorted's cost per call
+        # bisect on a list: a tenth of np.searchsorted's cost per call
+        self._times = self.times_ns.tolist() if times_list is None else times_list
         self._last_time = self._times[-1]
 
     def __len__(self) -> int:
@@ -151,11 +154,18 @@ class SampledTrajectory:
 
 def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, times_ns, positions, velocities,
                            accelerations) -> SampledTrajectory:
-    """Check and convert JointTrajectory points for the controlled joints.
+    """Check and convert JointTrajectory points for the controlled joints (see `checked_reference`)."""
+    return SampledTrajectory(*checked_reference(joint_names, selector, times_ns, positions, velocities, accelerations))
+
+
+def checked_reference(joint_names: Sequence[str], selector: JointSelector, times_ns, positions, velocities,
+                      accelerations) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Check JointTrajectory points: (times [ns] (M,), positions, velocities, accelerations (M, n))
+    of the controlled joints, or InputRejected.
 
     times_ns: one time_from_start [ns] per point; positions, velocities, accelerations: one array
-    per point, indexed like `joint_names` (empty velocities/accelerations mean zero). Converted
-    in bulk: a 62 s trajectory at 500 Hz has 31,000 points, and the controller's loop waits.
+    per point, or an (M, width) array, indexed like `joint_names` (empty velocities/accelerations
+    mean zero). Converted in bulk: a 62 s trajectory at 500 Hz has 31,000 points.
     """
     count = len(times_ns)
     if count == 0:
@@ -164,17 +174,20 @@ def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, 
     width = len(joint_names)
     columns = []
     for field, per_point in (("positions", positions), ("velocities", velocities), ("accelerations", accelerations)):
-        lengths = {len(values) for values in per_point}
+        if isinstance(per_point, np.ndarray) and per_point.ndim == 2:
+            lengths = {per_point.shape[1]}
+        else:
+            lengths = {len(values) for values in per_point}
         if field != "positions" and lengths == {0}:
             columns.append(np.zeros((count, len(index))))
             continue
         if lengths != {width}:
             raise InputRejected("length_mismatch", f"reference {field} have {sorted(lengths)} values "
                                                    f"for {width} joint names")
-        columns.append(np.array(per_point, dtype=float).reshape(count, width)[:, index])
+        columns.append(np.asarray(per_point, dtype=float).reshape(count, width)[:, index])
     if not all(np.isfinite(c).all() for c in columns):
         raise InputRejected("non_finite", "reference has non-finite values")
     times = np.asarray(times_ns, dtype=np.int64)
     if (np.diff(times) < 0).any():
         raise InputRejected("unordered", "reference times_from_start decrease")
-    return SampledTrajectory(times, *columns)
+    return (times, *columns)
