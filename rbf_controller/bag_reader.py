@@ -36,7 +36,8 @@ Raw robot topics (`read_raw_trial`: sensor_msgs/JointState, trajectory_msgs/Join
 std_msgs/Float64MultiArray commands) are decoded by hand for the same reason and in the same
 way: JointStates with `joint_state_cdr.JointStateDecoder` for the first message of each layout
 and numpy gathers for the rest, commands like the controller state, the few references with
-`decode_joint_trajectory` (why not mcap_ros2: see there). The reference is sampled with the
+`trajectory_cdr.decode_trajectory`, the controller's own decoder (mcap_ros2 turns the 31,000
+points of a 62 s reference into Python objects in 0.35 s, longer than reading the rest of the bag). The reference is sampled with the
 controller's own `core.inputs.SampledTrajectory`. A 62 s, 500 Hz three-topic bag (62,001
 messages) reads in 0.13 s, about 460,000 messages/s (0.18 s with zstd per message).
 
@@ -53,7 +54,6 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from types import MappingProxyType
-from typing import NamedTuple
 
 import numpy as np
 import yaml
@@ -61,6 +61,8 @@ from mcap.reader import make_reader
 
 from .core import metrics
 from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
+from .trajectory_cdr import DecodedTrajectory, MalformedTrajectory
+from .trajectory_cdr import decode_trajectory as decode_joint_trajectory
 from .joint_state_cdr import JointStateDecoder, MalformedJointState
 from .multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
 from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
@@ -932,189 +934,6 @@ def _check_types(source: Path, expected: Mapping[str, str], file: Path, channel:
 # Raw robot topics: JointState + JointTrajectory reference + Float64MultiArray PWM
 
 
-class MalformedTrajectory(ValueError):
-    """A payload that is not a plain-CDR trajectory_msgs/msg/JointTrajectory."""
-
-
-class DecodedJointTrajectory(NamedTuple):
-    """One JointTrajectory: header stamp [ns], joint names, and its M points.
-
-    times_ns    (M,) int64 time_from_start of each point [ns]
-    positions, velocities, accelerations
-                (M, n) float64 arrays [rad, rad/s, rad/s²] when every point has n values of
-                that field (n = 0: the field is empty), else one (n_m,) array per point
-    """
-
-    stamp_ns: int
-    joint_names: tuple[str, ...]
-    times_ns: np.ndarray
-    positions: np.ndarray | list[np.ndarray]
-    velocities: np.ndarray | list[np.ndarray]
-    accelerations: np.ndarray | list[np.ndarray]
-
-
-def decode_joint_trajectory(payload: bytes) -> DecodedJointTrajectory:
-    """Decode one CDR-serialized trajectory_msgs/msg/JointTrajectory (little- or big-endian).
-
-    Plain CDR (XCDR1), each primitive aligned to its size counted from the end of the 4-byte
-    header: int32 stamp.sec, uint32 stamp.nanosec, string frame_id, sequence<string>
-    joint_names, then sequence<JointTrajectoryPoint> points, each: sequence<double> positions,
-    velocities, accelerations, effort, and int32 sec + uint32 nanosec time_from_start.
-
-    By hand rather than with mcap_ros2's generic decoder: the reference node sends the whole
-    62 s wave as one message of 31,000 points, which mcap_ros2 turns into 31,000 Python objects
-    in 0.35 s, longer than reading the rest of the bag. Here, when every point has the first
-    point's lengths (a driver's or our reference node's trajectory), the lengths are checked and
-    the values gathered with numpy (about 15 ms); otherwise the points are walked one by one
-    (about 100 ms).
-    Raises MalformedTrajectory, saying where the payload breaks.
-    """
-    size = len(payload)
-    if size < 4 or payload[0] != 0 or payload[1] not in (0, 1):
-        raise MalformedTrajectory(f"not plain CDR: header {bytes(payload[:4]).hex() or 'missing'}")
-    order = "<" if payload[1] == 1 else ">"
-    u32 = struct.Struct(order + "I").unpack_from
-    sec_nanosec = struct.Struct(order + "iI").unpack_from
-    end = size - 4  # positions below are relative to the end of the header
-
-    def count_at(position: int, what: str) -> tuple[int, int]:
-        """(uint32 at the next 4-aligned position, position after it)."""
-        position = (position + 3) & ~3
-        if position + 4 > end:
-            raise MalformedTrajectory(f"payload of {size} bytes ends before the length of {what}")
-        return u32(payload, 4 + position)[0], position + 4
-
-    def walk_point(position: int) -> tuple[int, list[int], list[int], list[int], int]:
-        """One point from `position`: (position after it, where its 4 lengths are, where its
-        positions, velocities and accelerations start, the 4 lengths, where its time is)."""
-        length_at, values_at, lengths = [], [], []
-        for field_index in range(4):  # positions, velocities, accelerations, effort
-            position = (position + 3) & ~3
-            if position + 4 > end:
-                raise MalformedTrajectory(f"payload of {size} bytes ends inside a point")
-            length_at.append(position)
-            (values,) = u32(payload, 4 + position)
-            position += 4
-            if values:
-                position = (position + 7) & ~7
-                if position + 8 * values > end:
-                    raise MalformedTrajectory(f"payload of {size} bytes is too short for {values} values of a point")
-            if field_index < 3:
-                values_at.append(position)
-            lengths.append(values)
-            position += 8 * values
-        position = (position + 3) & ~3
-        if position + 8 > end:
-            raise MalformedTrajectory(f"payload of {size} bytes ends inside a point's time_from_start")
-        return position + 8, length_at, values_at, lengths, position
-
-    if end < 8:
-        raise MalformedTrajectory(f"payload of {size} bytes ends inside the stamp")
-    sec, nanosec = sec_nanosec(payload, 4)
-    length, position = count_at(8, "frame_id")
-    position += length
-    count, position = count_at(position, "joint_names")
-    if count > end:  # each name takes at least 4 bytes
-        raise MalformedTrajectory(f"{count} joint names cannot fit in {size} bytes")
-    names = []
-    for _ in range(count):
-        length, position = count_at(position, "a joint name")
-        if length == 0 or position + length > end:
-            raise MalformedTrajectory(f"payload of {size} bytes ends inside a joint name")
-        names.append(bytes(payload[4 + position : 4 + position + length - 1]).decode("utf-8", "replace"))
-        position += length
-    points, position = count_at(position, "points")
-    if 24 * points > end - position:  # a point takes at least 4 lengths and a Duration
-        raise MalformedTrajectory(f"{points} points cannot fit in {size} bytes")
-    raw = np.frombuffer(payload, dtype=np.uint8)
-    float_dtype = np.dtype(order + "f8")
-    lane = np.arange(8)
-
-    def gathered(starts: np.ndarray, width: int) -> np.ndarray:
-        """(M, width) float64 from the values at payload offsets starts (M,) (header included)."""
-        offsets = starts[:, None] + 8 * np.arange(width)
-        return raw[offsets[..., None] + lane].view(float_dtype).reshape(starts.size, width).astype(np.float64)
-
-    def times_at(starts: np.ndarray) -> np.ndarray:
-        at = starts[:, None] + lane[:4]
-        point_sec = raw[at].view(order + "i4").ravel().astype(np.int64)
-        point_nanosec = raw[at + 4].view(order + "u4").ravel().astype(np.int64)
-        return point_sec * 1_000_000_000 + point_nanosec
-
-    stamp_ns = sec * 1_000_000_000 + nanosec
-    # Fast path. A point's layout (where its lengths, values and time are, and its size) follows
-    # from its 4 lengths and its start modulo 8, 0 or 4, since doubles align to 8. The layout of
-    # each start class is learnt by walking the first point that has it; if every point then has
-    # the first point's lengths at the places these layouts predict (checked below), by
-    # induction every point is where predicted, and the values are gathered at once.
-    if points:
-        layouts: dict[int, tuple[int, list[int], list[int], int]] = {}  # class: size, lengths at, values at, time at
-        first_lengths = None
-        point_start = []
-        start = position
-        for _ in range(points):
-            layout = layouts.get(start & 7)
-            if layout is None:
-                after, length_at, values_at, lengths, time_at = walk_point(start)
-                if first_lengths is None:
-                    first_lengths = lengths
-                elif lengths != first_lengths:
-                    break
-                layout = layouts[start & 7] = (after - start, [at - start for at in length_at],
-                                               [at - start for at in values_at], time_at - start)
-            point_start.append(start)
-            start += layout[0]
-        else:
-            if start <= end:  # the last point ends inside the payload
-                starts_at = np.array(point_start, dtype=np.int64)
-                classes = sorted(layouts)
-                which = np.searchsorted(classes, starts_at & 7)
-
-                def offsets(item: int) -> np.ndarray:
-                    per_class = np.array([layouts[c][item] for c in classes], dtype=np.int64)
-                    return 4 + starts_at.reshape((-1,) + (1,) * (per_class.ndim - 1)) + per_class[which]
-
-                length_fields = offsets(1)
-                lengths = raw[length_fields[..., None] + lane[:4]].view(order + "u4").reshape(points, 4)
-                if (lengths == np.array(first_lengths)).all():
-                    values_start = offsets(2)
-                    return DecodedJointTrajectory(
-                        stamp_ns=stamp_ns,
-                        joint_names=tuple(names),
-                        times_ns=times_at(offsets(3)),
-                        positions=gathered(values_start[:, 0], first_lengths[0]),
-                        velocities=gathered(values_start[:, 1], first_lengths[1]),
-                        accelerations=gathered(values_start[:, 2], first_lengths[2]),
-                    )
-    # Points of different lengths: one by one.
-    values_start: list[list[int]] = []
-    lengths_of: list[list[int]] = []
-    time_start: list[int] = []
-    for _ in range(points):
-        position, _, values_at, lengths, time_at = walk_point(position)
-        values_start.append(values_at)
-        lengths_of.append(lengths)
-        time_start.append(time_at)
-    starts = 4 + np.array(values_start, dtype=np.int64).reshape(points, 3)
-    widths = np.array(lengths_of, dtype=np.int64).reshape(points, 4)
-
-    def field_values(field_index: int) -> np.ndarray | list[np.ndarray]:
-        column = widths[:, field_index]
-        if points and (column == column[0]).all():
-            return gathered(starts[:, field_index], int(column[0]))
-        return [np.frombuffer(payload, float_dtype, int(n), int(at)).astype(np.float64)
-                for at, n in zip(starts[:, field_index], column)]
-
-    return DecodedJointTrajectory(
-        stamp_ns=stamp_ns,
-        joint_names=tuple(names),
-        times_ns=times_at(4 + np.array(time_start, dtype=np.int64)),
-        positions=field_values(0),
-        velocities=field_values(1),
-        accelerations=field_values(2),
-    )
-
-
 class _JointStateCollector:
     """Keeps stamp, log time, position and velocity of one joint from each JointState.
 
@@ -1213,7 +1032,7 @@ class _TrajectoryCollector:
     def __init__(self, source: Path, topic: str) -> None:
         self.source = source
         self.topic = topic
-        self.messages: list[tuple[int, DecodedJointTrajectory]] = []
+        self.messages: list[tuple[int, DecodedTrajectory]] = []
 
     def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
                   file: Path) -> None:
@@ -1482,7 +1301,7 @@ __all__ = [
     "ArrayDimension",
     "BagError",
     "ControllerStateSeries",
-    "DecodedJointTrajectory",
+    "DecodedTrajectory",
     "Float64MultiArray",
     "MissingTopic",
     "NothingReadable",
