@@ -9,7 +9,6 @@ study's controller against the simulated joint, and a plain PD controller as "th
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import struct
@@ -26,6 +25,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 import test_bag_reader as state_bags
+from test_metrics_cli import _read_csv, _run
 from rbf_controller.bag_reader import (
     JOINT_STATE_TYPE,
     JOINT_TRAJECTORY_TYPE,
@@ -40,7 +40,7 @@ from rbf_controller.bag_reader import (
 from rbf_controller.bag_writer import bag_metadata, message_definition, metadata_yaml, TopicRecord
 from rbf_controller.core import metrics
 from rbf_controller.core.trajectories import sample
-from rbf_controller.metrics_cli import bag_metrics, main
+from rbf_controller.metrics_cli import bag_metrics
 from rbf_controller.study import StudyConfig, simulate
 from sim_plant.joint import SimulatedJoint
 
@@ -250,15 +250,6 @@ def write_controller_state_bag(where: Path, name: str, trial: Trial, **options) 
     return state_bags.write_bag(where, name, state_bags.as_rows([signals]), **options)
 
 
-def _run(argv, capsys):
-    code = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def _read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as stream:
-        return list(csv.DictReader(stream))
 
 
 def _raw(bag, **options):
