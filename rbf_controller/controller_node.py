@@ -196,6 +196,8 @@ class ControllerNode(Node):
         self._velocity_stamp_ns: int | None = None  # control time of the last position the filter saw
         self._velocity_source: str | None = None
         self._state_names: tuple[str, ...] | None = None
+        self._measured_message: DecodedJointState | None = None  # the latest JointState a step used
+        self._measurement: tuple | None = None  # (q, q', interval) of it
         self._refusing: str | None = None
         self._commanding_since_ns: int | None = None
         self._peer_warnings: set[str] = set()
@@ -395,11 +397,11 @@ class ControllerNode(Node):
         if command:
             self._publish_zero()
 
-    def _measure(self, message: DecodedJointState, control_ns: int):
+    def _measure(self, message: DecodedJointState, stamp_ns: int):
         """(q, q' [rad, rad/s], interval since the previous JointState [s] or None) of a new
-        JointState; InputRejected when it cannot be used."""
+        JointState measured at `stamp_ns` [ns]; InputRejected when it cannot be used."""
         try:
-            interval = self._sample_clock.interval(control_ns)
+            interval = self._sample_clock.interval(stamp_ns)
         except InputRejected:
             self._velocity_stamp_ns = None  # the time base restarts: no difference across the jump
             raise
@@ -414,7 +416,7 @@ class ControllerNode(Node):
         if source == "measured" and q_dot is None:
             raise InputRejected("no_velocity", "joint_states carry no velocity and velocity_source is measured")
         if source == "estimated" or q_dot is None:
-            q_dot = self._estimate_velocity(q, control_ns)
+            q_dot = self._estimate_velocity(q, stamp_ns)
             self._note_velocity_source("estimated")
         else:
             self._note_velocity_source("measured")
@@ -463,11 +465,17 @@ class ControllerNode(Node):
             control_ns = self.get_clock().now().nanoseconds
         if self._pending_config is not None:
             self._apply_pending_config()
-        try:
-            q, q_dot, interval = self._measure(message, control_ns)
-        except InputRejected as rejection:
-            self._refuse(rejection)
-            return
+        if message is self._measured_message:
+            # Timer trigger, no new JointState since the last step: the same measurement (its
+            # stamp and velocity estimate must not be taken twice).
+            q, q_dot, interval = self._measurement
+        else:
+            try:
+                q, q_dot, interval = self._measure(message, message.stamp_ns or control_ns)
+            except InputRejected as rejection:
+                self._refuse(rejection)
+                return
+            self._measured_message, self._measurement = message, (q, q_dot, interval)
         if self._refusing is not None:
             self._refusing = None
             self.get_logger().info("joint_states valid again: control resumes")

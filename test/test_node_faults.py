@@ -328,6 +328,28 @@ def test_a_position_only_driver_gets_its_velocity_estimated(bench_factory):
     bench.stop_with_sigint()
 
 
+def test_the_timer_trigger_estimates_velocity_once_per_new_joint_state(bench_factory):
+    """A position-only driver at 100 Hz under a 500 Hz timer: the steps between two JointStates
+    reuse the same measurement, so the estimate follows the joint's speed instead of decaying
+    towards 0 between states and jumping at each one."""
+    bench = bench_factory(18, [*ISOLATED, "trigger:=timer"])
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    speed, period = 0.5, 0.01  # [rad/s], [s]
+    stamp = 1_000_000_000
+    for k in range(60):
+        stamp += int(period * 1e9)
+        bench.state_pub.publish(joint_state(stamp, QARM_JOINTS, [0.0, speed * k * period, 0.0, 0.0, 0.0], []))
+        time.sleep(period)
+    wait_until(lambda: len(bench.states) > 100, 5.0, "controller_state of the timer steps", bench.details)
+    velocities = [state_fields(m)["velocity"] for m in bench.states.messages()]
+    settled = velocities[len(velocities) // 2:]
+    print(f"timer trigger: {len(velocities)} steps for 60 JointStates; estimated velocity over the second half "
+          f"{min(settled):.3f} .. {max(settled):.3f} rad/s (true {speed})")
+    assert min(settled) == pytest.approx(speed, rel=0.1) and max(settled) == pytest.approx(speed, rel=0.1)
+    bench.stop_with_sigint()
+
+
 def test_velocity_source_measured_refuses_position_only_states(bench_factory):
     bench = bench_factory(15, [*ISOLATED, "velocity_source:=measured"])
     bench.connect()
