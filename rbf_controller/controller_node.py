@@ -225,7 +225,6 @@ class ControllerNode(Node):
             reliability = "reliable" if self._sim_time else "best_effort"
         self._state_reliability = reliability
         qos = IncompatibleQosReport(self.get_logger())
-        self._qos_report = qos
         self._command_pub = self.create_publisher(
             Float64MultiArray, "joint_pwm_cmd", 10, event_callbacks=qos.publisher("joint_pwm_cmd", {
                 "DURABILITY": "joint_pwm_cmd is volatile (a stale command must never reach a late driver): "
