@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from rbf_controller.core.model import GravityLinks, LinkParameters
+from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_int, check_real, refuse_unknown_keys
 
@@ -64,20 +64,26 @@ class PlantConfig:
     home_position: float
 
     def __post_init__(self) -> None:
-        positive = dict(low=0.0, low_open=True)
-        non_negative = dict(low=0.0)
+        # Physical ranges, far beyond any joint yet far inside float64 (a 1e308 mass or a
+        # subnormal period made the simulation NaN; see core.config for the controller's).
         checks = {
-            "mass": positive, "com_distance": non_negative, "link_length": positive, "inertia": non_negative,
-            "gravity": non_negative, "payload_mass": non_negative, "viscous_friction": non_negative,
-            "coulomb_friction": non_negative, "friction_smoothing_velocity": positive,
-            "torque_per_pwm": positive, "position_min": {}, "position_max": {},
-            "position_noise_std": non_negative, "velocity_noise_std": non_negative,
-            "sample_period": dict(low=0.0, low_open=True, high=1.0), "home_position": {},
+            "mass": dict(low=0.0, low_open=True, high=1e4), "com_distance": dict(low=0.0, high=100.0),
+            "link_length": dict(low=0.0, low_open=True, high=100.0), "inertia": dict(low=0.0, high=1e4),
+            "gravity": dict(low=0.0, high=100.0), "payload_mass": dict(low=0.0, high=1e4),
+            "viscous_friction": dict(low=0.0, high=1e4), "coulomb_friction": dict(low=0.0, high=1e4),
+            "friction_smoothing_velocity": dict(low=1e-6, high=1e3), "torque_per_pwm": dict(low=1e-6, high=1e6),
+            "position_min": dict(low=-1e3, high=1e3), "position_max": dict(low=-1e3, high=1e3),
+            "position_noise_std": dict(low=0.0, high=1e3), "velocity_noise_std": dict(low=0.0, high=1e3),
+            "sample_period": dict(low=1e-5, high=1.0), "home_position": {},
         }
         for name, limits in checks.items():
             object.__setattr__(self, name, check_real(name, getattr(self, name), **limits))
-        for name, low in (("encoder_counts_per_rev", 0), ("noise_seed", 0), ("substeps", 1)):
-            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low))
+        for name, low, high in (("encoder_counts_per_rev", 0, 2**31), ("noise_seed", 0, 2**63), ("substeps", 1, 1000)):
+            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low, high=high))
+        inertia = link_inertia(self.mass, self.com_distance, self.inertia, self.payload_mass, self.link_length)
+        if not inertia >= MIN_MODEL_INERTIA:
+            raise ConfigError(f"mass, com_distance, inertia and payload_mass give a joint inertia m r² + I + m_p l² "
+                              f"= {inertia:g} kg·m²; allowed: >= {MIN_MODEL_INERTIA:g}")
         if not self.position_min < self.position_max:
             raise ConfigError(f"position_min = {self.position_min:g} must be below position_max = {self.position_max:g}")
         check_real("home_position", self.home_position, low=self.position_min, high=self.position_max)

@@ -14,13 +14,19 @@ from conftest import CONFIG
 @pytest.mark.parametrize(
     "parameter, value, allowed",
     [
-        ("lambda", 0.0, "> 0"), ("lambda", -30.0, "> 0"),
-        ("eta", -0.1, ">= 0"),
-        ("mu", 0.0, "> 0"), ("mu", -5.0, "> 0"),
+        ("lambda", 0.0, "(0, 10000]"), ("lambda", -30.0, "(0, 10000]"),
+        ("eta", -0.1, "[0, 1e+06]"),
+        ("mu", 0.0, "[1e-06, 1e+06]"), ("mu", -5.0, "[1e-06, 1e+06]"),
         ("neurons", 1, "integers [2, 1000]"), ("neurons", 0, "integers [2, 1000]"),
-        ("gamma", 0.0, "> 0"), ("gamma", -1.0, "> 0"),
+        ("gamma", 0.0, "[0.001, 1000]"), ("gamma", -1.0, "[0.001, 1000]"),
         ("pwm_limit", 0.0, "(0, 1]"), ("pwm_limit", 1.5, "(0, 1]"), ("pwm_limit", -0.5, "(0, 1]"),
-        ("s_scale", 0.0, "> 0"), ("torque_per_pwm", -40.0, "> 0"),
+        ("s_scale", 0.0, "[1e-06, 1e+06]"), ("torque_per_pwm", -40.0, "[1e-06, 1e+06]"),
+        # Values at the edge of float64 that each made a NaN somewhere in the law.
+        ("s_scale", 5e-324, "[1e-06, 1e+06]"), ("gamma", 5e-324, "[0.001, 1000]"),
+        ("mu", 1e-310, "[1e-06, 1e+06]"), ("eta", 1e308, "[0, 1e+06]"),
+        ("nominal.mass", 1e308, "(0, 10000]"), ("nominal.com_distance", 1e308, "[0, 100]"),
+        ("nominal.link_length", 1e308, "(0, 100]"), ("nominal.inertia", 1e308, "[0, 10000]"),
+        ("max_position", 0.0, "(0, 1000]"), ("max_velocity", 1e308, "(0, 10000]"),
     ],
 )
 def test_out_of_range_values_are_refused_with_name_value_and_range(parameter, value, allowed):
@@ -29,6 +35,14 @@ def test_out_of_range_values_are_refused_with_name_value_and_range(parameter, va
     message = str(refusal.value)
     assert message.startswith(f"{parameter} = {value:g}")
     assert allowed in message
+
+
+def test_a_zero_model_inertia_is_refused_although_each_parameter_is_allowed_alone():
+    with pytest.raises(ConfigError, match="model inertia m r² \\+ I \\+ m_p l² = 0 kg·m²; allowed: >= 1e-06"):
+        ControllerConfig.from_parameters({"nominal.com_distance": 0.0, "nominal.inertia": 0.0})
+    with pytest.raises(ConfigError, match="model inertia"):
+        ControllerConfig.from_parameters({"nominal.mass": 5e-324, "nominal.inertia": 0.0})
+    ControllerConfig.from_parameters({"nominal.com_distance": 0.0})  # the inertia about the COM remains
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])

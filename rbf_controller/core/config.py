@@ -15,30 +15,49 @@ from dataclasses import dataclass
 from .control_law import ControllerCore
 from .estimator import RBFEstimator
 from .kernels import KERNEL_NAMES
-from .model import GravityLinks, LinkParameters
+from .model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from .params_file import node_parameters
 from .validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
 
-POSITIVE = dict(low=0.0, low_open=True)
-NON_NEGATIVE = dict(low=0.0)
+def _range(low, high, low_open=False):
+    return dict(low=low, high=high, low_open=low_open)
+
 
 # Per-joint numeric parameters: field name -> (ROS parameter name, checker, limits, description).
+# The ranges are physical, not float64's: every product the law forms (λ·e, η·s·dt, m·r², u/k_pwm)
+# then stays far inside the float64 range, so no accepted value can make a NaN (a subnormal
+# s_scale made 1/s_scale inf; a 1e308 mass made M^ inf and 0·inf NaN). Each bound is orders of
+# magnitude beyond any joint a user will control.
 PER_JOINT_PARAMETERS = {
-    "lam": ("lambda", check_real, POSITIVE, "Λ: error-dynamics bandwidth λ_i [1/s]"),
-    "eta": ("eta", check_real, NON_NEGATIVE, "η: adaptation gain (0 freezes the weights)"),
-    "mu": ("mu", check_real, POSITIVE, "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
+    "lam": ("lambda", check_real, _range(0.0, 1e4, low_open=True), "Λ: error-dynamics bandwidth λ_i [1/s]"),
+    "eta": ("eta", check_real, _range(0.0, 1e6), "η: adaptation gain (0 freezes the weights)"),
+    "mu": ("mu", check_real, _range(1e-6, 1e6), "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
     "neurons": ("neurons", check_int, dict(low=2, high=1000), "n_i: neurons per joint"),
-    "gamma": ("gamma", check_real, POSITIVE, "γ: RBF width factor, σ = γ·2/(n-1)"),
-    "s_scale": ("s_scale", check_real, POSITIVE, "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
-    "torque_per_pwm": ("torque_per_pwm", check_real, POSITIVE, "estimate of motor torque per unit duty [N·m]"),
-    "pwm_limit": ("pwm_limit", check_real, dict(low=0.0, low_open=True, high=1.0), "PWM saturation [-]"),
-    "nominal_mass": ("nominal.mass", check_real, POSITIVE, "nominal link mass m [kg]"),
-    "nominal_com_distance": ("nominal.com_distance", check_real, NON_NEGATIVE, "nominal axis-to-COM distance r [m]"),
-    "nominal_link_length": ("nominal.link_length", check_real, POSITIVE, "nominal link length l [m]"),
-    "nominal_inertia": ("nominal.inertia", check_real, NON_NEGATIVE, "nominal inertia about the COM I [kg·m²]"),
-    "nominal_payload_mass": ("nominal.payload_mass", check_real, NON_NEGATIVE, "nominal payload at the tip [kg]"),
-    "gravity": ("nominal.gravity", check_real, NON_NEGATIVE, "gravity g [m/s²]"),
+    "gamma": ("gamma", check_real, _range(1e-3, 1e3), "γ: RBF width factor, σ = γ·2/(n-1)"),
+    "s_scale": ("s_scale", check_real, _range(1e-6, 1e6), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
+    "torque_per_pwm": ("torque_per_pwm", check_real, _range(1e-6, 1e6),
+                       "estimate of motor torque per unit duty [N·m]"),
+    "pwm_limit": ("pwm_limit", check_real, _range(0.0, 1.0, low_open=True),
+                  "PWM saturation [-]; at run time it may only be lowered"),
+    "max_position": ("max_position", check_real, _range(0.0, 1e3, low_open=True),
+                     "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin; "
+                     "at run time it may only be lowered"),
+    "max_velocity": ("max_velocity", check_real, _range(0.0, 1e4, low_open=True),
+                     "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s]; at run time it may only be lowered"),
+    "max_acceleration": ("max_acceleration", check_real, _range(0.0, 1e6, low_open=True),
+                         "|q_ref''| beyond this is refused [rad/s²]; at run time it may only be lowered"),
+    "nominal_mass": ("nominal.mass", check_real, _range(0.0, 1e4, low_open=True), "nominal link mass m [kg]"),
+    "nominal_com_distance": ("nominal.com_distance", check_real, _range(0.0, 100.0),
+                             "nominal axis-to-COM distance r [m]"),
+    "nominal_link_length": ("nominal.link_length", check_real, _range(0.0, 100.0, low_open=True),
+                            "nominal link length l [m]"),
+    "nominal_inertia": ("nominal.inertia", check_real, _range(0.0, 1e4), "nominal inertia about the COM I [kg·m²]"),
+    "nominal_payload_mass": ("nominal.payload_mass", check_real, _range(0.0, 1e4), "nominal payload at the tip [kg]"),
+    "gravity": ("nominal.gravity", check_real, _range(0.0, 100.0), "gravity g [m/s²]"),
 }
+# Bounds that protect the motor: a running controller accepts a lower value, never a higher one,
+# so the limits set at start-up hold whatever is changed later (`check_limits_not_raised`).
+SAFETY_LIMITS = ("pwm_limit", "max_position", "max_velocity", "max_acceleration")
 
 
 @dataclass(frozen=True)
@@ -56,6 +75,11 @@ class ControllerConfig:
     s_scale: tuple | float = 1.0
     torque_per_pwm: tuple | float = 40.0
     pwm_limit: tuple | float = 1.0
+    # Input bounds: the QArm's widest joint (the base, ±170°) plus 30°; about three times the
+    # fastest motion of the study (6.1 rad/s on a square step); reference accelerations.
+    max_position: tuple | float = 3.5
+    max_velocity: tuple | float = 20.0
+    max_acceleration: tuple | float = 1000.0
     nominal_mass: tuple | float = 5.0
     nominal_com_distance: tuple | float = 0.35
     nominal_link_length: tuple | float = 0.7
@@ -71,9 +95,16 @@ class ControllerConfig:
             raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
         object.__setattr__(self, "joints", tuple(joints))
         check_choice("kernel", self.kernel, KERNEL_NAMES)
-        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, low=0.0, low_open=True, high=10000.0))
+        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, low=1.0, high=10000.0))
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
+        for joint, link in zip(joints, self.nominal_links()):
+            inertia = link_inertia(link.mass, link.com_distance, link.inertia, link.payload_mass, link.link_length)
+            if not inertia >= MIN_MODEL_INERTIA:
+                raise ConfigError(
+                    f"nominal.mass = {link.mass:g}, nominal.com_distance = {link.com_distance:g}, nominal.inertia = "
+                    f"{link.inertia:g} and nominal.payload_mass = {link.payload_mass:g} give {joint} a model inertia "
+                    f"m r² + I + m_p l² = {inertia:g} kg·m²; allowed: >= {MIN_MODEL_INERTIA:g}")
 
     @property
     def n_joints(self) -> int:
@@ -117,6 +148,16 @@ class ControllerConfig:
         return [LinkParameters(*values) for values in per_joint]
 
 
+def check_limits_not_raised(running: ControllerConfig, candidate: ControllerConfig) -> None:
+    """Refuse a run-time change that raises a safety limit (`SAFETY_LIMITS`) of any joint."""
+    for field in SAFETY_LIMITS:
+        name = PER_JOINT_PARAMETERS[field][0]
+        for joint, now, wanted in zip(running.joints, getattr(running, field), getattr(candidate, field)):
+            if wanted > now:
+                raise ConfigError(f"{name} = {wanted:g} for {joint} would raise the running limit {now:g}; "
+                                  "a safety limit may only be lowered while running (restart to raise it)")
+
+
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
     """The controller of the joints of `configs`, side by side (one config is one controller).
 
@@ -137,5 +178,6 @@ def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
     )
     model = GravityLinks([link for c in configs for link in c.nominal_links()])
     return ControllerCore(
-        model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt
+        model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt,
+        max_position=stacked("max_position"), max_velocity=stacked("max_velocity"),
     )

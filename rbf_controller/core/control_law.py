@@ -9,6 +9,15 @@ joint: arrays have shape (n_joints,), Λ is the diagonal as a vector.
 
 `ControllerCore` is the whole controller of one sample: it takes the explicit weight state and
 returns the next one, so the same code serves the ROS node, the offline study and the tests.
+
+Total for any float64 input. For inputs inside the joint's bounds (|q|, |q_d| ≤ max_position,
+|q'|, |q_d'| ≤ max_velocity) |s| ≤ 2·max_velocity + 2·λ·max_position; a joint whose s is beyond that,
+or NaN, measured nothing real: it gets PWM 0 and its weights do not move (what the node does for
+a refused JointState, here as the core's own guarantee). A dt that is NaN, negative or above
+`MAX_STEP_DT` adapts nothing. Whatever else happens inside (an infinite reference acceleration),
+`torque_to_pwm` saturates ±inf and turns NaN into 0, so the command is always finite and within
+±pwm_limit, and the weights stay finite in their ball: a valid input afterwards is controlled as
+by a controller that never saw the bad one.
 """
 
 from __future__ import annotations
@@ -18,6 +27,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .estimator import RBFEstimator
+
+MAX_STEP_DT = 1.0  # [s] the longest interval one adaptation step may integrate over
 
 
 class ControlStep(NamedTuple):
@@ -45,21 +56,33 @@ def control_torque(model, lam, q, q_dot, qdd_ref, error_rate, combined_error, di
 
 
 def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
-    """Signed duty cycle for `torque` [N·m]: u / k_pwm saturated to ±pwm_limit."""
+    """Signed duty cycle for `torque` [N·m]: u / k_pwm saturated to ±pwm_limit; 0 where u is NaN.
+
+    The motor-side invariant lives here, at the last operation before the wire: whatever the
+    inputs were, the duty cycle is finite and within ±pwm_limit (±inf saturates, NaN is no torque).
+    """
     # minimum/maximum rather than np.clip: the same result at half the cost on small arrays.
-    return np.minimum(np.maximum(torque / torque_per_pwm, -pwm_limit), pwm_limit)
+    pwm = np.minimum(np.maximum(torque / torque_per_pwm, -pwm_limit), pwm_limit)
+    if np.count_nonzero(pwm != pwm):  # NaN; maximum/minimum propagate it
+        pwm = np.nan_to_num(pwm, nan=0.0)
+    return pwm
 
 
 class ControllerCore:
     """Estimator + control law for n joints at a fixed sample period.
 
     model: nominal model (M^, f^); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
-    pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s].
+    pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s];
+    max_position [rad], max_velocity [rad/s]: the input bounds, shape (n,), that bound s (see the
+    module docstring; None: unbounded, only NaN is refused).
     """
 
-    def __init__(self, model, lam, torque_per_pwm, pwm_limit, estimator: RBFEstimator, dt: float) -> None:
+    def __init__(self, model, lam, torque_per_pwm, pwm_limit, estimator: RBFEstimator, dt: float,
+                 max_position=None, max_velocity=None) -> None:
         self.model = model
         self.lam = np.asarray(lam, dtype=float)
+        self.s_bound = (np.full(self.lam.shape, np.inf) if max_position is None else
+                        2.0 * np.asarray(max_velocity, dtype=float) + 2.0 * self.lam * np.asarray(max_position, dtype=float))
         self.torque_per_pwm = np.asarray(torque_per_pwm, dtype=float)
         self.pwm_limit = np.asarray(pwm_limit, dtype=float)
         self.estimator = estimator
@@ -80,6 +103,14 @@ class ControllerCore:
         torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error,
                                 disturbance_estimate)
         pwm = torque_to_pwm(torque, self.torque_per_pwm, self.pwm_limit)
-        next_weights, weight_norm = self.estimator.adapt(weights, combined_error, phi, self.dt if dt is None else dt)
+        dt = self.dt if dt is None else dt
+        if not 0.0 <= dt <= MAX_STEP_DT:  # NaN fails too
+            dt = 0.0
+        adapted_error = combined_error
+        bounded = np.abs(combined_error) <= self.s_bound  # NaN compares False
+        if np.count_nonzero(bounded) != len(bounded):
+            pwm = np.where(bounded, pwm, 0.0)
+            adapted_error = np.where(bounded, combined_error, 0.0)  # s = 0: no adaptation
+        next_weights, weight_norm = self.estimator.adapt(weights, adapted_error, phi, dt)
         return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm,
                                          torque, pwm)

@@ -17,6 +17,11 @@ vectorised over joints because the offline study runs its twelve independent tri
 
 The weights are explicit state: `RBFEstimator` holds only the fixed structure, and its methods
 take the weight matrix W (shape (n_joints, max_neurons)) and return a new one.
+
+Finite by construction: s̄ maps NaN to an end of [-1, 1] (fmin/fmax), so φ is finite and |φ_j| ≤ 1
+for every kernel; `ControllerCore` adapts only on a bounded s and dt, and μ is validated far
+inside the float64 range, so w + Δw cannot overflow. Should a weight row nevertheless come out
+non-finite (weights handed in that were not), it is reset to zero: the defined reset.
 """
 
 from __future__ import annotations
@@ -98,8 +103,9 @@ class RBFEstimator:
         return np.zeros((self.n_joints, self.max_neurons))
 
     def normalise(self, s: np.ndarray) -> np.ndarray:
-        """s̄ = clip(s / s_scale, -1, 1), shape (n_joints,)."""
-        return np.minimum(np.maximum(s * self._inverse_s_scale, -1.0), 1.0)
+        """s̄ = clip(s / s_scale, -1, 1), shape (n_joints,); NaN gives -1 (fmax ignores NaN), so φ
+        stays finite whatever s is (the step that carries a NaN s commands nothing anyway)."""
+        return np.fmin(np.fmax(s * self._inverse_s_scale, -1.0), 1.0)
 
     def features(self, s: np.ndarray) -> np.ndarray:
         """Activations φ, shape (n_joints, max_neurons), for combined errors s [rad/s], shape (n_joints,)."""
@@ -127,6 +133,7 @@ class RBFEstimator:
         inward, its tangential part on the boundary pointing outward). An Euler step along a
         tangent still leaves the ball by O(dt²), so the result is then pulled back radially onto
         the ball: the two together keep the bound at every sample, not only in the limit dt → 0.
+        A row that comes out non-finite is reset to zero (see the module docstring).
         """
         increment = (dt * self.eta * s)[:, None] * phi
         norm_sq = np.vecdot(weights, weights)
@@ -138,6 +145,11 @@ class RBFEstimator:
             increment -= coefficient[:, None] * weights
         updated = weights + increment
         updated_norm = np.sqrt(np.vecdot(updated, updated))
+        finite = np.isfinite(updated_norm)
+        if np.count_nonzero(finite) != len(finite):  # a last line, unreachable from a bounded s and dt
+            broken = ~finite
+            updated[broken] = 0.0
+            updated_norm = np.where(broken, 0.0, updated_norm)
         outside = updated_norm > self._ball_radius
         if np.count_nonzero(outside):
             scale = np.where(outside, self._ball_radius / np.where(outside, updated_norm, 1.0), 1.0)

@@ -22,15 +22,47 @@ class InputRejected(ValueError):
         self.reason = reason
 
 
+class InputBounds:
+    """The largest magnitudes accepted from outside, per joint (arrays of shape (n_joints,)):
+    position [rad] (states and references), velocity [rad/s] (states and references) and
+    acceleration [rad/s²] (references). A value beyond them is no measurement of a joint this
+    controller drives (a bit flip, a unit error, a wrapped counter): refused as `out_of_range`.
+    NaN and ±inf fail the same comparison, so one test per array covers both.
+    """
+
+    def __init__(self, position, velocity, acceleration) -> None:
+        self.position = np.asarray(position, dtype=float)
+        self.velocity = np.asarray(velocity, dtype=float)
+        self.acceleration = np.asarray(acceleration, dtype=float)
+
+    @classmethod
+    def of(cls, config) -> "InputBounds":
+        """The bounds of a ControllerConfig (its max_position, max_velocity, max_acceleration)."""
+        return cls(config.max_position, config.max_velocity, config.max_acceleration)
+
+    def admits(self, peaks: "tuple[np.ndarray, np.ndarray, np.ndarray]") -> bool:
+        """Whether per-joint peak magnitudes (position, velocity, acceleration) are all inside."""
+        return all(bool((peak <= bound).all()) for peak, bound in zip(peaks, (self.position, self.velocity,
+                                                                              self.acceleration)))
+
+
+def _outside(values: np.ndarray, bound: np.ndarray) -> bool:
+    """True if any |value| exceeds its bound or is not a number (NaN compares False)."""
+    return bool(np.count_nonzero(~(np.abs(values) <= bound)))
+
+
 class JointSelector:
-    """Picks the controlled joints, by name, out of messages that may carry more joints.
+    """Picks the controlled joints, by name, out of messages that may carry more joints, and
+    checks their values: finite, and inside `bounds` when given (an `InputBounds`; the node
+    replaces it when a limit is lowered).
 
     The name → index map is cached for the last name list seen: a driver sends the same names
     every time, so the lookup costs one list comparison per message.
     """
 
-    def __init__(self, joints: Sequence[str]) -> None:
+    def __init__(self, joints: Sequence[str], bounds: InputBounds | None = None) -> None:
         self.joints = tuple(joints)
+        self.bounds = bounds
         self._names: tuple[str, ...] | None = None
         self._index: np.ndarray | None = None
 
@@ -67,8 +99,15 @@ class JointSelector:
         index = self.indices(names)
         q = np.asarray(position, dtype=float)[index]
         q_dot = np.asarray(velocity, dtype=float)[index] if len(velocity) else None
-        if not (np.isfinite(q).all() and (q_dot is None or np.isfinite(q_dot).all())):
-            raise InputRejected("non_finite", f"non-finite position or velocity: q = {q}, q' = {q_dot}")
+        bounds = self.bounds
+        if bounds is None:
+            if not (np.isfinite(q).all() and (q_dot is None or np.isfinite(q_dot).all())):
+                raise InputRejected("non_finite", f"non-finite position or velocity: q = {q}, q' = {q_dot}")
+        elif _outside(q, bounds.position) or (q_dot is not None and _outside(q_dot, bounds.velocity)):
+            if not (np.isfinite(q).all() and (q_dot is None or np.isfinite(q_dot).all())):
+                raise InputRejected("non_finite", f"non-finite position or velocity: q = {q}, q' = {q_dot}")
+            raise InputRejected("out_of_range", f"q = {q} rad, q' = {q_dot} rad/s beyond max_position "
+                                                f"{bounds.position} rad or max_velocity {bounds.velocity} rad/s")
         return q, q_dot
 
 
@@ -143,6 +182,10 @@ class SampledTrajectory:
     def __len__(self) -> int:
         return len(self.times_ns)
 
+    def peaks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-joint peak |position|, |velocity|, |acceleration| (checked when a limit is lowered)."""
+        return peak_magnitudes(self.positions, self.velocities, self.accelerations)
+
     def at(self, tau_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         index = bisect.bisect_right(self._times, tau_ns) - 1
         if index < 0:
@@ -150,6 +193,12 @@ class SampledTrajectory:
         if tau_ns > self._last_time and len(self._times) > 1:
             return self.positions[-1], self._rest, self._rest
         return self.positions[index], self.velocities[index], self.accelerations[index]
+
+
+def peak_magnitudes(positions, velocities, accelerations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per joint, the largest |position|, |velocity|, |acceleration| of (M, n) reference samples."""
+    return tuple(np.abs(values).max(axis=0) if len(values) else np.zeros(values.shape[1:])
+                 for values in (positions, velocities, accelerations))
 
 
 def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, times_ns, positions, velocities,
@@ -187,6 +236,13 @@ def checked_reference(joint_names: Sequence[str], selector: JointSelector, times
         columns.append(np.asarray(per_point, dtype=float).reshape(count, width)[:, index])
     if not all(np.isfinite(c).all() for c in columns):
         raise InputRejected("non_finite", "reference has non-finite values")
+    bounds = selector.bounds
+    peaks = peak_magnitudes(*columns) if bounds is not None else None
+    if bounds is not None and not bounds.admits(peaks):
+        raise InputRejected("out_of_range", f"reference peaks {[p.tolist() for p in peaks]} "
+                                            f"(position rad, velocity rad/s, acceleration rad/s²) beyond "
+                                            f"max_position {bounds.position.tolist()}, max_velocity "
+                                            f"{bounds.velocity.tolist()}, max_acceleration {bounds.acceleration.tolist()}")
     times = np.asarray(times_ns, dtype=np.int64)
     if (np.diff(times) < 0).any():
         raise InputRejected("unordered", "reference times_from_start decrease")

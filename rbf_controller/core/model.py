@@ -17,6 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# The smallest link inertia m r² + I + m_p l² a config may give [kg·m²]: u = M^ (...) with M^ = 0
+# commands nothing whatever the error, and the simulated joint divides by it.
+MIN_MODEL_INERTIA = 1e-6
+
 
 @dataclass(frozen=True)
 class LinkParameters:
@@ -34,6 +38,11 @@ class LinkParameters:
     gravity: float = 9.81
 
 
+def link_inertia(mass, com_distance, inertia, payload_mass, link_length):
+    """m r² + I + m_p l² [kg·m²]: the link's inertia about its axis, a payload at the tip included."""
+    return mass * com_distance**2 + inertia + payload_mass * link_length**2
+
+
 class GravityLinks:
     """Independent gravity-loaded links, one per joint; arrays have shape (n_joints,)."""
 
@@ -43,7 +52,7 @@ class GravityLinks:
         length = np.array([p.link_length for p in links])
         payload = np.array([p.payload_mass for p in links])
         gravity = np.array([p.gravity for p in links])
-        self._inertia = mass * r**2 + np.array([p.inertia for p in links]) + payload * length**2
+        self._inertia = link_inertia(mass, r, np.array([p.inertia for p in links]), payload, length)
         self._gravity_torque_peak = (mass * r + payload * length) * gravity
         self._inverse_inertia = 1.0 / self._inertia
         self._gravity_acceleration_peak = self._gravity_torque_peak * self._inverse_inertia

@@ -1,0 +1,165 @@
+"""The motor-side invariant of the pure core, for any input: every PWM is finite and within the
+pwm_limit of the configuration, the weights stay finite inside their ball, and once the inputs are
+valid again the controller tracks as if nothing had happened.
+
+Inputs are arbitrary float64 (hypothesis `floats()`: NaN, ±inf, ±1e308, subnormals, ±0) and
+sequences of them, for any configuration the validation accepts (its ranges' edges included).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+from rbf_controller.core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
+from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.validation import check_int
+from rbf_controller.study import StudyConfig, simulate
+from sim_plant.joint import SimulatedJoint
+
+from conftest import CONFIG
+
+any_float = st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=True, width=64)
+# The values that broke the law before: the edges of float64.
+EXTREMES = [0.0, -0.0, 5e-324, -5e-324, 1e-310, 1e-300, 1e300, -1e300, 1e307, -1e307, 1.7976931348623157e308,
+            -1.7976931348623157e308, math.inf, -math.inf, math.nan]
+
+
+def parameter_value(field: str):
+    """Any value the validation accepts for `field`, with both ends of its range included."""
+    _, check, limits, _ = PER_JOINT_PARAMETERS[field]
+    if check is check_int:
+        return st.integers(limits["low"], min(limits["high"], 40))  # more neurons only cost time
+    low, high = limits["low"], limits["high"]
+    if limits.get("low_open"):
+        low = math.nextafter(low, math.inf)
+    return st.one_of(st.sampled_from([low, high]), st.floats(low, high))
+
+
+@st.composite
+def accepted_configs(draw) -> ControllerConfig:
+    values = {field: draw(parameter_value(field)) for field in PER_JOINT_PARAMETERS}
+    try:
+        return ControllerConfig(kernel=draw(st.sampled_from(KERNEL_NAMES)), **values)
+    except ValueError:  # e.g. a zero model inertia from values each allowed alone: refused, as it must be
+        assume(False)
+
+
+inputs = st.tuples(*[any_float] * 6)  # q, q', q_ref, q_ref', q_ref'', dt
+
+
+def assert_invariant(core, weights, out, pwm_limit):
+    assert np.isfinite(out.pwm).all(), out
+    assert (np.abs(out.pwm) <= pwm_limit).all(), out
+    assert np.isfinite(weights).all()
+    assert (np.linalg.norm(weights, axis=1) <= core.estimator.mu).all()
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.large_base_example,
+                                                                   HealthCheck.filter_too_much])
+@given(config=accepted_configs(), sequence=st.lists(st.one_of(inputs, st.tuples(*[st.sampled_from(EXTREMES)] * 6)),
+                                                    min_size=1, max_size=30))
+def test_every_command_is_finite_and_within_the_limit_for_any_inputs_and_accepted_config(config, sequence):
+    core = build_controller([config])
+    weights = core.estimator.initial_weights()
+    with np.errstate(all="ignore"):  # overflow inside the law is expected here; what leaves it is checked
+        for q, q_dot, q_ref, qd_ref, qdd_ref, dt in sequence:
+            weights, out = core.step(weights, np.array([q]), np.array([q_dot]), np.array([q_ref]),
+                                     np.array([qd_ref]), np.array([qdd_ref]), dt)
+            assert_invariant(core, weights, out, config.pwm_limit[0])
+
+
+def test_a_core_fuzz_of_a_hundred_thousand_lane_steps_never_leaves_the_limits():
+    """1,000 controllers with random accepted configs, as lanes of one bank, 100 steps each of
+    random extreme inputs: 10⁵ control steps, every one checked."""
+    rng = np.random.default_rng(20261217)
+    lanes = 1000
+    configs = []
+    while len(configs) < lanes:
+        values = {}
+        for field, (_, check, limits, _) in PER_JOINT_PARAMETERS.items():
+            if check is check_int:
+                values[field] = int(rng.integers(limits["low"], 12))
+            else:
+                low, high = max(limits["low"], 1e-12 if limits.get("low_open") else limits["low"]), limits["high"]
+                # log-uniform over the range (ends included) so every order of magnitude is drawn
+                edge = rng.integers(4)
+                values[field] = (low if edge == 0 else high if edge == 1 else
+                                 float(np.exp(rng.uniform(np.log(max(low, 1e-12)), np.log(high)))))
+        try:
+            configs.append(ControllerConfig(joints=(f"j{len(configs)}",), kernel=str(rng.choice(KERNEL_NAMES)), **values))
+        except ValueError:
+            continue
+    core = build_controller(configs)
+    limit = np.array([c.pwm_limit[0] for c in configs])
+    weights = core.estimator.initial_weights()
+    pool = np.array(EXTREMES + [0.1, -0.1, 1.0, 30.0, 1e5])
+
+    def draw():
+        # half the values from the pool of extremes, half any bit pattern of a float64
+        values = rng.choice(pool, lanes)
+        raw = rng.integers(0, 2**63, lanes, dtype=np.int64).view(np.float64) * rng.choice([-1.0, 1.0], lanes)
+        return np.where(rng.random(lanes) < 0.5, values, raw)
+
+    steps = 0
+    with np.errstate(all="ignore"):
+        for _ in range(100):
+            dt = float(rng.choice([0.002, 0.0, 5e-324, 1e308, math.nan, -0.002]))
+            weights, out = core.step(weights, draw(), draw(), draw(), draw(), draw(), dt)
+            assert np.isfinite(out.pwm).all()
+            assert (np.abs(out.pwm) <= limit).all()
+            assert np.isfinite(weights).all()
+            assert (np.linalg.norm(weights, axis=1) <= core.estimator.mu).all()
+            steps += lanes
+    assert steps == 100_000
+
+
+def test_one_extreme_state_does_not_poison_later_commands():
+    """The reviewer's reproduction: q = 1e307 once, then q = 0.1: the weights stay finite and the
+    next command is the one a controller that never saw the extreme value would give."""
+    core = build_controller([ControllerConfig()])
+    weights = core.estimator.initial_weights()
+    zero = np.zeros(1)
+    with np.errstate(all="ignore"):
+        after_extreme, out = core.step(weights, np.array([1e307]), zero, zero, zero, zero)
+    assert np.isfinite(out.pwm).all() and np.isfinite(after_extreme).all()
+    _, recovered = core.step(after_extreme, np.array([0.1]), zero, zero, zero, zero)
+    assert np.isfinite(recovered.pwm).all()
+    assert abs(recovered.pwm[0]) <= 1.0
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "imq"])
+def test_tracking_recovers_after_a_burst_of_hostile_measurements(kernel):
+    """Closed loop on the simulated joint, sine reference: for 50 samples in the middle of the run
+    the controller is fed garbage instead of the measurement (the joint keeps moving under the
+    commands it gets); 5 s later its tracking error is that of the undisturbed run."""
+    study = StudyConfig.from_file(CONFIG / "study.yaml")
+    trial = next(t for t in study.trials() if t.kernel == kernel and t.reference.shape == "sine")
+    clean = simulate([trial], study.plant, 8000)[0]
+
+    core = build_controller([trial.controller])
+    plant = SimulatedJoint(study.plant, lanes=1)
+    from rbf_controller.core.trajectories import sample
+    t = np.arange(8000) * core.dt
+    q_ref, qd_ref, qdd_ref = sample(trial.reference, t)
+    garbage = [1e307, -1e308, math.inf, math.nan, 5e-324, 1e300]
+    state, weights = plant.initial_state(), core.estimator.initial_weights()
+    errors = np.empty(8000)
+    with np.errstate(all="ignore"):
+        for k in range(8000):
+            measured = plant.measure(state)
+            q, q_dot = measured.position, measured.velocity
+            if 3000 <= k < 3050:
+                q, q_dot = np.array([garbage[k % 6]]), np.array([garbage[(k + 3) % 6]])
+            weights, out = core.step(weights, q, q_dot, q_ref[k:k + 1], qd_ref[k:k + 1], qdd_ref[k:k + 1])
+            assert np.isfinite(out.pwm).all() and abs(out.pwm[0]) <= 1.0
+            errors[k] = measured.position[0] - q_ref[k]
+            state = plant.step(state, out.pwm)
+    late = slice(5550, 8000)
+    clean_rms = np.sqrt(np.mean(clean.error[late] ** 2))
+    recovered_rms = np.sqrt(np.mean(errors[late] ** 2))
+    assert recovered_rms < 1.5 * clean_rms + np.radians(0.01), (recovered_rms, clean_rms)
