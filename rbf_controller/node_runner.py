@@ -4,7 +4,8 @@ rclpy's own signal handlers shut the context down under the executor, which make
 executor raise (SIGINT gave an RCLError traceback and exit code 1 here). So rclpy is started
 without them; our handlers only set a flag, and the spin loop checks it between waits of at
 most `STOP_LATENCY` seconds. Then the node's `shutdown()` (finish files, send a last command)
-runs while ROS is still up, and the process exits with code 0.
+runs while ROS is still up, and the process exits with code 0, or with the node's `exit_code`
+attribute if it set one (a recorder that could not write its bag; it also sets `done`).
 
 The fast path. rclpy's SingleThreadedExecutor rebuilds its wait set in Python at every wake-up,
 at a cost that grows with the node's entities (parameter services, timers, QoS-event handlers):
@@ -185,6 +186,7 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         shutdown = getattr(node, "shutdown", None)
         if shutdown is not None:
             shutdown()
+        exit_code = exit_code or getattr(node, "exit_code", 0)  # the node's own verdict on its run
         usage = resource.getrusage(resource.RUSAGE_SELF)
         node.get_logger().info(f"stopping: {usage.ru_utime + usage.ru_stime:.2f} s CPU, "
                                f"peak resident memory {usage.ru_maxrss / 1024:.0f} MiB")

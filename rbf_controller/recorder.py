@@ -18,7 +18,18 @@ publishers' offered QoS is stored in the bag with its first message.
 
 Parameters (all read-only: the bag's topics, file and compression are fixed once it is open):
 `topics` (required), `output` (default rosbag2_<YYYY_MM_DD-HH_MM_SS>), `compression`
-(none, zstd, lz4), `types`.
+(none, zstd, lz4), `types`, `flush_interval` [s] (default 1.0).
+
+What a crash can lose: a chunk of the MCAP file is written when it holds 1 MiB or when its first
+message is `flush_interval` seconds old (steady clock), whichever comes first, so a recorder
+killed outright (SIGKILL, a crash) leaves every message it received more than about
+`flush_interval` before, in complete chunks. The file says so: its Metadata record
+`rbf_controller.recorder` holds `flush_interval` and `chunk_size`.
+
+When writing fails (a full disk, EIO, ...) the node stops at once with exit code
+`WRITE_FAILED_EXIT_CODE` and one error line (the file, the OS error, how many messages), then
+finishes the bag for what its file holds (summary and metadata.yaml, if the disk lets them; see
+bag_writer) and says in one more line what it could finish.
 
 Times: log_time is the node's clock at receipt, so with `use_sim_time:=true` the bag carries sim
 time, as `ros2 bag record --use-sim-time`. publish_time is the middleware's source timestamp
@@ -41,10 +52,13 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from .bag_writer import (
     COMPRESSIONS,
+    DEFAULT_FLUSH_INTERVAL,
+    BagWriteFailed,
     BagWriter,
     BagWriterError,
     QosOffer,
     check_compression,
+    check_flush_interval,
     default_bag_name,
     serialize_offered_qos_profiles,
     split_type_name,
@@ -56,6 +70,9 @@ DISCOVERY_PERIOD = 0.1  # [s] between looks at the graph for topics that have no
 DRAIN_TIME_LIMIT = 5.0  # [s] longest time spent taking queued messages at shutdown
 # [messages] most taken from one topic per executor callback, so other callbacks still run
 MAX_BATCH = 256
+# [s] longest period of the check for a chunk to finish by age; at most a tenth of flush_interval
+FLUSH_CHECK_PERIOD = 0.05
+WRITE_FAILED_EXIT_CODE = 3  # the bag could not be written: it holds less than was received
 
 
 def qos_offer_from_profile(profile: QoSProfile) -> QosOffer:
@@ -176,11 +193,21 @@ class Recorder(Node):
             "Message types (pkg/msg/Type) parallel to topics, for topics that have no publisher "
             "yet; '' for a topic whose type is to be found from the graph.",
         )
+        flush_interval = self._declare(
+            "flush_interval", DEFAULT_FLUSH_INTERVAL,
+            "Longest time [s, steady clock] a received message waits in memory before its chunk "
+            "is written to the file: what a killed recorder can lose. > 0; shorter means smaller "
+            "chunks (less compression, more index).",
+        )
         self._recordings = self._check_topics(topics, types or [])
         try:
             check_compression(compression)
         except ValueError as error:
             raise StartupError(f"parameter compression: {error}") from None
+        try:
+            flush_interval = check_flush_interval(flush_interval)
+        except ValueError as error:
+            raise StartupError(f"parameter {error}") from None
         if not output:
             raise StartupError("parameter output: the bag folder name is empty")
         # Message classes are needed for the type support even when taking raw bytes: import
@@ -189,15 +216,17 @@ class Recorder(Node):
             r.type_name: import_message_type(r.type_name) for r in self._recordings if r.type_name
         }
         try:
-            self._bag = BagWriter(Path(output), compression=compression)
+            self._bag = BagWriter(Path(output), compression=compression, flush_interval=flush_interval)
         except BagWriterError as error:
             raise StartupError(str(error)) from None
         self._stopped = False
         self.done = False  # set when writing fails: node_runner then shuts the node down
+        self.exit_code = 0  # what node_runner returns: WRITE_FAILED_EXIT_CODE once writing failed
+        self._received = 0  # messages taken from the subscriptions
 
         self.get_logger().info(
             f"recording {', '.join(r.name for r in self._recordings)} into {self._bag.folder.resolve()} "
-            f"(compression {compression})"
+            f"(compression {compression}, written at least every {flush_interval:g} s)"
         )
         for recording in self._recordings:
             if recording.type_name:
@@ -209,6 +238,11 @@ class Recorder(Node):
         # until /clock arrives, and a lock-step clock only starts once the recorder is ready.
         self._steady_clock = Clock(clock_type=ClockType.STEADY_TIME)
         self._match_timer = self.create_timer(DISCOVERY_PERIOD, self._report_matches, clock=self._steady_clock)
+        # Ends a chunk by age when no message comes to do it; a chunk due before the next check
+        # is ended now, so no message waits longer than flush_interval (plus a callback's delay).
+        self._flush_check_period = min(FLUSH_CHECK_PERIOD, flush_interval / 10)
+        self._flush_timer = self.create_timer(self._flush_check_period, self._flush_if_due,
+                                              clock=self._steady_clock)
         self._discovery_timer = None
         if any(r.waiting_for_publisher for r in self._recordings):
             self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=self._steady_clock)
@@ -231,8 +265,11 @@ class Recorder(Node):
         return ParameterDescriptor(description=description, read_only=True)
 
     def _declare(self, name: str, default, description: str):
+        descriptor = self._descriptor(description)
+        # A real parameter also takes an integer (-p flush_interval:=2); its value is checked after.
+        descriptor.dynamic_typing = isinstance(default, float)
         try:
-            return self.declare_parameter(name, default, self._descriptor(description)).value
+            return self.declare_parameter(name, default, descriptor).value
         except InvalidParameterTypeException as error:
             raise StartupError(f"parameter {name}: {error}") from None
 
@@ -381,8 +418,9 @@ class Recorder(Node):
             )
 
     def _record(self, recording: _TopicRecording, data: bytes, info: dict) -> None:
-        if self._bag.closed:
+        if self._bag.closed or self.done:
             return
+        self._received += 1
         clock = self.get_clock()
         log_time_ns = clock.now().nanoseconds
         # The source timestamp is wall-clock time: under sim time it would mix two time bases.
@@ -395,8 +433,24 @@ class Recorder(Node):
             recording.count += 1
             self._bag.write(recording.channel_id, data, log_time_ns, publish_time_ns, sequence=recording.count)
         except (OSError, BagWriterError) as error:
-            self.get_logger().error(f"cannot write to {self._bag.mcap_path}: {error}; stopping")
-            self.done = True
+            self._stop_on_write_error(error)
+
+    def _flush_if_due(self) -> None:
+        if self._bag.closed or self.done:
+            return
+        try:
+            self._bag.flush_if_due(ahead=self._flush_check_period)
+        except (OSError, BagWriterError) as error:
+            self._stop_on_write_error(error)
+
+    def _stop_on_write_error(self, error: Exception) -> None:
+        """Writing failed: say so in one line, stop taking messages, exit non-zero."""
+        # BagWriteFailed names the file; anything else (a bug, a closed bag) is named here.
+        reason = str(error) if isinstance(error, BagWriteFailed) else f"cannot write to {self._bag.mcap_path}: {error}"
+        self.get_logger().error(f"{reason}; stopped after {self._received} messages, "
+                                f"{self._bag.messages_in_file} of them in the file")
+        self.exit_code = WRITE_FAILED_EXIT_CODE
+        self.done = True
 
     # -- taking messages and stopping -----------------------------------------------------
 
@@ -439,23 +493,32 @@ class Recorder(Node):
         return drained
 
     def shutdown(self) -> None:
-        """Record what is still queued, then finish the MCAP file and write metadata.yaml."""
+        """Record what is still queued, then finish the MCAP file and write metadata.yaml.
+
+        After a write error nothing more is taken; the bag is finished for what its file holds.
+        """
         if self._stopped:
             return
         self._stopped = True
-        if self._discovery_timer is not None:
-            self.destroy_timer(self._discovery_timer)
-            self._discovery_timer = None
-        drained = self._drain() if not self._bag.closed else 0
+        for timer in (self._discovery_timer, self._flush_timer):
+            if timer is not None:
+                self.destroy_timer(timer)
+        self._discovery_timer = self._flush_timer = None
+        drained = self._drain() if not self._bag.closed and not self.done else 0
         try:
-            for recording in self._recordings:
-                if recording.subscription is not None and recording.channel_id is None:
-                    # Subscribed by its given type, never published: in the bag with 0 messages,
-                    # as rosbag2 lists every topic it subscribed to.
-                    self._add_channel(recording, self.get_publishers_info_by_topic(recording.name))
+            if not self.done:
+                for recording in self._recordings:
+                    if recording.subscription is not None and recording.channel_id is None:
+                        # Subscribed by its given type, never published: in the bag with 0
+                        # messages, as rosbag2 lists every topic it subscribed to.
+                        self._add_channel(recording, self.get_publishers_info_by_topic(recording.name))
             metadata = self._bag.close()
+        except BagWriteFailed as failed:
+            self._report_unfinished(failed)
+            return
         except (OSError, BagWriterError) as error:
             self.get_logger().error(f"cannot finish {self._bag.mcap_path}: {error}")
+            self.exit_code = WRITE_FAILED_EXIT_CODE
             return
         counts = ", ".join(
             f"{topic['topic_metadata']['name']}: {topic['message_count']}"
@@ -466,6 +529,22 @@ class Recorder(Node):
             f"recorded {metadata['message_count']} messages ({counts or 'no topic had a publisher'}; "
             f"{drained} taken from the queues at stop) into {self._bag.folder.resolve()}"
             + (f"; no publisher ever seen on {', '.join(not_seen)}" if not_seen else "")
+        )
+
+    def _report_unfinished(self, failed: BagWriteFailed) -> None:
+        """One line on what is left of a bag whose writing failed (at close or before)."""
+        if not self.done and self._bag.failure is not None:  # the last chunk failed, at close
+            self._stop_on_write_error(self._bag.failure)
+        self.exit_code = WRITE_FAILED_EXIT_CODE
+        ending = {"summary": "with its summary", "bare": "without summary (no room for it)",
+                  "none": "after its last complete chunk, without summary or footer"}[failed.ending]
+        # failed's message begins with the write error already logged; the rest is news
+        first_error = str(self._bag.failure) if self._bag.failure is not None else ""
+        later = str(failed).removeprefix(first_error).removeprefix("; ")
+        self.get_logger().error(
+            f"bag {self._bag.folder.resolve()} is incomplete: {failed.kept} messages kept, the file ends {ending}, "
+            + ("metadata.yaml written" if failed.metadata_written else "no metadata.yaml")
+            + (f" ({later})" if later else "")
         )
 
 

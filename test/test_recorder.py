@@ -29,6 +29,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from rbf_controller.bag_writer import (
     DEFINITION_SEPARATOR,
+    LOSS_BOUND_METADATA,
     NO_MESSAGE_START_NS,
     BagWriter,
     BagWriterError,
@@ -360,9 +361,11 @@ def test_bag_writer_writes_a_rosbag2_mcap_bag(tmp_path):
     assert records["MessageIndex"] >= len(summary.chunk_indexes)
     assert records["SummaryOffset"] >= 4 and records["Statistics"] == 1 and records["Footer"] == 1
 
-    # The rosbag2 metadata record that the Jazzy MCAP reader looks for.
-    assert [m.name for m in metadata_records] == ["rosbag2"]
-    assert yaml.safe_load(metadata_records[0].metadata["serialized_metadata"]) == metadata
+    # The loss bound of a killed recorder, written at open, and the rosbag2 metadata record that
+    # the Jazzy MCAP reader looks for.
+    assert [m.name for m in metadata_records] == [LOSS_BOUND_METADATA, "rosbag2"]
+    assert metadata_records[0].metadata == {"flush_interval": "1.0", "chunk_size": "4096"}
+    assert yaml.safe_load(metadata_records[1].metadata["serialized_metadata"]) == metadata
 
     # Every message decodes back to what was written, with its times.
     messages = decoded_messages(mcap_path)
