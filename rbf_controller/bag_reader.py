@@ -47,17 +47,20 @@ Errors are `BagError` with a one-line message that names the bag, so a command c
 from __future__ import annotations
 
 import math
+import os
 import re
+import stat
 import struct
+from array import array
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from types import MappingProxyType
+from typing import BinaryIO
 
 import numpy as np
 import yaml
-from mcap.reader import make_reader
 
 from .core import metrics
 from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
@@ -84,6 +87,33 @@ JOINT_TRAJECTORY_TYPE = "trajectory_msgs/msg/JointTrajectory"
 
 # Record opcodes of the MCAP spec used here.
 _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x02, 0x03, 0x04, 0x05, 0x06, 0x0F
+_OP_METADATA = 0x0C
+# The fewest bytes each record's fixed fields take (MCAP spec); a shorter record is damage.
+_MIN_RECORD_LENGTH = {_OP_FOOTER: 20, _OP_SCHEMA: 2 + 4 + 4 + 4, _OP_CHANNEL: 2 + 2 + 4 + 4 + 4, _OP_MESSAGE: 22,
+                      _OP_CHUNK: 8 + 8 + 8 + 4 + 4 + 8, _OP_METADATA: 4 + 4, _OP_DATA_END: 4}
+_FOOTER_LENGTH = 8 + 8 + 4  # summary start, summary offset start, summary crc
+
+# Bounds on what a file can make the reader allocate or do (see "Damaged and hostile files").
+METADATA_MAX_BYTES = 4 * 2**20  # [bytes] a metadata.yaml (rosbag2's are a few KiB)
+MAX_LISTED_FILES = 100_000  # files a metadata.yaml may list
+MAX_CHUNK_BYTES = 2**30  # [bytes] a chunk's records, compressed or not, and a message
+_MAX_CHUNK_HEADER = 8 + 8 + 8 + 4 + 4 + 2**16 + 8  # [bytes] a chunk's fields before its records
+# Records that hold no message, schema or channel (indexes, attachments, metadata, unknown
+# opcodes) a file may have: this many, plus one per known channel after each chunk (its message
+# indexes). Unknown opcodes are skipped, as the spec allows, up to this bound.
+MAX_SKIPPED_RECORDS = 65_536
+_DEFINITION_READ = 2**20  # [bytes] read of a schema, channel or metadata record (its leading fields)
+# The most bytes one compressed byte can become: zstd's RLE block (4 bytes -> 128 KiB), lz4's
+# 255-byte match-length steps; plus a frame's worth of slack [bytes].
+_MAX_EXPANSION = {"zstd": 2**17 // 4, "lz4": 256}
+_EXPANSION_SLACK = 2**17
+# The MCAP Metadata record where our recorder (bag_writer.LOSS_BOUND_METADATA) writes its
+# flush_interval [s] and chunk_size [bytes]: what a killed recorder can have lost.
+LOSS_BOUND_METADATA = "rbf_controller.recorder"
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+# libyaml's parser when PyYAML has it (fast; nesting capped at 1000 levels), else PyYAML's own.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 # Message record body: channel_id u16, sequence u32, log_time u64, publish_time u64, then data.
 _MESSAGE_HEADER_SIZE = 2 + 4 + 8 + 8
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
@@ -128,6 +158,52 @@ def _split_sort_key(file: Path) -> tuple[str, int, str]:
     return (match["stem"], int(match["index"]), file.name)
 
 
+def _file_kind(mode: int) -> str:
+    """What a non-regular file is, in words, from its st_mode."""
+    for test, kind in _FILE_KINDS:
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def _stat(path: Path) -> os.stat_result | None:
+    """os.stat of `path` (symlinks followed), None if there is nothing there."""
+    try:
+        return os.stat(path)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as error:  # ValueError: a NUL byte in the path
+        raise BagError(f"{path}: cannot read: {getattr(error, 'strerror', None) or error}") from None
+
+
+def _open_regular(path: Path) -> BinaryIO:
+    """Open `path` for reading, only if it is a regular file.
+
+    Anything else is refused before it is read: a FIFO (open would block until a writer
+    comes), a device (/dev/zero never ends), a socket, a directory. The path is stat'ed first
+    for a clear reason, opened non-blocking (a FIFO swapped in after the stat cannot block),
+    and the opened descriptor is checked again.
+    """
+    status = _stat(path)
+    if status is None:
+        raise BagError(f"{path}: no such file")
+    if not stat.S_ISREG(status.st_mode):
+        raise BagError(f"{path}: {_file_kind(status.st_mode)}, not a regular file")
+    try:
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as error:
+        raise BagError(f"{path}: cannot read: {error.strerror or error}") from None
+    try:
+        mode = os.fstat(descriptor).st_mode
+        if not stat.S_ISREG(mode):
+            raise BagError(f"{path}: {_file_kind(mode)}, not a regular file")
+        os.set_blocking(descriptor, True)
+        return os.fdopen(descriptor, "rb")
+    except BaseException:
+        os.close(descriptor)
+        raise
+
+
 @dataclass(frozen=True)
 class _BagLayout:
     """The files of a bag, in recording order, and how its message payloads are compressed.
@@ -141,56 +217,167 @@ class _BagLayout:
     message_compression: str = ""
 
 
-def _files_from_metadata(folder: Path, metadata_path: Path) -> _BagLayout:
+def _yaml_type(value: object) -> str:
+    """The YAML name of a parsed value's type, for "is a list, not a string" messages."""
+    names = {dict: "a mapping", list: "a list", str: "a string", bool: "a boolean", int: "an integer",
+             float: "a number", type(None): "empty", bytes: "binary data"}
+    return names.get(type(value), f"a {type(value).__name__}")
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """A YAML error in one line, with its line and column (PyYAML's own text spans several)."""
+    mark = getattr(error, "problem_mark", None)
+    problem = getattr(error, "problem", None)
+    if mark is None or problem is None:
+        return _one_line(error)
+    context = getattr(error, "context", None)
+    return f"line {mark.line + 1}, column {mark.column + 1}: {_one_line(problem)}" + (
+        f" ({_one_line(context)})" if context else "")
+
+
+def load_metadata(metadata_path: str | Path) -> object:
+    """Parse a rosbag2 metadata.yaml, refusing what no rosbag2 writes and what would not be
+    bounded: a file over METADATA_MAX_BYTES, text that is not UTF-8, YAML anchors or aliases
+    (a "billion laughs" file of a few hundred bytes expands to gigabytes when its values are
+    walked). Returns the parsed document, of whatever type it is; raises BagError (one line,
+    YAML errors with their line and column).
+    """
+    path = Path(metadata_path)
+    with _open_regular(path) as stream:
+        raw = stream.read(METADATA_MAX_BYTES + 1)
+    if len(raw) > METADATA_MAX_BYTES:
+        raise BagError(f"{path}: larger than {METADATA_MAX_BYTES // 2**20} MiB, not a rosbag2 metadata file "
+                       f"(those are a few KiB)")
     try:
-        document = yaml.safe_load(metadata_path.read_text())
-        info = document["rosbag2_bagfile_information"]
-    except (OSError, yaml.YAMLError, TypeError, KeyError) as error:
-        raise BagError(f"{metadata_path}: not a rosbag2 metadata file ({error})") from None
-    storage = info.get("storage_identifier") or "mcap"
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise BagError(f"{path}: not UTF-8 text (byte 0x{raw[error.start]:02x} at offset {error.start}), "
+                       f"not a rosbag2 metadata file") from None
+    try:
+        # An anchor or alias needs a literal & or *, so text without either needs no event pass.
+        if "&" in text or "*" in text:
+            for event in yaml.parse(text, Loader=_YAML_LOADER):
+                if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                    mark = event.start_mark
+                    raise BagError(f"{path}: line {mark.line + 1}, column {mark.column + 1}: YAML anchors and "
+                                   f"aliases are refused (rosbag2 writes none, and they can expand a small "
+                                   f"file to gigabytes)")
+        return yaml.load(text, Loader=_YAML_LOADER)
+    except BagError:
+        raise
+    except yaml.YAMLError as error:
+        raise BagError(f"{path}: not valid YAML: {_yaml_problem(error)}") from None
+    except Exception as error:  # the constructors' own errors: int('9' * 5000), bad !!binary, ...
+        raise BagError(f"{path}: not a rosbag2 metadata file ({type(error).__name__}: "
+                       f"{_one_line(error)[:200]})") from None
+
+
+def _text_field(info: Mapping, name: str, metadata_path: Path) -> str:
+    """A string field of the metadata ("" when absent or empty); BagError if of another type."""
+    value = info.get(name)
+    if value is None:
+        return ""
+    if not isinstance(value, str):
+        raise BagError(f"{metadata_path}: {name} is {_yaml_type(value)}, not a string")
+    return value
+
+
+def _listed_files(info: Mapping, metadata_path: Path) -> list[str]:
+    relative_paths = info.get("relative_file_paths")
+    if relative_paths is None:
+        return []
+    if not isinstance(relative_paths, list):
+        raise BagError(f"{metadata_path}: relative_file_paths is {_yaml_type(relative_paths)}, not a list")
+    if len(relative_paths) > MAX_LISTED_FILES:
+        raise BagError(f"{metadata_path}: relative_file_paths lists {len(relative_paths)} files; "
+                       f"readable: up to {MAX_LISTED_FILES}")
+    for index, relative in enumerate(relative_paths):
+        if not isinstance(relative, str):
+            raise BagError(f"{metadata_path}: relative_file_paths[{index}] is {_yaml_type(relative)}, not a string")
+        if not relative or "\0" in relative:
+            raise BagError(f"{metadata_path}: relative_file_paths[{index}] is {relative!r}, not a file name")
+    return relative_paths
+
+
+def _files_from_metadata(folder: Path, metadata_path: Path) -> _BagLayout:
+    document = load_metadata(metadata_path)
+    info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
+    if not isinstance(info, dict):
+        found = "no" if not isinstance(document, dict) or info is None else _yaml_type(info)
+        raise BagError(f"{metadata_path}: not a rosbag2 metadata file ({found} rosbag2_bagfile_information "
+                       f"mapping; the document is {_yaml_type(document)})")
+    storage = _text_field(info, "storage_identifier", metadata_path) or "mcap"
     if storage != "mcap":
         raise BagError(
-            f"{folder}: the bag is stored as {storage!r}, not MCAP; record with "
+            f"{folder}: the bag is stored as {storage[:100]!r}, not MCAP; record with "
             f"`ros2 bag record -s mcap` or convert it with `ros2 bag convert`"
         )
-    mode = str(info.get("compression_mode") or "").upper()
+    mode = _text_field(info, "compression_mode", metadata_path).upper()
+    compression_format = _text_field(info, "compression_format", metadata_path)
     if mode == "FILE":
         raise BagError(
             f"{folder}: the bag's files are compressed as whole files "
-            f"({info.get('compression_format')}); decompress it with `ros2 bag decompress` first"
+            f"({compression_format[:100]}); decompress it with `ros2 bag decompress` first"
         )
     message_compression = ""
     if mode == "MESSAGE":
-        message_compression = str(info.get("compression_format") or "").lower()
+        message_compression = compression_format.lower()
         if message_compression not in _MESSAGE_CODECS:
             raise BagError(
                 f"{folder}: metadata.yaml says every message is compressed with "
-                f"{info.get('compression_format')!r}; readable: {', '.join(_MESSAGE_CODECS)} "
+                f"{compression_format[:100]!r}; readable: {', '.join(_MESSAGE_CODECS)} "
                 f"(or decompress it with `ros2 bag decompress`)"
             )
     files = []
-    for relative in info.get("relative_file_paths") or []:
+    for relative in _listed_files(info, metadata_path):
         # Old rosbag2 versions wrote paths relative to the bag folder's parent.
-        candidates = [folder / relative, folder / Path(relative).name]
-        found = next((candidate for candidate in candidates if candidate.is_file()), None)
+        found = None
+        for candidate in (folder / relative, folder / Path(relative).name):
+            status = _stat(candidate)
+            if status is None:
+                continue
+            if not stat.S_ISREG(status.st_mode):
+                raise BagError(f"{folder}: metadata.yaml lists {relative[:200]!r}, which is "
+                               f"{_file_kind(status.st_mode)}, not a file")
+            found = candidate
+            break
         if found is None:
-            raise BagError(f"{folder}: metadata.yaml lists {relative!r}, which is not in the folder")
+            raise BagError(f"{folder}: metadata.yaml lists {relative[:200]!r}, which is not in the folder")
         files.append(found)
     return _BagLayout(files, message_compression)
 
 
 def _bag_layout(path: str | Path) -> _BagLayout:
     bag = Path(path)
-    if not bag.exists():
+    status = _stat(bag)
+    if status is None:
         raise BagError(f"{bag}: no such file or folder")
-    if bag.is_file() and bag.name != "metadata.yaml":
-        return _BagLayout([bag])
-    folder = bag.parent if bag.is_file() else bag
+    if stat.S_ISREG(status.st_mode):
+        if bag.name != "metadata.yaml":
+            return _BagLayout([bag])
+        folder = bag.parent
+    elif stat.S_ISDIR(status.st_mode):
+        if bag.name == "metadata.yaml":
+            raise BagError(f"{bag}: a directory, not a rosbag2 metadata file")
+        folder = bag
+    else:
+        raise BagError(f"{bag}: {_file_kind(status.st_mode)}, not a bag file or folder")
     metadata_path = folder / "metadata.yaml"
-    layout = _files_from_metadata(folder, metadata_path) if metadata_path.is_file() else _BagLayout([])
+    layout = _files_from_metadata(folder, metadata_path) if _stat(metadata_path) is not None else _BagLayout([])
     if not layout.files:
-        files = sorted((f for f in folder.glob("*.mcap") if f.is_file()), key=_split_sort_key)
-        layout = _BagLayout(files, layout.message_compression)
+        files = []
+        for file in folder.glob("*.mcap"):
+            file_status = _stat(file)
+            if file_status is None:  # a dangling symlink
+                continue
+            if not stat.S_ISREG(file_status.st_mode):
+                raise BagError(f"{file}: {_file_kind(file_status.st_mode)}, where an MCAP file is expected")
+            files.append(file)
+        layout = _BagLayout(sorted(files, key=_split_sort_key), layout.message_compression)
     if not layout.files:
         other = sorted(f.name for f in folder.iterdir() if f.suffix in (".db3", ".zstd"))
         hint = f" (found {', '.join(other)}: not MCAP storage)" if other else ""
@@ -257,6 +444,54 @@ class _ChannelInfo:
 _BatchSink = Callable[[bytes, np.ndarray, np.ndarray, np.ndarray, Path], None]
 
 
+@dataclass(frozen=True)
+class UnclosedFile:
+    """An MCAP file its writer never closed (no data-end record, no footer): a recorder killed
+    (SIGKILL, a crash, a power cut) while writing. What it holds was read; what the writer had
+    not yet written is lost, and no count of it exists anywhere.
+
+    path              the file
+    size              its size [bytes]
+    messages          complete message records read from it, of every topic
+    first_log_time_ns log time of its first message record [ns], None without messages
+    last_log_time_ns  log time of its last complete message record [ns], None without messages
+    partial_bytes     bytes after its last complete record (a record the writer had begun) [bytes]
+    flush_interval_s  the writer's flush interval [s] from its `rbf_controller.recorder`
+                      metadata record (at most this much before the end can be lost); None
+                      when the file has no such record (e.g. `ros2 bag record`)
+    chunk_size_bytes  the writer's chunk size [bytes] from the same record, None when unknown
+    """
+
+    path: Path
+    size: int
+    messages: int
+    first_log_time_ns: int | None
+    last_log_time_ns: int | None
+    partial_bytes: int
+    flush_interval_s: float | None = None
+    chunk_size_bytes: int | None = None
+
+    def describe(self) -> str:
+        """One line for the user: what was read, what was dropped, and what can have been lost."""
+        if self.last_log_time_ns is None:
+            kept = "no complete message"
+        else:
+            span = (self.last_log_time_ns - (self.first_log_time_ns or 0)) * 1e-9
+            kept = (f"{self.messages} complete messages, the last logged {span:.3f} s after the file's first "
+                    f"(log time {self.last_log_time_ns * 1e-9:.6f} s)")
+        partial = (f"{self.partial_bytes} bytes of a partial record after it were dropped"
+                   if self.partial_bytes else "it ends after a complete record")
+        if self.flush_interval_s is not None:
+            bound = (f"at most {self.flush_interval_s:g} s of messages before the end may be lost (the "
+                     f"recorder's flush_interval)")
+        else:
+            chunk = f", {self.chunk_size_bytes} bytes" if self.chunk_size_bytes else ""
+            bound = (f"how much is unknown: up to one chunk{chunk} (no {LOSS_BOUND_METADATA} metadata "
+                     f"states a flush interval)")
+        return (f"{self.path} was not closed (recorder killed?): read {kept}; {partial}; messages the "
+                f"writer had not yet written are lost and cannot be counted: {bound}")
+
+
 @dataclass
 class _FileScan:
     """What one pass over an MCAP file found."""
@@ -265,12 +500,31 @@ class _FileScan:
     schemas: dict[int, str] = field(default_factory=dict)
     message_count: int = 0
     wanted_message_counts: dict[str, int] = field(default_factory=dict)  # per wanted topic
-    truncated: bool = False
-    lost_bytes: int = 0  # bytes after the last complete record of a truncated file
+    closed: bool = False  # the pass reached the data-end record or the footer
+    partial_bytes: int = 0  # bytes after the last complete record of a file not closed
     size: int = 0
+    first_log_time_ns: int | None = None
+    last_log_time_ns: int | None = None
+    loss_bound: dict[str, str] = field(default_factory=dict)  # the rbf_controller.recorder metadata
 
     def topics(self) -> dict[str, str]:
         return {info.topic: info.schema_name for info in self.channels.values()}
+
+    def unclosed(self, file: Path) -> UnclosedFile:
+        """The file as an UnclosedFile (call only when not `closed`)."""
+        flush_interval = _positive_number(self.loss_bound.get("flush_interval"), float)
+        chunk_size = _positive_number(self.loss_bound.get("chunk_size"), int)
+        return UnclosedFile(file, self.size, self.message_count, self.first_log_time_ns, self.last_log_time_ns,
+                            self.partial_bytes, flush_interval, chunk_size)
+
+
+def _positive_number(text: str | None, kind: type) -> float | int | None:
+    """`text` as a finite number > 0 of `kind`, None if absent or not one (a damaged record)."""
+    try:
+        value = kind(text)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return value if math.isfinite(value) and value > 0 else None
 
 
 def _read_magic(file: Path, stream) -> None:
@@ -281,6 +535,8 @@ def _read_magic(file: Path, stream) -> None:
         what = "it is empty"
     elif len(head) < len(MCAP_MAGIC):
         what = f"it has only {len(head)} bytes"
+    elif not any(head):
+        what = "it starts with zero bytes (a file never written, or zero-filled)"
     else:
         what = f"it starts with {head!r}, not the MCAP magic"
     hint = {
@@ -290,24 +546,61 @@ def _read_magic(file: Path, stream) -> None:
     raise BagError(f"{file}: not an MCAP file ({what}{hint})")
 
 
+def _ends_with_footer(stream, size: int) -> bool:
+    """Whether the file ends with a footer record and the closing magic: a finished file."""
+    tail_size = 9 + _FOOTER_LENGTH + len(MCAP_MAGIC)
+    if size < len(MCAP_MAGIC) + tail_size:
+        return False
+    stream.seek(size - tail_size)
+    tail = stream.read(tail_size)
+    return tail[-len(MCAP_MAGIC):] == MCAP_MAGIC and _RECORD_HEAD.unpack_from(tail) == (_OP_FOOTER, _FOOTER_LENGTH)
+
+
+def _expansion_bound(compression: str, compressed_size: int) -> int:
+    """The most bytes `compressed_size` bytes of zstd or lz4 can decompress to [bytes]."""
+    return _MAX_EXPANSION[compression] * compressed_size + _EXPANSION_SLACK
+
+
 def _decompress(compression: str, compressed: bytes, uncompressed_size: int, file: Path) -> bytes:
+    """The records of a chunk, decompressed. The size the chunk declares is checked against
+    MAX_CHUNK_BYTES and against what its compressed bytes can expand to before any buffer is
+    allocated, the frame's own content size must agree with it, and the result must have it."""
+    if uncompressed_size > MAX_CHUNK_BYTES:
+        raise BagError(f"{file}: corrupt chunk: declares {uncompressed_size} bytes uncompressed; readable: "
+                       f"up to {MAX_CHUNK_BYTES // 2**20} MiB per chunk")
+    if compression in _MAX_EXPANSION and uncompressed_size > _expansion_bound(compression, len(compressed)):
+        raise BagError(f"{file}: corrupt chunk: declares {uncompressed_size} bytes uncompressed from "
+                       f"{len(compressed)} {compression} bytes, more than {compression} can expand to")
     try:
         if compression == "":
             data = compressed
         elif compression == "zstd":
             if zstandard is None:
                 raise BagError(f"{file}: zstd-compressed chunks need the `zstandard` package")
+            content_size = zstandard.frame_content_size(compressed)
+            if content_size >= 0 and content_size != uncompressed_size:
+                raise BagError(f"{file}: corrupt chunk: its zstd frame holds {content_size} bytes, the chunk "
+                               f"declares {uncompressed_size}")
+            # max_output_size bounds a frame that states no content size
             data = zstandard.decompress(compressed, uncompressed_size)
         elif compression == "lz4":
             if lz4_frame is None:
                 raise BagError(f"{file}: lz4-compressed chunks need the `lz4` package")
-            data = lz4_frame.decompress(compressed)
+            content_size = lz4_frame.get_frame_info(compressed)["content_size"]
+            if content_size and content_size != uncompressed_size:
+                raise BagError(f"{file}: corrupt chunk: its lz4 frame holds {content_size} bytes, the chunk "
+                               f"declares {uncompressed_size}")
+            if content_size:
+                data = lz4_frame.decompress(compressed)
+            else:  # no content size in the frame: stop at the declared size
+                decompressor = lz4_frame.LZ4FrameDecompressor()
+                data = decompressor.decompress(compressed, max_length=uncompressed_size + 1)
         else:
-            raise BagError(f"{file}: unknown chunk compression {compression!r}")
+            raise BagError(f"{file}: unknown chunk compression {compression[:100]!r}")
     except BagError:
         raise
     except Exception as error:  # the codecs raise their own error types on corrupt input
-        raise BagError(f"{file}: corrupt {compression} chunk: {error}") from None
+        raise BagError(f"{file}: corrupt {compression} chunk: {_one_line(error)}") from None
     if len(data) != uncompressed_size:
         raise BagError(
             f"{file}: corrupt chunk: {len(data)} bytes after decompression, {uncompressed_size} announced"
@@ -324,6 +617,7 @@ _MESSAGE_CODECS = {"zstd": _ZSTD_FRAME_MAGIC, "lz4": _LZ4_FRAME_MAGIC}
 _CODEC_OF_MAGIC = {magic: name for name, magic in _MESSAGE_CODECS.items()}
 _COMPRESSION_HINT = ("; a bag recorded with `--compression-mode message` has compressed payloads: "
                      "zstd and lz4 frames are read, other formats are not")
+_INFLATE_PIECE = 1 << 20  # [bytes] read at a time from a frame that states no content size
 
 
 def _not_cdr_hint(payload_head: bytes | memoryview) -> str:
@@ -338,6 +632,8 @@ class _MessageInflater:
     `compression` comes from metadata.yaml ("zstd" or "lz4": every payload is a frame of that
     format) or is "" (no metadata, or metadata without message compression): then a payload is
     decompressed when it starts with the zstd or lz4 frame magic, and passed on as is otherwise.
+    As for chunks, a frame's stated content size is checked (against what its bytes can expand
+    to, and what a batch may hold: MAX_CHUNK_BYTES) before it is decompressed.
     """
 
     def __init__(self, compression: str, file: Path) -> None:
@@ -345,26 +641,50 @@ class _MessageInflater:
         self.file = file
         self._zstd = zstandard.ZstdDecompressor() if zstandard is not None else None
 
-    def _inflate(self, codec: str, payload: bytes, topic: str) -> bytes:
+    def _bounded_read(self, reader, limit: int) -> bytes:
+        """All of a decompressing reader, refusing more than `limit` bytes (frames that state no size)."""
+        pieces, total = [], 0
+        while True:
+            piece = reader.read(_INFLATE_PIECE)
+            if not piece:
+                return b"".join(pieces)
+            total += len(piece)
+            if total > limit:
+                raise BagError(f"{self.file}: a compressed message expands to more than {limit} bytes")
+            pieces.append(piece)
+
+    def _inflate(self, codec: str, payload: bytes, topic: str, budget: int) -> bytes:
+        limit = min(budget, _expansion_bound(codec, len(payload)))
         try:
             if codec == "zstd":
                 if self._zstd is None:
                     raise BagError(f"{self.file}: {topic}: zstd-compressed messages need the `zstandard` package")
-                try:
+                content_size = zstandard.frame_content_size(payload)
+                if content_size > limit:
+                    raise BagError(f"{self.file}: {topic}: a compressed message states {content_size} bytes of "
+                                   f"content; readable: {limit}")
+                if content_size >= 0:
                     return self._zstd.decompress(payload)
-                except zstandard.ZstdError as error:
-                    if "content size" not in str(error):
-                        raise
-                    # a frame written without its content size (not what rosbag2 writes)
-                    return self._zstd.decompressobj().decompress(payload)
+                # a frame written without its content size (not what rosbag2 writes)
+                return self._bounded_read(self._zstd.stream_reader(payload), limit)
             if lz4_frame is None:
                 raise BagError(f"{self.file}: {topic}: lz4-compressed messages need the `lz4` package")
-            return lz4_frame.decompress(payload)
+            content_size = lz4_frame.get_frame_info(payload)["content_size"]
+            if content_size > limit:
+                raise BagError(f"{self.file}: {topic}: a compressed message states {content_size} bytes of "
+                               f"content; readable: {limit}")
+            if content_size:
+                return lz4_frame.decompress(payload)
+            decompressor = lz4_frame.LZ4FrameDecompressor()
+            data = decompressor.decompress(payload, max_length=limit + 1)
+            if len(data) > limit:
+                raise BagError(f"{self.file}: {topic}: a compressed message expands to more than {limit} bytes")
+            return data
         except BagError:
             raise
         except Exception as error:  # the codecs raise their own error types on corrupt input
-            raise BagError(f"{self.file}: {topic}: a message does not decompress as {codec} ({error}); "
-                           f"is the bag compressed per message with another format?") from None
+            raise BagError(f"{self.file}: {topic}: a message does not decompress as {codec} "
+                           f"({_one_line(error)}); is the bag compressed per message with another format?") from None
 
     def __call__(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, topic: str
                  ) -> tuple[bytes, np.ndarray, np.ndarray]:
@@ -381,20 +701,41 @@ class _MessageInflater:
             codec_of = dict(zip(long_enough[framed].tolist(), (_CODEC_OF_MAGIC[h] for h in heads[framed].tolist())))
             codecs = [codec_of.get(start) for start in starts.tolist()]
         pieces = []
+        budget = MAX_CHUNK_BYTES  # [bytes] for the whole batch, as for one chunk
         for start, size, codec in zip(starts.tolist(), sizes.tolist(), codecs):
             payload = buffer[start : start + size]
-            pieces.append(payload if codec is None else self._inflate(codec, payload, topic))
+            piece = payload if codec is None else self._inflate(codec, payload, topic, budget)
+            budget -= len(piece)
+            if budget < 0:
+                raise BagError(f"{self.file}: {topic}: the messages of one chunk expand to more than "
+                               f"{MAX_CHUNK_BYTES // 2**20} MiB")
+            pieces.append(piece)
         new_sizes = np.fromiter((len(piece) for piece in pieces), dtype=np.int64, count=len(pieces))
         new_starts = np.concatenate(([0], np.cumsum(new_sizes)[:-1])).astype(np.int64)
         return b"".join(pieces), new_starts, new_sizes
 
 
-def _prefixed_string(buffer: bytes, position: int) -> tuple[str, int]:
+def _prefixed_string(buffer: bytes, position: int, end: int) -> tuple[str, int]:
+    """The u32-length-prefixed UTF-8 string at `position`, which must end by `end`; and where it ends."""
     (size,) = _U32.unpack_from(buffer, position)
     start = position + 4
-    if start + size > len(buffer):
-        raise struct.error("string runs past the end of its record")
+    if start + size > end:
+        raise struct.error("a string runs past the end of its record")
     return buffer[start : start + size].decode("utf-8", "replace"), start + size
+
+
+def _string_map(buffer: bytes, position: int, end: int) -> dict[str, str]:
+    """The MCAP map<string, string> at `position` (u32 byte length, then key and value strings)."""
+    (size,) = _U32.unpack_from(buffer, position)
+    position += 4
+    map_end = position + size
+    if map_end > end:
+        raise struct.error("a map runs past the end of its record")
+    pairs = {}
+    while position < map_end:
+        key, position = _prefixed_string(buffer, position, map_end)
+        pairs[key], position = _prefixed_string(buffer, position, map_end)
+    return pairs
 
 
 def _log_times(buffer: bytes, starts: np.ndarray) -> np.ndarray:
@@ -405,6 +746,20 @@ def _log_times(buffer: bytes, starts: np.ndarray) -> np.ndarray:
     return raw[offsets[:, None] + np.arange(8)].view("<u8").ravel().astype(np.int64)
 
 
+def _first_message_body(data: bytes) -> int:
+    """Where the body of the first message record of a chunk's records starts (it has one)."""
+    position = 0
+    while True:
+        opcode, length = _RECORD_HEAD.unpack_from(data, position)
+        if opcode == _OP_MESSAGE:
+            return position + 9
+        position += 9 + length
+
+
+def _corrupt(file: Path, where: int, what: str) -> BagError:
+    return BagError(f"{file}: corrupt MCAP file: {what} (record at byte {where})")
+
+
 class _Scanner:
     """One linear pass over an MCAP file, handing each wanted topic's payloads to its sink.
 
@@ -412,7 +767,8 @@ class _Scanner:
     mcap library's readers: those build a Python object per message and per message-index entry,
     which is what makes them slow (about 90,000 messages/s before any decoding). The pass skips
     index records, stops at DataEnd so the summary is never parsed, and needs no footer, so a
-    file whose recorder was killed is read up to the cut.
+    file whose recorder was killed is read up to the cut. Every length is checked before it is
+    used (see the module's "Damaged and hostile files").
 
     sinks                {topic: sink}; the topics wanted (none: only channels are listed)
     check_channel        called with (file, channel) for each channel of a wanted topic
@@ -435,12 +791,24 @@ class _Scanner:
         # unchunked messages waiting for a batch: per topic (payloads, log times [ns])
         self.loose: dict[str, tuple[list[bytes], list[int]]] = {topic: ([], []) for topic in self.sinks}
         self.loose_count = 0
+        self.chunks = 0
+        self.skipped_records = 0  # records that carry no message, schema or channel
 
-    def _add_channel(self, record: bytes, body: int) -> None:
+    def _skip_record(self, opcode: int, where: int) -> None:
+        """Count a record the pass does not use; refuse zero-filled data and floods of them."""
+        if opcode == 0:
+            raise _corrupt(self.file, where, "opcode 0x00, which no MCAP record has (zero-filled data?)")
+        self.skipped_records += 1
+        # A file holds a few such records, plus a message index per channel after each chunk.
+        if self.skipped_records > MAX_SKIPPED_RECORDS + (len(self.scan.channels) + 1) * self.chunks:
+            raise _corrupt(self.file, where, f"{self.skipped_records} records that hold no message "
+                                             f"(unknown opcodes or indexes) for {self.chunks} chunk(s)")
+
+    def _add_channel(self, record: bytes, body: int, end: int) -> None:
         # Channel: id u16, schema_id u16, topic string, message_encoding string, metadata map.
         channel_id, schema_id = _U16_U16.unpack_from(record, body)
-        topic, after = _prefixed_string(record, body + 4)
-        encoding, _ = _prefixed_string(record, after)
+        topic, after = _prefixed_string(record, body + 4, end)
+        encoding, _ = _prefixed_string(record, after, end)
         schema_name = self.scan.schemas.get(schema_id, "") if schema_id else ""
         info = _ChannelInfo(topic, schema_name, encoding)
         self.scan.channels[channel_id] = info
@@ -449,10 +817,16 @@ class _Scanner:
                 self.check_channel(self.file, info)
             self.wanted_topics[channel_id] = topic
 
-    def _add_schema(self, record: bytes, body: int) -> None:
+    def _add_schema(self, record: bytes, body: int, end: int) -> None:
         # Schema: id u16, name string, encoding string, data bytes.
         (schema_id,) = _U16.unpack_from(record, body)
-        self.scan.schemas[schema_id], _ = _prefixed_string(record, body + 2)
+        self.scan.schemas[schema_id], _ = _prefixed_string(record, body + 2, end)
+
+    def _add_metadata(self, record: bytes) -> None:
+        # Metadata: name string, metadata map<string, string>. Only the recorder's is kept.
+        name, after = _prefixed_string(record, 0, len(record))
+        if name == LOSS_BOUND_METADATA:
+            self.scan.loss_bound = _string_map(record, after, len(record))
 
     def _deliver(self, topic: str, buffer: bytes, starts: np.ndarray, sizes: np.ndarray,
                  log_times: np.ndarray) -> None:
@@ -460,20 +834,30 @@ class _Scanner:
         buffer, starts, sizes = self.inflate(buffer, starts, sizes, topic)
         self.sinks[topic](buffer, starts, sizes, log_times, self.file)
 
-    def _scan_chunk(self, record: bytes) -> None:
+    def _note_log_times(self, first: int, last: int) -> None:
+        if self.scan.first_log_time_ns is None:
+            self.scan.first_log_time_ns = first
+        self.scan.last_log_time_ns = last
+
+    def _scan_chunk(self, record: bytes, where: int) -> None:
         # Chunk: start u64, end u64, uncompressed_size u64, uncompressed_crc u32,
         # compression string, records length u64, records.
         (uncompressed_size,) = struct.unpack_from("<Q", record, 16)
-        compression, after = _prefixed_string(record, 28)
+        compression, after = _prefixed_string(record, 28, len(record))
         (records_size,) = struct.unpack_from("<Q", record, after)
-        compressed = record[after + 8 : after + 8 + records_size]
+        if after + 8 + records_size != len(record):
+            raise _corrupt(self.file, where, f"a chunk declares {records_size} bytes of records in "
+                                             f"{len(record) - after - 8}")
+        compressed = record[after + 8 :]
         data = _decompress(compression, compressed, uncompressed_size, self.file)
+        self.chunks += 1
         record_head, u16 = _RECORD_HEAD.unpack_from, _U16.unpack_from
-        # per wanted topic, the message records found in this chunk: body offset, body length, ...
-        found: dict[str, list[int]] = {topic: [] for topic in self.sinks}
-        wanted = {channel: found[topic] for channel, topic in self.wanted_topics.items()}
+        # per wanted topic, the body offsets of its message records in this chunk
+        found: dict[str, array] = {topic: array("q") for topic in self.sinks}
+        wanted = {channel: found[topic].append for channel, topic in self.wanted_topics.items()}
         lookup = wanted.get
         messages = 0
+        last_body = -1
         position, end = 0, len(data)
         while position + 9 <= end:
             opcode, length = record_head(data, position)
@@ -483,30 +867,53 @@ class _Scanner:
                 raise BagError(f"{self.file}: corrupt chunk: a record runs past the chunk's end")
             if opcode == _OP_MESSAGE:
                 messages += 1
+                last_body = body
                 if wanted:
-                    hit = lookup(u16(data, body)[0])
-                    if hit is not None:
-                        hit += body, length
+                    append = lookup(u16(data, body)[0])
+                    if append is not None:
+                        append(body)
             elif opcode == _OP_CHANNEL:
-                self._add_channel(data, body)
-                wanted = {channel: found[topic] for channel, topic in self.wanted_topics.items()}
+                self._add_channel(data, body, position)
+                wanted = {channel: found[topic].append for channel, topic in self.wanted_topics.items()}
                 lookup = wanted.get
             elif opcode == _OP_SCHEMA:
-                self._add_schema(data, body)
+                self._add_schema(data, body, position)
+            else:
+                self._skip_record(opcode, where)
+        if position != end:
+            raise BagError(f"{self.file}: corrupt chunk: {end - position} bytes after its last record")
         self.scan.message_count += messages
-        for topic, records in found.items():
-            if records:
-                bodies, lengths = np.array(records, dtype=np.int64).reshape(-1, 2).T
+        if messages:
+            first_body = _first_message_body(data) if self.scan.first_log_time_ns is None else last_body
+            self._note_log_times(self._chunk_log_time(data, first_body), self._chunk_log_time(data, last_body))
+        raw = np.frombuffer(data, dtype=np.uint8)
+        for topic, bodies in found.items():
+            if bodies:
+                bodies = np.frombuffer(bodies, dtype=np.int64)
+                lengths = raw[bodies[:, None] - 8 + np.arange(8)].view("<u8").ravel()
+                if (lengths < _MESSAGE_HEADER_SIZE).any():
+                    raise BagError(f"{self.file}: corrupt chunk: a message record of "
+                                   f"{int(lengths.min())} bytes, shorter than its header")
                 starts = bodies + _MESSAGE_HEADER_SIZE
-                self._deliver(topic, data, starts, lengths - _MESSAGE_HEADER_SIZE, _log_times(data, starts))
+                sizes = lengths.astype(np.int64) - _MESSAGE_HEADER_SIZE
+                self._deliver(topic, data, starts, sizes, _log_times(data, starts))
+
+    def _chunk_log_time(self, data: bytes, body: int) -> int:
+        """The log time [ns] of the message record whose body starts at `body` in a chunk."""
+        (length,) = struct.unpack_from("<Q", data, body - 8)
+        if length < _MESSAGE_HEADER_SIZE:
+            raise BagError(f"{self.file}: corrupt chunk: a message record of {length} bytes, shorter than its header")
+        return struct.unpack_from("<Q", data, body + 6)[0]
 
     def _add_loose_message(self, record: bytes) -> None:
         self.scan.message_count += 1
+        log_time = struct.unpack_from("<Q", record, 6)[0]
+        self._note_log_times(log_time, log_time)
         topic = self.wanted_topics.get(_U16.unpack_from(record, 0)[0])
         if topic is not None:
             payloads, log_times = self.loose[topic]
             payloads.append(record[_MESSAGE_HEADER_SIZE:])
-            log_times.append(struct.unpack_from("<Q", record, 6)[0])
+            log_times.append(log_time)
             self.loose_count += 1
             if self.loose_count >= _LOOSE_BATCH:
                 self._flush_loose()
@@ -524,65 +931,115 @@ class _Scanner:
         self.loose_count = 0
 
     def run(self) -> _FileScan:
-        try:
-            stream = open(self.file, "rb")
-        except OSError as error:
-            raise BagError(f"{self.file}: cannot read: {error.strerror or error}") from None
-        with stream:
+        with _open_regular(self.file) as stream:
             _read_magic(self.file, stream)
-            size = stream.seek(0, 2)
+            size = os.fstat(stream.fileno()).st_size
             self.scan.size = size
+            finished = _ends_with_footer(stream, size)
             position = stream.seek(len(MCAP_MAGIC))
             try:
-                while True:
-                    head = stream.read(9)
-                    # Every complete file has DataEnd before its summary and footer; a file that
-                    # stops first, or inside a record, is one whose writer stopped early.
-                    if len(head) < 9:
-                        self.scan.truncated, self.scan.lost_bytes = True, size - position
-                        break
-                    opcode, length = _RECORD_HEAD.unpack(head)
-                    if position + 9 + length > size:
-                        self.scan.truncated, self.scan.lost_bytes = True, size - position
-                        break
-                    position += 9 + length
-                    if opcode == _OP_CHUNK:
-                        self._scan_chunk(stream.read(length))
-                    elif opcode == _OP_MESSAGE:
-                        self._add_loose_message(stream.read(length))
-                    elif opcode == _OP_CHANNEL:
-                        self._add_channel(stream.read(length), 0)
-                    elif opcode == _OP_SCHEMA:
-                        self._add_schema(stream.read(length), 0)
-                    elif opcode in (_OP_DATA_END, _OP_FOOTER):
-                        break
-                    else:  # header, indexes, attachments, metadata: not needed here
-                        stream.seek(position)
+                self._walk(stream, position, size, finished)
             except struct.error as error:
-                raise BagError(f"{self.file}: corrupt MCAP record ending near byte {position}: {error}") from None
+                raise BagError(f"{self.file}: corrupt MCAP record ending near byte {stream.tell()}: {error}") from None
             self._flush_loose()
         return self.scan
+
+    def _walk(self, stream, position: int, size: int, finished: bool) -> None:
+        """Walk the data section from `position` to DataEnd, or to the end of a file not closed."""
+        while True:
+            head = stream.read(9)
+            opcode, length = _RECORD_HEAD.unpack(head) if len(head) == 9 else (0, size)
+            # Every complete file has DataEnd before its summary and footer; a file that
+            # stops first, or inside a record, is one whose writer stopped early. A file that
+            # ends with a footer was finished: then a record that overruns it is damage.
+            if position + 9 + length > size:
+                if finished:
+                    raise _corrupt(self.file, position, "a record runs past the end of the file, which has a footer")
+                self.scan.partial_bytes = size - position
+                return
+            where = position
+            position += 9 + length
+            if length < _MIN_RECORD_LENGTH.get(opcode, 0):
+                raise _corrupt(self.file, where, f"a record of opcode 0x{opcode:02x} with {length} bytes, "
+                                                 f"fewer than its fields take")
+            if opcode == _OP_CHUNK:
+                if length > MAX_CHUNK_BYTES + _MAX_CHUNK_HEADER:
+                    raise _corrupt(self.file, where, f"a chunk of {length} bytes; readable: up to "
+                                                     f"{MAX_CHUNK_BYTES // 2**20} MiB")
+                self._scan_chunk(stream.read(length), where)
+            elif opcode == _OP_MESSAGE:
+                if length > MAX_CHUNK_BYTES:
+                    raise _corrupt(self.file, where, f"a message of {length} bytes; readable: up to "
+                                                     f"{MAX_CHUNK_BYTES // 2**20} MiB")
+                self._add_loose_message(stream.read(length))
+            elif opcode in (_OP_DATA_END, _OP_FOOTER):
+                self.scan.closed = True
+                return
+            elif opcode in (_OP_CHANNEL, _OP_SCHEMA, _OP_METADATA):
+                # Only their leading fields are used: a long schema text or channel metadata map
+                # is not read into memory.
+                record = stream.read(min(length, _DEFINITION_READ))
+                if opcode == _OP_CHANNEL:
+                    self._add_channel(record, 0, len(record))
+                elif opcode == _OP_SCHEMA:
+                    self._add_schema(record, 0, len(record))
+                else:
+                    self._skip_record(opcode, where)
+                    if length <= _DEFINITION_READ:
+                        self._add_metadata(record)
+                stream.seek(position)
+            else:  # header, indexes, attachments, unknown opcodes: not needed here
+                self._skip_record(opcode, where)
+                stream.seek(position)
+
+
+def _summary_topics(file: Path) -> dict[str, str] | None:
+    """{topic: type} from the file's summary section; None when it has none or it is damaged.
+
+    The summary is found through the footer and walked like the data section, each length
+    checked against the summary's end (the mcap library's reader trusts them: a damaged
+    length makes it allocate what it says).
+    """
+    with _open_regular(file) as stream:
+        _read_magic(file, stream)
+        size = os.fstat(stream.fileno()).st_size
+        if not _ends_with_footer(stream, size):
+            return None
+        footer_start = size - len(MCAP_MAGIC) - 9 - _FOOTER_LENGTH
+        stream.seek(footer_start + 9)
+        (summary_start,) = struct.unpack("<Q", stream.read(8))
+        if not len(MCAP_MAGIC) <= summary_start < footer_start or footer_start - summary_start > MAX_CHUNK_BYTES:
+            return None
+        stream.seek(summary_start)
+        summary = stream.read(footer_start - summary_start)
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, int]] = {}
+    position, end = 0, len(summary)
+    try:
+        while position + 9 <= end:
+            opcode, length = _RECORD_HEAD.unpack_from(summary, position)
+            body, position = position + 9, position + 9 + length
+            if position > end or opcode == 0 or length < _MIN_RECORD_LENGTH.get(opcode, 0):
+                return None
+            if opcode == _OP_SCHEMA:
+                (schema_id,) = _U16.unpack_from(summary, body)
+                schemas[schema_id], _ = _prefixed_string(summary, body + 2, position)
+            elif opcode == _OP_CHANNEL:
+                channel_id, schema_id = _U16_U16.unpack_from(summary, body)
+                channels[channel_id] = (_prefixed_string(summary, body + 4, position)[0], schema_id)
+    except struct.error:
+        return None
+    if position != end:
+        return None
+    return {topic: schemas.get(schema_id, "") for topic, schema_id in channels.values()}
 
 
 def _file_topics(file: Path) -> dict[str, str]:
     """Topics of one file from its summary section, or by a full pass if it has none."""
-    try:
-        with open(file, "rb") as stream:
-            _read_magic(file, stream)
-            stream.seek(0)
-            summary = make_reader(stream).get_summary()
-    except BagError:
-        raise
-    except OSError as error:
-        raise BagError(f"{file}: cannot read: {error.strerror or error}") from None
-    except Exception:  # no footer (truncated file) or damaged summary: fall back to a full pass
-        summary = None
-    if summary is None or not summary.channels:
+    found = _summary_topics(file)
+    if not found:  # no footer (a file not closed), no summary or a damaged one: a full pass
         return _Scanner(file).run().topics()
-    return {
-        channel.topic: summary.schemas[channel.schema_id].name if channel.schema_id in summary.schemas else ""
-        for channel in summary.channels.values()
-    }
+    return found
 
 
 def topics(path: str | Path) -> dict[str, str]:
@@ -643,8 +1100,11 @@ class ControllerStateSeries:
     arrays            {field name: (N,) float64 array}, read-only, for the fields kept; units as
                       published: stamp [s], angles [rad], rates [rad/s], torque [N·m], pwm [-]
     files             the MCAP files read, in order
-    truncated_files   the files that ended early and were read up to the cut
-    lost_bytes        per truncated file: (bytes after its last complete record, file size)
+    truncated_files   the files that were not closed (no data-end record: the recorder was
+                      killed) and were read up to their last complete record
+    lost_bytes        per such file: (bytes of a partial record after its last complete one,
+                      file size); what the writer had not yet written is not in it
+    unclosed_files    per such file: an UnclosedFile, with what was read and the loss bound
     raw_topics        the topics a raw trial was rebuilt from; None for the controller state
     stamp_origin_ns   raw trial: the JointState stamp [ns] of its first sample, stamp = 0 s
     notes             raw trial: one line per thing left out or assumed (dropped states,
@@ -660,6 +1120,7 @@ class ControllerStateSeries:
     files: tuple[Path, ...]
     truncated_files: tuple[Path, ...] = ()
     lost_bytes: Mapping[Path, tuple[int, int]] = field(default_factory=dict)
+    unclosed_files: Mapping[Path, UnclosedFile] = field(default_factory=dict)
     raw_topics: RawTopics | None = None
     stamp_origin_ns: int | None = None
     notes: tuple[str, ...] = ()
@@ -804,7 +1265,7 @@ class _StateCollector:
             pending[matching] = False
         self.received += starts.size
 
-    def series(self, files: Sequence[Path], truncated: Mapping[Path, tuple[int, int]]) -> ControllerStateSeries:
+    def series(self, files: Sequence[Path], unclosed: Mapping[Path, UnclosedFile]) -> ControllerStateSeries:
         assert self.fields is not None and self.joint is not None
         values = np.concatenate(self.blocks) if len(self.blocks) > 1 else self.blocks[0]
         stamps = values[:, 0]
@@ -825,9 +1286,17 @@ class _StateCollector:
             available_fields=self.available_fields,
             arrays=MappingProxyType(arrays),
             files=tuple(files),
-            truncated_files=tuple(truncated),
-            lost_bytes=MappingProxyType(dict(truncated)),
+            **_unclosed_fields(unclosed),
         )
+
+
+def _unclosed_fields(unclosed: Mapping[Path, UnclosedFile]) -> dict:
+    """The ControllerStateSeries fields that describe the files not closed by their writer."""
+    return {
+        "truncated_files": tuple(unclosed),
+        "lost_bytes": MappingProxyType({path: (file.partial_bytes, file.size) for path, file in unclosed.items()}),
+        "unclosed_files": MappingProxyType(dict(unclosed)),
+    }
 
 
 def _absolute_topic(topic: str) -> str:
@@ -862,7 +1331,7 @@ def read_controller_state(
     check = partial(_check_types, source, {topic: CONTROLLER_STATE_TYPE})
     scans = _scan_bag(source, {topic: collector.add_batch}, check)
     scans.require(topic, "--topic")
-    return collector.series(scans.files, scans.truncated)
+    return collector.series(scans.files, scans.unclosed)
 
 
 @dataclass
@@ -873,7 +1342,7 @@ class _BagScan:
     files: list[Path]
     found_topics: dict[str, str]  # {topic: type}, in order of first appearance
     wanted_counts: dict[str, int]  # messages per wanted topic
-    truncated: dict[Path, tuple[int, int]]  # per truncated file: (bytes lost, file size)
+    unclosed: dict[Path, UnclosedFile]  # the files not closed by their writer
 
     def require(self, topic: str, option: str) -> None:
         """Raise BagError naming `topic` (and the bag's topics) if it is missing or empty.
@@ -902,7 +1371,7 @@ def _scan_bag(source: Path, sinks: Mapping[str, _BatchSink], check_channel) -> _
     found_topics: dict[str, str] = {}
     wanted_counts = dict.fromkeys(sinks, 0)
     total_messages = 0
-    truncated: dict[Path, tuple[int, int]] = {}
+    unclosed: dict[Path, UnclosedFile] = {}
     for file in layout.files:
         scan = _Scanner(file, sinks, check_channel, layout.message_compression).run()
         for channel in scan.channels.values():
@@ -910,14 +1379,14 @@ def _scan_bag(source: Path, sinks: Mapping[str, _BatchSink], check_channel) -> _
         total_messages += scan.message_count
         for topic, count in scan.wanted_message_counts.items():
             wanted_counts[topic] += count
-        if scan.truncated:
-            truncated[file] = (scan.lost_bytes, scan.size)
+        if not scan.closed:
+            unclosed[file] = scan.unclosed(file)
     if total_messages == 0:
-        if truncated:
-            raise NothingReadable(f"{source}: nothing readable: {len(truncated)} of {len(layout.files)} file(s) "
+        if unclosed:
+            raise NothingReadable(f"{source}: nothing readable: {len(unclosed)} of {len(layout.files)} file(s) "
                                   "end before their first complete message (was the recorder killed at start?)")
         raise BagError(f"{source}: empty bag: no messages in {len(layout.files)} file(s)")
-    return _BagScan(source, layout.files, found_topics, wanted_counts, truncated)
+    return _BagScan(source, layout.files, found_topics, wanted_counts, unclosed)
 
 
 def _check_types(source: Path, expected: Mapping[str, str], file: Path, channel: _ChannelInfo) -> None:
@@ -1284,8 +1753,7 @@ def _raw_series(source: Path, topics: RawTopics, scans: _BagScan, states: _Joint
         available_fields=tuple(arrays),
         arrays=MappingProxyType(arrays),
         files=tuple(scans.files),
-        truncated_files=tuple(scans.truncated),
-        lost_bytes=MappingProxyType(dict(scans.truncated)),
+        **_unclosed_fields(scans.unclosed),
         raw_topics=topics,
         stamp_origin_ns=int(stamps[scored[0]]),
         notes=tuple(notes),
@@ -1306,9 +1774,11 @@ __all__ = [
     "MissingTopic",
     "NothingReadable",
     "RawTopics",
+    "UnclosedFile",
     "bag_files",
     "decode_float64_multiarray",
     "decode_joint_trajectory",
+    "load_metadata",
     "read_controller_state",
     "read_raw_trial",
     "topics",

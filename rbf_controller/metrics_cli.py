@@ -30,9 +30,15 @@ step time (from the bag's first scored sample), amplitude, overshoot and settlin
 Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
 metric definitions and which bag each row came from) and one CSV per table at full precision
 (steps.csv with --steps).
-Bad input gives one line `metrics: <reason>` on stderr and exit status 2; a bag cut short before
-its first complete message (nothing readable) exit status 3. A bag cut short later is read up to
-the cut, with a warning saying how much was lost. No ROS needed.
+Bad input gives one line `metrics: <path>: <reason>` on stderr and exit status 2, never a
+traceback, in bounded time and memory whatever the files hold (`bag_reader`'s "Damaged and
+hostile files"); a bag cut short before its first complete message (nothing readable) exit
+status 3. A bag whose recorder was killed (a file not closed) is read up to its last complete
+record, with a warning per such file: the messages read and the log time of the last, the bytes
+of a partial record dropped after it, and that what the recorder had not yet written is lost
+and cannot be counted, at most its flush_interval of messages when the bag says so (our
+recorder's `rbf_controller.recorder` metadata), an unknown amount (up to one chunk) otherwise.
+No ROS needed.
 """
 
 from __future__ import annotations
@@ -285,11 +291,14 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> ControllerStateSeries:
 def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[_Row]:
     rows = []
     for bag, label in zip(bags, labels):
-        series = _read_bag(bag, args)
-        for file, (lost, size) in series.lost_bytes.items():
-            print(f"metrics: warning: {file} ends early (was the recorder killed?): read every complete "
-                  f"record, lost the last {lost} of {size} bytes ({100 * lost / size:.1f} %), "
-                  f"{len(series)} messages kept", file=sys.stderr)
+        try:
+            series = _read_bag(bag, args)
+        except MemoryError:  # a bag within the reader's bounds, on a machine with less memory
+            raise BagError(f"{bag}: out of memory while reading it") from None
+        for unclosed in series.unclosed_files.values():
+            # A file not closed has no count of what its writer never wrote: never "lost 0 %".
+            print(f"metrics: warning: {unclosed.describe()}; {len(series)} samples of {series.topic} kept "
+                  f"from the bag", file=sys.stderr)
         shape = args.shape
         if shape == "auto":
             shape = detect_shape(series["reference"])

@@ -238,7 +238,9 @@ def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_pat
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 2 // 3])
     code, stdout, stderr = _run([cut, "--out", tmp_path / "out"], capsys)
-    assert code == 0 and "ends early" in stderr and "bytes" in stderr and "messages kept" in stderr
+    assert code == 0 and stderr.count("metrics: warning:") == 1
+    assert "was not closed" in stderr and "bytes of a partial record" in stderr and "cannot be counted" in stderr
+    assert "samples of /controller_state kept" in stderr and "0 %" not in stderr
     dead = tmp_path / "dead.mcap"
     dead.write_bytes(whole[:200])
     code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
