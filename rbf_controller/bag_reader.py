@@ -14,9 +14,16 @@ by one (`ros2 bag record --compression-mode message`: each payload one whole zst
 metadata.yaml's `compression_mode: MESSAGE` and `compression_format` say so, and without that a
 payload starting with the zstd (28 b5 2f fd) or lz4 frame magic (04 22 4d 18) is decompressed,
 which a plain CDR payload (00 00 or 00 01) cannot be mistaken for. A "not plain CDR" error names
-compression as a possible cause. A file that ends early (a recorder that
-was killed mid-write has no footer and may have a partial last record) is read up to the cut and
-reported in `ControllerStateSeries.truncated_files`.
+compression as a possible cause.
+
+A file its writer never closed (a recorder killed by SIGKILL, a crash or a power cut: no
+data-end record, no footer, maybe a partial last record) is read up to its last complete record
+and reported in `ControllerStateSeries.unclosed_files` (`UnclosedFile`: messages read, the log
+time of the last, the bytes of a partial record after it). What the writer had not yet written
+is in no file and cannot be counted: our recorder writes, at open, an MCAP Metadata record
+`rbf_controller.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
+and `chunk_size` [bytes], so at most flush_interval seconds of messages before the end are lost;
+without that record (`ros2 bag record`) the bound is unknown, up to one chunk.
 
 The controller state (`/controller_state`, std_msgs/msg/Float64MultiArray) has the layout of
 `state_layout`: one control step per message, or B steps per message under an outer `sample`
@@ -42,6 +49,35 @@ controller's own `core.inputs.SampledTrajectory`. A 62 s, 500 Hz three-topic bag
 messages) reads in 0.13 s, about 460,000 messages/s (0.18 s with zstd per message).
 
 Errors are `BagError` with a one-line message that names the bag, so a command can print it as is.
+
+Damaged and hostile files. Whatever a file holds, reading it ends with valid results or a
+BagError, in time about linear in the bytes that are read and memory bounded by the caps here;
+test_bag_fuzz.py feeds mutated real bags to the reader to hold it to that. The checks are
+written by hand because nothing under the reader makes them: PyYAML expands aliases and its
+errors span lines; Python's `open` blocks on a FIFO and reads /dev/zero forever; the mcap
+library allocates whatever a record length says; the codecs allocate what a frame header says.
+
+- Only regular files are opened: the path is stat'ed first (a FIFO, device, socket or directory
+  where a file belongs is refused by name), opened non-blocking and checked again by fstat.
+- metadata.yaml: at most METADATA_MAX_BYTES (4 MiB; rosbag2 writes a few KiB), UTF-8, parsed by
+  the safe loader (libyaml's, which caps nesting) with anchors and aliases refused before
+  anything is built (a "billion laughs" file cannot expand), every field used checked for its
+  type; YAML errors in one line with their line and column.
+- Every record length is checked against the end of the file (or of its chunk) before anything
+  is read, and records that are read into memory against MAX_CHUNK_BYTES (1 GiB): a chunk's
+  declared uncompressed size must be within that cap and within what its compressed bytes can
+  expand to (zstd 32768:1, lz4 256:1) before a buffer is allocated, the frame's own content size
+  must agree, and the result must have the declared size. Payloads compressed per message are
+  checked the same way. Schema, channel and metadata records are read up to 1 MiB (their leading
+  fields are what is used).
+- A file that ends with a footer was finished: a record that runs past its end is damage, not a
+  cut. Opcode 0x00 is in no MCAP record: zero-filled data is refused at its first byte, whatever
+  the size of the file (a sparse 10 GiB file is refused at once). Records that hold no message
+  (indexes, attachments, unknown opcodes, which the spec lets readers skip) are skipped up to
+  MAX_SKIPPED_RECORDS plus one per known channel after each chunk, then refused.
+- Left as is: a chunk within the cap is decompressed whole, so a 32 KB file holding a zstd chunk
+  of 1 GiB of zero records takes 1 GiB and about 3 s before it is refused; the chunks' CRCs are
+  not checked (a damaged payload decodes to other values or is refused by the CDR decoders).
 """
 
 from __future__ import annotations
@@ -536,7 +572,7 @@ def _read_magic(file: Path, stream) -> None:
     elif len(head) < len(MCAP_MAGIC):
         what = f"it has only {len(head)} bytes"
     elif not any(head):
-        what = "it starts with zero bytes (a file never written, or zero-filled)"
+        what = "it starts with zero bytes: never written, or zero-filled"
     else:
         what = f"it starts with {head!r}, not the MCAP magic"
     hint = {
@@ -949,6 +985,13 @@ class _Scanner:
         while True:
             head = stream.read(9)
             opcode, length = _RECORD_HEAD.unpack(head) if len(head) == 9 else (0, size)
+            # Records that are read into memory have a bound, whatever the file's size.
+            if opcode == _OP_CHUNK and length > MAX_CHUNK_BYTES + _MAX_CHUNK_HEADER:
+                raise _corrupt(self.file, position, f"a chunk of {length} bytes; readable: up to "
+                                                    f"{MAX_CHUNK_BYTES // 2**20} MiB")
+            if opcode == _OP_MESSAGE and length > MAX_CHUNK_BYTES:
+                raise _corrupt(self.file, position, f"a message of {length} bytes; readable: up to "
+                                                    f"{MAX_CHUNK_BYTES // 2**20} MiB")
             # Every complete file has DataEnd before its summary and footer; a file that
             # stops first, or inside a record, is one whose writer stopped early. A file that
             # ends with a footer was finished: then a record that overruns it is damage.
@@ -963,14 +1006,8 @@ class _Scanner:
                 raise _corrupt(self.file, where, f"a record of opcode 0x{opcode:02x} with {length} bytes, "
                                                  f"fewer than its fields take")
             if opcode == _OP_CHUNK:
-                if length > MAX_CHUNK_BYTES + _MAX_CHUNK_HEADER:
-                    raise _corrupt(self.file, where, f"a chunk of {length} bytes; readable: up to "
-                                                     f"{MAX_CHUNK_BYTES // 2**20} MiB")
                 self._scan_chunk(stream.read(length), where)
             elif opcode == _OP_MESSAGE:
-                if length > MAX_CHUNK_BYTES:
-                    raise _corrupt(self.file, where, f"a message of {length} bytes; readable: up to "
-                                                     f"{MAX_CHUNK_BYTES // 2**20} MiB")
                 self._add_loose_message(stream.read(length))
             elif opcode in (_OP_DATA_END, _OP_FOOTER):
                 self.scan.closed = True
