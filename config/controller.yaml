@@ -17,7 +17,12 @@ controller:
     # neuron instead of driving every weight at once.
     s_scale: 1.0                    # [rad/s]
     torque_per_pwm: 40.0            # the controller's estimate of the actuator gain [N·m]
-    pwm_limit: 1.0                  # |PWM| saturation [-]
+    pwm_limit: 1.0                  # |PWM| saturation [-]; at run time it may only be lowered
+    # Input bounds: a JointState or reference beyond them is refused (PWM 0), so no finite but
+    # absurd value (1e308 from a bit flip) reaches the law. Lower only at run time, like pwm_limit.
+    max_position: 3.5               # [rad] the QArm's widest joint (base, ±170° = ±2.97 rad) + 30°
+    max_velocity: 20.0              # [rad/s] about 3× the fastest motion of the study (6.1 rad/s)
+    max_acceleration: 1000.0        # [rad/s²] of a reference
     nominal:                        # the controller's model M^, f^ (spec section 2, no payload)
       mass: 5.0                     # [kg]
       com_distance: 0.35            # [m]

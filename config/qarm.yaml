@@ -20,6 +20,12 @@ controller:
     # publishing either best effort (the sensor-data convention) or reliable.
     # velocity_source: auto (default) = the driver's velocity, or an estimate from the positions
     # (filtered difference, velocity_cutoff_hz 50 Hz) when its JointState carries none.
+    # The shoulder's limits are ±85°: a measurement beyond ±100° (1.75 rad) is no shoulder
+    # angle but a fault (a wrong joint, a unit error, a bit flip): refused, PWM 0. The limits can
+    # be lowered while running, never raised (restart to raise them).
+    max_position: 1.75              # [rad]
+    max_velocity: 20.0              # [rad/s]
+    pwm_limit: 1.0                  # the driver's duty cycle range; lower it for first trials
     # command_joints: if the driver's PWM mode wants one value per joint, list them in its order,
     # e.g. [base_joint, shoulder_joint, arm_joint, wrist_joint]; joints not controlled get PWM 0,
     # which on the arm means unpowered: support them before starting.

@@ -44,20 +44,27 @@ and diagnostics say so. `command_joints` lays the command out for a driver that 
 each of its joints (the ones this controller does not control get 0).
 
 Faults. A JointState that lacks a controlled joint, names one twice, has arrays of mismatched
-length, carries non-finite values for a controlled joint, or whose stamp goes backwards or jumps
-forward by more than 1 s is not used: PWM 0 is published in its place (no torque rather than a
+length, carries non-finite values for a controlled joint or values beyond `max_position` /
+`max_velocity`, whose stamp goes backwards or jumps forward by more than 1 s, or that is taken
+later than the state timeout after it was sent (`stale`: this process was stalled; the lateness
+is the DDS transit time minus the quickest of the last 2 s, `core.inputs.ArrivalDelay`) is not
+used: PWM 0 is published in its place (no torque rather than a
 torque computed from nothing), the weights do not move, the reason is counted in diagnostics and
 logged once per episode; a stamp that jumped becomes the new time base, so control resumes by
 itself with the next good JointState. A repeated JointState (same stamp) re-sends the last
 command without a new step. When no JointState has arrived for the state timeout (`state_timeout`
 seconds, or by default 5 periods of the measured rate: 10 ms at 500 Hz, 25 ms at 200 Hz; node
 clock, and on sim time measured from the JointState stamps, so a lock-step run never times out),
-PWM 0 is published every quarter of the timeout until data returns; control resumes with the next
+PWM 0 is published when it expires (on the wall clock an alarm due at exactly that time) and
+every quarter of the timeout after until data returns; control resumes with the next
 valid JointState. Without a reference no command is sent at all: the driver's own command
 timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
 
 Parameter changes at run time are validated by the same `ControllerConfig` as at start-up; a
-refused change leaves the running configuration as it was. An accepted change takes effect at
+refused change leaves the running configuration as it was. The safety limits (`pwm_limit`,
+`max_position`, `max_velocity`, `max_acceleration`) may only be lowered, so the start-up values
+bound every command whatever is changed later; a bound lowered below the active reference
+drops it (PWM 0). An accepted change takes effect at
 the next step. Weights policy: a change of `kernel` or `neurons` resets the weights to zero (they
 were learned for other basis functions); a smaller `mu` scales them back into the new ball;
 any other change keeps them.
@@ -78,8 +85,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
-from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
-from .core.inputs import InputRejected, JointSelector, SampleClock, SampledTrajectory
+from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller, check_limits_not_raised
+from .core.inputs import ArrivalDelay, InputBounds, InputRejected, JointSelector, SampleClock, SampledTrajectory
 from .core.kernels import KERNEL_NAMES
 from .core.validation import ConfigError, check_choice, check_int, check_real
 from .core.velocity import FilteredDifference
@@ -98,6 +105,7 @@ VELOCITY_SOURCES = ("auto", "measured", "estimated")
 TIMEOUT_PERIODS = 5  # the automatic state timeout, in periods of the measured rate
 WATCHDOG_CHECKS_PER_TIMEOUT = 4  # PWM 0 at most a quarter of a timeout after it expired
 WATCHDOG_PERIOD_MAX = 0.005  # [s]
+LATENESS_WINDOW = 2.0  # [s] over which the quickest JointState transit is the reference for lateness
 STAMP_JUMP_LIMIT = 1.0  # [s] a JointState stamped later than this after the previous one is a jump, not a sample
 PEER_WARNING_AFTER = 3.0  # [s] of commanding before a missing driver (no reader, no writer) is reported
 RATE_LOG_CHANGE = 0.1  # the measured rate is logged again when it moves by this fraction
@@ -175,9 +183,12 @@ class ControllerNode(Node):
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
 
         n = self.config.n_joints
-        self._selector = JointSelector(self.config.joints)
+        self._bounds = InputBounds.of(self.config)
+        self._selector = JointSelector(self.config.joints, self._bounds)
         # Received raw, decoded and checked on the loader's thread, taken at a step.
-        self._reference_loader = ReferenceLoader(self.config.joints)
+        self._reference_loader = ReferenceLoader(self.config.joints, self._bounds)
+        self._lateness = ArrivalDelay(LATENESS_WINDOW)
+        self._last_sequence: int | None = None  # the driver's publication sequence number
         self._trajectory: SampledTrajectory | None = None
         self._trajectory_start_ns: int | None = None
         self._decoder = JointStateDecoder()
@@ -235,8 +246,9 @@ class ControllerNode(Node):
                                                 event_callbacks=QUIET_PUBLISHER)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10,
                                                       event_callbacks=QUIET_PUBLISHER)
+        # Depth 1: a step only ever uses the newest JointState, and a queued older one is stale.
         self._state_sub = self.create_subscription(
-            JointState, "joint_states", self._on_joint_state, stream_qos(reliability),
+            JointState, "joint_states", self._on_joint_state, stream_qos(reliability, depth=1),
             event_callbacks=qos.subscription("joint_states", {
                 "RELIABILITY": "The driver publishes best effort: start the controller with "
                                "-p state_reliability:=best_effort (or auto, the default on the wall clock).",
@@ -262,19 +274,31 @@ class ControllerNode(Node):
         self.get_logger().info(
             f"controlling {', '.join(self.config.joints)} with kernel {self.config.kernel}: {pacing}; "
             f"joint_states QoS {reliability}, velocity {self.options.velocity_source}; commands on "
-            f"{self._command_pub.topic_name} for [{', '.join(command_joints)}]")
+            f"{self._command_pub.topic_name} for [{', '.join(command_joints)}]; limits (lower only): "
+            f"|PWM| <= {list(self.config.pwm_limit)}, |q| <= {list(self.config.max_position)} rad, "
+            f"|q'| <= {list(self.config.max_velocity)} rad/s")
 
     def fast_path(self) -> FastPath:
-        """The runner waits on joint_states alone and runs the watchdog check every quarter of
-        the state timeout at start-up (at most 5 ms) on steady time (the check itself measures the age of the
-        last JointState on the node clock, so on sim time it never fires while the clock stands).
+        """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm due
+        exactly when the latest JointState expires (`_state_expiry_ns`), so PWM 0 follows the
+        timeout by the scheduler's wake-up latency, not by a check period. The periodic check,
+        every quarter of the state timeout at start-up (at most 5 ms), repeats PWM 0 while no data
+        comes, picks up decoded references, and is the watchdog on sim time (it measures the age
+        of the last JointState on the node clock, so it never fires while the clock stands).
         In timer mode on the wall clock the control period is an absolute deadline too; on sim
         time the node clock's timer paces the steps."""
-        # At least every WATCHDOG_PERIOD_MAX: the watchdog also picks up a decoded reference.
         timers = [(min(self.state_timeout() / WATCHDOG_CHECKS_PER_TIMEOUT, WATCHDOG_PERIOD_MAX), self._watchdog)]
         if self.options.trigger == "timer" and not self._sim_time:
             timers.insert(0, (self.config.dt, self._step))
-        return FastPath([self._state_sub], timers)
+        alarm = None if self._sim_time else self._state_expiry_ns
+        return FastPath([self._state_sub], timers, alarm=alarm, on_alarm=self._watchdog)
+
+    def _state_expiry_ns(self) -> int | None:
+        """Steady-clock time [ns] at which the latest JointState is older than the timeout; None
+        when there is nothing to guard (no state or no reference yet, or PWM 0 already sent)."""
+        if self._stale or self._trajectory is None or self._latest_state is None:
+            return None
+        return self._latest_state_received_steady_ns + int(self.state_timeout() * 1e9) + 1
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -319,13 +343,16 @@ class ControllerNode(Node):
         base = self._pending_config or self.config
         try:
             candidate = ControllerConfig.from_parameters(changes, base=base)
+            check_limits_not_raised(base, candidate)
         except ConfigError as error:
             self.get_logger().warning(f"refused parameter change: {error}")
             return SetParametersResult(successful=False, reason=str(error))
         self._pending_config = candidate
         return SetParametersResult(successful=True)
 
-    def _apply_pending_config(self) -> None:
+    def _apply_pending_config(self) -> bool:
+        """Switch to the accepted configuration; False when the active reference lies outside its
+        (lowered) bounds and was dropped (PWM 0 sent)."""
         new, old = self._pending_config, self.config
         self._pending_config = None
         core = build_controller([new])
@@ -339,16 +366,44 @@ class ControllerNode(Node):
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
                                f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
+        bounds = InputBounds.of(new)
+        if any(getattr(new, f) != getattr(old, f) for f in ("max_position", "max_velocity", "max_acceleration")):
+            self._bounds = self._selector.bounds = self._reference_loader.bounds = bounds
+            if self._trajectory is not None and not bounds.admits(self._trajectory.peaks()):
+                self.counters.bump("rejected_reference_out_of_range")
+                self.get_logger().warning("the active reference lies outside the lowered bounds: dropped, PWM 0 "
+                                          "until a reference inside them arrives")
+                self._reference_loader.retire(self._trajectory)
+                self._trajectory = None
+                self._publish_zero()
+                return False
+        return True
 
     # -- inputs -------------------------------------------------------------------------------
 
-    def _on_joint_state(self, payload: bytes) -> None:
+    def _on_joint_state(self, payload: bytes, info: dict) -> None:
         try:
             message = self._decoder.decode(payload)
         except MalformedJointState as error:
             # Not a measurement at all: treated as an invalid one, it does not refresh the watchdog.
             self._refuse(InputRejected("malformed", str(error)), command=self._trajectory is not None)
             return
+        sequence = info.get("publication_sequence_number")
+        if sequence is not None:
+            # Newer JointStates replace older untaken ones (depth 1): count what was never seen.
+            if self._last_sequence is not None and sequence > self._last_sequence + 1:
+                self.counters["skipped_states"] = self.counters.get("skipped_states", 0) + sequence - self._last_sequence - 1
+            self._last_sequence = sequence
+        sent_ns = info.get("source_timestamp", 0)
+        if sent_ns and not self._sim_time:
+            # A JointState that waited longer than the timeout (this process was stalled) is no
+            # measurement of now: PWM 0 in its place, and it does not refresh the watchdog.
+            lateness = self._lateness.lateness(sent_ns, time.time_ns())
+            if lateness > self.state_timeout():
+                self._refuse(InputRejected("stale", f"a JointState taken {lateness * 1e3:.1f} ms later than "
+                                                    f"usual (timeout {self.state_timeout() * 1e3:.1f} ms)"),
+                             command=self._trajectory is not None)
+                return
         self._latest_state = message
         self._latest_state_received_steady_ns = time.monotonic_ns()
         if self._sim_time and not message.stamp_ns:
@@ -362,9 +417,14 @@ class ControllerNode(Node):
         loaded = self._reference_loader.take()
         if loaded is None:
             return False
-        if loaded.rejection is not None:
-            self.counters.bump(f"rejected_reference_{loaded.rejection.reason}")
-            self.get_logger().warning(f"reference refused, keeping the previous one: {loaded.rejection}")
+        rejection = loaded.rejection
+        if (rejection is None and loaded.bounds is not self._bounds
+                and not self._bounds.admits(loaded.trajectory.peaks())):  # checked before a limit was lowered
+            rejection = InputRejected("out_of_range", "reference beyond the limits lowered while it was decoded")
+            self._reference_loader.retire(loaded.trajectory)
+        if rejection is not None:
+            self.counters.bump(f"rejected_reference_{rejection.reason}")
+            self.get_logger().warning(f"reference refused, keeping the previous one: {rejection}")
             return False
         self._reference_loader.retire(self._trajectory)  # a large one is freed off the control thread
         self._trajectory = loaded.trajectory
@@ -462,8 +522,8 @@ class ControllerNode(Node):
             if self._stale:
                 return
             control_ns = self.get_clock().now().nanoseconds
-        if self._pending_config is not None:
-            self._apply_pending_config()
+        if self._pending_config is not None and not self._apply_pending_config():
+            return
         if message is self._measured_message:
             # Timer trigger, no new JointState since the last step: the same measurement (its
             # stamp and velocity estimate must not be taken twice).
@@ -552,7 +612,7 @@ class ControllerNode(Node):
         if age is None or self._trajectory is None:
             return  # nothing commanded yet: stay silent, as without a reference
         timeout = self.state_timeout()
-        if age > timeout:
+        if age >= timeout:
             if not self._stale:
                 self.counters.bump("state_timeouts")
                 self.get_logger().warning(f"no joint_states for {age * 1e3:.1f} ms (timeout {timeout * 1e3:.1f} ms): "
@@ -636,6 +696,7 @@ class ControllerNode(Node):
         """
         self._publish_zero()
         self._flush_state()
+        self.get_logger().info("summary: " + ", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())))
         for publisher in (self._command_pub, self._state_pub):
             publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_TIMEOUT))
         self._reference_loader.close()

@@ -56,7 +56,10 @@ class FastPath:
     callback) pairs kept as absolute deadlines: a late call does not shift the next one, and
     missed calls are made up, unless `CATCH_UP_LIMIT` periods were lost (then the schedule is
     re-based and counted in `overruns`). While a periodic call runs, `deadline_ns` holds the
-    steady-clock time (time.monotonic_ns) it was due at.
+    steady-clock time (time.monotonic_ns) it was due at. `alarm`, if given, is a one-shot
+    deadline the node moves as it goes: `alarm()` returns the steady-clock time [ns] at which
+    `on_alarm()` is due, or None for none (a watchdog: due exactly when the latest input
+    expires, rather than found by the next periodic check); it is asked again at every wake-up.
     Everything else (parameter services, rclpy timers, other subscriptions, /clock) is served by
     the executor every `housekeeping` seconds.
     """
@@ -64,6 +67,8 @@ class FastPath:
     subscriptions: Sequence | Callable[[], Sequence] = ()
     timers: Sequence[tuple[float, Callable[[], None]]] = ()
     housekeeping: float = 0.05  # [s]
+    alarm: Callable[[], int | None] | None = None
+    on_alarm: Callable[[], None] | None = None
     overruns: int = field(default=0)
     deadline_ns: int = field(default=0)
 
@@ -122,12 +127,18 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
                 fast.overruns += 1
                 deadlines[due] = now + periods[due]
             continue
+        alarm_ns = fast.alarm() if fast.alarm is not None else None
+        if alarm_ns is not None and now >= alarm_ns:
+            fast.on_alarm()
+            continue
         if now >= next_housekeeping:
             executor.spin_once(timeout_sec=0)
             next_housekeeping = time.monotonic_ns() + housekeeping_ns
             continue
         subscriptions = fast.current_subscriptions()
         deadline = min([next_housekeeping, *deadlines])
+        if alarm_ns is not None and alarm_ns < deadline:
+            deadline = alarm_ns
         if not subscriptions:  # rcl refuses to wait on an empty wait set
             time.sleep(max(0, deadline - now) * 1e-9)
             continue

@@ -60,7 +60,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-from .core.inputs import InputRejected, JointSelector, SampledTrajectory
+from .core.inputs import InputBounds, InputRejected, JointSelector, SampledTrajectory
 from .trajectory_cdr import (
     CHUNK_POINTS, LOOP_CHUNK_POINTS, MalformedTrajectory, decode_trajectory, empty_in_chunks, sampled_trajectory,
 )
@@ -77,9 +77,10 @@ class LoadedReference(NamedTuple):
     point_count    points in the message (0 when it was not decodable)
     payload_size   [bytes]
     decode_seconds wall time of decoding and checking on the loader's thread [s]
+    bounds         the InputBounds the trajectory was checked against (None: none)
     Rejection reasons are those of core.inputs (empty_reference, missing_joint, duplicate_joint,
-    length_mismatch, non_finite, unordered), plus `malformed` (not a JointTrajectory payload)
-    and `decoder_error` (a bug in the decoder: the message holds the traceback).
+    length_mismatch, non_finite, out_of_range, unordered), plus `malformed` (not a JointTrajectory
+    payload) and `decoder_error` (a bug in the decoder: the message holds the traceback).
     """
 
     trajectory: SampledTrajectory | None
@@ -88,6 +89,7 @@ class LoadedReference(NamedTuple):
     point_count: int
     payload_size: int
     decode_seconds: float
+    bounds: InputBounds | None = None
 
 
 def _references(value: object) -> int:
@@ -102,6 +104,8 @@ class ReferenceLoader:
     """Decodes serialized JointTrajectory payloads on one background thread.
 
     joints    the controlled joints, as for JointSelector
+    bounds    InputBounds the references must stay inside (None: only finite); assign
+              `loader.bounds` to change them: a result tells which bounds it was checked with
     on_ready  optional, called on the loader's thread after each result is queued (keep it
               cheap and thread-safe: set an Event, trigger a guard condition); take() works
               without it
@@ -113,8 +117,11 @@ class ReferenceLoader:
     rejections stay queued to be counted (at most MAX_QUEUED_REJECTIONS; `dropped` counts more).
     """
 
-    def __init__(self, joints: Sequence[str], on_ready: Callable[[], None] | None = None) -> None:
-        self._selector = JointSelector(joints)  # used by the worker thread only: its cache is not thread-safe
+    def __init__(self, joints: Sequence[str], bounds: InputBounds | None = None,
+                 on_ready: Callable[[], None] | None = None) -> None:
+        # Used by the worker thread only (its cache is not thread-safe); `bounds` is one
+        # attribute, replaced whole, so the worker reads either the old or the new one.
+        self._selector = JointSelector(joints, bounds)
         self._on_ready = on_ready
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -125,6 +132,14 @@ class ReferenceLoader:
         self._closed = False
         self.superseded = 0  # payloads replaced by a newer one before their decoding started
         self.dropped = 0  # results discarded untaken (rejections beyond MAX_QUEUED_REJECTIONS)
+
+    @property
+    def bounds(self) -> InputBounds | None:
+        return self._selector.bounds
+
+    @bounds.setter
+    def bounds(self, bounds: InputBounds | None) -> None:
+        self._selector.bounds = bounds
 
     # -- the subscription's side ----------------------------------------------------------------
 
@@ -258,6 +273,7 @@ class ReferenceLoader:
     def _load(self, payload: bytes) -> LoadedReference:
         started = time.perf_counter()
         stamp_ns = point_count = 0
+        bounds = self._selector.bounds  # read before the check: if they change meanwhile, the node checks again
         try:
             decoded = decode_trajectory(payload, self._pause)
             stamp_ns, point_count = decoded.stamp_ns, decoded.point_count
@@ -280,4 +296,4 @@ class ReferenceLoader:
             trajectory, rejection = None, InputRejected("decoder_error", "reference decoder failed:\n"
                                                                          + traceback.format_exc())
         return LoadedReference(trajectory, rejection, stamp_ns, point_count, len(payload),
-                               time.perf_counter() - started)
+                               time.perf_counter() - started, bounds)

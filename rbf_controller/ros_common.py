@@ -33,8 +33,13 @@ QUIET_PUBLISHER = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 
-def stream_qos(reliability: str) -> QoSProfile:
-    return RELIABLE_STREAM if reliability == "reliable" else BEST_EFFORT_STREAM
+def stream_qos(reliability: str, depth: int | None = None) -> QoSProfile:
+    """The stream profile of `reliability` ("reliable" or "best_effort"), with `depth` if given."""
+    profile = RELIABLE_STREAM if reliability == "reliable" else BEST_EFFORT_STREAM
+    if depth is None:
+        return profile
+    return QoSProfile(history=profile.history, depth=depth, reliability=profile.reliability,
+                      durability=profile.durability)
 
 
 class IncompatibleQosReport:

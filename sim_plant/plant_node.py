@@ -20,8 +20,10 @@ period holding the latest command, then the new state is published, stamped with
 the latest state only, as a real joint keeps moving while its driver is late; the skipped samples
 are counted as `lost_samples` in diagnostics, and the trial still ends `duration` after it began.
 A command counts as on time when it arrived after the previous state was published, i.e. within
-its 2 ms slot. A command older than `command_timeout` is replaced by zero torque, as a real
-driver stops a joint whose controller went silent. An invalid command (wrong length,
+its 2 ms slot. A command that would be older than `command_timeout` before the coming period
+ends is replaced by zero torque, as a real driver stops a joint whose controller went silent:
+the torque is zero at most `command_timeout` after the last command arrived (the published
+effort, the torque of the period just simulated, shows it one period later). An invalid command (wrong length,
 non-finite, not CDR) is counted and replaced by zero torque. With `wait_for_controller` the
 loop starts only once a controller subscribes and publishes commands (the study's real-time
 trials use it, so no sample of a trial is lost to discovery, which took up to 2 s here).
@@ -109,7 +111,9 @@ class PlantNode(Node):
         options = parameter_values(self, NODE_DEFAULTS)
         self.lockstep = bool(options["lockstep"])
         self.duration = check_real("duration", options["duration"], low=0.0)
-        self.command_timeout = check_real("command_timeout", options["command_timeout"], low=0.0, low_open=True)
+        # Above one period: a command is held for a period, so a shorter timeout would never apply one.
+        self.command_timeout = check_real("command_timeout", options["command_timeout"], low=self.config.sample_period,
+                                          low_open=True, high=10.0)
         self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
         self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0)
         self.clock_period_ns = int(round(1e9 * check_real("clock_period", options["clock_period"], low=0.0)))
@@ -283,7 +287,11 @@ class PlantNode(Node):
         if self.step_count and self._command_received_ns is not None:
             if self._command_received_ns <= self._state_published_ns:
                 self.counters["missed_slot"] += 1
-        if self._command_received_ns is None or (now - self._command_received_ns) * 1e-9 > self.command_timeout:
+        # The command is held for the coming period: drop it if it would be older than the
+        # timeout before that period ends, so zero torque starts at most command_timeout after
+        # the last command arrived (not up to a period later).
+        if (self._command_received_ns is None
+                or now - self._command_received_ns + self._period_ns > self.command_timeout * 1e9):
             if self._command_received_ns is not None and self._pwm[0] != 0.0:
                 self.counters["command_timeouts"] += 1
                 self.get_logger().warning("no command within command_timeout: zero torque")

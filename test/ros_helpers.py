@@ -181,6 +181,20 @@ class Probe:
     def publisher(self, message_type, topic: str, qos=None):
         return self.node.create_publisher(message_type, topic, qos or reliable())
 
+    def set_parameters(self, node_name: str, timeout: float = 10.0, **values) -> list:
+        """Set parameters of `node_name` as `ros2 param set` does; the SetParametersResult of each."""
+        import rclpy.parameter
+        from rclpy.parameter_client import AsyncParameterClient
+
+        client = getattr(self, "_parameter_clients", {}).get(node_name)
+        if client is None:
+            client = AsyncParameterClient(self.node, node_name)
+            self.__dict__.setdefault("_parameter_clients", {})[node_name] = client
+        assert client.wait_for_services(timeout_sec=timeout), f"no parameter services of {node_name}"
+        future = client.set_parameters([rclpy.parameter.Parameter(k, value=v) for k, v in values.items()])
+        wait_until(future.done, timeout, f"the answer to setting {values} on {node_name}")
+        return list(future.result().results)
+
 
 def reliable(depth: int = 100):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy

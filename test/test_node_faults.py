@@ -178,6 +178,13 @@ INVALID_STATES = [
     ("non_finite", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, math.nan, 0.0, 0.0, 0.0]),
     ("non_finite", QARM_JOINTS, [0.0, math.inf, 0.0, 0.0, 0.0], [0.0] * 5),
     ("non_finite", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, -math.inf, 0.0, 0.0, 0.0]),
+    # Finite but no joint's: beyond max_position (3.5 rad) or max_velocity (20 rad/s). One such
+    # value used to overflow s and leave the weights NaN, and every later command with them.
+    ("out_of_range", QARM_JOINTS, [0.0, 1e307, 0.0, 0.0, 0.0], [0.0] * 5),
+    ("out_of_range", QARM_JOINTS, [0.0, -1.7976931348623157e308, 0.0, 0.0, 0.0], [0.0] * 5),
+    ("out_of_range", QARM_JOINTS, [0.0, 3.6, 0.0, 0.0, 0.0], [0.0] * 5),
+    ("out_of_range", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, 1e308, 0.0, 0.0, 0.0]),
+    ("out_of_range", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, -25.0, 0.0, 0.0, 0.0]),
 ]
 
 
@@ -700,6 +707,7 @@ def test_refused_references_keep_the_previous_one(bench_factory):
         ("non_finite", setpoint([JOINT], [math.nan], [0.0], [0.0])),
         ("length_mismatch", setpoint([JOINT, "arm_joint"], [0.5], [0.0], [0.0])),
         ("missing_joint", setpoint(["arm_joint", "wrist_joint"], [0.5, 0.5], [0.0, 0.0], [0.0, 0.0])),
+        ("out_of_range", setpoint([JOINT], [1e308], [0.0], [0.0])),
     ]
     for reason, message in refused:
         published = time.monotonic()
@@ -769,3 +777,155 @@ def test_a_reference_arriving_after_joint_states_stopped_commands_nothing_from_t
     resumed, _, _ = stream_states(bench, 0.3)
     time.sleep(0.05)
     assert any(not is_zero(m) for t, m in bench.commands.since(resumed)), "control must resume with fresh data"
+
+
+# -- a stalled controller, and fuzzing over DDS ----------------------------------------------------------
+
+def test_after_a_stall_no_command_is_computed_from_a_stale_state(bench_factory):
+    """The controller process is stopped (SIGSTOP) for 0.4 s while the driver keeps publishing at
+    500 Hz. Once it runs again, every command it computes answers a JointState younger than the
+    state timeout (10 ms, plus the time controller_state takes to reach the probe): the backlog is
+    dropped or answered with PWM 0, never with a command computed from a 0.4 s old measurement."""
+    import threading
+
+    bench = bench_factory(19)  # default state_timeout: 5 periods = 10 ms
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    published: dict[float, float] = {}  # JointState stamp [s] -> monotonic time it was published [s]
+    stop = threading.Event()
+
+    def driver():
+        deadline = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if now < deadline:
+                time.sleep(deadline - now)
+                continue
+            message = bench.state(positions=[0.0] * 5)
+            published[round(message.header.stamp.sec + message.header.stamp.nanosec * 1e-9, 6)] = time.monotonic()
+            bench.state_pub.publish(message)
+            deadline = max(deadline + 0.002, now)
+
+    thread = threading.Thread(target=driver, daemon=True)
+    thread.start()
+    try:
+        wait_until(lambda: len(bench.states) > 200, 10.0, "controller_state of the first steps", bench.details)
+        bench.controller.signal(signal.SIGSTOP)
+        time.sleep(0.4)
+        resumed = time.monotonic()
+        bench.controller.signal(signal.SIGCONT)
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        thread.join(5.0)
+    after = [(t, round(state_fields(m)["stamp"], 6)) for t, m in bench.states.since(resumed)]
+    ages = [t - published[stamp] for t, stamp in after if stamp in published]
+    assert len(ages) > 50, f"only {len(ages)} steps after the stall\n{bench.details()}"
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") > 0, timeout=3.0,
+                             what="diagnostics after the stall", since=resumed + 0.5, details=bench.details)
+    print(f"after a 0.4 s stall: {len(ages)} steps, age of their JointStates max {max(ages) * 1e3:.1f} ms, median "
+          f"{statistics.median(ages) * 1e3:.2f} ms; stale refused {counter(status, 'rejected_state_stale')}")
+    assert max(ages) < 0.05, f"a command computed from a JointState {max(ages) * 1e3:.0f} ms old"
+    every = [v for m in bench.commands.messages() for v in values(m)]
+    assert all_finite(every)
+    bench.stop_with_sigint()
+
+
+def _fuzzed_joint_state(bench: ControllerBench, rng: np.random.Generator):
+    """A JointState or raw payload drawn to break the controller: extreme and random-bit floats,
+    wrong lengths, other names, stamps that jump, and bit flips in a valid serialization."""
+    from rclpy.serialization import serialize_message
+
+    extremes = np.array([0.0, -0.0, 5e-324, 1e-310, 1e300, -1e300, 1e307, -1e308, 1.7976931348623157e308,
+                         math.inf, -math.inf, math.nan, 0.19, 3.4999, 3.5001, 19.99, 20.01])
+    kind = rng.integers(6)
+
+    def floats(count):
+        drawn = rng.choice(extremes, count)
+        random_bits = rng.integers(0, 2**63, count, dtype=np.int64).view(np.float64) * rng.choice([-1.0, 1.0], count)
+        return np.where(rng.random(count) < 0.5, drawn, random_bits).tolist()
+
+    if kind == 0:  # random values in every joint
+        return bench.state(QARM_JOINTS, floats(5), floats(5))
+    if kind == 1:  # plausible values with one extreme one
+        positions, velocities = [0.0, 0.19, 0.0, 0.0, 0.0], [0.0] * 5
+        (positions if rng.random() < 0.5 else velocities)[rng.integers(5)] = floats(1)[0]
+        return bench.state(QARM_JOINTS, positions, velocities)
+    if kind == 2:  # wrong lengths, empty arrays, duplicated or missing names
+        names = list(rng.choice(QARM_JOINTS + [JOINT, "other"], rng.integers(0, 7)))
+        return bench.state(names, floats(int(rng.integers(0, 7))), floats(int(rng.choice([0, len(names), 3]))))
+    if kind == 3:  # stamps that jump or go back
+        bench._stamp_ns += int(rng.choice([-10**10, -1, 0, 2 * 10**9, 10**12]))
+        return bench.state()
+    payload = bytearray(serialize_message(bench.state()))
+    if kind == 4:  # bit flips anywhere in a valid payload
+        for _ in range(int(rng.integers(1, 4))):
+            payload[int(rng.integers(len(payload)))] ^= 1 << int(rng.integers(8))
+        return bytes(payload)
+    return bytes(payload[:int(rng.integers(len(payload)))])  # cut short
+
+
+def _fuzzed_reference(rng: np.random.Generator):
+    values = [0.2, 0.35, -3.6, 1e308, math.nan, math.inf, 5e-324, 2.0]
+    count = int(rng.integers(1, 4))
+    return setpoint([JOINT] if rng.random() < 0.8 else ["arm_joint"], [float(rng.choice(values))] * 1,
+                    [float(rng.choice(values + [0.0] * 5))], [float(rng.choice(values + [0.0] * 5))]) \
+        if count == 1 else setpoint([JOINT], [float(rng.choice(values))], [0.0, 1.0], [])
+
+
+def test_fuzzed_joint_states_references_and_limit_changes_never_put_a_bad_command_on_the_wire(bench_factory):
+    """Seeded fuzz over DDS: JointStates drawn to break the controller (see _fuzzed_joint_state),
+    bad references, a pwm_limit lowered from 0.8 to 0.5 and an attempt to raise it again. Every
+    command is finite and within the limit in force (0.8 set at start-up, 0.5 once lowered), and
+    afterwards valid inputs are controlled again. RBF_DDS_FUZZ_MESSAGES sets the count (the
+    closing note's figure was taken with 10,000)."""
+    import os
+
+    count = int(os.environ.get("RBF_DDS_FUZZ_MESSAGES", "2000"))
+    rng = np.random.default_rng(8)
+    bench = bench_factory(20, ["pwm_limit:=0.8"])
+    bench.connect()
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    deadline = time.monotonic() + 10.0
+    while not len(bench.states):  # until the reference is in and a step ran
+        assert time.monotonic() < deadline, f"no control step\n{bench.details()}"
+        bench.state_pub.publish(bench.state())
+        time.sleep(0.02)
+    lowered_at = None
+    for index in range(count):
+        if index == count // 2:
+            (lowered,) = bench.probe.set_parameters("controller", pwm_limit=0.5)
+            assert lowered.successful, lowered.reason
+            lowered_at = time.monotonic()
+            (raised,) = bench.probe.set_parameters("controller", pwm_limit=1.0)
+            assert not raised.successful and "may only be lowered" in raised.reason, raised.reason
+        if rng.random() < 0.02:
+            bench.publish_reference(_fuzzed_reference(rng))
+        bench.state_pub.publish(_fuzzed_joint_state(bench, rng))
+        time.sleep(0.0005)
+    # Valid inputs again: the setpoint, and JointStates of a joint at rest near it.
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
+    time.sleep(0.2)
+    recovered = time.monotonic()
+    for _ in range(100):
+        bench.state_pub.publish(bench.state())
+        time.sleep(0.002)
+    time.sleep(0.2)
+    assert bench.controller.alive(), bench.details()
+    commands = list(bench.commands.items)
+    every = [v for _, m in commands for v in values(m)]
+    print(f"DDS fuzz: {count} JointStates sent, {len(commands)} commands received; largest |PWM| "
+          f"{max(map(abs, every)):.3f}; after the lowering {max((abs(v) for t, m in commands if t > lowered_at + 0.05 for v in values(m)), default=0):.3f}")
+    assert all_finite(every), "a non-finite command went on the wire"
+    assert all(abs(v) <= 0.8 for v in every), f"a command beyond the start-up limit 0.8: {max(map(abs, every))}"
+    late = [abs(v) for t, m in commands if t > lowered_at + 0.05 for v in values(m)]
+    assert late and max(late) <= 0.5, f"a command beyond the lowered limit 0.5: {max(late)}"
+    controlled = [values(m)[0] for t, m in commands if t > recovered and values(m) != [0.0]]
+    assert len(controlled) >= 50, f"only {len(controlled)} controlled commands once the inputs were valid again"
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") > 0, timeout=3.0,
+                             what="diagnostics after the fuzz", since=recovered + 0.3, details=bench.details)
+    rejected = {k: v for k, v in key_values(status).items() if k.startswith("rejected")}
+    print(f"DDS fuzz diagnostics: level {status.level!r} {status.message!r}; steps {counter(status, 'steps')}, "
+          f"{rejected}; weight_norm {key_values(status)['weight_norm']}")
+    assert math.isfinite(float(key_values(status)["weight_norm"])) and float(key_values(status)["weight_norm"]) <= 100
+    bench.stop_with_sigint()

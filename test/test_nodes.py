@@ -70,7 +70,7 @@ def _start_refusal(executable, *arguments, domain_id=33):
 
 @pytest.mark.parametrize("arguments, message", [
     (["-p", "kernel:=cauchy"], "kernel = 'cauchy' is not valid; allowed: gaussian, laplacian, imq, none"),
-    (["-p", "lambda:=-30.0"], "lambda = -30 is out of range; allowed: > 0"),
+    (["-p", "lambda:=-30.0"], "lambda = -30 is out of range; allowed: (0, 10000]"),
     (["-p", "pwm_limit:=1.5"], "pwm_limit = 1.5 is out of range; allowed: (0, 1]"),
     (["-p", "neurons:=1"], "neurons = 1 is out of range; allowed: integers [2, 1000]"),
     (["-p", "trigger:=sometimes"], "trigger = 'sometimes' is not valid"),
@@ -150,6 +150,7 @@ def running_controller():
     from rbf_controller.state_layout import STATE_FIELDS as FIELDS
 
     driver = Driver()
+    driver.states = states
     try:
         assert client.wait_for_services(timeout_sec=20.0)
         assert driver.spin_until(lambda: state_pub.get_subscription_count() > 0 and
@@ -181,6 +182,26 @@ def test_a_bad_change_at_run_time_is_refused_and_changes_nothing(running_control
     assert after["weight_norm"] > before["weight_norm"] > 0  # still adapting, with the old kernel
 
 
+def test_safety_limits_may_only_be_lowered_while_running(running_controller):
+    driver = running_controller
+    assert abs(driver.step(position=-1.0)["pwm"]) == 1.0  # a large error saturates at the start-up limit
+    (result,) = driver.set(pwm_limit=0.3)
+    assert result.successful, result.reason
+    assert abs(driver.step(position=-1.0)["pwm"]) == 0.3
+    for change in ({"pwm_limit": 0.6}, {"pwm_limit": 1.0}, {"max_position": 4.0}, {"max_velocity": 50.0}):
+        (result,) = driver.set(**change)
+        assert not result.successful and "may only be lowered while running" in result.reason, (change, result.reason)
+    assert driver.get("pwm_limit") == 0.3
+    assert abs(driver.step(position=-1.0)["pwm"]) == 0.3
+    # A bound lowered below the active reference (0.2 rad) drops it: no more control steps.
+    (result,) = driver.set(max_position=0.1)
+    assert result.successful, result.reason
+    count = len(driver.states)
+    driver.send_state(position=0.0)
+    driver.spin_until(lambda: False, 0.3)
+    assert len(driver.states) == count, "a step ran with a reference outside the lowered max_position"
+
+
 def test_a_kernel_change_takes_effect_at_the_next_step_and_resets_the_weights(running_controller):
     driver = running_controller
     learned = [driver.step() for _ in range(50)][-1]
@@ -208,10 +229,16 @@ def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(
     # and the last, even if a stalled machine made the plant skip samples in between.
     span = recorded["stamp"][-1] - recorded["stamp"][0]
     assert span == pytest.approx(study.duration, abs=0.01)
-    # Every sample was answered, or counted by the plant as lost to a late wake-up.
+    # Every sample was answered, or counted by the plant as lost to a late wake-up, or by the
+    # controller as refused (e.g. stale after a stall of the machine) or skipped (a newer one
+    # was already waiting).
     plant_log = (tmp_path / "logs" / f"{trial.name}.plant.log").read_text()
     lost = int(re.search(r"(\d+) lost to late wake-ups", plant_log).group(1))
-    assert len(recorded) + lost == study.samples + 1, plant_log
+    summary = re.search(r"summary: (.*)", (tmp_path / "logs" / f"{trial.name}.controller.log").read_text()).group(1)
+    counts = {key: int(value) for key, value in (item.rsplit(" ", 1) for item in summary.split(", ") if item)}
+    unanswered = counts.get("skipped_states", 0) + sum(v for k, v in counts.items() if k.startswith("rejected_state"))
+    assert counts["steps"] == len(recorded), summary
+    assert len(recorded) + lost + unanswered == study.samples + 1, (summary, plant_log)
     # Until the first lost sample the run is the offline one, up to commands that came a sample
     # late: wall-clock timing moves the numbers a little, not the behaviour. (After a stall the
     # joint has moved on without control, as a real one would, and the runs part.)
