@@ -247,3 +247,31 @@ def checked_reference(joint_names: Sequence[str], selector: JointSelector, times
     if (np.diff(times) < 0).any():
         raise InputRejected("unordered", "reference times_from_start decrease")
     return (times, *columns)
+
+
+class ArrivalDelay:
+    """How much later than usual a message is taken [s]: its transit time (taken − sent) minus the
+    smallest transit time seen over the last `window_s`.
+
+    The two times come from two clocks (the sender's, stamped by its middleware, and this
+    process's): an offset between them, even of seconds (another machine), cancels out, as long as
+    it drifts slowly compared with the window. What remains is time spent queued: a message that
+    waited behind a stall of this process (stopped, starved of CPU) is as late as the stall. Should
+    the sender's clock step back by X, every message looks X late until the window has passed and
+    the new minimum is learnt. The minimum over the window is kept as the minima of two
+    half-window blocks, so each message costs a few comparisons.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self._half_window_ns = int(window_s * 1e9) // 2
+        self._block_start_ns: int | None = None
+        self._block_min = self._previous_min = float("inf")
+
+    def lateness(self, sent_ns: int, taken_ns: int) -> float:
+        """Seconds this message is later than the quickest of the window (0 for the quickest)."""
+        transit = taken_ns - sent_ns
+        if self._block_start_ns is None or taken_ns - self._block_start_ns >= self._half_window_ns:
+            self._previous_min, self._block_min, self._block_start_ns = self._block_min, transit, taken_ns
+        elif transit < self._block_min:
+            self._block_min = transit
+        return (transit - min(self._block_min, self._previous_min)) * 1e-9
