@@ -155,3 +155,25 @@ def test_a_velocity_array_of_another_length_is_still_refused():
     with pytest.raises(InputRejected) as refused:
         selector.state(["base_joint", "shoulder_joint"], [0.1, 0.2], [0.0])
     assert refused.value.reason == "length_mismatch"
+
+
+def test_arrival_lateness_ignores_a_clock_offset_sees_a_stall_and_forgets_a_clock_step():
+    from rbf_controller.core.inputs import ArrivalDelay
+
+    delay = ArrivalDelay(window_s=2.0)
+    offset = -3_600_000_000_000  # the sender's clock an hour behind: another machine
+    taken = 10**18
+    for k in range(1000):  # 2 s at 500 Hz, transit 300 µs ± 50 µs
+        taken += 2_000_000
+        lateness = delay.lateness(taken - 300_000 - (k % 3) * 50_000 + offset, taken)
+        assert 0.0 <= lateness <= 100e-6
+    # A stall of 0.4 s: the JointState taken now was sent 0.4 s ago.
+    taken += 400_000_000
+    assert delay.lateness(taken - 400_300_000 + offset, taken) == pytest.approx(0.4, abs=1e-4)
+    # The sender's clock steps back by 1 s: every message looks 1 s late until the window passed.
+    lates = []
+    for _ in range(1500):
+        taken += 2_000_000
+        lates.append(delay.lateness(taken - 300_000 + offset - 1_000_000_000, taken))
+    assert lates[0] == pytest.approx(1.0, abs=1e-3)
+    assert max(lates[-250:]) < 1e-3  # learnt within the 2 s window (3 s of messages)
