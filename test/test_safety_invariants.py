@@ -163,3 +163,67 @@ def test_tracking_recovers_after_a_burst_of_hostile_measurements(kernel):
     clean_rms = np.sqrt(np.mean(clean.error[late] ** 2))
     recovered_rms = np.sqrt(np.mean(errors[late] ** 2))
     assert recovered_rms < 1.5 * clean_rms + np.radians(0.01), (recovered_rms, clean_rms)
+
+
+# -- the node's input path, without ROS: decode, select and bound, then the core ---------------------
+
+@settings(max_examples=400, deadline=None)
+@given(payload=st.binary(max_size=400))
+def test_the_joint_state_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
+    from rbf_controller.joint_state_cdr import JointStateDecoder, MalformedJointState
+
+    try:
+        decoded = JointStateDecoder().decode(payload)
+    except MalformedJointState:
+        return
+    assert len(decoded.position) <= len(payload) and len(decoded.names) <= len(payload)
+
+
+@settings(max_examples=400, deadline=None)
+@given(payload=st.binary(max_size=400))
+def test_the_trajectory_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
+    from rbf_controller.trajectory_cdr import MalformedTrajectory, decode_trajectory
+
+    try:
+        decode_trajectory(payload)
+    except MalformedTrajectory:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(positions=st.lists(any_float, min_size=1, max_size=3), velocities=st.lists(any_float, max_size=3),
+       reference=st.tuples(any_float, any_float, any_float), follow=st.lists(st.floats(-0.3, 0.3), min_size=1,
+                                                                           max_size=5))
+def test_what_the_node_lets_through_is_in_bounds_and_controls_within_the_limit(positions, velocities, reference,
+                                                                                 follow):
+    """The node's path for one JointState and one setpoint: JointSelector (names, lengths, bounds),
+    checked_reference, then the core. Whatever passes is finite and in bounds, and the command of
+    any input is within the limit; valid states afterwards are controlled."""
+    from rbf_controller.core.inputs import InputBounds, InputRejected, JointSelector, checked_reference
+
+    config = ControllerConfig(pwm_limit=0.7)
+    core = build_controller([config])
+    bounds = InputBounds.of(config)
+    selector = JointSelector(config.joints, bounds)
+    names = ["shoulder_joint", "arm_joint", "wrist_joint"][:len(positions)]
+    weights = core.estimator.initial_weights()
+    try:
+        _, q_ref, qd_ref, qdd_ref = checked_reference(config.joints, JointSelector(config.joints, bounds), [0],
+                                                      [[reference[0]]], [[reference[1]]], [[reference[2]]])
+        q_ref, qd_ref, qdd_ref = q_ref[0], qd_ref[0], qdd_ref[0]
+    except InputRejected:
+        q_ref, qd_ref, qdd_ref = np.zeros(1), np.zeros(1), np.zeros(1)  # the previous reference is kept
+    assert (np.abs(q_ref) <= bounds.position).all() and (np.abs(qdd_ref) <= bounds.acceleration).all()
+    try:
+        q, q_dot = selector.state(names, positions, velocities)
+    except InputRejected:
+        q = q_dot = None
+    if q is not None:
+        assert (np.abs(q) <= bounds.position).all()
+        q_dot = np.zeros(1) if q_dot is None else q_dot
+        assert (np.abs(q_dot) <= bounds.velocity).all()
+        weights, out = core.step(weights, q, q_dot, q_ref, qd_ref, qdd_ref)
+        assert_invariant(core, weights, out, 0.7)
+    for position in follow:
+        weights, out = core.step(weights, np.array([position]), np.zeros(1), q_ref, qd_ref, qdd_ref)
+        assert_invariant(core, weights, out, 0.7)
