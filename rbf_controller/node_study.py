@@ -10,6 +10,11 @@ in real time.
 
 Trials run `parallel` at a time, each in its own ROS domain (`domain_base + index`), so they never
 see each other; every process gets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST.
+
+A trial fails (`TrialFailed`, one line naming the trial and the reason) when a process exits
+with a non-zero code or does not stop, and when its bag was not finished (no metadata.yaml): a
+recorder that could not write its bag exits non-zero and says why in its log, and that line is
+quoted. The first failure cancels the trials not started yet.
 """
 
 from __future__ import annotations
@@ -115,6 +120,37 @@ def _wait_for_line(log_path: Path, text: str, process: subprocess.Popen, timeout
         time.sleep(0.05)
 
 
+def recorder_failure_line(log_path: Path) -> str:
+    """Why a recorder failed, from its log: its first error line that says what it could not do
+    ("cannot write ...: [Errno 28] No space left on device; ..."), else its last ERROR or FATAL
+    line; without the logger's prefix, "" if there is none."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return ""
+    # "[ERROR] [1712345678.123] [recorder]: text" -> "text"
+    errors = [line.split("]: ", 1)[-1].strip() for line in lines if line.startswith(("[ERROR]", "[FATAL]"))]
+    return next((text for text in errors if text.startswith("cannot ")), errors[-1] if errors else "")
+
+
+def check_recorder(trial_name: str, exit_code: int | None, bag: Path, log_path: Path) -> None:
+    """Raise TrialFailed, in one line, unless the recorder stopped with code 0 and finished `bag`.
+
+    `exit_code` is what `stop` returned (None: it had to be killed). The reason quoted is the
+    recorder's own (`recorder_failure_line`), e.g. the write error that stopped it.
+    """
+    reason = recorder_failure_line(log_path)
+    because = f": {reason}" if reason else ""
+    if exit_code is None:
+        raise TrialFailed(f"trial {trial_name}: recorder did not stop within {STOP_TIMEOUT:g} s of SIGINT{because} "
+                          f"(see {log_path})")
+    if exit_code != 0:
+        raise TrialFailed(f"trial {trial_name}: recorder exited with code {exit_code}{because} (see {log_path})")
+    if not (bag / "metadata.yaml").is_file():
+        raise TrialFailed(f"trial {trial_name}: the recorder did not finish its bag ({bag} has no metadata.yaml)"
+                          f"{because} (see {log_path})")
+
+
 def stop(process: subprocess.Popen, timeout: float = STOP_TIMEOUT) -> int | None:
     """SIGINT `process` and wait for it; its exit code, or None if it had to be killed."""
     if process.poll() is None:
@@ -160,21 +196,29 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
                 # first samples (discovery can take longer than a short trial).
                 _wait_for_line(logs_dir / f"{trial.name}.recorder.log", "publisher(s) matched on /controller_state",
                                processes["recorder"], 60.0)
-        plant = processes["plant"]
-        try:
-            plant.wait(timeout)
-        except subprocess.TimeoutExpired:
-            raise TrialFailed(f"trial {trial.name}: the plant did not finish within {timeout:.0f} s "
-                              f"(see {logs_dir})") from None
+        plant, recorder = processes["plant"], processes["recorder"]
+        recorder_log = logs_dir / f"{trial.name}.recorder.log"
+        deadline = time.monotonic() + timeout
+        while plant.poll() is None:
+            if recorder.poll() is not None:
+                # A recorder stops by itself only when it cannot go on (a write error): the
+                # trial is lost, so it is not run to its end.
+                check_recorder(trial.name, recorder.returncode, bag, recorder_log)
+                raise TrialFailed(f"trial {trial.name}: recorder exited before the trial ended (see {recorder_log})")
+            if time.monotonic() > deadline:
+                raise TrialFailed(f"trial {trial.name}: the plant did not finish within {timeout:.0f} s "
+                                  f"(see {logs_dir})")
+            time.sleep(0.05)
         if plant.returncode != 0:
             raise TrialFailed(f"trial {trial.name}: plant exited with code {plant.returncode} (see {logs_dir})")
         wall = time.perf_counter() - started
-        for name in ("controller", "reference", "recorder"):
+        for name in ("controller", "reference"):
             code = stop(processes[name])
             if code is None:
                 raise TrialFailed(f"trial {trial.name}: {name} did not stop within {STOP_TIMEOUT:g} s of SIGINT")
             if code != 0:
                 raise TrialFailed(f"trial {trial.name}: {name} exited with code {code} (see {logs_dir})")
+        check_recorder(trial.name, stop(recorder), bag, recorder_log)
     finally:
         for process in processes.values():
             if process.poll() is None:
@@ -199,6 +243,14 @@ def run_trials(study: StudyConfig, out: Path, *, realtime: bool = False, paralle
             progress(result, sum(r is not None for r in results), len(trials))
 
     with ThreadPoolExecutor(parallel) as pool:
-        for future in [pool.submit(one, i) for i in range(len(trials))]:
-            future.result()
+        futures = [pool.submit(one, i) for i in range(len(trials))]
+        try:
+            for future in futures:
+                future.result()
+        except BaseException:
+            # One failed trial fails the study: the ones not started yet are not run (those
+            # running finish first, as leaving the pool waits for them).
+            for future in futures:
+                future.cancel()
+            raise
     return results

@@ -216,7 +216,8 @@ class Recorder(Node):
             r.type_name: import_message_type(r.type_name) for r in self._recordings if r.type_name
         }
         try:
-            self._bag = BagWriter(Path(output), compression=compression, flush_interval=flush_interval)
+            # Absolute, so every log line names the file wherever the node was started.
+            self._bag = BagWriter(Path(output).absolute(), compression=compression, flush_interval=flush_interval)
         except BagWriterError as error:
             raise StartupError(str(error)) from None
         self._stopped = False

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
@@ -31,9 +32,11 @@ from rbf_controller.bag_writer import (
     DEFINITION_SEPARATOR,
     LOSS_BOUND_METADATA,
     NO_MESSAGE_START_NS,
+    BagWriteFailed,
     BagWriter,
     BagWriterError,
     QosOffer,
+    check_flush_interval,
     message_definition,
     serialize_offered_qos_profiles,
 )
@@ -539,6 +542,7 @@ def test_nested_types_are_recorded_by_their_given_types(tmp_path, domain_id):
     (["topics:=[a]", "types:=[Float64]"], "is not a ROS interface type name"),
     (["topics:=[1abc]"], "'1abc' is not a valid topic name"),
     (["topics:=[joint_states]", "output:=taken"], "already exists and is not empty"),
+    (["topics:=[joint_states]", "flush_interval:=0.0"], "flush_interval = 0.0 must be a positive, finite"),
 ])
 def test_bad_parameters_are_refused_with_a_reason(tmp_path, domain_id, parameters, reason):
     (tmp_path / "taken").mkdir()
@@ -646,14 +650,18 @@ def test_parameters_cannot_change_while_recording(tmp_path, domain_id):
     from rclpy.parameter import Parameter
 
     with ros_context(domain_id) as context:
-        recorder = make_recorder(context, tmp_path / "fixed", ["joint_states"], ["sensor_msgs/msg/JointState"])
+        # A real parameter also takes an integer.
+        recorder = make_recorder(context, tmp_path / "fixed", ["joint_states"], ["sensor_msgs/msg/JointState"],
+                                 flush_interval=2)
         try:
+            assert recorder._bag.flush_interval == 2.0
             for name, value in [("compression", "zstd"), ("output", "elsewhere"), ("topics", ["other"]),
-                                ("types", ["std_msgs/msg/Float64"])]:
+                                ("types", ["std_msgs/msg/Float64"]), ("flush_interval", 0.5)]:
                 [result] = recorder.set_parameters([Parameter(name, value=value)])
                 assert not result.successful and "read-only" in result.reason, (name, result.reason)
             assert recorder.get_parameter("compression").value == "none"
             assert recorder.get_parameter("output").value == str(tmp_path / "fixed")
+            assert recorder.get_parameter("flush_interval").value == 2 and recorder._bag.flush_interval == 2.0
             described = recorder.describe_parameter("topics")
             assert described.read_only and "Topics to record" in described.description
             recorder.shutdown()
@@ -755,3 +763,229 @@ def test_with_sim_time_the_bag_carries_sim_time(tmp_path, domain_id):
     assert [r.publish_time for r in records] == [r.log_time for r in records]
     assert metadata["starting_time"]["nanoseconds_since_epoch"] == sim_start_ns
     assert metadata["duration"]["nanoseconds"] == 4_000_000
+
+
+# ---------------------------------------------------------------------------------------------
+# Faults: a disk that fills, a recorder that is killed
+
+
+@contextmanager
+def small_disk(mount_point: Path, size: str):
+    """A tmpfs of `size` (mount's syntax, e.g. 3m) at `mount_point`, unmounted after the block.
+
+    Not a skip when it cannot be mounted: the full-disk behaviour would go untested unseen.
+    """
+    mount_point.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.fail(f"cannot mount a {size} tmpfs at {mount_point} for the full-disk test (needs root or "
+                    f"CAP_SYS_ADMIN, as in CI): {mounted.stderr.strip() or mounted.returncode}")
+    try:
+        yield mount_point
+    finally:
+        if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)
+
+
+def records_of(mcap_path: Path) -> list:
+    """Every record of an MCAP file in order, read linearly (a killed file has no footer: the
+    records up to where it ends)."""
+    records = []
+    with open(mcap_path, "rb") as stream:
+        try:
+            for record in StreamReader(stream, skip_magic=False, validate_crcs=True).records:
+                records.append(record)
+        except EndOfFile:  # where an unfinished file stops (a CRC error is not caught here)
+            pass
+    return records
+
+
+def check_finished_as_far_as_it_got(folder: Path, kept: int) -> None:
+    """The bag of a failed recording: its file opens, CRCs hold, its summary (if any) and
+    metadata.yaml (if any) count the `kept` messages it holds."""
+    mcap_path = folder / f"{folder.name}_0.mcap"
+    with open(mcap_path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        in_file = sum(1 for _ in reader.iter_messages(log_time_order=False))
+    assert in_file == kept
+    if summary is not None:
+        assert summary.statistics.message_count == kept
+        assert sum(index.message_end_time >= index.message_start_time for index in summary.chunk_indexes) == \
+            len(summary.chunk_indexes) == summary.statistics.chunk_count
+    if (folder / "metadata.yaml").exists():
+        metadata, _ = read_bag(folder)
+        assert metadata["message_count"] == kept
+        assert sum(t["message_count"] for t in metadata["topics_with_message_count"]) == kept
+
+
+def test_check_flush_interval_takes_positive_finite_seconds():
+    assert check_flush_interval(2) == 2.0 and isinstance(check_flush_interval(2), float)
+    for bad in (0, 0.0, -1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="flush_interval"):
+            check_flush_interval(bad)
+
+
+def test_a_chunk_is_written_once_its_first_message_is_flush_interval_old(tmp_path):
+    """On a steady clock the test sets: nothing reaches the file while the chunk is young, all of
+    it once its first message is flush_interval old (at a write, or at flush_if_due), and the
+    unfinished file is readable up to there by a linear pass."""
+    now = [100.0]
+    bag = BagWriter(tmp_path / "aged", flush_interval=1.0, clock=lambda: now[0])
+    try:
+        channel = bag.add_topic("/joint_states", "sensor_msgs/msg/JointState", RELIABLE_VOLATILE)
+        size_at_open = bag.mcap_path.stat().st_size
+        for i, t in enumerate((100.0, 100.3, 100.6)):
+            now[0] = t
+            bag.write(channel, serialized(joint_state(i)), i, i)
+        now[0] = 100.8
+        assert not bag.flush_if_due() and bag.messages_in_file == 0
+        assert bag.mcap_path.stat().st_size == size_at_open
+        assert bag.flush_if_due(ahead=0.25)  # due before the caller's next look
+        assert bag.messages_in_file == 3 and bag.mcap_path.stat().st_size > size_at_open
+        now[0] = 102.0
+        bag.write(channel, serialized(joint_state(3)), 3, 3)  # starts a new chunk
+        now[0] = 103.0
+        bag.write(channel, serialized(joint_state(4)), 4, 4)  # that chunk is 1 s old: written now
+        assert bag.messages_in_file == 5
+        records = records_of(bag.mcap_path)
+        kinds = [type(r).__name__ for r in records]
+        assert kinds.count("MessageIndex") == 2 and "Footer" not in kinds  # one per chunk of one channel
+        [loss_bound] = [r for r in records if type(r).__name__ == "Metadata"]
+        assert (loss_bound.name, loss_bound.metadata) == (LOSS_BOUND_METADATA,
+                                                          {"flush_interval": "1.0", "chunk_size": str(1024 * 1024)})
+        assert kinds.index("Metadata") < kinds.index("Message")  # a killed file has it too
+        messages = [r for r in records if type(r).__name__ == "Message"]
+        assert [m.log_time for m in messages] == [0, 1, 2, 3, 4]
+    finally:
+        bag.close()
+    assert read_bag(tmp_path / "aged")[0]["message_count"] == 5
+
+
+@pytest.mark.parametrize("disk_size, reserve, endings", [
+    pytest.param("2m", 1024 * 1024, {"summary"}, id="reserve"),
+    # No disk held back: what the last page of the file has room for, nothing more.
+    pytest.param("64k", 0, {"summary", "bare", "none"}, id="no-reserve"),
+])
+def test_a_full_disk_fails_the_write_and_the_bag_keeps_what_its_file_holds(tmp_path, disk_size, reserve, endings):
+    with small_disk(tmp_path / "disk", disk_size) as disk:
+        bag = BagWriter(disk / "full", chunk_size=16 * 1024, reserve=reserve)
+        channel = bag.add_topic("/joint_pwm_cmd", "std_msgs/msg/Float64MultiArray", RELIABLE_VOLATILE)
+        from std_msgs.msg import Float64MultiArray
+
+        payload = serialized(Float64MultiArray(data=[float(i) for i in range(250)]))
+        written = 0
+        with pytest.raises(BagWriteFailed, match=r"cannot write .*full_0\.mcap: \[Errno 28\] No space left") as failed:
+            for written in range(100_000):
+                bag.write(channel, payload, written, written)
+        assert failed.value.os_error.errno == 28
+        kept = bag.messages_in_file
+        assert 0 < kept <= written
+        with pytest.raises(BagWriterError, match="takes no more messages"):
+            bag.write(channel, payload, 0, 0)
+        with pytest.raises(BagWriteFailed) as closing:
+            bag.close()
+        assert closing.value.kept == kept and closing.value.ending in endings
+        assert str(closing.value).startswith(str(failed.value))
+        if reserve:
+            assert closing.value.metadata_written  # the reserve made room for both
+        assert (disk / "full" / "metadata.yaml").exists() == closing.value.metadata_written
+        assert sorted(p.name for p in (disk / "full").iterdir()) == \
+            ["full_0.mcap"] + (["metadata.yaml"] if closing.value.metadata_written else [])
+        if closing.value.ending != "none":
+            check_finished_as_far_as_it_got(disk / "full", kept)
+
+
+def test_a_full_disk_stops_the_recorder_with_a_reason_and_a_nonzero_exit(tmp_path, domain_id):
+    """The recorder executable on a 3 MiB disk, sent 16 KiB messages until the disk fills: one
+    error line naming the file and ENOSPC, no traceback, exit code 3, and a bag that opens."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    from rbf_controller.recorder import WRITE_FAILED_EXIT_CODE
+
+    with small_disk(tmp_path / "disk", "3m") as disk, ros_context(domain_id) as context:
+        import rclpy
+
+        sender = rclpy.create_node("sender", context=context)
+        try:
+            publisher = sender.create_publisher(
+                Float64MultiArray, "joint_pwm_cmd",
+                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            command = recorder_command("topics:=[joint_pwm_cmd]", "types:=[std_msgs/msg/Float64MultiArray]",
+                                       f"output:={disk / 'bag'}")
+            with running(command, ros_env(domain_id), tmp_path) as recorder:
+                wait_for_subscriber(publisher)
+                message = Float64MultiArray(data=[float(i) for i in range(2000)])
+                sent, deadline = 0, time.monotonic() + PROCESS_TIMEOUT
+                while recorder.poll() is None:
+                    assert time.monotonic() < deadline, f"the recorder still runs after {sent} messages"
+                    message.data[0] = float(sent)
+                    publisher.publish(message)
+                    sent += 1
+                    time.sleep(0.001)
+                _out, log = recorder.communicate(timeout=PROCESS_TIMEOUT)
+        finally:
+            sender.destroy_node()
+        assert recorder.returncode == WRITE_FAILED_EXIT_CODE, log
+        assert "Traceback" not in log, log
+        reasons = [line for line in log.splitlines() if "No space left on device" in line]
+        assert len(reasons) == 1, log  # one line says why, once
+        mcap_path = disk / "bag" / "bag_0.mcap"
+        assert f"cannot write {mcap_path}: [Errno 28] No space left on device; stopped after " in reasons[0]
+        [finished] = [line for line in log.splitlines() if "is incomplete" in line]
+        kept = int(finished.split(": ", 2)[-1].split(" messages kept")[0].rsplit(" ", 1)[-1])
+        assert kept > 0 and "metadata.yaml written" in finished, log  # the reserve made room
+        check_finished_as_far_as_it_got(disk / "bag", kept)
+
+
+def test_a_killed_recorder_loses_at_most_flush_interval(tmp_path, domain_id):
+    """Controller states at 200 Hz (a chunk would take minutes to fill), the recorder killed with
+    SIGKILL mid-stream: bag_reader reads the unfinished bag, every message up to the newest is
+    there, and the newest was sent within flush_interval (plus scheduling margin) of the kill."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from rbf_controller.bag_reader import read_controller_state
+    from rbf_controller.controller_node import state_message
+    from rbf_controller.state_layout import STATE_FIELDS
+
+    flush_interval, margin, rate = 0.5, 0.3, 200.0
+    with ros_context(domain_id) as context:
+        import rclpy
+
+        sender = rclpy.create_node("sender", context=context)
+        try:
+            publisher = sender.create_publisher(
+                type(state_message(["shoulder_joint"], 1)), "controller_state",
+                QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            command = recorder_command("topics:=[controller_state]", "types:=[std_msgs/msg/Float64MultiArray]",
+                                       "output:=killed", f"flush_interval:={flush_interval}")
+            with running(command, ros_env(domain_id), tmp_path) as recorder:
+                wait_for_subscriber(publisher)
+                message = state_message(["shoulder_joint"], 1)
+                stamp, position = STATE_FIELDS.index("stamp"), STATE_FIELDS.index("position")
+                start = time.monotonic()
+                for i in itertools.count():
+                    due = start + i / rate
+                    if due > start + 2.3:  # 2.3 s: a few flushes, the kill between two of them
+                        break
+                    time.sleep(max(0.0, due - time.monotonic()))
+                    message.data[stamp] = time.monotonic()
+                    message.data[position] = float(i)
+                    publisher.publish(message)
+                killed_at = time.monotonic()
+                recorder.send_signal(signal.SIGKILL)
+                recorder.wait(PROCESS_TIMEOUT)
+        finally:
+            sender.destroy_node()
+    assert recorder.returncode == -signal.SIGKILL
+    bag = tmp_path / "killed"
+    assert not (bag / "metadata.yaml").exists()
+    series = read_controller_state(bag)
+    assert series.truncated_files == (bag / "killed_0.mcap",)
+    indices = series["position"]
+    assert list(indices) == list(range(len(indices)))  # nothing missing up to the newest
+    loss = killed_at - series["stamp"][-1]
+    assert loss <= flush_interval + margin, f"the newest message kept was sent {loss:.3f} s before the kill"
+    assert len(indices) >= rate * (2.3 - flush_interval - margin)

@@ -100,3 +100,86 @@ def test_the_installed_experiment_executable_runs(tmp_path):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "sine reference" in result.stdout and (tmp_path / "tables.md").is_file()
+
+
+# ---------------------------------------------------------------------------------------------
+# Through the nodes: a trial whose recorder failed is a failed trial, said in one line
+
+
+RECORDER_LOG = """[INFO] [1712345678.100000000] [recorder]: recording /controller_state into /tmp/x/bags/sine_imq
+[ERROR] [1712345679.200000000] [recorder]: cannot write /tmp/x/bags/sine_imq/sine_imq_0.mcap: [Errno 28] No space left on device; stopped after 812 messages, 800 of them in the file
+[ERROR] [1712345679.300000000] [recorder]: bag /tmp/x/bags/sine_imq is incomplete: 800 messages kept, the file ends without summary (no room for it), no metadata.yaml
+[INFO] [1712345679.400000000] [recorder]: stopping: 0.50 s CPU, peak resident memory 70 MiB
+"""
+
+
+def _trial_files(tmp_path, log_text: str, finished: bool):
+    bag = tmp_path / "bags" / "sine_imq"
+    bag.mkdir(parents=True)
+    (bag / "sine_imq_0.mcap").write_bytes(b"\x89MCAP0\r\n")
+    if finished:
+        (bag / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    log = tmp_path / "sine_imq.recorder.log"
+    log.write_text(log_text)
+    return bag, log
+
+
+def test_a_recorder_that_failed_fails_its_trial_with_the_recorder_s_reason(tmp_path):
+    from rbf_controller.node_study import TrialFailed, check_recorder
+
+    bag, log = _trial_files(tmp_path, RECORDER_LOG, finished=False)
+    with pytest.raises(TrialFailed) as failed:
+        check_recorder("sine_imq", 3, bag, log)
+    message = str(failed.value)
+    assert "\n" not in message
+    # The cause, not the consequence, is quoted.
+    assert message.startswith("trial sine_imq: recorder exited with code 3: cannot write "
+                              "/tmp/x/bags/sine_imq/sine_imq_0.mcap: [Errno 28] No space left on device; stopped")
+    assert message.endswith(f"(see {log})")
+    with pytest.raises(TrialFailed, match="recorder did not stop within"):
+        check_recorder("sine_imq", None, bag, log)
+
+
+def test_a_bag_without_metadata_fails_its_trial_even_after_a_clean_exit(tmp_path):
+    from rbf_controller.node_study import TrialFailed, check_recorder
+
+    bag, log = _trial_files(tmp_path, "[INFO] [1.0] [recorder]: recording\n", finished=False)
+    with pytest.raises(TrialFailed, match=r"^trial sine_imq: the recorder did not finish its bag \(.*sine_imq has no "
+                                          r"metadata.yaml\) \(see .*recorder.log\)$"):
+        check_recorder("sine_imq", 0, bag, log)
+
+
+def test_a_finished_bag_and_a_clean_exit_pass(tmp_path):
+    from rbf_controller.node_study import check_recorder
+
+    bag, log = _trial_files(tmp_path, "[INFO] [1.0] [recorder]: recorded 10 messages\n", finished=True)
+    check_recorder("sine_imq", 0, bag, log)
+
+
+def test_the_first_failed_trial_stops_the_study(tmp_path, short_study, monkeypatch):
+    from rbf_controller import node_study
+
+    started = []
+
+    def failing_trial(study, trial, out, domain_id, realtime=False):
+        started.append(trial.name)
+        raise node_study.TrialFailed(f"trial {trial.name}: recorder exited with code 3: disk full")
+
+    monkeypatch.setattr(node_study, "run_trial", failing_trial)
+    with pytest.raises(node_study.TrialFailed, match="recorder exited with code 3"):
+        node_study.run_trials(short_study, tmp_path, parallel=1)
+    assert 1 <= len(started) <= 2 < len(short_study.trials())  # the rest were cancelled
+
+
+def test_experiment_reports_a_failed_trial_in_one_line_and_exits_nonzero(tmp_path, capsys, monkeypatch):
+    from rbf_controller import experiment
+    from rbf_controller.node_study import TrialFailed
+
+    reason = "trial sine_imq: recorder exited with code 3: cannot write x_0.mcap: [Errno 28] No space left on device"
+
+    def failing_study(*_args, **_kwargs):
+        raise TrialFailed(reason)
+
+    monkeypatch.setattr(experiment, "run_nodes", failing_study)
+    assert main(["--duration", "2", "--quiet", "--out", str(tmp_path)]) == 1
+    assert capsys.readouterr().err == f"experiment: {reason}\n"
