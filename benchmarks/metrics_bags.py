@@ -2,9 +2,13 @@
 
     .venv/bin/python benchmarks/metrics_bags.py                          # synthetic study-sized bags
     .venv/bin/python benchmarks/metrics_bags.py --bags results/nodes/bags # the bags `experiment` wrote
+    .venv/bin/python benchmarks/metrics_bags.py --against HEAD~3          # reading speed: now vs a commit
 
 Prints, asserting nothing:
-- decoding speed of the bag reader (controller_state messages/s, in this process);
+- decoding speed of the bag reader (controller_state messages/s, in this process); with
+  --against REV also that of bag_reader.py as it was at git revision REV, on the same bags,
+  the two read in turn (best of --repeat rounds each, so that other load hits both alike), and
+  the ratio;
 - wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
   included); target: under 10 s;
 - peak resident memory of `metrics` on a one-hour bag (1.8 million controller_state messages);
@@ -17,6 +21,8 @@ serialised Float64MultiArray is used as a template and only its 12 doubles chang
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import math
 import os
 import subprocess
 import sys
@@ -84,6 +90,36 @@ def synthetic_bags(out: Path) -> list[Path]:
     return bags
 
 
+def reader_at_revision(revision: str):
+    """bag_reader.py as it was at git `revision`, imported as a module of this package (its
+    relative imports resolve against today's package)."""
+    source = subprocess.run(["git", "show", f"{revision}:rbf_controller/bag_reader.py"], cwd=REPO, check=True,
+                            capture_output=True, text=True).stdout
+    folder = Path(tempfile.mkdtemp())
+    path = folder / "bag_reader_before.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location("rbf_controller._bag_reader_before", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def compare_readers(bags: list[Path], revision: str, repeat: int) -> None:
+    """Print the reading speed of today's reader and of the one at `revision`, and their ratio."""
+    before = reader_at_revision(revision).read_controller_state
+    fields = ("stamp", "reference", "position", "pwm")
+    best = {"now": math.inf, revision: math.inf}
+    count = 0
+    for _ in range(repeat):
+        for name, read in (("now", read_controller_state), (revision, before)):
+            started = time.perf_counter()
+            count = sum(len(read(bag, fields=fields)) for bag in bags)
+            best[name] = min(best[name], time.perf_counter() - started)
+    print(f"reading speed, best of {repeat}: now {count / best['now']:,.0f} msg/s, at {revision} "
+          f"{count / best[revision]:,.0f} msg/s: now/before = {best[revision] / best['now']:.3f}")
+
+
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
     """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
     code = ("import resource, sys\nfrom rbf_controller.metrics_cli import main\n"
@@ -102,6 +138,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bags", type=Path, help="folder of study bags (default: write synthetic ones)")
     parser.add_argument("--hours", type=float, default=1.0, help="length of the long bag [h] (default 1)")
+    parser.add_argument("--against", metavar="REV", help="also time bag_reader.py of git revision REV")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds of the --against comparison (default 5)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -117,6 +155,8 @@ def main() -> None:
         seconds = time.perf_counter() - started
         print(f"bag reader: {count:,} controller_state messages in {seconds:.2f} s = {count / seconds:,.0f} msg/s "
               "(4 fields kept; mcap-ros2-support's decoder: ~39,000/s, rosbags: ~137,000/s here)")
+        if args.against:
+            compare_readers(bags, args.against, args.repeat)
 
         tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
         report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),

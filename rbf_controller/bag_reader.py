@@ -161,8 +161,23 @@ _LOOSE_BATCH = 8192
 _SPLIT_INDEX = re.compile(r"^(?P<stem>.*)_(?P<index>\d+)$")
 
 
+def printable(text: str) -> str:
+    """`text` with every character that is not printable escaped (\\n, \\x1b, \\u2028, ...).
+
+    Messages quote what files hold (topic names, layout labels, joint names): a label with a
+    newline would break the one-line promise, and an escape sequence could drive the terminal.
+    """
+    if text.isprintable():
+        return text
+    return "".join(character if character.isprintable() else repr(character)[1:-1] for character in text)
+
+
 class BagError(Exception):
-    """A bag that cannot be read as asked; the message is one line and names the bag."""
+    """A bag that cannot be read as asked; the message is one line and names the bag
+    (anything unprintable it quotes from the files is escaped, see `printable`)."""
+
+    def __init__(self, message: str, *args: object) -> None:
+        super().__init__(printable(str(message)), *args)
 
 
 class NothingReadable(BagError):
@@ -335,7 +350,12 @@ def _listed_files(info: Mapping, metadata_path: Path) -> list[str]:
         if not isinstance(relative, str):
             raise BagError(f"{metadata_path}: relative_file_paths[{index}] is {_yaml_type(relative)}, not a string")
         if not relative or "\0" in relative:
-            raise BagError(f"{metadata_path}: relative_file_paths[{index}] is {relative!r}, not a file name")
+            raise BagError(f"{metadata_path}: relative_file_paths[{index}] is {relative[:200]!r}, not a file name")
+    seen: set[str] = set()
+    for relative in relative_paths:
+        if relative in seen:  # it would be read again, in full, each time
+            raise BagError(f"{metadata_path}: relative_file_paths lists {relative[:200]!r} more than once")
+        seen.add(relative)
     return relative_paths
 
 
@@ -886,7 +906,6 @@ class _Scanner:
                                              f"{len(record) - after - 8}")
         compressed = record[after + 8 :]
         data = _decompress(compression, compressed, uncompressed_size, self.file)
-        self.chunks += 1
         record_head, u16 = _RECORD_HEAD.unpack_from, _U16.unpack_from
         # per wanted topic, the body offsets of its message records in this chunk
         found: dict[str, array] = {topic: array("q") for topic in self.sinks}
@@ -919,9 +938,12 @@ class _Scanner:
         if position != end:
             raise BagError(f"{self.file}: corrupt chunk: {end - position} bytes after its last record")
         self.scan.message_count += messages
-        if messages:
-            first_body = _first_message_body(data) if self.scan.first_log_time_ns is None else last_body
-            self._note_log_times(self._chunk_log_time(data, first_body), self._chunk_log_time(data, last_body))
+        if not messages:  # no writer makes these: counted with the records that hold no message
+            self._skip_record(_OP_CHUNK, where)
+            return
+        self.chunks += 1
+        first_body = _first_message_body(data) if self.scan.first_log_time_ns is None else last_body
+        self._note_log_times(self._chunk_log_time(data, first_body), self._chunk_log_time(data, last_body))
         raw = np.frombuffer(data, dtype=np.uint8)
         for topic, bodies in found.items():
             if bodies:
@@ -1816,6 +1838,7 @@ __all__ = [
     "decode_float64_multiarray",
     "decode_joint_trajectory",
     "load_metadata",
+    "printable",
     "read_controller_state",
     "read_raw_trial",
     "topics",

@@ -60,6 +60,7 @@ from .bag_reader import (
     ControllerStateSeries,
     NothingReadable,
     read_controller_state,
+    printable,
     read_raw_trial,
     topics,
 )
@@ -282,7 +283,7 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> ControllerStateSeries:
             series = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
                                     pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
             for note in series.notes:
-                print(f"metrics: note: {bag}: {note}", file=sys.stderr)
+                print(printable(f"metrics: note: {bag}: {note}"), file=sys.stderr)
             return series
         print(f"metrics: {bag}: no {state_topic}; scoring its {controller_topic} instead", file=sys.stderr)
     return read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
@@ -297,8 +298,8 @@ def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace
             raise BagError(f"{bag}: out of memory while reading it") from None
         for unclosed in series.unclosed_files.values():
             # A file not closed has no count of what its writer never wrote: never "lost 0 %".
-            print(f"metrics: warning: {unclosed.describe()}; {len(series)} samples of {series.topic} kept "
-                  f"from the bag", file=sys.stderr)
+            print(printable(f"metrics: warning: {unclosed.describe()}; {len(series)} samples of {series.topic} "
+                            f"kept from the bag"), file=sys.stderr)
         shape = args.shape
         if shape == "auto":
             shape = detect_shape(series["reference"])

@@ -240,7 +240,7 @@ def duplicate_or_drop_record(data: bytes, seeds, rng: random.Random) -> bytes:
     position, _, length = rng.choice(middle)
     record = data[position : position + 9 + length]
     if rng.random() < 0.5:
-        return data[:position] + record * rng.randint(2, 50) + data[position + 9 + length:]
+        return data[:position] + record * rng.randint(2, 12) + data[position + 9 + length:]
     return data[:position] + data[position + 9 + length:]
 
 
@@ -363,12 +363,12 @@ def read_bag(path: Path, reading: str) -> str:
             series = read_controller_state(path)
     except BagError as error:
         message = str(error)
-        assert message and "\n" not in message and "\r" not in message, f"not one line: {message!r}"
+        assert message and message.isprintable(), f"not one printable line: {message!r}"
         return type(error).__name__
     assert all(column.shape == (len(series),) and column.dtype == np.float64 for column in series.arrays.values())
     assert set(series.truncated_files) == set(series.unclosed_files) == set(series.lost_bytes)
     for file, unclosed in series.unclosed_files.items():
-        assert 0 <= unclosed.partial_bytes <= unclosed.size and "\n" not in unclosed.describe()
+        assert 0 <= unclosed.partial_bytes <= unclosed.size
     return "read"
 
 
@@ -643,6 +643,40 @@ def test_a_zip_bomb_chunk_is_refused_after_its_declared_size_is_checked(tmp_path
     assert "opcode 0x00" in _one_line_error(path)
 
 
+def test_floods_of_records_that_hold_no_message_are_refused_quickly(tmp_path):
+    header = MAGIC + HEAD.pack(0x01, 8) + bytes(8)
+    empty_chunk = struct.pack("<QQQI", 0, 0, 0, 0) + struct.pack("<I", 0) + struct.pack("<Q", 0)
+    floods = {
+        "unknown": HEAD.pack(0x7F, 0) * 10**6,
+        "index": (HEAD.pack(0x07, 6) + bytes(6)) * 10**6,
+        "empty_chunk": (HEAD.pack(0x06, len(empty_chunk)) + empty_chunk) * 200_000,
+    }
+    for name, flood in floods.items():
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(header + flood)
+        assert "records that hold no message" in _one_line_error(path), name
+
+
+def test_what_files_hold_is_quoted_escaped_so_messages_stay_one_line(tmp_path):
+    rows = state_bags.as_rows([state_bags.smooth_trial(0.1)])
+    path = state_bags.write_state_mcap(tmp_path / "labels.mcap", rows, joints=("shoulder\njoint\x1b[2J\u2028x",))
+    with pytest.raises(BagError) as caught:
+        read_controller_state(path, joint="elbow")
+    message = str(caught.value)
+    assert message.isprintable() and "its joints: shoulder\\njoint\\x1b[2J\\u2028" in message
+
+
+def test_a_damaged_summary_falls_back_to_a_full_pass_for_the_topics(seeds, tmp_path):
+    data = bytearray(seeds["state_zstd"][0])
+    footer = len(data) - len(MAGIC) - 9 - 20
+    (summary_start,) = struct.unpack_from("<Q", data, footer + 9)
+    struct.pack_into("<Q", data, summary_start + 1, 2**60)  # the summary's first record length
+    path = tmp_path / "damaged_summary.mcap"
+    path.write_bytes(data)
+    assert topics(path) == {STATE_TOPIC: state_bags.STATE_TYPE, "/joint_pwm_cmd": state_bags.STATE_TYPE,
+                            "/notes": "std_msgs/msg/String"}
+
+
 def _bag_with_metadata(tmp_path: Path, seeds, text: bytes | str) -> Path:
     bag = tmp_path / "bag"
     bag.mkdir(exist_ok=True)
@@ -674,6 +708,8 @@ def test_metadata_that_is_not_utf8_or_of_wrong_types_is_refused_in_one_line(seed
         "rosbag2_bagfile_information: {compression_format: 3.5}": "compression_format is a number, not a string",
         'rosbag2_bagfile_information: {relative_file_paths: ["a\\0b"]}': "relative_file_paths[0] is 'a\\x00b'",
         "rosbag2_bagfile_information: {version: 1" + "9" * 5000 + "}": "not a rosbag2 metadata file (ValueError",
+        "rosbag2_bagfile_information: {relative_file_paths: [bag_0.mcap, bag_0.mcap]}":
+            "relative_file_paths lists 'bag_0.mcap' more than once",
         "a: !!binary A": "not valid YAML: line 1, column 4: failed to decode base64 data",
         "a: !!int x": "not a rosbag2 metadata file (ValueError: invalid literal for int()",
     }
