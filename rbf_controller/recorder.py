@@ -70,8 +70,10 @@ DISCOVERY_PERIOD = 0.1  # [s] between looks at the graph for topics that have no
 DRAIN_TIME_LIMIT = 5.0  # [s] longest time spent taking queued messages at shutdown
 # [messages] most taken from one topic per executor callback, so other callbacks still run
 MAX_BATCH = 256
-# [s] longest period of the check for a chunk to finish by age; at most a tenth of flush_interval
+# [s] longest period of the check for a chunk to finish by age; at most a tenth of flush_interval,
+# at least MIN_FLUSH_CHECK_PERIOD (a shorter timer would keep a plain executor busy)
 FLUSH_CHECK_PERIOD = 0.05
+MIN_FLUSH_CHECK_PERIOD = 0.001
 WRITE_FAILED_EXIT_CODE = 3  # the bag could not be written: it holds less than was received
 
 
@@ -241,7 +243,7 @@ class Recorder(Node):
         self._match_timer = self.create_timer(DISCOVERY_PERIOD, self._report_matches, clock=self._steady_clock)
         # Ends a chunk by age when no message comes to do it; a chunk due before the next check
         # is ended now, so no message waits longer than flush_interval (plus a callback's delay).
-        self._flush_check_period = min(FLUSH_CHECK_PERIOD, flush_interval / 10)
+        self._flush_check_period = min(FLUSH_CHECK_PERIOD, max(MIN_FLUSH_CHECK_PERIOD, flush_interval / 10))
         self._flush_timer = self.create_timer(self._flush_check_period, self._flush_if_due,
                                               clock=self._steady_clock)
         self._discovery_timer = None
@@ -513,6 +515,9 @@ class Recorder(Node):
                         # Subscribed by its given type, never published: in the bag with 0
                         # messages, as rosbag2 lists every topic it subscribed to.
                         self._add_channel(recording, self.get_publishers_info_by_topic(recording.name))
+        except (OSError, BagWriterError) as error:
+            self._stop_on_write_error(error)  # and the bag is still finished, below
+        try:
             metadata = self._bag.close()
         except BagWriteFailed as failed:
             self._report_unfinished(failed)
