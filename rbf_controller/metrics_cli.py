@@ -59,8 +59,8 @@ from .bag_reader import (
     BagError,
     ControllerStateSeries,
     NothingReadable,
-    read_controller_state,
     printable,
+    read_controller_state,
     read_raw_trial,
     topics,
 )

@@ -800,6 +800,29 @@ def test_a_killed_bag_without_the_recorders_metadata_says_the_bound_is_unknown(t
         assert read_controller_state(killed).unclosed_files[killed].flush_interval_s is None
 
 
+def test_a_bag_of_our_bag_writer_copied_before_close_states_its_flush_interval(tmp_path):
+    """What a SIGKILL leaves of the recorder's bag: the file as BagWriter has written it so far."""
+    from rbf_controller.bag_writer import BagWriter
+
+    now = [0.0]  # [s] the writer's steady clock, driven here
+    rows = state_bags.as_rows([state_bags.smooth_trial(1.0)])
+    dims = state_bags.state_dims(("shoulder_joint",), state_bags.FIELDS)
+    writer = BagWriter(tmp_path / "recording", compression="zstd", flush_interval=0.25, clock=lambda: now[0])
+    channel = writer.add_topic(STATE_TOPIC, state_bags.STATE_TYPE, "")
+    for row in rows:
+        now[0] = row[0, 0]
+        log_time = int(round(row[0, 0] * 1e9))
+        writer.write(channel, state_bags.encode_float64_multiarray(dims, 0, row.ravel().tolist()), log_time, log_time)
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes(next((tmp_path / "recording").glob("*.mcap")).read_bytes())
+    writer.close()
+    series = read_controller_state(killed)
+    unclosed = series.unclosed_files[killed]
+    assert unclosed.flush_interval_s == 0.25 and 0 < len(series) < rows.shape[0]
+    assert rows[-1, 0, 0] - series.stamp[-1] <= 0.25 + 0.002  # what was lost: under a flush interval
+    assert "at most 0.25 s of messages before the end may be lost" in unclosed.describe()
+
+
 def test_the_loss_bound_record_name_is_the_writers():
     from rbf_controller import bag_writer
 
