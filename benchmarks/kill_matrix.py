@@ -107,6 +107,7 @@ stall (per-run max ages: 16 runs 3.7-12.6 ms, 4 runs 403.3, 404.5, 404.8, 405.3 
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import signal
@@ -424,6 +425,17 @@ def controller_stall(run: Run, args) -> dict[str, float]:
     if late:
         figures["  their age at reception [ms]"] = max(late) * 1e3
     commands = list(zip(run.probe.records["joint_pwm_cmd"], run.probe.sources["joint_pwm_cmd"]))
+    # The command of a row's step is published just before the row: the newest command sent at or
+    # before the row. A row can be published after a stall whose command left before it (SIGSTOP
+    # between the two publications): the row is late, the command was not.
+    command_sources = sorted(source for _, source in commands)
+    command_ages = []
+    for _, source, stamp in rows:
+        index = bisect.bisect_right(command_sources, source) - 1
+        if index >= 0:
+            command_ages.append(command_sources[index] * 1e-9 - stamp)
+    if command_ages:
+        figures["max age of a computed command at its publication [ms]"] = max(command_ages) * 1e3
     figures["cmds sent before STOP, received after CONT"] = float(
         sum(1 for (t, m), source in commands if source < t_stop and t > t_cont))
     if after:

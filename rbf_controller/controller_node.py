@@ -195,6 +195,9 @@ class ControllerNode(Node):
         self._latest_state: DecodedJointState | None = None
         self._latest_state_received_ns: int | None = None  # node clock; kept only for unstamped states on sim time
         self._latest_state_received_steady_ns = 0
+        # Steady-clock time the latest JointState stands for: its arrival less the time it waited
+        # in queues (its lateness); a computed command older than the timeout from it is not sent.
+        self._latest_state_origin_steady_ns = 0
         self._answered_stamp_ns: int | None = None
         self._stale = False
         self.counters = Counters()
@@ -395,6 +398,7 @@ class ControllerNode(Node):
                 self.counters["skipped_states"] = self.counters.get("skipped_states", 0) + sequence - self._last_sequence - 1
             self._last_sequence = sequence
         sent_ns = info.get("source_timestamp", 0)
+        lateness = 0.0
         if sent_ns and not self._sim_time:
             # A JointState that waited longer than the timeout (this process was stalled) is no
             # measurement of now: PWM 0 in its place, and it does not refresh the watchdog.
@@ -406,6 +410,7 @@ class ControllerNode(Node):
                 return
         self._latest_state = message
         self._latest_state_received_steady_ns = time.monotonic_ns()
+        self._latest_state_origin_steady_ns = self._latest_state_received_steady_ns - int(lateness * 1e9)
         if self._sim_time and not message.stamp_ns:
             self._latest_state_received_ns = self.get_clock().now().nanoseconds
         if self.options.trigger == "joint_states":
@@ -545,7 +550,15 @@ class ControllerNode(Node):
         if self._trajectory_start_ns is None:
             self._trajectory_start_ns = control_ns
         q_ref, qd_ref, qdd_ref = self._trajectory.at(control_ns - self._trajectory_start_ns)
-        self.weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
+        weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
+        if not self._sim_time and (time.monotonic_ns() - self._latest_state_origin_steady_ns
+                                   > self.state_timeout() * 1e9):
+            # The process stalled between taking the JointState and now (seen with SIGSTOP
+            # mid-step): the command would answer an old measurement. PWM 0, weights unmoved.
+            self._refuse(InputRejected("stale", "the step finished later than the state timeout after its "
+                                                "JointState"))
+            return
+        self.weights = weights
         self._last_command = self._command_payload.payload(*out.pwm)
         self._command_pub.publish(self._last_command)
         self.counters.bump("steps")

@@ -23,7 +23,10 @@ A command counts as on time when it arrived after the previous state was publish
 its 2 ms slot. A command that would be older than `command_timeout` before the coming period
 ends is replaced by zero torque, as a real driver stops a joint whose controller went silent:
 the torque is zero at most `command_timeout` after the last command arrived (the published
-effort, the torque of the period just simulated, shows it one period later). An invalid command (wrong length,
+effort, the torque of the period just simulated, shows it one period later). A command that
+arrives later than `command_timeout` after it was sent (the controller's process stalled while
+the command was on its way out; lateness as in `core.inputs.ArrivalDelay`) is ignored and
+counted as `stale_commands`, as if it had never come. An invalid command (wrong length,
 non-finite, not CDR) is counted and replaced by zero torque. With `wait_for_controller` the
 loop starts only once a controller subscribes and publishes commands (the study's real-time
 trials use it, so no sample of a trial is lost to discovery, which took up to 2 s here).
@@ -59,6 +62,7 @@ from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from rbf_controller.core.inputs import ArrivalDelay
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
@@ -139,7 +143,8 @@ class PlantNode(Node):
         self.max_steps = int(round(self.duration / self.config.sample_period)) if self.duration else None
         self.done = False
         self.counters = {"commands": 0, "invalid_commands": 0, "on_time": 0, "missed_slot": 0,
-                         "command_timeouts": 0, "resends": 0, "lost_samples": 0}
+                         "command_timeouts": 0, "resends": 0, "lost_samples": 0, "stale_commands": 0}
+        self._command_lateness = ArrivalDelay()
 
         self._pwm = np.zeros(1)
         self._command_received_ns: int | None = None
@@ -218,8 +223,15 @@ class PlantNode(Node):
         return (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from(
             payload, layout.data_start + 8 * self._command_index)[0]
 
-    def _on_command(self, payload: bytes) -> None:
+    def _on_command(self, payload: bytes, info: dict) -> None:
         self.counters["commands"] += 1
+        sent_ns = info.get("source_timestamp", 0)
+        if sent_ns and not self.lockstep and (self._command_lateness.lateness(sent_ns, time.time_ns())
+                                              > self.command_timeout):
+            # Sent before a stall of the controller's process, delivered after it: a command
+            # older than the timeout is no command (as if it had never come).
+            self.counters["stale_commands"] += 1
+            return
         value = self._command_value(payload)
         if not math.isfinite(value):
             self.counters["invalid_commands"] += 1
