@@ -38,70 +38,224 @@ process gone". It prints min / median / max of each figure per scenario (n: the 
 the figure) and the failures (a run where the awaited event never came, the loop never started,
 or the worker crashed); it asserts nothing.
 
-Figures of a run (2026-12-17; 2 cores shared with other jobs, load average 0.17 / 1.15 / 2.00
-before and 1.34 / 1.51 / 1.80 after; `--runs 20`, all scenarios, 677 s; recorded with the
-version just before results were printed ahead of the teardown, so the two worker segfaults
-below lost their run; now they would show as "worker crashed at teardown"):
+Figures of a run (2026-12-17, after the mid-step staleness check; 2 cores shared with other
+jobs, load average 1.54 before and 1.24 / 1.47 / 1.53 after; `--runs 20`, all scenarios, 588 s;
+no worker crashed):
 
-    plant-kill: 20 runs, 1 failed
+    plant-kill: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      last JointState -> PWM 0                            11.62    12.16    16.60   19  10 ms + transit
-      signal -> PWM 0                                     10.27    11.25    16.10   19  <= 10 ms + transit
-      PWM 0 in the settle window (count)                   0.00     0.00     0.00   19
-      non-zero commands after PWM 0 (count)                0.00     0.00     0.00   19
-      failure: run 10: worker exited with -11 without a result
+      last JointState -> PWM 0                            11.42    11.87    12.55   20  10 ms + transit
+      signal -> PWM 0                                      9.79    10.95    15.38   20  <= 10 ms + transit
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      non-zero commands after PWM 0 (count)                0.00     0.00     0.00   20
+      plant-stop run 1/20: last JointState -> PWM 0 11.96, signal -> PWM 0 11.68
+      plant-stop run 2/20: last JointState -> PWM 0 11.20, signal -> PWM 0 10.73
+      plant-stop run 3/20: last JointState -> PWM 0 12.32, signal -> PWM 0 11.21
+      plant-stop run 4/20: last JointState -> PWM 0 11.95, signal -> PWM 0 10.48
+      plant-stop run 5/20: last JointState -> PWM 0 11.96, signal -> PWM 0 11.35
+      plant-stop run 6/20: last JointState -> PWM 0 11.59, signal -> PWM 0 10.89
+      plant-stop run 7/20: last JointState -> PWM 0 11.47, signal -> PWM 0 10.01
+      plant-stop run 8/20: last JointState -> PWM 0 11.79, signal -> PWM 0 10.15
+      plant-stop run 9/20: last JointState -> PWM 0 12.00, signal -> PWM 0 10.19
+      plant-stop run 10/20: last JointState -> PWM 0 11.40, signal -> PWM 0 10.85
+      plant-stop run 11/20: last JointState -> PWM 0 11.52, signal -> PWM 0 11.33
+      plant-stop run 12/20: last JointState -> PWM 0 11.88, signal -> PWM 0 10.50
+      plant-stop run 13/20: last JointState -> PWM 0 11.35, signal -> PWM 0 10.32
+      plant-stop run 14/20: last JointState -> PWM 0 11.77, signal -> PWM 0 10.00
+      plant-stop run 15/20: last JointState -> PWM 0 11.60, signal -> PWM 0 10.34
+      plant-stop run 16/20: last JointState -> PWM 0 11.49, signal -> PWM 0 10.42
+      plant-stop run 17/20: last JointState -> PWM 0 11.54, signal -> PWM 0 10.72
+      plant-stop run 18/20: last JointState -> PWM 0 11.37, signal -> PWM 0 10.28
+      plant-stop run 19/20: last JointState -> PWM 0 11.59, signal -> PWM 0 10.98
+      plant-stop run 20/20: last JointState -> PWM 0 11.98, signal -> PWM 0 11.11
 
     plant-stop: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      last JointState -> PWM 0                            11.79    12.15    14.03   20  10 ms + transit
-      signal -> PWM 0                                     10.47    11.05    13.60   20  <= 10 ms + transit
+      last JointState -> PWM 0                            11.20    11.59    12.32   20  10 ms + transit
+      signal -> PWM 0                                     10.00    10.61    11.68   20  <= 10 ms + transit
       PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
       non-zero commands after PWM 0 (count)                0.00     0.00     0.00   20
-      PWM 0 during the freeze (count)                    116.00   117.00   118.00   20
-      SIGCONT -> non-zero command                          2.19     5.46     9.95   20
-      first JointState after SIGCONT -> non-zero cmd       0.07     1.55     6.44   19
+      PWM 0 during the freeze (count)                    117.00   117.00   118.00   20
+      SIGCONT -> non-zero command                          2.60     5.05     6.83   20
+      first JointState after SIGCONT -> non-zero cmd       0.02     0.84     2.42   20
+      controller-kill run 1/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 24.61
+      controller-kill run 2/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 24.81
+      controller-kill run 3/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.76
+      controller-kill run 4/20: PWM 0 in the settle window (count) 5.00, last non-zero cmd -> effort 0 21.10
+      controller-kill run 5/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 21.18
+      controller-kill run 6/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.72
+      controller-kill run 7/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.10
+      controller-kill run 8/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.76
+      controller-kill run 9/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 21.04
+      controller-kill run 10/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.45
+      controller-kill run 11/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 21.18
+      controller-kill run 12/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.84
+      controller-kill run 13/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.96
+      controller-kill run 14/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.99
+      controller-kill run 15/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 21.00
+      controller-kill run 16/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.62
+      controller-kill run 17/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.86
+      controller-kill run 18/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.83
+      controller-kill run 19/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.27
+      controller-kill run 20/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 20.48
 
-    controller-kill: 20 runs, 1 failed
+    controller-kill: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      PWM 0 in the settle window (count)                   0.00     0.00     0.00   19
-      last non-zero cmd -> effort 0                       20.33    21.01    24.78   19  <= 20 + 2 ms + transit
-      signal -> effort 0                                  11.59    20.04    24.66   19
-      signal -> process gone                              11.32    13.64    42.21   19
-      failure: run 0: the plant's effort never went to 0 (and stayed there)
+      PWM 0 in the settle window (count)                   0.00     0.00     5.00   20
+      last non-zero cmd -> effort 0                       20.10    20.85    24.81   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                  17.39    20.27    24.64   20
+      signal -> process gone                               8.26    11.78    33.40   20
+      controller-int run 1/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.36
+      controller-int run 2/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.43
+      controller-int run 3/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.00
+      controller-int run 4/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.71
+      controller-int run 5/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.67
+      controller-int run 6/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.01
+      controller-int run 7/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.04
+      controller-int run 8/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.64
+      controller-int run 9/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.49
+      controller-int run 10/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.55
+      controller-int run 11/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.69
+      controller-int run 12/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.56
+      controller-int run 13/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.56
+      controller-int run 14/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.23
+      controller-int run 15/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.44
+      controller-int run 16/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.22
+      controller-int run 17/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.18
+      controller-int run 18/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.49
+      controller-int run 19/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.20
+      controller-int run 20/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.45
 
     controller-int: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      PWM 0 in the settle window (count)                   0.00     0.00    12.00   20
-      last non-zero cmd -> effort 0                        0.47     1.94     5.72   20  <= 20 + 2 ms + transit
-      signal -> effort 0                                   0.94     3.19     8.98   20
-      signal -> process gone                             146.44   652.97   684.81   20
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      last non-zero cmd -> effort 0                        1.00     1.49     3.56   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                   1.10     2.44     4.20   20
+      signal -> process gone                             137.50   641.46   653.24   20
+      controller-term run 1/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.66
+      controller-term run 2/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.50
+      controller-term run 3/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 4.47
+      controller-term run 4/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.17
+      controller-term run 5/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.09
+      controller-term run 6/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.50
+      controller-term run 7/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.46
+      controller-term run 8/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.35
+      controller-term run 9/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.63
+      controller-term run 10/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.88
+      controller-term run 11/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.63
+      controller-term run 12/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.64
+      controller-term run 13/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.42
+      controller-term run 14/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.04
+      controller-term run 15/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 3.37
+      controller-term run 16/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.46
+      controller-term run 17/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 0.86
+      controller-term run 18/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 2.33
+      controller-term run 19/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 1.22
+      controller-term run 20/20: PWM 0 in the settle window (count) 0.00, last non-zero cmd -> effort 0 0.55
 
-    controller-term: 20 runs, 1 failed
+    controller-term: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      PWM 0 in the settle window (count)                   0.00     0.00     6.00   19
-      last non-zero cmd -> effort 0                        0.38     2.59     5.16   19  <= 20 + 2 ms + transit
-      signal -> effort 0                                   1.56     2.99     7.01   19
-      signal -> process gone                             149.89   651.70   684.69   19
-      failure: run 18: worker exited with -11 without a result
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      last non-zero cmd -> effort 0                        0.55     1.48     4.47   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                   0.60     2.37     8.21   20
+      signal -> process gone                             139.88   642.77   655.82   20
+      controller-stall run 1/20: max age of a computed state [ms] 4.52,   the same at its publication [ms] 4.41
+      controller-stall run 2/20: max age of a computed state [ms] 5.11,   the same at its publication [ms] 2.70
+      controller-stall run 3/20: max age of a computed state [ms] 7.14,   the same at its publication [ms] 6.17
+      controller-stall run 4/20: max age of a computed state [ms] 405.28,   the same at its publication [ms] 403.15
+      controller-stall run 5/20: max age of a computed state [ms] 4.68,   the same at its publication [ms] 4.26
+      controller-stall run 6/20: max age of a computed state [ms] 15.01,   the same at its publication [ms] 12.51
+      controller-stall run 7/20: max age of a computed state [ms] 9.66,   the same at its publication [ms] 6.94
+      controller-stall run 8/20: max age of a computed state [ms] 13.58,   the same at its publication [ms] 12.40
+      controller-stall run 9/20: max age of a computed state [ms] 9.30,   the same at its publication [ms] 9.18
+      controller-stall run 10/20: max age of a computed state [ms] 7.24,   the same at its publication [ms] 7.02
+      controller-stall run 11/20: max age of a computed state [ms] 6.71,   the same at its publication [ms] 6.33
+      controller-stall run 12/20: max age of a computed state [ms] 7.69,   the same at its publication [ms] 7.62
+      controller-stall run 13/20: max age of a computed state [ms] 4.66,   the same at its publication [ms] 3.88
+      controller-stall run 14/20: max age of a computed state [ms] 10.69,   the same at its publication [ms] 7.72
+      controller-stall run 15/20: max age of a computed state [ms] 5.96,   the same at its publication [ms] 5.86
+      controller-stall run 16/20: max age of a computed state [ms] 4.76,   the same at its publication [ms] 4.37
+      controller-stall run 17/20: max age of a computed state [ms] 9.48,   the same at its publication [ms] 9.26
+      controller-stall run 18/20: max age of a computed state [ms] 5.51,   the same at its publication [ms] 5.09
+      controller-stall run 19/20: max age of a computed state [ms] 12.68,   the same at its publication [ms] 3.98
+      controller-stall run 20/20: max age of a computed state [ms] 5.30,   the same at its publication [ms] 3.17
 
     controller-stall: 20 runs, 0 failed
       figure (ms unless a count)                            min   median      max    n  promise
-      max age of a computed state [ms]                     3.68     8.10   405.31   20  <= 10 ms + transit
-        the same at its publication [ms]                   3.26     6.65   405.09   20
-      median age [ms]                                      1.06     1.27     2.10   20
-      age of the first row computed after CONT [ms]        1.23     3.23   405.31   20
-      SIGCONT -> first computed row                        1.71     3.31    13.52   20
-      rows older than 10 ms (count)                        0.00     0.00     4.00   20
+      max age of a computed state [ms]                     4.52     7.19   405.28   20  <= 10 ms + transit
+        the same at its publication [ms]                   2.70     6.25   403.15   20
+      median age [ms]                                      1.07     1.26     1.60   20
+      age of the first row computed after CONT [ms]        1.97     4.21   405.28   20
+      SIGCONT -> first computed row                        1.92     6.17    14.95   20
+      rows older than 10 ms (count)                        0.00     0.00     2.00   20
       rows sent before STOP, received after CONT           0.00     0.00     0.00   20
-      cmds sent before STOP, received after CONT           0.00     0.00     1.00   20
-      rejected_state_stale (count)                         0.00     0.00     2.00   20
-      state_timeouts (count)                               0.00     1.00     3.00   20
+      max age of a computed command at its publication [ms]     2.46     5.43    11.62   20
+      cmds sent before STOP, received after CONT           0.00     0.00     0.00   20
+      rejected_state_stale (count)                         0.00     1.00     3.00   20
+      state_timeouts (count)                               0.00     1.00     4.00   20
 
-Reading them: PWM 0 after a dead or frozen plant comes 11-12 ms (median) after the last
-JointState, up to 16.6 ms; torque is zero 20-25 ms after a SIGKILLed controller's last command and
-2-3 ms after SIGINT/SIGTERM. After a 0.4 s controller stall, 4 runs in 20 published (source
-timestamp after SIGCONT) a step whose JointState stamp was 403-405 ms old, i.e. from before the
-stall (per-run max ages: 16 runs 3.7-12.6 ms, 4 runs 403.3, 404.5, 404.8, 405.3 ms).
+    === summary (588 s; load average after: 1.24 1.47 1.53) ===
+
+    plant-kill: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      last JointState -> PWM 0                            11.42    11.87    12.55   20  10 ms + transit
+      signal -> PWM 0                                      9.79    10.95    15.38   20  <= 10 ms + transit
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      non-zero commands after PWM 0 (count)                0.00     0.00     0.00   20
+
+    plant-stop: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      last JointState -> PWM 0                            11.20    11.59    12.32   20  10 ms + transit
+      signal -> PWM 0                                     10.00    10.61    11.68   20  <= 10 ms + transit
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      non-zero commands after PWM 0 (count)                0.00     0.00     0.00   20
+      PWM 0 during the freeze (count)                    117.00   117.00   118.00   20
+      SIGCONT -> non-zero command                          2.60     5.05     6.83   20
+      first JointState after SIGCONT -> non-zero cmd       0.02     0.84     2.42   20
+
+    controller-kill: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      PWM 0 in the settle window (count)                   0.00     0.00     5.00   20
+      last non-zero cmd -> effort 0                       20.10    20.85    24.81   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                  17.39    20.27    24.64   20
+      signal -> process gone                               8.26    11.78    33.40   20
+
+    controller-int: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      last non-zero cmd -> effort 0                        1.00     1.49     3.56   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                   1.10     2.44     4.20   20
+      signal -> process gone                             137.50   641.46   653.24   20
+
+    controller-term: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      PWM 0 in the settle window (count)                   0.00     0.00     0.00   20
+      last non-zero cmd -> effort 0                        0.55     1.48     4.47   20  <= 20 + 2 ms + transit
+      signal -> effort 0                                   0.60     2.37     8.21   20
+      signal -> process gone                             139.88   642.77   655.82   20
+
+    controller-stall: 20 runs, 0 failed
+      figure (ms unless a count)                            min   median      max    n  promise
+      max age of a computed state [ms]                     4.52     7.19   405.28   20  <= 10 ms + transit
+        the same at its publication [ms]                   2.70     6.25   403.15   20
+      median age [ms]                                      1.07     1.26     1.60   20
+      age of the first row computed after CONT [ms]        1.97     4.21   405.28   20
+      SIGCONT -> first computed row                        1.92     6.17    14.95   20
+      rows older than 10 ms (count)                        0.00     0.00     2.00   20
+      rows sent before STOP, received after CONT           0.00     0.00     0.00   20
+      max age of a computed command at its publication [ms]     2.46     5.43    11.62   20
+      cmds sent before STOP, received after CONT           0.00     0.00     0.00   20
+      rejected_state_stale (count)                         0.00     1.00     3.00   20
+      state_timeouts (count)                               0.00     1.00     4.00   20
+
+Reading them: PWM 0 after a dead or frozen plant comes 11.6-11.9 ms (median) after the last
+JointState, at most 12.6 ms (the promise: 15 ms); the effort is zero 20.9 ms (median) after a
+SIGKILLed controller's last command, at most 24.8 ms (promise: 30 ms), and 1.5 ms after
+SIGINT/SIGTERM. After a 0.4 s controller stall no published command answered a JointState older
+than 11.6 ms (the state timeout plus transit); the rows "older than 10 ms" are controller_state
+records of steps whose command had left before the stall (SIGSTOP between the two
+publications). Before the mid-step check, 4 runs in 20 published a command from a 403-405 ms old
+JointState, and before this issue's changes the backlog was answered (states up to 416 ms old).
 """
 
 from __future__ import annotations
