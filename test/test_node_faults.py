@@ -784,14 +784,21 @@ def test_a_reference_arriving_after_joint_states_stopped_commands_nothing_from_t
 def test_after_a_stall_no_command_is_computed_from_a_stale_state(bench_factory):
     """The controller process is stopped (SIGSTOP) for 0.4 s while the driver keeps publishing at
     500 Hz. Once it runs again, every command it computes answers a JointState younger than the
-    state timeout (10 ms, plus the time controller_state takes to reach the probe): the backlog is
-    dropped or answered with PWM 0, never with a command computed from a 0.4 s old measurement."""
+    state timeout (10 ms, plus transit), judged by the command's DDS source timestamp: the backlog
+    is dropped or answered with PWM 0, never with a command computed from a 0.4 s old measurement.
+    (A controller_state row may leave after the stall for a command that left before it.)"""
     import threading
 
+    from std_msgs.msg import Float64MultiArray
+
     bench = bench_factory(19)  # default state_timeout: 5 periods = 10 ms
+    sent_commands: list[tuple[int, list[float]]] = []  # (source timestamp [ns], values)
+    bench.probe.node.create_subscription(Float64MultiArray, "joint_pwm_cmd",
+                                         lambda m, info: sent_commands.append((info["source_timestamp"], values(m))),
+                                         1000)
     bench.connect()
     bench.publish_reference(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
-    published: dict[float, float] = {}  # JointState stamp [s] -> monotonic time it was published [s]
+    published: dict[float, int] = {}  # JointState stamp [s] -> system time it was published [ns]
     stop = threading.Event()
 
     def driver():
@@ -802,7 +809,7 @@ def test_after_a_stall_no_command_is_computed_from_a_stale_state(bench_factory):
                 time.sleep(deadline - now)
                 continue
             message = bench.state(positions=[0.0] * 5)
-            published[round(message.header.stamp.sec + message.header.stamp.nanosec * 1e-9, 6)] = time.monotonic()
+            published[round(message.header.stamp.sec + message.header.stamp.nanosec * 1e-9, 6)] = time.time_ns()
             bench.state_pub.publish(message)
             deadline = max(deadline + 0.002, now)
 
@@ -818,12 +825,23 @@ def test_after_a_stall_no_command_is_computed_from_a_stale_state(bench_factory):
     finally:
         stop.set()
         thread.join(5.0)
-    after = [(t, round(state_fields(m)["stamp"], 6)) for t, m in bench.states.since(resumed)]
-    ages = [t - published[stamp] for t, stamp in after if stamp in published]
+    time.sleep(0.1)
+    commands = sorted(sent_commands)
+    ages = []
+    for _, row in bench.states.since(resumed):
+        fields = state_fields(row)
+        sent_state = published.get(round(fields["stamp"], 6))
+        if sent_state is None:
+            continue
+        # the command of this step: the first one sent after its JointState with the row's PWM
+        sent_command = next(source for source, command in commands
+                            if source >= sent_state and command == [fields["pwm"]])
+        ages.append((sent_command - sent_state) * 1e-9)
     assert len(ages) > 50, f"only {len(ages)} steps after the stall\n{bench.details()}"
     status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS, lambda s: counter(s, "steps") > 0, timeout=3.0,
                              what="diagnostics after the stall", since=resumed + 0.5, details=bench.details)
-    print(f"after a 0.4 s stall: {len(ages)} steps, age of their JointStates max {max(ages) * 1e3:.1f} ms, median "
+    print(f"after a 0.4 s stall: {len(ages)} steps, age of their JointStates when the command was sent: max "
+          f"{max(ages) * 1e3:.1f} ms, median "
           f"{statistics.median(ages) * 1e3:.2f} ms; stale refused {counter(status, 'rejected_state_stale')}")
     assert max(ages) < 0.05, f"a command computed from a JointState {max(ages) * 1e3:.0f} ms old"
     every = [v for m in bench.commands.messages() for v in values(m)]

@@ -8,6 +8,7 @@ and a human-readable message.
 from __future__ import annotations
 
 import bisect
+import statistics
 
 from collections.abc import Sequence
 
@@ -154,7 +155,9 @@ class SampleClock:
         self._count += 1
         if self._count >= self.MIN_INTERVALS and (self._count == self.MIN_INTERVALS
                                                   or self._count % self._REFRESH_EVERY == 0):
-            self.measured_period = float(np.median(self._intervals[:min(self._count, history)]))
+            # statistics, not np.median: numpy's first median call took 15 ms here (a lazy import
+            # inside numpy), a stall in the middle of a run; this takes 50 µs.
+            self.measured_period = statistics.median(self._intervals[:min(self._count, history)].tolist())
         return seconds
 
 
