@@ -238,7 +238,10 @@ def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(
     counts = {key: int(value) for key, value in (item.rsplit(" ", 1) for item in summary.split(", ") if item)}
     unanswered = counts.get("skipped_states", 0) + sum(v for k, v in counts.items() if k.startswith("rejected_state"))
     assert counts["steps"] == len(recorded), summary
-    assert len(recorded) + lost + unanswered == study.samples + 1, (summary, plant_log)
+    # The state subscription is best effort on the wall clock: a sample lost on the way shows as a
+    # gap in the publication sequence numbers (skipped_states), except the very last one.
+    unaccounted = study.samples + 1 - (len(recorded) + lost + unanswered)
+    assert 0 <= unaccounted <= 1, (summary, plant_log)
     # Until the first lost sample the run is the offline one, up to commands that came a sample
     # late: wall-clock timing moves the numbers a little, not the behaviour. (After a stall the
     # joint has moved on without control, as a real one would, and the runs part.)
