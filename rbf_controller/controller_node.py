@@ -47,8 +47,9 @@ Faults. A JointState that lacks a controlled joint, names one twice, has arrays 
 length, carries non-finite values for a controlled joint or values beyond `max_position` /
 `max_velocity`, whose stamp goes backwards or jumps forward by more than 1 s, or that is taken
 later than the state timeout after it was sent (`stale`: this process was stalled; the lateness
-is the DDS transit time minus the quickest of the last 2 s, `core.inputs.ArrivalDelay`) is not
-used: PWM 0 is published in its place (no torque rather than a
+is the DDS transit time minus the quickest of the last 2 s, `core.inputs.ArrivalDelay`; checked
+again before a computed command is published, so a stall in the middle of a step is caught too)
+is not used: PWM 0 is published in its place (no torque rather than a
 torque computed from nothing), the weights do not move, the reason is counted in diagnostics and
 logged once per episode; a stamp that jumped becomes the new time base, so control resumes by
 itself with the next good JointState. A repeated JointState (same stamp) re-sends the last
