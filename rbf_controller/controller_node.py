@@ -370,8 +370,8 @@ class ControllerNode(Node):
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
                                f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
-        bounds = InputBounds.of(new)
         if any(getattr(new, f) != getattr(old, f) for f in ("max_position", "max_velocity", "max_acceleration")):
+            bounds = InputBounds.of(new)
             self._bounds = self._selector.bounds = self._reference_loader.bounds = bounds
             if self._trajectory is not None and not bounds.admits(self._trajectory.peaks()):
                 self.counters.bump("rejected_reference_out_of_range")

@@ -145,6 +145,7 @@ class Probe:
         except Exception:
             self.context.try_shutdown()
             raise
+        self._parameter_clients = {}  # node name -> AsyncParameterClient, made on first use
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
@@ -186,10 +187,9 @@ class Probe:
         import rclpy.parameter
         from rclpy.parameter_client import AsyncParameterClient
 
-        client = getattr(self, "_parameter_clients", {}).get(node_name)
+        client = self._parameter_clients.get(node_name)
         if client is None:
-            client = AsyncParameterClient(self.node, node_name)
-            self.__dict__.setdefault("_parameter_clients", {})[node_name] = client
+            client = self._parameter_clients[node_name] = AsyncParameterClient(self.node, node_name)
         assert client.wait_for_services(timeout_sec=timeout), f"no parameter services of {node_name}"
         future = client.set_parameters([rclpy.parameter.Parameter(k, value=v) for k, v in values.items()])
         wait_until(future.done, timeout, f"the answer to setting {values} on {node_name}")
