@@ -1,13 +1,13 @@
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = "rbf_controller"
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=[PACKAGE, f"{PACKAGE}.core", "sim_plant"],
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_plant"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -22,12 +22,12 @@ setup(
     python_requires=">=3.12",
     entry_points={
         "console_scripts": [
-            f"experiment = {PACKAGE}.experiment:main",
-            f"controller = {PACKAGE}.controller_node:main",
+            f"experiment = {PACKAGE}.study.experiment:main",
+            f"controller = {PACKAGE}.nodes.controller:main",
             f"plant = sim_plant.plant_node:main",
-            f"reference = {PACKAGE}.reference_node:main",
-            f"recorder = {PACKAGE}.recorder:main",
-            f"metrics = {PACKAGE}.metrics_cli:main",
+            f"reference = {PACKAGE}.nodes.reference:main",
+            f"recorder = {PACKAGE}.nodes.recorder:main",
+            f"metrics = {PACKAGE}.study.metrics_cli:main",
         ],
     },
 )

@@ -32,7 +32,7 @@ from pathlib import Path
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from rbf_controller.node_study import executable  # noqa: E402
+from rbf_controller.study.node_trials import executable  # noqa: E402
 
 NODES = ("plant", "controller", "recorder", "reference")
 TRIAL_LINE = re.compile(r"\[\s*(\d+)/(\d+)\]\s+(\S+)\s+(\d+) steps in\s+([\d.]+) s")

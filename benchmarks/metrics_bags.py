@@ -35,10 +35,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rbf_controller.bag_reader import read_controller_state  # noqa: E402
-from rbf_controller.bag_writer import BagWriter  # noqa: E402
-from rbf_controller.state_layout import STATE_FIELDS  # noqa: E402
-from rbf_controller.study import StudyConfig, simulate  # noqa: E402
+from rbf_controller.bags.reader import read_controller_state  # noqa: E402
+from rbf_controller.bags.writer import BagWriter  # noqa: E402
+from rbf_controller.core.state_layout import STATE_FIELDS  # noqa: E402
+from rbf_controller.study.config import StudyConfig, simulate  # noqa: E402
 
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"
 QOS = "- history: keep_last\n  depth: 10\n  reliability: reliable\n  durability: volatile\n"
@@ -122,7 +122,7 @@ def compare_readers(bags: list[Path], revision: str, repeat: int) -> None:
 
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
     """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
-    code = ("import resource, sys\nfrom rbf_controller.metrics_cli import main\n"
+    code = ("import resource, sys\nfrom rbf_controller.study.metrics_cli import main\n"
             f"code = main({arguments!r})\n"
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(code)\n")
     started = time.perf_counter()

@@ -18,7 +18,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rbf_controller.study import StudyConfig, simulate, tables  # noqa: E402
+from rbf_controller.study.config import StudyConfig, simulate, tables  # noqa: E402
 
 
 def best_of(repeats, function):
@@ -49,7 +49,7 @@ def main() -> None:
     for label, extra in (("tables only (--no-report)", ["--no-report"]), ("with figures and report", [])):
         with tempfile.TemporaryDirectory() as out:
             started = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "rbf_controller.experiment", "--offline", "--quiet", "--out", out,
+            subprocess.run([sys.executable, "-m", "rbf_controller.study.experiment", "--offline", "--quiet", "--out", out,
                             *extra], check=True, cwd=REPO, stdout=subprocess.DEVNULL, env=os.environ.copy())
             cli_seconds = time.perf_counter() - started
         print(f"`experiment --offline` end to end, {label}: {cli_seconds:.2f} s"

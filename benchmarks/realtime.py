@@ -46,8 +46,8 @@ import numpy as np
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from rbf_controller.node_study import STOP_TIMEOUT, executable  # noqa: E402
-from rbf_controller.node_study import stop as stop_process  # noqa: E402
+from rbf_controller.study.node_trials import STOP_TIMEOUT, executable  # noqa: E402
+from rbf_controller.study.node_trials import stop as stop_process  # noqa: E402
 
 PERIOD_NS = 2_000_000  # the control period, 500 Hz
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -114,7 +114,7 @@ class Monitor:
         self.clock_offset_ns = time.time_ns() - time.monotonic_ns()  # system − monotonic
 
     def spin_until(self, deadline_ns: int, stop_condition=None) -> None:
-        from rbf_controller.node_runner import wait_for_ready  # imports rclpy, like __init__
+        from rbf_controller.ros.runner import wait_for_ready  # imports rclpy, like __init__
 
         subscriptions = self.subscriptions
         wait_set = self._wait_set

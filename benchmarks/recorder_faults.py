@@ -133,9 +133,9 @@ def enospc(work: Path) -> None:
 
 def one_kill(work: Path, index: int, flush_interval: float, rate: float) -> tuple[float, int, int]:
     """(loss [s], messages sent, messages kept) of one recorder killed mid-stream."""
-    from rbf_controller.bag_reader import read_controller_state
-    from rbf_controller.controller_node import state_message
-    from rbf_controller.state_layout import STATE_FIELDS
+    from rbf_controller.bags.reader import read_controller_state
+    from rbf_controller.nodes.controller import state_message
+    from rbf_controller.core.state_layout import STATE_FIELDS
 
     domain = next(DOMAINS)
     message = state_message(["shoulder_joint"], 1)

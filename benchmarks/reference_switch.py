@@ -45,10 +45,10 @@ os.environ.setdefault("ROS_DOMAIN_ID", "121")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rbf_controller import reference_loader  # noqa: E402
+from rbf_controller.nodes import reference_loader  # noqa: E402
 from rbf_controller.core.inputs import JointSelector, trajectory_from_points  # noqa: E402
-from rbf_controller.reference_loader import ReferenceLoader  # noqa: E402
-from rbf_controller.trajectory_cdr import serialize_trajectory, trajectory_from_payload  # noqa: E402
+from rbf_controller.nodes.reference_loader import ReferenceLoader  # noqa: E402
+from rbf_controller.wire.trajectory_cdr import serialize_trajectory, trajectory_from_payload  # noqa: E402
 
 PERIOD_NS = 2_000_000  # the control period, 500 Hz
 JOINT = "shoulder_joint"
@@ -313,7 +313,7 @@ def section_end_to_end() -> None:
     from std_msgs.msg import Float64MultiArray
     from trajectory_msgs.msg import JointTrajectory
 
-    from rbf_controller.node_study import executable
+    from rbf_controller.study.node_trials import executable
 
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     folder = Path(tempfile.mkdtemp(prefix="reference_switch_"))

@@ -65,13 +65,13 @@ from std_msgs.msg import Float64MultiArray
 from rbf_controller.core.inputs import ArrivalDelay
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
-from rbf_controller.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
-from rbf_controller.node_runner import FastPath, run
+from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
+from rbf_controller.ros.runner import FastPath, run
 from rbf_controller.paths import config_file
-from rbf_controller.ros_common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
+from rbf_controller.ros.common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
                                        parameter_values, set_time, stream_qos)
 
-from .joint import PlantConfig, SimulatedJoint
+from sim_plant.joint import PlantConfig, SimulatedJoint
 
 _LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]

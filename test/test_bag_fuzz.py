@@ -46,7 +46,7 @@ from conftest import FIXTURES  # noqa: E402
 from mcap.writer import CompressionType  # noqa: E402
 from mcap.writer import Writer as McapWriter  # noqa: E402
 
-from rbf_controller.bag_reader import (  # noqa: E402
+from rbf_controller.bags.reader import (  # noqa: E402
     LOSS_BOUND_METADATA,
     MAX_CHUNK_BYTES,
     METADATA_MAX_BYTES,
@@ -802,7 +802,7 @@ def test_a_killed_bag_without_the_recorders_metadata_says_the_bound_is_unknown(t
 
 def test_a_bag_of_our_bag_writer_copied_before_close_states_its_flush_interval(tmp_path):
     """What a SIGKILL leaves of the recorder's bag: the file as BagWriter has written it so far."""
-    from rbf_controller.bag_writer import BagWriter
+    from rbf_controller.bags.writer import BagWriter
 
     now = [0.0]  # [s] the writer's steady clock, driven here
     rows = state_bags.as_rows([state_bags.smooth_trial(1.0)])
@@ -824,7 +824,7 @@ def test_a_bag_of_our_bag_writer_copied_before_close_states_its_flush_interval(t
 
 
 def test_the_loss_bound_record_name_is_the_writers():
-    from rbf_controller import bag_writer
+    from rbf_controller.bags import writer as bag_writer
 
     assert getattr(bag_writer, "LOSS_BOUND_METADATA", LOSS_BOUND_METADATA) == LOSS_BOUND_METADATA
 

@@ -22,7 +22,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from rbf_controller.bag_reader import (
+from rbf_controller.bags.reader import (
     BagError,
     NothingReadable,
     bag_files,

@@ -119,7 +119,7 @@ def test_sourced_workspace_imports_the_installed_copy(workspace, prefix):
     interpreter = controller.read_text().splitlines()[0][2:].strip()
     probe = (
         "import json, sys, importlib.metadata as md\n"
-        "import rbf_controller, rbf_controller.controller_node as c, sim_plant.plant_node as p\n"
+        "import rbf_controller, rbf_controller.nodes.controller as c, sim_plant.plant_node as p\n"
         "from rbf_controller.paths import config_dir\n"
         "print(json.dumps({'package': rbf_controller.__file__, 'controller': c.__file__, 'plant': p.__file__,\n"
         "    'config': str(config_dir()), 'dist': str(md.distribution('rbf-controller')._path),\n"
@@ -190,7 +190,8 @@ def test_installed_controller_runs_publishes_diagnostics_and_stops_on_sigint(wor
     # Every module of the package that the running controller imported came from the install.
     loaded = re.findall(r"^# code object from '?([^'\n]+?)'?$", log, flags=re.MULTILINE)
     ours = [Path(p) for p in loaded if "/rbf_controller/" in p or "/sim_plant/" in p]
-    assert any(p.name.startswith("controller_node.") for p in ours), "controller_node import not seen"
+    assert any(p.name.startswith("controller.") and p.parent.name == "nodes" for p in ours), \
+        "nodes/controller.py import not seen"
     site_packages = (prefix / "lib" / "python3.12" / "site-packages").resolve()
     outside = [str(p) for p in ours if not p.resolve().is_relative_to(site_packages)]
     assert not outside, f"modules imported from outside the install: {outside}"

@@ -10,14 +10,14 @@ PURE_MODULES = [
     "rbf_controller.core.kernels", "rbf_controller.core.estimator", "rbf_controller.core.control_law",
     "rbf_controller.core.model", "rbf_controller.core.trajectories", "rbf_controller.core.metrics",
     "rbf_controller.core.config", "rbf_controller.core.validation", "rbf_controller.core.params_file",
-    "sim_plant.joint", "rbf_controller.study", "rbf_controller.experiment",
+    "sim_plant.joint", "rbf_controller.study.config", "rbf_controller.study.experiment",
     # the offline bag tools and the report: they run where no ROS is installed
-    "rbf_controller.bag_writer", "rbf_controller.bag_reader", "rbf_controller.metrics_cli",
-    "rbf_controller.figures", "rbf_controller.report",
+    "rbf_controller.bags.writer", "rbf_controller.bags.reader", "rbf_controller.study.metrics_cli",
+    "rbf_controller.report.figures", "rbf_controller.report.document",
     # the message formats and the decoders the nodes use, testable without ROS
-    "rbf_controller.state_layout", "rbf_controller.multiarray_cdr", "rbf_controller.joint_state_cdr",
-    "rbf_controller.core.inputs", "rbf_controller.core.velocity", "rbf_controller.trajectory_cdr",
-    "rbf_controller.reference_loader",
+    "rbf_controller.core.state_layout", "rbf_controller.wire.multiarray_cdr", "rbf_controller.wire.joint_state_cdr",
+    "rbf_controller.core.inputs", "rbf_controller.core.velocity", "rbf_controller.wire.trajectory_cdr",
+    "rbf_controller.nodes.reference_loader",
 ]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbf_controller.bag_reader import read_controller_state
+from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.trajectories import ReferenceConfig
-from rbf_controller.study import Trial, simulate
+from rbf_controller.study.config import Trial, simulate
 from sim_plant.joint import PlantConfig
 
 from conftest import CONFIG, REPO

@@ -11,11 +11,11 @@ from types import MappingProxyType
 import numpy as np
 import pytest
 
-from rbf_controller import figures
-from rbf_controller.bag_reader import ControllerStateSeries, read_controller_state
+from rbf_controller.report import figures
+from rbf_controller.bags.reader import ControllerStateSeries, read_controller_state
 from rbf_controller.core import metrics
-from rbf_controller.figures import TrialSeries
-from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.report.figures import TrialSeries
+from rbf_controller.study.config import StudyConfig, simulate
 
 import test_bag_reader as bags
 from conftest import CONFIG

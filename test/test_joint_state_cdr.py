@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
-from rbf_controller.joint_state_cdr import JointStateDecoder, MalformedJointState
+from rbf_controller.wire.joint_state_cdr import JointStateDecoder, MalformedJointState
 
 names = st.lists(st.text(st.characters(codec="utf-8", exclude_characters="\x00"), max_size=12), max_size=6)
 values = st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=7)

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import test_bag_reader as bags
-from rbf_controller.bag_reader import BagError
+from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
-from rbf_controller.metrics_cli import bag_metrics, detect_shape, main
+from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
 
 # The executable the package installs next to the interpreter running the tests (.venv/bin).
 METRICS_EXECUTABLE = Path(sys.executable).parent / "metrics"

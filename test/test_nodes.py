@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbf_controller.bag_reader import read_controller_state
-from rbf_controller.node_study import run_trial
-from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.bags.reader import read_controller_state
+from rbf_controller.study.node_trials import run_trial
+from rbf_controller.study.config import StudyConfig, simulate
 
 from conftest import CONFIG
 
@@ -97,7 +97,7 @@ def running_controller():
     from std_msgs.msg import Float64MultiArray
     from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-    from rbf_controller.ros_common import LATCHED
+    from rbf_controller.ros.common import LATCHED
 
     domain_id = 35
     process = subprocess.Popen([str(BIN / "controller")], env=ros_env(domain_id),
@@ -147,7 +147,7 @@ def running_controller():
             assert self.spin_until(future.done, 10.0)
             return rclpy.parameter.parameter_value_to_python(future.result().values[0])
 
-    from rbf_controller.state_layout import STATE_FIELDS as FIELDS
+    from rbf_controller.core.state_layout import STATE_FIELDS as FIELDS
 
     driver = Driver()
     driver.states = states

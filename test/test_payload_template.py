@@ -7,7 +7,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from rbf_controller.ros_common import PayloadTemplate
+from rbf_controller.ros.common import PayloadTemplate
 from sim_plant.plant_node import QARM_JOINTS
 
 

@@ -26,7 +26,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 import test_bag_reader as state_bags
 from test_metrics_cli import _read_csv, _run
-from rbf_controller.bag_reader import (
+from rbf_controller.bags.reader import (
     JOINT_STATE_TYPE,
     JOINT_TRAJECTORY_TYPE,
     BagError,
@@ -37,11 +37,11 @@ from rbf_controller.bag_reader import (
     read_raw_trial,
     topics,
 )
-from rbf_controller.bag_writer import bag_metadata, message_definition, metadata_yaml, TopicRecord
+from rbf_controller.bags.writer import bag_metadata, message_definition, metadata_yaml, TopicRecord
 from rbf_controller.core import metrics
 from rbf_controller.core.trajectories import sample
-from rbf_controller.metrics_cli import bag_metrics
-from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.study.metrics_cli import bag_metrics
+from rbf_controller.study.config import StudyConfig, simulate
 from sim_plant.joint import SimulatedJoint
 
 MULTIARRAY_TYPE = "std_msgs/msg/Float64MultiArray"

@@ -28,7 +28,7 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
-from rbf_controller.bag_writer import (
+from rbf_controller.bags.writer import (
     DEFINITION_SEPARATOR,
     LOSS_BOUND_METADATA,
     NO_MESSAGE_START_NS,
@@ -594,7 +594,7 @@ def sender_and_recorder_context(domain: int):
 def make_recorder(context, output: Path, topics: list[str], types: list[str] | None = None, **extra):
     from rclpy.parameter import Parameter
 
-    from rbf_controller.recorder import Recorder
+    from rbf_controller.nodes.recorder import Recorder
 
     overrides = [Parameter("topics", value=topics), Parameter("output", value=str(output))]
     if types:
@@ -903,7 +903,7 @@ def test_a_full_disk_stops_the_recorder_with_a_reason_and_a_nonzero_exit(tmp_pat
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
 
-    from rbf_controller.recorder import WRITE_FAILED_EXIT_CODE
+    from rbf_controller.nodes.recorder import WRITE_FAILED_EXIT_CODE
 
     with small_disk(tmp_path / "disk", "3m") as disk, ros_context(domain_id) as context:
         import rclpy
@@ -946,9 +946,9 @@ def test_a_killed_recorder_loses_at_most_flush_interval(tmp_path, domain_id):
     there, and the newest was sent within flush_interval (plus scheduling margin) of the kill."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from rbf_controller.bag_reader import read_controller_state
-    from rbf_controller.controller_node import state_message
-    from rbf_controller.state_layout import STATE_FIELDS
+    from rbf_controller.bags.reader import read_controller_state
+    from rbf_controller.nodes.controller import state_message
+    from rbf_controller.core.state_layout import STATE_FIELDS
 
     flush_interval, margin, rate = 0.5, 0.3, 200.0
     with ros_context(domain_id) as context:

@@ -11,10 +11,12 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rbf_controller import reference_loader, trajectory_cdr
+from rbf_controller.nodes import reference_loader
+
+from rbf_controller.wire import trajectory_cdr
 from rbf_controller.core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
-from rbf_controller.reference_loader import LoadedReference, ReferenceLoader
-from rbf_controller.trajectory_cdr import serialize_trajectory
+from rbf_controller.nodes.reference_loader import LoadedReference, ReferenceLoader
+from rbf_controller.wire.trajectory_cdr import serialize_trajectory
 
 JOINT = "shoulder_joint"
 PERIOD_NS = 2_000_000

@@ -10,10 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from rbf_controller import figures, report
+from rbf_controller.report import figures
+
+from rbf_controller.report import document as report
 from rbf_controller.core import metrics
-from rbf_controller.experiment import configuration_markdown, table_columns
-from rbf_controller.study import StudyConfig, simulate, tables
+from rbf_controller.study.experiment import configuration_markdown, table_columns
+from rbf_controller.study.config import StudyConfig, simulate, tables
 
 from conftest import CONFIG
 

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from rbf_controller.core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.validation import check_int
-from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.study.config import StudyConfig, simulate
 from sim_plant.joint import SimulatedJoint
 
 from conftest import CONFIG
@@ -170,7 +170,7 @@ def test_tracking_recovers_after_a_burst_of_hostile_measurements(kernel):
 @settings(max_examples=400, deadline=None)
 @given(payload=st.binary(max_size=400))
 def test_the_joint_state_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
-    from rbf_controller.joint_state_cdr import JointStateDecoder, MalformedJointState
+    from rbf_controller.wire.joint_state_cdr import JointStateDecoder, MalformedJointState
 
     try:
         decoded = JointStateDecoder().decode(payload)
@@ -182,7 +182,7 @@ def test_the_joint_state_decoder_refuses_any_bytes_it_cannot_read_with_its_own_e
 @settings(max_examples=400, deadline=None)
 @given(payload=st.binary(max_size=400))
 def test_the_trajectory_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
-    from rbf_controller.trajectory_cdr import MalformedTrajectory, decode_trajectory
+    from rbf_controller.wire.trajectory_cdr import MalformedTrajectory, decode_trajectory
 
     try:
         decode_trajectory(payload)

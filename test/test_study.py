@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from rbf_controller.experiment import main
-from rbf_controller.study import StudyConfig, simulate
+from rbf_controller.study.experiment import main
+from rbf_controller.study.config import StudyConfig, simulate
 from rbf_controller.core.validation import ConfigError
 
 from conftest import CONFIG
@@ -94,7 +94,7 @@ def test_a_reference_outside_the_joint_limits_is_refused(short_study):
 
 
 def test_the_installed_experiment_executable_runs(tmp_path):
-    executable = [sys.executable, "-m", "rbf_controller.experiment"]
+    executable = [sys.executable, "-m", "rbf_controller.study.experiment"]
     result = subprocess.run(executable + ["--offline", "--duration", "1", "--kernels", "none",
                                           "--references", "sine", "--out", str(tmp_path)],
                             capture_output=True, text=True, timeout=120)
@@ -125,7 +125,7 @@ def _trial_files(tmp_path, log_text: str, finished: bool):
 
 
 def test_a_recorder_that_failed_fails_its_trial_with_the_recorder_s_reason(tmp_path):
-    from rbf_controller.node_study import TrialFailed, check_recorder
+    from rbf_controller.study.node_trials import TrialFailed, check_recorder
 
     bag, log = _trial_files(tmp_path, RECORDER_LOG, finished=False)
     with pytest.raises(TrialFailed) as failed:
@@ -141,7 +141,7 @@ def test_a_recorder_that_failed_fails_its_trial_with_the_recorder_s_reason(tmp_p
 
 
 def test_a_bag_without_metadata_fails_its_trial_even_after_a_clean_exit(tmp_path):
-    from rbf_controller.node_study import TrialFailed, check_recorder
+    from rbf_controller.study.node_trials import TrialFailed, check_recorder
 
     bag, log = _trial_files(tmp_path, "[INFO] [1.0] [recorder]: recording\n", finished=False)
     with pytest.raises(TrialFailed, match=r"^trial sine_imq: the recorder did not finish its bag \(.*sine_imq has no "
@@ -150,14 +150,14 @@ def test_a_bag_without_metadata_fails_its_trial_even_after_a_clean_exit(tmp_path
 
 
 def test_a_finished_bag_and_a_clean_exit_pass(tmp_path):
-    from rbf_controller.node_study import check_recorder
+    from rbf_controller.study.node_trials import check_recorder
 
     bag, log = _trial_files(tmp_path, "[INFO] [1.0] [recorder]: recorded 10 messages\n", finished=True)
     check_recorder("sine_imq", 0, bag, log)
 
 
 def test_the_first_failed_trial_stops_the_study(tmp_path, short_study, monkeypatch):
-    from rbf_controller import node_study
+    from rbf_controller.study import node_trials as node_study
 
     started = []
 
@@ -172,8 +172,8 @@ def test_the_first_failed_trial_stops_the_study(tmp_path, short_study, monkeypat
 
 
 def test_experiment_reports_a_failed_trial_in_one_line_and_exits_nonzero(tmp_path, capsys, monkeypatch):
-    from rbf_controller import experiment
-    from rbf_controller.node_study import TrialFailed
+    from rbf_controller.study import experiment
+    from rbf_controller.study.node_trials import TrialFailed
 
     reason = "trial sine_imq: recorder exited with code 3: cannot write x_0.mcap: [Errno 28] No space left on device"
 

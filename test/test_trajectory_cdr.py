@@ -15,7 +15,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from rbf_controller.core.inputs import InputRejected, JointSelector, trajectory_from_points
-from rbf_controller.trajectory_cdr import (
+from rbf_controller.wire.trajectory_cdr import (
     MalformedTrajectory, _decode_points_one_by_one, _Reader, decode_trajectory, sampled_trajectory,
     trajectory_from_payload,
 )

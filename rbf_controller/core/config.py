@@ -12,12 +12,12 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .control_law import ControllerCore
-from .estimator import RBFEstimator
-from .kernels import KERNEL_NAMES
-from .model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
-from .params_file import node_parameters
-from .validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+from rbf_controller.core.control_law import ControllerCore
+from rbf_controller.core.estimator import RBFEstimator
+from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
+from rbf_controller.core.params_file import node_parameters
+from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
 
 def _range(low, high, low_open=False):
     return dict(low=low, high=high, low_open=low_open)

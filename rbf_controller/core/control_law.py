@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .estimator import RBFEstimator
+from rbf_controller.core.estimator import RBFEstimator
 
 MAX_STEP_DT = 1.0  # [s] the longest interval one adaptation step may integrate over
 

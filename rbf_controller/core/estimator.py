@@ -30,7 +30,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .kernels import kernel
+from rbf_controller.core.kernels import kernel
 
 # The discrete projection keeps ‖w‖ strictly below μ by this relative margin, so that rounding
 # in a later norm computation can never report a value above μ.

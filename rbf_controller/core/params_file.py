@@ -11,7 +11,7 @@ from pathlib import Path
 
 import yaml
 
-from .validation import ConfigError
+from rbf_controller.core.validation import ConfigError
 
 
 def node_parameters(path: str | Path, node_name: str) -> dict:

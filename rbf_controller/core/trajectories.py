@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .validation import check_choice, check_real, refuse_unknown_keys
+from rbf_controller.core.validation import check_choice, check_real, refuse_unknown_keys
 
 SHAPES = ("square", "triangle", "sine")
 

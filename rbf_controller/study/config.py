@@ -22,12 +22,12 @@ import yaml
 
 from sim_plant.joint import PlantConfig, SimulatedJoint
 
-from .core import metrics
-from .core.config import ControllerConfig, build_controller
-from .core.kernels import KERNEL_NAMES
-from .core.trajectories import SHAPES, ReferenceConfig, sample
-from .core.validation import ConfigError, check_real, refuse_unknown_keys
-from .core.velocity import FilteredDifference
+from rbf_controller.core import metrics
+from rbf_controller.core.config import ControllerConfig, build_controller
+from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, sample
+from rbf_controller.core.validation import ConfigError, check_real, refuse_unknown_keys
+from rbf_controller.core.velocity import FilteredDifference
 
 
 @dataclass(frozen=True)

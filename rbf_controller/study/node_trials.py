@@ -31,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from .study import StudyConfig, Trial
+from rbf_controller.study.config import StudyConfig, Trial
 
 # The controller's state holds everything the metrics and figures need (reference, position,
 # velocity, e, s, d^, ‖w‖, u, PWM) once per step; joint_states and joint_pwm_cmd repeat part of it

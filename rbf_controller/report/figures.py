@@ -41,8 +41,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from .core import metrics
-from .core.kernels import KERNEL_NAMES
+from rbf_controller.core import metrics
+from rbf_controller.core.kernels import KERNEL_NAMES
 
 FIGSIZE = (10.0, 7.0)  # [in]
 DPI = 120  # 1200 × 840 pixels

@@ -20,10 +20,10 @@ import sys
 import time
 from pathlib import Path
 
-from .core import metrics
-from .core.validation import ConfigError
-from .paths import config_file
-from .study import StudyConfig, simulate, tables
+from rbf_controller.core import metrics
+from rbf_controller.core.validation import ConfigError
+from rbf_controller.paths import config_file
+from rbf_controller.study.config import StudyConfig, simulate, tables
 
 
 def _names(text: str) -> list[str]:
@@ -124,7 +124,7 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report:
     table_rows = tables(records)
     _print_and_write(study, out, table_rows, quiet)
     if with_report:
-        from . import figures  # matplotlib: imported only when figures are drawn
+        from rbf_controller.report import figures  # matplotlib: imported only when figures are drawn
 
         _write_report(study, out, table_rows, [figures.TrialSeries.from_record(r) for r in records], quiet)
     return table_rows
@@ -133,10 +133,11 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report:
 def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, domain_base: int,
               quiet: bool = False, with_report: bool = True) -> dict[str, list[dict]]:
     """The study through the nodes, then the tables (and the report) from the bags."""
-    from . import figures, report
-    from .bag_reader import read_controller_state  # the bag reader: no ROS import
-    from .metrics_cli import series_metrics
-    from .node_study import run_trials
+    from rbf_controller.report import figures
+    from rbf_controller.report import document as report
+    from rbf_controller.bags.reader import read_controller_state  # the bag reader: no ROS import
+    from rbf_controller.study.metrics_cli import series_metrics
+    from rbf_controller.study.node_trials import run_trials
 
     trials = study.trials()
     mode = "real time (500 Hz wall clock)" if realtime else f"lock-step, {max(1, parallel)} at a time"
@@ -197,7 +198,8 @@ def tables_markdown(study: StudyConfig, table_rows: dict[str, list[dict]]) -> st
 def _write_report(study: StudyConfig, out: Path, table_rows: dict[str, list[dict]], trial_series: list,
                   quiet: bool, sources: list[str] | None = None, extra_configuration: str = "") -> list[Path]:
     """The figures into <out>/figures and report.md / report.html into <out>."""
-    from . import figures, report
+    from rbf_controller.report import figures
+    from rbf_controller.report import document as report
 
     figure_paths = figures.study_figures(trial_series, out / "figures")
     written = report.write_report(
@@ -226,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.offline:
         run_offline(study, out, args.quiet, with_report=not args.no_report)
         return 0
-    from .node_study import TrialFailed  # imported here: the offline path must not need ROS
+    from rbf_controller.study.node_trials import TrialFailed  # imported here: the offline path must not need ROS
 
     try:
         run_nodes(study, out, realtime=args.realtime, parallel=args.parallel, domain_base=args.domain_base,

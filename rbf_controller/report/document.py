@@ -31,7 +31,7 @@ from pathlib import Path
 
 import yaml
 
-from .figures import figure_caption
+from rbf_controller.report.figures import figure_caption
 
 REPORT_MARKDOWN = "report.md"
 REPORT_HTML = "report.html"

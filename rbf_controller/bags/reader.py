@@ -21,7 +21,7 @@ data-end record, no footer, maybe a partial last record) is read up to its last 
 and reported in `ControllerStateSeries.unclosed_files` (`UnclosedFile`: messages read, the log
 time of the last, the bytes of a partial record after it). What the writer had not yet written
 is in no file and cannot be counted: our recorder writes, at open, an MCAP Metadata record
-`rbf_controller.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
+`rbf_controller.nodes.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
 and `chunk_size` [bytes], so at most flush_interval seconds of messages before the end are lost;
 without that record (`ros2 bag record`) the bound is unknown, up to one chunk.
 
@@ -98,13 +98,13 @@ from typing import BinaryIO
 import numpy as np
 import yaml
 
-from .core import metrics
-from .core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
-from .trajectory_cdr import DecodedTrajectory, MalformedTrajectory
-from .trajectory_cdr import decode_trajectory as decode_joint_trajectory
-from .joint_state_cdr import JointStateDecoder, MalformedJointState
-from .multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
-from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
+from rbf_controller.core import metrics
+from rbf_controller.core.inputs import InputRejected, JointSelector, SampledTrajectory, trajectory_from_points
+from rbf_controller.wire.trajectory_cdr import DecodedTrajectory, MalformedTrajectory
+from rbf_controller.wire.trajectory_cdr import decode_trajectory as decode_joint_trajectory
+from rbf_controller.wire.joint_state_cdr import JointStateDecoder, MalformedJointState
+from rbf_controller.wire.multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
+from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
 
 try:  # The same optional codecs the mcap library itself uses for chunk compression.
     import zstandard
@@ -145,7 +145,7 @@ _MAX_EXPANSION = {"zstd": 2**17 // 4, "lz4": 256}
 _EXPANSION_SLACK = 2**17
 # The MCAP Metadata record where our recorder (bag_writer.LOSS_BOUND_METADATA) writes its
 # flush_interval [s] and chunk_size [bytes]: what a killed recorder can have lost.
-LOSS_BOUND_METADATA = "rbf_controller.recorder"
+LOSS_BOUND_METADATA = "rbf_controller.nodes.recorder"
 _FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
                (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
 # libyaml's parser when PyYAML has it (fast; nesting capped at 1000 levels), else PyYAML's own.
@@ -512,7 +512,7 @@ class UnclosedFile:
     first_log_time_ns log time of its first message record [ns], None without messages
     last_log_time_ns  log time of its last complete message record [ns], None without messages
     partial_bytes     bytes after its last complete record (a record the writer had begun) [bytes]
-    flush_interval_s  the writer's flush interval [s] from its `rbf_controller.recorder`
+    flush_interval_s  the writer's flush interval [s] from its `rbf_controller.nodes.recorder`
                       metadata record (at most this much before the end can be lost); None
                       when the file has no such record (e.g. `ros2 bag record`)
     chunk_size_bytes  the writer's chunk size [bytes] from the same record, None when unknown
@@ -561,7 +561,7 @@ class _FileScan:
     size: int = 0
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
-    loss_bound: dict[str, str] = field(default_factory=dict)  # the rbf_controller.recorder metadata
+    loss_bound: dict[str, str] = field(default_factory=dict)  # the rbf_controller.nodes.recorder metadata
 
     def topics(self) -> dict[str, str]:
         return {info.topic: info.schema_name for info in self.channels.values()}

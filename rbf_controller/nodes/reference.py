@@ -24,10 +24,10 @@ from builtin_interfaces.msg import Duration
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from .core.trajectories import SHAPES, ReferenceConfig, sample
-from .core.validation import ConfigError, check_choice, check_real
-from .node_runner import run
-from .ros_common import LATCHED, declare, parameter_values
+from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, sample
+from rbf_controller.core.validation import ConfigError, check_choice, check_real
+from rbf_controller.ros.runner import run
+from rbf_controller.ros.common import LATCHED, declare, parameter_values
 
 MODES = ("trajectory", "stream")
 

@@ -37,7 +37,7 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.subscription import Subscription
 
-from .core.validation import ConfigError
+from rbf_controller.core.validation import ConfigError
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
 CATCH_UP_LIMIT = 10  # periods a periodic call may fall behind before its schedule is re-based

@@ -24,7 +24,7 @@ What a crash can lose: a chunk of the MCAP file is written when it holds 1 MiB o
 message is `flush_interval` seconds old (steady clock), whichever comes first, so a recorder
 killed outright (SIGKILL, a crash) leaves every message it received more than about
 `flush_interval` before, in complete chunks. The file says so: its Metadata record
-`rbf_controller.recorder` holds `flush_interval` and `chunk_size`.
+`rbf_controller.nodes.recorder` holds `flush_interval` and `chunk_size`.
 
 When writing fails (a full disk, EIO, ...) the node stops at once with exit code
 `WRITE_FAILED_EXIT_CODE` and one error line (the file, the OS error, how many messages), then
@@ -50,7 +50,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from .bag_writer import (
+from rbf_controller.bags.writer import (
     COMPRESSIONS,
     DEFAULT_FLUSH_INTERVAL,
     BagWriteFailed,
@@ -63,7 +63,7 @@ from .bag_writer import (
     serialize_offered_qos_profiles,
     split_type_name,
 )
-from .node_runner import FastPath, StartupError, run
+from rbf_controller.ros.runner import FastPath, StartupError, run
 
 NODE_NAME = "recorder"
 DISCOVERY_PERIOD = 0.1  # [s] between looks at the graph for topics that have no publisher yet

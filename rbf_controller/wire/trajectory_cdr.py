@@ -41,7 +41,7 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
-from .core.inputs import JointSelector, SampledTrajectory, checked_reference
+from rbf_controller.core.inputs import JointSelector, SampledTrajectory, checked_reference
 
 #: Per-point values of one field: an (M, L) float64 array when all M points carry L values, else
 #: a list of M 1-D float64 arrays (lengths differ between points).

@@ -86,17 +86,17 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
-from .core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller, check_limits_not_raised
-from .core.inputs import ArrivalDelay, InputBounds, InputRejected, JointSelector, SampleClock, SampledTrajectory
-from .core.kernels import KERNEL_NAMES
-from .core.validation import ConfigError, check_choice, check_int, check_real
-from .core.velocity import FilteredDifference
-from .joint_state_cdr import DecodedJointState, JointStateDecoder, MalformedJointState
-from .node_runner import FastPath, run
-from .reference_loader import RECOMMENDED_SWITCH_INTERVAL, ReferenceLoader
-from .ros_common import (LATCHED, QUIET_PUBLISHER, VOLATILE_REFERENCE, IncompatibleQosReport, PayloadTemplate,
+from rbf_controller.core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller, check_limits_not_raised
+from rbf_controller.core.inputs import ArrivalDelay, InputBounds, InputRejected, JointSelector, SampleClock, SampledTrajectory
+from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
+from rbf_controller.core.velocity import FilteredDifference
+from rbf_controller.wire.joint_state_cdr import DecodedJointState, JointStateDecoder, MalformedJointState
+from rbf_controller.ros.runner import FastPath, run
+from rbf_controller.nodes.reference_loader import RECOMMENDED_SWITCH_INTERVAL, ReferenceLoader
+from rbf_controller.ros.common import (LATCHED, QUIET_PUBLISHER, VOLATILE_REFERENCE, IncompatibleQosReport, PayloadTemplate,
                          declare, parameter_values, plain, stream_qos)
-from .state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
+from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 
 
 TRIGGERS = ("joint_states", "timer")

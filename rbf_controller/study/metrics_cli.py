@@ -37,7 +37,7 @@ status 3. A bag whose recorder was killed (a file not closed) is read up to its 
 record, with a warning per such file: the messages read and the log time of the last, the bytes
 of a partial record dropped after it, and that what the recorder had not yet written is lost
 and cannot be counted, at most its flush_interval of messages when the bag says so (our
-recorder's `rbf_controller.recorder` metadata), an unknown amount (up to one chunk) otherwise.
+recorder's `rbf_controller.nodes.recorder` metadata), an unknown amount (up to one chunk) otherwise.
 No ROS needed.
 """
 
@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bag_reader import (
+from rbf_controller.bags.reader import (
     CONTROLLER_STATE_TOPIC,
     BagError,
     ControllerStateSeries,
@@ -64,8 +64,8 @@ from .bag_reader import (
     read_raw_trial,
     topics,
 )
-from .core import metrics
-from .core.kernels import KERNEL_NAMES
+from rbf_controller.core import metrics
+from rbf_controller.core.kernels import KERNEL_NAMES
 
 # The fields the metrics need, by name, out of the controller state.
 METRIC_FIELDS = ("stamp", "reference", "position", "pwm")
@@ -430,7 +430,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_report(rows: Sequence[_Row], table_sections: Sequence[str], args: argparse.Namespace) -> list[Path]:
-    from . import figures, report  # matplotlib is imported only when a report is asked for
+    from rbf_controller.report import document as report, figures  # matplotlib is imported only when a report is asked for
 
     names = figures.name_trials([row.label for row in rows], [row.table for row in rows])
     trial_series = figures.sort_trials([

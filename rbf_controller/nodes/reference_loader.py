@@ -60,8 +60,8 @@ import traceback
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-from .core.inputs import InputBounds, InputRejected, JointSelector, SampledTrajectory
-from .trajectory_cdr import (
+from rbf_controller.core.inputs import InputBounds, InputRejected, JointSelector, SampledTrajectory
+from rbf_controller.wire.trajectory_cdr import (
     CHUNK_POINTS, LOOP_CHUNK_POINTS, MalformedTrajectory, decode_trajectory, empty_in_chunks, sampled_trajectory,
 )
 
