@@ -1,11 +1,11 @@
-# Controller settings of the source study (spec section 2), as a ROS 2 parameter file:
+# Controller settings of the source study (doc/study.md), as a ROS 2 parameter file:
 #   controller --ros-args --params-file config/controller.yaml -p kernel:=laplacian
 # Per-joint values may be one number for every joint or a list, one entry per joint.
 controller:
   ros__parameters:
     joints: [shoulder_joint]        # picked by name from joint_states; PWM is sent in this order
     kernel: gaussian                # gaussian | laplacian | imq | none (baseline, d^ = 0)
-    rate_hz: 500.0                  # control rate [Hz] (spec section 2)
+    rate_hz: 500.0                  # control rate [Hz]
     lambda: 30.0                    # λ [1/s]
     eta: 10.0                       # η, adaptation gain
     mu: 100.0                       # μ, bound on ‖w‖ [rad/s²]
@@ -23,7 +23,7 @@ controller:
     max_position: 3.5               # [rad] the QArm's widest joint (base, ±170° = ±2.97 rad) + 30°
     max_velocity: 20.0              # [rad/s] about 3× the fastest motion of the study (6.1 rad/s)
     max_acceleration: 1000.0        # [rad/s²] of a reference
-    nominal:                        # the controller's model M^, f^ (spec section 2, no payload)
+    nominal:                        # the controller's model M^, f^ (the study's values, no payload)
       mass: 5.0                     # [kg]
       com_distance: 0.35            # [m]
       link_length: 0.7              # [m]

@@ -1,10 +1,10 @@
-# The simulated QArm shoulder joint (spec sections 2 and 4). A ROS 2 parameter file: the `plant`
+# The simulated QArm shoulder joint (doc/method.md, "The simulated joint"). A ROS 2 parameter file: the `plant`
 # executable takes it with --params-file, and the offline study reads the same section.
 # Angles are measured from the upright link, so gravity pulls the link away from 0.
 plant:
   ros__parameters:
-    joint_name: shoulder_joint      # name used by Quanser's QArm ROS 2 driver (spec section 4)
-    # Rigid body: the values of the source study (spec section 2).
+    joint_name: shoulder_joint      # name used by Quanser's QArm ROS 2 driver
+    # Rigid body: the values of the source study (doc/study.md).
     mass: 5.0                       # m [kg]
     com_distance: 0.35              # r [m], axis to centre of mass
     link_length: 0.7                # l [m], axis to tip (where a payload sits)
@@ -34,10 +34,10 @@ plant:
     position_noise_std: 0.0         # [rad]
     velocity_noise_std: 0.0         # [rad/s]
     noise_seed: 0
-    # Sample-and-hold at the control rate (500 Hz, spec section 2) with finer internal integration:
+    # Sample-and-hold at the control rate (500 Hz, doc/study.md) with finer internal integration:
     # 4 semi-implicit Euler steps of 0.5 ms, far below the fastest time constant (friction
     # smoothing: M v_s / F_c ≈ 6.6 ms).
     sample_period: 0.002            # [s]
     substeps: 4
-    # Home position every trial starts from, at rest (spec section 2).
+    # Home position every trial starts from, at rest (doc/study.md).
     home_position: 0.0              # [rad]

@@ -1,4 +1,4 @@
-# The 12-trial study of spec section 2: 3 references x 4 controllers, everything but the kernel
+# The 12-trial study of doc/study.md: 3 references x 4 controllers, everything but the kernel
 # identical. Controller and plant come from the two files named here (paths relative to this file).
 controller_file: controller.yaml
 plant_file: plant.yaml

@@ -1,4 +1,4 @@
-"""The closed loop behaves as the control law promises (spec section 1)."""
+"""The closed loop behaves as the control law promises (doc/method.md)."""
 
 import dataclasses
 

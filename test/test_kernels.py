@@ -1,4 +1,4 @@
-"""Kernels and the RBF network structure (spec section 1)."""
+"""Kernels and the RBF network structure (doc/method.md)."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The projection adaptation law keeps ‖w‖ ≤ μ at every sample (spec section 1)."""
+"""The projection adaptation law keeps ‖w‖ ≤ μ at every sample (doc/method.md)."""
 
 import numpy as np
 from hypothesis import given, settings

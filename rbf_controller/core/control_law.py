@@ -1,4 +1,4 @@
-"""Feedback-linearising tracking law with the RBF estimate of the model error (spec section 1).
+"""Feedback-linearising tracking law with the RBF estimate of the model error (doc/method.md).
 
     e  = q - q_d,  e' = q' - q_d',  s = e' + Λ e            [rad], [rad/s], [rad/s]
     u  = M^ ( -f^ - d^ + q_d'' - Λ e' - Λ s )                [N·m]

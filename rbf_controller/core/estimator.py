@@ -1,6 +1,6 @@
 """The RBF estimator of the model error d: one small network per joint, adapted online.
 
-For joint i with n_i neurons (spec section 1):
+For joint i with n_i neurons (doc/method.md, "The RBF estimator"):
 
     s̄_i  = clip(s_i / s_scale_i, -1, 1)          normalised combined error, dimensionless
     c_ij = -1 + 2 (j - 1) / (n_i - 1)             centres, uniform on [-1, 1]
@@ -129,9 +129,9 @@ class RBFEstimator:
     def adapt(self, weights: np.ndarray, s: np.ndarray, phi: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """One step of the projection law over dt [s]: (W(k+1), ‖w_i(k+1)‖), with ‖w_i‖ ≤ μ_i.
 
-        The continuous law is applied as the spec states (raw η s φ inside the ball or pointing
-        inward, its tangential part on the boundary pointing outward). An Euler step along a
-        tangent still leaves the ball by O(dt²), so the result is then pulled back radially onto
+        The continuous law is applied as doc/method.md states it (raw η s φ inside the ball or
+        pointing inward, its tangential part on the boundary pointing outward). An Euler step along
+        a tangent still leaves the ball by O(dt²), so the result is then pulled back radially onto
         the ball: the two together keep the bound at every sample, not only in the limit dt → 0.
         A row that comes out non-finite is reset to zero (see the module docstring).
         """

@@ -1,9 +1,9 @@
 """Rigid-body model of gravity-loaded revolute joints: M(q) q'' + k(q, q') = h(q, q') + u.
 
-The spec's 1-DOF QArm joint (section 2) is `M = m r² + I`, `k = 0`, `h = m r g sin(q)`, with q
-measured from the upright position so gravity pulls the link away from q = 0. `GravityLinks`
-is a bank of such joints that do not interact, vectorised over the joint axis: the controller
-uses it as its nominal model (M^, f^) and the simulated plant as its rigid-body part. A payload
+The study's 1-DOF QArm joint (doc/method.md, "Model and nominal model") is `M = m r² + I`,
+`k = 0`, `h = m r g sin(q)`, with q measured from the upright position so gravity pulls the
+link away from q = 0. `GravityLinks` is a bank of such joints that do not interact, vectorised
+over the joint axis: the controller uses it as its nominal model (M^, f^) and the simulated plant as its rigid-body part. A payload
 at the link tip adds `m_p l²` to the inertia and `m_p l g sin(q)` to the gravity torque.
 
 A coupled n-DOF arm would return a full (n, n) inertia matrix from `inertia`; `control_law`
