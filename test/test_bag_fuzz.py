@@ -366,8 +366,8 @@ def read_bag(path: Path, reading: str) -> str:
         assert message and message.isprintable(), f"not one printable line: {message!r}"
         return type(error).__name__
     assert all(column.shape == (len(series),) and column.dtype == np.float64 for column in series.arrays.values())
-    assert set(series.truncated_files) == set(series.unclosed_files) == set(series.lost_bytes)
-    for file, unclosed in series.unclosed_files.items():
+    assert set(series.origin.truncated_files) == set(series.origin.unclosed_files) == set(series.origin.lost_bytes)
+    for file, unclosed in series.origin.unclosed_files.items():
         assert 0 <= unclosed.partial_bytes <= unclosed.size
     return "read"
 
@@ -768,7 +768,7 @@ def test_a_killed_recorders_bag_states_the_flush_interval_bound_and_never_0_perc
     killed = tmp_path / "killed.mcap"
     killed.write_bytes(_killed_after_chunk(data, 3))
     series = read_controller_state(killed)
-    unclosed = series.unclosed_files[killed]
+    unclosed = series.origin.unclosed_files[killed]
     assert unclosed.partial_bytes == 0 and unclosed.flush_interval_s == 0.5 and unclosed.chunk_size_bytes == 8192
     assert unclosed.last_log_time_ns == int(round(series.stamp[-1] * 1e9))
     text = unclosed.describe()
@@ -783,7 +783,7 @@ def test_a_killed_recorders_bag_states_the_flush_interval_bound_and_never_0_perc
     cut = tmp_path / "cut_in_a_chunk.mcap"  # killed while a chunk was being written
     boundary = len(_killed_after_chunk(data, 3))
     cut.write_bytes(data[: boundary + 100])
-    unclosed = read_controller_state(cut).unclosed_files[cut]
+    unclosed = read_controller_state(cut).origin.unclosed_files[cut]
     assert unclosed.partial_bytes == 100 and "100 bytes of a partial record after it were dropped" in unclosed.describe()
 
 
@@ -791,13 +791,13 @@ def test_a_killed_bag_without_the_recorders_metadata_says_the_bound_is_unknown(t
     data = _recorder_like_file(tmp_path / "whole.mcap", flush_interval=None)
     killed = tmp_path / "killed.mcap"
     killed.write_bytes(_killed_after_chunk(data, 2))
-    unclosed = read_controller_state(killed).unclosed_files[killed]
+    unclosed = read_controller_state(killed).origin.unclosed_files[killed]
     assert unclosed.flush_interval_s is None
     assert "how much is unknown: up to one chunk" in unclosed.describe()
     for damaged in ("-1", "nan", "soon"):  # a damaged record states no bound
         data = _recorder_like_file(tmp_path / f"whole{damaged}.mcap", flush_interval=damaged, seconds=0.5)
         killed.write_bytes(_killed_after_chunk(data, 0))
-        assert read_controller_state(killed).unclosed_files[killed].flush_interval_s is None
+        assert read_controller_state(killed).origin.unclosed_files[killed].flush_interval_s is None
 
 
 def test_a_bag_of_our_bag_writer_copied_before_close_states_its_flush_interval(tmp_path):
@@ -817,7 +817,7 @@ def test_a_bag_of_our_bag_writer_copied_before_close_states_its_flush_interval(t
     killed.write_bytes(next((tmp_path / "recording").glob("*.mcap")).read_bytes())
     writer.close()
     series = read_controller_state(killed)
-    unclosed = series.unclosed_files[killed]
+    unclosed = series.origin.unclosed_files[killed]
     assert unclosed.flush_interval_s == 0.25 and 0 < len(series) < rows.shape[0]
     assert rows[-1, 0, 0] - series.stamp[-1] <= 0.25 + 0.002  # what was lost: under a flush interval
     assert "at most 0.25 s of messages before the end may be lost" in unclosed.describe()
@@ -833,7 +833,7 @@ def test_a_closed_bag_reports_no_loss(seeds, tmp_path):
     path = tmp_path / "whole.mcap"
     path.write_bytes(seeds["state_zstd"][0])
     series = read_controller_state(path)
-    assert series.unclosed_files == {} and series.truncated_files == () and series.lost_bytes == {}
+    assert series.origin.unclosed_files == {} and series.origin.truncated_files == () and series.origin.lost_bytes == {}
 
 
 def main() -> None:

@@ -349,13 +349,13 @@ def test_decoded_arrays_equal_what_was_written(tmp_path, layout, compression):
     rows = as_rows([smooth_trial(4.0)])
     bag = write_bag(tmp_path, "trial", rows, layout=layout, compression=compression)
     series = read_controller_state(bag)
-    assert series.fields == FIELDS and series.available_fields == FIELDS
-    assert series.joint == "shoulder_joint" and series.joints == ("shoulder_joint",)
+    assert series.fields == FIELDS and series.origin.available_fields == FIELDS
+    assert series.joint == "shoulder_joint" and series.origin.joints == ("shoulder_joint",)
     assert len(series) == rows.shape[0]
     for name, written in fields_of(rows).items():
         np.testing.assert_array_equal(series[name], written, err_msg=name)
-    assert len(series.files) == (3 if layout.startswith("split") else 1)
-    assert series.truncated_files == ()
+    assert len(series.origin.files) == (3 if layout.startswith("split") else 1)
+    assert series.origin.truncated_files == ()
     assert topics(bag) == {STATE_TOPIC: STATE_TYPE, "/joint_pwm_cmd": STATE_TYPE, "/notes": "std_msgs/msg/String"}
 
 
@@ -400,7 +400,7 @@ def test_fields_are_found_by_name_whatever_their_order_or_number(tmp_path):
     fields = ("torque", "friction_estimate", *[name for name in FIELDS if name != "torque"])
     rows = as_rows([signals], fields)
     series = read_controller_state(write_state_mcap(tmp_path / "more.mcap", rows, fields=fields))
-    assert series.available_fields == fields
+    assert series.origin.available_fields == fields
     for name in fields:
         np.testing.assert_array_equal(series[name], signals[name], err_msg=name)
 
@@ -411,7 +411,7 @@ def test_joints_are_picked_by_name(tmp_path):
     path = write_state_mcap(tmp_path / "two.mcap", as_rows(trials), joints=joints)
     assert read_controller_state(path).joint == "base_joint"  # default: the first joint
     shoulder = read_controller_state(path, joint="shoulder_joint")
-    assert shoulder.joints == joints
+    assert shoulder.origin.joints == joints
     for name in FIELDS:
         np.testing.assert_array_equal(shoulder[name], trials[1][name], err_msg=name)
     with pytest.raises(BagError, match=r"no joint 'elbow_joint'.*base_joint, shoulder_joint") as caught:
@@ -468,7 +468,7 @@ def test_data_offset_and_strides_follow_the_multiarray_layout(tmp_path):
             writer.add_message(channel, k, encode_float64_multiarray(dims, 2, data), k)
         writer.finish()
     series = read_controller_state(tmp_path / "padded.mcap", joint="b")
-    assert series.joints == joints and series.available_fields == fields
+    assert series.origin.joints == joints and series.origin.available_fields == fields
     np.testing.assert_array_equal(series["position"], 20.0 + np.arange(5))
     np.testing.assert_array_equal(series.stamp, stamps)
 
@@ -525,8 +525,8 @@ def test_a_file_cut_short_is_read_up_to_the_cut(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 2 // 3])
     series = read_controller_state(cut)
-    assert series.truncated_files == (cut,)
-    lost, size = series.lost_bytes[cut]
+    assert series.origin.truncated_files == (cut,)
+    lost, size = series.origin.lost_bytes[cut]
     assert size == len(whole) * 2 // 3 and 0 < lost < size  # the incomplete last record
     assert 0 < len(series) < rows.shape[0]
     for name, written in fields_of(rows).items():

@@ -402,7 +402,7 @@ def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, 
     np.testing.assert_array_equal(series["reference"], square_trial.reference)
     np.testing.assert_array_equal(series["position"], square_trial.position)
     np.testing.assert_array_equal(series["pwm"], _shifted_pwm(square_trial.pwm))
-    assert series.stamp_origin_ns == 0 and series.joint == JOINT and series.joints == QARM_JOINTS
+    assert series.origin.stamp_origin_ns == 0 and series.joint == JOINT and series.origin.joints == QARM_JOINTS
 
     expected = bag_metrics(ours, with_steps=True)
     got = metrics.trial_metrics(series["stamp"], series["reference"], series["position"], series["pwm"],
@@ -531,8 +531,8 @@ def test_the_reference_is_sampled_as_the_controller_samples_it(tmp_path):
         _reference(base + 4 * second, [0, 10_000_000], [0.5, 0.6], stamp_ns=base + 4 * second - 5_000_000),
     ]
     series = _raw(_bag_of(tmp_path, "references", messages, NO_PWM), pwm_topic=None)
-    t = (series.stamp_origin_ns - base) * 1e-9 + series["stamp"]  # back to seconds since 1000 s
-    assert series.stamp_origin_ns == base + second // 2  # states logged before the first reference are left out
+    t = (series.origin.stamp_origin_ns - base) * 1e-9 + series["stamp"]  # back to seconds since 1000 s
+    assert series.origin.stamp_origin_ns == base + second // 2  # states logged before the first reference are left out
     assert t.size == 550 and t[0] == pytest.approx(0.5)
     tau = t - 0.5
     expected = np.select(
@@ -541,7 +541,7 @@ def test_the_reference_is_sampled_as_the_controller_samples_it(tmp_path):
     np.testing.assert_array_equal(series["reference"], expected)
     np.testing.assert_array_equal(series["error"], -expected)
     assert "pwm" not in series
-    assert series.notes == (
+    assert series.origin.notes == (
         f"{STATE_TOPIC}: scored 550 JointStates; left out 50 logged before the first reference",
         f"{REFERENCE_TOPIC}: skipped a reference logged at 1002.000000 s, as the controller would: message lacks "
         "joint(s) shoulder_joint; it has: elbow_joint")
@@ -557,7 +557,7 @@ def test_repeated_and_unusable_states_are_left_out_and_said(tmp_path):
     series = _raw(_bag_of(tmp_path, "repeats", messages, NO_PWM), pwm_topic=None)
     np.testing.assert_array_equal(series["position"], 0.01 * np.arange(100))
     np.testing.assert_array_equal(series["stamp"], stamps * 1e-9)
-    assert series.notes == (f"{STATE_TOPIC}: scored 100 JointStates; left out 3 with a repeated stamp, "
+    assert series.origin.notes == (f"{STATE_TOPIC}: scored 100 JointStates; left out 3 with a repeated stamp, "
                             f"1 without joint {JOINT}",)
 
 
@@ -566,9 +566,9 @@ def test_unstamped_states_are_timed_by_log_time(tmp_path):
     messages = [BagMessage(STATE_TOPIC, int(t), joint_state_message(0, (JOINT,), [0.1], [0.0])) for t in log_times]
     messages.append(_reference(int(log_times[0]) - 1, [0], [0.0]))
     series = _raw(_bag_of(tmp_path, "unstamped", messages, NO_PWM), pwm_topic=None)
-    assert series.stamp_origin_ns == log_times[0]
+    assert series.origin.stamp_origin_ns == log_times[0]
     np.testing.assert_allclose(series["stamp"], 0.002 * np.arange(50), rtol=0, atol=1e-15)
-    assert any("unstamped" in note for note in series.notes)
+    assert any("unstamped" in note for note in series.origin.notes)
 
 
 def _commands(stamps_ns, values, label, latency_ns=COMMAND_LATENCY_NS) -> list[BagMessage]:
@@ -592,7 +592,7 @@ def test_the_pwm_is_the_latest_command_at_or_before_each_state(tmp_path):
     latest = np.searchsorted(command_times + COMMAND_LATENCY_NS, state_logs, side="right") - 1
     np.testing.assert_array_equal(series["pwm"], np.where(latest >= 0, 0.1 * (latest + 1), 0.0))
     assert series["pwm"].tolist()[:6] == pytest.approx([0.0, 0.0, 0.1, 0.3, 0.3, 0.4], rel=0, abs=1e-15)
-    assert any("PWM 0 for the 2 state(s) before the first command" in note for note in series.notes)
+    assert any("PWM 0 for the 2 state(s) before the first command" in note for note in series.origin.notes)
 
 
 def test_the_pwm_joint_comes_from_the_label_then_pwm_joints_then_a_single_value(tmp_path):
@@ -617,7 +617,7 @@ def test_the_pwm_joint_comes_from_the_label_then_pwm_joints_then_a_single_value(
     # one value: it is the joint's, whatever the label says (and a note says so)
     single = _raw(bag("single", [0.4], "duty"))
     assert set(single["pwm"][1:]) == {0.4}
-    assert any("label 'duty' does not name shoulder_joint" in note for note in single.notes)
+    assert any("label 'duty' does not name shoulder_joint" in note for note in single.origin.notes)
 
 
 # --------------------------------------------------------------------------------------------

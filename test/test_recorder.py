@@ -983,7 +983,7 @@ def test_a_killed_recorder_loses_at_most_flush_interval(tmp_path, domain_id):
     bag = tmp_path / "killed"
     assert not (bag / "metadata.yaml").exists()
     series = read_controller_state(bag)
-    assert series.truncated_files == (bag / "killed_0.mcap",)
+    assert series.origin.truncated_files == (bag / "killed_0.mcap",)
     indices = series["position"]
     assert list(indices) == list(range(len(indices)))  # nothing missing up to the newest
     loss = killed_at - series["stamp"][-1]

@@ -18,7 +18,7 @@ compression as a possible cause.
 
 A file its writer never closed (a recorder killed by SIGKILL, a crash or a power cut: no
 data-end record, no footer, maybe a partial last record) is read up to its last complete record
-and reported in `ControllerStateSeries.unclosed_files` (`UnclosedFile`: messages read, the log
+and reported in `BagOrigin.unclosed_files` (`UnclosedFile`: messages read, the log
 time of the last, the bytes of a partial record after it). What the writer had not yet written
 is in no file and cannot be counted: our recorder writes, at open, an MCAP Metadata record
 `rbf_controller.nodes.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
@@ -105,6 +105,7 @@ from rbf_controller.wire.trajectory_cdr import decode_trajectory as decode_joint
 from rbf_controller.wire.joint_state_cdr import JointStateDecoder, MalformedJointState
 from rbf_controller.wire.multiarray_cdr import ArrayDimension, CdrLayout, MalformedMultiArray, parse_cdr_layout
 from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STAMP_FIELD
+from rbf_controller.core.trace import Trace
 
 try:  # The same optional codecs the mcap library itself uses for chunk compression.
     import zstandard
@@ -1146,18 +1147,14 @@ class RawTopics:
 
 
 @dataclass(frozen=True, eq=False)
-class ControllerStateSeries:
-    """The controller state of one joint, as recorded in a bag, sorted by stamp.
-
-    Also what `read_raw_trial` rebuilds from a robot's own topics (then `raw_topics` is set).
+class BagOrigin:
+    """Where a bag trace came from and what the reader found on the way (`Trace.origin`).
 
     source            the bag as given
-    topic             the topic read, e.g. "/controller_state" (raw: the JointState topic)
-    joint             the joint whose fields were kept
+    topic             the topic read, e.g. "/controller_state" (raw trial: the JointState topic)
     joints            every joint in the messages, in the controller's order
-    available_fields  every field name in the messages' layout (first layout seen)
-    arrays            {field name: (N,) float64 array}, read-only, for the fields kept; units as
-                      published: stamp [s], angles [rad], rates [rad/s], torque [N·m], pwm [-]
+    available_fields  every field name in the messages' layout (first layout seen); raw trial:
+                      the fields rebuilt
     files             the MCAP files read, in order
     truncated_files   the files that were not closed (no data-end record: the recorder was
                       killed) and were read up to their last complete record
@@ -1172,43 +1169,15 @@ class ControllerStateSeries:
 
     source: Path
     topic: str
-    joint: str
     joints: tuple[str, ...]
     available_fields: tuple[str, ...]
-    arrays: Mapping[str, np.ndarray]
     files: tuple[Path, ...]
     truncated_files: tuple[Path, ...] = ()
-    lost_bytes: Mapping[Path, tuple[int, int]] = field(default_factory=dict)
-    unclosed_files: Mapping[Path, UnclosedFile] = field(default_factory=dict)
+    lost_bytes: Mapping[Path, tuple[int, int]] = field(default_factory=lambda: MappingProxyType({}))
+    unclosed_files: Mapping[Path, UnclosedFile] = field(default_factory=lambda: MappingProxyType({}))
     raw_topics: RawTopics | None = None
     stamp_origin_ns: int | None = None
     notes: tuple[str, ...] = ()
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        try:
-            return self.arrays[name]
-        except KeyError:
-            raise KeyError(
-                f"field {name!r} was not read; read: {', '.join(self.arrays)} "
-                f"(available: {', '.join(self.available_fields)})"
-            ) from None
-
-    def __contains__(self, name: object) -> bool:
-        return name in self.arrays
-
-    def __len__(self) -> int:
-        """Number of samples N."""
-        return int(self.arrays[STAMP_FIELD].size)
-
-    @property
-    def fields(self) -> tuple[str, ...]:
-        """The names of the fields kept."""
-        return tuple(self.arrays)
-
-    @property
-    def stamp(self) -> np.ndarray:
-        """(N,) controller clock at each step [s], increasing."""
-        return self.arrays[STAMP_FIELD]
 
 
 @dataclass(frozen=True)
@@ -1324,7 +1293,7 @@ class _StateCollector:
             pending[matching] = False
         self.received += starts.size
 
-    def series(self, files: Sequence[Path], unclosed: Mapping[Path, UnclosedFile]) -> ControllerStateSeries:
+    def trace(self, files: Sequence[Path], unclosed: Mapping[Path, UnclosedFile]) -> Trace:
         assert self.fields is not None and self.joint is not None
         values = np.concatenate(self.blocks) if len(self.blocks) > 1 else self.blocks[0]
         stamps = values[:, 0]
@@ -1337,20 +1306,13 @@ class _StateCollector:
             column = np.ascontiguousarray(values[:, k])
             column.setflags(write=False)
             arrays[name] = column
-        return ControllerStateSeries(
-            source=self.source,
-            topic=self.topic,
-            joint=self.joint,
-            joints=self.joints,
-            available_fields=self.available_fields,
-            arrays=MappingProxyType(arrays),
-            files=tuple(files),
-            **_unclosed_fields(unclosed),
-        )
+        origin = BagOrigin(source=self.source, topic=self.topic, joints=self.joints,
+                           available_fields=self.available_fields, files=tuple(files), **_unclosed_fields(unclosed))
+        return Trace(arrays, joint=self.joint, origin=origin)
 
 
 def _unclosed_fields(unclosed: Mapping[Path, UnclosedFile]) -> dict:
-    """The ControllerStateSeries fields that describe the files not closed by their writer."""
+    """The BagOrigin fields that describe the files not closed by their writer."""
     return {
         "truncated_files": tuple(unclosed),
         "lost_bytes": MappingProxyType({path: (file.partial_bytes, file.size) for path, file in unclosed.items()}),
@@ -1368,7 +1330,7 @@ def read_controller_state(
     topic: str = CONTROLLER_STATE_TOPIC,
     joint: str | None = None,
     fields: Iterable[str] | None = None,
-) -> ControllerStateSeries:
+) -> Trace:
     """Read the controller state of one joint from the bag at `path`.
 
     path    a bag folder (with or without metadata.yaml), a .mcap file, or a metadata.yaml
@@ -1377,7 +1339,8 @@ def read_controller_state(
             a single-joint controller)
     fields  the field names to keep (stamp is always kept); default every field of the layout
 
-    Returns a ControllerStateSeries with one (N,) float64 array per kept field, sorted by stamp.
+    Returns a Trace with one (N,) float64 array per kept field, sorted by stamp, `joint` set,
+    label "" (the caller labels it) and a BagOrigin as `origin` (files read, truncation).
 
     Raises BagError: the path does not exist, a file is not MCAP or is damaged, the bag holds no
     messages, the topic is missing (the message lists the bag's topics) or has another type, the
@@ -1390,7 +1353,7 @@ def read_controller_state(
     check = partial(_check_types, source, {topic: CONTROLLER_STATE_TYPE})
     scans = _scan_bag(source, {topic: collector.add_batch}, check)
     scans.require(topic, "--topic")
-    return collector.series(scans.files, scans.unclosed)
+    return collector.trace(scans.files, scans.unclosed)
 
 
 @dataclass
@@ -1665,7 +1628,7 @@ def read_raw_trial(
     pwm_topic: str | None = None,
     joint: str | None = None,
     pwm_joints: Sequence[str] | None = None,
-) -> ControllerStateSeries:
+) -> Trace:
     """Rebuild one joint's trial from a robot's own topics, as the controller saw it.
 
     path             a bag folder (with or without metadata.yaml), a .mcap file, or a metadata.yaml
@@ -1675,8 +1638,9 @@ def read_raw_trial(
     joint            the joint to score; needed when the JointStates carry several
     pwm_joints       the joint of each command value, for commands whose layout does not name them
 
-    Returns a ControllerStateSeries with RAW_FIELDS (pwm only with pwm_topic), one sample per
-    JointState, sorted by stamp; stamp [s] counts from the first sample (`stamp_origin_ns`):
+    Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, sorted
+    by stamp, and a BagOrigin as `origin`; stamp [s] counts from the first sample
+    (`origin.stamp_origin_ns`):
 
     - stamp: the JointState header stamp, exact in integer ns until the first is subtracted (a
       bag whose states are all unstamped is timed by log time). A repeated stamp is dropped (the
@@ -1698,7 +1662,7 @@ def read_raw_trial(
       by the layout's dim[0].label if it names the joint (comma-separated, as our controller
       writes it), else by `pwm_joints`, else it is the only value.
 
-    What was dropped or assumed is listed in `notes`. Raises BagError as `read_controller_state`
+    What was dropped or assumed is listed in `origin.notes`. Raises BagError as `read_controller_state`
     does (a missing topic is a MissingTopic naming it and listing the bag's topics), and when
     --joint is needed, the joint is not in the messages or no state follows a usable reference.
     """
@@ -1728,7 +1692,7 @@ def read_raw_trial(
 
 
 def _raw_series(source: Path, topics: RawTopics, scans: _BagScan, states: _JointStateCollector,
-                references: _TrajectoryCollector, commands: _CommandCollector | None) -> ControllerStateSeries:
+                references: _TrajectoryCollector, commands: _CommandCollector | None) -> Trace:
     notes: list[str] = []
     joint = states.joint
     stamps, log_times, position, velocity = states.arrays()
@@ -1804,19 +1768,10 @@ def _raw_series(source: Path, topics: RawTopics, scans: _BagScan, states: _Joint
         notes.insert(0, f"{topics.state}: scored {scored.size} JointStates; left out {dropped_text}")
     for column in arrays.values():
         column.setflags(write=False)
-    return ControllerStateSeries(
-        source=source,
-        topic=topics.state,
-        joint=joint,
-        joints=states.joints,
-        available_fields=tuple(arrays),
-        arrays=MappingProxyType(arrays),
-        files=tuple(scans.files),
-        **_unclosed_fields(scans.unclosed),
-        raw_topics=topics,
-        stamp_origin_ns=int(stamps[scored[0]]),
-        notes=tuple(notes),
-    )
+    origin = BagOrigin(source=source, topic=topics.state, joints=states.joints, available_fields=tuple(arrays),
+                       files=tuple(scans.files), **_unclosed_fields(scans.unclosed), raw_topics=topics,
+                       stamp_origin_ns=int(stamps[scored[0]]), notes=tuple(notes))
+    return Trace(arrays, joint=joint, origin=origin)
 
 
 __all__ = [
@@ -1827,7 +1782,7 @@ __all__ = [
     "RAW_FIELDS",
     "ArrayDimension",
     "BagError",
-    "ControllerStateSeries",
+    "BagOrigin",
     "DecodedTrajectory",
     "Float64MultiArray",
     "MissingTopic",
