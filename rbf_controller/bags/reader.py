@@ -21,7 +21,7 @@ data-end record, no footer, maybe a partial last record) is read up to its last 
 and reported in `BagOrigin.unclosed_files` (`UnclosedFile`: messages read, the log
 time of the last, the bytes of a partial record after it). What the writer had not yet written
 is in no file and cannot be counted: our recorder writes, at open, an MCAP Metadata record
-`rbf_controller.nodes.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
+`rbf_controller.recorder` with its `flush_interval` [s] (it writes a chunk at least that often)
 and `chunk_size` [bytes], so at most flush_interval seconds of messages before the end are lost;
 without that record (`ros2 bag record`) the bound is unknown, up to one chunk.
 
@@ -146,7 +146,7 @@ _MAX_EXPANSION = {"zstd": 2**17 // 4, "lz4": 256}
 _EXPANSION_SLACK = 2**17
 # The MCAP Metadata record where our recorder (bag_writer.LOSS_BOUND_METADATA) writes its
 # flush_interval [s] and chunk_size [bytes]: what a killed recorder can have lost.
-LOSS_BOUND_METADATA = "rbf_controller.nodes.recorder"
+LOSS_BOUND_METADATA = "rbf_controller.recorder"
 _FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
                (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
 # libyaml's parser when PyYAML has it (fast; nesting capped at 1000 levels), else PyYAML's own.
@@ -513,7 +513,7 @@ class UnclosedFile:
     first_log_time_ns log time of its first message record [ns], None without messages
     last_log_time_ns  log time of its last complete message record [ns], None without messages
     partial_bytes     bytes after its last complete record (a record the writer had begun) [bytes]
-    flush_interval_s  the writer's flush interval [s] from its `rbf_controller.nodes.recorder`
+    flush_interval_s  the writer's flush interval [s] from its `rbf_controller.recorder`
                       metadata record (at most this much before the end can be lost); None
                       when the file has no such record (e.g. `ros2 bag record`)
     chunk_size_bytes  the writer's chunk size [bytes] from the same record, None when unknown
@@ -562,7 +562,7 @@ class _FileScan:
     size: int = 0
     first_log_time_ns: int | None = None
     last_log_time_ns: int | None = None
-    loss_bound: dict[str, str] = field(default_factory=dict)  # the rbf_controller.nodes.recorder metadata
+    loss_bound: dict[str, str] = field(default_factory=dict)  # the rbf_controller.recorder metadata
 
     def topics(self) -> dict[str, str]:
         return {info.topic: info.schema_name for info in self.channels.values()}

@@ -19,7 +19,7 @@ rosbag2 (Jazzy, rosbag2 0.26, bag metadata version 9) writes, and so what this m
   Jazzy MCAP reader uses it to know the metadata version of `offered_qos_profiles` (without it,
   it parses them as version 8 integers).
 
-- a Metadata record named `rbf_controller.nodes.recorder` (`LOSS_BOUND_METADATA`), written at open,
+- a Metadata record named `rbf_controller.recorder` (`LOSS_BOUND_METADATA`), written at open,
   with `flush_interval` [s] and `chunk_size` [bytes] as decimal strings: what a killed recorder can
   have lost (see below), so a reader of an unfinished bag can say so.
 
@@ -78,7 +78,7 @@ DEFAULT_CHUNK_SIZE = 1024 * 1024  # [bytes] uncompressed chunk size (the mcap Py
 # [s] longest time a message waits in an unfinished chunk: what a killed recorder can lose
 DEFAULT_FLUSH_INTERVAL = 1.0
 # Name of the MCAP Metadata record holding flush_interval and chunk_size (bag readers rely on it).
-LOSS_BOUND_METADATA = "rbf_controller.nodes.recorder"
+LOSS_BOUND_METADATA = "rbf_controller.recorder"
 # [bytes] of disk held back while recording, for the summary and metadata.yaml after a full disk:
 # a summary takes about 100 bytes per chunk (1 MiB: about 10,000 chunks, 2.8 h at one a second)
 # plus the schemas and channels; metadata.yaml about 1 KiB per topic.
