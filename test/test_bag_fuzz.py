@@ -46,10 +46,10 @@ from conftest import FIXTURES  # noqa: E402
 from mcap.writer import CompressionType  # noqa: E402
 from mcap.writer import Writer as McapWriter  # noqa: E402
 
+from rbf_controller.bags.compression import MAX_CHUNK_BYTES  # noqa: E402
+from rbf_controller.bags.layout import METADATA_MAX_BYTES  # noqa: E402
 from rbf_controller.bags.reader import (  # noqa: E402
     LOSS_BOUND_METADATA,
-    MAX_CHUNK_BYTES,
-    METADATA_MAX_BYTES,
     BagError,
     NothingReadable,
     read_controller_state,

@@ -1,4 +1,4 @@
-"""The offline bag reader: bag layouts, chunk compressions, the hand-written CDR decoder, errors.
+"""The offline bag reader: bag layouts, chunk compressions, the CDR layout parser it uses, errors.
 
 Bags are written here as real MCAP files (ros2 profile, ros2msg schemas, CDR payloads) with the
 mcap and mcap_ros2 writers, from known signals, then read back. test_metrics_cli.py reuses the
@@ -26,10 +26,10 @@ from rbf_controller.bags.reader import (
     BagError,
     NothingReadable,
     bag_files,
-    decode_float64_multiarray,
     read_controller_state,
     topics,
 )
+from rbf_controller.wire.multiarray_cdr import parse_cdr_layout
 
 STATE_TOPIC = "/controller_state"
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"
@@ -270,8 +270,30 @@ def fields_of(rows, joint_index=0, fields=FIELDS) -> dict[str, np.ndarray]:
     return {name: rows[:, joint_index, k] for k, name in enumerate(fields)}
 
 
+def write_payloads_mcap(path, payloads, *, topic=STATE_TOPIC) -> Path:
+    """One unchunked MCAP file with each payload, as is, a message of `topic` (log time = index)."""
+    path = Path(path)
+    with open(path, "wb") as stream:
+        writer = McapWriter(stream)
+        writer.start(profile="ros2", library="test")
+        schema = writer.register_schema(STATE_TYPE, "ros2msg", float64_multiarray_schema().encode())
+        channel = writer.register_channel(topic, "cdr", schema)
+        for k, payload in enumerate(payloads):
+            writer.add_message(channel, k, payload, k)
+        writer.finish()
+    return path
+
+
 # --------------------------------------------------------------------------------------------
 # The decoder against mcap_ros2's
+
+
+def decode_with_wire_parser(payload: bytes):
+    """(dims, data_offset, data (count,) float64) of one payload, by `wire.multiarray_cdr`'s
+    layout parser, which the reader uses for every layout it meets."""
+    layout = parse_cdr_layout(payload, 0, len(payload))
+    data = np.frombuffer(payload, dtype=layout.float_dtype, count=layout.count, offset=layout.data_start)
+    return layout.dims, layout.data_offset, data.astype(np.float64)
 
 
 def test_test_encoder_writes_the_same_bytes_as_mcap_ros2():
@@ -291,11 +313,11 @@ def test_decoder_agrees_with_mcap_ros2_on_every_message_of_a_bag(tmp_path):
         for _, channel, message, reference in reader.iter_decoded_messages():
             if channel.topic == "/notes":
                 continue
-            ours = decode_float64_multiarray(message.data)
-            assert [(d.label, d.size, d.stride) for d in ours.dims] == [
+            dims, data_offset, data = decode_with_wire_parser(message.data)
+            assert [(d.label, d.size, d.stride) for d in dims] == [
                 (d.label, d.size, d.stride) for d in reference.layout.dim]
-            assert ours.data_offset == reference.layout.data_offset
-            np.testing.assert_array_equal(ours.data, np.asarray(reference.data, dtype=float))
+            assert data_offset == reference.layout.data_offset
+            np.testing.assert_array_equal(data, np.asarray(reference.data, dtype=float))
             checked += 1
     assert checked == 2 * rows.shape[0]  # the state and the empty-layout command messages
 
@@ -308,12 +330,12 @@ def test_both_byte_orders_decode_like_mcap_ros2(little_endian):
     payload = encode_float64_multiarray(dims, 0, data, little_endian=little_endian)
     assert payload[:2] == (b"\x00\x01" if little_endian else b"\x00\x00")
     reference = decode(payload)
-    ours = decode_float64_multiarray(payload)
-    assert [(d.label, d.size, d.stride) for d in ours.dims] == dims == [
+    ours, _, values = decode_with_wire_parser(payload)
+    assert [(d.label, d.size, d.stride) for d in ours] == dims == [
         (d.label, d.size, d.stride) for d in reference.layout.dim]
-    np.testing.assert_array_equal(ours.data, np.asarray(reference.data))
-    np.testing.assert_array_equal(ours.data, data)
-    assert ours.data.dtype == np.float64 and ours.data.dtype.isnative
+    np.testing.assert_array_equal(values, np.asarray(reference.data))
+    np.testing.assert_array_equal(values, data)
+    assert values.dtype == np.float64 and values.dtype.isnative
 
 
 def _schema_record():
@@ -331,11 +353,11 @@ def test_a_big_endian_bag_reads_the_same_values(tmp_path):
         np.testing.assert_array_equal(big[name], rows[:, 0, FIELDS.index(name)])
 
 
-def test_malformed_payloads_are_refused_in_one_line():
+def test_malformed_payloads_are_refused_in_one_line(tmp_path):
     good = encode_float64_multiarray([("a", 1, 1)], 0, [1.0, 2.0])
-    for payload in (b"\x00", b"\x00\x07\x00\x00" + good[4:], good[:-4], good[:10]):
+    for k, payload in enumerate((b"\x00", b"\x00\x07\x00\x00" + good[4:], good[:-4], good[:10])):
         with pytest.raises(BagError) as caught:
-            decode_float64_multiarray(payload)
+            read_controller_state(write_payloads_mcap(tmp_path / f"malformed_{k}.mcap", [payload]))
         assert "\n" not in str(caught.value)
 
 

@@ -31,7 +31,6 @@ from rbf_controller.bags.reader import (
     JOINT_TRAJECTORY_TYPE,
     BagError,
     MissingTopic,
-    decode_float64_multiarray,
     decode_joint_trajectory,
     read_controller_state,
     read_raw_trial,
@@ -489,7 +488,8 @@ def test_a_payload_that_is_not_plain_cdr_names_compression_as_a_cause(tmp_path, 
         _raw(folder)
     # and the controller-state reader says the same about such payloads
     with pytest.raises(BagError, match="--compression-mode message"):
-        decode_float64_multiarray(bz2.compress(state_bags.encode_float64_multiarray([], 0, [1.0])))
+        payload = bz2.compress(state_bags.encode_float64_multiarray(state_bags.state_dims(("j",), ("stamp",)), 0, [1.0]))
+        read_controller_state(state_bags.write_payloads_mcap(tmp_path / "bz2_state.mcap", [payload]))
 
 
 # --------------------------------------------------------------------------------------------
