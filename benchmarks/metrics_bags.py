@@ -6,7 +6,7 @@
 
 Prints, asserting nothing:
 - decoding speed of the bag reader (controller_state messages/s, in this process); with
-  --against REV also that of bag_reader.py as it was at git revision REV, on the same bags,
+  --against REV also that of the bag reader as it was at git revision REV, on the same bags,
   the two read in turn (best of --repeat rounds each, so that other load hits both alike), and
   the ratio;
 - wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
@@ -21,7 +21,6 @@ serialised Float64MultiArray is used as a template and only its 12 doubles chang
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import subprocess
@@ -90,32 +89,48 @@ def synthetic_bags(out: Path) -> list[Path]:
     return bags
 
 
-def reader_at_revision(revision: str):
-    """bag_reader.py as it was at git `revision`, imported as a module of this package (its
-    relative imports resolve against today's package)."""
-    source = subprocess.run(["git", "show", f"{revision}:rbf_controller/bag_reader.py"], cwd=REPO, check=True,
-                            capture_output=True, text=True).stdout
-    folder = Path(tempfile.mkdtemp())
-    path = folder / "bag_reader_before.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("rbf_controller._bag_reader_before", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+# Times one pass of a revision's read_controller_state over the bags, in a fresh process that
+# imports that revision's package (the reader was rbf_controller/bag_reader.py before the
+# bags/ subpackage). Prints the seconds and the messages read.
+_READ_ONCE = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+try:
+    from rbf_controller.bags.reader import read_controller_state
+except ImportError:
+    from rbf_controller.bag_reader import read_controller_state
+bags = sys.argv[2:]
+started = time.perf_counter()
+count = sum(len(read_controller_state(bag, fields=("stamp", "reference", "position", "pwm"))) for bag in bags)
+print(time.perf_counter() - started, count)
+"""
 
 
-def compare_readers(bags: list[Path], revision: str, repeat: int) -> None:
-    """Print the reading speed of today's reader and of the one at `revision`, and their ratio."""
-    before = reader_at_revision(revision).read_controller_state
-    fields = ("stamp", "reference", "position", "pwm")
-    best = {"now": math.inf, revision: math.inf}
+def package_at_revision(revision: str, into: Path) -> Path:
+    """The rbf_controller package as it was at git `revision`, extracted under `into`."""
+    archive = subprocess.run(["git", "archive", revision, "rbf_controller"], cwd=REPO, check=True,
+                             capture_output=True).stdout
+    into.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def compare_readers(bags: list[Path], revision: str, repeat: int, scratch: Path) -> None:
+    """Print the reading speed of today's reader and of the one at `revision`, and their ratio.
+
+    Each round reads the bags once with each, in turn, each in its own process (so that other
+    load hits both alike and neither warms the other's caches); the best round counts.
+    """
+    roots = {"now": REPO, revision: package_at_revision(revision, scratch / "before")}
+    best = {name: math.inf for name in roots}
     count = 0
     for _ in range(repeat):
-        for name, read in (("now", read_controller_state), (revision, before)):
-            started = time.perf_counter()
-            count = sum(len(read(bag, fields=fields)) for bag in bags)
-            best[name] = min(best[name], time.perf_counter() - started)
+        for name, root in roots.items():
+            result = subprocess.run([sys.executable, "-c", _READ_ONCE, str(root), *map(str, bags)], check=True,
+                                    capture_output=True, text=True)
+            seconds, count = result.stdout.split()
+            best[name] = min(best[name], float(seconds))
+    count = int(count)
     print(f"reading speed, best of {repeat}: now {count / best['now']:,.0f} msg/s, at {revision} "
           f"{count / best[revision]:,.0f} msg/s: now/before = {best[revision] / best['now']:.3f}")
 
@@ -138,7 +153,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bags", type=Path, help="folder of study bags (default: write synthetic ones)")
     parser.add_argument("--hours", type=float, default=1.0, help="length of the long bag [h] (default 1)")
-    parser.add_argument("--against", metavar="REV", help="also time bag_reader.py of git revision REV")
+    parser.add_argument("--against", metavar="REV", help="also time the bag reader of git revision REV")
     parser.add_argument("--repeat", type=int, default=5, help="rounds of the --against comparison (default 5)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
@@ -156,7 +171,7 @@ def main() -> None:
         print(f"bag reader: {count:,} controller_state messages in {seconds:.2f} s = {count / seconds:,.0f} msg/s "
               "(4 fields kept; mcap-ros2-support's decoder: ~39,000/s, rosbags: ~137,000/s here)")
         if args.against:
-            compare_readers(bags, args.against, args.repeat)
+            compare_readers(bags, args.against, args.repeat, scratch)
 
         tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
         report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),

@@ -36,7 +36,7 @@ from rbf_controller.bags.reader import (
     read_raw_trial,
     topics,
 )
-from rbf_controller.bags.writer import bag_metadata, message_definition, metadata_yaml, TopicRecord
+from rbf_controller.bags.rosbag2_format import TopicRecord, bag_metadata, message_definition, metadata_yaml
 from rbf_controller.core import metrics
 from rbf_controller.core.trajectories import sample
 from rbf_controller.study.metrics_cli import bag_metrics

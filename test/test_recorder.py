@@ -28,17 +28,19 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
-from rbf_controller.bags.writer import (
+from rbf_controller.bags.rosbag2_format import (
     DEFINITION_SEPARATOR,
-    LOSS_BOUND_METADATA,
     NO_MESSAGE_START_NS,
+    QosOffer,
+    message_definition,
+    serialize_offered_qos_profiles,
+)
+from rbf_controller.bags.writer import (
+    LOSS_BOUND_METADATA,
     BagWriteFailed,
     BagWriter,
     BagWriterError,
-    QosOffer,
     check_flush_interval,
-    message_definition,
-    serialize_offered_qos_profiles,
 )
 
 REPO = Path(__file__).resolve().parents[1]

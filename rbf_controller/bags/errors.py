@@ -1,7 +1,8 @@
-"""The bag reader's errors: one line each, naming the bag, safe to print as is.
+"""The errors of the bags package: BagError and its kinds for reading, BagWriterError for writing.
 
-A command prints a BagError's message and exits; so a message is one line, and whatever it
-quotes from the files (topic names, layout labels, joint names) is escaped by `printable`.
+A command prints a BagError's message and exits; so a message is one line that names the bag,
+and whatever it quotes from the files (topic names, layout labels, joint names) is escaped by
+`printable`.
 """
 
 from __future__ import annotations
@@ -49,3 +50,15 @@ def one_line(text: object) -> str:
     """`text` (an exception, a YAML problem) with its line breaks and runs of spaces made one space."""
     return " ".join(str(text).split())
 
+
+class BagWriterError(Exception):
+    """A bag could not be created or written; the message says why."""
+
+
+class BagWriteFailed(BagWriterError):
+    """Writing the bag's file failed (`os_error` says how); the file ends after its last
+    complete chunk and the bag takes no more messages."""
+
+    def __init__(self, message: str, os_error: OSError | None = None):
+        super().__init__(message)
+        self.os_error = os_error
