@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/metrics_bags.py                          # synthetic study-sized bags
     .venv/bin/python benchmarks/metrics_bags.py --bags results/nodes/bags # the bags `experiment` wrote
     .venv/bin/python benchmarks/metrics_bags.py --against HEAD~3          # reading speed: now vs a commit
+    .venv/bin/python benchmarks/metrics_bags.py --libraries               # and the mcap library's readers
 
 Prints, asserting nothing:
 - decoding speed of the bag reader (controller_state messages/s, in this process); with
   --against REV also that of the bag reader as it was at git revision REV, on the same bags,
   the two read in turn (best of --repeat rounds each, so that other load hits both alike), and
-  the ratio;
+  the ratio; with --libraries also the mcap library's reader (messages only) and mcap_ros2's
+  decoder on the same bags, the reason the reader walks the records by hand;
 - wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
   included); target: under 10 s;
 - peak resident memory of `metrics` on a one-hour bag (1.8 million controller_state messages);
@@ -135,6 +137,41 @@ def compare_readers(bags: list[Path], revision: str, repeat: int, scratch: Path)
           f"{count / best[revision]:,.0f} msg/s: now/before = {best[revision] / best['now']:.3f}")
 
 
+def library_speeds(bags: list[Path], repeat: int) -> None:
+    """Print the controller_state messages/s of the mcap library's reader, without and with
+    mcap_ros2's decoder, and of the bag reader, on the same bags (best of `repeat`, CPU time)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    def mcap_messages(decoded: bool) -> int:
+        count = 0
+        for bag in bags:
+            for file in sorted(bag.glob("*.mcap")):
+                with open(file, "rb") as stream:
+                    if decoded:
+                        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+                        messages = reader.iter_decoded_messages(topics=["/controller_state"], log_time_order=False)
+                    else:
+                        messages = make_reader(stream).iter_messages(topics=["/controller_state"],
+                                                                     log_time_order=False)
+                    count += sum(1 for _ in messages)
+        return count
+
+    readers = {
+        "bag reader (4 fields)": lambda: sum(len(read_controller_state(bag, fields=("stamp", "reference", "position",
+                                                                                   "pwm"))) for bag in bags),
+        "mcap iter_messages (records only)": lambda: mcap_messages(False),
+        "mcap + mcap_ros2 decoder": lambda: mcap_messages(True),
+    }
+    for name, read in readers.items():
+        best = math.inf
+        for _ in range(repeat):
+            started = time.process_time()
+            count = read()
+            best = min(best, time.process_time() - started)
+        print(f"  {name}: {count / best:,.0f} msg/s")
+
+
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
     """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
     code = ("import resource, sys\nfrom rbf_controller.study.metrics_cli import main\n"
@@ -154,7 +191,9 @@ def main() -> None:
     parser.add_argument("--bags", type=Path, help="folder of study bags (default: write synthetic ones)")
     parser.add_argument("--hours", type=float, default=1.0, help="length of the long bag [h] (default 1)")
     parser.add_argument("--against", metavar="REV", help="also time the bag reader of git revision REV")
-    parser.add_argument("--repeat", type=int, default=5, help="rounds of the --against comparison (default 5)")
+    parser.add_argument("--libraries", action="store_true", help="also time the mcap library's readers")
+    parser.add_argument("--repeat", type=int, default=5,
+                        help="rounds of the --against and --libraries comparisons (default 5)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -169,7 +208,10 @@ def main() -> None:
         count = sum(len(read_controller_state(bag, fields=("stamp", "reference", "position", "pwm"))) for bag in bags)
         seconds = time.perf_counter() - started
         print(f"bag reader: {count:,} controller_state messages in {seconds:.2f} s = {count / seconds:,.0f} msg/s "
-              "(4 fields kept; mcap-ros2-support's decoder: ~39,000/s, rosbags: ~137,000/s here)")
+              "(4 fields kept)")
+        if args.libraries:
+            print(f"reading speed, best of {args.repeat}, CPU time:")
+            library_speeds(bags, args.repeat)
         if args.against:
             compare_readers(bags, args.against, args.repeat, scratch)
 

@@ -13,7 +13,7 @@ Sections:
   agree (messages read back, summary statistics, metadata.yaml count).
 - `kill`: controller states (the controller's 500 Hz, one step per message, about 300 bytes,
   so a 1 MiB chunk would take about 7 s to fill) sent for a random 3-5 s, then the recorder
-  is killed with SIGKILL; the unfinished bag is read with `bag_reader.read_controller_state`.
+  is killed with SIGKILL; the unfinished bag is read with `bags.reader.read_controller_state`.
   Loss per kill: the time from the newest message kept to the kill [s], and the messages sent
   but not in the file. Min, median and max over --kills kills at --flush-interval.
 """

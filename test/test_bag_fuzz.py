@@ -6,8 +6,8 @@ and unchunked), raw robot bags (JointState, JointTrajectory, PWM; payloads compr
 message) and the rosbag2 fixtures (`ros2 bag record`). They are mutated at random (bit flips,
 truncations, random spans, zero runs) and with knowledge of the MCAP structure (record lengths
 and chunk size fields overwritten with huge values, records shuffled, duplicated, dropped,
-spliced from another bag), and their metadata.yaml in every way listed in the reader's
-"Damaged and hostile files" (not UTF-8, wrong types, anchors and aliases, syntax errors).
+spliced from another bag), and their metadata.yaml in every way listed in `bags.layout`'s
+"Hostile files" (not UTF-8, wrong types, anchors and aliases, syntax errors).
 
 Each case must either read, with consistent results, or raise the reader's BagError with a
 one-line message: any other exception fails. The random campaign runs in a child process under

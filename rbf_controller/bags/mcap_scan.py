@@ -1,15 +1,15 @@
 """One linear pass over the records of an MCAP file, by hand, handing payloads to sinks.
 
 Why by hand: the mcap library's readers build a Python object per message and per
-message-index entry (about 90,000 messages/s before any decoding; with mcap_ros2's generic
-decoder about 20,000 decoded messages/s), while a 62 s trial at 500 Hz holds 31,000 state
-messages and the study has 12 bags. Here the records are walked with struct; for each chunk the
-payload offsets of every wanted topic are collected and handed over at once (a `BatchSink`), so
-the decoders in `reader` can gather the values of all of a chunk's messages with numpy. The
-pass skips index records, stops at DataEnd so the summary is never parsed, and needs no footer,
-so a file whose recorder was killed is read up to the cut. `benchmarks/metrics_bags.py` measures
-the reading speed (a 62 s, 500 Hz three-topic bag of 62,001 messages reads in 0.13 s, about
-460,000 messages/s; 0.18 s with zstd per message).
+message-index entry, while a 62 s trial at 500 Hz holds 31,000 state messages and the study
+has 12 bags. On the study's 12 bags (372,000 controller states, CPU time, best of 3;
+`benchmarks/metrics_bags.py --libraries`) mcap's `iter_messages` yields about 95,000 messages/s
+before any decoding and with mcap_ros2's decoder about 32,000/s; this pass with the reader's
+numpy decoding reads about 530,000/s. Here the records are walked with struct; for each chunk
+the payload offsets of every wanted topic are collected and handed over at once (a
+`BatchSink`), so the decoders in `reader` gather the values of all of a chunk's messages with
+numpy. The pass skips index records, stops at DataEnd so the summary is never parsed, and
+needs no footer, so a file whose recorder was killed is read up to the cut.
 
 A file its writer never closed (a recorder killed by SIGKILL, a crash or a power cut: no
 data-end record, no footer, maybe a partial last record) is read up to its last complete record
@@ -82,6 +82,8 @@ _LOOSE_BATCH = 8192
 
 @dataclass
 class ChannelInfo:
+    """A channel record: its topic, the name of its schema ("" without one), its encoding."""
+
     topic: str
     schema_name: str
     message_encoding: str

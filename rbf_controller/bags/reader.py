@@ -28,7 +28,9 @@ N·(fields kept), not with the size of the messages. JointStates are decoded the
 (`wire.joint_state_cdr.JointStateDecoder` for the first message of each layout, numpy gathers
 for the rest), the few references with `wire.trajectory_cdr.decode_trajectory` (mcap_ros2 turns
 the 31,000 points of a 62 s reference into Python objects in 0.35 s, longer than reading the
-rest of the bag), and sampled with the controller's own `core.inputs.SampledTrajectory`.
+rest of the bag), and sampled with the controller's own `core.inputs.SampledTrajectory`. A
+62 s, 500 Hz three-topic raw bag (62,001 messages) reads in 0.13 s, about 460,000 messages/s
+(0.18 s with zstd per message).
 """
 
 from __future__ import annotations
@@ -284,8 +286,6 @@ def read_controller_state(
     scans = scan_bag(source, {topic: collector.add_batch}, {topic: CONTROLLER_STATE_TYPE})
     scans.require(topic, "--topic")
     return collector.trace(scans.files, scans.unclosed)
-
-
 
 
 # --------------------------------------------------------------------------------------------
