@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/metrics_bags.py                          # synthetic study-sized bags
     .venv/bin/python benchmarks/metrics_bags.py --bags results/nodes/bags # the bags `experiment` wrote
     .venv/bin/python benchmarks/metrics_bags.py --against HEAD~3          # reading speed: now vs a commit
+    .venv/bin/python benchmarks/metrics_bags.py --libraries               # and the mcap library's readers
 
 Prints, asserting nothing:
 - decoding speed of the bag reader (controller_state messages/s, in this process); with
-  --against REV also that of bag_reader.py as it was at git revision REV, on the same bags,
+  --against REV also that of the bag reader as it was at git revision REV, on the same bags,
   the two read in turn (best of --repeat rounds each, so that other load hits both alike), and
-  the ratio;
+  the ratio; with --libraries also the mcap library's reader (messages only) and mcap_ros2's
+  decoder on the same bags, the reason the reader walks the records by hand;
 - wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
   included); target: under 10 s;
 - peak resident memory of `metrics` on a one-hour bag (1.8 million controller_state messages);
@@ -21,7 +23,6 @@ serialised Float64MultiArray is used as a template and only its 12 doubles chang
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import subprocess
@@ -90,34 +91,85 @@ def synthetic_bags(out: Path) -> list[Path]:
     return bags
 
 
-def reader_at_revision(revision: str):
-    """bag_reader.py as it was at git `revision`, imported as a module of this package (its
-    relative imports resolve against today's package)."""
-    source = subprocess.run(["git", "show", f"{revision}:rbf_controller/bag_reader.py"], cwd=REPO, check=True,
-                            capture_output=True, text=True).stdout
-    folder = Path(tempfile.mkdtemp())
-    path = folder / "bag_reader_before.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location("rbf_controller._bag_reader_before", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+# Times one pass of a revision's read_controller_state over the bags, in a fresh process that
+# imports that revision's package (the reader was rbf_controller/bag_reader.py before the
+# bags/ subpackage). Prints the seconds and the messages read.
+_READ_ONCE = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+try:
+    from rbf_controller.bags.reader import read_controller_state
+except ImportError:
+    from rbf_controller.bag_reader import read_controller_state
+bags = sys.argv[2:]
+started = time.perf_counter()
+count = sum(len(read_controller_state(bag, fields=("stamp", "reference", "position", "pwm"))) for bag in bags)
+print(time.perf_counter() - started, count)
+"""
 
 
-def compare_readers(bags: list[Path], revision: str, repeat: int) -> None:
-    """Print the reading speed of today's reader and of the one at `revision`, and their ratio."""
-    before = reader_at_revision(revision).read_controller_state
-    fields = ("stamp", "reference", "position", "pwm")
-    best = {"now": math.inf, revision: math.inf}
+def package_at_revision(revision: str, into: Path) -> Path:
+    """The rbf_controller package as it was at git `revision`, extracted under `into`."""
+    archive = subprocess.run(["git", "archive", revision, "rbf_controller"], cwd=REPO, check=True,
+                             capture_output=True).stdout
+    into.mkdir(parents=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
+
+
+def compare_readers(bags: list[Path], revision: str, repeat: int, scratch: Path) -> None:
+    """Print the reading speed of today's reader and of the one at `revision`, and their ratio.
+
+    Each round reads the bags once with each, in turn, each in its own process (so that other
+    load hits both alike and neither warms the other's caches); the best round counts.
+    """
+    roots = {"now": REPO, revision: package_at_revision(revision, scratch / "before")}
+    best = {name: math.inf for name in roots}
     count = 0
     for _ in range(repeat):
-        for name, read in (("now", read_controller_state), (revision, before)):
-            started = time.perf_counter()
-            count = sum(len(read(bag, fields=fields)) for bag in bags)
-            best[name] = min(best[name], time.perf_counter() - started)
+        for name, root in roots.items():
+            result = subprocess.run([sys.executable, "-c", _READ_ONCE, str(root), *map(str, bags)], check=True,
+                                    capture_output=True, text=True)
+            seconds, count = result.stdout.split()
+            best[name] = min(best[name], float(seconds))
+    count = int(count)
     print(f"reading speed, best of {repeat}: now {count / best['now']:,.0f} msg/s, at {revision} "
           f"{count / best[revision]:,.0f} msg/s: now/before = {best[revision] / best['now']:.3f}")
+
+
+def library_speeds(bags: list[Path], repeat: int) -> None:
+    """Print the controller_state messages/s of the mcap library's reader, without and with
+    mcap_ros2's decoder, and of the bag reader, on the same bags (best of `repeat`, CPU time)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    def mcap_messages(decoded: bool) -> int:
+        count = 0
+        for bag in bags:
+            for file in sorted(bag.glob("*.mcap")):
+                with open(file, "rb") as stream:
+                    if decoded:
+                        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+                        messages = reader.iter_decoded_messages(topics=["/controller_state"], log_time_order=False)
+                    else:
+                        messages = make_reader(stream).iter_messages(topics=["/controller_state"],
+                                                                     log_time_order=False)
+                    count += sum(1 for _ in messages)
+        return count
+
+    readers = {
+        "bag reader (4 fields)": lambda: sum(len(read_controller_state(bag, fields=("stamp", "reference", "position",
+                                                                                   "pwm"))) for bag in bags),
+        "mcap iter_messages (records only)": lambda: mcap_messages(False),
+        "mcap + mcap_ros2 decoder": lambda: mcap_messages(True),
+    }
+    for name, read in readers.items():
+        best = math.inf
+        for _ in range(repeat):
+            started = time.process_time()
+            count = read()
+            best = min(best, time.process_time() - started)
+        print(f"  {name}: {count / best:,.0f} msg/s")
 
 
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
@@ -138,8 +190,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--bags", type=Path, help="folder of study bags (default: write synthetic ones)")
     parser.add_argument("--hours", type=float, default=1.0, help="length of the long bag [h] (default 1)")
-    parser.add_argument("--against", metavar="REV", help="also time bag_reader.py of git revision REV")
-    parser.add_argument("--repeat", type=int, default=5, help="rounds of the --against comparison (default 5)")
+    parser.add_argument("--against", metavar="REV", help="also time the bag reader of git revision REV")
+    parser.add_argument("--libraries", action="store_true", help="also time the mcap library's readers")
+    parser.add_argument("--repeat", type=int, default=5,
+                        help="rounds of the --against and --libraries comparisons (default 5)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -154,9 +208,12 @@ def main() -> None:
         count = sum(len(read_controller_state(bag, fields=("stamp", "reference", "position", "pwm"))) for bag in bags)
         seconds = time.perf_counter() - started
         print(f"bag reader: {count:,} controller_state messages in {seconds:.2f} s = {count / seconds:,.0f} msg/s "
-              "(4 fields kept; mcap-ros2-support's decoder: ~39,000/s, rosbags: ~137,000/s here)")
+              "(4 fields kept)")
+        if args.libraries:
+            print(f"reading speed, best of {args.repeat}, CPU time:")
+            library_speeds(bags, args.repeat)
         if args.against:
-            compare_readers(bags, args.against, args.repeat)
+            compare_readers(bags, args.against, args.repeat, scratch)
 
         tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
         report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),

@@ -28,17 +28,19 @@ from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
-from rbf_controller.bags.writer import (
+from rbf_controller.bags.rosbag2_format import (
     DEFINITION_SEPARATOR,
-    LOSS_BOUND_METADATA,
     NO_MESSAGE_START_NS,
+    QosOffer,
+    message_definition,
+    serialize_offered_qos_profiles,
+)
+from rbf_controller.bags.writer import (
+    LOSS_BOUND_METADATA,
     BagWriteFailed,
     BagWriter,
     BagWriterError,
-    QosOffer,
     check_flush_interval,
-    message_definition,
-    serialize_offered_qos_profiles,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -983,7 +985,7 @@ def test_a_killed_recorder_loses_at_most_flush_interval(tmp_path, domain_id):
     bag = tmp_path / "killed"
     assert not (bag / "metadata.yaml").exists()
     series = read_controller_state(bag)
-    assert series.truncated_files == (bag / "killed_0.mcap",)
+    assert series.origin.truncated_files == (bag / "killed_0.mcap",)
     indices = series["position"]
     assert list(indices) == list(range(len(indices)))  # nothing missing up to the newest
     loss = killed_at - series["stamp"][-1]
