@@ -22,6 +22,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-markdown</exec_depend>
   <!-- bag writing and reading: the `mcap` library from PyPI (requirements.txt installs it) -->
   <exec_depend>python3-mcap</exec_depend>
 

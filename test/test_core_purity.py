@@ -10,10 +10,12 @@ PURE_MODULES = [
     "rbf_controller.core.kernels", "rbf_controller.core.estimator", "rbf_controller.core.control_law",
     "rbf_controller.core.model", "rbf_controller.core.trajectories", "rbf_controller.core.metrics",
     "rbf_controller.core.config", "rbf_controller.core.validation", "rbf_controller.core.params_file",
+    "rbf_controller.core.trace",
     "sim_plant.joint", "rbf_controller.study.config", "rbf_controller.study.experiment",
+    "rbf_controller.study.naming", "rbf_controller.study.results",
     # the offline bag tools and the report: they run where no ROS is installed
     "rbf_controller.bags.writer", "rbf_controller.bags.reader", "rbf_controller.study.metrics_cli",
-    "rbf_controller.report.figures", "rbf_controller.report.document",
+    "rbf_controller.report.figures", "rbf_controller.report.document", "rbf_controller.report.tables",
     # the message formats and the decoders the nodes use, testable without ROS
     "rbf_controller.core.state_layout", "rbf_controller.wire.multiarray_cdr", "rbf_controller.wire.joint_state_cdr",
     "rbf_controller.core.inputs", "rbf_controller.core.velocity", "rbf_controller.wire.trajectory_cdr",

@@ -6,16 +6,17 @@ from __future__ import annotations
 import math
 import struct
 from pathlib import Path
-from types import MappingProxyType
 
 import numpy as np
 import pytest
 
 from rbf_controller.report import figures
-from rbf_controller.bags.reader import ControllerStateSeries, read_controller_state
+from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.core import metrics
-from rbf_controller.report.figures import TrialSeries
+from rbf_controller.core.trace import Trace
+from rbf_controller.study import naming
 from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.results import REPORT_FIELDS
 
 import test_bag_reader as bags
 from conftest import CONFIG
@@ -33,25 +34,20 @@ def png_size(path: Path) -> tuple[int, int]:
 
 
 @pytest.fixture(scope="module")
-def records():
+def trials():
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=4)
     return simulate(study.trials(), study.plant, study.samples)
-
-
-@pytest.fixture(scope="module")
-def trials(records):
-    return [TrialSeries.from_record(record) for record in records]
 
 
 @pytest.fixture(scope="module")
 def square_trials():
     """Square only, 7 s: two steps (up by A at 1 s, down by 2A at 6 s), so step index 1 exists."""
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset(references=["square"], duration=7)
-    return [TrialSeries.from_record(r) for r in simulate(study.trials(), study.plant, study.samples)]
+    return simulate(study.trials(), study.plant, study.samples)
 
 
-def trial_metrics(trial: TrialSeries) -> metrics.TrialMetrics:
-    """What the study's table is computed from (TrialRecord.metrics)."""
+def trial_metrics(trial: Trace) -> metrics.TrialMetrics:
+    """What the study's table is computed from (results.trace_metrics)."""
     return metrics.trial_metrics(trial.time, trial.reference, trial.position, trial.pwm,
                                  pwm_limit=trial.pwm_limit, with_steps=True)
 
@@ -198,8 +194,7 @@ def test_step_zoom_draws_the_band_and_annotates_the_numbers_of_step_response(squ
 def test_step_zoom_past_the_last_step_shows_the_last_and_no_step_is_an_error(square_trials, trials):
     _, zoom = figures.build_step_zoom_figure(square_trials, "last", step_index=9)
     assert zoom.step_index == zoom.step_count - 1 == 1
-    flat = [TrialSeries(t.label, "flat", "square", t.time, np.zeros_like(t.time), t.position, t.error, t.pwm)
-            for t in square_trials]
+    flat = [t.with_fields(reference=np.zeros(len(t))).labelled(reference_name="flat") for t in square_trials]
     with pytest.raises(ValueError, match="no step"):
         figures.step_zoom_data(flat)
 
@@ -239,8 +234,7 @@ def test_a_pwm_spike_is_still_drawn_in_a_long_trial():
     time = np.arange(n) * 0.002
     pwm = np.zeros(n)
     pwm[17777] = 0.9
-    long = TrialSeries("gaussian", "sine", "sine", time, np.zeros(n), np.zeros(n), np.zeros(n), pwm,
-                       weight_norm=np.zeros(n))
+    long = _trace(time, np.zeros(n), np.zeros(n), pwm, weight_norm=np.zeros(n))
     pwm_long = pwm.copy()
     figure = figures.build_reference_figure([long], "spike")
     ax_q, ax_e, ax_u = figure.axes
@@ -257,11 +251,16 @@ def test_a_pwm_spike_is_still_drawn_in_a_long_trial():
     # The position is drawn as a decimated line, which keeps the spike itself.
     position = np.zeros(n)
     position[4321] = -0.5
-    spiky = TrialSeries("gaussian", "sine", "sine", time, np.zeros(n), position, position, pwm_long)
+    spiky = _trace(time, np.zeros(n), position, pwm_long)
     (q_line,) = [line for line in figures.build_reference_figure([spiky], "q").axes[0].get_lines()
                  if line.get_label() == "gaussian"]
     assert len(q_line.get_xdata()) <= figures.DEFAULT_MAX_POINTS
     assert np.min(q_line.get_ydata()) == np.degrees(-0.5) and time[4321] in q_line.get_xdata()
+
+
+def _trace(stamp, reference, position, pwm, **more) -> Trace:
+    return Trace({"stamp": stamp, "reference": reference, "position": position, "pwm": pwm, **more},
+                 label="gaussian", reference_name="sine", shape="sine")
 
 
 def test_envelope_band_holds_every_sample_and_the_mean_is_the_bucket_mean():
@@ -292,50 +291,54 @@ def _rows_of(record) -> np.ndarray:
     return bags.as_rows([signals])
 
 
-def test_a_trial_read_from_a_bag_is_the_trial_simulated(records, tmp_path):
-    record = next(r for r in records if r.trial.name == "square_imq")
-    bag = bags.write_bag(tmp_path, "square_imq", _rows_of(record))
-    series = read_controller_state(bag, fields=figures.FIGURE_FIELDS)
-    from_bag = TrialSeries.from_controller_state(series, "imq", "square", "square")
-    simulated = TrialSeries.from_record(record)
-    for name in ("time", "reference", "position", "error", "pwm", "weight_norm"):
-        np.testing.assert_array_equal(getattr(from_bag, name), getattr(simulated, name))
+def test_a_trial_read_from_a_bag_is_the_trial_simulated(trials, tmp_path):
+    simulated = next(t for t in trials if t.origin.name == "square_imq")
+    bag = bags.write_bag(tmp_path, "square_imq", _rows_of(simulated))
+    from_bag = read_controller_state(bag, fields=REPORT_FIELDS).labelled(label="imq", reference_name="square",
+                                                                         shape="square")
+    np.testing.assert_array_equal(from_bag.time, simulated.time)
+    for name in REPORT_FIELDS:
+        np.testing.assert_array_equal(from_bag[name], simulated[name])
     assert (from_bag.label, from_bag.reference_name, from_bag.shape) == ("imq", "square", "square")
+    figure = figures.build_reference_figure([from_bag], "from the bag")
+    np.testing.assert_array_equal(figure.axes[0].get_lines()[0].get_ydata(),
+                                  figures.decimate(simulated.time, np.degrees(simulated.position))[1])
 
 
-def test_from_controller_state_without_error_or_weights_and_with_wall_clock_stamps():
+def test_a_trace_without_error_pwm_or_weights_and_with_wall_clock_stamps_is_drawn():
     n = 500
     stamp = 1.7e9 + np.arange(n) * 0.002
     reference = np.full(n, 0.1)
     position = np.linspace(0.0, 0.1, n)
-    arrays = {"stamp": stamp, "reference": reference, "position": position, "pwm": np.zeros(n)}
-    series = ControllerStateSeries(source=Path("bag"), topic="/controller_state", joint="j", joints=("j",),
-                                   available_fields=tuple(arrays), arrays=MappingProxyType(arrays), files=())
-    trial = TrialSeries.from_controller_state(series, "bag", "step", "square")
-    assert trial.time[0] == 0.0 and trial.time[-1] == pytest.approx((n - 1) * 0.002)
-    np.testing.assert_array_equal(trial.error, position - reference)
-    assert trial.weight_norm is None
-    figure = figures.build_weight_norm_figure([trial], "weights")
+    trace = Trace({"stamp": stamp, "reference": reference, "position": position}, label="bag",
+                  reference_name="step", shape="square")
+    assert trace.time[0] == 0.0 and trace.time[-1] == pytest.approx((n - 1) * 0.002)
+    ax_q, ax_e, ax_u = figures.build_reference_figure([trace], "step").axes
+    (error_line,) = [line for line in ax_e.get_lines() if line.get_label() == "bag"]
+    np.testing.assert_array_equal(error_line.get_xdata(), trace.time)
+    np.testing.assert_array_equal(error_line.get_ydata(), np.degrees(position - reference))  # e = q − q_d
+    (pwm_line,) = [line for line in ax_u.get_lines() if line.get_label() == "bag"]
+    assert np.isnan(pwm_line.get_ydata()).all()  # not recorded: nothing drawn, never a made-up 0
+    figure = figures.build_weight_norm_figure([trace], "weights")
     assert legend_labels(figure) == []  # nothing to draw, and no failure
 
 
-def test_trial_series_refuses_mismatched_lengths_and_mixed_references(trials):
+def test_traces_of_mismatched_lengths_and_mixed_references_are_refused(trials):
     t = trials[0]
     with pytest.raises(ValueError, match="samples"):
-        TrialSeries("x", "r", "sine", t.time, t.reference[:-1], t.position, t.error, t.pwm)
+        t.with_fields(reference=t.reference[:-1])
     with pytest.raises(ValueError, match="one reference"):
         figures.build_reference_figure(trials, "mixed")
 
 
 def test_bag_labels_of_the_study_are_split_into_reference_and_controller():
     labels = ["square_none", "square_imq", "sine_laplacian"]
-    assert figures.name_trials(labels, ["square", "square", "smooth"]) == [
-        ("square", "none"), ("square", "imq"), ("sine", "laplacian")]
-    # Other names, or names that would collide once split, are kept whole.
-    assert figures.name_trials(["a", "square_imq"], ["square", "square"]) == [
-        ("square", "a"), ("square", "square_imq")]
-    assert figures.name_trials(["r1/square_imq", "r2/square_imq"], ["square", "square"]) == [
-        ("square", "r1/square_imq"), ("square", "r2/square_imq")]
+    assert naming.split_trial_names(labels) == [("square", "none"), ("square", "imq"), ("sine", "laplacian")]
+    assert naming.split_trial_names(["r1/square_imq", "r1/step_none"]) == [("square", "imq"), ("step", "none")]
+    assert [naming.trial_name(*pair) for pair in naming.split_trial_names(labels)] == labels
+    # Other names, or names that would collide once split, are not split at all.
+    assert naming.split_trial_names(["a", "square_imq"]) is None
+    assert naming.split_trial_names(["r1/square_imq", "r2/square_imq"]) is None
 
 
 def test_controllers_are_drawn_in_study_order_whatever_the_input_order(trials):
@@ -343,5 +346,5 @@ def test_controllers_are_drawn_in_study_order_whatever_the_input_order(trials):
     figure = figures.build_reference_figure(sine, "sine")
     assert [label for label in legend_labels(figure) if label in CONTROLLERS] == list(CONTROLLERS)
     shuffled = sorted(trials, key=lambda t: (t.label, t.reference_name))
-    assert [(t.reference_name, t.label) for t in figures.sort_trials(shuffled)] == [
+    assert [(t.reference_name, t.label) for t in naming.in_study_order(shuffled)] == [
         (r, k) for r in ("square", "triangle", "sine") for k in CONTROLLERS]

@@ -1,4 +1,4 @@
-"""The `metrics` command and `bag_metrics`: bag → spec section 3 metrics → tables and files."""
+"""The `metrics` command and `bag_metrics`: bag → the study's metrics → tables and files."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ import pytest
 import test_bag_reader as bags
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
+from rbf_controller.report.tables import SQUARE_COLUMNS
 from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
 
 # The executable the package installs next to the interpreter running the tests (.venv/bin).
@@ -136,7 +137,7 @@ def test_square_and_smooth_bags_get_their_own_tables(tmp_path, capsys):
     assert "square reference" in stdout and "smooth reference (sine or triangle)" in stdout
     square_rows = _read_csv(out / "square.csv")
     assert [row["controller"] for row in square_rows] == ["none"]
-    assert set(square_rows[0]) == {column.key for column in metrics.SQUARE_COLUMNS} | {"unsettled_steps"}
+    assert set(square_rows[0]) == {column.key for column in SQUARE_COLUMNS} | {"unsettled_steps"}
     expected = bag_metrics(square, with_steps=True)
     assert float(square_rows[0]["overshoot_pct"]) == expected.steps.mean_overshoot_pct
     assert float(square_rows[0]["sat_frac"]) == expected.sat_frac

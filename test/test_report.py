@@ -13,9 +13,9 @@ import pytest
 from rbf_controller.report import figures
 
 from rbf_controller.report import document as report
-from rbf_controller.core import metrics
-from rbf_controller.study.experiment import configuration_markdown, table_columns
-from rbf_controller.study.config import StudyConfig, simulate, tables
+from rbf_controller.report.tables import definitions_markdown
+from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.results import configuration_markdown, study_results
 
 from conftest import CONFIG
 
@@ -27,19 +27,16 @@ def study_run(tmp_path_factory):
     """A 4 s study: its tables as Markdown, its figures in out/figures, and the study."""
     out = tmp_path_factory.mktemp("study")
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=4)
-    records = simulate(study.trials(), study.plant, study.samples)
-    table_rows = tables(records)
-    tables_markdown = "\n".join(
-        metrics.format_markdown(rows, table_columns(study.references[name].shape), title=f"{name} reference")
-        for name, rows in table_rows.items())
-    paths = figures.study_figures([figures.TrialSeries.from_record(r) for r in records], out / "figures")
+    traces = simulate(study.trials(), study.plant, study.samples)
+    tables_markdown = study_results(study, traces).tables_markdown()
+    paths = figures.study_figures(traces, out / "figures")
     return out, study, tables_markdown, paths
 
 
 def _write(out, study, tables_markdown, paths, **options):
     return report.write_report(
         out, tables_markdown=tables_markdown,
-        definitions_markdown=metrics.definitions_markdown(pwm_limit=study.controller.pwm_limit[0]),
+        definitions_markdown=definitions_markdown(pwm_limit=study.controller.pwm_limit[0]),
         configuration_markdown=configuration_markdown(study), figures=paths, title=TITLE, **options)
 
 

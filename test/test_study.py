@@ -8,8 +8,10 @@ import sys
 import numpy as np
 import pytest
 
+from rbf_controller.core.state_layout import STATE_FIELDS
 from rbf_controller.study.experiment import main
 from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.results import trace_metrics
 from rbf_controller.core.validation import ConfigError
 
 from conftest import CONFIG
@@ -34,15 +36,29 @@ def test_the_study_has_twelve_trials_identical_but_for_the_kernel():
 def test_trials_side_by_side_give_the_numbers_of_trials_run_alone(short_study):
     trials = short_study.trials()
     together = simulate(trials, short_study.plant, short_study.samples)
-    for trial, record in zip(trials[::5], together[::5]):
+    for trial, trace in zip(trials[::5], together[::5]):
         alone = simulate([trial], short_study.plant, short_study.samples)[0]
-        np.testing.assert_array_equal(alone.error, record.error)
-        np.testing.assert_array_equal(alone.weight_norm, record.weight_norm)
+        np.testing.assert_array_equal(alone["error"], trace["error"])
+        np.testing.assert_array_equal(alone["weight_norm"], trace["weight_norm"])
+
+
+def test_a_simulated_trial_is_a_trace_of_every_state_field_labelled_by_its_trial(short_study):
+    trials = short_study.trials()
+    traces = simulate(trials, short_study.plant, short_study.samples)
+    for trial, trace in zip(trials, traces):
+        assert trace.fields == STATE_FIELDS and len(trace) == short_study.samples
+        assert trace.origin is trial
+        assert (trace.label, trace.reference_name, trace.shape) == (trial.kernel, trial.reference_name,
+                                                                     trial.reference.shape)
+        assert (trace.pwm_limit, trace.weight_bound) == (trial.controller.pwm_limit[0], trial.controller.mu[0])
+        np.testing.assert_array_equal(trace.stamp, np.arange(short_study.samples) * trial.controller.dt)
+        np.testing.assert_array_equal(trace["error"], trace["position"] - trace["reference"])
+        np.testing.assert_array_equal(trace["error_rate"], trace["velocity"] - trace["reference_velocity"])
 
 
 def test_the_estimator_beats_the_baseline_on_smooth_references(short_study):
-    records = simulate(short_study.trials(), short_study.plant, short_study.samples)
-    rms = {(r.trial.reference_name, r.trial.kernel): r.metrics().rms_error_deg for r in records}
+    traces = simulate(short_study.trials(), short_study.plant, short_study.samples)
+    rms = {(t.reference_name, t.label): trace_metrics(t).rms_error_deg for t in traces}
     for reference in ("sine", "triangle"):
         for kernel in ("gaussian", "laplacian", "imq"):
             assert rms[reference, kernel] < 0.95 * rms[reference, "none"]

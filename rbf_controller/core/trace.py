@@ -4,6 +4,7 @@ The one type that both the offline simulation and the bag reader return, and tha
 pipeline (tables, figures, report) takes: wherever a trial came from, it is read the same way.
 
     trace["position"]      (N,) float64, read-only; field names as `state_layout.STATE_FIELDS`
+    trace.position         the same, as an attribute
     "weight_norm" in trace  whether the field was recorded
     len(trace)             N samples
     trace.time             stamp − first stamp [s], so real-time and lock-step runs start at 0
@@ -73,6 +74,13 @@ class Trace:
 
     def __contains__(self, name: object) -> bool:
         return name in self.arrays
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        # Only for names that are not attributes: the fields, e.g. trace.position.
+        arrays = self.__dict__.get("arrays")
+        if arrays is not None and name in arrays:
+            return arrays[name]
+        raise AttributeError(f"{type(self).__name__} has no attribute or recorded field {name!r}")
 
     def __len__(self) -> int:
         return int(self.arrays[STAMP_FIELD].size)

@@ -7,9 +7,14 @@
                         annotated with the numbers of `metrics.step_response`
     study_figures       all of them for a study
 
-Input is `TrialSeries`, built from an offline `TrialRecord` or from a bag's controller state, so
-live runs and simulations are drawn by the same code. Signals are SI (s, rad); angles are drawn
-in degrees. Each controller keeps its colour in every figure (`controller_color`).
+Input is `core.trace.Trace`, from the offline simulation or from a bag, so live runs and
+simulations are drawn by the same code: a trace needs its stamp, reference and position, and is
+grouped by its `reference_name`, labelled by its `label` (its `shape`, `pwm_limit` and
+`weight_bound` are drawn when known). Without an `error` field e is position − reference,
+without `pwm` (a raw trial recorded without its commands) the PWM panel stays empty, and
+without `weight_norm` the trace is left out of the weights figure. Signals are SI (s, rad);
+angles are drawn in degrees. Each controller keeps its colour in every figure (`controller_color`),
+and controllers are drawn in the study's order (`study.naming.CONTROLLER_ORDER`).
 
 Long series are decimated for drawing by a min/max envelope (`envelope_indices`): every bucket
 of samples keeps its smallest and largest value, so a spike is never lost and a line looks as the
@@ -42,15 +47,14 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from rbf_controller.core import metrics
-from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.trace import Trace
+from rbf_controller.study.naming import controller_rank, kernel_in_label
 
 FIGSIZE = (10.0, 7.0)  # [in]
 DPI = 120  # 1200 × 840 pixels
 DEFAULT_MAX_POINTS = 4000  # drawn points per line, at most
 BAND_FRACTION = 0.02  # settling band, as in metrics.step_response
 
-# The fields of /controller_state the figures need (stamp first, as read_controller_state keeps).
-FIGURE_FIELDS = ("stamp", "reference", "position", "error", "pwm", "weight_norm")
 
 # Fixed colours, the same in every figure: the baseline grey, each kernel its own.
 CONTROLLER_COLORS = {
@@ -60,9 +64,6 @@ CONTROLLER_COLORS = {
     "imq": "#2ca02c",
 }
 REFERENCE_COLOR = "black"
-# Drawing and legend order of the controllers (the study's table order), and of the references.
-CONTROLLER_ORDER = ("none", "gaussian", "laplacian", "imq")
-REFERENCE_ORDER = ("square", "triangle", "sine")
 _EXTRA_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728")
 _LINESTYLES = ("-", "--", "-.", ":")
 _LINEWIDTHS = (2.2, 1.75, 1.35, 1.0, 0.8)
@@ -86,166 +87,37 @@ _STYLE = {
 # Input
 
 
-def _readonly(name: str, values: object) -> np.ndarray:
-    array = np.array(values, dtype=float)
-    if array.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {array.shape}")
-    array.setflags(write=False)
-    return array
+def _error(trace: Trace) -> np.ndarray:
+    """e = q − q_d [rad], as recorded or from position and reference."""
+    return trace["error"] if "error" in trace else trace["position"] - trace["reference"]
 
 
-@dataclass(frozen=True, eq=False)
-class TrialSeries:
-    """One trial as the figures need it; every array (N,), N >= 2, on the same time base.
-
-    label           controller label shown in legends, e.g. "gaussian" (colours by kernel name)
-    reference_name  the reference it tracked, e.g. "square"; figures group trials by it
-    shape           the reference's shape ("square" gets a step zoom; any other is smooth)
-    time [s], reference q_d [rad], position q [rad], error e = q − q_d [rad], pwm [-]
-    weight_norm     ‖w‖ [rad/s²], or None when not recorded
-    pwm_limit       |PWM| of saturation [-], drawn when given
-    weight_bound    μ, the projection bound on ‖w‖ [rad/s²], drawn when given
-    """
-
-    label: str
-    reference_name: str
-    shape: str
-    time: np.ndarray
-    reference: np.ndarray
-    position: np.ndarray
-    error: np.ndarray
-    pwm: np.ndarray
-    weight_norm: np.ndarray | None = None
-    pwm_limit: float | None = None
-    weight_bound: float | None = None
-
-    def __post_init__(self) -> None:
-        names = ["time", "reference", "position", "error", "pwm"]
-        if self.weight_norm is not None:
-            names.append("weight_norm")
-        for name in names:
-            object.__setattr__(self, name, _readonly(name, getattr(self, name)))
-        size = self.time.size
-        if size < 2:
-            raise ValueError(f"trial {self.label!r}: need at least 2 samples, got {size}")
-        for name in names[1:]:
-            if getattr(self, name).size != size:
-                raise ValueError(f"trial {self.label!r}: {name} has {getattr(self, name).size} samples, "
-                                 f"time has {size}")
-
-    @property
-    def duration(self) -> float:
-        """Record length T = N·dt [s]."""
-        return float(self.time.size * np.median(np.diff(self.time)))
-
-    @classmethod
-    def from_record(cls, record, label: str | None = None) -> "TrialSeries":
-        """From a `study.TrialRecord` of the offline study; label defaults to the kernel."""
-        trial = record.trial
-        return cls(
-            label=label or trial.kernel,
-            reference_name=trial.reference_name,
-            shape=trial.reference.shape,
-            time=record.time,
-            reference=record.reference,
-            position=record.position,
-            error=record.error,
-            pwm=record.pwm,
-            weight_norm=record.weight_norm,
-            pwm_limit=float(trial.controller.pwm_limit[0]),
-            weight_bound=float(trial.controller.mu[0]),
-        )
-
-    @classmethod
-    def from_controller_state(cls, series, label: str, reference_name: str, shape: str, *,
-                              pwm_limit: float | None = None,
-                              weight_bound: float | None = None) -> "TrialSeries":
-        """From a `bag_reader.ControllerStateSeries` (needs stamp, reference, position, pwm).
-
-        Time is the stamp minus the first stamp, so a real-time bag (stamped with the wall clock)
-        starts at 0 like a lock-step one (which already does). Without an `error` field e is
-        position − reference; without `weight_norm` the trial is left out of the weights figure.
-        """
-        stamp = np.asarray(series["stamp"], dtype=float)
-        position = np.asarray(series["position"], dtype=float)
-        reference = np.asarray(series["reference"], dtype=float)
-        error = series["error"] if "error" in series else position - reference
-        return cls(
-            label=label,
-            reference_name=reference_name,
-            shape=shape,
-            time=stamp - stamp[0] if stamp.size else stamp,
-            reference=reference,
-            position=position,
-            error=error,
-            pwm=series["pwm"],
-            weight_norm=series["weight_norm"] if "weight_norm" in series else None,
-            pwm_limit=pwm_limit,
-            weight_bound=weight_bound,
-        )
+def _pwm(trace: Trace) -> np.ndarray:
+    """PWM [-]; NaN (nothing drawn) when it was not recorded, never a made-up 0."""
+    return trace["pwm"] if "pwm" in trace else np.full(len(trace), np.nan)
 
 
-_TRIAL_NAME = re.compile(r"^(?P<reference>.+)_(?P<kernel>" + "|".join(KERNEL_NAMES) + r")$")
-
-
-def name_trials(labels: Sequence[str], default_references: Sequence[str]) -> list[tuple[str, str]]:
-    """Return (reference name, controller label) per bag label, e.g. "square_imq" -> (square, imq).
-
-    Bags of the study are named <reference>_<kernel>. When every label has that form (after any
-    folder prefix) and the pairs are distinct, they are split; otherwise each label is kept whole
-    with its default reference (e.g. the table it was scored in).
-    """
-    if len(labels) != len(default_references):
-        raise ValueError(f"{len(labels)} labels but {len(default_references)} default references")
-    matches = [_TRIAL_NAME.match(label.rsplit("/", 1)[-1]) for label in labels]
-    if all(matches):
-        pairs = [(m["reference"], m["kernel"]) for m in matches]
-        if len(set(pairs)) == len(pairs):
-            return pairs
-    return list(zip(default_references, labels))
+def _duration(trace: Trace) -> float:
+    """Record length T = N·dt [s]."""
+    return float(len(trace) * np.median(np.diff(trace.time)))
 
 
 # --------------------------------------------------------------------------------------------
 # Colours and decimation
 
 
-def kernel_of(label: str) -> str | None:
-    """The kernel named in a controller label ("imq", "square_imq", "run2/none"), or None."""
-    for token in reversed(re.split(r"[^a-z0-9]+", label.lower())):
-        if token in KERNEL_NAMES:
-            return token
-    return None
-
-
 def controller_color(label: str) -> str:
     """The colour of a controller, fixed per kernel; other labels get a stable colour of their own."""
-    kernel = kernel_of(label)
+    kernel = kernel_in_label(label)
     if kernel in CONTROLLER_COLORS:
         return CONTROLLER_COLORS[kernel]
     checksum = sum((i + 1) * ord(c) for i, c in enumerate(label))  # stable across runs, unlike hash()
     return _EXTRA_COLORS[checksum % len(_EXTRA_COLORS)]
 
 
-def _controller_rank(label: str) -> int:
-    kernel = kernel_of(label)
-    order = CONTROLLER_ORDER + tuple(k for k in KERNEL_NAMES if k not in CONTROLLER_ORDER)
-    return order.index(kernel) if kernel in order else len(order)
-
-
-def in_controller_order(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
+def in_controller_order(trials: Sequence[Trace]) -> list[Trace]:
     """The trials with the controllers in CONTROLLER_ORDER (other labels last, as given)."""
-    return sorted(trials, key=lambda t: _controller_rank(t.label))
-
-
-def sort_trials(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
-    """Study order: references as in REFERENCE_ORDER (others after, in order of first appearance),
-    then controllers in CONTROLLER_ORDER. For bags given in any order (e.g. alphabetical)."""
-    seen = list(dict.fromkeys(t.reference_name for t in trials))
-
-    def reference_rank(name: str) -> tuple[int, int]:
-        return (REFERENCE_ORDER.index(name), 0) if name in REFERENCE_ORDER else (len(REFERENCE_ORDER), seen.index(name))
-
-    return sorted(trials, key=lambda t: (reference_rank(t.reference_name), _controller_rank(t.label)))
+    return sorted(trials, key=lambda t: controller_rank(t.label))
 
 
 def _styles(labels: Sequence[str]) -> list[dict]:
@@ -360,14 +232,14 @@ def save_figure(figure: Figure, path: str | Path) -> Path:
     return path
 
 
-def _group(trials: Sequence[TrialSeries]) -> dict[str, list[TrialSeries]]:
-    groups: dict[str, list[TrialSeries]] = {}
+def _group(trials: Sequence[Trace]) -> dict[str, list[Trace]]:
+    groups: dict[str, list[Trace]] = {}
     for trial in trials:
         groups.setdefault(trial.reference_name, []).append(trial)
     return groups
 
 
-def _one_reference(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
+def _one_reference(trials: Sequence[Trace]) -> list[Trace]:
     trials = list(trials)
     if not trials:
         raise ValueError("no trials to draw")
@@ -381,13 +253,13 @@ def _one_reference(trials: Sequence[TrialSeries]) -> list[TrialSeries]:
     return in_controller_order(trials)
 
 
-def _bucket_seconds(trials: Sequence[TrialSeries], max_points: int) -> float:
+def _bucket_seconds(trials: Sequence[Trace], max_points: int) -> float:
     longest = max(trials, key=lambda t: t.time.size)
     size = math.ceil(longest.time.size / max(1, max_points // 2))
     return size * float(np.median(np.diff(longest.time)))
 
 
-def _pwm_limit(trials: Sequence[TrialSeries]) -> float | None:
+def _pwm_limit(trials: Sequence[Trace]) -> float | None:
     limits = {t.pwm_limit for t in trials if t.pwm_limit is not None}
     return limits.pop() if len(limits) == 1 else None
 
@@ -396,7 +268,7 @@ def _pwm_limit(trials: Sequence[TrialSeries]) -> float | None:
 # Reference figure
 
 
-def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
+def build_reference_figure(trials: Sequence[Trace], title: str, *,
                            max_points: int = DEFAULT_MAX_POINTS) -> Figure:
     """q vs q_d [deg], e [deg] and PWM [-] over time for every controller on one reference."""
     trials = _one_reference(trials)
@@ -407,8 +279,8 @@ def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
         for trial, style in zip(trials, styles):
             t = trial.time
             (line,) = ax_q.plot(*decimate(t, np.degrees(trial.position), max_points), label=trial.label, **style)
-            _draw_band(ax_e, t, np.degrees(trial.error), max_points, trial.label, style)
-            _draw_band(ax_u, t, trial.pwm, max_points, trial.label, style)
+            _draw_band(ax_e, t, np.degrees(_error(trial)), max_points, trial.label, style)
+            _draw_band(ax_u, t, _pwm(trial), max_points, trial.label, style)
             handles.append(line)
         first = trials[0]
         (ref_line,) = ax_q.plot(*decimate(first.time, np.degrees(first.reference), max_points),
@@ -437,7 +309,7 @@ def build_reference_figure(trials: Sequence[TrialSeries], title: str, *,
     return figure
 
 
-def reference_figure(trials_of_one_reference: Sequence[TrialSeries], path: str | Path, title: str, *,
+def reference_figure(trials_of_one_reference: Sequence[Trace], path: str | Path, title: str, *,
                      max_points: int = DEFAULT_MAX_POINTS) -> Path:
     """Write the reference figure (see `build_reference_figure`) to `path`; returns the path."""
     return save_figure(build_reference_figure(trials_of_one_reference, title, max_points=max_points), path)
@@ -447,11 +319,11 @@ def reference_figure(trials_of_one_reference: Sequence[TrialSeries], path: str |
 # Weight norm figure
 
 
-def _adaptive(trial: TrialSeries) -> bool:
-    return trial.weight_norm is not None and bool(np.any(trial.weight_norm != 0.0))
+def _adaptive(trial: Trace) -> bool:
+    return "weight_norm" in trial and bool(np.any(trial["weight_norm"] != 0.0))
 
 
-def build_weight_norm_figure(trials: Sequence[TrialSeries], title: str, *,
+def build_weight_norm_figure(trials: Sequence[Trace], title: str, *,
                              max_points: int = DEFAULT_MAX_POINTS) -> Figure:
     """‖w‖ over time, a panel per reference, a line per controller whose weights moved.
 
@@ -498,7 +370,7 @@ def build_weight_norm_figure(trials: Sequence[TrialSeries], title: str, *,
     return figure
 
 
-def weight_norm_figure(trials: Sequence[TrialSeries], path: str | Path, title: str, *,
+def weight_norm_figure(trials: Sequence[Trace], path: str | Path, title: str, *,
                        max_points: int = DEFAULT_MAX_POINTS) -> Path:
     """Write the weight-norm figure (see `build_weight_norm_figure`) to `path`; returns the path."""
     return save_figure(build_weight_norm_figure(trials, title, max_points=max_points), path)
@@ -554,7 +426,7 @@ class StepZoom:
     annotations: tuple[StepAnnotation, ...] = field(default=())
 
 
-def step_zoom_data(square_trials: Sequence[TrialSeries], step_index: int = 1, *,
+def step_zoom_data(square_trials: Sequence[Trace], step_index: int = 1, *,
                    band_fraction: float = BAND_FRACTION) -> StepZoom:
     """Pick the step and compute what the zoom shows, with `metrics.step_response` on each trial.
 
@@ -609,7 +481,7 @@ def step_zoom_data(square_trials: Sequence[TrialSeries], step_index: int = 1, *,
     )
 
 
-def build_step_zoom_figure(square_trials: Sequence[TrialSeries], title: str, step_index: int = 1, *,
+def build_step_zoom_figure(square_trials: Sequence[Trace], title: str, step_index: int = 1, *,
                            band_fraction: float = BAND_FRACTION,
                            max_points: int = DEFAULT_MAX_POINTS) -> tuple[Figure, StepZoom]:
     """Zoom on one step: q and q_d with the band (top), q − q_d(new) around the band (bottom).
@@ -672,7 +544,7 @@ def build_step_zoom_figure(square_trials: Sequence[TrialSeries], title: str, ste
     return figure, zoom
 
 
-def step_zoom_figure(square_trials: Sequence[TrialSeries], path: str | Path, title: str, step_index: int = 1, *,
+def step_zoom_figure(square_trials: Sequence[Trace], path: str | Path, title: str, step_index: int = 1, *,
                      band_fraction: float = BAND_FRACTION, max_points: int = DEFAULT_MAX_POINTS) -> Path:
     """Write the step zoom (see `build_step_zoom_figure`) to `path`; returns the path."""
     figure, _ = build_step_zoom_figure(square_trials, title, step_index, band_fraction=band_fraction,
@@ -688,7 +560,7 @@ def _file_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "reference"
 
 
-def study_figures(trials: Sequence[TrialSeries], out_dir: str | Path, *, step_index: int = 1,
+def study_figures(trials: Sequence[Trace], out_dir: str | Path, *, step_index: int = 1,
                   max_points: int = DEFAULT_MAX_POINTS) -> list[Path]:
     """Write every figure of a study into out_dir; returns the paths, in report order.
 
@@ -696,12 +568,15 @@ def study_figures(trials: Sequence[TrialSeries], out_dir: str | Path, *, step_in
     step_zoom_<name>.png per square reference that has a step in the record.
     """
     out_dir = Path(out_dir)
+    # Figures are rendered in worker processes, which get the traces pickled: without their origin
+    # (what the bag reader found, or the study's Trial), which is not drawn.
+    trials = [trial.labelled(origin=None) for trial in trials]
     groups = _group(trials)
     jobs = []
     for name, group in groups.items():
         labels = ", ".join(t.label for t in in_controller_order(group))
         jobs.append((reference_figure, group, out_dir / f"reference_{_file_name(name)}.png",
-                     f"{name} reference ({group[0].duration:g} s trial): {labels}"))
+                     f"{name} reference ({_duration(group[0]):g} s trial): {labels}"))
     if any(_adaptive(t) for t in trials):
         jobs.append((weight_norm_figure, trials, out_dir / "weight_norm.png",
                      "RBF weight norm ‖w‖ of each kernel, per reference"))

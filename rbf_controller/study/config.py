@@ -1,4 +1,4 @@
-"""The kernel study of spec section 2, run offline: the core controller against the simulated joint.
+"""The kernel study, run offline: the core controller against the simulated joint.
 
 No ROS here. Trials are independent, so they are simulated side by side as lanes of one
 vectorised controller bank and one plant with as many copies: the arithmetic of each lane is
@@ -22,12 +22,15 @@ import yaml
 
 from sim_plant.joint import PlantConfig, SimulatedJoint
 
-from rbf_controller.core import metrics
 from rbf_controller.core.config import ControllerConfig, build_controller
+from rbf_controller.core.control_law import ControlStep
 from rbf_controller.core.kernels import KERNEL_NAMES
-from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, sample
+from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
+from rbf_controller.core.trace import Trace
+from rbf_controller.core.trajectories import ReferenceConfig, sample
 from rbf_controller.core.validation import ConfigError, check_real, refuse_unknown_keys
 from rbf_controller.core.velocity import FilteredDifference
+from rbf_controller.study.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 
 
 @dataclass(frozen=True)
@@ -44,7 +47,7 @@ class Trial:
 
     @property
     def name(self) -> str:
-        return f"{self.reference_name}_{self.kernel}"
+        return trial_name(self.reference_name, self.kernel)
 
 
 @dataclass(frozen=True)
@@ -71,7 +74,7 @@ class StudyConfig:
             if name not in KERNEL_NAMES:
                 raise ConfigError(f"kernel {name!r} is not valid; allowed: {', '.join(KERNEL_NAMES)}")
         if not self.references:
-            raise ConfigError(f"references is empty; choose from {', '.join(SHAPES)}")
+            raise ConfigError(f"references is empty; choose from {', '.join(REFERENCE_ORDER)}")
         for name, reference in self.references.items():
             low, high = reference.limits()
             if low < self.plant.position_min or high > self.plant.position_max:
@@ -95,7 +98,7 @@ class StudyConfig:
             controller=ControllerConfig.from_params_file(path.parent / document.get("controller_file", "controller.yaml")),
             plant=PlantConfig.from_params_file(path.parent / document.get("plant_file", "plant.yaml")),
             references=references,
-            kernels=tuple(document.get("kernels", KERNEL_NAMES)),
+            kernels=tuple(document.get("kernels", CONTROLLER_ORDER)),
             duration=document.get("duration", 62.0),
         )
 
@@ -128,41 +131,21 @@ class StudyConfig:
         return int(round(self.duration * self.controller.rate_hz))
 
 
-@dataclass
-class TrialRecord:
-    """What one trial produced, one value per control sample (arrays of shape (samples,)).
-
-    reference [rad]; position, velocity: what the driver reported [rad], [rad/s]; error e [rad];
-    combined_error s [rad/s]; disturbance_estimate d^ [rad/s²]; weight_norm ‖w‖; torque u [N·m];
-    pwm [-]. Errors are measured against the reported position, as they would be from a bag.
-    """
-
-    trial: Trial
-    time: np.ndarray
-    reference: np.ndarray
-    position: np.ndarray
-    velocity: np.ndarray
-    error: np.ndarray
-    combined_error: np.ndarray
-    disturbance_estimate: np.ndarray
-    weight_norm: np.ndarray
-    torque: np.ndarray
-    pwm: np.ndarray
-
-    def metrics(self) -> "metrics.TrialMetrics":
-        return metrics.trial_metrics(
-            self.time, self.reference, self.position, self.pwm,
-            pwm_limit=self.trial.controller.pwm_limit[0], with_steps=self.trial.reference.shape == "square",
-        )
-
-
-RECORDED = ("position", "velocity", "error", "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm")
+# What the offline trial records per step, by name: the measurement and the step's outputs.
+_MEASURED = ("position", "velocity")
+_STEP_OUTPUTS = tuple(name for name in STATE_FIELDS if name in ControlStep._fields)
 
 
 def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
              progress: Callable[[int, int], None] | None = None,
-             velocity_cutoff_hz: float | None = None) -> list[TrialRecord]:
-    """Run `trials` side by side for `samples` control periods; one record per trial, in order.
+             velocity_cutoff_hz: float | None = None) -> list[Trace]:
+    """Run `trials` side by side for `samples` control periods; one Trace per trial, in order.
+
+    Each Trace holds every field of the controller's state (`state_layout.STATE_FIELDS`), one
+    (samples,) array each, as the controller node publishes them: stamp = k·dt [s], the
+    reference and its velocity, the position and velocity the controller saw, and its outputs.
+    It is labelled with the kernel, the reference's name and shape, the PWM limit and μ; its
+    origin is the Trial.
 
     `progress(done, total)` is called every 5 % of the samples. With `velocity_cutoff_hz` the
     controller does not see the plant's velocity but estimates it from the measured positions
@@ -180,7 +163,7 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
     ref_position, ref_velocity, ref_acceleration = (
         np.ascontiguousarray(np.stack([r[j] for r in reference_samples], axis=1)) for j in range(3)
     )
-    log = {name: np.empty((samples, len(lanes))) for name in RECORDED}
+    log = {name: np.empty((samples, len(lanes))) for name in (*_MEASURED, *_STEP_OUTPUTS)}
     state = plant.initial_state()
     weights = core.estimator.initial_weights()
     estimator = FilteredDifference(velocity_cutoff_hz) if velocity_cutoff_hz is not None else None
@@ -195,31 +178,18 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
                                  ref_position[k], ref_velocity[k], ref_acceleration[k])
         log["position"][k] = measured.position
         log["velocity"][k] = velocity
-        log["error"][k] = out.error
-        log["combined_error"][k] = out.combined_error
-        log["disturbance_estimate"][k] = out.disturbance_estimate
-        log["weight_norm"][k] = out.weight_norm
-        log["torque"][k] = out.torque
-        log["pwm"][k] = out.pwm
+        for name in _STEP_OUTPUTS:
+            log[name][k] = getattr(out, name)
         state = plant.step(state, out.pwm)
         if progress is not None and (k + 1) % report_every == 0:
             progress(k + 1, samples)
-    records: list[TrialRecord | None] = [None] * len(trials)
+    traces: list[Trace | None] = [None] * len(trials)
     for lane, index in enumerate(order):
-        records[index] = TrialRecord(
-            trials[index], time, ref_position[:, lane].copy(),
-            **{name: log[name][:, lane].copy() for name in RECORDED},
-        )
-    return records
-
-
-def tables(records: Sequence[TrialRecord], baseline: str = "none") -> dict[str, list[dict]]:
-    """The study's tables: reference name -> one row per controller (spec section 3)."""
-    by_reference: dict[str, list] = {}
-    for record in records:
-        by_reference.setdefault(record.trial.reference_name, []).append((record.trial.kernel, record.metrics()))
-    shapes = {r.trial.reference_name: r.trial.reference.shape for r in records}
-    return {
-        name: metrics.metrics_table(rows, reference_shape=shapes[name], baseline=baseline)
-        for name, rows in by_reference.items()
-    }
+        trial = trials[index]
+        recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
+                    **{name: log[name][:, lane] for name in log}}
+        traces[index] = Trace(
+            {name: recorded[name] for name in STATE_FIELDS}, label=trial.kernel, joint=trial.controller.joints[0],
+            reference_name=trial.reference_name, shape=trial.reference.shape,
+            pwm_limit=float(trial.controller.pwm_limit[0]), weight_bound=float(trial.controller.mu[0]), origin=trial)
+    return traces

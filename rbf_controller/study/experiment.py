@@ -8,9 +8,9 @@
 Writes into --out: tables.md (the three tables, the metric definitions and the configuration
 used), one CSV per reference (<reference>.csv, full precision), and, unless --no-report,
 figures/*.png with report.md and a self-contained report.html (tables, definitions, figures,
-configuration, versions). Through the nodes it also
-writes bags/<trial>/ (rosbag2 MCAP bags), params/<trial>.yaml (the exact parameter files the
-nodes ran with) and logs/, and the tables are computed from the bags by the `metrics` code.
+configuration, versions). Through the nodes it also writes bags/<trial>/ (rosbag2 MCAP bags),
+params/<trial>.yaml (the exact parameter files the nodes ran with) and logs/, and the tables are
+computed from the bags by the pipeline the `metrics` command uses (`study.results`).
 """
 
 from __future__ import annotations
@@ -20,10 +20,12 @@ import sys
 import time
 from pathlib import Path
 
-from rbf_controller.core import metrics
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from rbf_controller.study.config import StudyConfig, simulate, tables
+from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.results import REPORT_FIELDS, Results, study_results
+
+TABLES_MARKDOWN = "tables.md"
 
 
 def _names(text: str) -> list[str]:
@@ -76,67 +78,21 @@ def _progress_printer(total_trials: int, duration: float):
     return progress
 
 
-def write_tables(out: Path, study: StudyConfig, table_rows: dict[str, list[dict]]) -> list[Path]:
-    """Write tables.md and one CSV per reference into `out`; returns the files written."""
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    sections = ["# Kernel study: results\n"]
-    for name, rows in table_rows.items():
-        columns = table_columns(study.references[name].shape)
-        sections.append(metrics.format_markdown(rows, columns, title=f"{name} reference"))
-        csv_path = out / f"{name}.csv"
-        csv_path.write_text(metrics.format_csv(rows, columns))
-        written.append(csv_path)
-    sections.append(metrics.definitions_markdown(pwm_limit=study.controller.pwm_limit[0]))
-    sections.append(configuration_markdown(study))
-    md_path = out / "tables.md"
-    md_path.write_text("\n".join(sections))
-    return [md_path, *written]
-
-
-def table_columns(shape: str) -> tuple:
-    if shape == "square":
-        return metrics.SQUARE_COLUMNS + (metrics.UNSETTLED_STEPS_COLUMN,)
-    return metrics.SINE_TRIANGLE_COLUMNS
-
-
-def configuration_markdown(study: StudyConfig) -> str:
-    """The full configuration of the run, so a reader can repeat it."""
-    lines = ["## Configuration", "", f"- trial length: {study.duration:g} s at {study.controller.rate_hz:g} Hz "
-             f"({study.samples} samples); kernels: {', '.join(study.kernels)}"]
-    for name, reference in study.references.items():
-        lines.append(f"- reference `{name}`: shape {reference.shape}, amplitude {reference.amplitude:g} rad, "
-                     f"period {reference.period:g} s, offset {reference.offset:g} rad, "
-                     f"start delay {reference.start_delay:g} s")
-    controller = {k: v for k, v in study.controller.as_parameters().items() if k != "kernel"}
-    lines.append("- controller: " + ", ".join(f"{k} = {v}" for k, v in controller.items()))
-    lines.append("- plant: " + ", ".join(f"{k} = {v}" for k, v in vars(study.plant).items()))
-    return "\n".join(lines) + "\n"
-
-
-def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> dict[str, list[dict]]:
+def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> Results:
     trials = study.trials()
     if not quiet:
         print(f"Offline study: {len(study.references)} reference(s) x {len(study.kernels)} controller(s), "
               f"{study.duration:g} s each", file=sys.stderr)
     progress = None if quiet else _progress_printer(len(trials), study.duration)
-    records = simulate(trials, study.plant, study.samples, progress)
-    table_rows = tables(records)
-    _print_and_write(study, out, table_rows, quiet)
-    if with_report:
-        from rbf_controller.report import figures  # matplotlib: imported only when figures are drawn
-
-        _write_report(study, out, table_rows, [figures.TrialSeries.from_record(r) for r in records], quiet)
-    return table_rows
+    results = study_results(study, simulate(trials, study.plant, study.samples, progress))
+    _write(results, out, quiet, with_report)
+    return results
 
 
 def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, domain_base: int,
-              quiet: bool = False, with_report: bool = True) -> dict[str, list[dict]]:
+              quiet: bool = False, with_report: bool = True) -> Results:
     """The study through the nodes, then the tables (and the report) from the bags."""
-    from rbf_controller.report import figures
-    from rbf_controller.report import document as report
     from rbf_controller.bags.reader import read_controller_state  # the bag reader: no ROS import
-    from rbf_controller.study.metrics_cli import series_metrics
     from rbf_controller.study.node_trials import run_trials
 
     trials = study.trials()
@@ -150,67 +106,38 @@ def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, d
             print(f"  [{done:2d}/{total}] {result.trial.name:20s} {result.steps} steps in {result.wall_seconds:6.1f} s "
                   f"({result.steps / result.wall_seconds:5.0f} steps/s)", file=sys.stderr, flush=True)
 
-    results = run_trials(study, out, realtime=realtime, parallel=parallel, domain_base=domain_base,
-                         progress=progress)
+    node_results = run_trials(study, out, realtime=realtime, parallel=parallel, domain_base=domain_base,
+                              progress=progress)
     if not quiet:
         print(f"  all trials in {time.perf_counter() - started:.1f} s; scoring the bags", file=sys.stderr)
-    by_reference: dict[str, list] = {}
-    trial_series = []
-    for result in results:
+    traces = []
+    for result in node_results:
         trial = result.trial
-        series = read_controller_state(result.bag, fields=figures.FIGURE_FIELDS)
-        if len(series) < study.samples:
+        trace = read_controller_state(result.bag, fields=REPORT_FIELDS)
+        if len(trace) < study.samples:
             # Lock-step loses nothing by design; in real time a stalled machine skips samples.
-            print(f"warning: {result.bag} holds {len(series)} of {study.samples} control steps "
-                  f"({study.samples - len(series)} missing); its metrics cover only the recorded ones",
+            print(f"warning: {result.bag} holds {len(trace)} of {study.samples} control steps "
+                  f"({study.samples - len(trace)} missing); its metrics cover only the recorded ones",
                   file=sys.stderr)
-        scored = series_metrics(series, pwm_limit=trial.controller.pwm_limit[0],
-                                with_steps=trial.reference.shape == "square")
-        by_reference.setdefault(trial.reference_name, []).append((trial.kernel, scored))
-        trial_series.append(figures.TrialSeries.from_controller_state(
-            series, trial.kernel, trial.reference_name, trial.reference.shape,
-            pwm_limit=trial.controller.pwm_limit[0], weight_bound=trial.controller.mu[0]))
-    table_rows = {name: metrics.metrics_table(rows, reference_shape=study.references[name].shape)
-                  for name, rows in by_reference.items()}
-    _print_and_write(study, out, table_rows, quiet)
-    bags = [result.bag for result in results]
+        traces.append(trace.labelled(
+            label=trial.kernel, reference_name=trial.reference_name, shape=trial.reference.shape,
+            pwm_limit=float(trial.controller.pwm_limit[0]), weight_bound=float(trial.controller.mu[0])))
+    results = study_results(study, traces, bags=[result.bag for result in node_results])
+    _write(results, out, quiet, with_report)
+    return results
+
+
+def _write(results: Results, out: Path, quiet: bool, with_report: bool) -> None:
+    """Print the tables; write them, and the figures and report unless not `with_report`."""
+    results.print_tables()
+    _say_written(results.write_tables(out, TABLES_MARKDOWN), quiet)
     if with_report:
-        _write_report(study, out, table_rows, trial_series, quiet, sources=[str(bag) for bag in bags],
-                      extra_configuration=report.parameter_files_markdown(bags))
-    return table_rows
+        _say_written(results.write_report(out), quiet)
 
 
-def _print_and_write(study: StudyConfig, out: Path, table_rows: dict[str, list[dict]], quiet: bool) -> None:
-    for name, rows in table_rows.items():
-        print(metrics.format_text(rows, table_columns(study.references[name].shape), title=f"{name} reference"))
-    for path in write_tables(out, study, table_rows):
-        if not quiet:
-            print(f"wrote {path}", file=sys.stderr)
-
-
-def tables_markdown(study: StudyConfig, table_rows: dict[str, list[dict]]) -> str:
-    """The tables as Markdown, one `### <reference> reference` section each (as in tables.md)."""
-    return "\n".join(metrics.format_markdown(rows, table_columns(study.references[name].shape),
-                                             title=f"{name} reference")
-                     for name, rows in table_rows.items())
-
-
-def _write_report(study: StudyConfig, out: Path, table_rows: dict[str, list[dict]], trial_series: list,
-                  quiet: bool, sources: list[str] | None = None, extra_configuration: str = "") -> list[Path]:
-    """The figures into <out>/figures and report.md / report.html into <out>."""
-    from rbf_controller.report import figures
-    from rbf_controller.report import document as report
-
-    figure_paths = figures.study_figures(trial_series, out / "figures")
-    written = report.write_report(
-        out, tables_markdown=tables_markdown(study, table_rows),
-        definitions_markdown=metrics.definitions_markdown(pwm_limit=study.controller.pwm_limit[0]),
-        configuration_markdown=configuration_markdown(study) + (f"\n{extra_configuration}" if extra_configuration else ""),
-        figures=figure_paths, title="Kernel study: results", sources=sources)
-    if not quiet:
-        for path in (*figure_paths, *written):
-            print(f"wrote {path}", file=sys.stderr)
-    return written
+def _say_written(paths: list[Path], quiet: bool) -> None:
+    for path in paths if not quiet else ():
+        print(f"wrote {path}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

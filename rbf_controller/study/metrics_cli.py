@@ -1,4 +1,4 @@
-"""`metrics`: score recorded bags with the study's metrics (spec section 3) and write the tables.
+"""`metrics`: score recorded bags with the study's metrics and write the tables.
 
     metrics BAG [BAG ...] [--topic /controller_state] [--joint NAME] [--baseline LABEL]
             [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--label LABEL ...]
@@ -44,12 +44,9 @@ No ROS needed.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
-import re
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -57,7 +54,6 @@ import numpy as np
 from rbf_controller.bags.reader import (
     CONTROLLER_STATE_TOPIC,
     BagError,
-    ControllerStateSeries,
     NothingReadable,
     printable,
     read_controller_state,
@@ -65,26 +61,23 @@ from rbf_controller.bags.reader import (
     topics,
 )
 from rbf_controller.core import metrics
-from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.trace import Trace
+from rbf_controller.study.naming import BASELINE, REFERENCE_ORDER, in_study_order, split_trial_names
+from rbf_controller.study.results import METRIC_FIELDS, Results, Scored, metric_tables, steps_table, trace_metrics
 
-# The fields the metrics need, by name, out of the controller state.
-METRIC_FIELDS = ("stamp", "reference", "position", "pwm")
-SHAPES = ("auto", "square", "triangle", "sine")
+SHAPES = ("auto", *REFERENCE_ORDER)
 # A square reference holds still between its jumps: at most this fraction of the sample-to-sample
 # changes are jumps. Sine and triangle references change at nearly every sample.
 SQUARE_MAX_CHANGE_FRACTION = 0.01
 DEFAULT_STEP_THRESHOLD = 1e-6  # [rad], the step threshold of metrics.step_response
 
 EXIT_NOTHING_READABLE = 3
-
-# One table per kind of trial; "smooth" is auto-detected sine or triangle (same columns).
-_TABLE_TITLES = {
-    "square": "square reference",
-    "triangle": "triangle reference",
-    "sine": "sine reference",
-    "smooth": "smooth reference (sine or triangle)",
-}
-_ROW_LABEL = metrics.Column("controller", "Bag", None)
+TITLE = "Metrics of recorded bags"
+METRICS_MARKDOWN = "metrics.md"
+# The table of auto-detected sine or triangle bags (same columns); the others are named by shape.
+SMOOTH = "smooth"
+_SMOOTH_TITLE = "smooth reference (sine or triangle)"
+NOT_RECORDED_NOTE = "–: not recorded (the bag has no PWM topic).\n"
 
 
 def detect_shape(reference: np.ndarray, *, step_threshold: float = DEFAULT_STEP_THRESHOLD) -> str:
@@ -100,24 +93,20 @@ def detect_shape(reference: np.ndarray, *, step_threshold: float = DEFAULT_STEP_
     return "square" if 0 < jumps <= SQUARE_MAX_CHANGE_FRACTION * changes.size else "smooth"
 
 
-def series_metrics(
-    series: ControllerStateSeries, *, pwm_limit: float = 1.0, with_steps: bool
-) -> metrics.TrialMetrics:
-    """Score a controller-state series read from a bag (needs its stamp, reference, position,
-    and pwm unless it is a raw trial recorded without its commands: RMS_PWM, sat_frac NaN).
+def series_metrics(trace: Trace, *, pwm_limit: float = 1.0, with_steps: bool) -> metrics.TrialMetrics:
+    """Score a trace read from a bag (needs its stamp, reference, position, and pwm unless it is a
+    raw trial recorded without its commands: RMS_PWM, sat_frac NaN).
 
     Raises BagError (naming the bag) when the recorded signals cannot be scored, e.g. fewer than
     2 samples, repeated stamps or non-finite values.
     """
-    pwm = series["pwm"] if "pwm" in series or series.raw_topics is None else None
+    origin = trace.origin
     try:
-        return metrics.trial_metrics(
-            series["stamp"], series["reference"], series["position"], pwm,
-            pwm_limit=pwm_limit, with_steps=with_steps,
-        )
+        return trace_metrics(trace.labelled(pwm_limit=pwm_limit, shape="square" if with_steps else None),
+                             pwm_recorded="pwm" in trace or origin.raw_topics is None)
     except (ValueError, KeyError) as error:
         reason = error.args[0] if error.args else error
-        raise BagError(f"{series.source}: {series.topic}, joint {series.joint}: {reason}") from None
+        raise BagError(f"{origin.source}: {origin.topic}, joint {trace.joint}: {reason}") from None
 
 
 def bag_metrics(
@@ -128,7 +117,7 @@ def bag_metrics(
     pwm_limit: float = 1.0,
     with_steps: bool,
 ) -> metrics.TrialMetrics:
-    """Compute the metrics of spec section 3 for the trial recorded in the bag at `path`.
+    """The study's metrics of the trial recorded in the bag at `path`.
 
     path       a bag folder (with or without metadata.yaml) or a .mcap file
     topic      the controller-state topic, std_msgs/msg/Float64MultiArray
@@ -138,8 +127,8 @@ def bag_metrics(
 
     Raises BagError with a one-line reason on any bag that cannot be read or scored.
     """
-    series = read_controller_state(path, topic=topic, joint=joint, fields=METRIC_FIELDS)
-    return series_metrics(series, pwm_limit=pwm_limit, with_steps=with_steps)
+    trace = read_controller_state(path, topic=topic, joint=joint, fields=METRIC_FIELDS)
+    return series_metrics(trace, pwm_limit=pwm_limit, with_steps=with_steps)
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,15 +137,6 @@ def bag_metrics(
 
 class _UsageError(Exception):
     """Arguments that make sense to argparse but not together (labels, baseline)."""
-
-
-@dataclass(frozen=True)
-class _Row:
-    label: str
-    path: Path
-    table: str  # key of _TABLE_TITLES
-    series: ControllerStateSeries
-    trial: metrics.TrialMetrics
 
 
 def _positive_float(text: str) -> float:
@@ -260,17 +240,11 @@ def _labels(bags: Sequence[Path], given: Sequence[str] | None) -> list[str]:
 def _table_baseline(labels: Sequence[str], requested: str | None) -> str | None:
     if requested is not None:
         return requested if requested in labels else None
-    return "none" if "none" in labels else labels[0]
+    return BASELINE if BASELINE in labels else labels[0]
 
 
-def _columns(table: str) -> tuple[metrics.Column, ...]:
-    if table == "square":
-        return (_ROW_LABEL, *metrics.SQUARE_COLUMNS[1:], metrics.UNSETTLED_STEPS_COLUMN)
-    return (_ROW_LABEL, *metrics.SINE_TRIANGLE_COLUMNS[1:])
-
-
-def _read_bag(bag: Path, args: argparse.Namespace) -> ControllerStateSeries:
-    """The bag's series: from the raw topics if asked for and present, else the controller state."""
+def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
+    """The bag's trace: from the raw topics if asked for and present, else the controller state."""
     # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
     # still gets its figures, e from position − reference, no ‖w‖ line).
     fields = None if args.report is not None else METRIC_FIELDS
@@ -280,73 +254,54 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> ControllerStateSeries:
         controller_topic = "/" + args.topic.lstrip("/")
         if state_topic in found or controller_topic not in found:
             # (without either, this names the state topic and lists what the bag has)
-            series = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
-                                    pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
-            for note in series.notes:
+            trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
+                                   pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
+            for note in trace.origin.notes:
                 print(printable(f"metrics: note: {bag}: {note}"), file=sys.stderr)
-            return series
+            return trace
         print(f"metrics: {bag}: no {state_topic}; scoring its {controller_topic} instead", file=sys.stderr)
     return read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
 
 
-def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[_Row]:
-    rows = []
+def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[Scored]:
+    """Each bag's trace, labelled, in the table of its shape (`SMOOTH` for an auto-detected
+    smooth one), with its metrics."""
+    scored = []
     for bag, label in zip(bags, labels):
         try:
-            series = _read_bag(bag, args)
+            trace = _read_bag(bag, args)
         except MemoryError:  # a bag within the reader's bounds, on a machine with less memory
             raise BagError(f"{bag}: out of memory while reading it") from None
-        for unclosed in series.unclosed_files.values():
+        for unclosed in trace.origin.unclosed_files.values():
             # A file not closed has no count of what its writer never wrote: never "lost 0 %".
-            print(printable(f"metrics: warning: {unclosed.describe()}; {len(series)} samples of {series.topic} "
+            print(printable(f"metrics: warning: {unclosed.describe()}; {len(trace)} samples of {trace.origin.topic} "
                             f"kept from the bag"), file=sys.stderr)
-        shape = args.shape
-        if shape == "auto":
-            shape = detect_shape(series["reference"])
-        trial = series_metrics(series, pwm_limit=args.pwm_limit, with_steps=shape == "square")
-        rows.append(_Row(label, bag, shape, series, trial))
-    return rows
+        table = detect_shape(trace["reference"]) if args.shape == "auto" else args.shape
+        trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
+                               pwm_limit=args.pwm_limit)
+        scored.append(Scored(trace, series_metrics(trace, pwm_limit=args.pwm_limit, with_steps=table == "square")))
+    return scored
 
 
-# Bags named as the study names them: <reference>_<kernel> (bags/sine_imq, ...).
-_STUDY_BAG = re.compile(r"^(?P<reference>square|triangle|sine)_(?P<kernel>" + "|".join(KERNEL_NAMES) + r")$")
+def _group_study_bags(scored: list[Scored]) -> list[Scored]:
+    """Bags of a study (named `naming.trial_name`) get one table per reference, a row per kernel
+    (Imp against `none`), in the study's order.
 
-
-def _group_study_bags(rows: list[_Row]) -> list[_Row]:
-    """Bags of a study get one table per reference, a row per kernel (Imp against `none`).
-
-    Only when every label has the study's form, the pairs are distinct and the detected shape
-    agrees with the name (a square name on a square reference); otherwise rows stay as they are.
+    Only when every label has the study's form with a reference the study has, the pairs are
+    distinct and the detected shape agrees with the name (a square name on a square reference);
+    otherwise the bags stay as they are.
     """
-    matches = [_STUDY_BAG.match(row.label) for row in rows]
-    if not all(matches) or len({m.groups() for m in matches}) != len(rows):
-        return rows
-    if any((m["reference"] == "square") != (row.table == "square") for row, m in zip(rows, matches)):
-        return rows
-    grouped = [dataclasses.replace(row, label=m["kernel"], table=m["reference"]) for row, m in zip(rows, matches)]
-    # the study's order, not the shell's alphabetical one
-    references, kernels = ("square", "triangle", "sine"), ("none", "gaussian", "laplacian", "imq")
-    return sorted(grouped, key=lambda row: (references.index(row.table), kernels.index(row.label)))
+    pairs = split_trial_names([s.trace.label for s in scored])
+    if pairs is None or any(reference not in REFERENCE_ORDER for reference, _ in pairs):
+        return scored
+    if any((reference == "square") != (s.trace.reference_name == "square") for s, (reference, _) in zip(scored, pairs)):
+        return scored
+    grouped = [Scored(s.trace.labelled(label=kernel, reference_name=reference, shape=reference), s.metrics)
+               for s, (reference, kernel) in zip(scored, pairs)]
+    return in_study_order(grouped, lambda s: s.trace)
 
 
-def _tables(rows: Sequence[_Row], requested_baseline: str | None):
-    """Yield (table key, title, columns, table rows) for each kind of trial, in order of first row."""
-    for table in dict.fromkeys(row.table for row in rows):
-        members = [row for row in rows if row.table == table]
-        labels = [row.label for row in members]
-        baseline = _table_baseline(labels, requested_baseline)
-        table_rows = metrics.metrics_table(
-            [(row.label, row.trial) for row in members],
-            reference_shape="sine" if table == "smooth" else table,
-            baseline=baseline,
-        )
-        title = _TABLE_TITLES[table]
-        if table != "square":
-            title += f", Imp relative to {baseline}" if baseline else ", no baseline row: Imp undefined"
-        yield table, title, _columns(table), table_rows
-
-
-def _bags_markdown(rows: Sequence[_Row], args: argparse.Namespace) -> str:
+def _bags_markdown(scored: Sequence[Scored], args: argparse.Namespace) -> str:
     read = f"Topic `{args.topic}`"
     if args.state_topic is not None:
         read = (f"Raw robot topics where the bag has `{args.state_topic}`: the trial rebuilt from the "
@@ -357,24 +312,20 @@ def _bags_markdown(rows: Sequence[_Row], args: argparse.Namespace) -> str:
     lines = ["## Bags", "", f"{read}; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
              "| Bag | Path | Topics | Table | Joint | Samples | Duration [s] |",
              "|:---|:---|:---|:---|:---|---:|---:|"]
-    for row in rows:
-        stamp = row.series.stamp
-        read_from = row.series.raw_topics.describe() if row.series.raw_topics else row.series.topic
-        lines.append(f"| {row.label} | `{row.path}` | {read_from} | {row.table} | {row.series.joint} | {stamp.size} | "
-                     f"{stamp[-1] - stamp[0]:.3f} |")
-    notes = [f"- {row.label}: {note}" for row in rows for note in row.series.notes]
+    for s in scored:
+        trace, origin = s.trace, s.trace.origin
+        stamp = trace.stamp
+        read_from = origin.raw_topics.describe() if origin.raw_topics else origin.topic
+        lines.append(f"| {trace.label} | `{origin.source}` | {read_from} | {trace.reference_name} | {trace.joint} | "
+                     f"{stamp.size} | {stamp[-1] - stamp[0]:.3f} |")
+    notes = [f"- {s.trace.label}: {note}" for s in scored for note in s.trace.origin.notes]
     if notes:
         lines += ["", "Left out or assumed while rebuilding raw trials:", "", *notes]
     return "\n".join(lines) + "\n"
 
 
-_STEPS_TITLE = "per-step response of square-reference trials (step time from each bag's first sample)"
-
-
-def _step_rows(rows: Sequence[_Row]) -> list[dict]:
-    square = [row for row in rows if row.trial.steps is not None]
-    return metrics.step_table([(row.label, row.trial.steps) for row in square],
-                              origins_s=[float(row.series.stamp[0]) for row in square])
+def _title(table: str) -> str:
+    return _SMOOTH_TITLE if table == SMOOTH else f"{table} reference"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -382,78 +333,36 @@ def run(args: argparse.Namespace) -> int:
     labels = _labels(args.bags, args.label)
     if args.baseline is not None and args.baseline not in labels:
         raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
-    rows = _score(args.bags, labels, args)
+    scored = _score(args.bags, labels, args)
     if not args.label and args.shape == "auto":
-        rows = _group_study_bags(rows)
+        scored = _group_study_bags(scored)
 
-    sections = ["# Metrics of recorded bags\n"]
-    csv_files = {}
-    table_sections = []
-    for table, title, columns, table_rows in _tables(rows, args.baseline):
-        print(metrics.format_text(table_rows, columns, title=title))
-        table_sections.append(metrics.format_markdown(table_rows, columns, title=title))
-        csv_files[args.out / f"{table}.csv"] = metrics.format_csv(table_rows, columns)
+    tables = metric_tables(scored, row_header="Bag", baseline=lambda labels: _table_baseline(labels, args.baseline),
+                           title=_title, name_baseline=True)
     if args.steps:
-        step_rows = _step_rows(rows)
-        if step_rows:
-            print(metrics.format_text(step_rows, metrics.STEP_COLUMNS, title=_STEPS_TITLE))
-            table_sections.append(metrics.format_markdown(step_rows, metrics.STEP_COLUMNS, title=_STEPS_TITLE))
-            csv_files[args.out / "steps.csv"] = metrics.format_csv(step_rows, metrics.STEP_COLUMNS)
+        steps = steps_table(scored)
+        if steps is not None:
+            tables.append(steps)
         else:
             print("metrics: --steps: no square-reference bag, so no per-step table", file=sys.stderr)
-    sections += table_sections
-    if any(not row.trial.pwm_recorded for row in rows):
-        sections.append("–: not recorded (the bag has no PWM topic).\n")
-    sections.append(metrics.definitions_markdown(pwm_limit=args.pwm_limit))
-    sections.append(_bags_markdown(rows, args))
-
-    markdown_path = args.out / "metrics.md"
-    try:
-        args.out.mkdir(parents=True, exist_ok=True)
-        markdown_path.write_text("\n".join(sections))
-        for path, text in csv_files.items():
-            path.write_text(text)
-    except OSError as error:
-        print(f"metrics: cannot write into {args.out}: {error.strerror or error}", file=sys.stderr)
-        return 1
-    for path in (markdown_path, *csv_files):
-        print(f"wrote {path}", file=sys.stderr)
+    results = Results(
+        TITLE, tuple(tables), tuple(in_study_order(s.trace for s in scored)), _bags_markdown(scored, args),
+        pwm_limit=args.pwm_limit,
+        notes=(NOT_RECORDED_NOTE,) if any(not s.metrics.pwm_recorded for s in scored) else (),
+        sources=tuple(f"{s.trace.label}: {s.trace.origin.source}" for s in scored), bags=tuple(args.bags))
+    results.print_tables()
+    writes = [(lambda: results.write_tables(args.out, METRICS_MARKDOWN), f"into {args.out}")]
     if args.report is not None:
+        writes.append((lambda: results.write_report(args.report), f"the report into {args.report}"))
+    for write, what in writes:
         try:
-            written = _write_report(rows, table_sections, args)
+            written = write()
         except OSError as error:
-            print(f"metrics: cannot write the report into {args.report}: {error.strerror or error}", file=sys.stderr)
+            print(f"metrics: cannot write {what}: {error.strerror or error}", file=sys.stderr)
             return 1
         for path in written:
             print(f"wrote {path}", file=sys.stderr)
     return 0
-
-
-def _write_report(rows: Sequence[_Row], table_sections: Sequence[str], args: argparse.Namespace) -> list[Path]:
-    from rbf_controller.report import document as report, figures  # matplotlib is imported only when a report is asked for
-
-    names = figures.name_trials([row.label for row in rows], [row.table for row in rows])
-    trial_series = figures.sort_trials([
-        figures.TrialSeries.from_controller_state(_with_pwm(row.series), label, reference, row.table,
-                                                  pwm_limit=args.pwm_limit)
-        for row, (reference, label) in zip(rows, names)])
-    figure_paths = figures.study_figures(trial_series, args.report / "figures")
-    parameters = report.parameter_files_markdown(args.bags)
-    written = report.write_report(
-        args.report, tables_markdown="\n".join(table_sections),
-        definitions_markdown=metrics.definitions_markdown(pwm_limit=args.pwm_limit),
-        configuration_markdown=_bags_markdown(rows, args) + ("\n" + parameters if parameters else ""),
-        figures=figure_paths, title="Metrics of recorded bags",
-        sources=[f"{row.label}: {row.path}" for row in rows])
-    return [*figure_paths, *written]
-
-
-def _with_pwm(series: ControllerStateSeries):
-    """The series for the figures, which draw a PWM panel: a raw trial without its commands gets
-    a NaN line there (nothing drawn), not zeros."""
-    if "pwm" in series:
-        return series
-    return {**series.arrays, "pwm": np.full(len(series), np.nan)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
