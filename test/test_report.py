@@ -71,7 +71,7 @@ def test_report_html_is_self_contained_with_tables_definitions_and_versions(stud
     page = (out / "report.html").read_text()
     assert page.startswith("<!DOCTYPE html>") and page.rstrip().endswith("</html>")
 
-    sources = re.findall(r'<img src="([^"]+)"', page)
+    sources = re.findall(r'<img [^>]*src="([^"]+)"', page)
     assert len(sources) == len(paths)
     for source, path in zip(sources, paths):
         assert source.startswith("data:image/png;base64,")
@@ -111,7 +111,7 @@ def test_markdown_converter_handles_tables_lists_code_and_inline_markup():
     markdown = """\
 ## A & B
 
-Text with `a < b`, **bold**, *emphasis* and RMS_e_deg
+Text with `a < b`, **bold**, *emphasis* and RMS_e_deg <b>raw</b>
 on two lines.
 
 | Name | Value [%] |
@@ -120,22 +120,25 @@ on two lines.
 
 - item one
   continued
-  - nested
+    - nested
 - item `two`
 
 ```yaml
 key: <value>
 ```
+
+![Figure 1: x](figures/x.png)
 """
-    page = report.markdown_to_html(markdown)
+    page = report.markdown_to_html(markdown, lambda link: "data:" + link)
     assert '<h2 id="a-b">A &amp; B</h2>' in page
     assert ("<p>Text with <code>a &lt; b</code>, <strong>bold</strong>, <em>emphasis</em> and RMS_e_deg "
-            "on two lines.</p>") in page
-    assert '<th style="text-align:left">Name</th><th style="text-align:right">Value [%]</th>' in page
-    assert '<td style="text-align:left">a|b</td><td style="text-align:right">1.5</td>' in page
-    assert "<li>item one continued\n<ul>\n<li>nested\n</li></ul>" in page
-    assert "<li>item <code>two</code>" in page
-    assert '<pre><code class="language-yaml">key: &lt;value&gt;</code></pre>' in page
+            "&lt;b&gt;raw&lt;/b&gt;\non two lines.</p>") in page  # raw HTML is text
+    assert '<th style="text-align: left;">Name</th>\n<th style="text-align: right;">Value [%]</th>' in page
+    assert '<td style="text-align: left;">a|b</td>\n<td style="text-align: right;">1.5</td>' in page
+    assert re.search(r"<li>item one\s+continued<ul>\s*<li>nested</li>\s*</ul>\s*</li>", page)
+    assert "<li>item <code>two</code></li>" in page
+    assert '<pre><code class="language-yaml">key: &lt;value&gt;\n</code></pre>' in page
+    assert '<img alt="Figure 1: x" src="data:figures/x.png">' in page
 
 
 def test_parameter_files_beside_experiment_bags_show_shared_values_once_and_the_differences(tmp_path):

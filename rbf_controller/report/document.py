@@ -9,9 +9,8 @@ or archived as one file. Sections: results (the tables), figures, metric definit
 configuration, sources (e.g. the bags) and versions (package, Python, ROS, libraries, command
 line), so a reader can tell what produced the numbers and re-run it.
 
-The HTML comes from a small converter for the Markdown these modules write (headings, pipe
-tables, lists, paragraphs, fenced code, images, `code`, **bold**, *emphasis*, links); no
-dependency. No ROS import: versions come from package metadata.
+The HTML is rendered by Python-Markdown (the `markdown` package, with its tables, fenced-code and
+table-of-contents extensions). No ROS import: versions come from package metadata.
 """
 
 from __future__ import annotations
@@ -29,7 +28,9 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import markdown
 import yaml
+from markdown.treeprocessors import Treeprocessor
 
 from rbf_controller.report.figures import figure_caption
 
@@ -38,7 +39,7 @@ REPORT_HTML = "report.html"
 PACKAGE = "rbf_controller"
 # Distributions whose name carries the ROS distro, most likely first.
 _ROS_DISTROS = ("jazzy", "kilted", "rolling", "humble", "iron")
-_LIBRARIES = ("numpy", "matplotlib", "PyYAML", "mcap")
+_LIBRARIES = ("numpy", "matplotlib", "PyYAML", "mcap", "Markdown")
 
 
 # --------------------------------------------------------------------------------------------
@@ -250,156 +251,34 @@ def report_markdown(*, title: str, tables_markdown: str, definitions_markdown: s
 
 
 # --------------------------------------------------------------------------------------------
-# Markdown to HTML (the subset this package writes)
-
-_INLINE_CODE = re.compile(r"`([^`]+)`")
-_LINK = re.compile(r"\[([^\]]+)\]\(([^)\s]+)\)")
-_BOLD = re.compile(r"\*\*(.+?)\*\*")
-_EMPHASIS = re.compile(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])")
-_HEADING = re.compile(r"^(#{1,6})\s+(.*?)\s*#*\s*$")
-_LIST_ITEM = re.compile(r"^(\s*)([-*+]|\d+[.)])\s+(.*)$")
-_IMAGE = re.compile(r"^!\[([^\]]*)\]\(([^)\s]+)\)\s*$")
-_TABLE_RULE = re.compile(r"^\|?\s*:?-{3,}:?\s*(\|\s*:?-{3,}:?\s*)*\|?\s*$")
+# Markdown to HTML
 
 
-def _inline(text: str) -> str:
-    """Inline Markdown to HTML: code spans are kept literal, everything else escaped."""
-    parts = _INLINE_CODE.split(text)
-    out = []
-    for i, part in enumerate(parts):
-        if i % 2:
-            out.append(f"<code>{html.escape(part)}</code>")
-            continue
-        part = html.escape(part.replace("\\|", "|"), quote=False)
-        part = _LINK.sub(lambda m: f'<a href="{html.escape(m[2])}">{m[1]}</a>', part)
-        part = _BOLD.sub(r"<strong>\1</strong>", part)
-        part = _EMPHASIS.sub(r"<em>\1</em>", part)
-        out.append(part)
-    return "".join(out)
+class _ImageSources(Treeprocessor):
+    """Replaces each image's src by image_source(src), e.g. a data URI."""
+
+    def __init__(self, md: markdown.Markdown, image_source: Callable[[str], str]) -> None:
+        super().__init__(md)
+        self.image_source = image_source
+
+    def run(self, root) -> None:
+        for image in root.iter("img"):
+            image.set("src", self.image_source(image.get("src", "")))
 
 
-def _slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-") or "section"
+def markdown_to_html(text: str, image_source: Callable[[str], str] | None = None) -> str:
+    """Convert Markdown to an HTML fragment (Python-Markdown with pipe tables, fenced code and
+    heading ids); image_source maps an image link to a src.
 
-
-def _split_row(line: str) -> list[str]:
-    line = line.strip()
-    if line.startswith("|"):
-        line = line[1:]
-    if line.endswith("|") and not line.endswith("\\|"):
-        line = line[:-1]
-    return [cell.strip() for cell in re.split(r"(?<!\\)\|", line)]
-
-
-def _table(lines: list[str]) -> str:
-    header, rule, body = _split_row(lines[0]), _split_row(lines[1]), [_split_row(line) for line in lines[2:]]
-    aligns = []
-    for cell in rule:
-        if cell.startswith(":") and cell.endswith(":"):
-            aligns.append("center")
-        elif cell.endswith(":"):
-            aligns.append("right")
-        else:
-            aligns.append("left")
-
-    def row(cells: list[str], tag: str) -> str:
-        return "<tr>" + "".join(
-            f'<{tag} style="text-align:{aligns[i] if i < len(aligns) else "left"}">{_inline(cell)}</{tag}>'
-            for i, cell in enumerate(cells)) + "</tr>"
-
-    return ("<table>\n<thead>" + row(header, "th") + "</thead>\n<tbody>\n"
-            + "\n".join(row(cells, "td") for cells in body) + "\n</tbody>\n</table>")
-
-
-def _list(lines: list[str]) -> str:
-    """A (possibly nested, by indentation) list; lines not starting an item continue the last one."""
-    items: list[tuple[int, bool, str]] = []  # indent, ordered, text
-    for line in lines:
-        match = _LIST_ITEM.match(line)
-        if match:
-            items.append((len(match[1]), match[2][0].isdigit(), match[3]))
-        elif items:
-            indent, ordered, text = items[-1]
-            items[-1] = (indent, ordered, text + " " + line.strip())
-    out: list[str] = []
-    stack: list[tuple[int, str]] = []  # indent, tag
-    for indent, ordered, text in items:
-        while stack and indent < stack[-1][0]:
-            out.append(f"</li></{stack.pop()[1]}>")
-        if stack and indent == stack[-1][0]:
-            out.append("</li>")
-        if not stack or indent > stack[-1][0]:
-            tag = "ol" if ordered else "ul"
-            stack.append((indent, tag))
-            out.append(f"<{tag}>")
-        out.append(f"<li>{_inline(text)}")
-    while stack:
-        out.append(f"</li></{stack.pop()[1]}>")
-    return "\n".join(out)
-
-
-def markdown_to_html(markdown: str, image_source: Callable[[str], str] | None = None) -> str:
-    """Convert the Markdown subset to an HTML fragment; image_source maps an image link to a src."""
-    lines = markdown.splitlines()
-    out: list[str] = []
-    i = 0
-    while i < len(lines):
-        line = lines[i]
-        stripped = line.strip()
-        if not stripped:
-            i += 1
-            continue
-        if stripped.startswith("```"):
-            language = stripped[3:].strip()
-            block = []
-            i += 1
-            while i < len(lines) and not lines[i].strip().startswith("```"):
-                block.append(lines[i])
-                i += 1
-            i += 1
-            css = f' class="language-{html.escape(language)}"' if language else ""
-            out.append(f"<pre><code{css}>{html.escape(chr(10).join(block))}</code></pre>")
-            continue
-        heading = _HEADING.match(line)
-        if heading:
-            level, text = len(heading[1]), heading[2]
-            out.append(f'<h{level} id="{_slug(text)}">{_inline(text)}</h{level}>')
-            i += 1
-            continue
-        image = _IMAGE.match(stripped)
-        if image:
-            alt, link = image[1], image[2]
-            source = image_source(link) if image_source else link
-            out.append(f'<figure><img src="{html.escape(source)}" alt="{html.escape(alt)}"></figure>')
-            i += 1
-            continue
-        if stripped.startswith("|") and i + 1 < len(lines) and _TABLE_RULE.match(lines[i + 1].strip()):
-            block = [line, lines[i + 1]]
-            i += 2
-            while i < len(lines) and lines[i].strip().startswith("|"):
-                block.append(lines[i])
-                i += 1
-            out.append(_table(block))
-            continue
-        if _LIST_ITEM.match(line):
-            block = []
-            while i < len(lines) and lines[i].strip() and (
-                    _LIST_ITEM.match(lines[i]) or lines[i].startswith((" ", "\t"))):
-                block.append(lines[i])
-                i += 1
-            out.append(_list(block))
-            continue
-        block = []
-        while i < len(lines) and lines[i].strip() and not (
-                _HEADING.match(lines[i]) or lines[i].strip().startswith(("```", "|"))
-                or _IMAGE.match(lines[i].strip()) or _LIST_ITEM.match(lines[i])):
-            block.append(lines[i].strip())
-            i += 1
-        if not block:  # a line no rule took (e.g. a lone "|"): keep it as text
-            block = [stripped]
-            i += 1
-        out.append(f"<p>{_inline(' '.join(block))}</p>")
-    return "\n".join(out)
+    Raw HTML in the text is shown as text, not passed through: labels and paths come from file
+    names, which may hold anything.
+    """
+    converter = markdown.Markdown(extensions=["tables", "fenced_code", "toc"], output_format="html")
+    converter.preprocessors.deregister("html_block")
+    converter.inlinePatterns.deregister("html")
+    if image_source is not None:
+        converter.treeprocessors.register(_ImageSources(converter, image_source), "image_sources", 0)
+    return converter.convert(text)
 
 
 _CSS = """
@@ -414,12 +293,11 @@ tbody tr:nth-child(even) { background: #fafafa; }
 code { background: #f3f3f3; padding: 0 .25em; border-radius: 3px; font-size: 92%; }
 pre { background: #f6f6f6; padding: .8em; overflow-x: auto; }
 pre code { background: none; padding: 0; }
-figure { margin: 1em 0 .2em; }
-figure img { max-width: 100%; height: auto; border: 1px solid #e0e0e0; }
+img { max-width: 100%; height: auto; border: 1px solid #e0e0e0; }
 """
 
 
-def report_html(markdown: str, title: str, base: Path) -> str:
+def report_html(text: str, title: str, base: Path) -> str:
     """A self-contained HTML page: images under `base` are embedded as data URIs."""
 
     def embed(link: str) -> str:
@@ -428,7 +306,7 @@ def report_html(markdown: str, title: str, base: Path) -> str:
             return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
         return link
 
-    body = markdown_to_html(markdown, embed)
+    body = markdown_to_html(text, embed)
     return (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
             f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n{body}\n</body>\n</html>\n")
 
@@ -442,8 +320,8 @@ def write_report(out_dir: str | Path, *, tables_markdown: str, definitions_markd
                  sources: Sequence[str] | None = None, command: Sequence[str] | None = None) -> list[Path]:
     """Write report.md and report.html into out_dir; returns [report.md, report.html].
 
-    tables_markdown         the results tables (Markdown, e.g. from metrics.format_markdown)
-    definitions_markdown    the metric definitions (metrics.definitions_markdown)
+    tables_markdown         the results tables (Markdown, e.g. from report.tables)
+    definitions_markdown    the metric definitions (tables.definitions_markdown)
     configuration_markdown  the full configuration (controller, plant, references)
     figures                 PNG files; those that exist are linked (copied into out_dir/figures
                             first if they lie outside out_dir), in this order
@@ -454,12 +332,12 @@ def write_report(out_dir: str | Path, *, tables_markdown: str, definitions_markd
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     placed = _place_figures(out_dir, figures)
-    markdown = report_markdown(
+    text = report_markdown(
         title=title, tables_markdown=tables_markdown, definitions_markdown=definitions_markdown,
         configuration_markdown=configuration_markdown, figure_links=[link for link, _ in placed],
         sources=sources, command=command)
     markdown_path = out_dir / REPORT_MARKDOWN
-    markdown_path.write_text(markdown, encoding="utf-8")
+    markdown_path.write_text(text, encoding="utf-8")
     html_path = out_dir / REPORT_HTML
-    html_path.write_text(report_html(markdown, title, out_dir), encoding="utf-8")
+    html_path.write_text(report_html(text, title, out_dir), encoding="utf-8")
     return [markdown_path, html_path]
