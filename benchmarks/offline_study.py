@@ -18,7 +18,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rbf_controller.study.config import StudyConfig, simulate, tables  # noqa: E402
+from rbf_controller.study.config import StudyConfig, simulate  # noqa: E402
+from rbf_controller.study.results import study_results  # noqa: E402
 
 
 def best_of(repeats, function):
@@ -39,12 +40,12 @@ def main() -> None:
     print(f"one trial alone:            {5000 / single_seconds:10,.0f} control steps/s "
           f"({1e6 * single_seconds / 5000:.1f} µs per step: controller + plant + logging)")
 
-    bank_seconds, records = best_of(3, lambda: simulate(trials, study.plant, study.samples))
+    bank_seconds, traces = best_of(3, lambda: simulate(trials, study.plant, study.samples))
     print(f"12 trials side by side:     {steps / bank_seconds:10,.0f} control steps/s "
           f"({bank_seconds:.2f} s for {steps:,} steps)")
 
-    metrics_seconds, _ = best_of(3, lambda: tables(records))
-    print(f"metrics of the 12 trials:   {metrics_seconds:10.3f} s")
+    metrics_seconds, _ = best_of(3, lambda: study_results(study, traces))
+    print(f"metrics and tables of the 12 trials: {metrics_seconds:7.3f} s")
 
     for label, extra in (("tables only (--no-report)", ["--no-report"]), ("with figures and report", [])):
         with tempfile.TemporaryDirectory() as out:

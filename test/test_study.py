@@ -173,17 +173,17 @@ def test_a_finished_bag_and_a_clean_exit_pass(tmp_path):
 
 
 def test_the_first_failed_trial_stops_the_study(tmp_path, short_study, monkeypatch):
-    from rbf_controller.study import node_trials as node_study
+    from rbf_controller.study import node_trials
 
     started = []
 
     def failing_trial(study, trial, out, domain_id, realtime=False):
         started.append(trial.name)
-        raise node_study.TrialFailed(f"trial {trial.name}: recorder exited with code 3: disk full")
+        raise node_trials.TrialFailed(f"trial {trial.name}: recorder exited with code 3: disk full")
 
-    monkeypatch.setattr(node_study, "run_trial", failing_trial)
-    with pytest.raises(node_study.TrialFailed, match="recorder exited with code 3"):
-        node_study.run_trials(short_study, tmp_path, parallel=1)
+    monkeypatch.setattr(node_trials, "run_trial", failing_trial)
+    with pytest.raises(node_trials.TrialFailed, match="recorder exited with code 3"):
+        node_trials.run_trials(short_study, tmp_path, parallel=1)
     assert 1 <= len(started) <= 2 < len(short_study.trials())  # the rest were cancelled
 
 

@@ -82,6 +82,12 @@ class Trace:
             return arrays[name]
         raise AttributeError(f"{type(self).__name__} has no attribute or recorded field {name!r}")
 
+    def __repr__(self) -> str:
+        known = {"label": self.label, "joint": self.joint, "reference_name": self.reference_name, "shape": self.shape,
+                 "pwm_limit": self.pwm_limit, "weight_bound": self.weight_bound}
+        metadata = "".join(f", {name}={value!r}" for name, value in known.items() if value not in (None, ""))
+        return f"Trace({len(self)} samples of {', '.join(self.arrays)}{metadata})"
+
     def __len__(self) -> int:
         return int(self.arrays[STAMP_FIELD].size)
 

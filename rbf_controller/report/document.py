@@ -33,6 +33,7 @@ import yaml
 from markdown.treeprocessors import Treeprocessor
 
 from rbf_controller.report.figures import figure_caption
+from rbf_controller.study.naming import parameter_file_of_bag
 
 REPORT_MARKDOWN = "report.md"
 REPORT_HTML = "report.html"
@@ -113,11 +114,6 @@ def versions_markdown(command: Sequence[str] | None = None) -> str:
 # Parameter files beside bags
 
 
-def _parameter_file(bag: Path) -> Path:
-    folder = bag.parent if bag.suffix in (".mcap", ".yaml") else bag
-    return folder.parent.parent / "params" / f"{folder.name}.yaml"
-
-
 def _flatten(tree: object, prefix: str = "") -> dict[str, object]:
     if isinstance(tree, dict) and tree:
         flat: dict[str, object] = {}
@@ -156,7 +152,7 @@ def parameter_files_markdown(bags: Sequence[str | Path]) -> str:
     verbatim: list[Path] = []
     missing = []
     for bag in bags:
-        params = _parameter_file(Path(bag))
+        params = parameter_file_of_bag(Path(bag))
         if not params.is_file():
             missing.append(str(bag))
             continue

@@ -16,7 +16,7 @@ Raw robot bags (`ros2 bag record -s mcap /qarm/joint_states /reference /qarm/joi
 of the vendor's controller) have no controller state. --state-topic (sensor_msgs/JointState) and
 --reference-topic (trajectory_msgs/JointTrajectory), with --pwm-topic (std_msgs/Float64MultiArray)
 if the commands were recorded, rebuild the trial as the controller saw it
-(`bag_reader.read_raw_trial`: the reference sampled at the JointState stamps by the controller's
+(`bags.reader.read_raw_trial`: the reference sampled at the JointState stamps by the controller's
 own lookup, the latest command at each state) and score it with the same metrics. The rule when
 they are given: a bag that has the state topic is read from the raw topics; a bag without it but
 with the controller state (--topic) is scored from that, with one line saying so; any other bag
@@ -29,9 +29,10 @@ step time (from the bag's first scored sample), amplitude, overshoot and settlin
 
 Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
 metric definitions and which bag each row came from) and one CSV per table at full precision
-(steps.csv with --steps).
+(steps.csv with --steps); with --report DIR also the figures and report.md / report.html, by the
+pipeline `experiment` uses (`study.results`).
 Bad input gives one line `metrics: <path>: <reason>` on stderr and exit status 2, never a
-traceback, in bounded time and memory whatever the files hold (`bag_reader`'s "Damaged and
+traceback, in bounded time and memory whatever the files hold (`bags.reader`'s "Damaged and
 hostile files"); a bag cut short before its first complete message (nothing readable) exit
 status 3. A bag whose recorder was killed (a file not closed) is read up to its last complete
 record, with a warning per such file: the messages read and the log time of the last, the bytes
@@ -90,20 +91,20 @@ def detect_shape(reference: np.ndarray, *, step_threshold: float = DEFAULT_STEP_
     """
     changes = np.abs(np.diff(np.asarray(reference, dtype=float))) > step_threshold
     jumps = int(changes.sum())
-    return "square" if 0 < jumps <= SQUARE_MAX_CHANGE_FRACTION * changes.size else "smooth"
+    return "square" if 0 < jumps <= SQUARE_MAX_CHANGE_FRACTION * changes.size else SMOOTH
 
 
-def series_metrics(trace: Trace, *, pwm_limit: float = 1.0, with_steps: bool) -> metrics.TrialMetrics:
-    """Score a trace read from a bag (needs its stamp, reference, position, and pwm unless it is a
-    raw trial recorded without its commands: RMS_PWM, sat_frac NaN).
+def bag_trace_metrics(trace: Trace) -> metrics.TrialMetrics:
+    """Score a trace read from a bag, at its `pwm_limit`, with the steps if its shape is "square"
+    (`results.trace_metrics`). It needs its stamp, reference, position, and pwm unless it is a raw
+    trial recorded without its commands (RMS_PWM, sat_frac NaN).
 
     Raises BagError (naming the bag) when the recorded signals cannot be scored, e.g. fewer than
     2 samples, repeated stamps or non-finite values.
     """
     origin = trace.origin
     try:
-        return trace_metrics(trace.labelled(pwm_limit=pwm_limit, shape="square" if with_steps else None),
-                             pwm_recorded="pwm" in trace or origin.raw_topics is None)
+        return trace_metrics(trace, pwm_recorded="pwm" in trace or origin.raw_topics is None)
     except (ValueError, KeyError) as error:
         reason = error.args[0] if error.args else error
         raise BagError(f"{origin.source}: {origin.topic}, joint {trace.joint}: {reason}") from None
@@ -128,7 +129,7 @@ def bag_metrics(
     Raises BagError with a one-line reason on any bag that cannot be read or scored.
     """
     trace = read_controller_state(path, topic=topic, joint=joint, fields=METRIC_FIELDS)
-    return series_metrics(trace, pwm_limit=pwm_limit, with_steps=with_steps)
+    return bag_trace_metrics(trace.labelled(pwm_limit=pwm_limit, shape="square" if with_steps else None))
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,7 +280,7 @@ def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace
         table = detect_shape(trace["reference"]) if args.shape == "auto" else args.shape
         trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
                                pwm_limit=args.pwm_limit)
-        scored.append(Scored(trace, series_metrics(trace, pwm_limit=args.pwm_limit, with_steps=table == "square")))
+        scored.append(Scored(trace, bag_trace_metrics(trace)))
     return scored
 
 

@@ -6,6 +6,9 @@
                        (`core.trajectories.SHAPES`)
     trial_name         "<reference>_<kernel>": the name of a trial, of its bag and parameter file
     split_trial_names  the inverse, for a set of bag labels
+    bag_folder, parameter_file, LOGS_FOLDER
+                       where `experiment` through the nodes puts a trial's files under its --out:
+                       bags/<trial>/, params/<trial>.yaml, logs/<trial>.<node>.log
 
 Tables, figures, the node trials and the `metrics` command all take these from here.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from typing import TypeVar
 
 from rbf_controller.core.kernels import KERNEL_NAMES
@@ -29,6 +33,26 @@ _TRIAL_NAME = re.compile(r"^(?P<reference>.+)_(?P<kernel>" + "|".join(map(re.esc
 def trial_name(reference_name: str, kernel: str) -> str:
     """The name of the trial of `kernel` on the reference `reference_name`, e.g. "square_imq"."""
     return f"{reference_name}_{kernel}"
+
+
+BAGS_FOLDER, PARAMS_FOLDER, LOGS_FOLDER = "bags", "params", "logs"
+
+
+def bag_folder(out: Path, name: str) -> Path:
+    """The bag of trial `name` under `experiment`'s output folder `out`."""
+    return out / BAGS_FOLDER / name
+
+
+def parameter_file(out: Path, name: str) -> Path:
+    """The parameter file the nodes of trial `name` ran with, under `out`."""
+    return out / PARAMS_FOLDER / f"{name}.yaml"
+
+
+def parameter_file_of_bag(bag: Path) -> Path:
+    """The parameter file beside a bag written by `experiment` (the bag's folder, its
+    metadata.yaml or one of its .mcap files)."""
+    folder = bag.parent if bag.suffix in (".mcap", ".yaml") else bag
+    return parameter_file(folder.parent.parent, folder.name)
 
 
 def split_trial_names(labels: Sequence[str]) -> list[tuple[str, str]] | None:

@@ -32,6 +32,7 @@ from pathlib import Path
 import yaml
 
 from rbf_controller.study.config import StudyConfig, Trial
+from rbf_controller.study.naming import LOGS_FOLDER, bag_folder, parameter_file
 
 # The controller's state holds everything the metrics and figures need (reference, position,
 # velocity, e, s, d^, ‖w‖, u, PWM) once per step; joint_states and joint_pwm_cmd repeat part of it
@@ -167,15 +168,13 @@ def stop(process: subprocess.Popen, timeout: float = STOP_TIMEOUT) -> int | None
 def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realtime: bool = False,
               timeout: float | None = None, overrides: dict[str, dict] | None = None) -> TrialResult:
     """Run one trial through the nodes; returns where its bag is. `overrides`: see trial_parameters."""
-    bag = out / "bags" / trial.name
+    bag = bag_folder(out, trial.name)
     if bag.exists():
         shutil.rmtree(bag)
-    params_dir = out / "params"
-    logs_dir = out / "logs"
-    params_dir.mkdir(parents=True, exist_ok=True)
-    logs_dir.mkdir(parents=True, exist_ok=True)
-    (out / "bags").mkdir(parents=True, exist_ok=True)
-    params_file = params_dir / f"{trial.name}.yaml"
+    params_file = parameter_file(out, trial.name)
+    logs_dir = out / LOGS_FOLDER
+    for folder in (bag.parent, params_file.parent, logs_dir):
+        folder.mkdir(parents=True, exist_ok=True)
     params_file.write_text(yaml.safe_dump(trial_parameters(study, trial, bag, realtime, overrides), sort_keys=False))
     env = ros_environment(domain_id)
     processes: dict[str, subprocess.Popen] = {}
