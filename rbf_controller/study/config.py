@@ -49,6 +49,12 @@ class Trial:
     def name(self) -> str:
         return trial_name(self.reference_name, self.kernel)
 
+    def trace_labels(self) -> dict[str, object]:
+        """What a Trace of this trial is labelled with, simulated or read from its bag: the
+        kernel, the reference's name and shape, the PWM limit [-] and μ."""
+        return {"label": self.kernel, "reference_name": self.reference_name, "shape": self.reference.shape,
+                "pwm_limit": float(self.controller.pwm_limit[0]), "weight_bound": float(self.controller.mu[0])}
+
 
 @dataclass(frozen=True)
 class StudyConfig:
@@ -144,8 +150,7 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
     Each Trace holds every field of the controller's state (`state_layout.STATE_FIELDS`), one
     (samples,) array each, as the controller node publishes them: stamp = k·dt [s], the
     reference and its velocity, the position and velocity the controller saw, and its outputs.
-    It is labelled with the kernel, the reference's name and shape, the PWM limit and μ; its
-    origin is the Trial.
+    It is labelled by `Trial.trace_labels`; its origin is the Trial.
 
     `progress(done, total)` is called every 5 % of the samples. With `velocity_cutoff_hz` the
     controller does not see the plant's velocity but estimates it from the measured positions
@@ -188,8 +193,6 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
         trial = trials[index]
         recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
                     **{name: log[name][:, lane] for name in log}}
-        traces[index] = Trace(
-            {name: recorded[name] for name in STATE_FIELDS}, label=trial.kernel, joint=trial.controller.joints[0],
-            reference_name=trial.reference_name, shape=trial.reference.shape,
-            pwm_limit=float(trial.controller.pwm_limit[0]), weight_bound=float(trial.controller.mu[0]), origin=trial)
+        traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, joint=trial.controller.joints[0],
+                              origin=trial, **trial.trace_labels())
     return traces

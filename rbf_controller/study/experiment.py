@@ -119,9 +119,7 @@ def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, d
             print(f"warning: {result.bag} holds {len(trace)} of {study.samples} control steps "
                   f"({study.samples - len(trace)} missing); its metrics cover only the recorded ones",
                   file=sys.stderr)
-        traces.append(trace.labelled(
-            label=trial.kernel, reference_name=trial.reference_name, shape=trial.reference.shape,
-            pwm_limit=float(trial.controller.pwm_limit[0]), weight_bound=float(trial.controller.mu[0])))
+        traces.append(trace.labelled(**trial.trace_labels()))
     results = study_results(study, traces, bags=[result.bag for result in node_results])
     _write(results, out, quiet, with_report)
     return results
@@ -136,8 +134,9 @@ def _write(results: Results, out: Path, quiet: bool, with_report: bool) -> None:
 
 
 def _say_written(paths: list[Path], quiet: bool) -> None:
-    for path in paths if not quiet else ():
-        print(f"wrote {path}", file=sys.stderr)
+    if not quiet:
+        for path in paths:
+            print(f"wrote {path}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
