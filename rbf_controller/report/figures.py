@@ -55,7 +55,6 @@ DPI = 120  # 1200 × 840 pixels
 DEFAULT_MAX_POINTS = 4000  # drawn points per line, at most
 BAND_FRACTION = 0.02  # settling band, as in metrics.step_response
 
-
 # Fixed colours, the same in every figure: the baseline grey, each kernel its own.
 CONTROLLER_COLORS = {
     "none": "#6e6e6e",

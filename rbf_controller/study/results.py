@@ -21,7 +21,14 @@ from pathlib import Path
 
 from rbf_controller.core import metrics
 from rbf_controller.core.trace import Trace
-from rbf_controller.report.tables import STEP_COLUMNS, Table, definitions_markdown, metric_columns, metrics_table, step_table
+from rbf_controller.report.tables import (
+    STEP_COLUMNS,
+    Table,
+    definitions_markdown,
+    metric_columns,
+    metrics_table,
+    step_table,
+)
 from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.naming import BASELINE
 
@@ -34,7 +41,8 @@ STEPS_TITLE = "per-step response of square-reference trials (step time from each
 
 
 def trace_metrics(trace: Trace, *, pwm_recorded: bool | None = None) -> metrics.TrialMetrics:
-    """The metrics of one trace, on its stamps [s].
+    """The metrics of one trace, on its stamps [s] as recorded (not stamp − first stamp, which
+    would move the last digits of a wall-clock-stamped bag's numbers).
 
     The step metrics when `trace.shape` is "square"; sat_frac at `trace.pwm_limit` (1 when not
     known). pwm_recorded False scores the trace without its PWM (RMS_PWM and sat_frac NaN);
