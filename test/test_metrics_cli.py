@@ -15,7 +15,11 @@ import test_bag_reader as bags
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
 from rbf_controller.report.tables import SQUARE_COLUMNS
+from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.experiment import main as experiment
 from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
+
+from conftest import CONFIG
 
 # The executable the package installs next to the interpreter running the tests (.venv/bin).
 METRICS_EXECUTABLE = Path(sys.executable).parent / "metrics"
@@ -246,3 +250,19 @@ def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_pat
     dead.write_bytes(whole[:200])
     code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
     assert code == 3 and stderr.count("\n") == 1 and "nothing readable" in stderr
+
+
+def test_the_bags_of_a_study_give_the_very_tables_of_the_offline_study(tmp_path, capsys):
+    """One results pipeline: the study's trials written as bags and scored by `metrics` give the
+    CSV tables `experiment --offline` writes for them, to the last digit."""
+    options = ["--kernels", "none,imq", "--duration", "3"]
+    assert experiment(["--offline", "--quiet", "--no-report", *options, "--out", str(tmp_path / "offline")]) == 0
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["none", "imq"], duration=3)
+    paths = [bags.write_bag(tmp_path / "bags", trace.origin.name, bags.as_rows([{f: trace[f] for f in bags.FIELDS}]))
+             for trace in simulate(study.trials(), study.plant, study.samples)]
+    code, _, stderr = _run([*paths[::-1], "--out", tmp_path / "metrics"], capsys)  # any order: the study's is restored
+    assert code == 0, stderr
+    for reference in ("square", "triangle", "sine"):
+        offline = _read_csv(tmp_path / "offline" / f"{reference}.csv")
+        assert [row["controller"] for row in offline] == ["none", "imq"]
+        assert _read_csv(tmp_path / "metrics" / f"{reference}.csv") == offline
