@@ -1,7 +1,8 @@
 """Tracking metrics of the study: RMS error, IAE, RMS PWM, improvement, and step-response figures.
 
 Pure numpy and no ROS, so live runs, bag replays and offline simulations are scored by the same
-code.
+code. The tables built from these numbers are in `report.tables`; the definitions below are
+those of doc/method.md.
 
 Units. Inputs are SI, as on the wire: time t [s], reference r and measured position y [rad], PWM u
 as a normalised duty command [-]. Every reported angle is in degrees.

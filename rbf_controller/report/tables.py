@@ -24,8 +24,6 @@ from rbf_controller.core.metrics import StepResponse, TrialMetrics, improvement_
 from rbf_controller.core.trajectories import SHAPES
 
 
-
-
 @dataclass(frozen=True)
 class Column:
     """A table column: row-dict key, header label with units, decimals shown (None: text)."""
@@ -62,7 +60,6 @@ UNSETTLED_STEPS_COLUMN = Column("unsettled_steps", "Unsettled steps", 0)
 # A cell of this value was not measured (a trial without its PWM): "–" in text and Markdown,
 # NaN in CSV. It is not NaN itself, which a table uses for "measured but undefined".
 NOT_RECORDED = None
-
 
 
 def metric_columns(shape: str | None, row_header: str = "Controller") -> tuple[Column, ...]:
