@@ -1,4 +1,4 @@
-"""The `metrics` command and `bag_metrics`: bag → spec section 3 metrics → tables and files."""
+"""The `metrics` command and `bag_metrics`: bag → the study's metrics → tables and files."""
 
 from __future__ import annotations
 
@@ -14,7 +14,12 @@ import pytest
 import test_bag_reader as bags
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
+from rbf_controller.report.tables import SQUARE_COLUMNS
+from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.experiment import main as experiment
 from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
+
+from conftest import CONFIG
 
 # The executable the package installs next to the interpreter running the tests (.venv/bin).
 METRICS_EXECUTABLE = Path(sys.executable).parent / "metrics"
@@ -136,7 +141,7 @@ def test_square_and_smooth_bags_get_their_own_tables(tmp_path, capsys):
     assert "square reference" in stdout and "smooth reference (sine or triangle)" in stdout
     square_rows = _read_csv(out / "square.csv")
     assert [row["controller"] for row in square_rows] == ["none"]
-    assert set(square_rows[0]) == {column.key for column in metrics.SQUARE_COLUMNS} | {"unsettled_steps"}
+    assert set(square_rows[0]) == {column.key for column in SQUARE_COLUMNS} | {"unsettled_steps"}
     expected = bag_metrics(square, with_steps=True)
     assert float(square_rows[0]["overshoot_pct"]) == expected.steps.mean_overshoot_pct
     assert float(square_rows[0]["sat_frac"]) == expected.sat_frac
@@ -245,3 +250,19 @@ def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_pat
     dead.write_bytes(whole[:200])
     code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
     assert code == 3 and stderr.count("\n") == 1 and "nothing readable" in stderr
+
+
+def test_the_bags_of_a_study_give_the_very_tables_of_the_offline_study(tmp_path, capsys):
+    """One results pipeline: the study's trials written as bags and scored by `metrics` give the
+    CSV tables `experiment --offline` writes for them, to the last digit."""
+    options = ["--kernels", "none,imq", "--duration", "3"]
+    assert experiment(["--offline", "--quiet", "--no-report", *options, "--out", str(tmp_path / "offline")]) == 0
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["none", "imq"], duration=3)
+    paths = [bags.write_bag(tmp_path / "bags", trace.origin.name, bags.as_rows([{f: trace[f] for f in bags.FIELDS}]))
+             for trace in simulate(study.trials(), study.plant, study.samples)]
+    code, _, stderr = _run([*paths[::-1], "--out", tmp_path / "metrics"], capsys)  # any order: the study's is restored
+    assert code == 0, stderr
+    for reference in ("square", "triangle", "sine"):
+        offline = _read_csv(tmp_path / "offline" / f"{reference}.csv")
+        assert [row["controller"] for row in offline] == ["none", "imq"]
+        assert _read_csv(tmp_path / "metrics" / f"{reference}.csv") == offline
