@@ -2,8 +2,9 @@
 
 Parameter names are those of the ROS node (`lambda`, `nominal.mass`, ...); per-joint values may
 be one number for all joints or a list with one entry per joint. Constructing a
-`ControllerConfig` validates it, so `dataclasses.replace(config, ...)` is also the check a
-parameter change must pass before it is applied.
+`ControllerConfig` validates it, so `ControllerConfig.from_parameters(changes, base=running)` is
+also the check a parameter change must pass before it is applied (the node declares its
+parameters from `PER_JOINT_PARAMETERS`, see `ros.parameters`).
 """
 
 from __future__ import annotations
@@ -37,15 +38,13 @@ PER_JOINT_PARAMETERS = {
     "s_scale": ("s_scale", check_real, _range(1e-6, 1e6), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
     "torque_per_pwm": ("torque_per_pwm", check_real, _range(1e-6, 1e6),
                        "estimate of motor torque per unit duty [N·m]"),
-    "pwm_limit": ("pwm_limit", check_real, _range(0.0, 1.0, low_open=True),
-                  "PWM saturation [-]; at run time it may only be lowered"),
+    "pwm_limit": ("pwm_limit", check_real, _range(0.0, 1.0, low_open=True), "PWM saturation [-]"),
     "max_position": ("max_position", check_real, _range(0.0, 1e3, low_open=True),
-                     "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin; "
-                     "at run time it may only be lowered"),
+                     "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin"),
     "max_velocity": ("max_velocity", check_real, _range(0.0, 1e4, low_open=True),
-                     "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s]; at run time it may only be lowered"),
+                     "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s]"),
     "max_acceleration": ("max_acceleration", check_real, _range(0.0, 1e6, low_open=True),
-                         "|q_ref''| beyond this is refused [rad/s²]; at run time it may only be lowered"),
+                         "|q_ref''| beyond this is refused [rad/s²]"),
     "nominal_mass": ("nominal.mass", check_real, _range(0.0, 1e4, low_open=True), "nominal link mass m [kg]"),
     "nominal_com_distance": ("nominal.com_distance", check_real, _range(0.0, 100.0),
                              "nominal axis-to-COM distance r [m]"),
@@ -56,8 +55,9 @@ PER_JOINT_PARAMETERS = {
     "gravity": ("nominal.gravity", check_real, _range(0.0, 100.0), "gravity g [m/s²]"),
 }
 # Bounds that protect the motor: a running controller accepts a lower value, never a higher one,
-# so the limits set at start-up hold whatever is changed later (`check_limits_not_raised`).
+# so the limits set at start-up hold whatever is changed later (the node declares them lower-only).
 SAFETY_LIMITS = ("pwm_limit", "max_position", "max_velocity", "max_acceleration")
+RATE_LIMITS = dict(low=1.0, high=10000.0)  # rate_hz [Hz]
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ class ControllerConfig:
             raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
         object.__setattr__(self, "joints", tuple(joints))
         check_choice("kernel", self.kernel, KERNEL_NAMES)
-        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, low=1.0, high=10000.0))
+        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, **RATE_LIMITS))
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
         for joint, link in zip(joints, self.nominal_links()):
@@ -146,16 +146,6 @@ class ControllerConfig:
         per_joint = zip(self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
                         self.nominal_inertia, self.nominal_payload_mass, self.gravity, strict=True)
         return [LinkParameters(*values) for values in per_joint]
-
-
-def check_limits_not_raised(running: ControllerConfig, candidate: ControllerConfig) -> None:
-    """Refuse a run-time change that raises a safety limit (`SAFETY_LIMITS`) of any joint."""
-    for field in SAFETY_LIMITS:
-        name = PER_JOINT_PARAMETERS[field][0]
-        for joint, now, wanted in zip(running.joints, getattr(running, field), getattr(candidate, field)):
-            if wanted > now:
-                raise ConfigError(f"{name} = {wanted:g} for {joint} would raise the running limit {now:g}; "
-                                  "a safety limit may only be lowered while running (restart to raise it)")
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:

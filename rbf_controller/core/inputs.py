@@ -14,6 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rbf_controller.core.velocity import FilteredDifference
+
+VELOCITY_SOURCES = ("auto", "measured", "estimated")
 
 class InputRejected(ValueError):
     """An input message was not used. `reason` is a stable key for counting."""
@@ -159,6 +162,63 @@ class SampleClock:
             # inside numpy), a stall in the middle of a run; this takes 50 µs.
             self.measured_period = statistics.median(self._intervals[:min(self._count, history)].tolist())
         return seconds
+
+
+class StateMeasurement:
+    """q, q' and the sample interval of each new JointState, for the controlled joints.
+
+    The joints are picked by name and checked (`JointSelector`, `selector`); the interval comes
+    from the stamps (`SampleClock`, `clock`, refusing absurd stamps as the new time base); the
+    velocity is the driver's, or estimated from the positions (`core.velocity.FilteredDifference`,
+    cut-off `cutoff_hz`) as `velocity_mode` says: "auto" (estimated when a state carries none),
+    "measured" (a state without velocity is refused, `no_velocity`) or "estimated" (always).
+    The filter restarts where the time base does (a refused stamp, a gap beyond `jump_limit_s`).
+
+    `names`: the name list of the latest state (the decoder's tuple; replaced when it changes);
+    `velocity_source`: "measured" or "estimated", where the latest velocity came from (None
+    before the first): the node reports changes of either.
+    """
+
+    def __init__(self, joints: Sequence[str], bounds: InputBounds | None = None, velocity_mode: str = "auto",
+                 cutoff_hz: float = 50.0, jump_limit_s: float = 1.0) -> None:
+        self.selector = JointSelector(joints, bounds)
+        self.clock = SampleClock(jump_limit_s)
+        self.velocity_mode = velocity_mode
+        self._jump_limit_ns = jump_limit_s * 1e9
+        self._filter = FilteredDifference(cutoff_hz)
+        self._filter_state = self._filter.initial_state(len(self.selector.joints))
+        self._filter_ns: int | None = None  # control time of the last position the filter saw
+        self.names: Sequence[str] | None = None
+        self.velocity_source: str | None = None
+
+    def measure(self, names: Sequence[str], position, velocity, stamp_ns: int
+                ) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """(q [rad], q' [rad/s], interval since the previous state [s] or None for the first) of
+        a state measured at `stamp_ns` [ns]; InputRejected when it cannot be used."""
+        try:
+            interval = self.clock.interval(stamp_ns)
+        except InputRejected:
+            self._filter_ns = None  # the time base restarts: no difference across the jump
+            raise
+        if names is not self.names:
+            self.names = names
+        q, q_dot = self.selector.state(names, position, velocity)
+        if self.velocity_mode == "measured" and q_dot is None:
+            raise InputRejected("no_velocity", "joint_states carry no velocity and velocity_source is measured")
+        if self.velocity_mode == "estimated" or q_dot is None:
+            q_dot = self._estimate_velocity(q, stamp_ns)
+            self.velocity_source = "estimated"
+        else:
+            self.velocity_source = "measured"
+        return q, q_dot, interval
+
+    def _estimate_velocity(self, q: np.ndarray, control_ns: int) -> np.ndarray:
+        since, self._filter_ns = self._filter_ns, control_ns
+        if since is None or not 0 < control_ns - since <= self._jump_limit_ns:
+            self._filter_state = self._filter.restart(self._filter_state, q)
+            return self._filter_state.velocity
+        self._filter_state, velocity = self._filter.update(self._filter_state, q, (control_ns - since) / 1e9)
+        return velocity
 
 
 class SampledTrajectory:

@@ -1,0 +1,70 @@
+"""Rows of the controller's `controller_state` message, written by field name and sent in batches.
+
+One row per controlled joint and step, with the fields of `state_layout.STATE_FIELDS`; B steps
+(the controller's `state_batch`) fill one message. The rows are written in place into the
+message's own data buffer (a numpy view of it), so a full batch is published without a copy.
+Columns are found by field name (`FIELD_INDEX`), never by position, so fields can be added to
+the layout without touching the writer. No ROS import: testable on its own.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rbf_controller.core.control_law import ControlStep
+from rbf_controller.core.state_layout import STATE_FIELDS
+
+FIELD_INDEX = {name: index for index, name in enumerate(STATE_FIELDS)}
+FLUSH_AFTER_NS = 50_000_000  # a partial batch waits at most this long after its last step [ns, steady clock]
+# (position in ControlStep, column) of every field the control law computes
+_STEP_COLUMNS = tuple((position, FIELD_INDEX[name]) for position, name in enumerate(ControlStep._fields))
+_STAMP, _REFERENCE, _REFERENCE_VELOCITY, _POSITION, _VELOCITY = (
+    FIELD_INDEX[name] for name in ("stamp", "reference", "reference_velocity", "position", "velocity"))
+
+
+class StateBatch:
+    """`size` steps of rows for `n_joints` joints: `samples` has shape (size, n_joints, F).
+
+    buffer: the float64 storage to write into (the message's `data`, an array.array('d') of
+    size·n·F values); None: a buffer of its own. `count` steps are filled; `last_ns` is the
+    steady-clock time [ns] of the latest.
+    """
+
+    def __init__(self, n_joints: int, size: int, buffer=None, flush_after_ns: int = FLUSH_AFTER_NS) -> None:
+        shape = (size, n_joints, len(STATE_FIELDS))
+        self.samples = np.zeros(shape) if buffer is None else np.frombuffer(buffer, dtype=np.float64).reshape(shape)
+        self.count = 0
+        self.last_ns = 0
+        self.flush_after_ns = flush_after_ns
+
+    def add(self, now_ns: int, stamp_s: float, reference, reference_velocity, position, velocity,
+            step: ControlStep) -> bool:
+        """Write one step's rows (stamp [s]; arrays of shape (n_joints,)); True when the batch is
+        full: `samples` then holds it, and the next `add` starts a new one."""
+        rows = self.samples[self.count]
+        rows[:, _STAMP] = stamp_s
+        rows[:, _REFERENCE] = reference
+        rows[:, _REFERENCE_VELOCITY] = reference_velocity
+        rows[:, _POSITION] = position
+        rows[:, _VELOCITY] = velocity
+        for position_in_step, column in _STEP_COLUMNS:
+            rows[:, column] = step[position_in_step]
+        self.last_ns = now_ns
+        self.count += 1
+        if self.count == len(self.samples):
+            self.count = 0
+            return True
+        return False
+
+    def due(self, now_ns: int) -> bool:
+        """Whether a partial batch has waited longer than `flush_after_ns` since its last step."""
+        return bool(self.count) and now_ns - self.last_ns > self.flush_after_ns
+
+    def take_partial(self) -> np.ndarray | None:
+        """The rows of a batch that is not full, (count, n_joints, F) (a copy), and start a new
+        batch; None when no step is waiting."""
+        if not self.count:
+            return None
+        rows = self.samples[:self.count].copy()
+        self.count = 0
+        return rows
