@@ -213,13 +213,23 @@ def state_message(joints, samples: int) -> Float64MultiArray:
     return message
 
 
-def command_template(command_joints, command_index) -> PayloadTemplate:
-    """joint_pwm_cmd serialized once; each step patches the controlled joints' values into it."""
-    command = Float64MultiArray()
-    command.layout.dim = [MultiArrayDimension(label=",".join(command_joints), size=len(command_joints),
-                                              stride=len(command_joints))]
-    command.data = [0.0] * len(command_joints)
-    return PayloadTemplate(command, [("d", lambda m, v, i=i: m.data.__setitem__(i, v)) for i in command_index])
+class CommandPayloads:
+    """joint_pwm_cmd, serialized once; each step patches the controlled joints' duty cycles into it
+    (`PayloadTemplate`). `last` is the payload sent last (re-sent for a repeated JointState)."""
+
+    def __init__(self, command_joints, command_index) -> None:
+        command = Float64MultiArray()
+        command.layout.dim = [MultiArrayDimension(label=",".join(command_joints), size=len(command_joints),
+                                                  stride=len(command_joints))]
+        command.data = [0.0] * len(command_joints)
+        self._template = PayloadTemplate(
+            command, [("d", lambda m, v, i=i: m.data.__setitem__(i, v)) for i in command_index])
+        self.zero = self.last = self._template.payload(*[0.0] * len(command_index))
+
+    def of(self, pwm) -> bytes:
+        """The payload commanding `pwm` (one duty cycle per controlled joint), now `last`."""
+        self.last = self._template.payload(*pwm)
+        return self.last
 
 
 class Counters(dict):
@@ -228,6 +238,11 @@ class Counters(dict):
 
 
 class ControllerNode(Node):
+    """The adapter: parameters in, joint_states and reference in, joint_pwm_cmd and controller_state
+    out. A control step (`_step`) runs for each JointState (`_on_joint_state`), or on the node's
+    own timer; the periodic check (`_check`) switches references, flushes partial batches and
+    runs the watchdog, and answers a state that waited for its reference."""
+
     def __init__(self) -> None:
         super().__init__("controller")
         self.parameters = ConfigParameters(self, CONTROL_PARAMETERS, ControllerConfig.from_parameters,
@@ -256,8 +271,7 @@ class ControllerNode(Node):
         self._logged_rate_hz: float | None = None
         self._commanding_since_ns: int | None = None
         self._peer_warnings: set[str] = set()
-        self._command_payload = command_template(command_joints, command_index)
-        self._zero_command = self._last_command = self._command_payload.payload(*[0.0] * self.config.n_joints)
+        self._commands = CommandPayloads(command_joints, command_index)
         self._state = state_message(self.config.joints, self.options.state_batch)
         self._batch = StateBatch(self.config.n_joints, self.options.state_batch, buffer=self._state.data)
         self._create_endpoints()
@@ -458,7 +472,7 @@ class ControllerNode(Node):
             # the wall clock, where it cannot tell a repeat from a new measurement.
             if stamp_ns == self._answered_stamp_ns and (stamp_ns or self._sim_time):
                 self.counters.bump("repeated_states")
-                self._command_pub.publish(self._last_command)
+                self._command_pub.publish(self._commands.last)
                 return
             self._answered_stamp_ns = stamp_ns
             control_ns = stamp_ns or self.get_clock().now().nanoseconds
@@ -495,8 +509,7 @@ class ControllerNode(Node):
                                                 "JointState"))
             return
         self.weights = weights
-        self._last_command = self._command_payload.payload(*out.pwm)
-        self._command_pub.publish(self._last_command)
+        self._command_pub.publish(self._commands.of(out.pwm))
         self.counters.bump("steps")
         if self._batch.add(time.monotonic_ns(), control_ns * 1e-9, q_ref, qd_ref, q, q_dot, out):
             self._state_pub.publish(self._state)
@@ -606,8 +619,8 @@ class ControllerNode(Node):
         self._diagnostics_pub.publish(array)
 
     def _publish_zero(self) -> None:
-        self._last_command = self._zero_command
-        self._command_pub.publish(self._zero_command)
+        self._commands.last = self._commands.zero
+        self._command_pub.publish(self._commands.zero)
 
     def shutdown(self) -> None:
         """Leave the joint unpowered: a last PWM 0; publish the steps still batched.
