@@ -200,8 +200,7 @@ class StateMeasurement:
         except InputRejected:
             self._filter_ns = None  # the time base restarts: no difference across the jump
             raise
-        if names is not self.names:
-            self.names = names
+        self.names = names
         q, q_dot = self.selector.state(names, position, velocity)
         if self.velocity_mode == "measured" and q_dot is None:
             raise InputRejected("no_velocity", "joint_states carry no velocity and velocity_source is measured")
