@@ -1,5 +1,8 @@
 """ros.parameters on a real rclpy node: descriptors from the table, start-up refusals with the
-config's message, run-time changes validated by the same function, lower-only limits."""
+config's message, run-time changes validated by the same function, lower-only limits.
+
+The nodes exchange no messages; ROS domain id 90 belongs to this file.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +16,8 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
 from rbf_controller.ros.parameters import ConfigParameters, Param, declare_parameters, refuse_raised  # noqa: E402
+
+DOMAIN_ID = 90
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +57,7 @@ def make_node():
 
     def make(**overrides):
         context = rclpy.Context()
-        rclpy.init(context=context, domain_id=40)
+        rclpy.init(context=context, domain_id=DOMAIN_ID)
         contexts.append(context)
         node = rclpy.create_node("parameters_test", context=context, parameter_overrides=[
             Parameter(name, value=value) for name, value in overrides.items()])
