@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from rbf_controller.core.config import ControllerConfig
@@ -97,3 +98,20 @@ def test_plant_file_is_complete_and_refuses_bad_values():
         PlantConfig.from_mapping({k: v for k, v in vars(plant).items() if k != "mass"})
     with pytest.raises(ConfigError, match="position_min"):
         dataclasses.replace(plant, position_min=1.0, position_max=0.5)
+
+
+def test_a_changed_config_resets_scales_or_keeps_the_weights():
+    from rbf_controller.core.config import build_controller, carried_weights
+
+    old = ControllerConfig(joints=("a", "b"), mu=10.0)
+    weights = np.array([[3.0, 4.0, 0, 0, 0, 0], [0.3, 0.4, 0, 0, 0, 0]])  # norms 5 and 0.5
+
+    def carried(**change):
+        new = dataclasses.replace(old, **change)
+        return carried_weights(weights, old, new, build_controller([new]).estimator)
+
+    assert not carried(kernel="imq").any() and carried(neurons=8).shape == (2, 8) and not carried(neurons=8).any()
+    assert (carried(eta=1.0) == weights).all()  # any other change keeps them
+    scaled = carried(mu=1.0)  # a smaller ball: the first joint's weights scaled just inside it
+    assert np.linalg.norm(scaled[0]) == pytest.approx(1.0) and np.linalg.norm(scaled[0]) < 1.0
+    assert (scaled[1] == weights[1]).all() and scaled[0] / np.linalg.norm(scaled[0]) == pytest.approx(weights[0] / 5.0)

@@ -13,6 +13,8 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from rbf_controller.core.control_law import ControllerCore
 from rbf_controller.core.estimator import RBFEstimator
 from rbf_controller.core.kernels import KERNEL_NAMES
@@ -171,3 +173,17 @@ def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
         model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt,
         max_position=stacked("max_position"), max_velocity=stacked("max_velocity"),
     )
+
+
+def carried_weights(weights: np.ndarray, old: ControllerConfig, new: ControllerConfig,
+                    estimator: RBFEstimator) -> np.ndarray:
+    """The weights (n_joints, neurons) a controller keeps when its config changes from `old` to
+    `new` (`estimator`: the new one). A change of kernel or neurons resets them to zero (they
+    were learned for other basis functions); a smaller mu scales them back into the new ball
+    (just inside it); any other change keeps them."""
+    if new.kernel != old.kernel or new.neurons != old.neurons:
+        return estimator.initial_weights()
+    norms = np.linalg.norm(weights, axis=1)
+    limit = estimator.mu * (1.0 - 1e-12)
+    shrink = np.where(norms > limit, limit / np.where(norms > 0, norms, 1.0), 1.0)
+    return weights * shrink[:, None]

@@ -89,7 +89,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
 from rbf_controller.core.config import (PER_JOINT_PARAMETERS, RATE_LIMITS, SAFETY_LIMITS, ControllerConfig,
-                                        build_controller)
+                                        build_controller, carried_weights)
 from rbf_controller.core.inputs import VELOCITY_SOURCES, InputBounds, InputRejected, StateMeasurement
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
@@ -356,13 +356,7 @@ class ControllerNode(Node):
         its (lowered) bounds and was dropped (PWM 0 sent)."""
         old = self.config
         core = build_controller([new])
-        if new.kernel != old.kernel or new.neurons != old.neurons:
-            self.weights = core.estimator.initial_weights()
-        else:
-            norms = np.linalg.norm(self.weights, axis=1)
-            limit = core.estimator.mu * (1.0 - 1e-12)
-            shrink = np.where(norms > limit, limit / np.where(norms > 0, norms, 1.0), 1.0)
-            self.weights = self.weights * shrink[:, None]
+        self.weights = carried_weights(self.weights, old, new, core.estimator)
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
                                f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
