@@ -35,10 +35,16 @@ its control law, one for its own options): each callback looks at its own names 
 Ranges. A scalar of fixed type gets a ROS `FloatingPointRange` / `IntegerRange` (closed: an open
 bound is in the text); a per-joint parameter (one value, or one per joint) is dynamically typed
 and its range is in `additional_constraints` only. A real parameter is dynamically typed, so
-`-p duration:=10` (an integer to ROS) is not refused for its missing decimal point. The refusal a
-user sees is always the config's: at start-up a value outside the ROS range is re-read without it
-and checked by the config; at run time rclpy's range check comes first for the fixed-type scalars
-(its message also names parameter, value and range).
+`-p duration:=10` (an integer to ROS) is not refused for its missing decimal point. At start-up
+the refusal is the project's own ("amplitude = -1 is out of range; allowed: (0, 10]"): a value
+outside the ROS range is declared again without it and refused by the row's checker. At run time
+rclpy checks the ROS range before any callback, so a fixed-type scalar out of its range is
+refused in rclpy's words (which also name parameter, value and range); everything else is
+refused by the config.
+
+Defaults come from the rows, or from `defaults` (by ROS name; e.g. a shipped YAML file, as the
+plant's plant.yaml); a row whose default is a `Parameter.Type` (e.g. STRING_ARRAY) is declared
+without a value and read as None (a required parameter the node checks itself).
 
 Lower-only parameters (`lower_only=True`, e.g. the controller's safety limits) accept a lower
 value at run time, never a higher one: the start-up values bound whatever is changed later.
