@@ -292,13 +292,15 @@ class Probe:
     def __init__(self, domain: int, with_state: bool) -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+        from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, take
+
+        self._take = take
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("kill_matrix_probe", context=self.context)
@@ -316,30 +318,19 @@ class Probe:
         self._reference_pub = self.node.create_publisher(JointTrajectory, "reference", latched)
         point = JointTrajectoryPoint(positions=[SETPOINT], velocities=[0.0], accelerations=[0.0])
         self._reference_pub.publish(JointTrajectory(joint_names=[JOINT], points=[point]))
-        self._wait_set = _rclpy.WaitSet(len(self._subscriptions), 0, 0, 0, 0, 0, self.context.handle)
+        # held with the context while waiting: close() may run on another thread
+        self._wait_set = SubscriptionWaitSet(len(self._subscriptions), self.context, hold_context=True)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
-        import contextlib
-
         subscriptions, wait_set = self._subscriptions, self._wait_set
         while not self._stop.is_set():
-            with contextlib.ExitStack() as handles:  # the handles held while waiting, as rclpy's executor does
-                handles.enter_context(self.context.handle)
-                handles.enter_context(wait_set)
-                wait_set.clear_entities()
-                for subscription in subscriptions:
-                    handles.enter_context(subscription.handle)
-                    wait_set.add_subscription(subscription.handle)
-                wait_set.wait(50_000_000)
-                ready = [i for i in range(len(subscriptions)) if wait_set.is_ready("subscription", i)]
-            for i in ready:
+            for i in wait_set.wait(subscriptions, 50_000_000):
                 subscription, record = subscriptions[i], self.records[self._names[i]]
                 while True:
-                    with subscription.handle:
-                        taken = subscription.handle.take_message(subscription.msg_type, False)
+                    taken = self._take(subscription)
                     if taken is None:
                         break
                     message, info = taken
@@ -353,7 +344,7 @@ class Probe:
         if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
             return
         try:
-            self._wait_set.destroy_when_not_in_use()
+            self._wait_set.destroy()
             self.node.destroy_node()
         finally:
             self.context.try_shutdown()

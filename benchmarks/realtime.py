@@ -82,12 +82,13 @@ class Monitor:
     def __init__(self, domain_id: int, reliability: str):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        self._rclpy = _rclpy
+        from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, take
+
+        self._take = take
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.node = rclpy.create_node("realtime_benchmark_monitor", context=self.context)
@@ -109,13 +110,11 @@ class Monitor:
         # per topic: [monotonic take time, source timestamp, reception timestamp, publication seq, key]
         self.records = {name: [] for name in self.names}
         self.diagnostics: list[tuple[int, str, dict]] = []  # (monotonic ns, status name, values)
-        self._wait_set = _rclpy.WaitSet(len(self.subscriptions), 0, 0, 0, 0, 0, self.context.handle)
+        self._wait_set = SubscriptionWaitSet(len(self.subscriptions), self.context)
         self.recording = True
         self.clock_offset_ns = time.time_ns() - time.monotonic_ns()  # system − monotonic
 
     def spin_until(self, deadline_ns: int, stop_condition=None) -> None:
-        from rbf_controller.ros.runner import wait_for_ready  # imports rclpy, like __init__
-
         subscriptions = self.subscriptions
         wait_set = self._wait_set
         monotonic_ns = time.monotonic_ns
@@ -123,14 +122,13 @@ class Monitor:
             now = monotonic_ns()
             if now >= deadline_ns or (stop_condition is not None and stop_condition()):
                 return
-            for index in wait_for_ready(wait_set, subscriptions, min(deadline_ns - now, 100_000_000)):
+            for index in wait_set.wait(subscriptions, min(deadline_ns - now, 100_000_000)):
                 self._take_all(index)
 
     def _take_all(self, index: int) -> None:
         subscription = self.subscriptions[index]
         while True:
-            with subscription.handle:
-                taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+            taken = self._take(subscription)
             if taken is None:
                 return
             now = time.monotonic_ns()

@@ -356,7 +356,7 @@ class PlantNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run("plant", PlantNode, argv)
+    return run("plant", PlantNode, argv, hot_loop_gc=True)
 
 
 if __name__ == "__main__":

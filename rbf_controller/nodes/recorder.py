@@ -63,6 +63,7 @@ from rbf_controller.bags.writer import (
     serialize_offered_qos_profiles,
     split_type_name,
 )
+from rbf_controller.ros.rclpy_internals import take
 from rbf_controller.ros.runner import FastPath, StartupError, run
 
 NODE_NAME = "recorder"
@@ -466,8 +467,7 @@ class Recorder(Node):
         subscription = recording.subscription
         taken_count = 0
         while taken_count < limit and not self._bag.closed and not self.done:
-            with subscription.handle:
-                taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+            taken = take(subscription)
             if taken is None:
                 break
             data, info = taken
@@ -555,7 +555,7 @@ class Recorder(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run(NODE_NAME, Recorder, argv)
+    return run(NODE_NAME, Recorder, argv, hot_loop_gc=False)
 
 
 if __name__ == "__main__":

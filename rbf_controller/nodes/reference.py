@@ -94,7 +94,7 @@ class ReferenceNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run("reference", ReferenceNode, argv)
+    return run("reference", ReferenceNode, argv, hot_loop_gc=False)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ scheduler's wake-up latency.
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import resource
 import signal
@@ -33,11 +32,10 @@ from dataclasses import dataclass, field
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.subscription import Subscription
 
 from rbf_controller.core.validation import ConfigError
+from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
 CATCH_UP_LIMIT = 10  # periods a periodic call may fall behind before its schedule is re-based
@@ -76,35 +74,6 @@ class FastPath:
         return list(self.subscriptions() if callable(self.subscriptions) else self.subscriptions)
 
 
-def wait_for_ready(wait_set, subscriptions: Sequence, timeout_ns: int) -> list[int]:
-    """Wait up to `timeout_ns` on `subscriptions` with `wait_set` (an `_rclpy.WaitSet` sized for
-    them); the indices of those with a message. Their handles are held while waiting, as
-    rclpy's executor does."""
-    with contextlib.ExitStack() as handles:
-        wait_set.clear_entities()
-        for subscription in subscriptions:
-            handles.enter_context(subscription.handle)
-            wait_set.add_subscription(subscription.handle)
-        wait_set.wait(timeout_ns)
-        return [i for i in range(len(subscriptions)) if wait_set.is_ready("subscription", i)]
-
-
-def _deliver(subscription) -> None:
-    """Take one message from `subscription` and run its callback, as rclpy's executor would."""
-    with subscription.handle:
-        taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
-    _dispatch(subscription, taken)
-
-
-def _dispatch(subscription, taken) -> None:
-    if taken is None:
-        return
-    if subscription._callback_type is Subscription.CallbackType.WithMessageInfo:
-        subscription.callback(*taken)
-    else:
-        subscription.callback(taken[0])
-
-
 def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
     now = time.monotonic_ns()
     periods = [int(round(period * 1e9)) for period, _ in fast.timers]
@@ -112,7 +81,7 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
     deadlines = [now + period for period in periods]
     housekeeping_ns = int(round(fast.housekeeping * 1e9))
     next_housekeeping = now
-    wait_set, wait_set_size = None, -1
+    wait_set = None
     while not stop_requested and not getattr(node, "done", False):
         now = time.monotonic_ns()
         due = next((i for i, deadline in enumerate(deadlines) if now >= deadline), None)
@@ -142,27 +111,38 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
         if not subscriptions:  # rcl refuses to wait on an empty wait set
             time.sleep(max(0, deadline - now) * 1e-9)
             continue
-        if len(subscriptions) != wait_set_size:
-            wait_set_size = len(subscriptions)
-            wait_set = _rclpy.WaitSet(wait_set_size, 0, 0, 0, 0, 0, node.context.handle)
-        if wait_set_size == 1:
-            # The nodes' usual case, once per message: wait and take under one hold of the handle.
-            subscription = subscriptions[0]
-            handle = subscription.handle
-            with handle:
-                wait_set.clear_entities()
-                wait_set.add_subscription(handle)
-                wait_set.wait(max(0, deadline - now))
-                taken = (handle.take_message(subscription.msg_type, subscription.raw)
-                         if wait_set.is_ready("subscription", 0) else None)
-            _dispatch(subscription, taken)
+        if wait_set is None or wait_set.size != len(subscriptions):
+            wait_set = SubscriptionWaitSet(len(subscriptions), node.context)
+        if wait_set.size == 1:  # the nodes' usual case, once per message
+            run_callback(subscriptions[0], wait_set.wait_and_take(subscriptions[0], max(0, deadline - now)))
             continue
-        for index in wait_for_ready(wait_set, subscriptions, max(0, deadline - now)):
-            _deliver(subscriptions[index])
+        for index in wait_set.wait(subscriptions, max(0, deadline - now)):
+            run_callback(subscriptions[index], take(subscriptions[index]))
 
 
-def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str] | None = None) -> int:
-    """Run the node built by `node_factory` until a signal or `node.done` becomes true."""
+def collect_for_hot_loop() -> None:
+    """Set the garbage collector for a node whose loop has a period of a few milliseconds.
+
+    The start-up objects (rclpy, numpy, the node: about 36,000 tracked objects once the plant or
+    the controller is built) never die, yet every full collection walks them: it took 10 ms here
+    (median of 20, 2 CPUs shared with other work), five 2 ms periods, and 0.002 ms once they are
+    frozen. So they are collected once, moved out of the collector's sight (gc.freeze), and the
+    young generation is collected rarely (the loop's own garbage is freed by reference counting).
+    """
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 1000)
+
+
+def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str] | None = None, *,
+        hot_loop_gc: bool = True) -> int:
+    """Run the node built by `node_factory` until a signal or `node.done` becomes true.
+
+    `hot_loop_gc`: set the garbage collector for a millisecond loop (`collect_for_hot_loop`) once
+    the node is built; a node without such a loop (the reference, the recorder, whose keep-all
+    queues absorb a pause) leaves Python's default. (The default stays True until the
+    controller's main asks for it by name, as the plant's does.)
+    """
     stop_requested = []
 
     def request_stop(signum, _frame):
@@ -179,11 +159,8 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        # The start-up objects never die: move them out of the collector's sight, and collect
-        # the young generation rarely. A full collection inside a 2 ms period is a missed slot.
-        gc.collect()
-        gc.freeze()
-        gc.set_threshold(50_000, 50, 1000)
+        if hot_loop_gc:
+            collect_for_hot_loop()
         fast = node.fast_path() if hasattr(node, "fast_path") else None
         exit_code = 0
         try:
