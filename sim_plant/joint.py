@@ -1,4 +1,4 @@
-"""The simulated QArm joint (spec section 4): the rigid link plus what makes d non-zero.
+"""The simulated QArm joint (see doc/method.md): the rigid link plus what makes d non-zero.
 
 Continuous dynamics, per joint (q from upright [rad], q' [rad/s]):
 
@@ -17,8 +17,9 @@ Gaussian noise; velocity as the true velocity plus optional noise (the vendor dr
 filtered velocity estimate, not a finite difference); effort as the motor torque [N·m] applied
 over the last period.
 
-State is explicit (`JointState` tuples in and out, python-control style); only the measurement
-noise generator lives in the plant, seeded from the configuration so runs repeat exactly.
+State is explicit (`JointState` tuples in and out, python-control style), the torque applied
+over the last period included, since the measurement reports it; only the measurement noise
+generator lives in the plant, seeded from the configuration so runs repeat exactly.
 """
 
 from __future__ import annotations
@@ -106,10 +107,13 @@ class PlantConfig:
 
 
 class JointState(NamedTuple):
-    """True state of the joints: position [rad], velocity [rad/s], each shape (lanes,)."""
+    """True state of the joints, each shape (lanes,): position [rad], velocity [rad/s], and the
+    motor torque [N·m] applied over the period that led to it (None: no period yet, as in a state
+    made by hand; measured as zero effort)."""
 
     position: np.ndarray
     velocity: np.ndarray
+    torque: np.ndarray | None = None
 
 
 class Measurement(NamedTuple):
@@ -141,11 +145,10 @@ class SimulatedJoint:
         self._gravity_buffer, self._friction_buffer = np.empty(lanes), np.empty(lanes)
         self._resolution = 2.0 * math.pi / config.encoder_counts_per_rev if config.encoder_counts_per_rev else 0.0
         self._rng = np.random.default_rng(config.noise_seed)
-        self._last_torque = np.zeros(lanes)
 
     def initial_state(self) -> JointState:
         """At rest at the home position: the state every trial starts from."""
-        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes))
+        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes), np.zeros(self.lanes))
 
     def motor_torque(self, pwm: np.ndarray) -> np.ndarray:
         """τ_motor [N·m] for a duty cycle; the amplifier saturates at |PWM| = 1. NaN counts as 0."""
@@ -154,12 +157,12 @@ class SimulatedJoint:
         return self.config.torque_per_pwm * duty
 
     def step(self, state: JointState, pwm: np.ndarray) -> JointState:
-        """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state."""
+        """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state, with
+        the torque that was applied."""
         if self.lanes == 1:
             return self._step_one_lane(state, float(pwm[0]))
         c = self.config
         torque = self.motor_torque(pwm)
-        self._last_torque = torque
         position, velocity = state.position.copy(), state.velocity.copy()
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
         # not per element, and this loop runs four times per control period.
@@ -182,7 +185,7 @@ class SimulatedJoint:
         if below.any() or above.any():
             position = np.clip(position, c.position_min, c.position_max)
             velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
-        return JointState(position, velocity)
+        return JointState(position, velocity, torque)
 
     def _step_one_lane(self, state: JointState, pwm: float) -> JointState:
         """`step` for one lane (the plant node) in Python floats, ten times cheaper: at one lane
@@ -193,7 +196,6 @@ class SimulatedJoint:
         c = self.config
         duty = 0.0 if math.isnan(pwm) else min(max(pwm, -1.0), 1.0)  # as motor_torque
         torque = c.torque_per_pwm * duty
-        self._last_torque = np.array([torque])
         gravity_peak, velocity_gain = float(self._gravity_peak[0]), float(self._velocity_gain[0])
         position, velocity = float(state.position[0]), float(state.velocity[0])
         for _ in range(c.substeps):
@@ -206,10 +208,11 @@ class SimulatedJoint:
             position, velocity = c.position_min, 0.0 if velocity < 0 else velocity
         elif position > c.position_max:
             position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
-        return JointState(np.array([position]), np.array([velocity]))
+        return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
 
     def measure(self, state: JointState) -> Measurement:
-        """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded generator)."""
+        """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
+        generator); the effort is the state's torque."""
         c = self.config
         position = state.position
         if c.position_noise_std:
@@ -219,4 +222,5 @@ class SimulatedJoint:
         velocity = state.velocity
         if c.velocity_noise_std:
             velocity = velocity + c.velocity_noise_std * self._rng.standard_normal()
-        return Measurement(position, velocity, self._last_torque)
+        effort = np.zeros(self.lanes) if state.torque is None else state.torque
+        return Measurement(position, velocity, effort)

@@ -1,4 +1,4 @@
-"""The simulated joint has what makes d non-zero on real hardware (spec section 4)."""
+"""The simulated joint has what makes d non-zero on real hardware (see doc/method.md)."""
 
 import dataclasses
 import math
@@ -54,6 +54,19 @@ def test_the_joint_stops_at_its_limits(plant_config):
     assert state.position[0] == plant_config.position_max and state.velocity[0] == 0.0
     state = _hold(plant, -1.0, 6.0, state)
     assert state.position[0] == plant_config.position_min
+
+
+@pytest.mark.parametrize("lanes", [1, 3])
+def test_the_applied_torque_is_part_of_the_state(plant_config, lanes):
+    plant = SimulatedJoint(plant_config, lanes=lanes)
+    assert plant.measure(plant.initial_state()).effort.tolist() == [0.0] * lanes
+    state = plant.step(plant.initial_state(), np.full(lanes, 0.25))
+    assert state.torque.tolist() == [0.25 * plant_config.torque_per_pwm] * lanes
+    # the effort depends on the state alone: another plant, or an older state, measures its own
+    assert SimulatedJoint(plant_config, lanes=lanes).measure(state).effort.tolist() == state.torque.tolist()
+    plant.step(state, np.full(lanes, -1.0))
+    assert plant.measure(state).effort.tolist() == state.torque.tolist()
+    assert plant.measure(JointState(np.zeros(lanes), np.zeros(lanes))).effort.tolist() == [0.0] * lanes
 
 
 def test_position_is_quantised_to_the_encoder_resolution(plant_config):
