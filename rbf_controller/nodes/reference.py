@@ -18,6 +18,7 @@ Every joint in `joints` gets the same wave. Positions [rad], velocities [rad/s],
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 from builtin_interfaces.msg import Duration
@@ -26,10 +27,51 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, sample
 from rbf_controller.core.validation import ConfigError, check_choice, check_real
+from rbf_controller.ros.common import LATCHED
+from rbf_controller.ros.parameters import ConfigParameters, Param
 from rbf_controller.ros.runner import run
-from rbf_controller.ros.common import LATCHED, declare, parameter_values
 
 MODES = ("trajectory", "stream")
+POSITIVE = dict(low=0.0, low_open=True)
+
+# The wave (core.trajectories.ReferenceConfig, which checks the same ranges); all read-only: a
+# latched trajectory is published once.
+WAVE_PARAMETERS = (
+    Param("shape", "sine", "wave shape", check=check_choice, limits=dict(choices=SHAPES), read_only=True),
+    Param("amplitude", 0.35, "[rad] half the peak-to-peak swing", check=check_real, limits=POSITIVE,
+          read_only=True),
+    Param("period", 10.0, "[s] period of the wave", check=check_real, limits=POSITIVE, read_only=True),
+    Param("offset", 0.0, "[rad] centre of the wave, held before it starts", check=check_real, read_only=True),
+    Param("start_delay", 1.0, "[s] time at the offset before the wave starts", check=check_real,
+          limits=dict(low=0.0), read_only=True),
+)
+PUBLISHING_PARAMETERS = (
+    Param("joints", ["shoulder_joint"], "joint names of the reference", read_only=True),
+    Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
+          check=check_choice, limits=dict(choices=MODES), read_only=True),
+    Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=POSITIVE,
+          read_only=True),
+    Param("sample_period", 0.002, "[s] spacing of the trajectory points / stream period", check=check_real,
+          limits=POSITIVE, read_only=True),
+)
+
+
+@dataclass(frozen=True)
+class PublishingConfig:
+    """How the wave is published: to `joints` (names, at least one), in `mode`, over `duration`
+    [s] > 0 (trajectory mode), every `sample_period` [s] > 0. Checked by `PUBLISHING_PARAMETERS`."""
+
+    joints: tuple[str, ...]
+    mode: str
+    duration: float
+    sample_period: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "joints", tuple(self.joints))
+        if not self.joints:
+            raise ConfigError("joints is empty; name at least one joint")
+        for param in PUBLISHING_PARAMETERS[1:]:
+            object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
 
 
 def trajectory_message(config: ReferenceConfig, joints, duration: float, sample_period: float) -> JointTrajectory:
@@ -51,33 +93,15 @@ def trajectory_message(config: ReferenceConfig, joints, duration: float, sample_
 class ReferenceNode(Node):
     def __init__(self) -> None:
         super().__init__("reference")
-        declare(self, "shape", "sine", "wave shape", constraints="one of: " + ", ".join(SHAPES), read_only=True)
-        declare(self, "amplitude", 0.35, "[rad] half the peak-to-peak swing", constraints="> 0", read_only=True)
-        declare(self, "period", 10.0, "[s] period of the wave", constraints="> 0", read_only=True)
-        declare(self, "offset", 0.0, "[rad] centre of the wave, held before it starts", read_only=True)
-        declare(self, "start_delay", 1.0, "[s] time at the offset before the wave starts", constraints=">= 0",
-                read_only=True)
-        declare(self, "joints", ["shoulder_joint"], "joint names of the reference", read_only=True)
-        declare(self, "mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
-                constraints="one of: " + ", ".join(MODES), read_only=True)
-        declare(self, "duration", 62.0, "[s] length of the published trajectory", constraints="> 0", read_only=True)
-        declare(self, "sample_period", 0.002, "[s] spacing of the trajectory points / stream period",
-                constraints="> 0", read_only=True)
-        values = parameter_values(self, ("shape", "amplitude", "period", "offset", "start_delay"))
-        self.config = ReferenceConfig(**values)
-        options = parameter_values(self, ("joints", "mode", "duration", "sample_period"))
-        self.joints = list(options["joints"])
-        if not self.joints:
-            raise ConfigError("joints is empty; name at least one joint")
-        mode = check_choice("mode", options["mode"], MODES)
-        duration = check_real("duration", options["duration"], low=0.0, low_open=True)
-        self.sample_period = check_real("sample_period", options["sample_period"], low=0.0, low_open=True)
+        self.config = ConfigParameters(self, WAVE_PARAMETERS, ReferenceConfig).config
+        publishing = ConfigParameters(self, PUBLISHING_PARAMETERS, PublishingConfig).config
+        self.joints, self.sample_period = list(publishing.joints), publishing.sample_period
         self._publisher = self.create_publisher(JointTrajectory, "reference", LATCHED)
-        if mode == "trajectory":
-            message = trajectory_message(self.config, self.joints, duration, self.sample_period)
+        if publishing.mode == "trajectory":
+            message = trajectory_message(self.config, self.joints, publishing.duration, self.sample_period)
             self._publisher.publish(message)
             self.get_logger().info(f"published a {self.config.shape} trajectory of {len(message.points)} points "
-                                   f"({duration:g} s)")
+                                   f"({publishing.duration:g} s)")
         else:
             self._started_ns = self.get_clock().now().nanoseconds
             self._point = JointTrajectoryPoint()
