@@ -35,6 +35,32 @@ from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_int, check_real, refuse_unknown_keys
 
 
+# The range of each number, by field: physical ranges, far beyond any joint yet far inside float64
+# (a 1e308 mass or a subnormal period made the simulation NaN; see core.config for the
+# controller's). home_position is also checked against the joint limits.
+PLANT_LIMITS = {
+    "mass": (check_real, dict(low=0.0, low_open=True, high=1e4)),
+    "com_distance": (check_real, dict(low=0.0, high=100.0)),
+    "link_length": (check_real, dict(low=0.0, low_open=True, high=100.0)),
+    "inertia": (check_real, dict(low=0.0, high=1e4)),
+    "gravity": (check_real, dict(low=0.0, high=100.0)),
+    "payload_mass": (check_real, dict(low=0.0, high=1e4)),
+    "viscous_friction": (check_real, dict(low=0.0, high=1e4)),
+    "coulomb_friction": (check_real, dict(low=0.0, high=1e4)),
+    "friction_smoothing_velocity": (check_real, dict(low=1e-6, high=1e3)),
+    "torque_per_pwm": (check_real, dict(low=1e-6, high=1e6)),
+    "position_min": (check_real, dict(low=-1e3, high=1e3)),
+    "position_max": (check_real, dict(low=-1e3, high=1e3)),
+    "position_noise_std": (check_real, dict(low=0.0, high=1e3)),
+    "velocity_noise_std": (check_real, dict(low=0.0, high=1e3)),
+    "sample_period": (check_real, dict(low=1e-5, high=1.0)),
+    "home_position": (check_real, {}),
+    "encoder_counts_per_rev": (check_int, dict(low=0, high=2**31)),
+    "noise_seed": (check_int, dict(low=0, high=2**63)),
+    "substeps": (check_int, dict(low=1, high=1000)),
+}
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Every parameter of the simulated joint, SI units.
@@ -65,22 +91,8 @@ class PlantConfig:
     home_position: float
 
     def __post_init__(self) -> None:
-        # Physical ranges, far beyond any joint yet far inside float64 (a 1e308 mass or a
-        # subnormal period made the simulation NaN; see core.config for the controller's).
-        checks = {
-            "mass": dict(low=0.0, low_open=True, high=1e4), "com_distance": dict(low=0.0, high=100.0),
-            "link_length": dict(low=0.0, low_open=True, high=100.0), "inertia": dict(low=0.0, high=1e4),
-            "gravity": dict(low=0.0, high=100.0), "payload_mass": dict(low=0.0, high=1e4),
-            "viscous_friction": dict(low=0.0, high=1e4), "coulomb_friction": dict(low=0.0, high=1e4),
-            "friction_smoothing_velocity": dict(low=1e-6, high=1e3), "torque_per_pwm": dict(low=1e-6, high=1e6),
-            "position_min": dict(low=-1e3, high=1e3), "position_max": dict(low=-1e3, high=1e3),
-            "position_noise_std": dict(low=0.0, high=1e3), "velocity_noise_std": dict(low=0.0, high=1e3),
-            "sample_period": dict(low=1e-5, high=1.0), "home_position": {},
-        }
-        for name, limits in checks.items():
-            object.__setattr__(self, name, check_real(name, getattr(self, name), **limits))
-        for name, low, high in (("encoder_counts_per_rev", 0, 2**31), ("noise_seed", 0, 2**63), ("substeps", 1, 1000)):
-            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low, high=high))
+        for name, (check, limits) in PLANT_LIMITS.items():
+            object.__setattr__(self, name, check(name, getattr(self, name), **limits))
         inertia = link_inertia(self.mass, self.com_distance, self.inertia, self.payload_mass, self.link_length)
         if not inertia >= MIN_MODEL_INERTIA:
             raise ConfigError(f"mass, com_distance, inertia and payload_mass give a joint inertia m r² + I + m_p l² "

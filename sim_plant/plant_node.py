@@ -52,6 +52,7 @@ import math
 import struct
 import sys
 import time
+import dataclasses
 from dataclasses import fields
 
 import numpy as np
@@ -65,77 +66,140 @@ from std_msgs.msg import Float64MultiArray
 from rbf_controller.core.inputs import ArrivalDelay
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
-from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
-from rbf_controller.ros.runner import FastPath, run
 from rbf_controller.paths import config_file
-from rbf_controller.ros.common import (QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, declare,
-                                       parameter_values, set_time, stream_qos)
+from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, set_time, stream_qos
+from rbf_controller.ros.parameters import ConfigParameters, Param
+from rbf_controller.ros.runner import FastPath, run
+from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
 
-from sim_plant.joint import PlantConfig, SimulatedJoint
+from sim_plant.joint import PLANT_LIMITS, PlantConfig, SimulatedJoint
 
 _LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
-NODE_DEFAULTS = {
-    "lockstep": (False, "advance one sample per command and publish /clock (faster than real time)"),
-    "duration": (0.0, "[s] simulated time after which the node stops by itself; 0 = never"),
-    "command_timeout": (0.02, "[s] zero torque when the last command is older than this (real time)"),
-    "published_joints": (QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them"),
-    "command_joints": (["shoulder_joint"], "joint order of the values in joint_pwm_cmd"),
-    "startup_delay": (0.5, "[s] lock-step: wait after discovery before the first state"),
-    "resend_timeout": (0.0, "[s] lock-step: publish the state again when no command came for this long; "
-                            "0 = never. Only for lossy (best-effort) links: a resend while the command "
-                            "was merely late makes two commands for one state"),
-    "command_reliability": ("reliable", "QoS reliability of the joint_pwm_cmd subscription"),
-    "state_reliability": ("reliable", "QoS reliability of the joint_states publisher (best_effort: as many "
-                                      "drivers publish sensor data)"),
-    "publish_velocity": (True, "publish the velocity in joint_states; false: an empty velocity array, "
-                               "as a position-only driver sends"),
-    "clock_period": (0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of this; "
-                           "every node on sim time pays for each /clock message, the JointState stamps "
-                           "carry every sample anyway"),
-    "wait_for_controller": (False, "real time: start the 500 Hz loop only once a controller listens and commands "
-                                   "(lock-step always does)"),
-    "expected_state_subscribers": (1, "lock-step: start once joint_states has this many subscribers "
-                                      "(the controller, plus a recorder that must not miss the start)"),
-}
+RELIABILITIES = ("reliable", "best_effort")
+NOT_NEGATIVE = dict(low=0.0)
+
+
+def joint_parameters(shipped: dict) -> tuple[Param, ...]:
+    """The simulated joint's parameters (`PlantConfig`), with the values of `shipped` (the
+    package's plant.yaml, the one place they live) as defaults; --params-file / -p override them."""
+    rows = []
+    for field in fields(PlantConfig):
+        check, limits = PLANT_LIMITS.get(field.name, (None, {}))
+        rows.append(Param(field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
+                          check=check, limits=limits, read_only=True))
+    return tuple(rows)
+
+
+# The node's own options (`PlantOptions`); all read-only, fixed for a trial.
+OPTION_PARAMETERS = (
+    Param("lockstep", False, "advance one sample per command and publish /clock (faster than real time)"),
+    Param("duration", 0.0, "[s] simulated time after which the node stops by itself; 0 = never",
+          check=check_real, limits=NOT_NEGATIVE),
+    # Above one period: a command is held for a period, so a shorter timeout would never apply one.
+    Param("command_timeout", 0.02, "[s] zero torque when the last command is older than this (real time)",
+          constraints="> sample_period, <= 10"),
+    Param("published_joints", QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them"),
+    Param("command_joints", ["shoulder_joint"], "joint order of the values in joint_pwm_cmd"),
+    Param("startup_delay", 0.5, "[s] lock-step: wait after discovery before the first state",
+          check=check_real, limits=NOT_NEGATIVE),
+    Param("resend_timeout", 0.0, "[s] lock-step: publish the state again when no command came for this long; "
+                                 "0 = never. Only for lossy (best-effort) links: a resend while the command "
+                                 "was merely late makes two commands for one state",
+          check=check_real, limits=NOT_NEGATIVE),
+    Param("clock_period", 0.01, "[s] lock-step: /clock is published when simulated time crosses a multiple of "
+                                "this; every node on sim time pays for each /clock message, the JointState "
+                                "stamps carry every sample anyway", check=check_real, limits=NOT_NEGATIVE),
+    Param("expected_state_subscribers", 1, "lock-step: start once joint_states has this many subscribers "
+                                           "(the controller, plus a recorder that must not miss the start)",
+          check=check_int, limits=dict(low=1)),
+    Param("state_reliability", "reliable", "QoS reliability of the joint_states publisher (best_effort: as "
+                                           "many drivers publish sensor data)",
+          check=check_choice, limits=dict(choices=RELIABILITIES)),
+    Param("command_reliability", "reliable", "QoS reliability of the joint_pwm_cmd subscription",
+          check=check_choice, limits=dict(choices=RELIABILITIES)),
+    Param("publish_velocity", True, "publish the velocity in joint_states; false: an empty velocity array, "
+                                    "as a position-only driver sends"),
+    Param("wait_for_controller", False, "real time: start the 500 Hz loop only once a controller listens and "
+                                        "commands (lock-step always does)"),
+)
+OPTION_PARAMETERS = tuple(dataclasses.replace(param, read_only=True) for param in OPTION_PARAMETERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantOptions:
+    """How the node runs the joint (see the module docstring); times [s]. Built by `for_joint`,
+    which also checks the options against the joint's configuration."""
+
+    lockstep: bool
+    duration: float
+    command_timeout: float
+    published_joints: tuple[str, ...]
+    command_joints: tuple[str, ...]
+    startup_delay: float
+    resend_timeout: float
+    clock_period: float
+    expected_state_subscribers: int
+    state_reliability: str
+    command_reliability: str
+    publish_velocity: bool
+    wait_for_controller: bool
+
+    @staticmethod
+    def for_joint(joint: PlantConfig):
+        """build(values, base) for `ConfigParameters`: the options of a node simulating `joint`."""
+        def build(values: dict, base=None) -> PlantOptions:
+            options = PlantOptions(**values) if base is None else dataclasses.replace(base, **values)
+            options.check_against(joint)
+            return options
+        return build
+
+    def __post_init__(self) -> None:
+        for name in ("published_joints", "command_joints"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        for name in ("lockstep", "publish_velocity", "wait_for_controller"):
+            object.__setattr__(self, name, bool(getattr(self, name)))
+        for param in OPTION_PARAMETERS:
+            if param.check is not None:
+                object.__setattr__(self, param.name, param.checked(getattr(self, param.name)))
+        if self.lockstep and self.state_reliability != "reliable":
+            raise ConfigError("state_reliability = best_effort cannot run lock-step: a lost state would stall "
+                              "the loop; use reliable")
+
+    def check_against(self, joint: PlantConfig) -> None:
+        """ConfigError unless these options fit `joint` (its period, its name among the joints)."""
+        check_real("command_timeout", self.command_timeout, low=joint.sample_period, low_open=True, high=10.0)
+        for name in ("published_joints", "command_joints"):
+            if joint.joint_name not in getattr(self, name):
+                raise ConfigError(f"joint_name {joint.joint_name!r} is not in {name} {list(getattr(self, name))}")
+
+
+def state_template(published_joints, joint_name: str, publish_velocity: bool) -> PayloadTemplate:
+    """The JointState the node publishes, serialized once: each sample patches the stamp (sec,
+    nanosec) and `joint_name`'s position, velocity (if published) and effort in place."""
+    message = JointState(name=list(published_joints))
+    joint = message.name.index(joint_name)
+    published = ("position", "velocity", "effort") if publish_velocity else ("position", "effort")
+    for field in published:
+        setattr(message, field, [0.0] * len(message.name))
+    return PayloadTemplate(message, [
+        ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
+        ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
+        *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v)) for field in published]])
 
 
 class PlantNode(Node):
     def __init__(self) -> None:
         super().__init__("plant")
-        # Defaults of the physical parameters come from the package's plant.yaml, the one place
-        # their values live; --params-file / -p override them as usual.
         shipped = node_parameters(config_file("plant.yaml"), "plant")
-        for field in fields(PlantConfig):
-            declare(self, field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
-                    read_only=True)
-        for name, (default, description) in NODE_DEFAULTS.items():
-            declare(self, name, default, description, read_only=True)
-        self.config = PlantConfig.from_mapping(parameter_values(self, [f.name for f in fields(PlantConfig)]))
-        options = parameter_values(self, NODE_DEFAULTS)
-        self.lockstep = bool(options["lockstep"])
-        self.duration = check_real("duration", options["duration"], low=0.0)
-        # Above one period: a command is held for a period, so a shorter timeout would never apply one.
-        self.command_timeout = check_real("command_timeout", options["command_timeout"], low=self.config.sample_period,
-                                          low_open=True, high=10.0)
-        self.startup_delay = check_real("startup_delay", options["startup_delay"], low=0.0)
-        self.resend_timeout = check_real("resend_timeout", options["resend_timeout"], low=0.0)
-        self.clock_period_ns = int(round(1e9 * check_real("clock_period", options["clock_period"], low=0.0)))
-        self.expected_state_subscribers = check_int("expected_state_subscribers",
-                                                    options["expected_state_subscribers"], low=1)
-        check_choice("state_reliability", options["state_reliability"], ("reliable", "best_effort"))
-        check_choice("command_reliability", options["command_reliability"], ("reliable", "best_effort"))
-        if self.lockstep and options["state_reliability"] != "reliable":
-            raise ConfigError("state_reliability = best_effort cannot run lock-step: a lost state would stall "
-                              "the loop; use reliable")
-        if self.config.joint_name not in options["published_joints"]:
-            raise ConfigError(f"joint_name {self.config.joint_name!r} is not in published_joints "
-                              f"{options['published_joints']}")
-        if self.config.joint_name not in options["command_joints"]:
-            raise ConfigError(f"joint_name {self.config.joint_name!r} is not in command_joints "
-                              f"{options['command_joints']}")
-        self._command_index = options["command_joints"].index(self.config.joint_name)
-        self._command_width = len(options["command_joints"])
+        self.config = ConfigParameters(self, joint_parameters(shipped), PlantConfig).config
+        self.options = options = ConfigParameters(self, OPTION_PARAMETERS, PlantOptions.for_joint(self.config)).config
+        self.lockstep, self.duration, self.command_timeout = options.lockstep, options.duration, options.command_timeout
+        self.startup_delay, self.resend_timeout = options.startup_delay, options.resend_timeout
+        self.clock_period_ns = int(round(1e9 * options.clock_period))
+        self.expected_state_subscribers = options.expected_state_subscribers
+        self._command_index = options.command_joints.index(self.config.joint_name)
+        self._command_width = len(options.command_joints)
 
         self.joint = SimulatedJoint(self.config)
         self.state = self.joint.initial_state()
@@ -153,30 +217,19 @@ class PlantNode(Node):
         self._period_ns = int(round(self.config.sample_period * 1e9))
         self._realtime_origin: tuple[int, int] | None = None  # (steady, ROS) time of sample 0 [ns]
 
-        message = JointState()
-        message.name = list(options["published_joints"])
-        width = len(message.name)
-        joint = message.name.index(self.config.joint_name)
-        self._publish_velocity = bool(options["publish_velocity"])
-        published = ("position", "velocity", "effort") if self._publish_velocity else ("position", "effort")
-        for field in published:
-            setattr(message, field, [0.0] * width)
-        # Serialized once; each sample patches the stamp and the joint's values in place.
-        self._state_payload = PayloadTemplate(message, [
-            ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
-            ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
-            *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v)) for field in published]])
+        self._publish_velocity = options.publish_velocity
+        self._state_payload = state_template(options.published_joints, self.config.joint_name, self._publish_velocity)
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
-        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options["state_reliability"]),
+        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options.state_reliability),
                                                 **quiet)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
         self._command_sub = self.create_subscription(
-            Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options["command_reliability"]),
+            Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options.command_reliability),
             event_callbacks=QUIET_SUBSCRIPTION, raw=True)
         self._command_layout: CdrLayout | None = None
         # Lock-step always waits for its controller; real time only when asked (a trial must not
         # run its first seconds before the controller has discovered the plant).
-        self._started = not (self.lockstep or options["wait_for_controller"])
+        self._started = not (self.lockstep or options.wait_for_controller)
         self._ready_since: int | None = None
         if self.lockstep:
             self._clock_pub = self.create_publisher(ClockMessage, "/clock", 10, **quiet)
@@ -187,9 +240,9 @@ class PlantNode(Node):
         self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
         self.get_logger().info(
             f"simulating {self.config.joint_name} ({'lock-step' if self.lockstep else 'real time'}, "
-            f"{1 / self.config.sample_period:g} Hz): {self._state_pub.topic_name} ({options['state_reliability']}, "
-            f"{'with' if self._publish_velocity else 'without'} velocity) for [{', '.join(message.name)}], "
-            f"commands on {self._command_sub.topic_name} for [{', '.join(options['command_joints'])}]")
+            f"{1 / self.config.sample_period:g} Hz): {self._state_pub.topic_name} ({options.state_reliability}, "
+            f"{'with' if self._publish_velocity else 'without'} velocity) for [{', '.join(options.published_joints)}], "
+            f"commands on {self._command_sub.topic_name} for [{', '.join(options.command_joints)}]")
 
     def fast_path(self) -> FastPath:
         """Wait on commands alone; in real time also keep the sample period as an absolute deadline."""

@@ -43,8 +43,8 @@ import time
 from datetime import datetime
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException, ParameterUninitializedException
+from dataclasses import dataclass
+
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -63,6 +63,8 @@ from rbf_controller.bags.writer import (
     serialize_offered_qos_profiles,
     split_type_name,
 )
+from rbf_controller.core.validation import ConfigError
+from rbf_controller.ros.parameters import Param, declare_parameters
 from rbf_controller.ros.rclpy_internals import take
 from rbf_controller.ros.runner import FastPath, StartupError, run
 
@@ -76,6 +78,68 @@ MAX_BATCH = 256
 FLUSH_CHECK_PERIOD = 0.05
 MIN_FLUSH_CHECK_PERIOD = 0.001
 WRITE_FAILED_EXIT_CODE = 3  # the bag could not be written: it holds less than was received
+
+# All read-only: the bag's topics, file and compression are fixed once it is open.
+RECORDER_PARAMETERS = tuple(Param(name, default, description, read_only=True) for name, default, description in (
+    ("topics", Parameter.Type.STRING_ARRAY,
+     "Topics to record (required). Relative names resolve in this node's namespace (joint_states → /joint_states)."),
+    ("output", "",  # the node's default: rosbag2_<date-time> when it starts
+     "Bag folder to create; it must not exist or be empty. Default: rosbag2_<date-time>, as ros2 bag record."),
+    ("compression", "none", f"Chunk compression inside the MCAP file: {', '.join(COMPRESSIONS)}."),
+    ("types", Parameter.Type.STRING_ARRAY,
+     "Message types (pkg/msg/Type) parallel to topics, for topics that have no publisher yet; '' for a topic "
+     "whose type is to be found from the graph."),
+    ("flush_interval", DEFAULT_FLUSH_INTERVAL,
+     "Longest time [s, steady clock] a received message waits in memory before its chunk is written to the "
+     "file: what a killed recorder can lose. > 0; shorter means smaller chunks (less compression, more index)."),
+))
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """What the recorder records and how: `topics` as given (at least one), `types` ('' or
+    pkg/msg/Type per topic; empty: all from the graph), the bag folder `output`, `compression`
+    (one of COMPRESSIONS, its package installed) and `flush_interval` [s] > 0."""
+
+    topics: tuple[str, ...]
+    output: str
+    compression: str
+    types: tuple[str, ...]
+    flush_interval: float
+
+    def __post_init__(self) -> None:
+        if not self.topics:
+            raise ConfigError("parameter topics is required: give the topics to record, e.g. -p topics:=[joint_states]")
+        object.__setattr__(self, "topics", tuple(self.topics))
+        object.__setattr__(self, "types", tuple(self.types or ()))
+        if self.types and len(self.types) != len(self.topics):
+            raise ConfigError(f"parameter types has {len(self.types)} entries but topics has {len(self.topics)}; "
+                              "give one type per topic ('' to find it from the graph)")
+        try:
+            check_compression(self.compression)
+        except ValueError as error:
+            raise ConfigError(f"parameter compression: {error}") from None
+        try:
+            object.__setattr__(self, "flush_interval", check_flush_interval(self.flush_interval))
+        except ValueError as error:
+            raise ConfigError(f"parameter {error}") from None
+        if not self.output:
+            raise ConfigError("parameter output: the bag folder name is empty")
+
+
+def declare_recorder_parameters(node) -> RecorderConfig:
+    """Declare `RECORDER_PARAMETERS` on `node`; its config (ConfigError naming what is refused)."""
+    values, defaults = {}, {"output": default_bag_name(datetime.now())}
+    for param in RECORDER_PARAMETERS:
+        try:
+            values.update(declare_parameters(node, [param], defaults))
+        except ConfigError as error:
+            if param.default is not Parameter.Type.STRING_ARRAY:
+                raise
+            reason = str(error).removeprefix(f"parameter {param.name}: ")
+            raise ConfigError(f"parameter {param.name} must be a list of strings, e.g. {param.name}:=[a,b]; "
+                              f"{reason}") from None
+    return RecorderConfig(**values)
 
 
 def qos_offer_from_profile(profile: QoSProfile) -> QosOffer:
@@ -173,46 +237,8 @@ class Recorder(Node):
 
     def __init__(self, **node_options):
         super().__init__(NODE_NAME, **node_options)
-        topics = self._string_array(
-            "topics",
-            "Topics to record (required). Relative names resolve in this node's namespace "
-            "(joint_states → /joint_states).",
-        )
-        if not topics:
-            raise StartupError(
-                "parameter topics is required: give the topics to record, e.g. -p topics:=[joint_states]"
-            )
-        output = self._declare(
-            "output", default_bag_name(datetime.now()),
-            "Bag folder to create; it must not exist or be empty. Default: rosbag2_<date-time>, "
-            "as ros2 bag record.",
-        )
-        compression = self._declare(
-            "compression", "none",
-            f"Chunk compression inside the MCAP file: {', '.join(COMPRESSIONS)}.",
-        )
-        types = self._string_array(
-            "types",
-            "Message types (pkg/msg/Type) parallel to topics, for topics that have no publisher "
-            "yet; '' for a topic whose type is to be found from the graph.",
-        )
-        flush_interval = self._declare(
-            "flush_interval", DEFAULT_FLUSH_INTERVAL,
-            "Longest time [s, steady clock] a received message waits in memory before its chunk "
-            "is written to the file: what a killed recorder can lose. > 0; shorter means smaller "
-            "chunks (less compression, more index).",
-        )
-        self._recordings = self._check_topics(topics, types or [])
-        try:
-            check_compression(compression)
-        except ValueError as error:
-            raise StartupError(f"parameter compression: {error}") from None
-        try:
-            flush_interval = check_flush_interval(flush_interval)
-        except ValueError as error:
-            raise StartupError(f"parameter {error}") from None
-        if not output:
-            raise StartupError("parameter output: the bag folder name is empty")
+        self.config = config = declare_recorder_parameters(self)
+        self._recordings = self._check_topics(config.topics, config.types)
         # Message classes are needed for the type support even when taking raw bytes: import
         # the given types now, so a wrong name is refused at start-up.
         self._message_classes = {
@@ -220,7 +246,8 @@ class Recorder(Node):
         }
         try:
             # Absolute, so every log line names the file wherever the node was started.
-            self._bag = BagWriter(Path(output).absolute(), compression=compression, flush_interval=flush_interval)
+            self._bag = BagWriter(Path(config.output).absolute(), compression=config.compression,
+                                  flush_interval=config.flush_interval)
         except BagWriterError as error:
             raise StartupError(str(error)) from None
         self._stopped = False
@@ -230,7 +257,7 @@ class Recorder(Node):
 
         self.get_logger().info(
             f"recording {', '.join(r.name for r in self._recordings)} into {self._bag.folder.resolve()} "
-            f"(compression {compression}, written at least every {flush_interval:g} s)"
+            f"(compression {config.compression}, written at least every {config.flush_interval:g} s)"
         )
         for recording in self._recordings:
             if recording.type_name:
@@ -244,7 +271,7 @@ class Recorder(Node):
         self._match_timer = self.create_timer(DISCOVERY_PERIOD, self._report_matches, clock=self._steady_clock)
         # Ends a chunk by age when no message comes to do it; a chunk due before the next check
         # is ended now, so no message waits longer than flush_interval (plus a callback's delay).
-        self._flush_check_period = min(FLUSH_CHECK_PERIOD, max(MIN_FLUSH_CHECK_PERIOD, flush_interval / 10))
+        self._flush_check_period = min(FLUSH_CHECK_PERIOD, max(MIN_FLUSH_CHECK_PERIOD, config.flush_interval / 10))
         self._flush_timer = self.create_timer(self._flush_check_period, self._flush_if_due,
                                               clock=self._steady_clock)
         self._discovery_timer = None
@@ -261,40 +288,8 @@ class Recorder(Node):
         """Messages written so far per topic (topics registered in the bag)."""
         return {topic.name: topic.message_count for topic in self._bag.topics}
 
-    # -- parameters -----------------------------------------------------------------------
-
-    def _descriptor(self, description: str) -> ParameterDescriptor:
-        # Every parameter is read-only: the bag's topics, file and compression are fixed once
-        # the file is open.
-        return ParameterDescriptor(description=description, read_only=True)
-
-    def _declare(self, name: str, default, description: str):
-        descriptor = self._descriptor(description)
-        # A real parameter also takes an integer (-p flush_interval:=2); its value is checked after.
-        descriptor.dynamic_typing = isinstance(default, float)
-        try:
-            return self.declare_parameter(name, default, descriptor).value
-        except InvalidParameterTypeException as error:
-            raise StartupError(f"parameter {name}: {error}") from None
-
-    def _string_array(self, name: str, description: str) -> list[str] | None:
-        """The value of string-array parameter `name`, or None if it was not set."""
-        try:
-            self.declare_parameter(name, Parameter.Type.STRING_ARRAY, self._descriptor(description))
-            return list(self.get_parameter(name).value)
-        except ParameterUninitializedException:
-            return None
-        except InvalidParameterTypeException as error:
-            raise StartupError(
-                f"parameter {name} must be a list of strings, e.g. {name}:=[a,b]; {error}"
-            ) from None
-
-    def _check_topics(self, topics: list[str], types: list[str]) -> list[_TopicRecording]:
-        if types and len(types) != len(topics):
-            raise StartupError(
-                f"parameter types has {len(types)} entries but topics has {len(topics)}; "
-                "give one type per topic ('' to find it from the graph)"
-            )
+    def _check_topics(self, topics, types) -> list[_TopicRecording]:
+        """One recording per topic, by resolved name; StartupError for a bad or repeated name."""
         recordings: dict[str, _TopicRecording] = {}
         for index, topic in enumerate(topics):
             try:
