@@ -12,10 +12,10 @@ at a cost that grows with the node's entities (parameter services, timers, QoS-e
 measured here, a two-process ping-pong ran 1,300 round trips/s through it and 4,200/s through a
 wait set holding only the subscription. A node may therefore name the few subscriptions its
 hot path depends on, and periodic calls (`FastPath`). The runner then waits on those alone,
-with rclpy's own wait-set and take primitives, and serves everything else (parameters, timers,
-other topics) through the ordinary executor once per `housekeeping` period. Periodic calls are
-kept on the steady clock with absolute deadlines, so they do not drift and their jitter is the
-scheduler's wake-up latency.
+with rclpy's own wait-set and take primitives (ros.rclpy_internals), and serves everything else
+(parameters, timers, other topics) through the ordinary executor once per `housekeeping`
+period. Periodic calls are kept on the steady clock with absolute deadlines, so they do not
+drift and their jitter is the scheduler's wake-up latency.
 """
 
 from __future__ import annotations
@@ -123,11 +123,12 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
 def collect_for_hot_loop() -> None:
     """Set the garbage collector for a node whose loop has a period of a few milliseconds.
 
-    The start-up objects (rclpy, numpy, the node: about 36,000 tracked objects once the plant or
-    the controller is built) never die, yet every full collection walks them: it took 10 ms here
-    (median of 20, 2 CPUs shared with other work), five 2 ms periods, and 0.002 ms once they are
-    frozen. So they are collected once, moved out of the collector's sight (gc.freeze), and the
-    young generation is collected rarely (the loop's own garbage is freed by reference counting).
+    The start-up objects (rclpy, numpy, the node: about 37,000 tracked objects once the plant or
+    the controller is built) never die, yet every full collection walks them: 10 ms here (median
+    of 20 on 2 CPUs shared with other work, 70 ms while they were busy), five 2 ms periods or
+    more, against 0.001 ms once they are frozen (benchmarks/gc_pause.py). So they are collected
+    once, moved out of the collector's sight (gc.freeze), and the young generation is collected
+    rarely (the loop's own garbage is freed by reference counting).
     """
     gc.collect()
     gc.freeze()
