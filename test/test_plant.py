@@ -138,3 +138,22 @@ def test_one_lane_is_bit_identical_to_a_lane_of_the_vectorised_joint(plant_confi
     assert max(positions) == plant_config.position_max and min(positions) == plant_config.position_min
     measured_single, measured_bank = single.measure(single_state), bank.measure(bank_state)
     assert measured_single.effort[0] == measured_bank.effort[1]
+
+
+def test_sim_plant_depends_only_on_the_core_the_wire_formats_ros_and_paths():
+    import ast
+    from pathlib import Path
+
+    import sim_plant
+
+    allowed = ("rbf_controller.core", "rbf_controller.wire", "rbf_controller.ros", "rbf_controller.paths")
+    imported = []
+    for path in sorted(Path(sim_plant.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                imported.append((path.name, node.module))
+            elif isinstance(node, ast.Import):
+                imported += [(path.name, alias.name) for alias in node.names]
+    outside = [(name, module) for name, module in imported
+               if module.split(".")[0] == "rbf_controller" and not module.startswith(allowed)]
+    assert not outside, f"sim_plant imports beyond {allowed}: {outside}"
