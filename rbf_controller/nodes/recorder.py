@@ -5,7 +5,7 @@ recorder --ros-args -p topics:=[joint_states,joint_pwm_cmd] -p output:=run1 -p c
 ```
 
 Messages are taken serialized (CDR bytes, no deserialization) and written as they arrive by
-`bag_writer.BagWriter`, so memory stays bounded whatever the length of the run. On SIGINT or
+`bags.writer.BagWriter`, so memory stays bounded whatever the length of the run. On SIGINT or
 SIGTERM the node first takes every message still waiting in its subscriptions, then closes the
 MCAP file and writes metadata.yaml: it loses no message that reached it.
 
@@ -29,7 +29,7 @@ killed outright (SIGKILL, a crash) leaves every message it received more than ab
 When writing fails (a full disk, EIO, ...) the node stops at once with exit code
 `WRITE_FAILED_EXIT_CODE` and one error line (the file, the OS error, how many messages), then
 finishes the bag for what its file holds (summary and metadata.yaml, if the disk lets them; see
-bag_writer) and says in one more line what it could finish.
+bags.writer) and says in one more line what it could finish.
 
 Times: log_time is the node's clock at receipt, so with `use_sim_time:=true` the bag carries sim
 time, as `ros2 bag record --use-sim-time`. publish_time is the middleware's source timestamp
@@ -251,8 +251,8 @@ class Recorder(Node):
         except BagWriterError as error:
             raise StartupError(str(error)) from None
         self._stopped = False
-        self.done = False  # set when writing fails: node_runner then shuts the node down
-        self.exit_code = 0  # what node_runner returns: WRITE_FAILED_EXIT_CODE once writing failed
+        self.done = False  # set when writing fails: ros.runner then shuts the node down
+        self.exit_code = 0  # what ros.runner returns: WRITE_FAILED_EXIT_CODE once writing failed
         self._received = 0  # messages taken from the subscriptions
 
         self.get_logger().info(
