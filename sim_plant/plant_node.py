@@ -168,7 +168,8 @@ class PlantOptions:
 
     def check_against(self, joint: PlantConfig) -> None:
         """ConfigError unless these options fit `joint` (its period, its name among the joints)."""
-        check_real("command_timeout", self.command_timeout, low=joint.sample_period, low_open=True, high=10.0)
+        object.__setattr__(self, "command_timeout", check_real("command_timeout", self.command_timeout,
+                                                               low=joint.sample_period, low_open=True, high=10.0))
         for name in ("published_joints", "command_joints"):
             if joint.joint_name not in getattr(self, name):
                 raise ConfigError(f"joint_name {joint.joint_name!r} is not in {name} {list(getattr(self, name))}")

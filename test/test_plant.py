@@ -157,3 +157,20 @@ def test_sim_plant_depends_only_on_the_core_the_wire_formats_ros_and_paths():
     outside = [(name, module) for name, module in imported
                if module.split(".")[0] == "rbf_controller" and not module.startswith(allowed)]
     assert not outside, f"sim_plant imports beyond {allowed}: {outside}"
+
+
+def test_the_plant_nodes_options_are_checked_against_the_joint(plant_config):
+    from rbf_controller.core.validation import ConfigError
+    from sim_plant.plant_node import OPTION_PARAMETERS, PlantOptions
+
+    defaults = {param.name: param.default for param in OPTION_PARAMETERS}
+    build = PlantOptions.for_joint(plant_config)
+    options = build({**defaults, "command_timeout": 1}, None)
+    assert options.command_timeout == 1.0 and isinstance(options.command_timeout, float)
+    assert all(param.read_only for param in OPTION_PARAMETERS)
+    with pytest.raises(ConfigError, match=r"command_timeout = 0.002 is out of range; allowed: \(0.002, 10\]"):
+        build({**defaults, "command_timeout": plant_config.sample_period}, None)
+    with pytest.raises(ConfigError, match="cannot run lock-step"):
+        build({**defaults, "lockstep": True, "state_reliability": "best_effort"}, None)
+    with pytest.raises(ConfigError, match="joint_name 'shoulder_joint' is not in command_joints"):
+        build({**defaults, "command_joints": ["arm_joint"]}, None)
