@@ -48,12 +48,11 @@ was merely late would advance the plant twice: it is off by default. After
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 import sys
 import time
-import dataclasses
-from dataclasses import fields
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -84,7 +83,7 @@ def joint_parameters(shipped: dict) -> tuple[Param, ...]:
     """The simulated joint's parameters (`PlantConfig`), with the values of `shipped` (the
     package's plant.yaml, the one place they live) as defaults; --params-file / -p override them."""
     rows = []
-    for field in fields(PlantConfig):
+    for field in dataclasses.fields(PlantConfig):
         check, limits = PLANT_LIMITS.get(field.name, (None, {}))
         rows.append(Param(field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
                           check=check, limits=limits, read_only=True))

@@ -40,10 +40,9 @@ from __future__ import annotations
 
 import importlib
 import time
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-
-from dataclasses import dataclass
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
