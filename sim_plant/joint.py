@@ -1,4 +1,4 @@
-"""The simulated QArm joint (spec section 4): the rigid link plus what makes d non-zero.
+"""The simulated QArm joint (see doc/method.md): the rigid link plus what makes d non-zero.
 
 Continuous dynamics, per joint (q from upright [rad], q' [rad/s]):
 
@@ -17,8 +17,9 @@ Gaussian noise; velocity as the true velocity plus optional noise (the vendor dr
 filtered velocity estimate, not a finite difference); effort as the motor torque [N·m] applied
 over the last period.
 
-State is explicit (`JointState` tuples in and out, python-control style); only the measurement
-noise generator lives in the plant, seeded from the configuration so runs repeat exactly.
+State is explicit (`JointState` tuples in and out, python-control style), the torque applied
+over the last period included, since the measurement reports it; only the measurement noise
+generator lives in the plant, seeded from the configuration so runs repeat exactly.
 """
 
 from __future__ import annotations
@@ -32,6 +33,32 @@ import numpy as np
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_int, check_real, refuse_unknown_keys
+
+
+# The range of each number, by field: physical ranges, far beyond any joint yet far inside float64
+# (a 1e308 mass or a subnormal period made the simulation NaN; see core.config for the
+# controller's). home_position is also checked against the joint limits.
+PLANT_LIMITS = {
+    "mass": (check_real, dict(low=0.0, low_open=True, high=1e4)),
+    "com_distance": (check_real, dict(low=0.0, high=100.0)),
+    "link_length": (check_real, dict(low=0.0, low_open=True, high=100.0)),
+    "inertia": (check_real, dict(low=0.0, high=1e4)),
+    "gravity": (check_real, dict(low=0.0, high=100.0)),
+    "payload_mass": (check_real, dict(low=0.0, high=1e4)),
+    "viscous_friction": (check_real, dict(low=0.0, high=1e4)),
+    "coulomb_friction": (check_real, dict(low=0.0, high=1e4)),
+    "friction_smoothing_velocity": (check_real, dict(low=1e-6, high=1e3)),
+    "torque_per_pwm": (check_real, dict(low=1e-6, high=1e6)),
+    "position_min": (check_real, dict(low=-1e3, high=1e3)),
+    "position_max": (check_real, dict(low=-1e3, high=1e3)),
+    "position_noise_std": (check_real, dict(low=0.0, high=1e3)),
+    "velocity_noise_std": (check_real, dict(low=0.0, high=1e3)),
+    "sample_period": (check_real, dict(low=1e-5, high=1.0)),
+    "home_position": (check_real, {}),
+    "encoder_counts_per_rev": (check_int, dict(low=0, high=2**31)),
+    "noise_seed": (check_int, dict(low=0, high=2**63)),
+    "substeps": (check_int, dict(low=1, high=1000)),
+}
 
 
 @dataclass(frozen=True)
@@ -64,22 +91,8 @@ class PlantConfig:
     home_position: float
 
     def __post_init__(self) -> None:
-        # Physical ranges, far beyond any joint yet far inside float64 (a 1e308 mass or a
-        # subnormal period made the simulation NaN; see core.config for the controller's).
-        checks = {
-            "mass": dict(low=0.0, low_open=True, high=1e4), "com_distance": dict(low=0.0, high=100.0),
-            "link_length": dict(low=0.0, low_open=True, high=100.0), "inertia": dict(low=0.0, high=1e4),
-            "gravity": dict(low=0.0, high=100.0), "payload_mass": dict(low=0.0, high=1e4),
-            "viscous_friction": dict(low=0.0, high=1e4), "coulomb_friction": dict(low=0.0, high=1e4),
-            "friction_smoothing_velocity": dict(low=1e-6, high=1e3), "torque_per_pwm": dict(low=1e-6, high=1e6),
-            "position_min": dict(low=-1e3, high=1e3), "position_max": dict(low=-1e3, high=1e3),
-            "position_noise_std": dict(low=0.0, high=1e3), "velocity_noise_std": dict(low=0.0, high=1e3),
-            "sample_period": dict(low=1e-5, high=1.0), "home_position": {},
-        }
-        for name, limits in checks.items():
-            object.__setattr__(self, name, check_real(name, getattr(self, name), **limits))
-        for name, low, high in (("encoder_counts_per_rev", 0, 2**31), ("noise_seed", 0, 2**63), ("substeps", 1, 1000)):
-            object.__setattr__(self, name, check_int(name, getattr(self, name), low=low, high=high))
+        for name, (check, limits) in PLANT_LIMITS.items():
+            object.__setattr__(self, name, check(name, getattr(self, name), **limits))
         inertia = link_inertia(self.mass, self.com_distance, self.inertia, self.payload_mass, self.link_length)
         if not inertia >= MIN_MODEL_INERTIA:
             raise ConfigError(f"mass, com_distance, inertia and payload_mass give a joint inertia m r² + I + m_p l² "
@@ -106,10 +119,13 @@ class PlantConfig:
 
 
 class JointState(NamedTuple):
-    """True state of the joints: position [rad], velocity [rad/s], each shape (lanes,)."""
+    """True state of the joints, each shape (lanes,): position [rad], velocity [rad/s], and the
+    motor torque [N·m] applied over the period that led to it (None: no period yet, as in a state
+    made by hand; measured as zero effort)."""
 
     position: np.ndarray
     velocity: np.ndarray
+    torque: np.ndarray | None = None
 
 
 class Measurement(NamedTuple):
@@ -141,11 +157,10 @@ class SimulatedJoint:
         self._gravity_buffer, self._friction_buffer = np.empty(lanes), np.empty(lanes)
         self._resolution = 2.0 * math.pi / config.encoder_counts_per_rev if config.encoder_counts_per_rev else 0.0
         self._rng = np.random.default_rng(config.noise_seed)
-        self._last_torque = np.zeros(lanes)
 
     def initial_state(self) -> JointState:
         """At rest at the home position: the state every trial starts from."""
-        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes))
+        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes), np.zeros(self.lanes))
 
     def motor_torque(self, pwm: np.ndarray) -> np.ndarray:
         """τ_motor [N·m] for a duty cycle; the amplifier saturates at |PWM| = 1. NaN counts as 0."""
@@ -154,12 +169,12 @@ class SimulatedJoint:
         return self.config.torque_per_pwm * duty
 
     def step(self, state: JointState, pwm: np.ndarray) -> JointState:
-        """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state."""
+        """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state, with
+        the torque that was applied."""
         if self.lanes == 1:
             return self._step_one_lane(state, float(pwm[0]))
         c = self.config
         torque = self.motor_torque(pwm)
-        self._last_torque = torque
         position, velocity = state.position.copy(), state.velocity.copy()
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
         # not per element, and this loop runs four times per control period.
@@ -182,7 +197,7 @@ class SimulatedJoint:
         if below.any() or above.any():
             position = np.clip(position, c.position_min, c.position_max)
             velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
-        return JointState(position, velocity)
+        return JointState(position, velocity, torque)
 
     def _step_one_lane(self, state: JointState, pwm: float) -> JointState:
         """`step` for one lane (the plant node) in Python floats, ten times cheaper: at one lane
@@ -193,7 +208,6 @@ class SimulatedJoint:
         c = self.config
         duty = 0.0 if math.isnan(pwm) else min(max(pwm, -1.0), 1.0)  # as motor_torque
         torque = c.torque_per_pwm * duty
-        self._last_torque = np.array([torque])
         gravity_peak, velocity_gain = float(self._gravity_peak[0]), float(self._velocity_gain[0])
         position, velocity = float(state.position[0]), float(state.velocity[0])
         for _ in range(c.substeps):
@@ -206,10 +220,11 @@ class SimulatedJoint:
             position, velocity = c.position_min, 0.0 if velocity < 0 else velocity
         elif position > c.position_max:
             position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
-        return JointState(np.array([position]), np.array([velocity]))
+        return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
 
     def measure(self, state: JointState) -> Measurement:
-        """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded generator)."""
+        """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
+        generator); the effort is the state's torque."""
         c = self.config
         position = state.position
         if c.position_noise_std:
@@ -219,4 +234,5 @@ class SimulatedJoint:
         velocity = state.velocity
         if c.velocity_noise_std:
             velocity = velocity + c.velocity_noise_std * self._rng.standard_normal()
-        return Measurement(position, velocity, self._last_torque)
+        effort = np.zeros(self.lanes) if state.torque is None else state.torque
+        return Measurement(position, velocity, effort)

@@ -1,4 +1,4 @@
-"""The simulated joint has what makes d non-zero on real hardware (spec section 4)."""
+"""The simulated joint has what makes d non-zero on real hardware (see doc/method.md)."""
 
 import dataclasses
 import math
@@ -54,6 +54,19 @@ def test_the_joint_stops_at_its_limits(plant_config):
     assert state.position[0] == plant_config.position_max and state.velocity[0] == 0.0
     state = _hold(plant, -1.0, 6.0, state)
     assert state.position[0] == plant_config.position_min
+
+
+@pytest.mark.parametrize("lanes", [1, 3])
+def test_the_applied_torque_is_part_of_the_state(plant_config, lanes):
+    plant = SimulatedJoint(plant_config, lanes=lanes)
+    assert plant.measure(plant.initial_state()).effort.tolist() == [0.0] * lanes
+    state = plant.step(plant.initial_state(), np.full(lanes, 0.25))
+    assert state.torque.tolist() == [0.25 * plant_config.torque_per_pwm] * lanes
+    # the effort depends on the state alone: another plant, or an older state, measures its own
+    assert SimulatedJoint(plant_config, lanes=lanes).measure(state).effort.tolist() == state.torque.tolist()
+    plant.step(state, np.full(lanes, -1.0))
+    assert plant.measure(state).effort.tolist() == state.torque.tolist()
+    assert plant.measure(JointState(np.zeros(lanes), np.zeros(lanes))).effort.tolist() == [0.0] * lanes
 
 
 def test_position_is_quantised_to_the_encoder_resolution(plant_config):
@@ -125,3 +138,39 @@ def test_one_lane_is_bit_identical_to_a_lane_of_the_vectorised_joint(plant_confi
     assert max(positions) == plant_config.position_max and min(positions) == plant_config.position_min
     measured_single, measured_bank = single.measure(single_state), bank.measure(bank_state)
     assert measured_single.effort[0] == measured_bank.effort[1]
+
+
+def test_sim_plant_depends_only_on_the_core_the_wire_formats_ros_and_paths():
+    import ast
+    from pathlib import Path
+
+    import sim_plant
+
+    allowed = ("rbf_controller.core", "rbf_controller.wire", "rbf_controller.ros", "rbf_controller.paths")
+    imported = []
+    for path in sorted(Path(sim_plant.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                imported.append((path.name, node.module))
+            elif isinstance(node, ast.Import):
+                imported += [(path.name, alias.name) for alias in node.names]
+    outside = [(name, module) for name, module in imported
+               if module.split(".")[0] == "rbf_controller" and not module.startswith(allowed)]
+    assert not outside, f"sim_plant imports beyond {allowed}: {outside}"
+
+
+def test_the_plant_nodes_options_are_checked_against_the_joint(plant_config):
+    from rbf_controller.core.validation import ConfigError
+    from sim_plant.plant_node import OPTION_PARAMETERS, PlantOptions
+
+    defaults = {param.name: param.default for param in OPTION_PARAMETERS}
+    build = PlantOptions.for_joint(plant_config)
+    options = build({**defaults, "command_timeout": 1}, None)
+    assert options.command_timeout == 1.0 and isinstance(options.command_timeout, float)
+    assert all(param.read_only for param in OPTION_PARAMETERS)
+    with pytest.raises(ConfigError, match=r"command_timeout = 0.002 is out of range; allowed: \(0.002, 10\]"):
+        build({**defaults, "command_timeout": plant_config.sample_period}, None)
+    with pytest.raises(ConfigError, match="cannot run lock-step"):
+        build({**defaults, "lockstep": True, "state_reliability": "best_effort"}, None)
+    with pytest.raises(ConfigError, match="joint_name 'shoulder_joint' is not in command_joints"):
+        build({**defaults, "command_joints": ["arm_joint"]}, None)
