@@ -39,8 +39,9 @@ from rbf_controller.bags.reader import (
 from rbf_controller.bags.rosbag2_format import TopicRecord, bag_metadata, message_definition, metadata_yaml
 from rbf_controller.core import metrics
 from rbf_controller.core.trajectories import sample
-from rbf_controller.study.metrics_cli import bag_metrics
+from rbf_controller.report.tables import STEP_COLUMNS
 from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.metrics_cli import bag_metrics
 from sim_plant.joint import SimulatedJoint
 
 MULTIARRAY_TYPE = "std_msgs/msg/Float64MultiArray"
@@ -85,7 +86,7 @@ class Trial:
     reference: np.ndarray
     reference_velocity: np.ndarray
     reference_points: tuple
-    record: object = None  # the study's TrialRecord, for ours
+    record: object = None  # the study's Trace, for ours
 
     def shifted(self, offset_ns: int) -> "Trial":
         return dataclasses.replace(self, stamps_ns=self.stamps_ns + offset_ns)
@@ -718,7 +719,7 @@ def test_steps_writes_the_per_step_table(tmp_path, capsys, square_trial):
     assert code == 0, stderr
     assert "per-step response of square-reference trials" in stdout
     rows = _read_csv(out / "steps.csv")
-    assert [column.key for column in metrics.STEP_COLUMNS] == list(rows[0])
+    assert [column.key for column in STEP_COLUMNS] == list(rows[0])
     assert [(row["trial"], row["step"]) for row in rows] == [("ours", "1"), ("ours", "2"), ("ours", "3"),
                                                              ("vendor", "1"), ("vendor", "2"), ("vendor", "3")]
     expected = bag_metrics(ours, with_steps=True).steps
