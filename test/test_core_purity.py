@@ -6,21 +6,15 @@ import sys
 
 from conftest import REPO
 
-PURE_MODULES = [
-    "rbf_controller.core.kernels", "rbf_controller.core.estimator", "rbf_controller.core.control_law",
-    "rbf_controller.core.model", "rbf_controller.core.trajectories", "rbf_controller.core.metrics",
-    "rbf_controller.core.config", "rbf_controller.core.validation", "rbf_controller.core.params_file",
-    "rbf_controller.core.trace",
-    "sim_plant.joint", "rbf_controller.study.config", "rbf_controller.study.experiment",
-    "rbf_controller.study.naming", "rbf_controller.study.results",
-    # the offline bag tools and the report: they run where no ROS is installed
-    "rbf_controller.bags.writer", "rbf_controller.bags.reader", "rbf_controller.study.metrics_cli",
-    "rbf_controller.report.figures", "rbf_controller.report.document", "rbf_controller.report.tables",
-    # the message formats and the decoders the nodes use, testable without ROS
-    "rbf_controller.core.state_layout", "rbf_controller.wire.multiarray_cdr", "rbf_controller.wire.joint_state_cdr",
-    "rbf_controller.core.inputs", "rbf_controller.core.velocity", "rbf_controller.wire.trajectory_cdr",
-    "rbf_controller.nodes.reference_loader",
-]
+# The subpackages that never import ROS: the math, the wire formats, the bag tools, the study and
+# the report (they run where no ROS is installed), and the nodes' plain parts.
+PURE_PACKAGES = ("core", "wire", "bags", "study", "report")
+PURE_MODULES = sorted(
+    f"rbf_controller.{path.parent.name}.{path.stem}"
+    for package in PURE_PACKAGES for path in (REPO / "rbf_controller" / package).glob("*.py")
+    if path.stem != "__init__"
+) + ["sim_plant.joint", "rbf_controller.nodes.reference_loader", "rbf_controller.nodes.state_batch",
+     "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
 

@@ -313,6 +313,13 @@ def test_offered_qos_profiles_text_is_rosbag2_version_9():
         QosOffer(reliability="sometimes", durability="volatile")
 
 
+def test_the_loss_bound_record_keeps_the_name_older_bags_carry():
+    # Part of the bag format: bags recorded by earlier versions name the record so, and a reader
+    # looking for another name would no longer find their flush interval (a module move once
+    # renamed it by accident, and every round-trip test still passed).
+    assert LOSS_BOUND_METADATA == "rbf_controller.recorder"
+
+
 def test_bag_writer_writes_a_rosbag2_mcap_bag(tmp_path):
     """Every part of the file that rosbag2 and MCAP tools rely on, and every value back."""
     topic_types = {

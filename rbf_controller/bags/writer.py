@@ -65,18 +65,15 @@ from mcap.writer import LIBRARY_IDENTIFIER as MCAP_LIBRARY, MCAP0_MAGIC, Compres
 
 from rbf_controller.bags import rosbag2_format
 from rbf_controller.bags.errors import BagWriteFailed, BagWriterError
-from rbf_controller.bags.rosbag2_format import (  # QosOffer, default_bag_name, ...: for nodes/recorder.py
+from rbf_controller.bags.rosbag2_format import (
     NO_MESSAGE_START_NS,
     SERIALIZATION_FORMAT,
     MessageDefinition,
-    QosOffer,
     TopicRecord,
     bag_metadata,
-    default_bag_name,
     interface_share_dirs,
     message_definition,
     metadata_yaml,
-    serialize_offered_qos_profiles,
     split_type_name,
 )
 
@@ -626,9 +623,4 @@ __all__ = [
     "LOSS_BOUND_METADATA",
     "check_compression",
     "check_flush_interval",
-    # from rosbag2_format, for nodes/recorder.py
-    "QosOffer",
-    "default_bag_name",
-    "serialize_offered_qos_profiles",
-    "split_type_name",
 ]

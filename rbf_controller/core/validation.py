@@ -15,7 +15,7 @@ class ConfigError(ValueError):
     """A configuration value was refused. The message says which, what it was and what is allowed."""
 
 
-def _describe_range(low: float | None, high: float | None, low_open: bool, high_open: bool) -> str:
+def describe_range(low: float | None, high: float | None, low_open: bool, high_open: bool) -> str:
     if low is not None and high is not None:
         return f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
     if low is not None:
@@ -39,7 +39,7 @@ def check_real(
     Raises ConfigError naming `name`, the value and the allowed range otherwise. Booleans are
     refused: `True` silently becoming 1.0 gain is how typos in YAML files go unnoticed.
     """
-    allowed = _describe_range(low, high, low_open, high_open)
+    allowed = describe_range(low, high, low_open, high_open)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{name} = {value!r} is not a number; allowed: {allowed}")
     number = float(value)
@@ -54,7 +54,7 @@ def check_real(
 
 def check_int(name: str, value: Any, *, low: int | None = None, high: int | None = None) -> int:
     """Return `value` as an int if it is an integer inside [low, high]; ConfigError otherwise."""
-    allowed = _describe_range(low, high, False, False)
+    allowed = describe_range(low, high, False, False)
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer():
             value = int(value)

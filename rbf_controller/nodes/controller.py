@@ -635,7 +635,7 @@ def main(argv: list[str] | None = None) -> int:
     # The reference loader's thread decodes while this one controls: hand the GIL over within
     # 0.5 ms instead of 5 (see reference_loader).
     sys.setswitchinterval(RECOMMENDED_SWITCH_INTERVAL)
-    return run("controller", ControllerNode, argv)
+    return run("controller", ControllerNode, argv, hot_loop_gc=True)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ What a crash can lose: a chunk of the MCAP file is written when it holds 1 MiB o
 message is `flush_interval` seconds old (steady clock), whichever comes first, so a recorder
 killed outright (SIGKILL, a crash) leaves every message it received more than about
 `flush_interval` before, in complete chunks. The file says so: its Metadata record
-`rbf_controller.nodes.recorder` holds `flush_interval` and `chunk_size`.
+`rbf_controller.recorder` holds `flush_interval` and `chunk_size`.
 
 When writing fails (a full disk, EIO, ...) the node stops at once with exit code
 `WRITE_FAILED_EXIT_CODE` and one error line (the file, the OS error, how many messages), then
@@ -55,13 +55,10 @@ from rbf_controller.bags.writer import (
     BagWriteFailed,
     BagWriter,
     BagWriterError,
-    QosOffer,
     check_compression,
     check_flush_interval,
-    default_bag_name,
-    serialize_offered_qos_profiles,
-    split_type_name,
 )
+from rbf_controller.bags.rosbag2_format import QosOffer, default_bag_name, serialize_offered_qos_profiles, split_type_name
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.ros.parameters import Param, declare_parameters
 from rbf_controller.ros.rclpy_internals import take

@@ -1,12 +1,13 @@
-"""Small helpers shared by the nodes: parameter declaration and reading, times, QoS profiles."""
+"""Small helpers shared by the nodes: QoS profiles, QoS-mismatch reports, times, payload templates.
+
+Parameters are declared by `ros.parameters`.
+"""
 
 from __future__ import annotations
 
-import array
 import struct
 from collections.abc import Callable, Sequence
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.serialization import serialize_message
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
@@ -75,33 +76,6 @@ class IncompatibleQosReport:
     def publisher(self, topic: str, advice: dict[str, str]) -> PublisherEventCallbacks:
         return PublisherEventCallbacks(incompatible_qos=self._callback(topic, "a subscriber requests data", advice),
                                        use_default_callbacks=False)
-
-
-def declare(node, name: str, default, description: str, *, read_only: bool = False, dynamic: bool = False,
-            constraints: str = "") -> None:
-    """Declare a parameter with a descriptor (description, constraints, read-only, dynamic typing).
-
-    Per-joint parameters use dynamic typing so that both `-p lambda:=30.0` and
-    `-p lambda:=[30.0, 20.0]` are accepted; their range is checked by the config object. Real
-    parameters are dynamically typed too, so `-p duration:=10` (an integer to ROS) is not refused
-    for being written without a decimal point; the config objects check they are numbers.
-    """
-    node.declare_parameter(name, default, ParameterDescriptor(
-        name=name, description=description, read_only=read_only,
-        dynamic_typing=dynamic or isinstance(default, float),
-        additional_constraints=constraints,
-    ))
-
-
-def plain(value):
-    """A parameter value as plain Python: arrays become lists."""
-    if isinstance(value, (array.array, tuple)):
-        return list(value)
-    return value
-
-
-def parameter_values(node, names) -> dict:
-    return {name: plain(node.get_parameter(name).value) for name in names}
 
 
 def time_ns(stamp) -> int:

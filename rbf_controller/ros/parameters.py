@@ -62,7 +62,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
     ParameterUninitializedException
 from rclpy.parameter import Parameter
 
-from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, _describe_range
+from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, describe_range
 
 C = TypeVar("C")
 INT64_MIN, INT64_MAX = -2**63, 2**63 - 1
@@ -105,7 +105,7 @@ class Param:
         if self.check is check_choice:
             return "one of: " + ", ".join(self.limits["choices"])
         if self.check in (check_real, check_int):
-            text = _describe_range(self.limits.get("low"), self.limits.get("high"),
+            text = describe_range(self.limits.get("low"), self.limits.get("high"),
                                    self.limits.get("low_open", False), self.limits.get("high_open", False))
             return ("integers " if self.check is check_int else "") + text
         return ""

@@ -136,13 +136,12 @@ def collect_for_hot_loop() -> None:
 
 
 def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str] | None = None, *,
-        hot_loop_gc: bool = True) -> int:
+        hot_loop_gc: bool = False) -> int:
     """Run the node built by `node_factory` until a signal or `node.done` becomes true.
 
     `hot_loop_gc`: set the garbage collector for a millisecond loop (`collect_for_hot_loop`) once
     the node is built; a node without such a loop (the reference, the recorder, whose keep-all
-    queues absorb a pause) leaves Python's default. (The default stays True until the
-    controller's main asks for it by name, as the plant's does.)
+    queues absorb a pause) leaves Python's default.
     """
     stop_requested = []
 

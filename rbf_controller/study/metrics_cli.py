@@ -38,7 +38,7 @@ status 3. A bag whose recorder was killed (a file not closed) is read up to its 
 record, with a warning per such file: the messages read and the log time of the last, the bytes
 of a partial record dropped after it, and that what the recorder had not yet written is lost
 and cannot be counted, at most its flush_interval of messages when the bag says so (our
-recorder's `rbf_controller.nodes.recorder` metadata), an unknown amount (up to one chunk) otherwise.
+recorder's `rbf_controller.recorder` metadata), an unknown amount (up to one chunk) otherwise.
 No ROS needed.
 """
 
