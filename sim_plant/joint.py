@@ -5,7 +5,7 @@ Continuous dynamics, per joint (q from upright [rad], q' [rad/s]):
     M q'' = τ_motor + G sin(q) - b q' - F_c tanh(q' / v_s)
     τ_motor = k_pwm · clip(PWM, -1, 1)
 
-with M = m r² + I + m_p l², G = (m r + m_p l) g: the spec's h = m r g sin(q), gravity pulling the
+with M = m r² + I + m_p l², G = (m r + m_p l) g: the model's h = m r g sin(q), gravity pulling the
 link away from upright (q = 0). Coulomb friction is smoothed by tanh so that
 it is a continuous function of speed (v_s sets how sharp). The PWM is held over one control
 period (sample-and-hold) and the dynamics are integrated with `substeps` semi-implicit Euler
