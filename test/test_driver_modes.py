@@ -34,7 +34,11 @@ from sim_plant.joint import PlantConfig
 from conftest import CONFIG, REPO
 
 BIN = Path(sys.executable).parent
-RUN_SECONDS = 8  # in place of the README's `sleep`: long enough for discovery plus 5 s of tracking
+# In place of the README's `sleep`: process start-up, discovery and at least 2.5 s of tracking.
+# Discovery is usually done in a second, but a participant whose initial announcements were
+# missed is found at the next periodic one, up to 3 s later (seen in CI: the recorder and the
+# reference met the controller 3 s after it started, leaving 2.2 s of tracking out of 8).
+RUN_SECONDS = 11
 
 
 def readme_block(marker: str) -> str:
