@@ -25,6 +25,8 @@
   <exec_depend>python3-markdown</exec_depend>
   <!-- bag writing and reading: the `mcap` library from PyPI (requirements.txt installs it) -->
   <exec_depend>python3-mcap</exec_depend>
+  <exec_depend>pinocchio</exec_depend>
+  <exec_depend>mujoco</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -33,3 +33,9 @@ def config_dir() -> Path:
 
 def config_file(name: str) -> Path:
     return config_dir() / name
+
+
+def urdf_file(name: str) -> Path:
+    """A robot description shipped with the package (urdf/ beside config/, installed to
+    share/rbf_controller/urdf)."""
+    return config_dir().parent / "urdf" / name

@@ -1,7 +1,7 @@
 """The package as a ROS 2 user gets it: `colcon build`, then the installed executables.
 
 One colcon build of a copy of the package (package.xml, setup.py, setup.cfg, resource/, config/,
-rbf_controller/, sim_plant/) in a temporary workspace, shared by every test of this file. The
+urdf/, rbf_controller/, sim_plant/) in a temporary workspace, shared by every test of this file. The
 build uses the colcon of the Python environment running the tests (the venv's, so the installed
 scripts run that Python 3.12 with its rclpy wheels). The tests then check the install layout that
 `ros2 run rbf_controller <exe>` and `ros2 pkg` rely on, that the installed code is the code that
@@ -27,7 +27,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = "rbf_controller"
-PACKAGE_SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "config", "rbf_controller", "sim_plant"]
+PACKAGE_SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "config", "urdf", "rbf_controller", "sim_plant"]
 EXECUTABLES = ["controller", "plant", "reference", "recorder", "metrics", "experiment"]
 VENV_BIN = Path(sys.executable).parent
 COLCON = VENV_BIN / "colcon"
@@ -106,6 +106,8 @@ def test_share_files_and_resource_index_installed(prefix):
     for name in shipped:
         assert (share / "config" / name).read_bytes() == (REPO / "config" / name).read_bytes()
     assert (share / "package.xml").read_bytes() == (REPO / "package.xml").read_bytes()
+    for urdf in (REPO / "urdf").glob("*.urdf"):
+        assert (share / "urdf" / urdf.name).read_bytes() == urdf.read_bytes(), f"urdf/{urdf.name} not installed"
     assert (prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
 
 
@@ -120,9 +122,10 @@ def test_sourced_workspace_imports_the_installed_copy(workspace, prefix):
     probe = (
         "import json, sys, importlib.metadata as md\n"
         "import rbf_controller, rbf_controller.nodes.controller as c, sim_plant.plant_node as p\n"
-        "from rbf_controller.paths import config_dir\n"
+        "from rbf_controller.paths import config_dir, urdf_file\n"
         "print(json.dumps({'package': rbf_controller.__file__, 'controller': c.__file__, 'plant': p.__file__,\n"
-        "    'config': str(config_dir()), 'dist': str(md.distribution('rbf-controller')._path),\n"
+        "    'config': str(config_dir()), 'urdf': str(urdf_file('qarm.urdf')),\n"
+        "    'dist': str(md.distribution('rbf-controller')._path),\n"
         "    'version': list(sys.version_info[:2])}))\n"
     )
     result = subprocess.run(_sourced(workspace, f"exec {shlex.quote(interpreter)} -c {shlex.quote(probe)}"),
@@ -134,6 +137,7 @@ def test_sourced_workspace_imports_the_installed_copy(workspace, prefix):
     for key in ("package", "controller", "plant", "dist"):
         assert Path(found[key]).resolve().is_relative_to(site_packages.resolve()), (key, found[key])
     assert Path(found["config"]).resolve() == (prefix / "share" / PACKAGE / "config").resolve()
+    assert Path(found["urdf"]).resolve() == (prefix / "share" / PACKAGE / "urdf" / "qarm.urdf").resolve()
 
 
 def test_installed_controller_runs_publishes_diagnostics_and_stops_on_sigint(workspace, prefix, tmp_path):
