@@ -9,6 +9,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from rbf_controller.core.control_law import ControllerCore
+from rbf_controller.core.estimator import RBFEstimator
 from rbf_controller.core.model import GravityLinks, LinkParameters
 from rbf_controller.core.rigid_body import RigidBodyArm
 from rbf_controller.core.validation import ConfigError
@@ -210,6 +212,19 @@ def test_the_analytic_decay_check_sees_a_missing_coriolis_term(arm):
     # the deviation is orders of magnitude above the integrator's.
     _, deviation = closed_loop_error(arm, 1e-3, 1.5, lambda q, q_dot: arm.gravity(q))
     assert np.abs(deviation).max() > 1e-5
+
+
+def test_the_controller_core_takes_it_as_its_nominal_model(arm):
+    # u = M^ (-f^ - d^ + q_d'' - Λ e' - Λ s) with f^ = -M^-1 bias^ and no estimator is the
+    # computed-torque law u = M^ (q_d'' - Λ e' - Λ s) + bias^.
+    estimator = RBFEstimator(["none"] * 4, [5] * 4, [1.0] * 4, [1.0] * 4, [1.0] * 4, [1.0] * 4)
+    core = ControllerCore(arm, LAM, np.full(4, 40.0), 1.0, estimator, 0.002)
+    for t, (q, q_dot, _) in zip(np.linspace(0.0, 2.0, 50), random_states(arm, 50)):
+        q_ref, qd_ref, qdd_ref = reference(t)
+        _, step = core.step(estimator.initial_weights(), q, q_dot, q_ref, qd_ref, qdd_ref)
+        error, error_rate = q - q_ref, q_dot - qd_ref
+        computed_torque = arm.inertia(q) @ (qdd_ref - LAM * error_rate - LAM * (error_rate + LAM * error)) + arm.bias(q, q_dot)
+        np.testing.assert_allclose(step.torque, computed_torque, rtol=0, atol=1e-12)
 
 
 def test_the_model_is_frozen(arm):

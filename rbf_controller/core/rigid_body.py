@@ -6,14 +6,15 @@ an arm's revolute joints, in the controller's joint order, the other joints lock
 positions (their links then move with their parents, `pin.buildReducedModel`). Arrays are per
 controlled joint, shape (n,) or (n, n), angles [rad], rates [rad/s], torques [N·m].
 
-    inertia(q)                M(q) [kg·m²]            CRBA, symmetrised
-    bias(q, q')               k - h = C(q, q') q' + g(q) [N·m]   RNEA at q'' = 0
-    gravity(q)                g(q) = bias(q, 0) [N·m]  the torque that holds the arm at rest
-    forward_dynamics(q, q', u)  q'' = M^-1 (u - bias) [rad/s²]   ABA
-    drift_acceleration(q, q')   f = M^-1 (h - k) = forward_dynamics(q, q', 0), what
-                              `core.control_law.control_torque` reads besides inertia(q)
+    inertia(q)                  M(q) [kg·m²], by CRBA, symmetrised
+    bias(q, q')                 k - h = C(q, q') q' + g(q) [N·m], by RNEA at q'' = 0
+    gravity(q)                  g(q) = bias(q, 0) [N·m], the torque that holds the arm at rest
+    forward_dynamics(q, q', u)  q'' = M^-1 (u - bias) [rad/s²], by ABA
+    drift_acceleration(q, q')   f = M^-1 (h - k) = forward_dynamics(q, q', 0) [rad/s²]
 
-so the torque that produces q'' is u = M(q) q'' + bias(q, q'). Sign convention: bias is the
+so the torque that produces q'' is u = M(q) q'' + bias(q, q'); inertia and drift_acceleration
+are what `core.control_law.ControllerCore` reads, so the object is a nominal model for it as it
+is (u = M^ (-f^ + ...) = M^ (...) + bias^). Sign convention: bias is the
 torque the joints must supply, the opposite of the project's h - k. For one link rotating about
 +y with its centre of mass at distance r on the link's +z axis (upright at q = 0, as the
 project's q is measured), gravity(q) = -m r g sin(q) = -GravityLinks.external_torque(q): the
@@ -23,10 +24,11 @@ Bad input is refused at construction with one line naming the file, the element 
 (ConfigError): the XML is checked first (xml.etree), because Pinocchio's parser reports only
 "does not contain a valid URDF model".
 
-Cost: inertia(q) + bias(q, q') for the QArm's 4 joints take 3.8 µs per pair of calls (median of
-a timeit, 20 000 pairs; p99 of single pairs 5.4 µs) on the development machine, loaded by other
-jobs; `python -m rbf_controller.core.rigid_body` prints the figure. Each call allocates only the
-array it returns; one object keeps one Pinocchio workspace, so it is not for concurrent threads.
+Cost: inertia(q) + bias(q, q') for the QArm's 4 joints take 3.8 µs per pair of calls (median
+of 5 timeit runs of 20 000 pairs; p99 of single pairs 4-8 µs), up to twice that while other jobs
+load the 2-core development machine; `python -m rbf_controller.core.rigid_body` prints the
+figures. Each call allocates only the array it returns (plus one gather when the controller's
+joint order is not the URDF's). One object holds one Pinocchio workspace: one object per thread.
 """
 
 from __future__ import annotations
@@ -61,8 +63,9 @@ def _numbers(source: Path, where: str, element, attribute: str, count: int, defa
     except ValueError:
         values = []
     if len(values) != count or not all(math.isfinite(v) for v in values):
+        wanted = f"{count} finite numbers" if count > 1 else "a finite number"
         raise ConfigError(f"{source}: {where} {_element(element.tag, element.attrib)}: {attribute} = "
-                          f"{text!r} is not {count} finite number{'s' if count > 1 else ''}")
+                          f"{text!r} is not {wanted}")
     return values
 
 
