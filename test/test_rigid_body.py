@@ -2,7 +2,6 @@
 directly, joint subsets and their order, the single link of core.model, the computed-torque law's
 analytic error decay on the exact model, and every refusal of a bad file."""
 
-import math
 import timeit
 
 import numpy as np
@@ -264,6 +263,7 @@ BROKEN_FILES = {
     "no limit": ('<limit lower="-2.792526803190927" upper="2.792526803190927" effort="5" velocity="6.0"/>', "",
                  ['name="wrist_joint"', "no <limit>"]),
     "negative velocity limit": ('effort="5" velocity="6.0"', 'effort="5" velocity="-6.0"', ['joint "wrist_joint"', "velocity = -6"]),
+    "no velocity limit": ('effort="5" velocity="6.0"', 'effort="5"', ['joint "wrist_joint"', 'effort="5">', "has no velocity"]),
     "zero mass": ('<mass value="0.6"/>', '<mass value="0"/>', ['link "upper_arm_link"', "mass = 0 kg", "> 0"]),
     "negative mass": ('<mass value="0.6"/>', '<mass value="-0.6"/>', ['link "upper_arm_link"', "mass = -0.6 kg"]),
     "mass not finite": ('<mass value="0.6"/>', '<mass value="inf"/>', ['link "upper_arm_link"', "value = 'inf'"]),
