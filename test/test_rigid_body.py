@@ -231,6 +231,8 @@ def test_the_model_is_frozen(arm):
         arm.joints = ("base_joint",)
     with pytest.raises(ValueError):
         arm.position_upper[0] = 10.0
+    with pytest.raises(TypeError):
+        arm.locked_positions["base_joint"] = 1.0
     assert "qarm.urdf" in repr(arm)
 
 
@@ -271,6 +273,11 @@ BROKEN_FILES = {
     "inertia not positive definite": ('ixx="0.00625" ixy="0" ixz="0" iyy="0.00625"', 'ixx="0.00625" ixy="0.01" ixz="0" iyy="0.00625"',
                                       ['link "upper_arm_link"', 'ixy="0.01"', "not positive definite"]),
     "inertia zero": ('iyy="0.00087" iyz="0" izz="0.00087"', 'iyy="0" iyz="0" izz="0.00087"', ['link "wrist_link"', 'iyy="0"']),
+    "inertia no rigid body has": ('ixx="0.00024" ixy="0" ixz="0" iyy="0.00087" iyz="0" izz="0.00087"',
+                                  'ixx="0.002" ixy="0" ixz="0" iyy="0.00087" iyz="0" izz="0.00087"',
+                                  ['link "wrist_link"', 'ixx="0.002"', "violate I1 + I2 >= I3"]),
+    "two joints of one name": ('<joint name="arm_joint" type="revolute">', '<joint name="shoulder_joint" type="revolute">',
+                               ["two joints named 'shoulder_joint'"]),
     "inertia not finite": ('izz="0.0012"', 'izz="nan"', ['link "yaw_link"', "izz", "nan"]),
     "no such parent link": ('<parent link="forearm_link"/>', '<parent link="fore_arm"/>', ['joint "wrist_joint"', "fore_arm", "forearm_link"]),
     "origin not finite": ('<origin xyz="0.05 0 0.35" rpy="0 0 0"/>', '<origin xyz="0.05 0 inf" rpy="0 0 0"/>',

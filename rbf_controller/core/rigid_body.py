@@ -37,6 +37,7 @@ import math
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 import pinocchio as pin
@@ -99,6 +100,10 @@ def _check_inertial(source: Path, link) -> None:
     if not principal[0] > 0.0:
         raise ConfigError(f"{source}: {where} {_element('inertia', inertia_element.attrib)}: not positive definite "
                           f"(principal moments {', '.join(f'{p:.3g}' for p in principal)} kg·m²); allowed: all > 0")
+    # A rigid body's principal moments obey I1 + I2 >= I3; MuJoCo refuses a body that does not.
+    if principal[0] + principal[1] < principal[2] * (1.0 - 1e-12):
+        raise ConfigError(f"{source}: {where} {_element('inertia', inertia_element.attrib)}: principal moments "
+                          f"{', '.join(f'{p:.3g}' for p in principal)} kg·m² violate I1 + I2 >= I3, no rigid body has them")
 
 
 def _check_joint(source: Path, joint, links: set[str]) -> None:
@@ -146,11 +151,16 @@ def _read_urdf(source: Path) -> dict[str, ElementTree.Element]:
         raise ConfigError(f"{source}: not XML ({error})") from None
     if robot.tag != "robot":
         raise ConfigError(f"{source}: the root element is <{robot.tag}>, not <robot>")
-    links = {link.get("name") for link in robot.findall("link")}
+    links = set()
     for link in robot.findall("link"):
+        if link.get("name") in links:
+            raise ConfigError(f"{source}: two links named {link.get('name')!r}")
+        links.add(link.get("name"))
         _check_inertial(source, link)
     joints = {}
     for joint in robot.findall("joint"):  # direct children: <transmission> has <joint> elements too
+        if joint.get("name") in joints:
+            raise ConfigError(f"{source}: two joints named {joint.get('name')!r}")
         _check_joint(source, joint, links)
         joints[joint.get("name")] = joint
     return joints
@@ -219,7 +229,7 @@ class RigidBodyArm:
         set_ = object.__setattr__
         set_(self, "urdf", source)
         set_(self, "joints", joints)
-        set_(self, "locked_positions", dict(locked))
+        set_(self, "locked_positions", MappingProxyType(locked))
         set_(self, "gravity_acceleration", gravity)
         set_(self, "position_lower", read_only([float(limit.get("lower", "0")) for limit in limits]))
         set_(self, "position_upper", read_only([float(limit.get("upper", "0")) for limit in limits]))
@@ -265,7 +275,7 @@ class RigidBodyArm:
 
     def __repr__(self) -> str:
         return (f"RigidBodyArm({str(self.urdf)!r}, joints={list(self.joints)}, "
-                f"locked_positions={self.locked_positions}, gravity={self.gravity_acceleration:g})")
+                f"locked_positions={dict(self.locked_positions)}, gravity={self.gravity_acceleration:g})")
 
     @property
     def n_joints(self) -> int:
