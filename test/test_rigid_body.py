@@ -340,6 +340,7 @@ def test_a_continuous_joint_is_refused_as_controlled_and_locked_at_an_angle(tmp_
 
 @pytest.mark.parametrize("joints, locked, gravity, named", [
     ([], None, 9.81, "joints = [] is empty"),
+    ("shoulder_joint", None, 9.81, "joints = 'shoulder_joint' is a string"),
     (["base_joint", "base_joint"], None, 9.81, "names a joint twice"),
     (["shoulder_joint"], {"arm_joint": 2.0}, 9.81, "locked joint 'arm_joint' at 2 is outside its limits [-1.65806, 1.309]"),
     (["shoulder_joint"], {"arm_joint": float("nan")}, 9.81, "locked_positions['arm_joint'] = nan is not finite"),

@@ -187,6 +187,8 @@ class RigidBodyArm:
                  gravity: float = 9.81) -> None:
         source = Path(urdf)
         elements = _read_urdf(source)
+        if isinstance(joints, str):  # tuple("base_joint") would be its letters
+            raise ConfigError(f"{source}: joints = {joints!r} is a string; give a list of joint names")
         joints = tuple(joints)
         if not joints:
             raise ConfigError(f"{source}: joints = [] is empty; give at least one of its revolute joints")
