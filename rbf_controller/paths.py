@@ -39,3 +39,9 @@ def urdf_file(name: str) -> Path:
     """A robot description shipped with the package (urdf/ beside config/, installed to
     share/rbf_controller/urdf)."""
     return config_dir().parent / "urdf" / name
+
+
+def resolve_urdf(name_or_path: str) -> Path:
+    """`name_or_path` as given when it is a path (it holds a "/"), else the package's URDF of that
+    name (e.g. "qarm.urdf")."""
+    return Path(name_or_path) if "/" in name_or_path else urdf_file(name_or_path)

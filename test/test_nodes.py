@@ -75,6 +75,9 @@ def _start_refusal(executable, *arguments, domain_id=33):
     (["-p", "neurons:=1"], "neurons = 1 is out of range; allowed: integers [2, 1000]"),
     (["-p", "trigger:=sometimes"], "trigger = 'sometimes' is not valid"),
     (["-p", "kernel:=3"], "kernel"),
+    (["-p", "model:=urdf", "-p", "joints:=[elbow_joint]"],
+     "qarm.urdf: no joint 'elbow_joint'; its joints: base_joint (revolute), shoulder_joint (revolute)"),
+    (["-p", "model:=urdf", "-p", "urdf:=/nonexistent/arm.urdf"], "/nonexistent/arm.urdf: no such file"),
 ])
 def test_the_controller_refuses_to_start_with_a_bad_parameter(arguments, message):
     result = _start_refusal("controller", *arguments)

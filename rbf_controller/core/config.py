@@ -20,6 +20,7 @@ from rbf_controller.core.estimator import RBFEstimator
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
+from rbf_controller.core.rigid_body import RigidBodyArm
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
 
 def _range(low, high, low_open=False):
@@ -60,6 +61,9 @@ PER_JOINT_PARAMETERS = {
 # so the limits set at start-up hold whatever is changed later (the node declares them lower-only).
 SAFETY_LIMITS = ("pwm_limit", "max_position", "max_velocity", "max_acceleration")
 RATE_LIMITS = dict(low=1.0, high=10000.0)  # rate_hz [Hz]
+# The nominal model M^, f^: independent gravity-loaded links from the nominal.* parameters (the
+# study's single link), or the coupled rigid-body model of a URDF (the whole arm, by Pinocchio).
+MODELS = ("single_link", "urdf")
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,8 @@ class ControllerConfig:
     joints: tuple = ("shoulder_joint",)
     kernel: str = "gaussian"
     rate_hz: float = 500.0
+    model: str = "single_link"
+    urdf: str = "qarm.urdf"  # with model "urdf": a file of the package's urdf/ folder, or a path
     lam: tuple | float = 30.0
     eta: tuple | float = 10.0
     mu: tuple | float = 100.0
@@ -97,6 +103,11 @@ class ControllerConfig:
             raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
         object.__setattr__(self, "joints", tuple(joints))
         check_choice("kernel", self.kernel, KERNEL_NAMES)
+        check_choice("model", self.model, MODELS)
+        if not isinstance(self.urdf, str) or not self.urdf:
+            raise ConfigError(f"urdf = {self.urdf!r} must be a file name or path")
+        if self.model == "urdf":
+            self.rigid_body_model()  # refuses a file that does not load or lacks a joint, naming it
         object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, **RATE_LIMITS))
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
@@ -120,7 +131,7 @@ class ControllerConfig:
     @classmethod
     def from_parameters(cls, parameters: dict, base: "ControllerConfig | None" = None) -> "ControllerConfig":
         """A config from ROS-named parameters, each overriding `base` (the defaults if None)."""
-        by_ros_name = {"joints": "joints", "kernel": "kernel", "rate_hz": "rate_hz"}
+        by_ros_name = {name: name for name in ("joints", "kernel", "rate_hz", "model", "urdf")}
         by_ros_name.update({ros: field for field, (ros, *_) in PER_JOINT_PARAMETERS.items()})
         refuse_unknown_keys("controller", parameters, by_ros_name)
         changes = {by_ros_name[name]: value for name, value in parameters.items()}
@@ -138,7 +149,8 @@ class ControllerConfig:
 
     def as_parameters(self) -> dict:
         """The config as ROS-named parameters (scalars where every joint has the same value)."""
-        values = {"joints": list(self.joints), "kernel": self.kernel, "rate_hz": self.rate_hz}
+        values = {"joints": list(self.joints), "kernel": self.kernel, "rate_hz": self.rate_hz,
+                  "model": self.model, "urdf": self.urdf}
         for field, (name, *_) in PER_JOINT_PARAMETERS.items():
             per = getattr(self, field)
             values[name] = per[0] if len(set(per)) == 1 else list(per)
@@ -148,6 +160,11 @@ class ControllerConfig:
         per_joint = zip(self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
                         self.nominal_inertia, self.nominal_payload_mass, self.gravity, strict=True)
         return [LinkParameters(*values) for values in per_joint]
+
+    def rigid_body_model(self) -> RigidBodyArm:
+        """The URDF's coupled model of `joints` (the file's other joints locked at 0)."""
+        from rbf_controller.paths import resolve_urdf  # where the package's files are: not a core concern
+        return RigidBodyArm(resolve_urdf(self.urdf), self.joints)
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
@@ -168,7 +185,12 @@ def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
         neurons=stacked("neurons"), gamma=stacked("gamma"), eta=stacked("eta"),
         mu=stacked("mu"), s_scale=stacked("s_scale"),
     )
-    model = GravityLinks([link for c in configs for link in c.nominal_links()])
+    if any(c.model == "urdf" for c in configs):
+        if len(configs) != 1:
+            raise ConfigError("a controller with model urdf cannot be stacked with others: its joints are coupled")
+        model = configs[0].rigid_body_model()
+    else:
+        model = GravityLinks([link for c in configs for link in c.nominal_links()])
     return ControllerCore(
         model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt,
         max_position=stacked("max_position"), max_velocity=stacked("max_velocity"),

@@ -71,7 +71,8 @@ def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
 class ControllerCore:
     """Estimator + control law for n joints at a fixed sample period.
 
-    model: nominal model (M^, f^); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
+    model: nominal model (M^, f^; `coupled`: whether a joint's torque depends on the other joints'
+    state, so that one joint's impossible s sends PWM 0 on all of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
     pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s];
     max_position [rad], max_velocity [rad/s]: the input bounds, shape (n,), that bound s (see the
     module docstring; None: unbounded, only NaN is refused).
@@ -108,6 +109,8 @@ class ControllerCore:
             dt = 0.0
         adapted_error = combined_error
         bounded = np.abs(combined_error) <= self.s_bound  # NaN compares False
+        if self.model.coupled and not bounded.all():
+            bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
         if np.count_nonzero(bounded) != len(bounded):
             pwm = np.where(bounded, pwm, 0.0)
             adapted_error = np.where(bounded, combined_error, 0.0)  # s = 0: no adaptation

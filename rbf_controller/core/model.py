@@ -46,6 +46,8 @@ def link_inertia(mass, com_distance, inertia, payload_mass, link_length):
 class GravityLinks:
     """Independent gravity-loaded links, one per joint; arrays have shape (n_joints,)."""
 
+    coupled = False  # each joint's torque depends on its own state only
+
     def __init__(self, links: Sequence[LinkParameters]) -> None:
         mass = np.array([p.mass for p in links])
         r = np.array([p.com_distance for p in links])

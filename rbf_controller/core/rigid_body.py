@@ -182,6 +182,7 @@ class RigidBodyArm:
     __slots__ = ("urdf", "joints", "locked_positions", "gravity_acceleration", "position_lower", "position_upper",
                  "velocity_limit", "effort_limit", "_model", "_data", "_to_model", "_from_model",
                  "_strictly_lower", "_zero")
+    coupled = True  # every joint's torque depends on the whole arm's state (M(q), k(q, q'))
 
     def __init__(self, urdf: str | Path, joints: Sequence[str], locked_positions: Mapping[str, float] | None = None,
                  gravity: float = 9.81) -> None:

@@ -88,7 +88,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
-from rbf_controller.core.config import (PER_JOINT_PARAMETERS, RATE_LIMITS, SAFETY_LIMITS, ControllerConfig,
+from rbf_controller.core.config import (MODELS, PER_JOINT_PARAMETERS, RATE_LIMITS, SAFETY_LIMITS, ControllerConfig,
                                         build_controller, carried_weights)
 from rbf_controller.core.inputs import VELOCITY_SOURCES, InputBounds, InputRejected, StateMeasurement
 from rbf_controller.core.kernels import KERNEL_NAMES
@@ -126,6 +126,11 @@ def _control_parameters() -> tuple[Param, ...]:
         Param("rate_hz", defaults["rate_hz"], "nominal control rate [Hz]: the timer trigger's rate; with trigger "
               "joint_states the first step's dt and the timeout base until the rate is measured",
               check=check_real, limits=RATE_LIMITS, read_only=True),
+        Param("model", defaults["model"], "nominal model M^, f^: single_link = independent gravity-loaded links "
+              "from the nominal.* parameters; urdf = the coupled rigid-body model of the urdf file (Pinocchio)",
+              check=check_choice, limits=dict(choices=MODELS), read_only=True),
+        Param("urdf", defaults["urdf"], "robot description for model urdf: a file of the package's urdf/ folder "
+              "(qarm.urdf) or a path; the joints not controlled are locked at 0", read_only=True),
         *(Param(name, defaults[name], description, check=check, limits=limits, per_joint=True, field=field,
                 lower_only=field in SAFETY_LIMITS)
           for field, (name, check, limits, description) in PER_JOINT_PARAMETERS.items()),
@@ -322,8 +327,10 @@ class ControllerNode(Node):
         pacing = ("one step per JointState, adapting over the measured interval; rate_hz "
                   f"{config.rate_hz:g} Hz until the rate is measured" if self.options.trigger == "joint_states"
                   else f"own timer at {config.rate_hz:g} Hz")
+        model = "independent links (nominal.*)" if config.model == "single_link" else \
+            f"coupled rigid-body model of {self.core.model.urdf} (Pinocchio)"
         self.get_logger().info(
-            f"controlling {', '.join(config.joints)} with kernel {config.kernel}: {pacing}; "
+            f"controlling {', '.join(config.joints)} with kernel {config.kernel}: {pacing}; nominal model {model}; "
             f"joint_states QoS {self._state_reliability}, velocity {self.options.velocity_source}; commands on "
             f"{self._command_pub.topic_name} for [{', '.join(command_joints)}]; limits (lower only): "
             f"|PWM| <= {list(config.pwm_limit)}, |q| <= {list(config.max_position)} rad, "

@@ -1,0 +1,92 @@
+"""The controller on the QArm's coupled joints: the nominal model from the URDF (`model: urdf`),
+the control law through it, and the motor-side invariant for any input."""
+
+import numpy as np
+import pytest
+
+from rbf_controller.core.config import ControllerConfig, build_controller
+from rbf_controller.core.rigid_body import RigidBodyArm
+from rbf_controller.core.validation import ConfigError
+from rbf_controller.paths import urdf_file
+
+ARM = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint")
+
+
+def arm_config(**changes) -> ControllerConfig:
+    return ControllerConfig(**{"joints": ARM, "model": "urdf", "kernel": "gaussian", **changes})
+
+
+def test_the_law_uses_the_coupled_model_of_the_urdf():
+    # Without the estimator the torque is the computed-torque law on the URDF's model:
+    # u = M(q) (q_d'' - Λ e' - Λ s) + k - h, with the full (coupled) M.
+    config = arm_config(kernel="none", **{"lam": (30.0, 20.0, 25.0, 10.0)})
+    core = build_controller([config])
+    arm = RigidBodyArm(urdf_file("qarm.urdf"), ARM)
+    rng = np.random.default_rng(7)
+    lam = np.array(config.lam)
+    coupling = 0.0
+    for _ in range(50):
+        q = rng.uniform(arm.position_lower, arm.position_upper) * 0.9
+        q_dot, q_ref, qd_ref, qdd_ref = (rng.normal(0, 1, 4) for _ in range(4))
+        _, out = core.step(core.estimator.initial_weights(), q, q_dot, q_ref, qd_ref, qdd_ref)
+        error, error_rate = q - q_ref, q_dot - qd_ref
+        combined = error_rate + lam * error
+        expected = arm.inertia(q) @ (qdd_ref - lam * error_rate - lam * combined) + arm.bias(q, q_dot)
+        np.testing.assert_allclose(out.torque, expected, rtol=1e-12, atol=1e-12)
+        coupling = max(coupling, np.abs(arm.inertia(q) - np.diag(np.diag(arm.inertia(q)))).max())
+    assert coupling > 0.01  # [kg·m²]: the model really couples the joints
+
+
+def test_a_subset_of_joints_locks_the_others():
+    core = build_controller([arm_config(joints=("arm_joint", "shoulder_joint"))])
+    assert core.model.joints == ("arm_joint", "shoulder_joint")
+    assert core.model.inertia(np.zeros(2)).shape == (2, 2)
+
+
+def test_bad_robot_descriptions_are_refused_naming_file_and_element(tmp_path):
+    with pytest.raises(ConfigError, match=r"qarm\.urdf: no joint 'elbow'; its joints: base_joint"):
+        arm_config(joints=("elbow",))
+    with pytest.raises(ConfigError, match="no such file"):
+        arm_config(urdf=str(tmp_path / "missing.urdf"))
+    broken = tmp_path / "broken.urdf"
+    broken.write_text(urdf_file("qarm.urdf").read_text().replace('<mass value="0.6"/>', '<mass value="-0.6"/>'))
+    with pytest.raises(ConfigError, match=r"broken\.urdf.*upper_arm_link.*-0\.6"):
+        arm_config(urdf=str(broken))
+    with pytest.raises(ConfigError, match="model = 'mujoco' is not valid; allowed: single_link, urdf"):
+        arm_config(model="mujoco")
+
+
+def test_a_coupled_controller_is_not_stacked_with_others():
+    with pytest.raises(ConfigError, match="cannot be stacked"):
+        build_controller([arm_config(), arm_config()])
+
+
+def test_the_single_link_default_does_not_load_a_urdf():
+    config = ControllerConfig()
+    assert config.model == "single_link"
+    assert type(build_controller([config]).model).__name__ == "GravityLinks"
+    assert ControllerConfig.from_parameters(config.as_parameters()) == config
+
+
+def test_every_command_is_finite_and_within_the_limit_for_any_input():
+    # The motor-side invariant with the coupled model: one NaN or huge coordinate makes M(q) and
+    # the bias of every joint non-finite or huge, and still no command may leave the limit.
+    limit = (0.8, 0.6, 0.7, 0.5)
+    core = build_controller([arm_config(pwm_limit=limit)])
+    rng = np.random.default_rng(2026)
+    extremes = np.array([np.nan, np.inf, -np.inf, 1e308, -1e308, 5e-324, 0.0, 1e6, -3.0, 3.0])
+    weights = core.estimator.initial_weights()
+    for _ in range(2000):
+        inputs = [np.where(rng.random(4) < 0.3, rng.choice(extremes, 4), rng.normal(0, 2, 4)) for _ in range(5)]
+        weights, out = core.step(weights, *inputs)
+        assert np.isfinite(out.pwm).all(), inputs
+        assert (np.abs(out.pwm) <= np.array(limit)).all(), (inputs, out.pwm)
+        assert np.isfinite(weights).all()
+        assert (np.linalg.norm(weights, axis=1) <= np.array(core.estimator.mu) * (1 + 1e-12)).all()
+    # And it recovers: valid inputs give the same command as a fresh controller with those weights.
+    q = np.array([0.1, -0.2, 0.3, 0.0])
+    _, recovered = core.step(weights, q, np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4))
+    _, fresh = build_controller([arm_config(pwm_limit=limit)]).step(weights, q, np.zeros(4), np.zeros(4),
+                                                                    np.zeros(4), np.zeros(4))
+    np.testing.assert_array_equal(recovered.pwm, fresh.pwm)
+    assert np.abs(recovered.pwm).max() > 0
