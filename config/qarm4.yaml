@@ -1,0 +1,52 @@
+# The simulated 4-DOF QArm (sim_plant.arm, a MuJoCo twin of urdf/qarm.urdf; doc/method.md).
+# A ROS 2 parameter file like config/plant.yaml. The rigid bodies (masses, inertias, kinematics,
+# joint limits) are the URDF's; this file holds what the twin adds to them. Per-joint lists are in
+# the order of joint_names; ROS wants every entry of a list written as a float.
+plant:
+  ros__parameters:
+    urdf: qarm.urdf                 # in the package's urdf/ folder (or a path)
+    # The driver's joint names (Quanser's QArm ROS 2 driver) of the URDF's four revolute joints;
+    # its fifth, gripper_joint, is fixed in the URDF and reported as 0.
+    joint_names: [base_joint, shoulder_joint, arm_joint, wrist_joint]
+    # Actuators: torque per unit duty cycle, saturating at |PWM| = 1. ASSUMED: the stall torque of
+    # Dynamixel-class smart servos (about 10 N·m for the XM540 size, 5 N·m for the smaller wrist
+    # servo), the same values as the URDF's effort limits. Holding the arm's L-shaped home pose
+    # takes 2.5 N·m at the shoulder (PWM 0.25): the arm can move its 2 kg, and saturates on steps.
+    torque_per_pwm: [10.0, 10.0, 10.0, 5.0]     # [N·m]
+    # Viscous damping, two parts. (1) Back-EMF: PWM sets the motor's voltage, so the torque per
+    # PWM is a stall torque that falls to 0 at the no-load speed ω_0: b_emf = k_pwm / ω_0. ASSUMED
+    # ω_0 = 6 rad/s (the URDF's velocity limit, the order of Dynamixel-class servos): 1.667 N·m·s/rad
+    # (0.833 for the wrist). Without it a joint at full PWM would reach 80 rad/s. (2) Mechanical
+    # friction, ASSUMED at the single link's ratio (config/plant.yaml: 0.5 N·m·s/rad for 40 N·m):
+    # 0.125 (0.0625). Sum, rounded:
+    damping: [1.79, 1.79, 1.79, 0.9]            # [N·m·s/rad]
+    # Dry (Coulomb) friction, MuJoCo's frictionloss. ASSUMED at the single link's ratio: 2.5 % of
+    # each actuator's torque range (config/plant.yaml: 1 N·m of 40 N·m).
+    friction_loss: [0.25, 0.25, 0.25, 0.125]    # [N·m]
+    # Armature: the rotor's inertia reflected through the gearhead, J_rotor N². Not published;
+    # ASSUMED: a small coreless motor's rotor (~1e-7 kg·m², the order of Maxon's 16-22 mm motors'
+    # datasheets) behind a ~200:1 gearhead gives 0.004 kg·m²; half of that for the wrist's
+    # smaller servo. Geared servos' reflected inertia exceeding the link's own (0.00024 kg·m² for
+    # the wrist) is typical.
+    armature: [0.004, 0.004, 0.004, 0.002]      # [kg·m²]
+    gravity: 9.81                   # g [m/s²]
+    # Parameter mismatch: a point mass at the gripper frame (0.45 m ahead of the shoulder at the
+    # home pose) that the controller's nominal model does not know. 0: no payload; e.g. 0.2 kg
+    # adds 0.2 · 9.81 · 0.45 = 0.88 N·m at the shoulder, 0.78 N·m at the elbow.
+    payload_mass: 0.0               # [kg]
+    # Encoder: 4096 counts per revolution (12 bit) ASSUMED, as for the single link (resolution
+    # 0.088°). 0 switches quantisation off.
+    encoder_counts_per_rev: 4096
+    # Optional sensor noise, seeded so every run repeats exactly; off by default as in
+    # config/plant.yaml.
+    position_noise_std: 0.0         # [rad]
+    velocity_noise_std: 0.0         # [rad/s]
+    noise_seed: 0
+    # Sample-and-hold at the control rate (500 Hz, as the single-link study) with MuJoCo steps of
+    # 0.5 ms inside: RK4, whose energy drift over 5 s without friction is below 1e-9 J (the twin's
+    # test), 4 steps per time constant of the joint limits' constraint (2 ms, sim_plant.arm).
+    sample_period: 0.002            # [s]
+    substeps: 4
+    integrator: RK4
+    # Home position every trial starts from, at rest: the L-shaped pose at q = 0.
+    home_position: [0.0, 0.0, 0.0, 0.0]         # [rad]
