@@ -66,6 +66,10 @@ INTEGRATORS = {
 # penetration under full torque below 0.1 mrad.
 LIMIT_SOLREF = [0.002, 1.0]
 LIMIT_SOLIMP = [0.99, 0.999, 0.001, 0.5, 2.0]
+# Dry friction is a soft constraint too: with MuJoCo's default impedance (0.9) a joint held by
+# friction against a torque just below F_c creeps at mrad/s for many seconds; at 0.999 the creep
+# is a hundred times slower, and the joint sticks as a dry-friction joint does.
+FRICTION_SOLIMP = [0.999, 0.999, 0.001, 0.5, 2.0]
 
 # Per joint numbers: physical ranges, far beyond any joint yet far inside float64 (as PLANT_LIMITS).
 PER_JOINT_LIMITS = {
@@ -194,6 +198,7 @@ def build_model(config: ArmConfig) -> mujoco.MjModel:
         joint.frictionloss = config.friction_loss[i]
         joint.armature = config.armature[i]
         joint.solref_limit, joint.solimp_limit = LIMIT_SOLREF, LIMIT_SOLIMP
+        joint.solimp_friction = FRICTION_SOLIMP
         motor = spec.add_actuator(name=f"{name}_motor", target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         motor.set_to_motor()
         motor.gainprm[0] = config.torque_per_pwm[i]  # actuator_force is then the torque [N·m]
