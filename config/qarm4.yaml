@@ -43,8 +43,8 @@ plant:
     velocity_noise_std: 0.0         # [rad/s]
     noise_seed: 0
     # Sample-and-hold at the control rate (500 Hz, as the single-link study) with MuJoCo steps of
-    # 0.5 ms inside: RK4, whose energy drift over 5 s without friction is below 1e-9 J (the twin's
-    # test), 4 steps per time constant of the joint limits' constraint (2 ms, sim_plant.arm).
+    # 0.5 ms inside: RK4, whose energy drift over 5 s without friction is 6e-9 J of 3.7 J (test_arm_twin;
+    # implicitfast: 0.07 J), 4 steps per time constant of the joint limits' constraint (2 ms, sim_plant.arm).
     sample_period: 0.002            # [s]
     substeps: 4
     integrator: RK4

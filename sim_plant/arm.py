@@ -17,7 +17,8 @@ order of `joint_names`):
 The motors are MuJoCo `motor` actuators, one per joint, gain k_pwm,i, control range [-1, 1]: the
 compiled model then carries the PWM -> torque map itself, so MuJoCo's batched rollout and viewer
 take PWM sequences directly. `step` clips and zeroes NaN before MuJoCo sees a command (MuJoCo would
-reset its data on a NaN control) and reports the torque it applied.
+drop all four torques on one NaN control and print a warning each step) and reports the torque
+it applied.
 
 Sample-and-hold: the PWM is held over one `sample_period` while MuJoCo takes `substeps` steps of
 sample_period / substeps. Warm starting of the constraint solver is disabled, so a step is a pure
@@ -30,8 +31,9 @@ shape (n_joints,) in `joint_names` order. The driver publishes five names; the g
 joint in the URDF, so `published` places its position, velocity and effort as 0 (any name in
 FIXED_JOINTS) where a list of the driver's names asks for it.
 
-Speed (one arm, 500 Hz control, 4 RK4 steps of 0.5 ms per period; timeit on this machine, 2 shared
-cores): about 9 000 control periods per second (110 µs each), 18x faster than real time.
+Speed (one arm, 500 Hz control, 4 RK4 steps of 0.5 ms per period; best of 5 timeit runs of 2 500
+periods on this machine): 11 700 periods/s (85 µs each, of which mj_step takes 80), 23x real time.
+implicitfast runs 21 400 periods/s but drifts 0.07 J in the energy test where RK4 drifts 6e-9 J.
 """
 
 from __future__ import annotations
@@ -148,8 +150,9 @@ class ArmConfig:
         return cls.from_mapping({**node_parameters(path, node_name), **overrides})
 
     def urdf_path(self) -> Path:
+        """A bare file name is one of the package's URDFs; anything with a folder is a path."""
         given = Path(self.urdf)
-        return given if given.is_absolute() or given.exists() else urdf_file(str(self.urdf))
+        return given if len(given.parts) > 1 else urdf_file(given.name)
 
 
 class ArmState(NamedTuple):
@@ -179,7 +182,7 @@ def build_model(config: ArmConfig) -> mujoco.MjModel:
     try:
         spec = mujoco.MjSpec.from_file(str(path))
     except Exception as error:  # MuJoCo raises ValueError for a missing file and for a bad one
-        raise ConfigError(f"urdf {path}: MuJoCo cannot load it: {str(error).strip().splitlines()[0]}") from None
+        raise ConfigError(f"urdf {path}: MuJoCo cannot load it: {_one_line(error)}") from None
     moving = [j.name for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
     for name in config.joint_names:
         if name not in moving:
@@ -192,8 +195,13 @@ def build_model(config: ArmConfig) -> mujoco.MjModel:
         joint = spec.joint(name)
         low, high = (float(v) for v in joint.range)
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
-            raise ConfigError(f"urdf {path}: joint {name} limits [{low:g}, {high:g}] are not a finite range")
+            raise ConfigError(f"urdf {path}: joint {name} limits [{low:g}, {high:g}]; allowed: finite, lower < upper")
         check_real(f"home_position[{i}]", config.home_position[i], low=low, high=high)
+        link = joint.parent  # the link the joint moves
+        moments = [float(v) for v in link.fullinertia[:3]]  # ixx, iyy, izz as the URDF gives them
+        if not (math.isfinite(link.mass) and link.mass > 0.0 and all(math.isfinite(v) and v > 0.0 for v in moments)):
+            raise ConfigError(f"urdf {path}: link {link.name} mass = {link.mass:g} kg, inertia ixx, iyy, izz = "
+                              f"{', '.join(f'{v:g}' for v in moments)} kg·m²; allowed: finite, > 0")
         joint.damping = [config.damping[i], 0.0, 0.0]  # linear term only (the others: dampingpoly)
         joint.frictionloss = config.friction_loss[i]
         joint.armature = config.armature[i]
@@ -220,13 +228,13 @@ def build_model(config: ArmConfig) -> mujoco.MjModel:
     try:
         model = spec.compile()
     except Exception as error:
-        raise ConfigError(f"urdf {path}: MuJoCo cannot compile it: {str(error).strip().splitlines()[0]}") from None
-    for body in range(1, model.nbody):
-        mass, inertia = float(model.body_mass[body]), model.body_inertia[body]
-        if not (math.isfinite(mass) and mass > 0.0 and np.isfinite(inertia).all()):
-            raise ConfigError(f"urdf {path}: link {model.body(body).name} mass = {mass:g} kg, inertia = "
-                              f"{list(inertia)}; allowed: finite, mass > 0")
+        raise ConfigError(f"urdf {path}: MuJoCo cannot compile it: {_one_line(error)}") from None
     return model
+
+
+def _one_line(error: Exception) -> str:
+    """MuJoCo's message (the error, then the element it concerns) as one line."""
+    return "; ".join(line.strip() for line in str(error).strip().splitlines()[:2])
 
 
 class ArmTwin:

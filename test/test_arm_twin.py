@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rbf_controller.core.validation import ConfigError
-from rbf_controller.paths import config_file
+from rbf_controller.paths import config_file, urdf_file
 from sim_plant.arm import ArmConfig, ArmState, ArmTwin
 
 QARM4 = config_file("qarm4.yaml")
@@ -209,3 +209,22 @@ def test_a_urdf_that_does_not_load_is_refused_naming_the_file(tmp_path):
     missing = tmp_path / "missing.urdf"
     with pytest.raises(ConfigError, match=rf"urdf {missing}: MuJoCo cannot load it"):
         ArmTwin(_config(urdf=str(missing)))
+
+
+@pytest.mark.parametrize("edit, words", [
+    (('<mass value="0.6"/>', '<mass value="-0.6"/>'), ["link upper_arm_link mass = -0.6 kg", "allowed: finite, > 0"]),
+    (('<mass value="0.6"/>', '<mass value="nan"/>'), ["link upper_arm_link mass = nan kg"]),
+    (('ixx="0.00625"', 'ixx="0"'), ["link upper_arm_link", "ixx, iyy, izz = 0, 0.00625, 0.00025"]),
+    (('lower="-1.4835298641951802"', 'lower="1.6"'), ["joint shoulder_joint limits [1.6, 1.48353]; allowed: finite, lower < upper"]),
+    (('lower="-1.4835298641951802"', 'lower="nan"'), ["joint shoulder_joint limits [nan, 1.48353]"]),
+])
+def test_urdf_masses_and_limits_that_are_not_finite_and_positive_are_refused(tmp_path, edit, words):
+    text = urdf_file("qarm.urdf").read_text()
+    assert edit[0] in text
+    edited = tmp_path / "edited.urdf"
+    edited.write_text(text.replace(edit[0], edit[1], 1))
+    with pytest.raises(ConfigError) as refusal:
+        ArmTwin(_config(urdf=str(edited)))
+    assert str(refusal.value).startswith(f"urdf {edited}: ")
+    for word in words:
+        assert word in str(refusal.value)
