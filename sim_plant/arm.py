@@ -8,7 +8,7 @@ order of `joint_names`):
 
 - b_i: viscous damping (MuJoCo joint `damping`, integrated implicitly by the implicit integrators);
 - friction_i: dry (Coulomb) friction of at most F_c,i, MuJoCo's `frictionloss`: a constraint
-  solved with the contacts, so it sticks at rest instead of being smoothed by a tanh;
+  solved with the contacts, so it (nearly) sticks at rest instead of being smoothed by a tanh;
 - armature a_i: the rotor's reflected inertia J_rotor N², added to M(q)'s diagonal;
 - τ_limit: the URDF's joint limits as MuJoCo's (soft) limit constraints;
 - an optional payload m_p, a point mass at the gripper frame added with MjSpec before compiling:
@@ -61,16 +61,16 @@ INTEGRATORS = {
     "Euler": mujoco.mjtIntegrator.mjINT_EULER,
 }
 
-# The joint limits' constraint: MuJoCo's default (20 ms time constant, impedance 0.9-0.95) lets a
-# joint hitting its stop at speed overshoot by tenths of a radian and rest a few mrad beyond it.
-# 2 ms (4 steps of 0.5 ms; MuJoCo raises it to 2 timesteps if the timestep is coarser) with
-# impedance 0.99-0.999 keeps the overshoot at an impact of 6 rad/s below 0.02 rad and the resting
-# penetration under full torque below 0.1 mrad.
+# The joint limits' constraint: with MuJoCo's default (20 ms time constant, impedance 0.9-0.95)
+# a joint driven into its stop at full PWM overshoots by 0.06 rad and rests 0.045 rad beyond it
+# (the wrist, lightest). 2 ms (4 steps of 0.5 ms; MuJoCo raises it to 2 timesteps if the timestep
+# is coarser) with impedance 0.99-0.999: 5 mrad overshoot at impacts up to 8.6 rad/s, 0.09 mrad
+# at rest (test_arm_twin).
 LIMIT_SOLREF = [0.002, 1.0]
 LIMIT_SOLIMP = [0.99, 0.999, 0.001, 0.5, 2.0]
-# Dry friction is a soft constraint too: with MuJoCo's default impedance (0.9) a joint held by
-# friction against a torque just below F_c creeps at mrad/s for many seconds; at 0.999 the creep
-# is a hundred times slower, and the joint sticks as a dry-friction joint does.
+# Dry friction is a soft constraint too: with the default impedance (0.9) the wrist, held by a
+# torque of half its F_c, creeps at 20 mrad/s; at 0.999, at 0.3 mrad/s (the other joints: 0.01-
+# 0.03 mrad/s), a fifth of an encoder count (1.5 mrad) per second.
 FRICTION_SOLIMP = [0.999, 0.999, 0.001, 0.5, 2.0]
 
 # Per joint numbers: physical ranges, far beyond any joint yet far inside float64 (as PLANT_LIMITS).

@@ -132,6 +132,17 @@ def test_damping_and_friction_bring_a_moving_arm_to_rest():
     assert np.abs(state.velocity).max() < 1e-6
 
 
+def test_dry_friction_holds_a_torque_below_it():
+    config = _config(gravity=0.0)
+    twin = ArmTwin(config)
+    half = 0.5 * np.array(config.friction_loss) / np.array(config.torque_per_pwm)
+    state = _hold(twin, half, 1.0)
+    # MuJoCo's friction is a soft constraint: it creeps, measured 0.28 mrad/s at the wrist
+    # (lightest), 0.01-0.03 mrad/s elsewhere; without friction they would turn at 0.07 rad/s.
+    assert np.abs(state.velocity).max() < 1e-3
+    assert np.abs(state.position).max() < 1e-3
+
+
 def test_the_joint_limits_hold_the_arm_in_its_range():
     twin = ArmTwin(_config())
     for pwm in (np.ones(4), -np.ones(4)):
