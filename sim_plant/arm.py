@@ -279,7 +279,6 @@ class ArmTwin:
         the torque that was applied."""
         duty = self.duty(pwm)
         data = self._data
-        data.time = 0.0
         data.qpos[self._qpos] = state.position
         data.qvel[self._qvel] = state.velocity
         data.ctrl[:] = duty
