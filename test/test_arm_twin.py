@@ -229,7 +229,8 @@ def test_a_urdf_that_does_not_load_is_refused_naming_the_file(tmp_path):
     (('lower="-1.4835298641951802"', 'lower="1.6"'), ["joint shoulder_joint limits [1.6, 1.48353]; allowed: finite, lower < upper"]),
     (('lower="-1.4835298641951802"', 'lower="nan"'), ["joint shoulder_joint limits [nan, 1.48353]"]),
 ])
-def test_urdf_masses_and_limits_that_are_not_finite_and_positive_are_refused(tmp_path, edit, words):
+def test_urdf_masses_and_limits_that_are_not_finite_and_positive_are_refused(tmp_path, monkeypatch, edit, words):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning about a NaN to MUJOCO_LOG.TXT here
     text = urdf_file("qarm.urdf").read_text()
     assert edit[0] in text
     edited = tmp_path / "edited.urdf"
