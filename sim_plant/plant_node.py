@@ -2,6 +2,15 @@
 
     plant                                        # real time, 500 Hz, wall clock
     plant --ros-args -p lockstep:=true -p duration:=62.0
+    plant --ros-args -p model:=qarm4             # the 4-DOF QArm (MuJoCo twin, config/qarm4.yaml)
+
+The model (`model`, read-only): `single_link` (default) is the one simulated joint of
+`sim_plant.joint` with the parameters of config/plant.yaml (each a ROS parameter of the node);
+`qarm4` is the MuJoCo twin of the whole arm (`sim_plant.arm.ArmTwin`: base_joint,
+shoulder_joint, arm_joint, wrist_joint, coupled), its parameters read from the file `arm_config`
+(default the package's config/qarm4.yaml; its `plant:` section). Both have the same step and
+measure, so everything below holds for either; "the joint" is each simulated joint. With qarm4
+`command_joints` defaults to the four joints.
 
 From outside it looks like the vendor driver: it publishes `joint_states`
 (sensor_msgs/JointState) with the QArm's five joint names (`published_joints`; only `joint_name`
@@ -53,6 +62,7 @@ import math
 import struct
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -76,6 +86,7 @@ from sim_plant.joint import PLANT_LIMITS, PlantConfig, SimulatedJoint
 _LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
 RELIABILITIES = ("reliable", "best_effort")
+MODELS = ("single_link", "qarm4")
 NOT_NEGATIVE = dict(low=0.0)
 
 
@@ -88,6 +99,61 @@ def joint_parameters(shipped: dict) -> tuple[Param, ...]:
         rows.append(Param(field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
                           check=check, limits=limits, read_only=True))
     return tuple(rows)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantModel:
+    """Which plant the node simulates: `model` (one of MODELS) and, for qarm4, the arm twin's
+    parameter file `arm_config`."""
+
+    model: str
+    arm_config: str
+
+
+MODEL_PARAMETERS = (
+    Param("model", "single_link", "the simulated plant: single_link (one joint, the parameters below) or qarm4 "
+                                  "(the 4-DOF QArm's MuJoCo twin, parameters from arm_config)",
+          check=check_choice, limits=dict(choices=MODELS), read_only=True),
+    Param("arm_config", str(config_file("qarm4.yaml")), "model qarm4: the arm twin's parameter file (its plant: "
+                                                          "section)", read_only=True),
+)
+
+
+class SimulatedPlant(NamedTuple):
+    """The model the node runs: its config (with `sample_period` [s]), the object with
+    initial_state(), step(state, pwm) and measure(state) (arrays of shape (n,)), the names of
+    its n joints, and the parameter that names them (for refusals)."""
+
+    config: object
+    model: object
+    joint_names: tuple[str, ...]
+    names_parameter: str
+
+
+def simulated_plant(node: Node, choice: PlantModel) -> SimulatedPlant:
+    """Build the chosen model; the single link declares its parameters on `node`. ConfigError
+    for bad values (the arm twin's: naming arm_config's file, element and value)."""
+    if choice.model == "single_link":
+        shipped = node_parameters(config_file("plant.yaml"), "plant")
+        config = ConfigParameters(node, joint_parameters(shipped), PlantConfig).config
+        return SimulatedPlant(config, SimulatedJoint(config), (config.joint_name,), "joint_name")
+    from sim_plant.arm import ArmConfig, ArmTwin  # MuJoCo only for the arm
+
+    try:
+        config = ArmConfig.from_params_file(choice.arm_config)
+        twin = ArmTwin(config)
+    except ConfigError as error:
+        raise ConfigError(f"arm_config {choice.arm_config}: {error}") from None
+    return SimulatedPlant(config, twin, config.joint_names, "joint_names")
+
+
+def option_parameters(joint_names) -> tuple[Param, ...]:
+    """OPTION_PARAMETERS for a plant of `joint_names`: several joints are commanded in their own
+    order by default (one joint keeps the default of the single link)."""
+    if len(joint_names) == 1:
+        return OPTION_PARAMETERS
+    return tuple(dataclasses.replace(p, default=list(joint_names)) if p.name == "command_joints" else p
+                 for p in OPTION_PARAMETERS)
 
 
 # The node's own options (`PlantOptions`); all read-only, fixed for a trial.
@@ -127,8 +193,8 @@ OPTION_PARAMETERS = tuple(dataclasses.replace(param, read_only=True) for param i
 
 @dataclasses.dataclass(frozen=True)
 class PlantOptions:
-    """How the node runs the joint (see the module docstring); times [s]. Built by `for_joint`,
-    which also checks the options against the joint's configuration."""
+    """How the node runs the joint (see the module docstring); times [s]. Built by `for_plant`
+    (or `for_joint`), which also checks the options against the simulated joints."""
 
     lockstep: bool
     duration: float
@@ -147,9 +213,15 @@ class PlantOptions:
     @staticmethod
     def for_joint(joint: PlantConfig):
         """build(values, base) for `ConfigParameters`: the options of a node simulating `joint`."""
+        return PlantOptions.for_plant(joint.sample_period, (joint.joint_name,), "joint_name")
+
+    @staticmethod
+    def for_plant(sample_period: float, joint_names, names_parameter: str):
+        """build(values, base) for `ConfigParameters`: the options of a node simulating the joints
+        `joint_names` (named by the parameter `names_parameter`) every `sample_period` [s]."""
         def build(values: dict, base=None) -> PlantOptions:
             options = PlantOptions(**values) if base is None else dataclasses.replace(base, **values)
-            options.check_against(joint)
+            options.check_against(sample_period, joint_names, names_parameter)
             return options
         return build
 
@@ -165,43 +237,48 @@ class PlantOptions:
             raise ConfigError("state_reliability = best_effort cannot run lock-step: a lost state would stall "
                               "the loop; use reliable")
 
-    def check_against(self, joint: PlantConfig) -> None:
-        """ConfigError unless these options fit `joint` (its period, its name among the joints)."""
+    def check_against(self, sample_period: float, joint_names, names_parameter: str) -> None:
+        """ConfigError unless these options fit the simulated joints (their period, each name among
+        the published and the commanded joints)."""
         object.__setattr__(self, "command_timeout", check_real("command_timeout", self.command_timeout,
-                                                               low=joint.sample_period, low_open=True, high=10.0))
+                                                               low=sample_period, low_open=True, high=10.0))
         for name in ("published_joints", "command_joints"):
-            if joint.joint_name not in getattr(self, name):
-                raise ConfigError(f"joint_name {joint.joint_name!r} is not in {name} {list(getattr(self, name))}")
+            for joint in joint_names:
+                if joint not in getattr(self, name):
+                    raise ConfigError(f"{names_parameter} {joint!r} is not in {name} {list(getattr(self, name))}")
 
 
-def state_template(published_joints, joint_name: str, publish_velocity: bool) -> PayloadTemplate:
+def state_template(published_joints, joint_names, publish_velocity: bool) -> PayloadTemplate:
     """The JointState the node publishes, serialized once: each sample patches the stamp (sec,
-    nanosec) and `joint_name`'s position, velocity (if published) and effort in place."""
+    nanosec), then the positions of `joint_names` (a name or a sequence of n names, each in
+    `published_joints`; the others stay 0), their velocities (if published) and their efforts, in
+    place: payload(sec, nanosec, *position(n), [*velocity(n)], *effort(n))."""
     message = JointState(name=list(published_joints))
-    joint = message.name.index(joint_name)
+    joints = [message.name.index(name) for name in ([joint_names] if isinstance(joint_names, str) else joint_names)]
     published = ("position", "velocity", "effort") if publish_velocity else ("position", "effort")
     for field in published:
         setattr(message, field, [0.0] * len(message.name))
     return PayloadTemplate(message, [
         ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
         ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
-        *[("d", lambda m, v, field=field: getattr(m, field).__setitem__(joint, v)) for field in published]])
+        *[("d", lambda m, v, field=field, joint=joint: getattr(m, field).__setitem__(joint, v))
+          for field in published for joint in joints]])
 
 
 class PlantNode(Node):
     def __init__(self) -> None:
         super().__init__("plant")
-        shipped = node_parameters(config_file("plant.yaml"), "plant")
-        self.config = ConfigParameters(self, joint_parameters(shipped), PlantConfig).config
-        self.options = options = ConfigParameters(self, OPTION_PARAMETERS, PlantOptions.for_joint(self.config)).config
+        plant = simulated_plant(self, ConfigParameters(self, MODEL_PARAMETERS, PlantModel).config)
+        self.config, self.joint, self.joint_names = plant.config, plant.model, plant.joint_names
+        self.options = options = ConfigParameters(self, option_parameters(self.joint_names), PlantOptions.for_plant(
+            self.config.sample_period, self.joint_names, plant.names_parameter)).config
         self.lockstep, self.duration, self.command_timeout = options.lockstep, options.duration, options.command_timeout
         self.startup_delay, self.resend_timeout = options.startup_delay, options.resend_timeout
         self.clock_period_ns = int(round(1e9 * options.clock_period))
         self.expected_state_subscribers = options.expected_state_subscribers
-        self._command_index = options.command_joints.index(self.config.joint_name)
+        self._command_indices = [options.command_joints.index(name) for name in self.joint_names]
         self._command_width = len(options.command_joints)
 
-        self.joint = SimulatedJoint(self.config)
         self.state = self.joint.initial_state()
         self.step_count = 0
         self.max_steps = int(round(self.duration / self.config.sample_period)) if self.duration else None
@@ -210,7 +287,7 @@ class PlantNode(Node):
                          "command_timeouts": 0, "resends": 0, "lost_samples": 0, "stale_commands": 0}
         self._command_lateness = ArrivalDelay()
 
-        self._pwm = np.zeros(1)
+        self._pwm = np.zeros(len(self.joint_names))
         self._command_received_ns: int | None = None
         self._state_published_ns = 0
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -218,7 +295,7 @@ class PlantNode(Node):
         self._realtime_origin: tuple[int, int] | None = None  # (steady, ROS) time of sample 0 [ns]
 
         self._publish_velocity = options.publish_velocity
-        self._state_payload = state_template(options.published_joints, self.config.joint_name, self._publish_velocity)
+        self._state_payload = state_template(options.published_joints, self.joint_names, self._publish_velocity)
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options.state_reliability),
                                                 **quiet)
@@ -239,7 +316,7 @@ class PlantNode(Node):
         self.create_timer(0.05, self._housekeeping, clock=self._wall)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._wall)
         self.get_logger().info(
-            f"simulating {self.config.joint_name} ({'lock-step' if self.lockstep else 'real time'}, "
+            f"simulating {', '.join(self.joint_names)} ({'lock-step' if self.lockstep else 'real time'}, "
             f"{1 / self.config.sample_period:g} Hz): {self._state_pub.topic_name} ({options.state_reliability}, "
             f"{'with' if self._publish_velocity else 'without'} velocity) for [{', '.join(options.published_joints)}], "
             f"commands on {self._command_sub.topic_name} for [{', '.join(options.command_joints)}]")
@@ -257,8 +334,9 @@ class PlantNode(Node):
 
     # -- commands -------------------------------------------------------------------------------
 
-    def _command_value(self, payload: bytes) -> float:
-        """This joint's duty from a serialized command; NaN unless it holds one value per command joint.
+    def _command_values(self, payload: bytes) -> list[float] | None:
+        """The simulated joints' duties from a serialized command; None unless it holds one value
+        per command joint.
 
         Decoded here rather than by rclpy: a command arrives every sample and differs from the
         previous one only in its values, so once its layout is known (same size, same bytes
@@ -269,12 +347,12 @@ class PlantNode(Node):
             try:
                 layout = parse_cdr_layout(payload, 0, len(payload))
             except MalformedMultiArray:
-                return math.nan
+                return None
             self._command_layout = layout
         if layout.count != self._command_width:
-            return math.nan
-        return (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from(
-            payload, layout.data_start + 8 * self._command_index)[0]
+            return None
+        unpack, start = (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from, layout.data_start
+        return [unpack(payload, start + 8 * index)[0] for index in self._command_indices]
 
     def _on_command(self, payload: bytes, info: dict) -> None:
         self.counters["commands"] += 1
@@ -285,11 +363,12 @@ class PlantNode(Node):
             # older than the timeout is no command (as if it had never come).
             self.counters["stale_commands"] += 1
             return
-        value = self._command_value(payload)
-        if not math.isfinite(value):
+        values = self._command_values(payload)
+        if values is None or not all(map(math.isfinite, values)):
             self.counters["invalid_commands"] += 1
-            value = 0.0
-        self._pwm[0] = value
+            self._pwm[:] = 0.0
+        else:
+            self._pwm[:] = values
         if self.lockstep:
             if self._started and not self.done:
                 self._advance()
@@ -323,10 +402,11 @@ class PlantNode(Node):
         measured = self.joint.measure(self.state)
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
         if self._publish_velocity:
-            payload = self._state_payload.payload(sec, nanosec, float(measured.position[0]),
-                                                  float(measured.velocity[0]), float(measured.effort[0]))
+            payload = self._state_payload.payload(sec, nanosec, *measured.position.tolist(),
+                                                  *measured.velocity.tolist(), *measured.effort.tolist())
         else:
-            payload = self._state_payload.payload(sec, nanosec, float(measured.position[0]), float(measured.effort[0]))
+            payload = self._state_payload.payload(sec, nanosec, *measured.position.tolist(),
+                                                  *measured.effort.tolist())
         self._state_pub.publish(payload)
         self._state_published_ns = time.monotonic_ns()
 
@@ -357,10 +437,10 @@ class PlantNode(Node):
         # the last command arrived (not up to a period later).
         if (self._command_received_ns is None
                 or now - self._command_received_ns + self._period_ns > self.command_timeout * 1e9):
-            if self._command_received_ns is not None and self._pwm[0] != 0.0:
+            if self._command_received_ns is not None and self._pwm.any():
                 self.counters["command_timeouts"] += 1
                 self.get_logger().warning("no command within command_timeout: zero torque")
-            self._pwm[0] = 0.0
+            self._pwm[:] = 0.0
         if self.step_count:
             self.counters["lost_samples"] += due - self.step_count
             for _ in range(due - self.step_count + 1):
@@ -397,7 +477,7 @@ class PlantNode(Node):
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}: simulated joint",
-                                  hardware_id=self.config.joint_name, level=DiagnosticStatus.OK,
+                                  hardware_id=", ".join(self.joint_names), level=DiagnosticStatus.OK,
                                   message="lock-step" if self.lockstep else "real time")
         if self.counters["invalid_commands"] or self.counters["command_timeouts"]:
             status.level = DiagnosticStatus.WARN
