@@ -147,15 +147,6 @@ def simulated_plant(node: Node, choice: PlantModel) -> SimulatedPlant:
     return SimulatedPlant(config, twin, config.joint_names, "joint_names")
 
 
-def option_parameters(joint_names) -> tuple[Param, ...]:
-    """OPTION_PARAMETERS for a plant of `joint_names`: several joints are commanded in their own
-    order by default (one joint keeps the default of the single link)."""
-    if len(joint_names) == 1:
-        return OPTION_PARAMETERS
-    return tuple(dataclasses.replace(p, default=list(joint_names)) if p.name == "command_joints" else p
-                 for p in OPTION_PARAMETERS)
-
-
 # The node's own options (`PlantOptions`); all read-only, fixed for a trial.
 OPTION_PARAMETERS = (
     Param("lockstep", False, "advance one sample per command and publish /clock (faster than real time)"),
@@ -189,6 +180,15 @@ OPTION_PARAMETERS = (
                                         "commands (lock-step always does)"),
 )
 OPTION_PARAMETERS = tuple(dataclasses.replace(param, read_only=True) for param in OPTION_PARAMETERS)
+
+
+def option_parameters(joint_names) -> tuple[Param, ...]:
+    """OPTION_PARAMETERS for a plant of `joint_names`: several joints are commanded in their own
+    order by default (one joint keeps the default of the single link)."""
+    if len(joint_names) == 1:
+        return OPTION_PARAMETERS
+    return tuple(dataclasses.replace(p, default=list(joint_names)) if p.name == "command_joints" else p
+                 for p in OPTION_PARAMETERS)
 
 
 @dataclasses.dataclass(frozen=True)

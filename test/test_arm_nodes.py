@@ -1,5 +1,7 @@
-"""The whole 4-DOF arm through the nodes: the plant's MuJoCo twin (`model:=qarm4`), the
-controller's coupled URDF model (`model:=urdf`) and the reference node, in lock-step over real DDS.
+"""The whole 4-DOF arm through the nodes over real DDS: the plant's MuJoCo twin (`model:=qarm4`),
+the controller's coupled URDF model (`model:=urdf`) and the reference node in lock-step; the arm
+plant alone in real time (per-joint commands, zero torque without them); its refusal of a bad
+arm_config.
 
 ROS domain ids 38 and 39 belong to this file.
 """
@@ -42,7 +44,9 @@ def trial_parameters() -> dict:
     controller's torque per PWM is the twin's (the controller's default is the single link's)."""
     arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
     return {
-        "plant": {"ros__parameters": {"model": "qarm4", "lockstep": True, "duration": DURATION}},
+        # joint_states has two subscribers: the controller and the test's watcher.
+        "plant": {"ros__parameters": {"model": "qarm4", "lockstep": True, "duration": DURATION,
+                                      "expected_state_subscribers": 2}},
         "controller": {"ros__parameters": {"model": "urdf", "joints": list(ARM_JOINTS), "use_sim_time": True,
                                            "pwm_limit": PWM_LIMIT, "torque_per_pwm": list(arm.torque_per_pwm),
                                            **CONTROLLER_GAINS}},
@@ -86,6 +90,18 @@ class Watcher:
             Float64MultiArray, "controller_state", lambda m: self.rows.extend(state_rows(m)), 10_000)
         self.joint_states: list = []
         self.node.create_subscription(JointState, "joint_states", self.joint_states.append, 10_000)
+        self.commands = None  # joint_pwm_cmd, made by `command_publisher` (a lock-step plant counts it)
+
+    def command_publisher(self):
+        from std_msgs.msg import Float64MultiArray
+
+        self.commands = self.node.create_publisher(Float64MultiArray, "joint_pwm_cmd", 10)
+        return self.commands
+
+    def command(self, pwm) -> None:
+        from std_msgs.msg import Float64MultiArray
+
+        self.commands.publish(Float64MultiArray(data=[float(v) for v in pwm]))
 
     def spin_until(self, condition, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
@@ -175,3 +191,47 @@ def test_the_arm_plant_refuses_a_bad_arm_config_with_one_line(tmp_path, damping)
         assert result.returncode == 2, result.stderr
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and str(arm_config) in lines[0], result.stderr
+
+
+def test_the_arm_plant_in_real_time_applies_each_joint_s_command_and_stops_without_one(tmp_path):
+    """Real time, the test as the controller: each joint's effort is its own PWM times its torque
+    per PWM; a command of the wrong length and commands that stop give zero torque on every joint."""
+    domain = 39
+    timeout = 0.05  # [s] command_timeout
+    arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
+    watcher = Watcher(domain)
+    commands = watcher.command_publisher()
+    log = tmp_path / "plant.log"
+    plant = subprocess.Popen([executable("plant"), "--ros-args", "-p", "model:=qarm4", "-p",
+                              f"command_timeout:={timeout}"], stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                             env=ros_environment(domain))
+
+    def efforts_for(seconds: float, pwm=None) -> np.ndarray:
+        """The efforts of the four joints published over `seconds`, commanding `pwm` (None: nothing)."""
+        first = len(watcher.joint_states)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if pwm is not None:
+                watcher.command(pwm)
+            watcher.executor.spin_once(timeout_sec=0.005)
+        return np.array([list(m.effort[:4]) for m in watcher.joint_states[first:]])
+
+    pwm = np.array([0.1, 0.3, -0.2, 0.05])
+    try:
+        assert watcher.spin_until(lambda: commands.get_subscription_count() > 0
+                                  and len(watcher.joint_states) > 10, 30.0), log.read_text()
+        held = efforts_for(0.5, pwm)
+        invalid = efforts_for(0.3, pwm[:3])  # three values for four command joints
+        resumed = efforts_for(0.3, pwm)
+        silent = efforts_for(timeout + 0.2)
+    finally:
+        plant.kill()
+        plant.wait()
+        watcher.close()
+    expected = np.array(arm.torque_per_pwm) * pwm
+    for name, efforts in [("held", held), ("resumed", resumed)]:
+        assert len(efforts) > 50, name
+        np.testing.assert_allclose(efforts[-10:], np.tile(expected, (10, 1)), rtol=1e-12, err_msg=name)
+    assert len(invalid) > 50 and np.all(invalid[-50:] == 0.0)
+    # Zero torque at most command_timeout after the last command (the effort shows it a period later).
+    assert len(silent) > 50 and np.all(silent[-30:] == 0.0) and np.any(silent[:5] != 0.0)
