@@ -13,8 +13,8 @@ measure, so everything below holds for either; "the joint" is each simulated joi
 `command_joints` defaults to the four joints.
 
 From outside it looks like the vendor driver: it publishes `joint_states`
-(sensor_msgs/JointState) with the QArm's five joint names (`published_joints`; only `joint_name`
-moves, the others report 0), position [rad], velocity [rad/s] and effort = motor torque [N·m],
+(sensor_msgs/JointState) with the QArm's five joint names (`published_joints`; only the simulated
+joints move, the others report 0), position [rad], velocity [rad/s] and effort = motor torque [N·m],
 and takes `joint_pwm_cmd` (std_msgs/Float64MultiArray), one duty cycle per joint of
 `command_joints`, in that order. To stand in for another driver: remap the topics, set
 `published_joints` (names and order), `sample_period` (the rate, e.g. 0.005 for the QArm driver's
