@@ -46,8 +46,8 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-from rbf_controller.core.params_file import node_parameters
-from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+from rbf_controller.core.params_file import complete_config, node_parameters
+from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint
 from rbf_controller.paths import urdf_file
 
 # The driver's joints that the URDF keeps fixed: reported at 0 where the driver's names are needed.
@@ -138,12 +138,7 @@ class ArmConfig:
 
     @classmethod
     def from_mapping(cls, values: dict) -> "ArmConfig":
-        names = [f.name for f in fields(cls)]
-        refuse_unknown_keys("plant", values, names)
-        missing = [name for name in names if name not in values]
-        if missing:
-            raise ConfigError(f"plant: missing parameter(s) {', '.join(missing)}")
-        return cls(**values)
+        return complete_config(cls, values, "plant")
 
     @classmethod
     def from_params_file(cls, path, node_name: str = "plant", **overrides) -> "ArmConfig":

@@ -25,14 +25,14 @@ generator lives in the plant, seeded from the configuration so runs repeat exact
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
-from rbf_controller.core.params_file import node_parameters
-from rbf_controller.core.validation import ConfigError, check_int, check_real, refuse_unknown_keys
+from rbf_controller.core.params_file import complete_config, node_parameters
+from rbf_controller.core.validation import ConfigError, check_int, check_real
 
 
 # The range of each number, by field: physical ranges, far beyond any joint yet far inside float64
@@ -103,12 +103,7 @@ class PlantConfig:
 
     @classmethod
     def from_mapping(cls, values: dict) -> "PlantConfig":
-        names = [f.name for f in fields(cls)]
-        refuse_unknown_keys("plant", values, names)
-        missing = [name for name in names if name not in values]
-        if missing:
-            raise ConfigError(f"plant: missing parameter(s) {', '.join(missing)}")
-        return cls(**values)
+        return complete_config(cls, values, "plant")
 
     @classmethod
     def from_params_file(cls, path, node_name: str = "plant", **overrides) -> "PlantConfig":

@@ -7,11 +7,12 @@ node: `<node name>: ros__parameters: {...}`, merged over the wildcard section `/
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import yaml
 
-from rbf_controller.core.validation import ConfigError
+from rbf_controller.core.validation import ConfigError, refuse_unknown_keys
 
 
 def node_parameters(path: str | Path, node_name: str) -> dict:
@@ -30,6 +31,17 @@ def node_parameters(path: str | Path, node_name: str) -> dict:
         if isinstance(section, dict):
             merged.update(_flatten(section.get("ros__parameters") or {}))
     return merged
+
+
+def complete_config(config_type, values: dict, section: str):
+    """`config_type(**values)` for a config with no defaults: every field given, no other key
+    (named in the refusal as `section`'s parameters)."""
+    names = [f.name for f in fields(config_type)]
+    refuse_unknown_keys(section, values, names)
+    missing = [name for name in names if name not in values]
+    if missing:
+        raise ConfigError(f"{section}: missing parameter(s) {', '.join(missing)}")
+    return config_type(**values)
 
 
 def _flatten(parameters: dict, prefix: str = "") -> dict:
