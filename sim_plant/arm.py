@@ -22,7 +22,7 @@ it applied.
 
 Sample-and-hold: the PWM is held over one `sample_period` while MuJoCo takes `substeps` steps of
 sample_period / substeps. Warm starting of the constraint solver is disabled, so a step is a pure
-function of (state, PWM): `ArmState` (qpos, qvel, applied torque) is the whole state, and the same
+function of (state, PWM): `JointState` (qpos, qvel, applied torque) is the whole state, and the same
 state and PWM give bit-identical results whatever ran before.
 
 What the driver reports (`measure`): positions quantised to 2π / encoder_counts_per_rev plus
@@ -41,14 +41,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
 from rbf_controller.core.params_file import complete_config, node_parameters
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint
-from rbf_controller.paths import urdf_file
+from rbf_controller.paths import resolve_urdf
+from sim_plant.joint import JointState, Measurement
 
 # The driver's joints that the URDF keeps fixed: reported at 0 where the driver's names are needed.
 FIXED_JOINTS = ("gripper_joint",)
@@ -146,26 +146,7 @@ class ArmConfig:
 
     def urdf_path(self) -> Path:
         """A bare file name is one of the package's URDFs; anything with a folder is a path."""
-        given = Path(self.urdf)
-        return given if len(given.parts) > 1 else urdf_file(given.name)
-
-
-class ArmState(NamedTuple):
-    """True state of the arm, each shape (n_joints,) in `joint_names` order: position [rad],
-    velocity [rad/s], and the motor torque [N·m] applied over the period that led to it (None: no
-    period yet, measured as zero effort)."""
-
-    position: np.ndarray
-    velocity: np.ndarray
-    torque: np.ndarray | None = None
-
-
-class Measurement(NamedTuple):
-    """What the driver publishes: position [rad], velocity [rad/s], effort [N·m], shape (n_joints,)."""
-
-    position: np.ndarray
-    velocity: np.ndarray
-    effort: np.ndarray
+        return resolve_urdf(self.urdf)
 
 
 def build_model(config: ArmConfig) -> mujoco.MjModel:
@@ -254,10 +235,10 @@ class ArmTwin:
     def n_joints(self) -> int:
         return len(self.config.joint_names)
 
-    def initial_state(self) -> ArmState:
+    def initial_state(self) -> JointState:
         """At rest at the home position: the state every trial starts from."""
         n = self.n_joints
-        return ArmState(np.array(self.config.home_position), np.zeros(n), np.zeros(n))
+        return JointState(np.array(self.config.home_position), np.zeros(n), np.zeros(n))
 
     def duty(self, pwm) -> np.ndarray:
         """The duty cycle the amplifiers apply: clip(PWM, -1, 1), NaN as 0; shape (n_joints,)."""
@@ -269,7 +250,7 @@ class ArmTwin:
         """τ_motor [N·m] per joint for a duty cycle; saturates at |PWM| = 1, NaN counts as 0."""
         return self._torque_per_pwm * self.duty(pwm)
 
-    def step(self, state: ArmState, pwm) -> ArmState:
+    def step(self, state: JointState, pwm) -> JointState:
         """Advance one sample period holding `pwm` (shape (n_joints,)); returns the new state with
         the torque that was applied."""
         duty = self.duty(pwm)
@@ -278,9 +259,9 @@ class ArmTwin:
         data.qvel[self._qvel] = state.velocity
         data.ctrl[:] = duty
         mujoco.mj_step(self.model, data, self.config.substeps)
-        return ArmState(data.qpos[self._qpos].copy(), data.qvel[self._qvel].copy(), self._torque_per_pwm * duty)
+        return JointState(data.qpos[self._qpos].copy(), data.qvel[self._qvel].copy(), self._torque_per_pwm * duty)
 
-    def measure(self, state: ArmState) -> Measurement:
+    def measure(self, state: JointState) -> Measurement:
         """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
         generator, one sample per joint); the effort is the state's torque."""
         c = self.config

@@ -114,9 +114,10 @@ class PlantConfig:
 
 
 class JointState(NamedTuple):
-    """True state of the joints, each shape (lanes,): position [rad], velocity [rad/s], and the
-    motor torque [N·m] applied over the period that led to it (None: no period yet, as in a state
-    made by hand; measured as zero effort)."""
+    """True state, each shape (n,) — the lanes of `SimulatedJoint` or the joints of
+    `sim_plant.arm.ArmTwin`: position [rad], velocity [rad/s], and the motor torque [N·m] applied
+    over the period that led to it (None: no period yet, as in a state made by hand; measured as
+    zero effort)."""
 
     position: np.ndarray
     velocity: np.ndarray
@@ -124,7 +125,7 @@ class JointState(NamedTuple):
 
 
 class Measurement(NamedTuple):
-    """What the driver publishes: position [rad], velocity [rad/s], effort [N·m], shape (lanes,)."""
+    """What the driver publishes: position [rad], velocity [rad/s], effort [N·m], shape (n,)."""
 
     position: np.ndarray
     velocity: np.ndarray

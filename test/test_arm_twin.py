@@ -9,7 +9,8 @@ import pytest
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file, urdf_file
-from sim_plant.arm import ArmConfig, ArmState, ArmTwin
+from sim_plant.arm import ArmConfig, ArmTwin
+from sim_plant.joint import JointState
 
 QARM4 = config_file("qarm4.yaml")
 DRIVER_JOINTS = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint")
@@ -51,7 +52,7 @@ def test_without_friction_and_damping_the_arm_conserves_energy():
         assert data.nefc == 0  # no constraint acts: nothing but the rigid bodies and gravity
         return float(data.energy.sum())  # potential (gravity) + kinetic (armature included)
 
-    state = ArmState(np.array([0.3, 0.6, 0.9, 0.7]), np.array([1.0, -0.5, 0.8, 2.0]))
+    state = JointState(np.array([0.3, 0.6, 0.9, 0.7]), np.array([1.0, -0.5, 0.8, 2.0]))
     initial, drift = energy(state), 0.0
     low = high = state.position
     for _ in range(2500):
@@ -94,7 +95,7 @@ def test_pwm_saturates_and_nan_gives_zero_torque():
 
 def test_a_step_depends_on_the_state_and_the_pwm_only():
     twin = ArmTwin(_config())
-    state = ArmState(np.array([0.5, 0.3, -0.4, 1.0]), np.array([0.2, -0.1, 0.3, 0.5]))
+    state = JointState(np.array([0.5, 0.3, -0.4, 1.0]), np.array([0.2, -0.1, 0.3, 0.5]))
     pwm = np.array([0.1, 0.4, -0.2, 0.05])
     first = twin.step(state, pwm)
     _hold(twin, [1.0, -1.0, 1.0, -1.0], 0.2)  # anything else in between (limits, friction sticking)
@@ -123,7 +124,7 @@ def test_positions_are_reported_in_encoder_counts_and_noise_is_seeded():
 
 def test_damping_and_friction_bring_a_moving_arm_to_rest():
     twin = ArmTwin(_config(gravity=0.0))  # no gravity: only damping and friction act
-    moving = ArmState(np.zeros(4), np.array([2.0, -1.5, 1.0, 3.0]))
+    moving = JointState(np.zeros(4), np.array([2.0, -1.5, 1.0, 3.0]))
     state = _hold(twin, np.zeros(4), 2.0, moving)
     assert np.abs(state.velocity).max() < 1e-6
     assert (state.position > twin.position_min).all() and (state.position < twin.position_max).all()
