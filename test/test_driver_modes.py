@@ -38,7 +38,8 @@ BIN = Path(sys.executable).parent
 # Discovery is usually done in a second, but a participant whose initial announcements were
 # missed is found at the next periodic one, up to 3 s later (seen in CI: the recorder and the
 # reference met the controller 3 s after it started, leaving 2.2 s of tracking out of 8).
-RUN_SECONDS = 11
+RUN_SECONDS = 12
+START_DELAY = 3.0  # [s] of the QArm recipe's sine, in place of the reference node's default 1 s
 
 
 def readme_block(marker: str) -> str:
@@ -118,6 +119,12 @@ def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mod
     stand_in = readme_block("driver stand-in").rstrip().removesuffix("&").rstrip()
     stand_in += "".join(f" -p {p}" for p in extra) + " &\n"
     recipe = readme_block("qarm recipe")
+    # The wave starts START_DELAY after the controller takes the reference, so that a recorder
+    # that meets the controller late (discovery, see RUN_SECONDS) still records the wave's start,
+    # from which the trajectory time of every sample is found.
+    assert "reference --ros-args -p shape:=sine" in recipe
+    recipe = recipe.replace("reference --ros-args -p shape:=sine",
+                            f"reference --ros-args -p shape:=sine -p start_delay:={START_DELAY}")
     result = run_script(runnable(stand_in + recipe), tmp_path, domain)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
@@ -130,7 +137,7 @@ def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mod
     controller = dataclasses.replace(ControllerConfig.from_params_file(CONFIG / "qarm.yaml"),
                                      rate_hz=1.0 / plant.sample_period)
     reference = ReferenceConfig.from_mapping({"shape": "sine", "amplitude": 0.35, "period": 10.0, "offset": 0.0,
-                                              "start_delay": 1.0})  # the reference node's defaults
+                                              "start_delay": START_DELAY})  # as the script runs it
     node_rms, offline_rms, samples = tracking_against_offline(tmp_path / "qarm_run", controller, plant, reference,
                                                               None if with_velocity else 50.0)
     rate = 1.0 / plant.sample_period
