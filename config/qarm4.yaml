@@ -1,9 +1,41 @@
-# The simulated 4-DOF QArm (sim_plant.arm, a MuJoCo twin of urdf/qarm.urdf; doc/method.md).
-# A ROS 2 parameter file like config/plant.yaml. The rigid bodies (masses, inertias, kinematics,
-# joint limits) are the URDF's; this file holds what the twin adds to them. Per-joint lists are in
-# the order of joint_names; ROS wants every entry of a list written as a float.
+# The whole 4-DOF QArm: the coupled controller (`controller`) and its simulated arm (`plant`, a
+# MuJoCo twin of urdf/qarm.urdf; doc/method.md). A ROS 2 parameter file like config/plant.yaml:
+#
+#   plant --ros-args -p model:=qarm4
+#   controller --ros-args --params-file config/qarm4.yaml
+#
+# Per-joint lists are in the order of the joints; ROS wants every entry of a list written as a float.
+controller:
+  ros__parameters:
+    # The nominal model M^(q), bias^(q, q') of these joints from the URDF, by Pinocchio.
+    model: urdf
+    urdf: qarm.urdf
+    joints: [base_joint, shoulder_joint, arm_joint, wrist_joint]
+    # The gearmotors' reflected rotor inertia, which the URDF does not hold: the same ASSUMED
+    # values as the twin's armature below (a datasheet figure a user has for their motors). On
+    # the wrist it is 8x the link's own inertia; without it the law would ask for a tenth of the
+    # torque the wrist needs.
+    nominal.armature: [0.004, 0.004, 0.004, 0.002]     # [kg·m²]
+    # The actuators' torque per unit duty cycle, as the twin's torque_per_pwm (ASSUMED, below).
+    torque_per_pwm: [10.0, 10.0, 10.0, 5.0]            # [N·m]
+    # Gains, neurons and width: the single-link study's (config/controller.yaml) on every joint.
+    # The weight bound μ is an acceleration [rad/s²]: it must cover the model error d_i the
+    # estimator learns, which is torque over inertia. The study's 100 covers base, shoulder and
+    # elbow (friction and back-EMF at the sine's speed: 8, 3 and 11 rad/s², the payload 4 and
+    # 14 more), not the wrist, whose 0.33 N·m over 0.0022 kg·m² is 144 rad/s². The wrist gets
+    # ten times μ, and ten times η so that its weights learn at the same rate relative to μ.
+    lambda: 30.0
+    eta: [10.0, 10.0, 10.0, 100.0]
+    mu: [100.0, 100.0, 100.0, 1000.0]
+    neurons: 6
+    gamma: 1.0
+    s_scale: 1.0
+    # Inputs beyond the widest joint's limit (the base's ±170°) plus 30° are faults, not angles.
+    max_position: 3.5               # [rad]
 plant:
   ros__parameters:
+    # The rigid bodies (masses, inertias, kinematics, joint limits) are the URDF's; this section
+    # holds what the twin adds to them.
     urdf: qarm.urdf                 # in the package's urdf/ folder (or a path)
     # The driver's joint names (Quanser's QArm ROS 2 driver) of the URDF's four revolute joints;
     # its fifth, gripper_joint, is fixed in the URDF and reported as 0.

@@ -90,3 +90,20 @@ def test_every_command_is_finite_and_within_the_limit_for_any_input():
                                                                     np.zeros(4), np.zeros(4))
     np.testing.assert_array_equal(recovered.pwm, fresh.pwm)
     assert np.abs(recovered.pwm).max() > 0
+
+
+def test_the_nominal_armature_adds_to_the_diagonal_of_the_arm_inertia_only():
+    joints = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint"]
+    bare = ControllerConfig(joints=joints, model="urdf").rigid_body_model()
+    geared = ControllerConfig(joints=joints, model="urdf", nominal_armature=(0.004, 0.004, 0.004, 0.002)).rigid_body_model()
+    q, q_dot = np.array([0.3, -0.4, 0.5, 1.0]), np.array([0.2, -0.1, 0.3, 0.5])
+    np.testing.assert_allclose(geared.inertia(q) - bare.inertia(q), np.diag([0.004, 0.004, 0.004, 0.002]), atol=1e-15)
+    np.testing.assert_allclose(geared.bias(q, q_dot), bare.bias(q, q_dot), rtol=0, atol=1e-15)
+    torque = np.array([1.0, -2.0, 0.5, 0.1])
+    acceleration = geared.forward_dynamics(q, q_dot, torque)
+    np.testing.assert_allclose(geared.inertia(q) @ acceleration + geared.bias(q, q_dot), torque, atol=1e-12)
+
+
+def test_a_nominal_armature_is_refused_for_the_single_link_model():
+    with pytest.raises(ConfigError, match="nominal.armature .* applies to model urdf"):
+        ControllerConfig(nominal_armature=0.01)

@@ -56,6 +56,8 @@ PER_JOINT_PARAMETERS = {
     "nominal_inertia": ("nominal.inertia", check_real, _range(0.0, 1e4), "nominal inertia about the COM I [kg·m²]"),
     "nominal_payload_mass": ("nominal.payload_mass", check_real, _range(0.0, 1e4), "nominal payload at the tip [kg]"),
     "gravity": ("nominal.gravity", check_real, _range(0.0, 100.0), "gravity g [m/s²]"),
+    "nominal_armature": ("nominal.armature", check_real, _range(0.0, 1e4),
+                         "model urdf: rotor inertia reflected to the joint, added to M^'s diagonal [kg·m²]"),
 }
 # Bounds that protect the motor: a running controller accepts a lower value, never a higher one,
 # so the limits set at start-up hold whatever is changed later (the node declares them lower-only).
@@ -94,6 +96,9 @@ class ControllerConfig:
     nominal_inertia: tuple | float = 0.051
     nominal_payload_mass: tuple | float = 0.0
     gravity: tuple | float = 9.81
+    # The motors' reflected rotor inertia J_rotor N² (model urdf only): the URDF holds the links,
+    # not the gearmotors, and on the QArm's wrist the armature is most of what the joint moves.
+    nominal_armature: tuple | float = 0.0
 
     def __post_init__(self) -> None:
         joints = self.joints
@@ -106,11 +111,11 @@ class ControllerConfig:
         check_choice("model", self.model, MODELS)
         if not isinstance(self.urdf, str) or not self.urdf:
             raise ConfigError(f"urdf = {self.urdf!r} must be a file name or path")
-        if self.model == "urdf":
-            self.rigid_body_model()  # refuses a file that does not load or lacks a joint, naming it
         object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, **RATE_LIMITS))
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
+        if self.model == "urdf":
+            self.rigid_body_model()  # refuses a file that does not load or lacks a joint, naming it
         for joint, link in zip(joints, self.nominal_links()):
             inertia = link_inertia(link.mass, link.com_distance, link.inertia, link.payload_mass, link.link_length)
             if not inertia >= MIN_MODEL_INERTIA:
@@ -118,6 +123,9 @@ class ControllerConfig:
                     f"nominal.mass = {link.mass:g}, nominal.com_distance = {link.com_distance:g}, nominal.inertia = "
                     f"{link.inertia:g} and nominal.payload_mass = {link.payload_mass:g} give {joint} a model inertia "
                     f"m r² + I + m_p l² = {inertia:g} kg·m²; allowed: >= {MIN_MODEL_INERTIA:g}")
+        if self.model != "urdf" and any(self.nominal_armature):
+            raise ConfigError(f"nominal.armature = {list(self.nominal_armature)} applies to model urdf; with model "
+                              f"{self.model} add it to nominal.inertia")
 
     @property
     def n_joints(self) -> int:
@@ -162,9 +170,10 @@ class ControllerConfig:
         return [LinkParameters(*values) for values in per_joint]
 
     def rigid_body_model(self) -> RigidBodyArm:
-        """The URDF's coupled model of `joints` (the file's other joints locked at 0)."""
+        """The URDF's coupled model of `joints` (the file's other joints locked at 0), with the
+        motors' `nominal.armature` on M^'s diagonal."""
         from rbf_controller.paths import resolve_urdf  # where the package's files are: not a core concern
-        return RigidBodyArm(resolve_urdf(self.urdf), self.joints)
+        return RigidBodyArm(resolve_urdf(self.urdf), self.joints, armature=self.nominal_armature)
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:

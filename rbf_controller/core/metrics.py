@@ -54,6 +54,7 @@ Step metrics (square reference only).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -361,4 +362,33 @@ def trial_metrics(
         sat_frac=sat_frac,
         steps=steps,
         pwm_recorded=pwm is not None,
+    )
+
+
+def whole_arm_metrics(joints: Sequence[TrialMetrics]) -> TrialMetrics:
+    """The metrics of an arm over one trial from those of its n joints (scored on the same samples).
+
+    rms_error_deg  sqrt(Σ_i RMS_e,i²): the RMS of the error vector's norm ‖e‖ [deg]
+    iae_deg_s      Σ_i IAE_i: the integral of Σ_i |e_i| [deg·s]
+    rms_pwm        sqrt(mean_i RMS_PWM,i²): the RMS over every joint's duty samples [-]
+    sat_frac       mean_i sat_frac_i: the fraction of joint-samples at the limit [-]
+    steps          every joint's steps together (when all have steps), so the mean overshoot and
+                   settling time are over all steps of all joints
+    A joint scored without its PWM makes rms_pwm and sat_frac NaN. Raises ValueError for no joints.
+    """
+    joints = list(joints)
+    if not joints:
+        raise ValueError("whole_arm_metrics needs at least one joint")
+    pwm_recorded = all(j.pwm_recorded for j in joints)
+    steps = None
+    if all(j.steps is not None for j in joints):
+        steps = StepResponse(*(np.concatenate([getattr(j.steps, name) for j in joints]) for name in
+                               ("step_times_s", "amplitudes_deg", "overshoot_pct", "settling_time_s")))
+    return TrialMetrics(
+        rms_error_deg=math.sqrt(sum(j.rms_error_deg**2 for j in joints)),
+        iae_deg_s=math.fsum(j.iae_deg_s for j in joints),
+        rms_pwm=math.sqrt(sum(j.rms_pwm**2 for j in joints) / len(joints)) if pwm_recorded else math.nan,
+        sat_frac=math.fsum(j.sat_frac for j in joints) / len(joints) if pwm_recorded else math.nan,
+        steps=steps,
+        pwm_recorded=pwm_recorded,
     )

@@ -172,7 +172,8 @@ class RigidBodyArm:
     urdf: path of the robot description. joints: the controlled joints, in the controller's
     order, any non-empty subset of the file's revolute joints. locked_positions: position
     [rad or m] of every other movable joint, by name (default 0; each inside its limits).
-    gravity: g [m/s²], along the world's -z.
+    gravity: g [m/s²], along the world's -z. armature: per controlled joint, the motor's rotor
+    inertia reflected through its gearing [kg·m²] (≥ 0), added to M(q)'s diagonal; default none.
 
     Attributes (read-only, controller order): joints; position_lower, position_upper [rad],
     velocity_limit [rad/s], effort_limit [N·m], each shape (n,), as the URDF's <limit> gives them;
@@ -185,7 +186,7 @@ class RigidBodyArm:
     coupled = True  # every joint's torque depends on the whole arm's state (M(q), k(q, q'))
 
     def __init__(self, urdf: str | Path, joints: Sequence[str], locked_positions: Mapping[str, float] | None = None,
-                 gravity: float = 9.81) -> None:
+                 gravity: float = 9.81, armature: Sequence[float] | None = None) -> None:
         source = Path(urdf)
         elements = _read_urdf(source)
         if isinstance(joints, str):  # tuple("base_joint") would be its letters
@@ -218,6 +219,14 @@ class RigidBodyArm:
                 reference[joint.idx_q] = position
         model = pin.buildReducedModel(full, [full.getJointId(name) for name in locked], reference) if locked else full
         model.gravity = pin.Motion(np.array([0.0, 0.0, -gravity]), np.zeros(3))
+        if armature is not None:
+            if isinstance(armature, str) or len(armature) != len(joints):
+                raise ConfigError(f"{source}: armature = {armature!r} needs one value per joint of {list(joints)}")
+            reflected = np.zeros(model.nv)
+            for name, value in zip(joints, armature):
+                reflected[model.joints[model.getJointId(name)].idx_v] = check_real(
+                    f"{source}: armature of {name}", value, low=0.0)
+            model.armature = reflected  # CRBA and ABA add it to M's diagonal
 
         # Controller order <-> Pinocchio's tree order: q_model = q[_to_model], out = out_model[_from_model].
         from_model = np.array([model.joints[model.getJointId(name)].idx_v for name in joints])

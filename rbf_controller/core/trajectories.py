@@ -77,3 +77,8 @@ def sample(config: ReferenceConfig, t) -> tuple[np.ndarray, np.ndarray, np.ndarr
     velocity = amplitude * np.where(started, unit_rate, 0.0)
     acceleration = amplitude * np.where(started, unit_accel, 0.0)
     return position, velocity, acceleration
+
+
+def phase_lagged(config: ReferenceConfig, lags) -> tuple[ReferenceConfig, ...]:  # TEMPORARY until h-phase merges
+    return tuple(ReferenceConfig(config.shape, config.amplitude, config.period, config.offset,
+                                 config.start_delay + float(lag) * config.period) for lag in lags)

@@ -232,10 +232,20 @@ def save_figure(figure: Figure, path: str | Path) -> Path:
 
 
 def _group(trials: Sequence[Trace]) -> dict[str, list[Trace]]:
+    """The trials by reference, named after it ("sine"); when they hold several joints (the whole
+    arm), by reference and joint ("sine, base_joint")."""
+    several_joints = len({trial.joint for trial in trials}) > 1
     groups: dict[str, list[Trace]] = {}
     for trial in trials:
-        groups.setdefault(trial.reference_name, []).append(trial)
+        name = f"{trial.reference_name}, {trial.joint}" if several_joints else trial.reference_name
+        groups.setdefault(name, []).append(trial)
     return groups
+
+
+def _reference_title(name: str) -> str:
+    """"sine reference", or "sine reference, base_joint" for a group of one joint of several."""
+    reference, _, joint = name.partition(", ")
+    return f"{reference} reference" + (f", {joint}" if joint else "")
 
 
 def _one_reference(trials: Sequence[Trace]) -> list[Trace]:
@@ -360,7 +370,7 @@ def build_weight_norm_figure(trials: Sequence[Trace], title: str, *,
                             ha="right", va="bottom", color="0.3")
             ax.set_ylim(bottom=0.0)
             ax.set_ylabel("‖w‖ [rad/s²]")
-            ax.set_title(f"{name} reference", loc="left")
+            ax.set_title(_reference_title(name), loc="left")
         axes[-1].set_xlabel("time $t$ [s]")
         axes[-1].set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
         figure.suptitle(title)
@@ -564,7 +574,9 @@ def study_figures(trials: Sequence[Trace], out_dir: str | Path, *, step_index: i
     """Write every figure of a study into out_dir; returns the paths, in report order.
 
     reference_<name>.png per reference, weight_norm.png (if any controller adapts), and
-    step_zoom_<name>.png per square reference that has a step in the record.
+    step_zoom_<name>.png per square reference that has a step in the record. Traces of several
+    joints (the whole arm) get these per joint: reference_<name>_<joint>.png,
+    weight_norm_<joint>.png, step_zoom_<name>_<joint>.png.
     """
     out_dir = Path(out_dir)
     # Figures are rendered in worker processes, which get the traces pickled: without their origin
@@ -575,10 +587,14 @@ def study_figures(trials: Sequence[Trace], out_dir: str | Path, *, step_index: i
     for name, group in groups.items():
         labels = ", ".join(t.label for t in in_controller_order(group))
         jobs.append((reference_figure, group, out_dir / f"reference_{_file_name(name)}.png",
-                     f"{name} reference ({_duration(group[0]):g} s trial): {labels}"))
-    if any(_adaptive(t) for t in trials):
-        jobs.append((weight_norm_figure, trials, out_dir / "weight_norm.png",
-                     "RBF weight norm ‖w‖ of each kernel, per reference"))
+                     f"{_reference_title(name)} ({_duration(group[0]):g} s trial): {labels}"))
+    joints = list(dict.fromkeys(t.joint for t in trials))
+    for joint in joints:
+        of_joint = [t for t in trials if t.joint == joint] if len(joints) > 1 else trials
+        if any(_adaptive(t) for t in of_joint):
+            suffix, which = (f"_{_file_name(joint)}", f" of {joint}") if len(joints) > 1 else ("", "")
+            jobs.append((weight_norm_figure, of_joint, out_dir / f"weight_norm{suffix}.png",
+                         f"RBF weight norm ‖w‖{which} of each kernel, per reference"))
     for name, group in groups.items():
         if group[0].shape != "square":
             continue
@@ -587,7 +603,7 @@ def study_figures(trials: Sequence[Trace], out_dir: str | Path, *, step_index: i
         zoom = step_zoom_data(group, step_index)
         jobs.append((functools.partial(step_zoom_figure, step_index=step_index), group,
                      out_dir / f"step_zoom_{_file_name(name)}.png",
-                     f"{name} reference: step {zoom.step_index + 1}, overshoot and settling into the "
+                     f"{_reference_title(name)}: step {zoom.step_index + 1}, overshoot and settling into the "
                      f"±{100 * BAND_FRACTION:g} % band"))
     jobs = [(function, group, path, title, max_points) for function, group, path, title in jobs]
     # Rendering PNGs is most of the cost (about 0.4 s a figure) and the figures are independent:
@@ -622,6 +638,7 @@ def figure_caption(path: str | Path) -> str:
     for kind in ("reference", "step_zoom"):
         if stem.startswith(kind + "_"):
             return FIGURE_CAPTIONS[kind].format(name=stem[len(kind) + 1:])
-    if stem == "weight_norm":
-        return FIGURE_CAPTIONS["weight_norm"]
+    if stem == "weight_norm" or stem.startswith("weight_norm_"):
+        joint = stem[len("weight_norm_"):]
+        return FIGURE_CAPTIONS["weight_norm"] + (f" Joint {joint}." if joint else "")
     return stem.replace("_", " ")

@@ -1,9 +1,16 @@
-"""The kernel study, run offline: the core controller against the simulated joint.
+"""The kernel study, run offline: the core controller against the simulated joint or arm.
 
-No ROS here. Trials are independent, so they are simulated side by side as lanes of one
-vectorised controller bank and one plant with as many copies: the arithmetic of each lane is
-exactly that of a single trial (same operations, same order, same noise), only numpy's
-per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds.
+No ROS here. Two plants (the study file's `model`):
+
+- `single_link` (config/study.yaml): trials are independent, so they are simulated side by side
+  as lanes of one vectorised controller bank and one plant with as many copies: the arithmetic
+  of each lane is exactly that of a single trial (same operations, same order, same noise), only
+  numpy's per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds.
+- `qarm4` (config/study_qarm4.yaml): the 4-DOF MuJoCo twin (`sim_plant.arm`) against the coupled
+  controller. Neither stacks into lanes: the nominal model is one Pinocchio call per arm state and
+  the twin one MjData per arm (MuJoCo's batched `rollout` takes open-loop controls, not a feedback
+  law). So each trial is one loop, and trials run in parallel worker processes, one per core
+  (`simulate_arm`); a trial's numbers do not depend on which worker ran it.
 
 Timing convention (the same as the nodes' lock-step mode): at t_k = k·dt the plant is measured,
 the controller computes PWM_k from that measurement and the reference at t_k, and the plant
@@ -13,7 +20,11 @@ holds PWM_k over [t_k, t_k + dt).
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
+import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,19 +38,29 @@ from rbf_controller.core.control_law import ControlStep
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
 from rbf_controller.core.trace import Trace
-from rbf_controller.core.trajectories import ReferenceConfig, sample
-from rbf_controller.core.validation import ConfigError, check_real, refuse_unknown_keys
+from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
+from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 from rbf_controller.core.velocity import FilteredDifference
 from rbf_controller.study.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 
 
+# The plants a study can run on (the study file's `model`), and the study file of each.
+PLANT_MODELS = ("single_link", "qarm4")
+STUDY_FILES = {"single_link": "study.yaml", "qarm4": "study_qarm4.yaml"}
+
+
 @dataclass(frozen=True)
 class Trial:
-    """One trial: a reference wave tracked by a controller that differs from the others only by kernel."""
+    """One trial: a reference wave tracked by a controller that differs from the others only by kernel.
+
+    phase_lags: per controlled joint, how many periods its wave lags the first's (() = none);
+    `joint_references` are the waves each joint tracks.
+    """
 
     reference_name: str
     reference: ReferenceConfig
     controller: ControllerConfig
+    phase_lags: tuple[float, ...] = ()
 
     @property
     def kernel(self) -> str:
@@ -49,27 +70,46 @@ class Trial:
     def name(self) -> str:
         return trial_name(self.reference_name, self.kernel)
 
-    def trace_labels(self) -> dict[str, object]:
-        """What a Trace of this trial is labelled with, simulated or read from its bag: the
-        kernel, the reference's name and shape, the PWM limit [-] and μ."""
-        return {"label": self.kernel, "reference_name": self.reference_name, "shape": self.reference.shape,
-                "pwm_limit": float(self.controller.pwm_limit[0]), "weight_bound": float(self.controller.mu[0])}
+    @property
+    def joint_references(self) -> tuple[ReferenceConfig, ...]:
+        """The wave of each controlled joint, in the controller's joint order."""
+        if not self.phase_lags:
+            return (self.reference,) * self.controller.n_joints
+        return phase_lagged(self.reference, self.phase_lags)
+
+    def trace_labels(self, joint: int = 0) -> dict[str, object]:
+        """What the Trace of this trial's `joint` (index into the controller's joints) is labelled
+        with, simulated or read from its bag: the kernel, the joint's name, the reference's name
+        and shape, the joint's PWM limit [-] and μ."""
+        return {"label": self.kernel, "joint": self.controller.joints[joint], "reference_name": self.reference_name,
+                "shape": self.reference.shape, "pwm_limit": float(self.controller.pwm_limit[joint]),
+                "weight_bound": float(self.controller.mu[joint])}
 
 
 @dataclass(frozen=True)
 class StudyConfig:
-    """Everything a study run needs; validated on construction."""
+    """Everything a study run needs; validated on construction.
+
+    model       the plant: single_link (`plant` a PlantConfig; the controller one joint) or qarm4
+                (`plant` a sim_plant.arm.ArmConfig; the controller model urdf, joints of the arm)
+    phase_lags  qarm4: per controlled joint, the lag of its wave [periods] in [0, 1); () = none
+    """
 
     controller: ControllerConfig
-    plant: PlantConfig
+    plant: object  # PlantConfig or ArmConfig, by model
     references: dict  # name -> ReferenceConfig, in table order
     kernels: tuple
     duration: float
+    model: str = "single_link"
+    phase_lags: tuple = ()
 
     def __post_init__(self) -> None:
-        if self.controller.n_joints != 1:
-            raise ConfigError("the study runs one joint; the controller config names "
+        check_choice("model", self.model, PLANT_MODELS)
+        if self.model == "single_link" and self.controller.n_joints != 1:
+            raise ConfigError("the single-link study runs one joint; the controller config names "
                               f"{self.controller.n_joints}: {', '.join(self.controller.joints)}")
+        if self.model == "qarm4":
+            self._check_arm()
         if abs(self.controller.dt - self.plant.sample_period) > 1e-12:
             raise ConfigError(f"controller rate_hz = {self.controller.rate_hz:g} and plant sample_period = "
                               f"{self.plant.sample_period:g} s disagree; the study runs them in lock-step")
@@ -83,10 +123,38 @@ class StudyConfig:
             raise ConfigError(f"references is empty; choose from {', '.join(REFERENCE_ORDER)}")
         for name, reference in self.references.items():
             low, high = reference.limits()
-            if low < self.plant.position_min or high > self.plant.position_max:
-                raise ConfigError(
-                    f"reference {name} spans [{low:g}, {high:g}] rad, outside the joint limits "
-                    f"[{self.plant.position_min:g}, {self.plant.position_max:g}] rad")
+            for joint, (position_min, position_max) in zip(self.controller.joints, self.joint_limits()):
+                if low < position_min or high > position_max:
+                    raise ConfigError(
+                        f"reference {name} spans [{low:g}, {high:g}] rad, outside the joint limits of {joint} "
+                        f"[{position_min:g}, {position_max:g}] rad")
+
+    def _check_arm(self) -> None:
+        from sim_plant.arm import ArmConfig  # MuJoCo only for the arm
+
+        if not isinstance(self.plant, ArmConfig):
+            raise ConfigError(f"model qarm4 needs the arm twin's parameters (config/qarm4.yaml), got {type(self.plant).__name__}")
+        if self.controller.model != "urdf":
+            raise ConfigError(f"model qarm4: the controller's model must be urdf (the coupled arm), not {self.controller.model}")
+        missing = [j for j in self.controller.joints if j not in self.plant.joint_names]
+        if missing:
+            raise ConfigError(f"controller joints {missing} are not joints of the arm twin: {', '.join(self.plant.joint_names)}")
+        lags = tuple(self.phase_lags)
+        if lags and len(lags) != self.controller.n_joints:
+            raise ConfigError(f"phase_lags = {list(lags)} needs one value per controller joint "
+                              f"({', '.join(self.controller.joints)})")
+        object.__setattr__(self, "phase_lags", lags)
+        if lags:
+            phase_lagged(ReferenceConfig("sine", 1.0, 1.0), lags)  # refuses a lag outside [0, 1)
+
+    def joint_limits(self) -> list[tuple[float, float]]:
+        """[position_min, position_max] [rad] of each controlled joint in the plant."""
+        if self.model == "single_link":
+            return [(self.plant.position_min, self.plant.position_max)]
+        from sim_plant.arm import build_model
+
+        model = build_model(self.plant)
+        return [tuple(float(v) for v in model.joint(name).range) for name in self.controller.joints]
 
     @classmethod
     def from_file(cls, path: str | Path) -> "StudyConfig":
@@ -95,17 +163,27 @@ class StudyConfig:
             document = yaml.safe_load(path.read_text()) or {}
         except OSError as error:
             raise ConfigError(f"cannot read study file {path}: {error.strerror}") from None
-        refuse_unknown_keys("study", document, ("controller_file", "plant_file", "duration", "kernels", "references"))
+        refuse_unknown_keys("study", document, ("model", "controller_file", "plant_file", "plant", "phase_lags",
+                                                "duration", "kernels", "references"))
+        model = check_choice("model", document.get("model", "single_link"), PLANT_MODELS)
         references = {}
         for name, values in (document.get("references") or {}).items():
             values = dict(values)
             references[name] = ReferenceConfig.from_mapping({"shape": values.pop("shape", name), **values})
+        if model == "qarm4":
+            from sim_plant.arm import ArmConfig as plant_type  # MuJoCo only for the arm
+        else:
+            plant_type = PlantConfig
+        # `plant`: values that replace the plant file's, e.g. the payload the controller does not know.
+        plant_overrides = document.get("plant") or {}
         return cls(
             controller=ControllerConfig.from_params_file(path.parent / document.get("controller_file", "controller.yaml")),
-            plant=PlantConfig.from_params_file(path.parent / document.get("plant_file", "plant.yaml")),
+            plant=plant_type.from_params_file(path.parent / document.get("plant_file", "plant.yaml"), **plant_overrides),
             references=references,
             kernels=tuple(document.get("kernels", CONTROLLER_ORDER)),
             duration=document.get("duration", 62.0),
+            model=model,
+            phase_lags=tuple(document.get("phase_lags") or ()),
         )
 
     def subset(self, kernels: Sequence[str] | None = None, references: Sequence[str] | None = None,
@@ -127,7 +205,7 @@ class StudyConfig:
     def trials(self) -> list[Trial]:
         """Reference-major: every kernel on the first reference, then the next reference."""
         return [
-            Trial(name, reference, dataclasses.replace(self.controller, kernel=kernel))
+            Trial(name, reference, dataclasses.replace(self.controller, kernel=kernel), self.phase_lags)
             for name, reference in self.references.items()
             for kernel in self.kernels
         ]
@@ -135,6 +213,13 @@ class StudyConfig:
     @property
     def samples(self) -> int:
         return int(round(self.duration * self.controller.rate_hz))
+
+    def simulate(self, progress: Callable[[int, int], None] | None = None) -> list[Trace]:
+        """Every trial offline: one Trace per trial and controlled joint, trial-major."""
+        trials = self.trials()
+        if self.model == "qarm4":
+            return simulate_arm(trials, self.plant, self.samples, progress)
+        return simulate(trials, self.plant, self.samples, progress)
 
 
 # What the offline trial records per step, by name: the measurement and the step's outputs.
@@ -193,6 +278,71 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
         trial = trials[index]
         recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
                     **{name: log[name][:, lane] for name in log}}
-        traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, joint=trial.controller.joints[0],
-                              origin=trial, **trial.trace_labels())
+        traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, origin=trial, **trial.trace_labels())
     return traces
+
+
+def simulate_arm(trials: Sequence[Trial], arm_config, samples: int,
+                 progress: Callable[[int, int], None] | None = None, workers: int | None = None) -> list[Trace]:
+    """Run `trials` of the coupled controller against the arm twin (`sim_plant.arm.ArmTwin`,
+    `arm_config`) for `samples` control periods each; one Trace per trial and controlled joint,
+    trial-major, with the fields and labels of `simulate`'s.
+
+    The timing convention is `simulate`'s; the twin gets PWM 0 on a joint the controller does not
+    control, as the plant node does for `command_joints`. Trials run in `workers` processes
+    (default: one per core, at most one per trial); `progress(done, total)` counts finished trials.
+    """
+    trials = list(trials)
+    workers = min(len(trials), workers or os.cpu_count() or 1)
+    jobs = [(trial, arm_config, samples) for trial in trials]
+    traces: list[Trace] = []
+    if workers < 2:
+        runs = map(_arm_trial, jobs)
+    else:
+        # Forked workers start at once with everything imported; a process with other threads (a DDS
+        # participant, say) is not forked, since fork copies their locks (as report.figures).
+        start = "fork" if threading.active_count() == 1 else "spawn"
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start))
+        runs = pool.map(_arm_trial, jobs)
+    try:
+        for done, (trial, recorded) in enumerate(zip(trials, runs), start=1):
+            for joint in range(trial.controller.n_joints):
+                traces.append(Trace({name: recorded[name][:, joint] for name in STATE_FIELDS}, origin=trial,
+                                    **trial.trace_labels(joint)))
+            if progress is not None:
+                progress(done, len(trials))
+    finally:
+        if workers >= 2:
+            pool.shutdown(cancel_futures=True)
+    return traces
+
+
+def _arm_trial(job) -> dict[str, np.ndarray]:
+    """One arm trial: {state field: (samples, n_joints)} as the controller node would record it."""
+    from sim_plant.arm import ArmTwin  # MuJoCo only for the arm
+
+    trial, arm_config, samples = job
+    core = build_controller([trial.controller])
+    twin = ArmTwin(arm_config)
+    controlled = np.array([arm_config.joint_names.index(name) for name in trial.controller.joints])
+    dt = core.dt
+    time = np.arange(samples) * dt
+    waves = [sample(reference, time) for reference in trial.joint_references]
+    ref_position, ref_velocity, ref_acceleration = (
+        np.ascontiguousarray(np.stack([wave[j] for wave in waves], axis=1)) for j in range(3))
+    log = {name: np.empty((samples, len(controlled))) for name in (*_MEASURED, *_STEP_OUTPUTS)}
+    state = twin.initial_state()
+    weights = core.estimator.initial_weights()
+    pwm = np.zeros(twin.n_joints)
+    for k in range(samples):
+        measured = twin.measure(state)
+        position, velocity = measured.position[controlled], measured.velocity[controlled]
+        weights, out = core.step(weights, position, velocity, ref_position[k], ref_velocity[k], ref_acceleration[k])
+        log["position"][k] = position
+        log["velocity"][k] = velocity
+        for name in _STEP_OUTPUTS:
+            log[name][k] = getattr(out, name)
+        pwm[controlled] = out.pwm
+        state = twin.step(state, pwm)
+    return {STAMP_FIELD: np.repeat(time[:, None], len(controlled), axis=1), "reference": ref_position,
+            "reference_velocity": ref_velocity, **log}

@@ -4,6 +4,7 @@
     experiment --realtime                     # through the nodes at 500 Hz on the wall clock
     experiment --offline                      # core + simulated joint, no ROS
     experiment --offline --kernels none,imq --references sine --duration 10 --out /tmp/study
+    experiment --model qarm4                  # the whole 4-DOF arm (config/study_qarm4.yaml)
 
 Writes into --out: tables.md (the three tables, the metric definitions and the configuration
 used), one CSV per reference (<reference>.csv, full precision), and, unless --no-report,
@@ -22,7 +23,7 @@ from pathlib import Path
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.config import PLANT_MODELS, STUDY_FILES, StudyConfig
 from rbf_controller.study.results import REPORT_FIELDS, Results, study_results
 
 TABLES_MARKDOWN = "tables.md"
@@ -36,8 +37,11 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="experiment", description=__doc__.split("\n\n")[0])
     parser.add_argument("--offline", action="store_true",
                         help="run the study with the pure core and the simulated joint, without ROS")
+    parser.add_argument("--model", choices=PLANT_MODELS, default=None,
+                        help="the plant: single_link (the source study's joint, config/study.yaml) or qarm4 "
+                             "(the whole arm, config/study_qarm4.yaml); default: the study file's")
     parser.add_argument("--study", type=Path, default=None,
-                        help="study file (default: the package's config/study.yaml)")
+                        help="study file (default: the package's config/study.yaml, or that of --model)")
     parser.add_argument("--kernels", type=_names, default=None,
                         help="comma-separated subset of the study's kernels, e.g. none,gaussian")
     parser.add_argument("--references", type=_names, default=None,
@@ -78,13 +82,27 @@ def _progress_printer(total_trials: int, duration: float):
     return progress
 
 
+def _trial_counter():
+    """Progress on stderr for trials that finish one by one (the arm's)."""
+    started = time.perf_counter()
+
+    def progress(done: int, total: int) -> None:
+        print(f"  [{done:2d}/{total}] trials done ({time.perf_counter() - started:5.1f} s)", file=sys.stderr, flush=True)
+
+    return progress
+
+
 def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> Results:
     trials = study.trials()
     if not quiet:
-        print(f"Offline study: {len(study.references)} reference(s) x {len(study.kernels)} controller(s), "
-              f"{study.duration:g} s each", file=sys.stderr)
-    progress = None if quiet else _progress_printer(len(trials), study.duration)
-    results = study_results(study, simulate(trials, study.plant, study.samples, progress))
+        print(f"Offline study ({study.model}): {len(study.references)} reference(s) x {len(study.kernels)} "
+              f"controller(s), {study.duration:g} s each", file=sys.stderr)
+    progress = None
+    if not quiet and study.model == "qarm4":
+        progress = _trial_counter()
+    elif not quiet:
+        progress = _progress_printer(len(trials), study.duration)
+    results = study_results(study, study.simulate(progress))
     _write(results, out, quiet, with_report)
     return results
 
@@ -113,13 +131,14 @@ def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, d
     traces = []
     for result in node_results:
         trial = result.trial
-        trace = read_controller_state(result.bag, fields=REPORT_FIELDS)
-        if len(trace) < study.samples:
-            # Lock-step loses nothing by design; in real time a stalled machine skips samples.
-            print(f"warning: {result.bag} holds {len(trace)} of {study.samples} control steps "
-                  f"({study.samples - len(trace)} missing); its metrics cover only the recorded ones",
-                  file=sys.stderr)
-        traces.append(trace.labelled(**trial.trace_labels()))
+        for joint_index, joint in enumerate(trial.controller.joints):
+            trace = read_controller_state(result.bag, joint=joint, fields=REPORT_FIELDS)
+            if joint_index == 0 and len(trace) < study.samples:
+                # Lock-step loses nothing by design; in real time a stalled machine skips samples.
+                print(f"warning: {result.bag} holds {len(trace)} of {study.samples} control steps "
+                      f"({study.samples - len(trace)} missing); its metrics cover only the recorded ones",
+                      file=sys.stderr)
+            traces.append(trace.labelled(**trial.trace_labels(joint_index)))
     results = study_results(study, traces, bags=[result.bag for result in node_results])
     _write(results, out, quiet, with_report)
     return results
@@ -142,7 +161,9 @@ def _say_written(paths: list[Path], quiet: bool) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = parse_arguments(argv)
     try:
-        study = StudyConfig.from_file(args.study or config_file("study.yaml"))
+        study = StudyConfig.from_file(args.study or config_file(STUDY_FILES[args.model or "single_link"]))
+        if args.model is not None and study.model != args.model:
+            raise ConfigError(f"--model {args.model}, but {args.study} is a study of model {study.model}")
         study = study.subset(args.kernels, args.references, args.duration)
     except (ConfigError, FileNotFoundError) as error:
         print(f"experiment: {error}", file=sys.stderr)
@@ -150,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.offline and args.realtime:
         print("experiment: --offline and --realtime exclude each other", file=sys.stderr)
         return 2
-    out = args.out or Path("results") / ("offline" if args.offline else "nodes")
+    out = args.out or Path("results") / (("offline" if args.offline else "nodes")
+                                         + ("" if study.model == "single_link" else f"_{study.model}"))
     if args.offline:
         run_offline(study, out, args.quiet, with_report=not args.no_report)
         return 0

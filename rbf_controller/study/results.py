@@ -9,8 +9,10 @@ Both paths of `experiment` (offline and through the nodes) and the `metrics` com
     results.write_report(out)                 # figures/*.png, report.md, report.html
 
 A trace is scored on its stamps, with the step metrics when its shape is "square", and is put
-in the table of its `reference_name`, as the row `label`. No ROS import; matplotlib only when
-a report is written.
+in the table of its `reference_name`, as the row `label`. Traces of several joints (the whole
+arm) get a table per reference and joint, and before those a table per reference for the whole
+arm (`with_whole_arm`, `core.metrics.whole_arm_metrics`). No ROS import; matplotlib only when a
+report is written.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ METRIC_FIELDS = ("stamp", "reference", "position", "pwm")
 REPORT_FIELDS = ("stamp", "reference", "position", "error", "pwm", "weight_norm")
 
 STUDY_TITLE = "Kernel study: results"
+# The row group of a trial's whole-arm metrics, beside its joints' names.
+WHOLE_ARM = "whole_arm"
 STEPS_TITLE = "per-step response of square-reference trials (step time from each bag's first sample)"
 
 
@@ -74,20 +78,44 @@ def metric_tables(scored: Sequence[Scored], *, row_header: str = "Controller",
     title          the table's title from the reference name
     name_baseline  say in the title of a smooth table which row Imp is relative to
     A reference of unknown shape (an auto-detected smooth one) gets the sine / triangle columns.
+    Scored traces of several joints make a table per reference and joint, named
+    "<reference>_<joint>" and titled "<title>, <joint>" (WHOLE_ARM: "..., whole arm").
     """
+    several_joints = len({s.trace.joint for s in scored}) > 1
     tables = []
-    for reference in dict.fromkeys(s.trace.reference_name for s in scored):
-        members = [s for s in scored if s.trace.reference_name == reference]
+    for reference, joint in dict.fromkeys((s.trace.reference_name, s.trace.joint) for s in scored):
+        members = [s for s in scored if s.trace.reference_name == reference and s.trace.joint == joint]
         labels = [s.trace.label for s in members]
         shape = members[0].trace.shape or "sine"
         table_baseline = baseline(labels)
-        heading = title(reference)
+        heading, name = title(reference), reference
+        if several_joints:
+            heading += ", whole arm" if joint == WHOLE_ARM else f", {joint}"
+            name = f"{reference}_{joint}"
         if name_baseline and shape != "square":
             heading += f", Imp relative to {table_baseline}" if table_baseline else ", no baseline row: Imp undefined"
         rows = metrics_table([(s.trace.label, s.metrics) for s in members], reference_shape=shape,
                              baseline=table_baseline)
-        tables.append(Table(reference, heading, metric_columns(shape, row_header), tuple(rows)))
+        tables.append(Table(name, heading, metric_columns(shape, row_header), tuple(rows)))
     return tables
+
+
+def with_whole_arm(scored: Sequence[Scored]) -> list[Scored]:
+    """`scored` with, for traces of several joints, the whole arm's metrics of each trial
+    (`core.metrics.whole_arm_metrics` over its joints) as joint WHOLE_ARM, before the joints' of
+    each reference; unchanged for traces of one joint."""
+    scored = list(scored)
+    if len({s.trace.joint for s in scored}) < 2:
+        return scored
+    ordered = []
+    for reference in dict.fromkeys(s.trace.reference_name for s in scored):
+        members = [s for s in scored if s.trace.reference_name == reference]
+        for label in dict.fromkeys(s.trace.label for s in members):
+            joints = [s for s in members if s.trace.label == label]
+            ordered.append(Scored(joints[0].trace.labelled(joint=WHOLE_ARM),
+                                  metrics.whole_arm_metrics([s.metrics for s in joints])))
+        ordered.extend(members)
+    return ordered
 
 
 def steps_table(scored: Sequence[Scored]) -> Table | None:
@@ -164,7 +192,10 @@ class Results:
 def configuration_markdown(study: StudyConfig) -> str:
     """The full configuration of a study run, so a reader can repeat it."""
     lines = ["## Configuration", "", f"- trial length: {study.duration:g} s at {study.controller.rate_hz:g} Hz "
-             f"({study.samples} samples); kernels: {', '.join(study.kernels)}"]
+             f"({study.samples} samples); kernels: {', '.join(study.kernels)}; plant model: {study.model}"]
+    if study.phase_lags:
+        lines.append("- phase lags [periods]: " + ", ".join(
+            f"{joint} {lag:g}" for joint, lag in zip(study.controller.joints, study.phase_lags)))
     for name, reference in study.references.items():
         lines.append(f"- reference `{name}`: shape {reference.shape}, amplitude {reference.amplitude:g} rad, "
                      f"period {reference.period:g} s, offset {reference.offset:g} rad, "
@@ -175,9 +206,17 @@ def configuration_markdown(study: StudyConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
+WHOLE_ARM_NOTE = (
+    "The whole-arm tables combine each trial's joints: RMS_e = sqrt(Σ_i RMS_e,i²), the RMS of the "
+    "norm of the error vector; IAE = Σ_i IAE_i; RMS_PWM = sqrt(mean_i RMS_PWM,i²), over every joint's "
+    "duty; sat_frac the mean over joints; overshoot and settling the means over every step of every "
+    "joint; Imp from the whole-arm RMS_e.\n")
+
+
 def study_results(study: StudyConfig, traces: Sequence[Trace], bags: Sequence[Path] = ()) -> Results:
     """The results of a study's trials, offline or read from the `bags` of the node trials."""
-    scored = [Scored(trace, trace_metrics(trace)) for trace in traces]
+    scored = with_whole_arm([Scored(trace, trace_metrics(trace)) for trace in traces])
+    several_joints = len({trace.joint for trace in traces}) > 1
     return Results(STUDY_TITLE, tuple(metric_tables(scored)), tuple(traces), configuration_markdown(study),
-                   pwm_limit=float(study.controller.pwm_limit[0]),
+                   pwm_limit=float(study.controller.pwm_limit[0]), notes=(WHOLE_ARM_NOTE,) if several_joints else (),
                    sources=tuple(str(bag) for bag in bags) or None, bags=tuple(bags))
