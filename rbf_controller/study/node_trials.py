@@ -19,6 +19,7 @@ quoted. The first failure cancels the trials not started yet.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import signal
@@ -78,18 +79,36 @@ def ros_environment(domain_id: int) -> dict:
     return env
 
 
+def arm_config_file(study: StudyConfig, params_file: Path) -> Path | None:
+    """With model qarm4, write the study's arm twin parameters (the plant file's with the study's
+    changes, e.g. its payload) beside the trial's parameter file, as the plant's `arm_config`
+    reads them; None for the single link, whose parameters are in the trial's file."""
+    if study.model != "qarm4":
+        return None
+    path = params_file.with_suffix(".arm.yaml")
+    values = {name: list(value) if isinstance(value, tuple) else value
+              for name, value in dataclasses.asdict(study.plant).items()}
+    path.write_text(yaml.safe_dump({"plant": {"ros__parameters": values}}, sort_keys=False))
+    return path
+
+
 def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool,
-                     overrides: dict[str, dict] | None = None) -> dict:
+                     overrides: dict[str, dict] | None = None, arm_config: Path | None = None) -> dict:
     """The parameter file of one trial: one section per node, as `--params-file` takes it.
 
-    `overrides` maps a node name to parameters that replace or add to its section."""
+    `overrides` maps a node name to parameters that replace or add to its section. With model
+    qarm4 the plant runs the arm twin of the file `arm_config` (`arm_config_file`)."""
     sim_time = not realtime
     reference = trial.reference
+    if study.model == "qarm4":
+        plant = {"model": "qarm4", "arm_config": str(arm_config)}
+    else:
+        plant = vars(study.plant)
     sections = {
         "controller": {"ros__parameters": {**trial.controller.as_parameters(), "use_sim_time": sim_time,
                                            "state_batch": STATE_BATCH}},
         "plant": {"ros__parameters": {
-            **vars(study.plant), "lockstep": not realtime, "duration": study.duration,
+            **plant, "lockstep": not realtime, "duration": study.duration,
             "command_joints": list(trial.controller.joints),
             "wait_for_controller": True,  # real time: the trial starts when the controller listens
         }},
@@ -99,6 +118,7 @@ def trial_parameters(study: StudyConfig, trial: Trial, bag: Path, realtime: bool
             "joints": list(trial.controller.joints), "mode": "trajectory", "duration": study.duration,
             # publishes once at start: it needs no clock (and /clock would cost it a callback each)
             "sample_period": trial.controller.dt,
+            **({"phase_lags": list(trial.phase_lags)} if trial.phase_lags else {}),
         }},
         "recorder": {"ros__parameters": {
             "topics": list(RECORDED_TOPICS), "types": list(RECORDED_TOPICS.values()), "output": str(bag),
@@ -175,7 +195,8 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
     logs_dir = out / LOGS_FOLDER
     for folder in (bag.parent, params_file.parent, logs_dir):
         folder.mkdir(parents=True, exist_ok=True)
-    params_file.write_text(yaml.safe_dump(trial_parameters(study, trial, bag, realtime, overrides), sort_keys=False))
+    parameters = trial_parameters(study, trial, bag, realtime, overrides, arm_config_file(study, params_file))
+    params_file.write_text(yaml.safe_dump(parameters, sort_keys=False))
     env = ros_environment(domain_id)
     processes: dict[str, subprocess.Popen] = {}
     logs = {}
