@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/lockstep_study.py                    # full study: 12 trials x 62 s
     .venv/bin/python benchmarks/lockstep_study.py --duration 10 --parallel 2
+    .venv/bin/python benchmarks/lockstep_study.py --model qarm4       # the 4-DOF study
 
 Runs the package's `experiment` command as a user would (recorder, reference, controller and
 plant as separate processes per trial, `--parallel` trials at a time, each trial in its own ROS
@@ -57,6 +58,7 @@ def main() -> None:
     parser.add_argument("--parallel", type=int, default=None, help="trials at a time (default: experiment's, 3)")
     parser.add_argument("--domain-base", type=int, default=160,
                         help="ROS_DOMAIN_ID of the first trial; trial i uses base + i (benchmarks: 150-199)")
+    parser.add_argument("--model", default=None, help="passed to experiment: single_link (default) or qarm4")
     parser.add_argument("--kernels", default=None, help="passed to experiment (default: all four)")
     parser.add_argument("--references", default=None, help="passed to experiment (default: all three)")
     parser.add_argument("--print-tables", action="store_true", help="also print the study's tables")
@@ -65,7 +67,7 @@ def main() -> None:
 
     out = args.out or Path(tempfile.mkdtemp(prefix="rbf_lockstep_"))
     command = [executable("experiment"), "--out", str(out), "--domain-base", str(args.domain_base)]
-    for option, value in (("--duration", args.duration), ("--parallel", args.parallel),
+    for option, value in (("--model", args.model), ("--duration", args.duration), ("--parallel", args.parallel),
                           ("--kernels", args.kernels), ("--references", args.references)):
         if value is not None:
             command += [option, str(value)]

@@ -18,13 +18,17 @@ controller:
     nominal.armature: [0.004, 0.004, 0.004, 0.002]     # [kg·m²]
     # The actuators' torque per unit duty cycle, as the twin's torque_per_pwm (ASSUMED, below).
     torque_per_pwm: [10.0, 10.0, 10.0, 5.0]            # [N·m]
-    # Gains, neurons and width: the single-link study's (config/controller.yaml) on every joint.
+    # Gains, neurons and width: the single-link study's (config/controller.yaml), but for two
+    # things the wrist's small inertia (0.0022 kg·m² with its armature) asks for.
+    # λ: the law's restoring torque for an error e is about λ² M e; against the wrist's dry
+    # friction (0.125 N·m) λ = 30 leaves e up to 0.125 / (30² · 0.0022) = 3.6° unanswered, so the
+    # wrist gets λ = 100 (0.3°). The other joints' friction is far smaller against their inertia.
     # The weight bound μ is an acceleration [rad/s²]: it must cover the model error d_i the
     # estimator learns, which is torque over inertia. The study's 100 covers base, shoulder and
     # elbow (friction and back-EMF at the sine's speed: 8, 3 and 11 rad/s², the payload 4 and
     # 14 more), not the wrist, whose 0.33 N·m over 0.0022 kg·m² is 144 rad/s². The wrist gets
     # ten times μ, and ten times η so that its weights learn at the same rate relative to μ.
-    lambda: 30.0
+    lambda: [30.0, 30.0, 30.0, 100.0]
     eta: [10.0, 10.0, 10.0, 100.0]
     mu: [100.0, 100.0, 100.0, 1000.0]
     neurons: 6

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
+from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.state_layout import SAMPLE_DIMENSION
 from rbf_controller.paths import config_file
 from rbf_controller.study.node_trials import executable, ros_environment, stop
@@ -28,33 +29,24 @@ AMPLITUDE = 0.3  # [rad], inside every joint's limits (the narrowest: shoulder �
 PERIOD = 2.0  # [s]
 START_DELAY = 0.2  # [s] at the offset (the home position) before the wave starts
 SETTLED = 1.0  # [s] the RMS error counts from here on
-# [rad] per joint. Measured here: base 1.05°, shoulder 0.18°, elbow 1.40°, wrist 1.18°.
+# [rad] per joint. Measured here (config/qarm4.yaml's controller): base 1.10°, shoulder 0.14°, elbow 1.25°, wrist 0.91°.
 RMS_BOUND = math.radians(3.0)
 PWM_LIMIT = 1.0  # the controller's default pwm_limit
-# The single link's gains for base, shoulder and elbow. The wrist's nominal inertia (the URDF's
-# link, 0.00024 kg·m²) is a tenth of what the twin moves (its armature adds 0.002) and its dry
-# friction (0.125 N·m) is 500 rad/s² of it: with λ = 30 and μ = 100 rad/s² the law's torque stays
-# inside the friction band and the wrist does not move (RMS error 12°, the whole wave).
-CONTROLLER_GAINS = {"lambda": [30.0, 30.0, 30.0, 300.0], "mu": [100.0, 100.0, 100.0, 2000.0],
-                    "eta": [10.0, 10.0, 10.0, 200.0]}
-
 
 def trial_parameters() -> dict:
     """One section per node, as node_trials writes a lock-step trial (without the recorder). The
-    controller's torque per PWM is the twin's (the controller's default is the single link's)."""
-    arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
+    controller is config/qarm4.yaml's (its torque per PWM, armature and gains for the twin)."""
+    controller = ControllerConfig.from_params_file(config_file("qarm4.yaml"))
     return {
         # joint_states has two subscribers: the controller and the test's watcher.
         "plant": {"ros__parameters": {"model": "qarm4", "lockstep": True, "duration": DURATION,
                                       "expected_state_subscribers": 2}},
-        "controller": {"ros__parameters": {"model": "urdf", "joints": list(ARM_JOINTS), "use_sim_time": True,
-                                           "pwm_limit": PWM_LIMIT, "torque_per_pwm": list(arm.torque_per_pwm),
-                                           **CONTROLLER_GAINS}},
+        "controller": {"ros__parameters": {**controller.as_parameters(), "use_sim_time": True,
+                                           "pwm_limit": PWM_LIMIT}},
         "reference": {"ros__parameters": {"shape": "sine", "amplitude": AMPLITUDE, "period": PERIOD, "offset": 0.0,
                                           "start_delay": START_DELAY, "joints": list(ARM_JOINTS), "mode": "trajectory",
                                           "duration": DURATION, "sample_period": 0.002}},
     }
-
 
 def state_rows(message) -> list[dict[str, np.ndarray]]:
     """controller_state as one {field: values per joint (n,)} per step, by the layout's labels."""
@@ -67,7 +59,6 @@ def state_rows(message) -> list[dict[str, np.ndarray]]:
     names = fields.label.split(",")
     assert joints.label.split(",") == ARM_JOINTS
     return [{name: block[b, :, j] for j, name in enumerate(names)} for b in range(samples)]
-
 
 class Watcher:
     """The test's node in `domain`: records controller_state and joint_states."""
@@ -113,7 +104,6 @@ class Watcher:
         self.executor.shutdown()
         self.node.destroy_node()
         self.context.try_shutdown()
-
 
 def test_the_whole_arm_tracks_a_sine_on_every_joint_in_lock_step(tmp_path):
     domain = 38
@@ -177,7 +167,6 @@ def test_the_whole_arm_tracks_a_sine_on_every_joint_in_lock_step(tmp_path):
     matched = [t for t in by_stamp if abs(t - stamp_of) < 1e-6]
     assert matched and np.array_equal(np.array(last.position[:4]), by_stamp[matched[0]])
 
-
 @pytest.mark.parametrize("damping", ["-1.0"])
 def test_the_arm_plant_refuses_a_bad_arm_config_with_one_line(tmp_path, damping):
     shipped = (config_file("qarm4.yaml")).read_text()
@@ -191,7 +180,6 @@ def test_the_arm_plant_refuses_a_bad_arm_config_with_one_line(tmp_path, damping)
         assert result.returncode == 2, result.stderr
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and str(arm_config) in lines[0], result.stderr
-
 
 def test_the_arm_plant_in_real_time_applies_each_joint_s_command_and_stops_without_one(tmp_path):
     """Real time, the test as the controller: each joint's effort is its own PWM times its torque
