@@ -1,0 +1,289 @@
+"""Benchmark: one sample of the 4-joint controller (model + estimator + law), p50 to max.
+
+    .venv/bin/python benchmarks/arm_controller.py
+    .venv/bin/python benchmarks/arm_controller.py --steps 20000 --kernel laplacian
+
+What is timed is `ControllerCore.step` as the controller node calls it (one call per sample,
+the weights carried from call to call, dt passed), for the coupled QArm controller
+(`model: urdf`, joints base, shoulder, arm, wrist: Pinocchio on urdf/qarm.urdf) on realistic
+inputs: the measurements and references of a closed-loop run on the arm twin
+(`sim_plant.arm.ArmTwin`, config/qarm4.yaml, quantised encoder), a sine of 0.3 rad and 2 s on
+every joint, with the gains that track it through the nodes (test/test_arm_nodes.py). The run is
+made first (untimed), then replayed through fresh controllers, which repeat it exactly.
+
+Timed in the same run, interleaved block by block so that a change of the machine's load falls
+on all of them alike:
+- the 4-joint step as the law computes it (`control_law.control_torque`: the model's `torque`,
+  u = M^ a + bias^ by one inverse-dynamics pass, when the model has one);
+- the same controller with a model that offers only inertia and drift_acceleration, so the law
+  takes u = M^ (−f^ + a) (CRBA, ABA and a matrix product): the form before issue 10;
+- the single-link study controller (one joint, `GravityLinks`, the study's sine trial on the
+  simulated joint of config/study.yaml): the ratio anchor, whatever the machine's speed.
+
+Then the breakdown of the 4-joint step, each part alone over the same inputs (p50): inertia
+M(q), bias (RNEA at q'' = 0), drift f (ABA), torque M a + bias (RNEA), the estimator (features,
+estimate, adapt), and the rest (errors, PWM, checks, the result tuple): step − model − estimator.
+
+Each call is timed by a pair of time.perf_counter_ns() (its own cost, printed, is in every
+figure). Garbage collection: collected, frozen and disabled while timing; the node freezes the
+start-up objects and collects the young generation rarely (ros.runner.collect_for_hot_loop;
+that pause is benchmarks/gc_pause.py's subject). The load average at start and end is printed:
+the machine is shared, and p99 and max follow its load. Target of issue 10: p99 < 150 µs.
+ROS-free; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from rbf_controller.core.config import ControllerConfig, build_controller  # noqa: E402
+from rbf_controller.core.kernels import KERNEL_NAMES  # noqa: E402
+from rbf_controller.core.trajectories import ReferenceConfig, sample  # noqa: E402
+from rbf_controller.paths import config_file  # noqa: E402
+from rbf_controller.study.config import StudyConfig  # noqa: E402
+from sim_plant.arm import ArmConfig, ArmTwin  # noqa: E402
+from sim_plant.joint import SimulatedJoint  # noqa: E402
+
+ARM_JOINTS = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint")
+# The gains that track the sine on every joint through the nodes (test/test_arm_nodes.py: the
+# wrist's nominal inertia is a tenth of what the twin moves, hence its larger gains).
+ARM_GAINS = {"lam": (30.0, 30.0, 30.0, 300.0), "mu": (100.0, 100.0, 100.0, 2000.0), "eta": (10.0, 10.0, 10.0, 200.0)}
+ARM_REFERENCE = ReferenceConfig("sine", amplitude=0.3, period=2.0)  # [rad], [s], as test_arm_nodes
+TARGET_P99_US = 150.0
+
+
+class DriftOnly:
+    """The nominal model without `torque`: the law falls back to u = M^ (−f^ + a), the form before
+    issue 10. The wrapped model's bound methods, so no extra call per use."""
+
+    def __init__(self, model) -> None:
+        self.coupled = model.coupled
+        self.inertia = model.inertia
+        self.drift_acceleration = model.drift_acceleration
+
+
+class Inputs:
+    """One recorded run: per sample q, q', q_d, q_d', q_d'' as contiguous rows, shape (n,) each."""
+
+    def __init__(self, q, q_dot, q_ref, qd_ref, qdd_ref) -> None:
+        self.columns = [np.ascontiguousarray(a) for a in (q, q_dot, q_ref, qd_ref, qdd_ref)]
+        # Row views made before timing: indexing a 2-D array inside the timed call would add a
+        # view's allocation the node does not make (it gets fresh arrays from its decoder).
+        self.rows = list(zip(*(list(a) for a in self.columns)))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def arm_controller_config(kernel: str, arm: ArmConfig) -> ControllerConfig:
+    return ControllerConfig(joints=ARM_JOINTS, model="urdf", kernel=kernel, torque_per_pwm=tuple(arm.torque_per_pwm),
+                            **ARM_GAINS)
+
+
+def arm_run(kernel: str, samples: int) -> Inputs:
+    """The closed loop on the arm twin: what the driver measured and the reference, per sample."""
+    arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
+    twin = ArmTwin(arm)
+    core = build_controller([arm_controller_config(kernel, arm)])
+    reference = [np.repeat(r[:, None], len(ARM_JOINTS), axis=1)
+                 for r in sample(ARM_REFERENCE, np.arange(samples) * core.dt)]
+    q, q_dot = np.empty((samples, len(ARM_JOINTS))), np.empty((samples, len(ARM_JOINTS)))
+    state, weights = twin.initial_state(), core.estimator.initial_weights()
+    for k in range(samples):
+        measured = twin.measure(state)
+        q[k], q_dot[k] = measured.position, measured.velocity
+        weights, out = core.step(weights, measured.position, measured.velocity, *(r[k] for r in reference), core.dt)
+        state = twin.step(state, out.pwm)
+    return Inputs(q, q_dot, *reference)
+
+
+def single_link_run(kernel: str, samples: int):
+    """The study's sine trial on its simulated joint: (controller config, recorded inputs)."""
+    study = StudyConfig.from_file(config_file("study.yaml"))
+    trial = next(t for t in study.trials() if t.reference_name == "sine" and t.kernel == kernel)
+    plant = SimulatedJoint(study.plant)
+    core = build_controller([trial.controller])
+    reference = [r[:, None] for r in sample(trial.reference, np.arange(samples) * core.dt)]
+    q, q_dot = np.empty((samples, 1)), np.empty((samples, 1))
+    state, weights = plant.initial_state(), core.estimator.initial_weights()
+    for k in range(samples):
+        measured = plant.measure(state)
+        q[k], q_dot[k] = measured.position, measured.velocity
+        weights, out = core.step(weights, measured.position, measured.velocity, *(r[k] for r in reference), core.dt)
+        state = plant.step(state, out.pwm)
+    return trial.controller, Inputs(q, q_dot, *reference)
+
+
+class Timed:
+    """A controller replaying `inputs`, one step per call, each call's duration recorded [ns]."""
+
+    def __init__(self, label: str, core, inputs: Inputs, warmup: int) -> None:
+        self.label, self.core, self.inputs, self.warmup = label, core, inputs, warmup
+        self.weights = core.estimator.initial_weights()
+        self.next = 0
+        self.durations = [0] * (len(inputs) - warmup)
+
+    def run(self, count: int, timed: bool = True) -> None:
+        step, dt, rows, durations, clock = self.core.step, self.core.dt, self.inputs.rows, self.durations, \
+            time.perf_counter_ns
+        weights = self.weights
+        for k in range(self.next, min(self.next + count, len(rows))):
+            q, q_dot, q_ref, qd_ref, qdd_ref = rows[k]
+            started = clock()
+            weights, _ = step(weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
+            finished = clock()
+            if timed:
+                durations[k - self.warmup] = finished - started
+        self.next = min(self.next + count, len(rows))
+        self.weights = weights
+
+    def microseconds(self) -> np.ndarray:
+        return np.array(self.durations) * 1e-3
+
+
+def time_alone(call, arguments) -> float:
+    """p50 [µs] of `call(*a)` over the argument tuples."""
+    clock = time.perf_counter_ns
+    durations = []
+    for a in arguments:
+        started = clock()
+        call(*a)
+        durations.append(clock() - started)
+    return float(np.median(durations)) * 1e-3
+
+
+def breakdown(core, inputs: Inputs, warmup: int, limit: int) -> dict[str, float]:
+    """p50 [µs] of each part of the 4-joint step, alone, over the timed inputs (at most `limit`)."""
+    model, estimator, lam, dt = core.model, core.estimator, core.lam, core.dt
+    rows = inputs.rows[warmup:warmup + limit]
+    # The parts' own inputs, as the step computes them (the weights along the same run).
+    weights, steps = estimator.initial_weights(), []
+    for q, q_dot, q_ref, qd_ref, qdd_ref in inputs.rows[:warmup + len(rows)]:
+        error_rate = q_dot - qd_ref
+        combined = error_rate + lam * (q - q_ref)
+        phi = estimator.features(combined)
+        acceleration = qdd_ref - estimator.estimate(weights, phi) - lam * (error_rate + combined)
+        steps.append((q, q_dot, combined, weights, acceleration))
+        weights, _ = core.step(weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
+    steps = steps[warmup:]
+
+    def estimator_part(combined, weights):
+        phi = estimator.features(combined)
+        estimator.estimate(weights, phi)
+        estimator.adapt(weights, combined, phi, dt)
+
+    parts = {
+        "inertia M(q) (CRBA)": (model.inertia, [(q,) for q, *_ in steps]),
+        "bias (RNEA, q'' = 0)": (model.bias, [(q, q_dot) for q, q_dot, *_ in steps]),
+        "drift f = M^-1 (h - k) (ABA)": (model.drift_acceleration, [(q, q_dot) for q, q_dot, *_ in steps]),
+        "estimator (features, estimate, adapt)": (estimator_part, [(s, w) for _, _, s, w, _ in steps]),
+    }
+    if hasattr(model, "torque"):
+        parts["torque M a + bias (RNEA)"] = (model.torque, [(q, q_dot, a) for q, q_dot, _, _, a in steps])
+    for call, arguments in parts.values():  # warm-up
+        for a in arguments[:200]:
+            call(*a)
+    return {name: time_alone(call, arguments) for name, (call, arguments) in parts.items()}
+
+
+def timer_cost_us(repeats: int = 20_000) -> float:
+    clock = time.perf_counter_ns
+    durations = []
+    for _ in range(repeats):
+        started = clock()
+        durations.append(clock() - started)
+    return float(np.median(durations)) * 1e-3
+
+
+def percentiles(values: np.ndarray) -> tuple[float, float, float, float]:
+    p50, p99, p999 = np.percentile(values, [50.0, 99.0, 99.9])
+    return float(p50), float(p99), float(p999), float(values.max())
+
+
+def load_average() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg()) + f" (1, 5, 15 min; {os.cpu_count()} CPUs)"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=50_000, help="timed steps per controller (default 50000)")
+    parser.add_argument("--warmup", type=int, default=2_000, help="untimed steps first (default 2000)")
+    parser.add_argument("--block", type=int, default=1_000,
+                        help="steps of one controller before the next one's turn (default 1000)")
+    parser.add_argument("--kernel", choices=[k for k in KERNEL_NAMES if k != "none"], default="gaussian")
+    options = parser.parse_args()
+    print(f"load average at start: {load_average()}")
+
+    samples = options.warmup + options.steps
+    started = time.perf_counter()
+    arm_inputs = arm_run(options.kernel, samples)
+    single_config, single_inputs = single_link_run(options.kernel, samples)
+    print(f"inputs: {samples:,} samples of closed loop on the arm twin (config/qarm4.yaml, sine "
+          f"{ARM_REFERENCE.amplitude} rad / {ARM_REFERENCE.period} s on every joint) and on the study's joint "
+          f"(sine trial), kernel {options.kernel}; recorded in {time.perf_counter() - started:.1f} s")
+
+    arm_config = arm_controller_config(options.kernel, ArmConfig.from_params_file(config_file("qarm4.yaml")))
+    law = build_controller([arm_config])
+    before = build_controller([arm_config])
+    before.model = DriftOnly(before.model)
+    controllers = [
+        Timed("4 joints, as the law computes it", law, arm_inputs, options.warmup),
+        Timed("4 joints, u = M^ (-f^ + a) (before)", before, arm_inputs, options.warmup),
+        Timed("1 joint, single link (the study's)", build_controller([single_config]), single_inputs, options.warmup),
+    ]
+    for controller in controllers:
+        controller.run(options.warmup, timed=False)
+
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        for block in range(-(-options.steps // options.block)):
+            turn = block % len(controllers)  # who goes first rotates
+            for controller in controllers[turn:] + controllers[:turn]:
+                controller.run(options.block)
+        parts = breakdown(law, arm_inputs, options.warmup, min(options.steps, 20_000))
+        timer = timer_cost_us()
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+    figures = {c.label: percentiles(c.microseconds()) for c in controllers}
+    print(f"\nControllerCore.step, {options.steps:,} timed calls each after {options.warmup:,} warm-up, "
+          f"gc disabled [µs]  (timer pair: {timer:.2f} µs, included)")
+    print(f"  {'':38s} {'p50':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s}")
+    for label, (p50, p99, p999, peak) in figures.items():
+        print(f"  {label:38s} {p50:7.1f} {p99:7.1f} {p999:7.1f} {peak:8.1f}")
+    law_figures, before_figures, single_figures = figures.values()
+    print(f"  4 joints / 1 joint:  p50 {law_figures[0] / single_figures[0]:.2f}, p99 {law_figures[1] / single_figures[1]:.2f}")
+    print(f"  as computed / before: p50 {law_figures[0] / before_figures[0]:.3f}, "
+          f"p99 {law_figures[1] / before_figures[1]:.3f}")
+    verdict = "met" if law_figures[1] < TARGET_P99_US else "NOT met"
+    print(f"  target p99 < {TARGET_P99_US:.0f} µs (issue 10): {verdict} ({law_figures[1]:.1f} µs)")
+
+    print(f"\nbreakdown of the 4-joint step, each part alone (p50, timer pair subtracted) [µs]:")
+    model_parts = ["torque M a + bias (RNEA)"] if "torque M a + bias (RNEA)" in parts else \
+        ["inertia M(q) (CRBA)", "drift f = M^-1 (h - k) (ABA)"]
+    for name, value in parts.items():
+        used = "  <- in the step" if name in model_parts or name.startswith("estimator") else ""
+        print(f"  {name:40s} {value - timer:6.1f}{used}")
+    for label, figure, names in (("as computed", law_figures, model_parts),
+                                 ("before", before_figures, ["inertia M(q) (CRBA)", "drift f = M^-1 (h - k) (ABA)"])):
+        model_cost = sum(parts[n] - timer for n in names)
+        estimator_cost = parts["estimator (features, estimate, adapt)"] - timer
+        rest = figure[0] - timer - model_cost - estimator_cost
+        print(f"  step {label}: {figure[0] - timer:.1f} = model {model_cost:.1f} + estimator {estimator_cost:.1f} "
+              f"+ rest {rest:.1f} (errors, law, PWM, checks, result)")
+    print(f"\nload average at end: {load_average()}")
+
+
+if __name__ == "__main__":
+    main()
