@@ -37,6 +37,64 @@ def test_the_law_uses_the_coupled_model_of_the_urdf():
     assert coupling > 0.01  # [kg·m²]: the model really couples the joints
 
 
+class DriftForm:
+    """The arm's model without `torque`: the law takes u = M^ (-f^ + a) through CRBA and ABA."""
+
+    coupled = True
+
+    def __init__(self, arm: RigidBodyArm) -> None:
+        self.inertia, self.drift_acceleration = arm.inertia, arm.drift_acceleration
+
+
+@pytest.mark.parametrize("joints", [ARM, ("arm_joint", "base_joint", "wrist_joint", "shoulder_joint")])
+def test_the_torque_form_of_the_law_is_the_drift_form(joints):
+    # u = M^ a + bias^ by one inverse-dynamics pass (what the law uses for the arm) and
+    # u = M^ (-f^ + a) by CRBA and ABA are the same law: over random states, weights and
+    # references, in the URDF's joint order and another one.
+    config = arm_config(joints=joints)
+    core = build_controller([config])
+    drift = build_controller([config])
+    drift.model = DriftForm(core.model)
+    arm = core.model
+    rng = np.random.default_rng(10)
+    worst = 0.0
+    for _ in range(300):
+        q = rng.uniform(arm.position_lower, arm.position_upper)
+        q_dot = rng.uniform(-arm.velocity_limit, arm.velocity_limit)
+        q_ref, qd_ref = q + rng.normal(0, 0.1, 4), q_dot + rng.normal(0, 1, 4)
+        qdd_ref = rng.normal(0, 20, 4)
+        weights = rng.normal(0, 30, core.estimator.initial_weights().shape)
+        next_weights, out = core.step(weights, q, q_dot, q_ref, qd_ref, qdd_ref)
+        drift_weights, expected = drift.step(weights, q, q_dot, q_ref, qd_ref, qdd_ref)
+        worst = max(worst, np.abs(out.torque - expected.torque).max() / np.abs(expected.torque).max())
+        np.testing.assert_array_equal(next_weights, drift_weights)  # the estimator does not see the form
+        acceleration = rng.normal(0, 50, 4)
+        np.testing.assert_allclose(arm.torque(q, q_dot, acceleration),
+                                   arm.inertia(q) @ acceleration + arm.bias(q, q_dot), rtol=0,
+                                   atol=1e-12 * np.abs(arm.inertia(q) @ acceleration).max())
+    assert worst < 1e-10, worst
+
+
+def test_one_joint_with_an_impossible_s_sends_pwm_0_on_every_joint():
+    # The coupled model puts every joint's state into every joint's torque: a NaN or an s beyond
+    # the bound on one joint commands nothing on all four, and no weight moves.
+    core = build_controller([arm_config()])
+    rng = np.random.default_rng(3)
+    weights = rng.normal(0, 10, core.estimator.initial_weights().shape)
+    q, zero = np.array([0.2, -0.3, 0.4, 0.1]), np.zeros(4)
+    _, valid = core.step(weights, q, zero, q, zero, zero)  # e = 0, so s = q'
+    assert np.abs(valid.pwm).min() > 0
+    beyond = 1.01 * core.s_bound
+    for joint in range(4):
+        for field, value in [(1, np.nan), (0, np.nan), (2, np.nan), (3, np.nan), (1, beyond[joint]),
+                             (1, -beyond[joint])]:
+            inputs = [q.copy(), zero.copy(), q.copy(), zero.copy(), zero.copy()]
+            inputs[field][joint] = value
+            next_weights, out = core.step(weights, *inputs)
+            np.testing.assert_array_equal(out.pwm, zero, err_msg=f"joint {joint}, input {field} = {value}")
+            np.testing.assert_array_equal(next_weights, weights)
+
+
 def test_a_subset_of_joints_locks_the_others():
     core = build_controller([arm_config(joints=("arm_joint", "shoulder_joint"))])
     assert core.model.joints == ("arm_joint", "shoulder_joint")

@@ -7,6 +7,17 @@
 With a perfect model and d^ = d the closed loop is s' + Λ s = d - d^ = 0. Everything is per
 joint: arrays have shape (n_joints,), Λ is the diagonal as a vector.
 
+The nominal model gives u in one of two forms (`control_torque`). A model with
+`torque(q, q', a)` = M^(q) a + bias^(q, q') [N·m] (inverse dynamics, bias^ = k^ - h^: the coupled
+arm, `rigid_body.RigidBodyArm`, one RNEA pass) is used as
+
+    u = torque(q, q', q_d'' - d^ - Λ e' - Λ s) = M^ (q_d'' - d^ - Λ e' - Λ s) + bias^,
+
+the same law since M^ f^ = h^ - k^ = -bias^. Any other model gives inertia(q) (the diagonal,
+shape (n,), or the full (n, n)) and drift_acceleration(q, q') = f^ [rad/s²], and u = M^ (-f^ + ...)
+is computed as written above (the study's single link, `model.GravityLinks`, whose numbers the
+tests pin).
+
 `ControllerCore` is the whole controller of one sample: it takes the explicit weight state and
 returns the next one, so the same code serves the ROS node, the offline study and the tests.
 
@@ -46,8 +57,14 @@ class ControlStep(NamedTuple):
 def control_torque(model, lam, q, q_dot, qdd_ref, error_rate, combined_error, disturbance_estimate):
     """u = M^ (-f^ - d^ + q_d'' - Λ e' - Λ s) [N·m], shape (n_joints,).
 
-    `model` provides inertia(q) (diagonal (n,) or full (n, n)) and drift_acceleration(q, q').
+    `model` provides either torque(q, q', a) = M^ a + bias^ [N·m], called with
+    a = q_d'' - d^ - Λ e' - Λ s [rad/s²], or inertia(q) (diagonal (n,) or full (n, n)) and
+    drift_acceleration(q, q') (module docstring).
     """
+    torque = getattr(model, "torque", None)
+    if torque is not None:
+        return torque(q, q_dot, qdd_ref - disturbance_estimate - lam * (error_rate + combined_error))
+    # Unchanged from before the torque form, operation for operation: the single link's numbers.
     desired_acceleration = (
         qdd_ref - model.drift_acceleration(q, q_dot) - disturbance_estimate - lam * (error_rate + combined_error)
     )
@@ -71,8 +88,9 @@ def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
 class ControllerCore:
     """Estimator + control law for n joints at a fixed sample period.
 
-    model: nominal model (M^, f^; `coupled`: whether a joint's torque depends on the other joints'
-    state, so that one joint's impossible s sends PWM 0 on all of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
+    model: nominal model (torque, or M^ and f^: `control_torque`; `coupled`: whether a joint's
+    torque depends on the other joints' state, so that one joint's impossible s sends PWM 0 on all
+    of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
     pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s];
     max_position [rad], max_velocity [rad/s]: the input bounds, shape (n,), that bound s (see the
     module docstring; None: unbounded, only NaN is refused).

@@ -11,10 +11,12 @@ controlled joint, shape (n,) or (n, n), angles [rad], rates [rad/s], torques [N�
     gravity(q)                  g(q) = bias(q, 0) [N·m], the torque that holds the arm at rest
     forward_dynamics(q, q', u)  q'' = M^-1 (u - bias) [rad/s²], by ABA
     drift_acceleration(q, q')   f = M^-1 (h - k) = forward_dynamics(q, q', 0) [rad/s²]
+    torque(q, q', q'')          u = M(q) q'' + bias(q, q') [N·m], by one RNEA pass
 
-so the torque that produces q'' is u = M(q) q'' + bias(q, q'); inertia and drift_acceleration
-are what `core.control_law.ControllerCore` reads, so the object is a nominal model for it as it
-is (u = M^ (-f^ + ...) = M^ (...) + bias^). Sign convention: bias is the
+so the torque that produces q'' is u = M(q) q'' + bias(q, q'). `torque` is what
+`core.control_law.control_torque` calls when a model has it: u = M^ (...) + bias^, the same as
+M^ (-f^ + ...) in exact arithmetic without forming M^ or calling ABA (the two differ by 4e-15 of
+the largest torque over 300 random states, test/test_arm_controller.py). Sign convention: bias is the
 torque the joints must supply, the opposite of the project's h - k. For one link rotating about
 +y with its centre of mass at distance r on the link's +z axis (upright at q = 0, as the
 project's q is measured), gravity(q) = -m r g sin(q) = -GravityLinks.external_torque(q): the
@@ -318,6 +320,14 @@ class RigidBodyArm:
     def drift_acceleration(self, q: np.ndarray, q_dot: np.ndarray) -> np.ndarray:
         """f = M(q)^-1 (h - k) [rad/s²], shape (n,): the acceleration with no joint torque."""
         return self.forward_dynamics(q, q_dot, self._zero)
+
+    def torque(self, q: np.ndarray, q_dot: np.ndarray, acceleration: np.ndarray) -> np.ndarray:
+        """u = M(q) q'' + bias(q, q') [N·m], shape (n,): the torque that gives the acceleration q''
+        [rad/s²], shape (n,), at (q [rad], q' [rad/s]). Inverse dynamics by one RNEA pass: M(q)
+        is never formed."""
+        return self._in_controller_order(
+            pin.rnea(self._model, self._data, self._in_model_order(q), self._in_model_order(q_dot),
+                     self._in_model_order(acceleration)))
 
 
 def _print_timing() -> None:
