@@ -78,8 +78,13 @@ def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
     The motor-side invariant lives here, at the last operation before the wire: whatever the
     inputs were, the duty cycle is finite and within ±pwm_limit (±inf saturates, NaN is no torque).
     """
+    return _saturated_pwm(torque, torque_per_pwm, -pwm_limit, pwm_limit)
+
+
+def _saturated_pwm(torque, torque_per_pwm, lowest, highest):
+    """torque_to_pwm with the bounds given, so a controller negates its limit once, not per sample."""
     # minimum/maximum rather than np.clip: the same result at half the cost on small arrays.
-    pwm = np.minimum(np.maximum(torque / torque_per_pwm, -pwm_limit), pwm_limit)
+    pwm = np.minimum(np.maximum(torque / torque_per_pwm, lowest), highest)
     if np.count_nonzero(pwm != pwm):  # NaN; maximum/minimum propagate it
         pwm = np.nan_to_num(pwm, nan=0.0)
     return pwm
@@ -104,6 +109,7 @@ class ControllerCore:
                         2.0 * np.asarray(max_velocity, dtype=float) + 2.0 * self.lam * np.asarray(max_position, dtype=float))
         self.torque_per_pwm = np.asarray(torque_per_pwm, dtype=float)
         self.pwm_limit = np.asarray(pwm_limit, dtype=float)
+        self._lowest_pwm = -self.pwm_limit
         self.estimator = estimator
         self.dt = float(dt)
 
@@ -121,15 +127,16 @@ class ControllerCore:
         disturbance_estimate = self.estimator.estimate(weights, phi)
         torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error,
                                 disturbance_estimate)
-        pwm = torque_to_pwm(torque, self.torque_per_pwm, self.pwm_limit)
+        pwm = _saturated_pwm(torque, self.torque_per_pwm, self._lowest_pwm, self.pwm_limit)
         dt = self.dt if dt is None else dt
         if not 0.0 <= dt <= MAX_STEP_DT:  # NaN fails too
             dt = 0.0
         adapted_error = combined_error
         bounded = np.abs(combined_error) <= self.s_bound  # NaN compares False
-        if self.model.coupled and not bounded.all():
-            bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
+        # One count for both questions (ndarray.all costs as much as the comparison).
         if np.count_nonzero(bounded) != len(bounded):
+            if self.model.coupled:
+                bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
             pwm = np.where(bounded, pwm, 0.0)
             adapted_error = np.where(bounded, combined_error, 0.0)  # s = 0: no adaptation
         next_weights, weight_norm = self.estimator.adapt(weights, adapted_error, phi, dt)
