@@ -11,18 +11,21 @@ inputs: the measurements and references of a closed-loop run on the arm twin
 every joint, with the gains that track it through the nodes (test/test_arm_nodes.py). The run is
 made first (untimed), then replayed through fresh controllers, which repeat it exactly.
 
-Timed in the same run, interleaved block by block so that a change of the machine's load falls
-on all of them alike:
+Timed in the same run, call by call in turn (`--block`), so that the machine's changing load
+falls on all of them alike:
 - the 4-joint step as the law computes it (`control_law.control_torque`: the model's `torque`,
   u = M^ a + bias^ by one inverse-dynamics pass, when the model has one);
 - the same controller with a model that offers only inertia and drift_acceleration, so the law
   takes u = M^ (−f^ + a) (CRBA, ABA and a matrix product): the form before issue 10;
 - the single-link study controller (one joint, `GravityLinks`, the study's sine trial on the
   simulated joint of config/study.yaml): the ratio anchor, whatever the machine's speed.
+Calls over 1 ms are counted apart: the process was descheduled (other jobs), not computing.
 
-Then the breakdown of the 4-joint step, each part alone over the same inputs (p50): inertia
-M(q), bias (RNEA at q'' = 0), drift f (ABA), torque M a + bias (RNEA), the estimator (features,
-estimate, adapt), and the rest (errors, PWM, checks, the result tuple): step − model − estimator.
+Then the breakdown of the 4-joint step, each part on the inputs the step gives it, interleaved
+call by call with the step itself (p50): inertia M(q), bias (RNEA at q'' = 0), drift f (ABA),
+torque M a + bias (RNEA), the estimator's features, estimate and adapt, and the rest (errors,
+law, PWM, bounds, the result tuple) = step − model − estimator. Printed first: the share of
+samples whose weights sit on the ball ‖w‖ = μ, where adapt takes its (dearer) projection branch.
 
 Each call is timed by a pair of time.perf_counter_ns() (its own cost, printed, is in every
 figure). Garbage collection: collected, frozen and disabled while timing; the node freezes the
@@ -149,49 +152,65 @@ class Timed:
         return np.array(self.durations) * 1e-3
 
 
-def time_alone(call, arguments) -> float:
-    """p50 [µs] of `call(*a)` over the argument tuples."""
-    clock = time.perf_counter_ns
-    durations = []
-    for a in arguments:
-        started = clock()
-        call(*a)
-        durations.append(clock() - started)
-    return float(np.median(durations)) * 1e-3
+def interleaved(controllers: list[Timed], steps: int, block: int) -> None:
+    """`steps` timed steps of each controller, `block` at a time, the first turn rotating. With
+    block 1, consecutive calls of the controllers see the same machine (on this 2-CPU machine the
+    other jobs change a call's cost by a third within milliseconds; blocks of 500 steps gave ratios
+    that moved by 20 % from run to run, single steps by 1-3 %)."""
+    for turn in range(-(-steps // block)):
+        first = turn % len(controllers)
+        for controller in controllers[first:] + controllers[:first]:
+            controller.run(block)
 
 
 def breakdown(core, inputs: Inputs, warmup: int, limit: int) -> dict[str, float]:
-    """p50 [µs] of each part of the 4-joint step, alone, over the timed inputs (at most `limit`)."""
+    """p50 [µs] of each part of the 4-joint step and of the step itself, interleaved call by call
+    over the timed inputs (at most `limit`), each part on the inputs the step gives it."""
     model, estimator, lam, dt = core.model, core.estimator, core.lam, core.dt
-    rows = inputs.rows[warmup:warmup + limit]
+    rows = inputs.rows[:warmup + limit]
     # The parts' own inputs, as the step computes them (the weights along the same run).
     weights, steps = estimator.initial_weights(), []
-    for q, q_dot, q_ref, qd_ref, qdd_ref in inputs.rows[:warmup + len(rows)]:
+    for row in rows:
+        q, q_dot, q_ref, qd_ref, qdd_ref = row
         error_rate = q_dot - qd_ref
         combined = error_rate + lam * (q - q_ref)
         phi = estimator.features(combined)
         acceleration = qdd_ref - estimator.estimate(weights, phi) - lam * (error_rate + combined)
-        steps.append((q, q_dot, combined, weights, acceleration))
-        weights, _ = core.step(weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
-    steps = steps[warmup:]
-
-    def estimator_part(combined, weights):
-        phi = estimator.features(combined)
-        estimator.estimate(weights, phi)
-        estimator.adapt(weights, combined, phi, dt)
-
+        steps.append(((q,), (q, q_dot), (q, q_dot), (q, q_dot, acceleration), (combined,), (weights, phi),
+                      (weights, combined, phi, dt), (weights, *row, dt)))  # in the order of `parts`
+        weights, _ = core.step(weights, *row, dt)
     parts = {
-        "inertia M(q) (CRBA)": (model.inertia, [(q,) for q, *_ in steps]),
-        "bias (RNEA, q'' = 0)": (model.bias, [(q, q_dot) for q, q_dot, *_ in steps]),
-        "drift f = M^-1 (h - k) (ABA)": (model.drift_acceleration, [(q, q_dot) for q, q_dot, *_ in steps]),
-        "estimator (features, estimate, adapt)": (estimator_part, [(s, w) for _, _, s, w, _ in steps]),
+        "inertia M(q) (CRBA)": model.inertia,
+        "bias (RNEA, q'' = 0)": model.bias,
+        "drift f = M^-1 (h - k) (ABA)": model.drift_acceleration,
+        "torque M a + bias (RNEA)": getattr(model, "torque", None),
+        "estimator: features": estimator.features,
+        "estimator: estimate": estimator.estimate,
+        "estimator: adapt": estimator.adapt,
+        "step": core.step,
     }
-    if hasattr(model, "torque"):
-        parts["torque M a + bias (RNEA)"] = (model.torque, [(q, q_dot, a) for q, q_dot, _, _, a in steps])
-    for call, arguments in parts.values():  # warm-up
-        for a in arguments[:200]:
-            call(*a)
-    return {name: time_alone(call, arguments) for name, (call, arguments) in parts.items()}
+    calls = [(name, call, slot) for slot, (name, call) in enumerate(parts.items()) if call is not None]
+    durations = {name: [] for name, _, _ in calls}
+    clock = time.perf_counter_ns
+    for k, arguments in enumerate(steps):
+        first = k % len(calls)
+        for name, call, slot in calls[first:] + calls[:first]:
+            started = clock()
+            call(*arguments[slot])
+            finished = clock()
+            if k >= warmup:
+                durations[name].append(finished - started)
+    return {name: float(np.median(values)) * 1e-3 for name, values in durations.items()}
+
+
+def on_the_ball(core, inputs: Inputs) -> np.ndarray:
+    """Per joint, the share of samples whose weights end on the ball ‖w‖ = μ (where the
+    estimator's adapt takes its projection branch)."""
+    weights, count = core.estimator.initial_weights(), np.zeros(core.estimator.n_joints)
+    for row in inputs.rows:
+        weights, out = core.step(weights, *row, core.dt)
+        count += out.weight_norm >= core.estimator.mu * (1.0 - 1e-9)
+    return count / len(inputs)
 
 
 def timer_cost_us(repeats: int = 20_000) -> float:
@@ -216,8 +235,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=50_000, help="timed steps per controller (default 50000)")
     parser.add_argument("--warmup", type=int, default=2_000, help="untimed steps first (default 2000)")
-    parser.add_argument("--block", type=int, default=1_000,
-                        help="steps of one controller before the next one's turn (default 1000)")
+    parser.add_argument("--block", type=int, default=1,
+                        help="steps of one controller before the next one's turn (default 1)")
     parser.add_argument("--kernel", choices=[k for k in KERNEL_NAMES if k != "none"], default="gaussian")
     options = parser.parse_args()
     print(f"load average at start: {load_average()}")
@@ -234,6 +253,9 @@ def main() -> None:
     law = build_controller([arm_config])
     before = build_controller([arm_config])
     before.model = DriftOnly(before.model)
+    ball = on_the_ball(law, arm_inputs)
+    print("samples whose weights sit on the ball ‖w‖ = μ (adapt projects), per joint: "
+          + ", ".join(f"{joint} {share:.0%}" for joint, share in zip(ARM_JOINTS, ball)))
     controllers = [
         Timed("4 joints, as the law computes it", law, arm_inputs, options.warmup),
         Timed("4 joints, u = M^ (-f^ + a) (before)", before, arm_inputs, options.warmup),
@@ -246,10 +268,7 @@ def main() -> None:
     gc.freeze()
     gc.disable()
     try:
-        for block in range(-(-options.steps // options.block)):
-            turn = block % len(controllers)  # who goes first rotates
-            for controller in controllers[turn:] + controllers[:turn]:
-                controller.run(options.block)
+        interleaved(controllers, options.steps, options.block)
         parts = breakdown(law, arm_inputs, options.warmup, min(options.steps, 20_000))
         timer = timer_cost_us()
     finally:
@@ -257,31 +276,33 @@ def main() -> None:
         gc.unfreeze()
 
     figures = {c.label: percentiles(c.microseconds()) for c in controllers}
-    print(f"\nControllerCore.step, {options.steps:,} timed calls each after {options.warmup:,} warm-up, "
-          f"gc disabled [µs]  (timer pair: {timer:.2f} µs, included)")
-    print(f"  {'':38s} {'p50':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s}")
-    for label, (p50, p99, p999, peak) in figures.items():
-        print(f"  {label:38s} {p50:7.1f} {p99:7.1f} {p999:7.1f} {peak:8.1f}")
+    print(f"\nControllerCore.step, {options.steps:,} timed calls each after {options.warmup:,} warm-up, interleaved "
+          f"{options.block} at a time, gc disabled [µs]  (timer pair: {timer:.2f} µs, included)")
+    print(f"  {'':38s} {'p50':>7s} {'p99':>7s} {'p99.9':>7s} {'max':>8s}  calls > 1 ms (descheduled)")
+    for controller in controllers:
+        p50, p99, p999, peak = figures[controller.label]
+        print(f"  {controller.label:38s} {p50:7.1f} {p99:7.1f} {p999:7.1f} {peak:8.1f}  "
+              f"{np.count_nonzero(controller.microseconds() > 1000.0)}")
     law_figures, before_figures, single_figures = figures.values()
-    print(f"  4 joints / 1 joint:  p50 {law_figures[0] / single_figures[0]:.2f}, p99 {law_figures[1] / single_figures[1]:.2f}")
+    print(f"  4 joints / 1 joint:   p50 {law_figures[0] / single_figures[0]:.2f}, "
+          f"p99 {law_figures[1] / single_figures[1]:.2f}")
     print(f"  as computed / before: p50 {law_figures[0] / before_figures[0]:.3f}, "
           f"p99 {law_figures[1] / before_figures[1]:.3f}")
     verdict = "met" if law_figures[1] < TARGET_P99_US else "NOT met"
     print(f"  target p99 < {TARGET_P99_US:.0f} µs (issue 10): {verdict} ({law_figures[1]:.1f} µs)")
 
-    print(f"\nbreakdown of the 4-joint step, each part alone (p50, timer pair subtracted) [µs]:")
-    model_parts = ["torque M a + bias (RNEA)"] if "torque M a + bias (RNEA)" in parts else \
-        ["inertia M(q) (CRBA)", "drift f = M^-1 (h - k) (ABA)"]
-    for name, value in parts.items():
-        used = "  <- in the step" if name in model_parts or name.startswith("estimator") else ""
-        print(f"  {name:40s} {value - timer:6.1f}{used}")
-    for label, figure, names in (("as computed", law_figures, model_parts),
-                                 ("before", before_figures, ["inertia M(q) (CRBA)", "drift f = M^-1 (h - k) (ABA)"])):
-        model_cost = sum(parts[n] - timer for n in names)
-        estimator_cost = parts["estimator (features, estimate, adapt)"] - timer
-        rest = figure[0] - timer - model_cost - estimator_cost
-        print(f"  step {label}: {figure[0] - timer:.1f} = model {model_cost:.1f} + estimator {estimator_cost:.1f} "
-              f"+ rest {rest:.1f} (errors, law, PWM, checks, result)")
+    print("\nbreakdown of the 4-joint step: each part on the step's inputs, interleaved call by call "
+          "(p50, timer pair subtracted) [µs]:")
+    in_step = {"torque M a + bias (RNEA)", "estimator: features", "estimator: estimate", "estimator: adapt"}
+    if "torque M a + bias (RNEA)" not in parts:  # a model without torque: the law's other form
+        in_step ^= {"torque M a + bias (RNEA)", "inertia M(q) (CRBA)", "drift f = M^-1 (h - k) (ABA)"}
+    net = {name: value - timer for name, value in parts.items()}
+    for name, value in net.items():
+        print(f"  {name:40s} {value:6.1f}{'  <- in the step' if name in in_step else ''}")
+    model_cost = sum(v for n, v in net.items() if n in in_step and not n.startswith("estimator"))
+    estimator_cost = sum(v for n, v in net.items() if n.startswith("estimator"))
+    print(f"  step {net['step']:.1f} = model {model_cost:.1f} + estimator {estimator_cost:.1f} + rest "
+          f"{net['step'] - model_cost - estimator_cost:.1f} (errors, law, PWM, bounds, result)")
     print(f"\nload average at end: {load_average()}")
 
 
