@@ -7,6 +7,17 @@
 With a perfect model and d^ = d the closed loop is s' + Λ s = d - d^ = 0. Everything is per
 joint: arrays have shape (n_joints,), Λ is the diagonal as a vector.
 
+The nominal model gives u in one of two forms (`control_torque`). A model with
+`torque(q, q', a)` = M^(q) a + bias^(q, q') [N·m] (inverse dynamics, bias^ = k^ - h^: the coupled
+arm, `rigid_body.RigidBodyArm`, one RNEA pass) is used as
+
+    u = torque(q, q', q_d'' - d^ - Λ e' - Λ s) = M^ (q_d'' - d^ - Λ e' - Λ s) + bias^,
+
+the same law since M^ f^ = h^ - k^ = -bias^. Any other model gives inertia(q) (the diagonal,
+shape (n,), or the full (n, n)) and drift_acceleration(q, q') = f^ [rad/s²], and u = M^ (-f^ + ...)
+is computed as written above (the study's single link, `model.GravityLinks`, whose numbers the
+tests pin).
+
 `ControllerCore` is the whole controller of one sample: it takes the explicit weight state and
 returns the next one, so the same code serves the ROS node, the offline study and the tests.
 
@@ -46,8 +57,14 @@ class ControlStep(NamedTuple):
 def control_torque(model, lam, q, q_dot, qdd_ref, error_rate, combined_error, disturbance_estimate):
     """u = M^ (-f^ - d^ + q_d'' - Λ e' - Λ s) [N·m], shape (n_joints,).
 
-    `model` provides inertia(q) (diagonal (n,) or full (n, n)) and drift_acceleration(q, q').
+    `model` provides either torque(q, q', a) = M^ a + bias^ [N·m], called with
+    a = q_d'' - d^ - Λ e' - Λ s [rad/s²], or inertia(q) (diagonal (n,) or full (n, n)) and
+    drift_acceleration(q, q') (module docstring).
     """
+    torque = getattr(model, "torque", None)
+    if torque is not None:
+        return torque(q, q_dot, qdd_ref - disturbance_estimate - lam * (error_rate + combined_error))
+    # Unchanged from before the torque form, operation for operation: the single link's numbers.
     desired_acceleration = (
         qdd_ref - model.drift_acceleration(q, q_dot) - disturbance_estimate - lam * (error_rate + combined_error)
     )
@@ -61,8 +78,13 @@ def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
     The motor-side invariant lives here, at the last operation before the wire: whatever the
     inputs were, the duty cycle is finite and within ±pwm_limit (±inf saturates, NaN is no torque).
     """
+    return _saturated_pwm(torque, torque_per_pwm, -pwm_limit, pwm_limit)
+
+
+def _saturated_pwm(torque, torque_per_pwm, lowest, highest):
+    """torque_to_pwm with the bounds given, so a controller negates its limit once, not per sample."""
     # minimum/maximum rather than np.clip: the same result at half the cost on small arrays.
-    pwm = np.minimum(np.maximum(torque / torque_per_pwm, -pwm_limit), pwm_limit)
+    pwm = np.minimum(np.maximum(torque / torque_per_pwm, lowest), highest)
     if np.count_nonzero(pwm != pwm):  # NaN; maximum/minimum propagate it
         pwm = np.nan_to_num(pwm, nan=0.0)
     return pwm
@@ -71,8 +93,9 @@ def torque_to_pwm(torque, torque_per_pwm, pwm_limit):
 class ControllerCore:
     """Estimator + control law for n joints at a fixed sample period.
 
-    model: nominal model (M^, f^; `coupled`: whether a joint's torque depends on the other joints'
-    state, so that one joint's impossible s sends PWM 0 on all of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
+    model: nominal model (torque, or M^ and f^: `control_torque`; `coupled`: whether a joint's
+    torque depends on the other joints' state, so that one joint's impossible s sends PWM 0 on all
+    of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
     pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s];
     max_position [rad], max_velocity [rad/s]: the input bounds, shape (n,), that bound s (see the
     module docstring; None: unbounded, only NaN is refused).
@@ -86,6 +109,7 @@ class ControllerCore:
                         2.0 * np.asarray(max_velocity, dtype=float) + 2.0 * self.lam * np.asarray(max_position, dtype=float))
         self.torque_per_pwm = np.asarray(torque_per_pwm, dtype=float)
         self.pwm_limit = np.asarray(pwm_limit, dtype=float)
+        self._lowest_pwm = -self.pwm_limit
         self.estimator = estimator
         self.dt = float(dt)
 
@@ -103,15 +127,16 @@ class ControllerCore:
         disturbance_estimate = self.estimator.estimate(weights, phi)
         torque = control_torque(self.model, self.lam, q, q_dot, qdd_ref, error_rate, combined_error,
                                 disturbance_estimate)
-        pwm = torque_to_pwm(torque, self.torque_per_pwm, self.pwm_limit)
+        pwm = _saturated_pwm(torque, self.torque_per_pwm, self._lowest_pwm, self.pwm_limit)
         dt = self.dt if dt is None else dt
         if not 0.0 <= dt <= MAX_STEP_DT:  # NaN fails too
             dt = 0.0
         adapted_error = combined_error
         bounded = np.abs(combined_error) <= self.s_bound  # NaN compares False
-        if self.model.coupled and not bounded.all():
-            bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
+        # One count for both questions (ndarray.all costs as much as the comparison).
         if np.count_nonzero(bounded) != len(bounded):
+            if self.model.coupled:
+                bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
             pwm = np.where(bounded, pwm, 0.0)
             adapted_error = np.where(bounded, combined_error, 0.0)  # s = 0: no adaptation
         next_weights, weight_norm = self.estimator.adapt(weights, adapted_error, phi, dt)
