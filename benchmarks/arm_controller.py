@@ -8,7 +8,8 @@ the weights carried from call to call, dt passed), for the coupled QArm controll
 (`model: urdf`, joints base, shoulder, arm, wrist: Pinocchio on urdf/qarm.urdf) on realistic
 inputs: the measurements and references of a closed-loop run on the arm twin
 (`sim_plant.arm.ArmTwin`, config/qarm4.yaml, quantised encoder), a sine of 0.3 rad and 2 s on
-every joint, with the gains that track it through the nodes (test/test_arm_nodes.py). The run is
+every joint, with config/qarm4.yaml's controller, which tracks it through the nodes
+(test/test_arm_nodes.py). The run is
 made first (untimed), then replayed through fresh controllers, which repeat it exactly.
 
 Timed in the same run, call by call in turn (`--block`), so that the machine's changing load
@@ -56,9 +57,6 @@ from sim_plant.arm import ArmConfig, ArmTwin  # noqa: E402
 from sim_plant.joint import SimulatedJoint  # noqa: E402
 
 ARM_JOINTS = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint")
-# The gains that track the sine on every joint through the nodes (test/test_arm_nodes.py: the
-# wrist's nominal inertia is a tenth of what the twin moves, hence its larger gains).
-ARM_GAINS = {"lam": (30.0, 30.0, 30.0, 300.0), "mu": (100.0, 100.0, 100.0, 2000.0), "eta": (10.0, 10.0, 10.0, 200.0)}
 ARM_REFERENCE = ReferenceConfig("sine", amplitude=0.3, period=2.0)  # [rad], [s], as test_arm_nodes
 TARGET_P99_US = 150.0
 
@@ -86,16 +84,17 @@ class Inputs:
         return len(self.rows)
 
 
-def arm_controller_config(kernel: str, arm: ArmConfig) -> ControllerConfig:
-    return ControllerConfig(joints=ARM_JOINTS, model="urdf", kernel=kernel, torque_per_pwm=tuple(arm.torque_per_pwm),
-                            **ARM_GAINS)
+def arm_controller_config(kernel: str) -> ControllerConfig:
+    """config/qarm4.yaml's controller (the one that tracks the sine through the nodes in
+    test/test_arm_nodes.py), with `kernel`."""
+    return ControllerConfig.from_params_file(config_file("qarm4.yaml"), kernel=kernel)
 
 
 def arm_run(kernel: str, samples: int) -> Inputs:
     """The closed loop on the arm twin: what the driver measured and the reference, per sample."""
     arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
     twin = ArmTwin(arm)
-    core = build_controller([arm_controller_config(kernel, arm)])
+    core = build_controller([arm_controller_config(kernel)])
     reference = [np.repeat(r[:, None], len(ARM_JOINTS), axis=1)
                  for r in sample(ARM_REFERENCE, np.arange(samples) * core.dt)]
     q, q_dot = np.empty((samples, len(ARM_JOINTS))), np.empty((samples, len(ARM_JOINTS)))
@@ -249,7 +248,7 @@ def main() -> None:
           f"{ARM_REFERENCE.amplitude} rad / {ARM_REFERENCE.period} s on every joint) and on the study's joint "
           f"(sine trial), kernel {options.kernel}; recorded in {time.perf_counter() - started:.1f} s")
 
-    arm_config = arm_controller_config(options.kernel, ArmConfig.from_params_file(config_file("qarm4.yaml")))
+    arm_config = arm_controller_config(options.kernel)
     law = build_controller([arm_config])
     before = build_controller([arm_config])
     before.model = DriftOnly(before.model)

@@ -160,6 +160,7 @@ def test_the_nominal_armature_adds_to_the_diagonal_of_the_arm_inertia_only():
     torque = np.array([1.0, -2.0, 0.5, 0.1])
     acceleration = geared.forward_dynamics(q, q_dot, torque)
     np.testing.assert_allclose(geared.inertia(q) @ acceleration + geared.bias(q, q_dot), torque, atol=1e-12)
+    np.testing.assert_allclose(geared.torque(q, q_dot, acceleration), torque, atol=1e-12)  # the law's form
 
 
 def test_a_nominal_armature_is_refused_for_the_single_link_model():
