@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rbf_controller.core.trajectories import ReferenceConfig, sample
+from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
 from rbf_controller.core.validation import ConfigError
 
 DT = 0.002
@@ -58,3 +58,57 @@ def test_bad_wave_parameters_are_refused_with_their_name(field, value):
 def test_unknown_shape_is_refused_with_the_valid_shapes():
     with pytest.raises(ConfigError, match="square, triangle, sine"):
         _wave("sawtooth")
+
+
+LAGS = (0.0, 0.25, 0.5, 0.75)
+
+
+@pytest.mark.parametrize("shape", ["square", "triangle", "sine"])
+def test_each_lagged_joint_follows_the_first_joints_wave_delayed_by_its_lag_in_periods(shape):
+    wave = _wave(shape)
+    lagged = phase_lagged(wave, LAGS)
+    assert lagged[0] == wave and [config.start_delay for config in lagged] == [1.0, 3.5, 6.0, 8.5]
+    first = sample(lagged[0], T)
+    for lag, config in zip(LAGS, lagged):
+        delay = lag * wave.period
+        started = T >= wave.start_delay + delay
+        shifted = sample(lagged[0], T - delay)
+        for field, joint_values, expected in zip(("position", "velocity", "acceleration"), sample(config, T), shifted):
+            # T - delay is exact on this grid only up to rounding: the square may step one sample
+            # apart, so compare the waves where both are a sample or more from a step.
+            since_step = np.mod(T - wave.start_delay - delay, wave.period / 2)
+            near_step = (shape == "square") & (np.minimum(since_step, wave.period / 2 - since_step) < 1.5 * DT)
+            np.testing.assert_allclose(joint_values[started & ~near_step], expected[started & ~near_step],
+                                       rtol=0, atol=1e-12, err_msg=f"{field}, lag {lag}")
+            # before its own start the joint holds the offset, at rest
+            assert (joint_values[~started] == (0.1 if field == "position" else 0.0)).all(), (field, lag)
+    assert not np.array_equal(sample(lagged[1], T)[0], first[0])
+
+
+@pytest.mark.parametrize("shape", ["triangle", "sine"])
+def test_a_lagged_joint_starts_without_a_jump(shape):
+    lagged = phase_lagged(_wave(shape), LAGS)
+    fastest = 2 * np.pi * 0.35 / 10.0  # [rad/s] the sine's steepest slope (the triangle's is 4 A / P)
+    for config in lagged:
+        position, _, _ = sample(config, T)
+        assert np.abs(np.diff(position)).max() <= fastest * DT, config.start_delay
+
+
+def test_no_lag_is_the_wave_itself():
+    wave = _wave("sine")
+    assert phase_lagged(wave, [0.0]) == (wave,)
+    assert phase_lagged(wave, np.zeros(3)) == (wave,) * 3
+
+
+@pytest.mark.parametrize("lags, message", [
+    ([0.0, 1.0], r"phase_lags\[1\] = 1 is out of range; allowed: \[0, 1\)"),
+    ([-0.25], r"phase_lags\[0\] = -0.25 is out of range; allowed: \[0, 1\)"),
+    ([0.5, 0.0, float("nan")], r"phase_lags\[2\] = nan is not finite; allowed: \[0, 1\)"),
+    ([float("inf")], r"phase_lags\[0\] = inf is not finite"),
+    ([True], r"phase_lags\[0\] = True is not a number"),
+    ([], "phase_lags is empty; give one lag"),
+    (0.25, "phase_lags = 0.25 is not a list"),
+])
+def test_bad_phase_lags_are_refused_naming_the_entry_its_value_and_the_range(lags, message):
+    with pytest.raises(ConfigError, match=message):
+        phase_lagged(_wave("sine"), lags)

@@ -10,17 +10,31 @@ Velocity and acceleration are the analytic derivatives where they exist; at the 
 triangle and the jumps of the square they are taken as their one-sided value (0 for the square),
 since a step has no finite derivative to feed forward. Positions are [rad], velocities [rad/s],
 accelerations [rad/s²]; `t` [s] may be a scalar or an array of any shape.
+
+Phase lags (`phase_lagged`): for several joints moving together, joint i gets the same wave
+delayed by lags[i] periods, lags[i] in [0, 1):
+
+    q_d,i(t) = q_d(t - lags[i] P)        for t ≥ start_delay + lags[i] P
+
+It is the wave with start delay start_delay + lags[i] P: each joint holds the offset until its own
+start, then begins the wave from its beginning, so a lag adds no jump in position (the sine and
+the triangle start from the offset; the square takes its first step then, as without a lag). A
+lag of 0 is the wave itself. Lags are fractions of a period: a lag of 1 or more is refused, as
+it would be a lag below 1 plus whole periods of waiting at the offset.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from rbf_controller.core.validation import check_choice, check_real, refuse_unknown_keys
+from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 
 SHAPES = ("square", "triangle", "sine")
+PHASE_LAG_LIMITS = dict(low=0.0, high=1.0, high_open=True)  # [periods]
 
 
 @dataclass(frozen=True)
@@ -77,3 +91,24 @@ def sample(config: ReferenceConfig, t) -> tuple[np.ndarray, np.ndarray, np.ndarr
     velocity = amplitude * np.where(started, unit_rate, 0.0)
     acceleration = amplitude * np.where(started, unit_accel, 0.0)
     return position, velocity, acceleration
+
+
+def check_phase_lags(lags: Sequence[float]) -> tuple[float, ...]:
+    """`lags` [periods] as floats, one per joint: at least one, each finite and in [0, 1).
+
+    ConfigError naming `phase_lags[i]`, its value and the range otherwise.
+    """
+    is_list = lags.ndim == 1 if isinstance(lags, np.ndarray) else \
+        isinstance(lags, Sequence) and not isinstance(lags, (str, bytes))
+    if not is_list:
+        raise ConfigError(f"phase_lags = {lags!r} is not a list; give one lag [periods] per joint")
+    if len(lags) == 0:
+        raise ConfigError("phase_lags is empty; give one lag [periods] per joint (0 for none)")
+    return tuple(check_real(f"phase_lags[{i}]", lag, **PHASE_LAG_LIMITS) for i, lag in enumerate(lags))
+
+
+def phase_lagged(config: ReferenceConfig, lags: Sequence[float]) -> tuple[ReferenceConfig, ...]:
+    """One wave per joint: `config` delayed by lags[i] periods for joint i (its start_delay
+    + lags[i] · period [s]), lags as `check_phase_lags` accepts them."""
+    return tuple(dataclasses.replace(config, start_delay=config.start_delay + lag * config.period)
+                 for lag in check_phase_lags(lags))
