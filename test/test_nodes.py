@@ -91,6 +91,66 @@ def test_the_plant_refuses_to_start_with_a_bad_parameter():
     assert result.returncode == 2 and "coulomb_friction = -1 is out of range" in result.stderr
 
 
+def test_the_reference_node_gives_each_joint_its_own_phase_lagged_wave():
+    """Two joints a quarter period apart from `-p phase_lags:=[0.0,0.25]`: the latched trajectory
+    is each joint's wave from core.trajectories.phase_lagged, sampled every sample_period."""
+    import rclpy
+    from trajectory_msgs.msg import JointTrajectory
+
+    from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
+    from rbf_controller.ros.common import LATCHED
+
+    domain_id = 34  # shared with the plant's refusal, whose process ends before this starts
+    joints = ["shoulder_joint", "arm_joint"]
+    process = subprocess.Popen([str(BIN / "reference"), "--ros-args", "-p", f"joints:=[{','.join(joints)}]",
+                                "-p", "phase_lags:=[0.0,0.25]", "-p", "shape:=triangle", "-p", "duration:=12.0"],
+                               env=ros_env(domain_id), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    received = []
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    try:
+        node = rclpy.create_node("test_reference_listener", context=context)
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        node.create_subscription(JointTrajectory, "reference", received.append, LATCHED)
+        deadline = time.monotonic() + 30.0
+        while not received and time.monotonic() < deadline and process.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+        process.terminate()
+        output = process.communicate(timeout=20)[0]
+    assert process.returncode == 0 and received, output
+    assert "phase lags 0, 0.25 periods" in output
+    message = received[0]
+    assert list(message.joint_names) == joints and len(message.points) == 6000
+    times = np.arange(6000) * 0.002
+    assert [p.time_from_start.sec * 1_000_000_000 + p.time_from_start.nanosec for p in message.points] == \
+        np.round(times * 1e9).astype(np.int64).tolist()
+    received_waves = [np.array([getattr(p, field) for p in message.points]) for field in
+                      ("positions", "velocities", "accelerations")]  # each (samples, joints)
+    waves = phase_lagged(ReferenceConfig("triangle", amplitude=0.35, period=10.0, start_delay=1.0), [0.0, 0.25])
+    for joint, wave in enumerate(waves):
+        for values, expected in zip(received_waves, sample(wave, times)):
+            np.testing.assert_array_equal(values[:, joint], expected)
+    position = received_waves[0]
+    assert (position[times < 3.5, 1] == 0.0).all() and position[times < 3.5, 0].max() > 0.3  # a quarter period
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["-p", "phase_lags:=[0.25]"], "phase_lags has 1 entries but joints has 2; give one lag per joint"),
+    (["-p", "phase_lags:=[0.0,1.0]"], "phase_lags[1] = 1 is out of range; allowed: [0, 1)"),
+    (["-p", "phase_lags:=[0,1]"], "phase_lags must be a list of reals with decimal points, e.g. phase_lags:=[0.0,"),
+])
+def test_the_reference_node_refuses_bad_phase_lags_in_one_line(arguments, message):
+    result = _start_refusal("reference", "-p", "joints:=[shoulder_joint,arm_joint]", *arguments)
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("reference: refusing to start: ") and message in line
+
+
 @pytest.fixture
 def running_controller():
     """A controller process and a test node that feeds it a reference and joint states."""

@@ -11,24 +11,30 @@ makes lock-step runs deterministic: sample k is exactly the wave at k · sample_
 mode `stream`: one-point setpoints at 1 / sample_period on the node clock, the wave at the time
 elapsed since the node started. For live use; its timing depends on message delivery.
 
-Every joint in `joints` gets the same wave. Positions [rad], velocities [rad/s], accelerations
-[rad/s²] (REP 103).
+Every joint in `joints` gets the same wave, each delayed by its entry of `phase_lags` (fractions of
+a period in [0, 1), one per joint; none given: 0 for all), e.g. four joints a quarter period apart:
+
+    reference --ros-args -p joints:=[base_joint,shoulder_joint,arm_joint,wrist_joint] \
+        -p phase_lags:=[0.0,0.25,0.5,0.75]
+
+A lagged joint holds the offset until its own start (core.trajectories.phase_lagged), in both
+modes. Positions [rad], velocities [rad/s], accelerations [rad/s²] (REP 103).
 """
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from builtin_interfaces.msg import Duration
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, sample
+from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, check_phase_lags, phase_lagged, sample
 from rbf_controller.core.validation import ConfigError, check_choice, check_real
 from rbf_controller.ros.common import LATCHED
-from rbf_controller.ros.parameters import ConfigParameters, Param
+from rbf_controller.ros.parameters import ConfigParameters, Param, Parameter
 from rbf_controller.ros.runner import run
 
 MODES = ("trajectory", "stream")
@@ -47,6 +53,9 @@ WAVE_PARAMETERS = (
 )
 PUBLISHING_PARAMETERS = (
     Param("joints", ["shoulder_joint"], "joint names of the reference", read_only=True),
+    # A typed declaration: an empty list has no ROS type. Not given, it is unset: 0 for every joint.
+    Param("phase_lags", Parameter.Type.DOUBLE_ARRAY, "[periods] delay of each joint's wave, one per joint "
+          "(not given: 0 for all)", constraints="each in [0, 1)", read_only=True),
     Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
           check=check_choice, limits=dict(choices=MODES), read_only=True),
     Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=POSITIVE,
@@ -58,10 +67,13 @@ PUBLISHING_PARAMETERS = (
 
 @dataclass(frozen=True)
 class PublishingConfig:
-    """How the wave is published: to `joints` (names, at least one), in `mode`, over `duration`
-    [s] > 0 (trajectory mode), every `sample_period` [s] > 0. Checked by `PUBLISHING_PARAMETERS`."""
+    """How the wave is published: to `joints` (names, at least one), each delayed by its entry of
+    `phase_lags` [periods] in [0, 1) (one per joint; None or empty: 0 for all), in `mode`, over
+    `duration` [s] > 0 (trajectory mode), every `sample_period` [s] > 0. Checked by
+    `PUBLISHING_PARAMETERS`."""
 
     joints: tuple[str, ...]
+    phase_lags: tuple[float, ...] | None  # as given; a tuple of one per joint once checked
     mode: str
     duration: float
     sample_period: float
@@ -70,50 +82,76 @@ class PublishingConfig:
         object.__setattr__(self, "joints", tuple(self.joints))
         if not self.joints:
             raise ConfigError("joints is empty; name at least one joint")
-        for param in PUBLISHING_PARAMETERS[1:]:
-            object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
+        lags = self.phase_lags if self.phase_lags is not None and len(self.phase_lags) else (0.0,) * len(self.joints)
+        if len(lags) != len(self.joints):
+            raise ConfigError(f"phase_lags has {len(lags)} entries but joints has {len(self.joints)}; "
+                              "give one lag per joint (or none: 0 for all)")
+        object.__setattr__(self, "phase_lags", check_phase_lags(lags))
+        for param in PUBLISHING_PARAMETERS:
+            if param.check is not None:
+                object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
 
 
-def trajectory_message(config: ReferenceConfig, joints, duration: float, sample_period: float) -> JointTrajectory:
-    """The wave sampled at k · sample_period, k = 0 .. duration / sample_period - 1."""
+def trajectory_message(configs: Sequence[ReferenceConfig], joints: Sequence[str], duration: float,
+                       sample_period: float) -> JointTrajectory:
+    """Joint i's wave configs[i] (e.g. from `phase_lagged`), every joint sampled at
+    k · sample_period [s], k = 0 .. duration / sample_period - 1: one point per k."""
+    if len(configs) != len(joints):
+        raise ValueError(f"{len(configs)} waves for {len(joints)} joints; give one wave per joint")
     samples = int(round(duration / sample_period))
     times = np.arange(samples) * sample_period
-    position, velocity, acceleration = sample(config, times)
-    times_ns = np.round(times * 1e9).astype(np.int64)
-    width = len(joints)
-    message = JointTrajectory(joint_names=list(joints))
-    message.points = [
-        JointTrajectoryPoint(positions=[p] * width, velocities=[v] * width, accelerations=[a] * width,
-                             time_from_start=Duration(sec=int(t // 1_000_000_000), nanosec=int(t % 1_000_000_000)))
-        for p, v, a, t in zip(position.tolist(), velocity.tolist(), acceleration.tolist(), times_ns.tolist())
-    ]
-    return message
+    waves = [sample(config, times) for config in configs]
+    # (samples, joints) per quantity, as one list of Python floats per point.
+    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]).tolist() for k in range(3))
+    times_ns = np.round(times * 1e9).astype(np.int64).tolist()
+    points = []
+    for p, v, a, t in zip(position, velocity, acceleration, times_ns):
+        # A point always makes its own time_from_start: setting it costs less than building another.
+        point = JointTrajectoryPoint(positions=p, velocities=v, accelerations=a)
+        time_from_start = point.time_from_start
+        time_from_start.sec, time_from_start.nanosec = divmod(t, 1_000_000_000)
+        points.append(point)
+    return JointTrajectory(joint_names=list(joints), points=points)
 
 
 class ReferenceNode(Node):
     def __init__(self) -> None:
         super().__init__("reference")
         self.config = ConfigParameters(self, WAVE_PARAMETERS, ReferenceConfig).config
-        publishing = ConfigParameters(self, PUBLISHING_PARAMETERS, PublishingConfig).config
+        try:
+            publishing = ConfigParameters(self, PUBLISHING_PARAMETERS, PublishingConfig).config
+        except ConfigError as error:
+            # DOUBLE_ARRAY: `[0, 1]` is an integer list to ROS, refused by its type alone.
+            if not str(error).startswith("parameter phase_lags: "):
+                raise
+            raise ConfigError("phase_lags must be a list of reals with decimal points, e.g. phase_lags:=[0.0,0.25]; "
+                              + str(error).removeprefix("parameter phase_lags: ")) from None
         self.joints, self.sample_period = list(publishing.joints), publishing.sample_period
+        self.configs = phase_lagged(self.config, publishing.phase_lags)  # joint i's wave
         self._publisher = self.create_publisher(JointTrajectory, "reference", LATCHED)
+        lags = "" if not any(publishing.phase_lags) else \
+            ", phase lags " + ", ".join(f"{lag:g}" for lag in publishing.phase_lags) + " periods"
         if publishing.mode == "trajectory":
-            message = trajectory_message(self.config, self.joints, publishing.duration, self.sample_period)
+            message = trajectory_message(self.configs, self.joints, publishing.duration, self.sample_period)
             self._publisher.publish(message)
             self.get_logger().info(f"published a {self.config.shape} trajectory of {len(message.points)} points "
-                                   f"({publishing.duration:g} s)")
+                                   f"({publishing.duration:g} s{lags})")
         else:
+            # Each distinct wave sampled once per setpoint (with no lags: one for every joint).
+            self._waves = list(dict.fromkeys(self.configs))
+            self._wave_of_joint = [self._waves.index(config) for config in self.configs]
             self._started_ns = self.get_clock().now().nanoseconds
             self._point = JointTrajectoryPoint()
             self._setpoint = JointTrajectory(joint_names=self.joints, points=[self._point])
             self.create_timer(self.sample_period, self._publish_setpoint)
+            if lags:
+                self.get_logger().info(f"streaming a {self.config.shape} wave{lags}")
 
     def _publish_setpoint(self) -> None:
         elapsed = (self.get_clock().now().nanoseconds - self._started_ns) * 1e-9
-        position, velocity, acceleration = (float(v) for v in sample(self.config, elapsed))
-        width = len(self.joints)
+        values = [[float(v) for v in sample(wave, elapsed)] for wave in self._waves]
         self._point.positions, self._point.velocities, self._point.accelerations = (
-            [position] * width, [velocity] * width, [acceleration] * width)
+            [values[wave][k] for wave in self._wave_of_joint] for k in range(3))
         self._publisher.publish(self._setpoint)
 
 
