@@ -38,7 +38,7 @@ from rbf_controller.core.control_law import ControlStep
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
 from rbf_controller.core.trace import Trace
-from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
+from rbf_controller.core.trajectories import ReferenceConfig, check_phase_lags, phase_lagged, sample
 from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 from rbf_controller.core.velocity import FilteredDifference
 from rbf_controller.study.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
@@ -143,9 +143,7 @@ class StudyConfig:
         if lags and len(lags) != self.controller.n_joints:
             raise ConfigError(f"phase_lags = {list(lags)} needs one value per controller joint "
                               f"({', '.join(self.controller.joints)})")
-        object.__setattr__(self, "phase_lags", lags)
-        if lags:
-            phase_lagged(ReferenceConfig("sine", 1.0, 1.0), lags)  # refuses a lag outside [0, 1)
+        object.__setattr__(self, "phase_lags", check_phase_lags(lags) if lags else ())
 
     def joint_limits(self) -> list[tuple[float, float]]:
         """[position_min, position_max] [rad] of each controlled joint in the plant."""
@@ -344,5 +342,9 @@ def _arm_trial(job) -> dict[str, np.ndarray]:
             log[name][k] = getattr(out, name)
         pwm[controlled] = out.pwm
         state = twin.step(state, pwm)
-    return {STAMP_FIELD: np.repeat(time[:, None], len(controlled), axis=1), "reference": ref_position,
+    # Stamped as the nodes stamp a lock-step sample (the plant's integer ns of k·dt, read back in
+    # seconds), so that the step metrics' times, and with them the tables, equal the node run's to
+    # the last digit. (The single link's offline stamps stay k·dt: its pinned numbers predate this.)
+    stamps = np.round(time * 1e9) * 1e-9
+    return {STAMP_FIELD: np.repeat(stamps[:, None], len(controlled), axis=1), "reference": ref_position,
             "reference_velocity": ref_velocity, **log}
