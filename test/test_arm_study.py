@@ -94,6 +94,12 @@ def test_a_single_link_controller_cannot_run_the_arm(arm_study):
         dataclasses.replace(arm_study, controller=single_link)
 
 
+def test_phase_lags_are_refused_for_the_single_link():
+    single_link = StudyConfig.from_file(CONFIG / "study.yaml")
+    with pytest.raises(ConfigError, match="phase_lags = .* apply to model qarm4"):
+        dataclasses.replace(single_link, phase_lags=(0.0,))
+
+
 def test_experiment_refuses_a_model_its_study_file_is_not_of(tmp_path, capsys):
     assert main(["--offline", "--model", "qarm4", "--study", str(CONFIG / "study.yaml"), "--out", str(tmp_path)]) == 2
     assert "is a study of model single_link" in capsys.readouterr().err

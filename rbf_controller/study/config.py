@@ -110,6 +110,8 @@ class StudyConfig:
                               f"{self.controller.n_joints}: {', '.join(self.controller.joints)}")
         if self.model == "qarm4":
             self._check_arm()
+        elif self.phase_lags:
+            raise ConfigError(f"phase_lags = {list(self.phase_lags)} apply to model qarm4 (several joints), not {self.model}")
         if abs(self.controller.dt - self.plant.sample_period) > 1e-12:
             raise ConfigError(f"controller rate_hz = {self.controller.rate_hz:g} and plant sample_period = "
                               f"{self.plant.sample_period:g} s disagree; the study runs them in lock-step")
