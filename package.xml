@@ -27,6 +27,8 @@
   <exec_depend>python3-mcap</exec_depend>
   <exec_depend>pinocchio</exec_depend>
   <exec_depend>mujoco</exec_depend>
+  <exec_depend>python3-optuna</exec_depend>
+  <exec_depend>python3-psycopg2</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
