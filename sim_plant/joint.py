@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -133,65 +134,115 @@ class Measurement(NamedTuple):
 
 
 class SimulatedJoint:
-    """The simulated joint, as `lanes` identical copies that do not interact.
+    """The simulated joint, as `lanes` copies that do not interact.
 
     Copies exist so that an experiment can run several trials side by side in one vectorised
-    simulation. Every copy receives the same measurement-noise sample at each period (common
-    random numbers), so copies differ only through their commands, exactly as separate trials
-    of one seeded plant would.
+    simulation. `config` is one PlantConfig for `lanes` identical copies, or a sequence of them,
+    one per lane (a bank of different plants: `SimulatedJoint.bank`); every lane of a bank must
+    share sample_period and substeps, since the bank advances them together.
+
+    Noise. Identical copies receive the same measurement-noise sample at each period (common
+    random numbers, one generator), so copies differ only through their commands, exactly as
+    separate trials of one seeded plant would. In a bank of different configs each lane draws
+    from its own generator seeded by its config's noise_seed, in the order a lone plant draws
+    (position, then velocity, each only when its std is non-zero), so a lane's numbers are those
+    of its plant simulated alone, whichever lanes share the bank. (Lanes with the same seed and
+    the same noise switches draw the same numbers, so they share one generator; for identical
+    copies this is the common-random-number case above.)
+
+    config: the common configuration of identical copies; in a bank of different plants the
+    first lane's (configs: every lane's).
     """
 
-    def __init__(self, config: PlantConfig, lanes: int = 1) -> None:
-        self.config = config
-        self.lanes = lanes
-        links = GravityLinks([config.link()] * lanes)
+    def __init__(self, config: PlantConfig | Sequence[PlantConfig], lanes: int | None = None) -> None:
+        if isinstance(config, PlantConfig):
+            configs = (config,) * (1 if lanes is None else lanes)
+        else:
+            configs = tuple(config)
+            if not configs:
+                raise ConfigError("a plant bank needs at least one PlantConfig")
+            if lanes is not None and lanes != len(configs):
+                raise ConfigError(f"lanes = {lanes} disagrees with the {len(configs)} plant configs given")
+            rates = {(c.sample_period, c.substeps) for c in configs}
+            if len(rates) != 1:
+                raise ConfigError("the lanes of a plant bank advance together: they need one sample_period and "
+                                  f"substeps; got (sample_period [s], substeps) {sorted(rates)}")
+        config = configs[0]
+        lanes = len(configs)
+        self.config, self.configs, self.lanes = config, configs, lanes
+        # Identical lanes keep the scalar parameters (and with them the arithmetic) of before the
+        # bank existed; a bank of different plants gets one array entry per lane instead, which
+        # gives each lane the same IEEE results (elementwise scalar·x and array·x agree).
+        self._uniform = all(c == config for c in configs)
+        links = GravityLinks([c.link() for c in configs])
         self._inverse_inertia = links.inverse_inertia(None)
         self._gravity_peak = links.external_torque(np.full(lanes, math.pi / 2), None)
         self._substep = config.sample_period / config.substeps
         self._velocity_gain = self._substep * self._inverse_inertia
-        self._inverse_smoothing = 1.0 / config.friction_smoothing_velocity
         self._gravity_buffer, self._friction_buffer = np.empty(lanes), np.empty(lanes)
-        self._resolution = 2.0 * math.pi / config.encoder_counts_per_rev if config.encoder_counts_per_rev else 0.0
-        self._rng = np.random.default_rng(config.noise_seed)
+        if self._uniform:
+            self._inverse_smoothing = 1.0 / config.friction_smoothing_velocity
+            self._torque_per_pwm, self._coulomb, self._viscous = (
+                config.torque_per_pwm, config.coulomb_friction, config.viscous_friction)
+            self._position_min, self._position_max = config.position_min, config.position_max
+            self._resolution = 2.0 * math.pi / config.encoder_counts_per_rev if config.encoder_counts_per_rev else 0.0
+            self._rng = np.random.default_rng(config.noise_seed)
+        else:
+            def per_lane(name):
+                return np.array([getattr(c, name) for c in configs], dtype=float)
+
+            self._inverse_smoothing = 1.0 / per_lane("friction_smoothing_velocity")
+            self._torque_per_pwm, self._coulomb, self._viscous = (
+                per_lane("torque_per_pwm"), per_lane("coulomb_friction"), per_lane("viscous_friction"))
+            self._position_min, self._position_max = per_lane("position_min"), per_lane("position_max")
+            self._lane_noise = _LaneNoise(configs)
+
+    @classmethod
+    def bank(cls, configs: Sequence[PlantConfig]) -> "SimulatedJoint":
+        """One lane per config (see the class docstring); ConfigError when their sample_period or
+        substeps differ."""
+        return cls(tuple(configs))
 
     def initial_state(self) -> JointState:
         """At rest at the home position: the state every trial starts from."""
-        return JointState(np.full(self.lanes, self.config.home_position), np.zeros(self.lanes), np.zeros(self.lanes))
+        home = (np.full(self.lanes, self.config.home_position) if self._uniform else
+                np.array([c.home_position for c in self.configs], dtype=float))
+        return JointState(home, np.zeros(self.lanes), np.zeros(self.lanes))
 
     def motor_torque(self, pwm: np.ndarray) -> np.ndarray:
         """τ_motor [N·m] for a duty cycle; the amplifier saturates at |PWM| = 1. NaN counts as 0."""
         duty = np.minimum(np.maximum(pwm, -1.0), 1.0)  # NaN survives min/max; it is zeroed next
         duty[np.isnan(duty)] = 0.0
-        return self.config.torque_per_pwm * duty
+        return self._torque_per_pwm * duty
 
     def step(self, state: JointState, pwm: np.ndarray) -> JointState:
         """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state, with
         the torque that was applied."""
         if self.lanes == 1:
             return self._step_one_lane(state, float(pwm[0]))
-        c = self.config
         torque = self.motor_torque(pwm)
         position, velocity = state.position.copy(), state.velocity.copy()
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
         # not per element, and this loop runs four times per control period.
         gravity, friction = self._gravity_buffer, self._friction_buffer
-        for _ in range(c.substeps):
+        coulomb, viscous = self._coulomb, self._viscous
+        for _ in range(self.config.substeps):
             np.sin(position, out=gravity)
             gravity *= self._gravity_peak
             np.multiply(velocity, self._inverse_smoothing, out=friction)
             np.tanh(friction, out=friction)
-            friction *= c.coulomb_friction
+            friction *= coulomb
             friction -= gravity  # h = +G sin(q) drives the link, friction opposes it
-            np.multiply(velocity, c.viscous_friction, out=gravity)
+            np.multiply(velocity, viscous, out=gravity)
             friction += gravity
             np.subtract(torque, friction, out=friction)
             friction *= self._velocity_gain
             velocity += friction
             np.multiply(velocity, self._substep, out=gravity)
             position += gravity
-        below, above = position < c.position_min, position > c.position_max
+        below, above = position < self._position_min, position > self._position_max
         if below.any() or above.any():
-            position = np.clip(position, c.position_min, c.position_max)
+            position = np.clip(position, self._position_min, self._position_max)
             velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
         return JointState(position, velocity, torque)
 
@@ -220,7 +271,11 @@ class SimulatedJoint:
 
     def measure(self, state: JointState) -> Measurement:
         """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
-        generator); the effort is the state's torque."""
+        generator(s)); the effort is the state's torque."""
+        if not self._uniform:
+            position, velocity = self._lane_noise.measure(state.position, state.velocity)
+            effort = np.zeros(self.lanes) if state.torque is None else state.torque
+            return Measurement(position, velocity, effort)
         c = self.config
         position = state.position
         if c.position_noise_std:
@@ -232,3 +287,84 @@ class SimulatedJoint:
             velocity = velocity + c.velocity_noise_std * self._rng.standard_normal()
         effort = np.zeros(self.lanes) if state.torque is None else state.torque
         return Measurement(position, velocity, effort)
+
+
+class _LaneNoise:
+    """Measurement of a bank of different plants: each lane's noise from its own seeded stream,
+    and its own encoder resolution.
+
+    A lone plant draws, per measurement, one position sample (when position_noise_std > 0) then
+    one velocity sample (when velocity_noise_std > 0) from default_rng(noise_seed). Lanes with
+    the same (seed, position on, velocity on) therefore draw the same numbers: they share a
+    stream. Each stream is drawn in blocks (Generator.standard_normal(n) gives the numbers of n
+    single draws, in order), and one gather per measurement hands each lane its stream's sample,
+    so the cost does not grow with the number of distinct plants. Lanes without a noise or
+    quantisation are left untouched (no `x + 0·z`, which could turn -0.0 into 0.0).
+    """
+
+    BLOCK = 4096  # measurements drawn per refill: 4096 × streams × 2 floats
+
+    def __init__(self, configs: Sequence[PlantConfig]) -> None:
+        lanes = len(configs)
+        keys = [(c.noise_seed, bool(c.position_noise_std), bool(c.velocity_noise_std)) for c in configs]
+        streams = [key for key in dict.fromkeys(keys) if key[1] or key[2]]
+        self._generators = [np.random.default_rng(seed) for seed, _, _ in streams]
+        self._draws_per_measurement = [int(p) + int(v) for _, p, v in streams]
+        stream_of = {key: index for index, key in enumerate(streams)}
+        position_std = np.array([c.position_noise_std for c in configs], dtype=float)
+        velocity_std = np.array([c.velocity_noise_std for c in configs], dtype=float)
+        self._position_lanes, self._position_column = self._columns(keys, stream_of, position_std, 1)
+        self._velocity_lanes, self._velocity_column = self._columns(keys, stream_of, velocity_std, 2)
+        self._position_std = position_std[self._position_lanes]
+        self._velocity_std = velocity_std[self._velocity_lanes]
+        resolution = np.array([2.0 * math.pi / c.encoder_counts_per_rev if c.encoder_counts_per_rev else 0.0
+                               for c in configs])
+        self._quantised = np.flatnonzero(resolution)
+        self._resolution = resolution[self._quantised]
+        self._all_quantised = len(self._quantised) == lanes
+        self._offsets = np.concatenate([[0], np.cumsum(self._draws_per_measurement)[:-1]]).astype(np.intp)
+        self._position_index = np.array([self._offsets[s] for s, _ in self._position_column], dtype=np.intp)
+        self._velocity_index = np.array([self._offsets[s] + int(after_position) for s, after_position in
+                                         self._velocity_column], dtype=np.intp)
+        self._block, self._used = None, self.BLOCK
+
+    @staticmethod
+    def _columns(keys, stream_of, std, switch):
+        """The lanes with this noise on, and for each (its stream, whether the stream draws a
+        position sample before this one): a row of draws holds the streams side by side, each
+        with its position draw (if on) then its velocity draw (if on)."""
+        lanes, columns = [], []
+        for lane, key in enumerate(keys):
+            if std[lane]:
+                lanes.append(lane)
+                columns.append((stream_of[key], switch == 2 and key[1]))
+        return np.array(lanes, dtype=np.intp), columns
+
+    def _refill(self) -> None:
+        """Draw BLOCK measurements of every stream: rows are measurements, and each stream's
+        columns hold its draws of that measurement in the lone plant's order."""
+        block = np.empty((self.BLOCK, sum(self._draws_per_measurement)))
+        for generator, draws, offset in zip(self._generators, self._draws_per_measurement, self._offsets):
+            block[:, offset:offset + draws] = generator.standard_normal(self.BLOCK * draws).reshape(self.BLOCK, draws)
+        self._block, self._used = block, 0
+
+    def measure(self, position: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(measured position [rad], measured velocity [rad/s]), shape (lanes,), from the true ones."""
+        if self._generators:
+            if self._used == self.BLOCK:
+                self._refill()
+            row = self._block[self._used]
+            self._used += 1
+            if len(self._position_lanes):
+                position = position.copy()
+                position[self._position_lanes] += self._position_std * row[self._position_index]
+            if len(self._velocity_lanes):
+                velocity = velocity.copy()
+                velocity[self._velocity_lanes] += self._velocity_std * row[self._velocity_index]
+        if self._all_quantised:
+            position = np.round(position / self._resolution) * self._resolution
+        elif len(self._quantised):
+            position = position.copy()
+            lanes = self._quantised
+            position[lanes] = np.round(position[lanes] / self._resolution) * self._resolution
+        return position, velocity

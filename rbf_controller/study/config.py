@@ -227,10 +227,14 @@ _MEASURED = ("position", "velocity")
 _STEP_OUTPUTS = tuple(name for name in STATE_FIELDS if name in ControlStep._fields)
 
 
-def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
+def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[PlantConfig], samples: int,
              progress: Callable[[int, int], None] | None = None,
              velocity_cutoff_hz: float | None = None) -> list[Trace]:
     """Run `trials` side by side for `samples` control periods; one Trace per trial, in order.
+
+    `plant_config`: one PlantConfig for every trial, or a sequence with one per trial (in the
+    order of `trials`; `SimulatedJoint.bank`: each lane's numbers are then those of its trial
+    simulated alone on its plant).
 
     Each Trace holds every field of the controller's state (`state_layout.STATE_FIELDS`), one
     (samples,) array each, as the controller node publishes them: stamp = k·dt [s], the
@@ -246,7 +250,14 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig, samples: int,
     order = sorted(range(len(trials)), key=lambda i: KERNEL_NAMES.index(trials[i].kernel))
     lanes = [trials[i] for i in order]
     core = build_controller([t.controller for t in lanes])
-    plant = SimulatedJoint(plant_config, lanes=len(lanes))
+    if isinstance(plant_config, PlantConfig):
+        plant = SimulatedJoint(plant_config, lanes=len(lanes))
+    else:
+        plant_configs = list(plant_config)
+        if len(plant_configs) != len(trials):
+            raise ConfigError(f"simulate: {len(plant_configs)} plant configs for {len(trials)} trials; "
+                              "give one for all or one per trial")
+        plant = SimulatedJoint.bank([plant_configs[i] for i in order])
     dt = core.dt
     time = np.arange(samples) * dt
     reference_samples = [sample(t.reference, time) for t in lanes]
