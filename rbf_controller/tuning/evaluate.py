@@ -10,7 +10,7 @@ call (one controller bank and one plant bank), and scores the traces with
     overshoot_pct  mean overshoot over the square's steps [%]
     settling_s     mean settling time over the square's steps [s]; a step that never settles
                    into its ±2 % band counts as its whole evaluation window (the time to the
-                   next step, or to the end of the trial): the tables' NaN would break the
+                   next step, or to the end of the trial, samples · dt): the tables' NaN would break the
                    optimiser, and dropping the step would reward never settling
     effort_ratio   mean over all references of RMS_PWM / RMS_PWM of the baseline on the same
                    plant and reference [-]
@@ -52,8 +52,8 @@ def default_space() -> SearchSpace:
     return SearchSpace.from_file(config_file("tune.yaml"))
 
 
-def evaluate(study: StudyConfig, kernel: str, candidates: Sequence[Mapping], plants: Sequence[PlantConfig] | None = None,
-             space: SearchSpace | None = None, duration: float | None = None, *, workers: int = 1) -> np.ndarray:
+def evaluate(study: StudyConfig, kernel: str, candidates: Sequence[Mapping],
+             plants: Sequence[PlantConfig] | None = None, space: SearchSpace | None = None, duration: float | None = None, *, workers: int = 1) -> np.ndarray:
     """Objectives of each candidate on each plant: shape (len(candidates), len(plants), 4), in
     OBJECTIVES order (module docstring).
 
@@ -130,16 +130,17 @@ def _score(job) -> np.ndarray:
     for p in range(len(plants)):
         lanes = iter(range(p * per_plant, (p + 1) * per_plant))
         per_reference = {name: [metrics[next(lanes)] for _ in range(len(controllers) + 1)] for name in references}
-        scores[:, p] = _objectives(references, per_reference, traces[0].stamp, len(controllers))
+        # A last step's window runs to the end of the trial: the stamp the next sample would have.
+        end = samples * baseline.dt
+        scores[:, p] = _objectives(references, per_reference, end, len(controllers))
     return scores
 
 
-def _objectives(references, per_reference, stamp, candidates) -> np.ndarray:
-    """(candidates, 4) from each reference's TrialMetrics (candidates, then the baseline)."""
+def _objectives(references, per_reference, end: float, candidates: int) -> np.ndarray:
+    """(candidates, 4) from each reference's TrialMetrics (candidates, then the baseline); `end`
+    [s] the end of the trials (samples · dt)."""
     smooth = [n for n, r in references.items() if r.shape in SMOOTH_SHAPES]
     square = [n for n, r in references.items() if r.shape == STEP_SHAPE]
-    dt = float(np.median(np.diff(stamp)))
-    end = float(stamp[-1]) + dt  # a last step's window runs to the end of the trial
     out = np.empty((candidates, len(OBJECTIVES)))
     for c in range(candidates):
         tracking = np.mean([per_reference[n][c].rms_error_deg for n in smooth])
@@ -159,7 +160,7 @@ def _objectives(references, per_reference, stamp, candidates) -> np.ndarray:
 def penalised_settling_s(steps, end_s: float) -> float:
     """Mean settling time [s] of a StepResponse with each unsettled step counted as its whole
     evaluation window: from its step to the next step, or to `end_s` (the end of the trial,
-    last stamp + dt) for the last one."""
+    samples · dt: where the next sample would be) for the last one."""
     window = np.diff(np.append(steps.step_times_s, end_s))
     settling = np.where(np.isnan(steps.settling_time_s), window, steps.settling_time_s)
     return float(np.mean(settling)) if settling.size else math.nan

@@ -252,7 +252,8 @@ def _variable(name: str, spec) -> Variable:
         if not numeric or not math.isfinite(value):
             raise ConfigError(f"{shown}: low and high must be finite {kind}; allowed: {kind} in {allowed}")
         if integer and not float(value).is_integer():
-            raise ConfigError(f"{shown}: {name} is a count, low and high must be integers; allowed: {kind} in {allowed}")
+            raise ConfigError(f"{shown}: {name} is a count, low and high must be integers; "
+                              f"allowed: {kind} in {allowed}")
     if low > high:
         raise ConfigError(f"{shown} is reversed (low > high); allowed: {kind} in {allowed}")
     if low == high:
