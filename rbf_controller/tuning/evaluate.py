@@ -53,7 +53,8 @@ def default_space() -> SearchSpace:
 
 
 def evaluate(study: StudyConfig, kernel: str, candidates: Sequence[Mapping],
-             plants: Sequence[PlantConfig] | None = None, space: SearchSpace | None = None, duration: float | None = None, *, workers: int = 1) -> np.ndarray:
+             plants: Sequence[PlantConfig] | None = None, space: SearchSpace | None = None,
+             duration: float | None = None, *, workers: int = 1) -> np.ndarray:
     """Objectives of each candidate on each plant: shape (len(candidates), len(plants), 4), in
     OBJECTIVES order (module docstring).
 
