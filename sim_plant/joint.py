@@ -25,8 +25,8 @@ generator lives in the plant, seeded from the configuration so runs repeat exact
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
