@@ -31,6 +31,7 @@ setup(
             f"reference = {PACKAGE}.nodes.reference:main",
             f"recorder = {PACKAGE}.nodes.recorder:main",
             f"metrics = {PACKAGE}.study.metrics_cli:main",
+            f"tune = {PACKAGE}.tuning.cli:main",
         ],
     },
 )

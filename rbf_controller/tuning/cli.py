@@ -1,0 +1,470 @@
+"""`tune`: multi-objective tuning of each RBF kernel, on Optuna, with a robustness check.
+
+    tune --trials 200 --out results/tune                       # SQLite store results/tune/tune.db
+    tune --trials 200 --out results/tune                       # again: 200 more in the same store
+    tune --trials 100 --out /tmp/w1 --storage postgresql://user@host:5432/db   # one of several workers
+    tune --trials 4 --out /tmp/t --kernels imq --batch 4 --duration 5 --robustness-draws 0
+
+One Optuna study per kernel, named `<study-name>-<kernel>`, with the four objectives of
+`tuning.evaluate.OBJECTIVES` (tracking RMS_e [deg], overshoot [%], settling [s], effort relative
+to the baseline [-]), all minimised; the decision variables and their ranges are those of the
+search space (`--space`, config/tune.yaml). Each trial's parameters are stored with the space's
+distributions, so the dashboard and the importances see the real ranges.
+
+**Sampler: NSGA-II** (`optuna.samplers.NSGAIISampler`, population = `--batch`, seeded). The
+candidates are evaluated a batch at a time as lanes of the vectorised controller bank (ask B
+trials, one `evaluate` call, tell B), and NSGA-II is a population method: a generation *is* a
+batch, so every batch is sampled from one parent population with no loss of information, while
+TPE would have to propose B points from one unchanged posterior (or lie to itself about the
+pending ones). NSGA-II's cost per candidate does not grow with the history (multi-objective TPE
+computes hypervolume contributions in 4-D over all trials), it needs no derivative or model of
+the objectives (a settling time is discontinuous in the gains), and it shares its population
+through the storage, so several workers on one PostgreSQL URL advance one generation together.
+With a single worker and the same `--seed` a run is reproducible (the sampler's seed is combined
+with the number of trials already stored, so a resumed run does not repeat the first one's
+draws); with `--storage` each worker also mixes in its host and process id, so two workers do not
+propose the same candidates.
+
+**Storage and resumption.** Default: `sqlite:///<out>/tune.db`; `--storage URL` any SQLAlchemy
+URL Optuna's RDBStorage takes (PostgreSQL for several machines). Every trial in flight has a
+heartbeat (`--heartbeat` seconds); a trial whose heartbeat is older than three beats belonged to
+a killed worker: the next batch of any worker marks it FAIL and queues its parameters again
+(`RetryHeartbeatStaleTrialCallback`), so a kill loses at most the batch in flight and never counts it as
+complete. Ctrl-C (SIGINT) and SIGTERM mark the batch in flight FAIL at once. A second run of the
+same command adds `--trials` more trials to the same studies.
+
+**Outputs** (under `--out`, from every complete trial in the store, not only this run's):
+fronts.csv (each kernel's Pareto front), best_<kernel>.yaml (the best front point for
+`--weights`, a ROS parameter file for `controller --params-file`), robustness.csv (with
+`--robustness-draws` > 0), figures/*.png and report.md (see `tuning.report`).
+
+Refusals (one line on stderr, nothing written or overwritten): a bad search space or option
+(exit 2), an unreachable storage (exit 1), a study name that exists with other objectives or
+directions (exit 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.validation import ConfigError
+from rbf_controller.paths import config_file
+
+TUNED_KERNELS = tuple(k for k in KERNEL_NAMES if k != "none")  # "none" has no estimator to tune
+WEIGHT_NAMES = ("tracking", "overshoot", "settling", "effort")  # in the order of OBJECTIVES
+DATABASE = "tune.db"
+DEFAULT_STUDY_NAME = "rbf-tune"
+STALE_BEATS = 3  # a trial whose heartbeat is older than this many beats belongs to a dead worker
+
+
+class Refused(Exception):
+    """A refusal: one line for the user, and the exit code."""
+
+    def __init__(self, message: str, code: int = 1) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM while trials were in flight."""
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def parse_weights(text: str | None, defaults: dict) -> dict[str, float]:
+    """`tracking=1,overshoot=0.5` over `defaults` (the space's weights); refuses unknown names and
+    negative or non-finite values, and all-zero weights."""
+    weights = {name: float(defaults.get(name, 1.0)) for name in WEIGHT_NAMES}
+    for item in _names(text or ""):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in WEIGHT_NAMES:
+            raise Refused(f"--weights: {item!r} is not name=value with name one of {', '.join(WEIGHT_NAMES)}", 2)
+        try:
+            number = float(value)
+        except ValueError:
+            raise Refused(f"--weights: {name} = {value!r} is not a number", 2) from None
+        if not np.isfinite(number) or number < 0:
+            raise Refused(f"--weights: {name} = {value} must be a finite number >= 0", 2)
+        weights[name] = number
+    if not any(weights.values()):
+        raise Refused("--weights: at least one weight must be > 0", 2)
+    return weights
+
+
+def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="tune", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--trials", type=int, required=True, help="trials to add per kernel in this run")
+    parser.add_argument("--out", type=Path, required=True, help="output folder (and the default SQLite store)")
+    parser.add_argument("--kernels", type=_names, default=list(TUNED_KERNELS),
+                        help="comma-separated kernels to tune (default: gaussian,laplacian,imq)")
+    parser.add_argument("--batch", type=int, default=32,
+                        help="candidates evaluated together as lanes of the controller bank; NSGA-II's "
+                             "population size (default: 32)")
+    parser.add_argument("--storage", default=None,
+                        help="Optuna storage URL, e.g. postgresql://user@host:5432/db (default: sqlite:///OUT/tune.db)")
+    parser.add_argument("--study-name", default=DEFAULT_STUDY_NAME,
+                        help=f"prefix of the studies' names, <name>-<kernel> (default: {DEFAULT_STUDY_NAME})")
+    parser.add_argument("--space", type=Path, default=None, help="search space file (default: config/tune.yaml)")
+    parser.add_argument("--study", type=Path, default=None, help="study file (default: config/study.yaml)")
+    parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
+    parser.add_argument("--robustness-draws", type=int, default=None,
+                        help="plants the best point per kernel is re-evaluated on (default: the space's; 0: none)")
+    parser.add_argument("--weights", default=None,
+                        help="weighting for the best point, e.g. tracking=1,overshoot=1,settling=1,effort=1 "
+                             "(default: the space's)")
+    parser.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
+    parser.add_argument("--heartbeat", type=int, default=10,
+                        help=f"seconds between heartbeats of trials in flight; a trial silent for {STALE_BEATS} "
+                             "beats belonged to a killed worker and is failed and retried (default: 10)")
+    parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
+    return parser.parse_args(argv)
+
+
+# --------------------------------------------------------------------------------------------
+# Storage and studies
+
+
+def storage_url(args: argparse.Namespace) -> str:
+    return args.storage or f"sqlite:///{(args.out / DATABASE).resolve()}"
+
+
+def _redacted(url: str) -> str:
+    """The URL without its password, for messages."""
+    scheme, sep, rest = url.partition("://")
+    if sep and "@" in rest.split("/", 1)[0]:
+        credentials, host = rest.split("@", 1)
+        user = credentials.split(":", 1)[0]
+        return f"{scheme}://{user}{':***' if ':' in credentials else ''}@{host}"
+    return url
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(getattr(error, "orig", None) or error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def open_storage(url: str, heartbeat: int):
+    """Optuna's RDBStorage at `url`, with heartbeats, stale trials retried once; Refused if the
+    URL does not name a database that answers."""
+    from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+
+    engine_kwargs = {}
+    if url.startswith("postgresql"):
+        engine_kwargs = {"connect_args": {"connect_timeout": 10}}  # a dead host: a refusal in 10 s, not a hang
+    try:
+        with _optuna_quiet():
+            return RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat,
+                              grace_period=STALE_BEATS * heartbeat,
+                              heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1))
+    except Exception as error:  # sqlalchemy's OperationalError, ArgumentError, a missing driver, ...
+        raise Refused(f"cannot open storage {_redacted(url)}: {_first_line(error)}") from None
+
+
+class _optuna_quiet:
+    """Optuna's INFO lines ("A new study created ...") off while the block runs."""
+
+    def __enter__(self):
+        import optuna
+
+        self._level = optuna.logging.get_verbosity()
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+    def __exit__(self, *exc):
+        import optuna
+
+        optuna.logging.set_verbosity(self._level)
+
+
+def study_names(prefix: str, kernels) -> dict[str, str]:
+    return {kernel: f"{prefix}-{kernel}" for kernel in kernels}
+
+
+def check_existing(storage, names: dict[str, str], objectives) -> None:
+    """Refuses (before anything is created) a study of one of `names` that already exists with
+    other directions or objective names than the four minimised `objectives`."""
+    import optuna
+
+    existing = set(optuna.study.get_all_study_names(storage))
+    for name in names.values():
+        if name not in existing:
+            continue
+        study = optuna.load_study(study_name=name, storage=storage)
+        directions = [d.name.lower() for d in study.directions]
+        metric_names = study.metric_names
+        if directions != ["minimize"] * len(objectives) or (metric_names is not None and list(metric_names) != list(objectives)):
+            raise Refused(f"study {name!r} exists in the storage with other objectives ({', '.join(metric_names or [])}; "
+                          f"{', '.join(directions)}); tune's are {', '.join(objectives)}, all minimised: choose "
+                          f"another --study-name")
+
+
+def _sampler_seed(seed: int, name: str, stored_trials: int, shared: bool) -> int:
+    parts = [str(seed), name, str(stored_trials)]
+    if shared:  # several workers may start at once on one store: each its own stream
+        parts += [socket.gethostname(), str(os.getpid()), str(time.time_ns())]
+    return int.from_bytes(hashlib.sha256("/".join(parts).encode()).digest()[:4], "little")
+
+
+def open_studies(storage, names: dict[str, str], objectives, batch: int, seed: int, shared: bool) -> dict:
+    import optuna
+
+    studies = {}
+    with _optuna_quiet():
+        for kernel, name in names.items():
+            study = optuna.create_study(study_name=name, storage=storage, directions=["minimize"] * len(objectives),
+                                        load_if_exists=True)
+            if study.metric_names is None:
+                study.set_metric_names(list(objectives))
+            stored = len(study.get_trials(deepcopy=False))
+            study.sampler = optuna.samplers.NSGAIISampler(population_size=max(2, batch),
+                                                          seed=_sampler_seed(seed, name, stored, shared))
+            studies[kernel] = study
+    return studies
+
+
+def distributions(space) -> dict:
+    """The Optuna distribution of each decision variable of the space."""
+    from optuna.distributions import FloatDistribution, IntDistribution
+
+    result = {}
+    for name, (low, high, log, is_int) in space.variables.items():
+        result[name] = IntDistribution(int(low), int(high), log=bool(log)) if is_int else \
+            FloatDistribution(float(low), float(high), log=bool(log))
+    return result
+
+
+# --------------------------------------------------------------------------------------------
+# The ask/tell loop
+
+
+class Heartbeat:
+    """Records a heartbeat for every trial in flight, every `interval` seconds, in a thread."""
+
+    def __init__(self, storage, interval: float) -> None:
+        self.storage, self.interval = storage, interval
+        self.trial_ids: set[int] = set()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="tune-heartbeat", daemon=True)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+    def add(self, trial_id: int) -> None:
+        self.storage.record_heartbeat(trial_id)  # at once: a trial without a beat is never found stale
+        with self._lock:
+            self.trial_ids.add(trial_id)
+
+    def remove(self, trial_id: int) -> None:
+        with self._lock:
+            self.trial_ids.discard(trial_id)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            with self._lock:
+                ids = list(self.trial_ids)
+            for trial_id in ids:
+                try:
+                    self.storage.record_heartbeat(trial_id)
+                except Exception:  # a storage hiccup: the next beat retries; a dead store ends the run anyway
+                    pass
+
+
+@dataclass
+class RunCounts:
+    complete: int = 0
+    failed: int = 0
+    seconds: float = 0.0
+
+
+def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch, heartbeat: Heartbeat,
+                log=None) -> dict[str, RunCounts]:
+    """Ask/evaluate/tell `trials` trials per kernel, `batch` at a time, the kernels in turn.
+
+    `evaluate_batch(kernel, trials) -> (len(trials), 4)` gives the objectives on the nominal
+    plant. A candidate with a non-finite objective is told FAIL (Optuna refuses NaN values)."""
+    import optuna
+    from optuna.trial import TrialState
+
+    counts = {kernel: RunCounts() for kernel in studies}
+    remaining = dict.fromkeys(studies, trials)
+    while any(remaining.values()):
+        for kernel, study in studies.items():
+            if not remaining[kernel]:
+                continue
+            optuna.storages.fail_stale_trials(study)  # a killed worker's trials: FAIL, and queued again
+            size = min(batch, remaining[kernel])
+            started = time.perf_counter()
+            in_flight = []
+            try:
+                for _ in range(size):
+                    trial = study.ask(fixed_distributions=evaluate_batch.distributions)
+                    heartbeat.add(trial._trial_id)
+                    in_flight.append(trial)
+                values = evaluate_batch(kernel, [trial.params for trial in in_flight])
+                for trial, objectives in zip(in_flight, values):
+                    if np.all(np.isfinite(objectives)):
+                        study.tell(trial, [float(v) for v in objectives])
+                        counts[kernel].complete += 1
+                    else:
+                        trial.set_user_attr("fail_reason", f"non-finite objectives {list(map(float, objectives))}")
+                        study.tell(trial, state=TrialState.FAIL)
+                        counts[kernel].failed += 1
+                    heartbeat.remove(trial._trial_id)
+            except BaseException:
+                # Interrupted (or the evaluation failed): what was asked and not told ends FAIL now.
+                for trial in in_flight:
+                    if trial._trial_id in heartbeat.trial_ids:
+                        try:
+                            study.tell(trial, state=TrialState.FAIL)
+                        except Exception:
+                            pass
+                        heartbeat.remove(trial._trial_id)
+                raise
+            remaining[kernel] -= size
+            counts[kernel].seconds += time.perf_counter() - started
+            if log:
+                log(f"  {kernel:9s} {trials - remaining[kernel]:5d}/{trials} trials "
+                    f"({size} in {time.perf_counter() - started:5.1f} s)")
+    for study in studies.values():
+        optuna.storages.fail_stale_trials(study)
+    return counts
+
+
+def _raise_interrupted(signum, frame):
+    raise Interrupted(signal.Signals(signum).name)
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
+def load_inputs(args: argparse.Namespace):
+    """The search space, the study, the kernels and the weights, or Refused (exit 2)."""
+    from rbf_controller.study.config import StudyConfig
+    from rbf_controller.tuning.space import SearchSpace
+
+    if args.trials < 1:
+        raise Refused(f"--trials {args.trials}: must be >= 1", 2)
+    if args.batch < 1:
+        raise Refused(f"--batch {args.batch}: must be >= 1", 2)
+    if args.heartbeat < 1:
+        raise Refused(f"--heartbeat {args.heartbeat}: must be >= 1 s", 2)
+    if args.robustness_draws is not None and args.robustness_draws < 0:
+        raise Refused(f"--robustness-draws {args.robustness_draws}: must be >= 0", 2)
+    unknown = [k for k in args.kernels if k not in TUNED_KERNELS]
+    if unknown or not args.kernels:
+        raise Refused(f"--kernels: {', '.join(unknown) or 'none given'}; allowed: {', '.join(TUNED_KERNELS)} "
+                      "('none' has no estimator to tune)", 2)
+    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
+        raise Refused(f"--duration {args.duration}: must be > 0 s", 2)
+    try:
+        space = SearchSpace.from_file(args.space or config_file("tune.yaml"))
+        study = StudyConfig.from_file(args.study or config_file("study.yaml"))
+        if args.duration is not None:
+            study = study.subset(duration=args.duration)
+    except (ConfigError, FileNotFoundError) as error:
+        raise Refused(str(error), 2) from None
+    weights = parse_weights(args.weights, dict(space.weights))
+    return space, study, list(dict.fromkeys(args.kernels)), weights
+
+
+def _quiet_optuna_warnings() -> None:
+    """Optuna's notes that heartbeats, metric names and stale-trial checks are experimental, and
+    that heartbeats are meant for Study.optimize (here the CLI records them itself, see
+    Heartbeat), say nothing a user of `tune` can act on."""
+    import warnings
+
+    from optuna.exceptions import ExperimentalWarning
+
+    warnings.filterwarnings("ignore", category=ExperimentalWarning)
+    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used with Study.optimize")
+    warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes the importances of params to "
+                                              "achieve low")  # low is what tune wants: every target is minimised
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_arguments(argv)
+    _quiet_optuna_warnings()
+    say = (lambda text: None) if args.quiet else (lambda text: print(text, file=sys.stderr, flush=True))
+    try:
+        return _run(args, say)
+    except Refused as refusal:
+        print(f"tune: {refusal}", file=sys.stderr)
+        return refusal.code
+
+
+def _run(args: argparse.Namespace, say) -> int:
+    from rbf_controller.tuning import evaluate as evaluation
+    from rbf_controller.tuning.report import write_outputs
+
+    space, study_config, kernels, weights = load_inputs(args)
+    objectives = tuple(evaluation.OBJECTIVES)
+    if args.storage is None:
+        if args.out.exists() and not args.out.is_dir():
+            raise Refused(f"--out {args.out} exists and is not a folder", 2)
+        args.out.mkdir(parents=True, exist_ok=True)  # the store lives in it
+    url = storage_url(args)
+    storage = open_storage(url, args.heartbeat)
+    names = study_names(args.study_name, kernels)
+    check_existing(storage, names, objectives)
+    studies = open_studies(storage, names, objectives, args.batch, args.seed, shared=args.storage is not None)
+
+    space_distributions = distributions(space)
+
+    def evaluate_batch(kernel, candidates):
+        scores = evaluation.evaluate(study_config, kernel, candidates, None, space=space, duration=study_config.duration)
+        return np.asarray(scores, float).mean(axis=1)  # (n_candidates, 4): the nominal plant
+
+    evaluate_batch.distributions = space_distributions
+    say(f"tune: {args.trials} trial(s) per kernel ({', '.join(kernels)}), batches of {args.batch}, "
+        f"{study_config.duration:g} s per reference; storage {_redacted(url)}")
+    previous = {signum: signal.signal(signum, _raise_interrupted) for signum in (signal.SIGINT, signal.SIGTERM)}
+    started = time.perf_counter()
+    try:
+        with Heartbeat(storage, args.heartbeat) as heartbeat:
+            counts = run_batches(studies, storage, args.trials, args.batch, evaluate_batch, heartbeat, log=say)
+    except Interrupted as interruption:
+        print(f"tune: interrupted ({interruption}); the trials in flight are marked FAIL, every told one is "
+              f"stored in {_redacted(url)}: run the same command again to continue", file=sys.stderr)
+        return 130
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    elapsed = time.perf_counter() - started
+    evaluated = sum(c.complete + c.failed for c in counts.values())
+    rate = 60.0 * evaluated / elapsed if elapsed > 0 else float("nan")
+    say(f"tune: {evaluated} trials in {elapsed:.1f} s ({rate:.0f} trials/min, {len(study_config.references)} "
+        f"references of {study_config.duration:g} s each)")
+    robustness_draws = space.robustness.draws if args.robustness_draws is None else args.robustness_draws
+    paths = write_outputs(
+        args.out, studies=studies, study_config=study_config, space=space, weights=weights, objectives=objectives,
+        robustness_draws=robustness_draws, storage_url=url if args.storage is None else _redacted(url),
+        run={"trials": args.trials, "batch": args.batch, "seconds": elapsed, "trials_per_minute": rate,
+             "counts": counts, "seed": args.seed})
+    for path in paths:
+        say(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,416 @@
+"""What `tune` writes after a run, from every complete trial in the store (not only this run's).
+
+    fronts.csv              per kernel, the Pareto-front trials: number, the four objectives,
+                            the weighted score, the parameters, and which one is the best
+    best_<kernel>.yaml      the front's best point for the weighting, as a ROS parameter file
+                            (`controller: ros__parameters: {...}`) for `controller --params-file`
+    robustness.csv          with robustness draws: per kernel and tuning (the study's shared one
+                            and the tuned best), mean and 95 % interval of each metric and score
+    figures/pareto_fronts.png   the fronts of all kernels, in the six pairwise projections of
+                                the four objectives; the study's shared tuning and the best marked
+    figures/importances.png     per kernel, the parameters' importance for each objective and for
+                                the weighted score (PED-ANOVA, `optuna.importance`)
+    figures/robustness.png      per metric, mean and 95 % interval over the plant draws
+    report.md               tables, figures, and how to open the studies in optuna-dashboard
+
+**The weighted score** of a point is Σ_k w_k f_k / f_k^ref, with f_k^ref the study's shared
+tuning's objective k on the nominal plant, averaged over the tuned kernels (one reference for all
+kernels, so scores compare across kernels; 1 per objective = as good as the shared tuning). An
+objective whose reference is not a positive finite number (no overshoot at all, a step that
+never settles) is referred to the median over the complete trials instead.
+
+Figures use matplotlib's object API on an Agg canvas, as `report.figures`. No ROS import.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import yaml
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from rbf_controller.report.figures import DPI, controller_color, save_figure
+
+FIGURES = "figures"
+LABELS = {"tracking_deg": "tracking RMS_e [deg]", "overshoot_pct": "overshoot [%]",
+          "settling_s": "settling [s]", "effort_ratio": "effort RMS_PWM / baseline [-]"}
+SCORE = "score"
+ROBUSTNESS_LEVEL = 0.95
+
+
+def _label(objective: str) -> str:
+    return LABELS.get(objective, objective)
+
+
+def _new_figure(rows: int, cols: int, size=(12.0, 7.5)):
+    figure = Figure(figsize=size, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(figure)
+    return figure, figure.subplots(rows, cols, squeeze=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Numbers
+
+
+def complete_trials(study) -> list:
+    from optuna.trial import TrialState
+
+    return study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+
+
+def references(shared: dict[str, np.ndarray], trials_by_kernel: dict[str, list]) -> np.ndarray:
+    """f^ref (4,): the shared tuning's objectives averaged over kernels, or the trials' median."""
+    mean_shared = np.nanmean(np.stack(list(shared.values())), axis=0)
+    values = np.array([t.values for trials in trials_by_kernel.values() for t in trials], float)
+    result = np.ones(len(mean_shared))
+    for k, value in enumerate(mean_shared):
+        if np.isfinite(value) and value > 0:
+            result[k] = value
+        elif values.size and np.isfinite(np.median(values[:, k])) and np.median(values[:, k]) > 0:
+            result[k] = np.median(values[:, k])
+    return result
+
+
+def weighted_score(values, weights: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Σ_k w_k f_k / f_k^ref over the last axis."""
+    return np.sum(np.asarray(values, float) * (weights / reference), axis=-1)
+
+
+def importances(study, objectives, score) -> dict[str, dict[str, float]]:
+    """{target: {parameter: importance}} for each objective and the weighted score; {} when the
+    study has too few trials.
+
+    PED-ANOVA (Optuna's default evaluator; fANOVA would need scikit-learn): how much each
+    parameter's distribution differs between the best 10 % of the trials for the target and all
+    of them. A multi-objective study needs a `target`: each objective in turn, then the score."""
+    import optuna
+
+    targets = {name: (lambda t, k=k: t.values[k]) for k, name in enumerate(objectives)}
+    targets[SCORE] = lambda t: float(score(t.values))
+    result = {}
+    for name, target in targets.items():
+        try:
+            evaluator = optuna.importance.PedAnovaImportanceEvaluator()
+            result[name] = optuna.importance.get_param_importances(study, evaluator=evaluator, target=target)
+        except (ValueError, RuntimeError, ZeroDivisionError):
+            return {}
+    if not any(result.values()):
+        return {}
+    return result
+
+
+def controller_parameters(config) -> dict:
+    """A ControllerConfig as a ROS parameter section: dotted names nested (nominal.mass ->
+    nominal: {mass}), tuples as lists, numbers as Python int/float (ROS types them by the YAML)."""
+    nested: dict = {}
+    for name, value in config.as_parameters().items():
+        if isinstance(value, tuple):
+            value = list(value)
+        if isinstance(value, list):
+            value = [v.item() if isinstance(v, np.generic) else v for v in value]
+        elif isinstance(value, np.generic):
+            value = value.item()
+        node = nested
+        *parents, leaf = name.split(".")
+        for parent in parents:
+            node = node.setdefault(parent, {})
+        node[leaf] = value
+    return nested
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+
+
+def pareto_figure(path: Path, objectives, fronts: dict, trials_by_kernel: dict, shared: dict, best: dict) -> Path:
+    """Six panels, one per pair of objectives: every complete trial faint, the 4-D Pareto front
+    of each kernel solid, the shared tuning (x) and the best point for the weighting (star)."""
+    pairs = list(itertools.combinations(range(len(objectives)), 2))
+    cols = 3
+    rows = math.ceil(len(pairs) / cols)
+    figure, axes = _new_figure(rows, cols)
+    for (i, j), ax in zip(pairs, axes.flat):
+        for kernel, trials in trials_by_kernel.items():
+            color = controller_color(kernel)
+            everything = np.array([t.values for t in trials], float).reshape(-1, len(objectives))
+            front = np.array([t.values for t in fronts[kernel]], float).reshape(-1, len(objectives))
+            ax.scatter(everything[:, i], everything[:, j], s=8, color=color, alpha=0.18, linewidths=0)
+            ax.scatter(front[:, i], front[:, j], s=22, color=color, alpha=0.9, linewidths=0)
+            ax.scatter(*shared[kernel][[i, j]], marker="X", s=110, color=color, edgecolors="black", linewidths=0.8)
+            if kernel in best:
+                ax.scatter(*np.asarray(best[kernel].values)[[i, j]], marker="*", s=220, color=color,
+                           edgecolors="black", linewidths=0.8)
+        ax.set_xlabel(_label(objectives[i]))
+        ax.set_ylabel(_label(objectives[j]))
+    for ax in list(axes.flat)[len(pairs):]:
+        ax.set_visible(False)
+    handles = [Line2D([], [], marker="o", linestyle="", color=controller_color(k), label=f"{k} front")
+               for k in trials_by_kernel]
+    handles += [Line2D([], [], marker="X", linestyle="", color="grey", markeredgecolor="black", markersize=10,
+                       label="study's shared tuning"),
+                Line2D([], [], marker="*", linestyle="", color="grey", markeredgecolor="black", markersize=14,
+                       label="best for the weighting"),
+                Line2D([], [], marker="o", linestyle="", color="grey", alpha=0.3, label="other trials")]
+    figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
+    figure.suptitle("Pareto fronts per kernel (nominal plant), pairwise projections of the four objectives")
+    return save_figure(figure, path)
+
+
+def importance_figure(path: Path, by_kernel: dict[str, dict], parameters) -> Path:
+    """One panel per kernel: grouped bars, a group per parameter, a bar per target."""
+    kernels = list(by_kernel)
+    figure, axes = _new_figure(1, max(1, len(kernels)), size=(4.5 * max(1, len(kernels)), 5.0))
+    for ax, kernel in zip(axes[0], kernels):
+        table = by_kernel[kernel]
+        if not table:
+            ax.text(0.5, 0.5, "too few trials", ha="center", va="center", transform=ax.transAxes)
+            ax.set_title(kernel)
+            continue
+        targets = list(table)
+        width = 0.8 / len(targets)
+        x = np.arange(len(parameters))
+        for t, target in enumerate(targets):
+            ax.bar(x + (t - (len(targets) - 1) / 2) * width, [table[target].get(p, 0.0) for p in parameters],
+                   width, label=_label(target).split(" [")[0])
+        ax.set_xticks(x, parameters)
+        ax.set_ylim(0, 1)
+        ax.set_title(kernel)
+        ax.set_ylabel("importance (PED-ANOVA) [-]")
+    axes[0][0].legend(loc="upper right", fontsize=8)
+    figure.suptitle("Parameter importances per kernel, per objective and for the weighted score")
+    return save_figure(figure, path)
+
+
+def robustness_figure(path: Path, rows: list[dict], objectives) -> Path:
+    """One panel per metric (and the score): per kernel, mean and 95 % interval over the plant
+    draws, the shared tuning (x) beside the tuned best (star)."""
+    metrics = [*objectives, SCORE]
+    figure, axes = _new_figure(1, len(metrics), size=(3.2 * len(metrics), 4.8))
+    kernels = list(dict.fromkeys(r["kernel"] for r in rows))
+    for ax, metric in zip(axes[0], metrics):
+        for k, kernel in enumerate(kernels):
+            for offset, tuning, marker in ((-0.15, "shared", "X"), (0.15, "tuned", "*")):
+                row = next(r for r in rows if r["kernel"] == kernel and r["tuning"] == tuning)
+                mean, low, high = row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"]
+                ax.errorbar(k + offset, mean, yerr=[[mean - low], [high - mean]], marker=marker, markersize=10,
+                            color=controller_color(kernel), capsize=4, linestyle="")
+        ax.set_xticks(range(len(kernels)), kernels)
+        ax.set_title(_label(metric) if metric != SCORE else "weighted score [-]", fontsize=9)
+    handles = [Line2D([], [], marker="X", linestyle="", color="grey", label="study's shared tuning"),
+               Line2D([], [], marker="*", linestyle="", color="grey", markersize=12, label="tuned best")]
+    figure.legend(handles=handles, loc="outside lower center", ncols=2, frameon=False)
+    figure.suptitle(f"Robustness: mean and {ROBUSTNESS_LEVEL:.0%} interval over the plant draws")
+    return save_figure(figure, path)
+
+
+# --------------------------------------------------------------------------------------------
+# The files
+
+
+def _number(value) -> str:
+    value = float(value)
+    if not math.isfinite(value):
+        return "NaN"
+    return f"{value:.4g}"
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] + ["---:"] * (len(header) - 1)) + " |"]
+    lines += ["| " + " | ".join(r if isinstance(r, str) else _number(r) for r in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dict, objectives, robustness_draws: int,
+                  storage_url: str, run: dict) -> list[Path]:
+    """Everything under `out`; returns the paths written."""
+    from rbf_controller.tuning import evaluate as evaluation
+    from rbf_controller.tuning import robustness
+
+    out.mkdir(parents=True, exist_ok=True)
+    kernels = list(studies)
+    parameters = list(space.variables)
+    weight_vector = np.array([weights[name] for name in ("tracking", "overshoot", "settling", "effort")], float)
+    trials_by_kernel = {k: complete_trials(s) for k, s in studies.items()}
+    fronts = {k: (s.best_trials if trials_by_kernel[k] else []) for k, s in studies.items()}
+    shared = {k: np.asarray(evaluation.evaluate_study_tuning(study_config, k, None, space), float).mean(axis=0)
+              for k in kernels}
+    reference = references(shared, trials_by_kernel)
+
+    def score(values):
+        return weighted_score(values, weight_vector, reference)
+
+    best = {k: min(front, key=lambda t: (score(t.values), t.number)) for k, front in fronts.items() if front}
+    written = []
+
+    # fronts.csv
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(["kernel", "trial", *objectives, SCORE, *parameters, "best"])
+    for kernel in kernels:
+        for trial in sorted(fronts[kernel], key=lambda t: t.number):
+            writer.writerow([kernel, trial.number, *(repr(float(v)) for v in trial.values), repr(float(score(trial.values))),
+                             *(trial.params.get(p, "") for p in parameters), int(trial is best.get(kernel))])
+    written.append(_write(out / "fronts.csv", buffer.getvalue()))
+
+    # best_<kernel>.yaml
+    best_configs = {}
+    for kernel, trial in best.items():
+        config = space.controller_config(study_config.controller, kernel, dict(trial.params))
+        best_configs[kernel] = config
+        header = (f"# tune: the best Pareto-front point of study {studies[kernel].study_name} (trial {trial.number}) for\n"
+                  f"# weights {weights}; objectives on the nominal plant: "
+                  + ", ".join(f"{o} {_number(v)}" for o, v in zip(objectives, trial.values))
+                  + f"\n#   controller --ros-args --params-file best_{kernel}.yaml\n")
+        document = {"controller": {"ros__parameters": controller_parameters(config)}}
+        written.append(_write(out / f"best_{kernel}.yaml", header + yaml.safe_dump(document, sort_keys=False)))
+
+    # robustness
+    robust_rows, wins = [], {}
+    if robustness_draws > 0 and best:
+        plants = robustness.plant_draws(study_config.plant, space.robustness, robustness_draws, space.robustness.seed)
+        per_plant_scores = {}
+        for kernel in best:
+            tuned = np.asarray(evaluation.evaluate(study_config, kernel, [dict(best[kernel].params)], plants,
+                                                   space=space, duration=study_config.duration), float)[0]
+            base = np.asarray(evaluation.evaluate_study_tuning(study_config, kernel, plants, space), float)
+            for tuning, values in (("shared", base), ("tuned", tuned)):
+                row = {"kernel": kernel, "tuning": tuning, "draws": len(plants)}
+                scores = score(values)
+                per_plant_scores[(kernel, tuning)] = scores
+                for k, metric in enumerate([*objectives, SCORE]):
+                    column = values[:, k] if metric != SCORE else scores
+                    row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"] = \
+                        robustness.interval(column, ROBUSTNESS_LEVEL)
+                robust_rows.append(row)
+        for tuning in ("shared", "tuned"):
+            for a, b in itertools.permutations(best, 2):
+                wins[(tuning, a, b)] = robustness.bootstrap_wins(per_plant_scores[(a, tuning)],
+                                                                 per_plant_scores[(b, tuning)], seed=0)
+        buffer = io.StringIO()
+        fields = list(robust_rows[0])
+        writer = csv.DictWriter(buffer, fields, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(robust_rows)
+        written.append(_write(out / "robustness.csv", buffer.getvalue()))
+
+    # figures
+    figures = out / FIGURES
+    figure_paths = []
+    if any(trials_by_kernel.values()):
+        figure_paths.append(pareto_figure(figures / "pareto_fronts.png", objectives, fronts, trials_by_kernel, shared, best))
+    importance_tables = {k: importances(s, objectives, score) if len(trials_by_kernel[k]) >= 2 else {}
+                         for k, s in studies.items()}
+    figure_paths.append(importance_figure(figures / "importances.png", importance_tables, parameters))
+    if robust_rows:
+        figure_paths.append(robustness_figure(figures / "robustness.png", robust_rows, objectives))
+    written += figure_paths
+
+    written.append(_write(out / "report.md", _report(
+        out, studies=studies, kernels=kernels, objectives=objectives, parameters=parameters, weights=weights,
+        reference=reference, trials_by_kernel=trials_by_kernel, fronts=fronts, shared=shared, best=best,
+        score=score, robust_rows=robust_rows, wins=wins, importance_tables=importance_tables,
+        figure_paths=figure_paths, storage_url=storage_url, run=run, study_config=study_config)))
+    return written
+
+
+def _write(path: Path, text: str) -> Path:
+    """Whole or not at all: written beside, then renamed over the old file."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(text)
+    partial.replace(path)
+    return path
+
+
+def _ranking(values: dict[str, float]) -> str:
+    return " < ".join(k for k, _ in sorted(values.items(), key=lambda item: item[1]))
+
+
+def _report(out: Path, *, studies, kernels, objectives, parameters, weights, reference, trials_by_kernel, fronts,
+            shared, best, score, robust_rows, wins, importance_tables, figure_paths, storage_url, run,
+            study_config) -> str:
+    from optuna.trial import TrialState
+
+    lines = ["# Kernel tuning", ""]
+    lines.append(f"Studies {', '.join(s.study_name for s in studies.values())} in `{storage_url}`: multi-objective "
+                 f"(NSGA-II), all four objectives minimised, on the nominal plant with {len(study_config.references)} "
+                 f"references of {study_config.duration:g} s. This run: {run['trials']} trial(s) per kernel in batches of "
+                 f"{run['batch']}, {run['seconds']:.1f} s, **{run['trials_per_minute']:.0f} trials per minute**. "
+                 "Everything below is computed from every complete trial in the store.")
+    lines += ["", "## Trials", ""]
+    rows = []
+    for kernel, study in studies.items():
+        states = [t.state for t in study.get_trials(deepcopy=False)]
+        rows.append([kernel, str(states.count(TrialState.COMPLETE)), str(states.count(TrialState.FAIL)),
+                     str(sum(s in (TrialState.RUNNING, TrialState.WAITING) for s in states)), str(len(fronts[kernel]))])
+    lines.append(_table(["kernel", "complete", "failed", "running or queued", "Pareto front"], rows))
+    lines += ["", "## The study's shared tuning and the best point per kernel", ""]
+    weight_text = ", ".join(f"{k} = {v:g}" for k, v in weights.items())
+    lines.append(f"Weighting: {weight_text}. The score is Σ w_k f_k / f_k^ref with f^ref = "
+                 + ", ".join(f"{o} {_number(r)}" for o, r in zip(objectives, reference))
+                 + " (the shared tuning's objectives averaged over the kernels): the shared tuning of an average kernel "
+                   "scores the sum of the weights; lower is better.")
+    lines.append("")
+    rows = []
+    for kernel in kernels:
+        rows.append([kernel, "shared", *shared[kernel], float(score(shared[kernel])), *["" for _ in parameters]])
+        if kernel in best:
+            trial = best[kernel]
+            rows.append([kernel, f"tuned (trial {trial.number})", *trial.values, float(score(trial.values)),
+                         *(_number(trial.params[p]) if p in trial.params else "" for p in parameters)])
+    lines.append(_table(["kernel", "tuning", *objectives, SCORE, *parameters], rows))
+    if best:
+        lines += ["", f"Ranking by score, nominal plant: shared tuning {_ranking({k: float(score(shared[k])) for k in kernels})}; "
+                      f"tuned {_ranking({k: float(score(best[k].values)) for k in best})}.",
+                  "", "The best points are written as ROS parameter files: "
+                  + ", ".join(f"`best_{k}.yaml`" for k in best)
+                  + " (`controller --ros-args --params-file best_<kernel>.yaml`); every front point is in `fronts.csv`."]
+    if robust_rows:
+        draws = robust_rows[0]["draws"]
+        lines += ["", "## Robustness", "",
+                  f"The shared tuning and the tuned best of each kernel, re-evaluated on {draws} plants drawn from the "
+                  "space's robustness ranges (payload, friction, torque per PWM, sensor noise; seeded). Mean and "
+                  f"{ROBUSTNESS_LEVEL:.0%} interval per metric (`robustness.csv`).", ""]
+        rows = [[r["kernel"], r["tuning"], *(f"{_number(r[f'{m}_mean'])} [{_number(r[f'{m}_low'])}, {_number(r[f'{m}_high'])}]"
+                                              for m in [*objectives, SCORE])] for r in robust_rows]
+        lines.append(_table(["kernel", "tuning", *objectives, SCORE], rows))
+        lines += ["", "How often the row's kernel has the lower mean score than the column's, over bootstrap resamples "
+                      "of the plant draws (paired: every kernel sees the same plants):", ""]
+        for tuning in ("shared", "tuned"):
+            names = list(best)
+            rows = [[a, *("—" if a == b else f"{wins[(tuning, a, b)]:.2f}" for b in names)] for a in names]
+            title = "*the study's shared tuning*" if tuning == "shared" else "*the tuned best points*"
+            lines += [title, "", _table(["beats →", *names], rows), ""]
+        means = {(r["kernel"], r["tuning"]): r[f"{SCORE}_mean"] for r in robust_rows}
+        robust_shared = _ranking({k: means[(k, "shared")] for k in best})
+        robust_tuned = _ranking({k: means[(k, "tuned")] for k in best})
+        nominal_shared = _ranking({k: float(score(shared[k])) for k in best})
+        nominal_tuned = _ranking({k: float(score(best[k].values)) for k in best})
+        verdict = {True: "holds", False: "does **not** hold"}
+        lines.append(f"Ranking by mean score over the draws: shared tuning {robust_shared}; tuned {robust_tuned}. "
+                     f"The shared tuning's nominal ranking ({nominal_shared}) {verdict[nominal_shared == nominal_tuned]} "
+                     f"after tuning, {verdict[nominal_shared == robust_shared]} under uncertainty at the shared tuning, "
+                     f"and {verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty.")
+    lines += ["", "## Figures", ""]
+    captions = {"pareto_fronts.png": "Pareto fronts, pairwise projections (x: shared tuning, star: best for the weighting)",
+                "importances.png": "Parameter importances (PED-ANOVA) per kernel",
+                "robustness.png": "Robustness intervals over the plant draws"}
+    for path in figure_paths:
+        lines += [f"![{captions.get(path.name, path.stem)}]({path.relative_to(out).as_posix()})", ""]
+    if any(importance_tables.values()):
+        lines += ["Importances for the weighted score:", ""]
+        rows = [[k, *(f"{t[SCORE].get(p, 0.0):.2f}" for p in parameters)] for k, t in importance_tables.items() if t]
+        lines += [_table(["kernel", *parameters], rows), ""]
+    lines += ["## Open the studies in optuna-dashboard", "",
+              "optuna-dashboard (installed with the package) serves the store as a web page: the trials, the "
+              "Pareto fronts, the parameter importances and the history of every study.", "", "```",
+              f"optuna-dashboard {storage_url}", "```", "",
+              "then open http://127.0.0.1:8080/ (`--port` and `--host` choose another address). The dashboard reads "
+              "the store while workers write to it, so a running tuning can be watched.", ""]
+    return "\n".join(lines)
