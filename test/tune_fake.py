@@ -12,9 +12,14 @@ import importlib
 import sys
 
 
-def install() -> None:
+def install(monkeypatch=None) -> None:
+    """In this process; with pytest's `monkeypatch`, undone after the test."""
+    import rbf_controller.tuning as package
     from rbf_controller.tuning import _standin
 
+    set_attribute = monkeypatch.setattr if monkeypatch else setattr
+    set_module = (lambda name, module: monkeypatch.setitem(sys.modules, name, module)) if monkeypatch else \
+        sys.modules.__setitem__
     for name in ("space", "evaluate", "robustness"):
         module = f"rbf_controller.tuning.{name}"
         try:
@@ -22,13 +27,11 @@ def install() -> None:
         except ModuleNotFoundError as error:
             if error.name != module:
                 raise
-            sys.modules[module] = _standin
-            import rbf_controller.tuning as package
-
-            setattr(package, name, _standin)
+            set_module(module, _standin)
+            set_attribute(package, name, _standin, raising=False) if monkeypatch else setattr(package, name, _standin)
     evaluation = sys.modules["rbf_controller.tuning.evaluate"]
-    evaluation.evaluate = _standin.evaluate
-    evaluation.evaluate_study_tuning = _standin.evaluate_study_tuning
+    set_attribute(evaluation, "evaluate", _standin.evaluate)
+    set_attribute(evaluation, "evaluate_study_tuning", _standin.evaluate_study_tuning)
 
 
 if __name__ == "__main__":

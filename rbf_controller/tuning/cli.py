@@ -66,6 +66,7 @@ TUNED_KERNELS = tuple(k for k in KERNEL_NAMES if k != "none")  # "none" has no e
 WEIGHT_NAMES = ("tracking", "overshoot", "settling", "effort")  # in the order of OBJECTIVES
 DATABASE = "tune.db"
 DEFAULT_STUDY_NAME = "rbf-tune"
+WORKER = f"{socket.gethostname()}:{os.getpid()}"
 STALE_BEATS = 3  # a trial whose heartbeat is older than this many beats belongs to a dead worker
 
 
@@ -140,7 +141,14 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
 
 
 def storage_url(args: argparse.Namespace) -> str:
-    return args.storage or f"sqlite:///{(args.out / DATABASE).resolve()}"
+    """The store's SQLAlchemy URL. A PostgreSQL URL without a driver gets psycopg2's (the one
+    the package installs, `psycopg2-binary`): SQLAlchemy 2.1 would otherwise pick psycopg 3."""
+    if args.storage is None:
+        return f"sqlite:///{(args.out / DATABASE).resolve()}"
+    scheme, sep, rest = args.storage.partition("://")
+    if sep and scheme in ("postgresql", "postgres"):
+        return f"postgresql+psycopg2://{rest}"
+    return args.storage
 
 
 def _redacted(url: str) -> str:
@@ -158,21 +166,30 @@ def _first_line(error: BaseException) -> str:
     return text.splitlines()[0] if text else type(error).__name__
 
 
-def open_storage(url: str, heartbeat: int):
+def open_storage(url: str, heartbeat: int, shown: str | None = None):
     """Optuna's RDBStorage at `url`, with heartbeats, stale trials retried once; Refused if the
-    URL does not name a database that answers."""
+    URL does not name a database that answers (named in the refusal as `shown`, the user's URL)."""
     from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
     engine_kwargs = {}
     if url.startswith("postgresql"):
         engine_kwargs = {"connect_args": {"connect_timeout": 10}}  # a dead host: a refusal in 10 s, not a hang
-    try:
-        with _optuna_quiet():
-            return RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat,
-                              grace_period=STALE_BEATS * heartbeat,
-                              heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1))
-    except Exception as error:  # sqlalchemy's OperationalError, ArgumentError, a missing driver, ...
-        raise Refused(f"cannot open storage {_redacted(url)}: {_first_line(error)}") from None
+    from sqlalchemy.exc import IntegrityError, ProgrammingError
+
+    for attempt in range(5):
+        try:
+            with _optuna_quiet():
+                return RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat,
+                                  grace_period=STALE_BEATS * heartbeat,
+                                  heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1))
+        except (IntegrityError, ProgrammingError) as error:
+            # Workers started together on an empty database race to create Optuna's tables; the
+            # loser's CREATE fails on a duplicate. The tables exist then: open it again.
+            if attempt == 4:
+                raise Refused(f"cannot open storage {_redacted(shown or url)}: {_first_line(error)}") from None
+            time.sleep(0.5 * (attempt + 1))
+        except Exception as error:  # sqlalchemy's OperationalError, ArgumentError, a missing driver, ...
+            raise Refused(f"cannot open storage {_redacted(shown or url)}: {_first_line(error)}") from None
 
 
 class _optuna_quiet:
@@ -319,6 +336,7 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
                 for _ in range(size):
                     trial = study.ask(fixed_distributions=evaluate_batch.distributions)
                     heartbeat.add(trial._trial_id)
+                    trial.set_user_attr("worker", WORKER)  # which machine and process evaluated it
                     in_flight.append(trial)
                 values = evaluate_batch(kernel, [trial.params for trial in in_flight])
                 for trial, objectives in zip(in_flight, values):
@@ -424,7 +442,7 @@ def _run(args: argparse.Namespace, say) -> int:
             raise Refused(f"--out {args.out} exists and is not a folder", 2)
         args.out.mkdir(parents=True, exist_ok=True)  # the store lives in it
     url = storage_url(args)
-    storage = open_storage(url, args.heartbeat)
+    storage = open_storage(url, args.heartbeat, shown=args.storage)
     names = study_names(args.study_name, kernels)
     check_existing(storage, names, objectives)
     studies = open_studies(storage, names, objectives, args.batch, args.seed, shared=args.storage is not None)

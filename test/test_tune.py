@@ -1,0 +1,326 @@
+"""`tune`: the Optuna studies, their store, resumption, workers on PostgreSQL, and what it writes.
+
+The evaluation is the cheap deterministic fake of `tune_fake` (objectives from the candidate's
+values), so these tests are about the command, not the controller's numbers. ROS domain id 90
+belongs to this file.
+"""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import optuna
+import pytest
+import sqlalchemy.exc
+from optuna.trial import TrialState
+
+import tune_fake
+from rbf_controller.core.config import ControllerConfig
+
+HERE = Path(__file__).resolve().parent
+BIN = Path(sys.executable).parent
+KERNELS = ("gaussian", "laplacian", "imq")
+OBJECTIVES = ("tracking_deg", "overshoot_pct", "settling_s", "effort_ratio")
+PG_BIN = Path("/usr/lib/postgresql/15/bin")
+
+
+@pytest.fixture
+def tune(monkeypatch):
+    """`tune` in this process with the fake evaluation: tune(*argv) -> exit code."""
+    tune_fake.install(monkeypatch)
+    from rbf_controller.tuning.cli import main
+
+    return lambda *argv: main([str(a) for a in argv])
+
+
+def _worker(*argv, delay=0.0, **popen):
+    """`tune` with the fake evaluation in a subprocess (to be killed, or one of several workers)."""
+    env = {**os.environ, "TUNE_FAKE_DELAY": str(delay), "PYTHONPATH": str(HERE)}
+    return subprocess.Popen([sys.executable, str(HERE / "tune_fake.py"), *map(str, argv)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def _states(url, name):
+    study = optuna.load_study(study_name=name, storage=url)
+    return [t.state for t in study.get_trials(deepcopy=False)]
+
+
+def _sqlite(out):
+    return f"sqlite:///{out / 'tune.db'}"
+
+
+def test_four_trials_write_the_store_fronts_best_params_figures_and_report_and_a_second_run_adds_four(tune, tmp_path):
+    out = tmp_path / "tune"
+    arguments = ("--trials", 4, "--out", out, "--batch", 2, "--robustness-draws", 4, "--quiet",
+                 "--weights", "tracking=2,effort=0.5")
+    assert tune(*arguments) == 0
+    for name in ("tune.db", "fronts.csv", "report.md", "robustness.csv", "figures/pareto_fronts.png",
+                 "figures/importances.png", "figures/robustness.png", *(f"best_{k}.yaml" for k in KERNELS)):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    for kernel in KERNELS:
+        assert _states(_sqlite(out), f"rbf-tune-{kernel}") == [TrialState.COMPLETE] * 4
+
+    assert tune(*arguments) == 0  # the same command again: 4 more in the same store
+    for kernel in KERNELS:
+        study = optuna.load_study(study_name=f"rbf-tune-{kernel}", storage=_sqlite(out))
+        trials = study.get_trials(states=(TrialState.COMPLETE,))
+        assert len(trials) == 8 and sorted(t.number for t in trials) == list(range(8))
+        assert [d.name for d in study.directions] == ["MINIMIZE"] * 4 and study.metric_names == list(OBJECTIVES)
+        # each trial's parameters are stored with the space's distributions
+        assert set(trials[0].distributions) >= {"eta", "gamma", "neurons", "mu", "s_scale"}
+        assert isinstance(trials[0].distributions["neurons"], optuna.distributions.IntDistribution)
+
+    # fronts.csv: the Pareto front of ALL complete trials (both runs), one best row per kernel
+    rows = list(csv.DictReader((out / "fronts.csv").open()))
+    for kernel in KERNELS:
+        study = optuna.load_study(study_name=f"rbf-tune-{kernel}", storage=_sqlite(out))
+        front = {t.number for t in study.best_trials}
+        mine = [r for r in rows if r["kernel"] == kernel]
+        assert {int(r["trial"]) for r in mine} == front
+        (best,) = [r for r in mine if r["best"] == "1"]
+        assert float(best["score"]) == min(float(r["score"]) for r in mine)
+        # the best params file is a controller parameter file with that trial's values
+        config = ControllerConfig.from_params_file(out / f"best_{kernel}.yaml")
+        assert config.kernel == kernel
+        assert config.eta[0] == pytest.approx(float(best["eta"]))
+        assert config.gamma[0] == pytest.approx(float(best["gamma"]))
+        assert config.neurons[0] == int(best["neurons"])
+        assert config.mu[0] == pytest.approx(float(best["mu"]))
+        assert config.s_scale[0] == pytest.approx(float(best["s_scale"]))
+    report = (out / "report.md").read_text()
+    assert f"optuna-dashboard sqlite:///{(out / 'tune.db').resolve()}" in report
+    assert "trials per minute" in report and "figures/pareto_fronts.png" in report
+    assert "| gaussian | 8 | 0 | 0 |" in report  # complete, failed, in flight: from the whole store
+    assert "tracking = 2, overshoot = 1, settling = 1, effort = 0.5" in report
+
+
+def _bad_space(tmp_path):
+    path = tmp_path / "tune.yaml"
+    path.write_text("space:\n  eta: {low: 100.0, high: 1.0, log: true}\n")
+    return path
+
+
+@pytest.mark.parametrize("arguments, code, message", [
+    (("--space", "BAD_SPACE"), 2, "eta"),
+    (("--kernels", "gaussian,none"), 2, "--kernels: none"),
+    (("--weights", "speed=1"), 2, "--weights: 'speed=1'"),
+    (("--weights", "tracking=-1"), 2, "must be a finite number >= 0"),
+    (("--batch", "0"), 2, "--batch 0"),
+    (("--storage", "postgresql://nobody:secret@127.0.0.1:1/nothing"), 1,
+     "cannot open storage postgresql://nobody:***@127.0.0.1:1/nothing: connection to server at \"127.0.0.1\", port 1 failed"),
+    (("--storage", "nosuchdb://x"), 1, "cannot open storage nosuchdb://x"),
+])
+def test_bad_input_is_refused_in_one_line_and_writes_nothing(tune, tmp_path, capsys, arguments, code, message):
+    out = tmp_path / "out"
+    arguments = [str(_bad_space(tmp_path)) if a == "BAD_SPACE" else a for a in arguments]
+    assert tune("--trials", 2, "--out", out, *arguments) == code
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tune: ") and message in lines[0], lines
+    assert not out.exists()
+
+
+def test_a_study_name_that_exists_with_other_objectives_is_refused_and_left_as_it_was(tune, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    url = _sqlite(out)
+    other = optuna.create_study(study_name="mine-imq", storage=url, directions=["maximize", "minimize"])
+    with pytest.warns(optuna.exceptions.ExperimentalWarning):
+        other.set_metric_names(["accuracy", "latency"])
+    other.add_trial(optuna.trial.create_trial(params={"x": 1.0}, distributions={
+        "x": optuna.distributions.FloatDistribution(0, 2)}, values=[0.9, 3.0]))
+    (out / "report.md").write_text("an earlier report\n")
+    database = (out / "tune.db").read_bytes()
+
+    assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "gaussian,imq") == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "study 'mine-imq' exists in the storage with other objectives" in lines[0], lines
+    assert (out / "report.md").read_text() == "an earlier report\n"
+    assert sorted(p.name for p in out.iterdir()) == ["report.md", "tune.db"]
+    assert (out / "tune.db").read_bytes() == database  # not even mine-gaussian was created
+    assert optuna.study.get_all_study_names(url) == ["mine-imq"]
+
+
+def _count(url, name, state):
+    if url.startswith("sqlite:///") and not Path(url.removeprefix("sqlite:///")).is_file():
+        return 0  # the worker has not created its store yet (and polling must not create it)
+    try:
+        return _states(url, name).count(state)
+    except (KeyError, sqlalchemy.exc.SQLAlchemyError):  # the worker is still creating the tables or the study
+        return 0
+
+
+def test_a_killed_run_resumes_and_loses_at_most_the_batch_in_flight(tune, tmp_path):
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-imq"
+    arguments = ("--out", out, "--kernels", "imq", "--batch", 3, "--heartbeat", 1, "--robustness-draws", 0, "--quiet")
+    worker = _worker("--trials", 30, *arguments, delay=0.5)
+    try:
+        deadline = time.monotonic() + 60
+        while _count(url, name, TrialState.COMPLETE) < 6 or _count(url, name, TrialState.RUNNING) == 0:
+            assert worker.poll() is None, worker.communicate()
+            assert time.monotonic() < deadline, "the worker did not get going"
+            time.sleep(0.05)
+        worker.send_signal(signal.SIGKILL)
+        worker.wait(10)
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+        worker.communicate()
+    complete, in_flight = _count(url, name, TrialState.COMPLETE), _count(url, name, TrialState.RUNNING)
+    assert 6 <= complete < 30 and 1 <= in_flight <= 3
+    assert not (out / "fronts.csv").exists()  # it died before its outputs
+
+    time.sleep(3.5)  # the killed worker's heartbeats are now older than three beats (3 s)
+    assert tune("--trials", 4, *arguments) == 0
+    study = optuna.load_study(study_name=name, storage=url)
+    trials = study.get_trials(deepcopy=False)
+    states = [t.state for t in trials]
+    # the in-flight trials ended FAIL (never COMPLETE) and were queued again with their parameters
+    assert states.count(TrialState.FAIL) == in_flight
+    assert states.count(TrialState.COMPLETE) == complete + 4
+    assert TrialState.RUNNING not in states
+    failed = [t for t in trials if t.state == TrialState.FAIL]
+    retried = [t for t in trials if t.system_attrs.get("failed_trial") in {f.number for f in failed}]
+    assert len(retried) == in_flight and all(t.params == trials[t.system_attrs["failed_trial"]].params for t in retried)
+    assert (out / "fronts.csv").is_file() and (out / "best_imq.yaml").is_file()
+
+
+def test_sigterm_marks_the_batch_in_flight_failed_at_once(tmp_path):
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-gaussian"
+    worker = _worker("--trials", 30, "--out", out, "--kernels", "gaussian", "--batch", 2, "--robustness-draws", 0,
+                     delay=0.5)
+    deadline = time.monotonic() + 60
+    while _count(url, name, TrialState.COMPLETE) < 2 or _count(url, name, TrialState.RUNNING) == 0:
+        assert worker.poll() is None and time.monotonic() < deadline
+        time.sleep(0.05)
+    worker.send_signal(signal.SIGTERM)
+    _, stderr = worker.communicate(timeout=30)
+    assert worker.returncode == 130, stderr
+    assert "interrupted (SIGTERM)" in stderr and "Traceback" not in stderr
+    states = _states(url, name)
+    assert TrialState.RUNNING not in states and 1 <= states.count(TrialState.FAIL) <= 2
+
+
+def _free_port():
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def test_optuna_dashboard_serves_the_studies(tune, tmp_path):
+    out = tmp_path / "out"
+    assert tune("--trials", 2, "--out", out, "--batch", 2, "--robustness-draws", 0, "--quiet") == 0
+    port = _free_port()
+    server = subprocess.Popen([str(BIN / "optuna-dashboard"), _sqlite(out), "--port", str(port), "--host", "127.0.0.1"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert server.poll() is None, server.communicate()[0]
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies", timeout=5) as response:
+                    studies = json.load(response)["study_summaries"]
+                break
+            except OSError:
+                assert time.monotonic() < deadline, "optuna-dashboard did not answer"
+                time.sleep(0.2)
+        assert {s["study_name"] for s in studies} == {f"rbf-tune-{k}" for k in KERNELS}
+        gaussian = next(s for s in studies if s["study_name"] == "rbf-tune-gaussian")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/studies/{gaussian['study_id']}", timeout=10) as response:
+            detail = json.load(response)
+        assert len(detail["trials"]) == 2 and detail["objective_names"] == list(OBJECTIVES)
+    finally:
+        server.terminate()
+        server.communicate(timeout=20)
+
+
+@pytest.fixture
+def postgres_url():
+    """A real PostgreSQL server (Debian's binaries) in a temporary data directory, on a free
+    port of 127.0.0.1, run as the postgres user (initdb refuses root); stopped afterwards."""
+    missing = [tool for tool in ("initdb", "pg_ctl") if not (PG_BIN / tool).is_file()]
+    if missing or shutil.which("runuser") is None:
+        pytest.fail(f"PostgreSQL binaries missing ({', '.join(missing) or 'runuser'} in {PG_BIN}): install "
+                    "postgresql-15 (apt-get install postgresql) to run the distributed-workers test")
+    root = Path(tempfile.mkdtemp(prefix="tune-pg-"))
+    shutil.chown(root, "postgres", "postgres")
+    data = root / "data"
+
+    def as_postgres(*command, **kwargs):
+        return subprocess.run(["runuser", "-u", "postgres", "--", *map(str, command)], capture_output=True, text=True,
+                              timeout=120, cwd=root, **kwargs)
+
+    port = _free_port()
+    try:
+        result = as_postgres(PG_BIN / "initdb", "-D", data, "-U", "postgres", "--auth=trust", "--no-sync")
+        assert result.returncode == 0, result.stderr
+        result = as_postgres(PG_BIN / "pg_ctl", "-D", data, "-l", root / "server.log", "-w", "-t", "60",
+                             "-o", f"-p {port} -h 127.0.0.1 -k {root} -c fsync=off", "start")
+        assert result.returncode == 0, result.stderr + (root / "server.log").read_text()
+        yield f"postgresql://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        if (data / "postmaster.pid").exists():
+            as_postgres(PG_BIN / "pg_ctl", "-D", data, "-m", "fast", "-w", "stop")
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_two_workers_on_one_postgresql_store_finish_the_trials_together(postgres_url, tmp_path):
+    trials = 6
+    arguments = ("--trials", trials, "--storage", postgres_url, "--kernels", "gaussian,imq", "--batch", 2,
+                 "--robustness-draws", 0, "--study-name", "shared", "--quiet")
+    workers = [_worker(*arguments, "--out", tmp_path / f"worker{i}", delay=0.3) for i in range(2)]
+    for worker in workers:
+        _, stderr = worker.communicate(timeout=300)
+        assert worker.returncode == 0, stderr
+    # tune gives a driver-less PostgreSQL URL psycopg2, the driver the package installs
+    driver_url = postgres_url.replace("postgresql://", "postgresql+psycopg2://")
+    for kernel in ("gaussian", "imq"):
+        study = optuna.load_study(study_name=f"shared-{kernel}", storage=driver_url)
+        all_trials = study.get_trials(deepcopy=False)
+        complete = [t for t in all_trials if t.state == TrialState.COMPLETE]
+        assert len(all_trials) == len(complete) == 2 * trials  # none lost, none failed, none counted twice
+        assert sorted(t.number for t in complete) == list(range(2 * trials))
+        # each worker evaluated and told its own share
+        by_worker = [t.user_attrs["worker"] for t in complete]
+        assert sorted(by_worker.count(w) for w in set(by_worker)) == [trials, trials]
+        assert {w.split(":")[1] for w in by_worker} == {str(w.pid) for w in workers}
+    for i in range(2):  # each worker's outputs cover every complete trial it saw at its end
+        assert (tmp_path / f"worker{i}" / "fronts.csv").is_file()
+    last = max((tmp_path / f"worker{i}" / "report.md" for i in range(2)), key=lambda p: p.stat().st_mtime)
+    assert f"| gaussian | {2 * trials} | 0 | 0 |" in last.read_text()
+
+
+def test_the_controller_starts_with_a_best_params_file(tune, tmp_path):
+    out = tmp_path / "out"
+    assert tune("--trials", 2, "--out", out, "--kernels", "laplacian", "--batch", 2, "--robustness-draws", 0,
+                "--quiet") == 0
+    config = ControllerConfig.from_params_file(out / "best_laplacian.yaml")
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "90"}
+    process = subprocess.Popen([str(BIN / "controller"), "--ros-args", "--params-file", str(out / "best_laplacian.yaml")],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    output = []
+    try:
+        deadline = time.monotonic() + 60
+        for line in process.stdout:
+            output.append(line)
+            if "controlling shoulder_joint with kernel laplacian" in line or time.monotonic() > deadline:
+                break
+        assert any("controlling shoulder_joint with kernel laplacian" in line for line in output), "".join(output)
+        process.send_signal(signal.SIGINT)
+        rest = process.communicate(timeout=30)[0]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, "".join(output) + rest
+    assert config.kernel == "laplacian" and "Traceback" not in rest
