@@ -104,8 +104,16 @@ def test_four_trials_write_the_store_fronts_best_params_figures_and_report_and_a
 
 
 def _bad_space(tmp_path):
+    """The package's search space with η's range reversed."""
+    import yaml
+
+    from conftest import CONFIG
+
+    default = CONFIG / "tune.yaml"
+    document = yaml.safe_load(default.read_text()) if default.is_file() else {"tune_lambda": False, "space": {}}
+    document["space"]["eta"] = {"low": 100.0, "high": 1.0, "log": True}
     path = tmp_path / "tune.yaml"
-    path.write_text("space:\n  eta: {low: 100.0, high: 1.0, log: true}\n")
+    path.write_text(yaml.safe_dump(document))
     return path
 
 

@@ -25,14 +25,24 @@ from rbf_controller.core.validation import ConfigError
 OBJECTIVES = ("tracking_deg", "overshoot_pct", "settling_s", "effort_ratio")
 WEIGHT_NAMES = ("tracking", "overshoot", "settling", "effort")
 
-DEFAULT_VARIABLES = {
-    "eta": (1.0, 100.0, True, False),
-    "gamma": (0.3, 3.0, True, False),
-    "neurons": (3, 15, False, True),
-    "mu": (10.0, 1000.0, True, False),
-    "s_scale": (0.1, 10.0, True, False),
+DEFAULT_VARIABLES = {  # name: (low, high, log)
+    "eta": (1.0, 100.0, True),
+    "gamma": (0.3, 3.0, True),
+    "neurons": (3, 15, False),
+    "mu": (10.0, 1000.0, True),
+    "s_scale": (0.1, 10.0, True),
 }
+INTEGER_VARIABLES = ("neurons",)
 _FIELD = {"lambda": "lam"}  # variable name -> ControllerConfig field where they differ
+
+
+@dataclass(frozen=True)
+class Variable:
+    name: str
+    low: float
+    high: float
+    log: bool
+    integer: bool
 
 
 @dataclass(frozen=True)
@@ -42,37 +52,62 @@ class RobustnessSpec:
     payload_mass: tuple = (0.0, 0.5)
     friction_scale: tuple = (0.5, 2.0)
     torque_per_pwm_scale: tuple = (0.9, 1.1)
-    sensor_noise: bool = True
+    noise: bool = True
+    position_noise_std: float = 0.0005
+    velocity_noise_std: float = 0.005
+
+
+@dataclass(frozen=True)
+class Weights:
+    tracking: float = 1.0
+    overshoot: float = 1.0
+    settling: float = 1.0
+    effort: float = 1.0
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, name) for name in WEIGHT_NAMES])
+
+
+def _variables(ranges: dict) -> tuple:
+    return tuple(Variable(name, low, high, bool(log), name in INTEGER_VARIABLES) for name, (low, high, log) in ranges.items())
 
 
 @dataclass(frozen=True)
 class SearchSpace:
-    variables: dict = field(default_factory=lambda: dict(DEFAULT_VARIABLES))
+    """The real space's interface (variables a tuple of Variable, weights a Weights), reading
+    the same file layout: tune_lambda, space {name: {low, high, log}}, robustness, weights."""
+
+    variables: tuple = _variables(DEFAULT_VARIABLES)
+    tune_lambda: bool = False
     robustness: RobustnessSpec = RobustnessSpec()
-    weights: dict = field(default_factory=lambda: dict.fromkeys(WEIGHT_NAMES, 1.0))
+    weights: Weights = Weights()
 
     def __post_init__(self) -> None:
-        for name, (low, high, log, is_int) in self.variables.items():
-            field_name = _FIELD.get(name, name)
+        for v in self.variables:
+            field_name = _FIELD.get(v.name, v.name)
             if field_name not in PER_JOINT_PARAMETERS:
-                raise ConfigError(f"space: {name} is not a controller parameter")
-            if not low < high:
-                raise ConfigError(f"space: {name} range [{low:g}, {high:g}] is empty or reversed")
-            if log and low <= 0:
-                raise ConfigError(f"space: {name} log range must be positive, got [{low:g}, {high:g}]")
+                raise ConfigError(f"space: {v.name} is not a controller parameter")
+            if not v.low < v.high:
+                raise ConfigError(f"space.{v.name}: [{v.low:g}, {v.high:g}] is empty or reversed")
             _, _, limits, _ = PER_JOINT_PARAMETERS[field_name]
-            for value in (low, high):
+            for value in (v.low, v.high):
                 if value < limits["low"] or value > limits["high"] or (limits.get("low_open") and value == limits["low"]):
-                    raise ConfigError(f"space: {name} = {value:g} is outside what the controller accepts")
+                    raise ConfigError(f"space.{v.name} = {value:g} is outside what the controller accepts")
+
+    @property
+    def names(self) -> tuple:
+        return tuple(v.name for v in self.variables)
 
     @classmethod
     def from_mapping(cls, document: dict) -> "SearchSpace":
-        variables = dict(DEFAULT_VARIABLES)
+        ranges = dict(DEFAULT_VARIABLES)
+        tune_lambda = bool(document.get("tune_lambda", False))
         for name, spec in (document.get("space") or {}).items():
-            variables[name] = (spec["low"], spec["high"], bool(spec.get("log", False)), bool(spec.get("int", False)))
+            if name != "lambda" or tune_lambda:
+                ranges[name] = (spec["low"], spec["high"], bool(spec.get("log", False)))
         robustness = RobustnessSpec(**(document.get("robustness") or {}))
-        weights = {**dict.fromkeys(WEIGHT_NAMES, 1.0), **(document.get("weights") or {})}
-        return cls(variables, robustness, weights)
+        weights = Weights(**(document.get("weights") or {}))
+        return cls(_variables(ranges), tune_lambda, robustness, weights)
 
     @classmethod
     def from_file(cls, path) -> "SearchSpace":
@@ -82,7 +117,7 @@ class SearchSpace:
         return cls.from_mapping(yaml.safe_load(path.read_text()) or {})
 
     def controller_config(self, base: ControllerConfig, kernel: str, values: dict) -> ControllerConfig:
-        changes = {_FIELD.get(name, name): (int(v) if self.variables[name][3] else float(v)) for name, v in values.items()}
+        changes = {_FIELD.get(name, name): (int(v) if name in INTEGER_VARIABLES else float(v)) for name, v in values.items()}
         return dataclasses.replace(base, kernel=kernel, **changes)
 
 
@@ -100,7 +135,8 @@ def _objectives(kernel: str, values: dict, plant_index: int) -> np.ndarray:
     return scale * np.array([tracking, overshoot, settling, effort])
 
 
-def evaluate(study, kernel: str, candidates: list[dict], plants=None, *, space, duration=None) -> np.ndarray:
+def evaluate(study, kernel: str, candidates: list[dict], plants=None, space=None, duration=None, *,
+             workers: int = 1) -> np.ndarray:
     """(n_candidates, n_plants, 4); n_plants = 1 for the nominal plant (plants None)."""
     delay = float(os.environ.get("TUNE_FAKE_DELAY", "0"))
     if delay:
@@ -109,12 +145,13 @@ def evaluate(study, kernel: str, candidates: list[dict], plants=None, *, space, 
     return np.array([[_objectives(kernel, c, p) for p in indices] for c in candidates])
 
 
-def evaluate_study_tuning(study, kernel: str, plants, space) -> np.ndarray:
+def evaluate_study_tuning(study, kernel: str, plants=None, space=None, duration=None) -> np.ndarray:
     shared = {"eta": 10.0, "gamma": 1.0, "neurons": 6, "mu": 100.0, "s_scale": 1.0}
     return evaluate(study, kernel, [shared], plants, space=space)[0]
 
 
-def plant_draws(base_plant, spec, count: int, seed: int) -> list:
+def plant_draws(base_plant, spec, count: int | None = None, seed: int | None = None) -> list:
+    count = spec.draws if count is None else count
     return [dataclasses.replace(base_plant) for _ in range(count)]
 
 

@@ -128,6 +128,9 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--weights", default=None,
                         help="weighting for the best point, e.g. tracking=1,overshoot=1,settling=1,effort=1 "
                              "(default: the space's)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes each batch's lanes are split over (2: one per core of a 2-core machine; "
+                             "default: 1)")
     parser.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
     parser.add_argument("--heartbeat", type=int, default=10,
                         help=f"seconds between heartbeats of trials in flight; a trial silent for {STALE_BEATS} "
@@ -253,13 +256,28 @@ def open_studies(storage, names: dict[str, str], objectives, batch: int, seed: i
     return studies
 
 
+def variables(space) -> list[tuple[str, float, float, bool, bool]]:
+    """(name, low, high, log, integer) of each decision variable of the space, in its order."""
+    if isinstance(space.variables, dict):  # {name: (low, high, log, integer)}
+        return [(name, *spec) for name, spec in space.variables.items()]
+    return [(v.name, v.low, v.high, v.log, v.integer) for v in space.variables]
+
+
+def space_weights(space) -> dict[str, float]:
+    """The space's default weights by name (a mapping, or an object with one attribute each)."""
+    weights = space.weights
+    if isinstance(weights, dict):
+        return {name: float(weights.get(name, 1.0)) for name in WEIGHT_NAMES}
+    return {name: float(getattr(weights, name)) for name in WEIGHT_NAMES}
+
+
 def distributions(space) -> dict:
     """The Optuna distribution of each decision variable of the space."""
     from optuna.distributions import FloatDistribution, IntDistribution
 
     result = {}
-    for name, (low, high, log, is_int) in space.variables.items():
-        result[name] = IntDistribution(int(low), int(high), log=bool(log)) if is_int else \
+    for name, low, high, log, integer in variables(space):
+        result[name] = IntDistribution(int(low), int(high), log=bool(log)) if integer else \
             FloatDistribution(float(low), float(high), log=bool(log))
     return result
 
@@ -331,14 +349,16 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
             optuna.storages.fail_stale_trials(study)  # a killed worker's trials: FAIL, and queued again
             size = min(batch, remaining[kernel])
             started = time.perf_counter()
-            in_flight = []
+            in_flight, told = [], set()
             try:
                 for _ in range(size):
+                    GATE.check()
                     trial = study.ask(fixed_distributions=evaluate_batch.distributions)
+                    in_flight.append(trial)
                     heartbeat.add(trial._trial_id)
                     trial.set_user_attr("worker", WORKER)  # which machine and process evaluated it
-                    in_flight.append(trial)
-                values = evaluate_batch(kernel, [trial.params for trial in in_flight])
+                with GATE.evaluation():
+                    values = evaluate_batch(kernel, [trial.params for trial in in_flight])
                 for trial, objectives in zip(in_flight, values):
                     if np.all(np.isfinite(objectives)):
                         study.tell(trial, [float(v) for v in objectives])
@@ -347,11 +367,12 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
                         trial.set_user_attr("fail_reason", f"non-finite objectives {list(map(float, objectives))}")
                         study.tell(trial, state=TrialState.FAIL)
                         counts[kernel].failed += 1
+                    told.add(trial._trial_id)
                     heartbeat.remove(trial._trial_id)
             except BaseException:
                 # Interrupted (or the evaluation failed): what was asked and not told ends FAIL now.
                 for trial in in_flight:
-                    if trial._trial_id in heartbeat.trial_ids:
+                    if trial._trial_id not in told:
                         try:
                             study.tell(trial, state=TrialState.FAIL)
                         except Exception:
@@ -368,8 +389,41 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
     return counts
 
 
-def _raise_interrupted(signum, frame):
-    raise Interrupted(signal.Signals(signum).name)
+class InterruptGate:
+    """SIGINT/SIGTERM handling that never splits a storage update: the signal raises Interrupted
+    at once only while an evaluation runs (`open`); at any other time (asking a trial, telling
+    it) it is remembered and raised at the next `check`, so a trial is never created in the
+    store without being known to the run that must fail it."""
+
+    def __init__(self) -> None:
+        self.pending: str | None = None
+        self.is_open = False
+
+    def handler(self, signum, frame) -> None:
+        self.pending = signal.Signals(signum).name
+        if self.is_open:
+            self.is_open = False
+            raise Interrupted(self.pending)
+
+    def check(self) -> None:
+        if self.pending:
+            raise Interrupted(self.pending)
+
+    def evaluation(self):
+        gate = self
+
+        class _Open:
+            def __enter__(self):
+                gate.check()
+                gate.is_open = True
+
+            def __exit__(self, *exc):
+                gate.is_open = False
+
+        return _Open()
+
+
+GATE = InterruptGate()
 
 
 # --------------------------------------------------------------------------------------------
@@ -385,6 +439,8 @@ def load_inputs(args: argparse.Namespace):
         raise Refused(f"--trials {args.trials}: must be >= 1", 2)
     if args.batch < 1:
         raise Refused(f"--batch {args.batch}: must be >= 1", 2)
+    if args.workers < 1:
+        raise Refused(f"--workers {args.workers}: must be >= 1", 2)
     if args.heartbeat < 1:
         raise Refused(f"--heartbeat {args.heartbeat}: must be >= 1 s", 2)
     if args.robustness_draws is not None and args.robustness_draws < 0:
@@ -402,7 +458,7 @@ def load_inputs(args: argparse.Namespace):
             study = study.subset(duration=args.duration)
     except (ConfigError, FileNotFoundError) as error:
         raise Refused(str(error), 2) from None
-    weights = parse_weights(args.weights, dict(space.weights))
+    weights = parse_weights(args.weights, space_weights(space))
     return space, study, list(dict.fromkeys(args.kernels)), weights
 
 
@@ -450,13 +506,15 @@ def _run(args: argparse.Namespace, say) -> int:
     space_distributions = distributions(space)
 
     def evaluate_batch(kernel, candidates):
-        scores = evaluation.evaluate(study_config, kernel, candidates, None, space=space, duration=study_config.duration)
+        scores = evaluation.evaluate(study_config, kernel, candidates, None, space, study_config.duration,
+                                     **({"workers": args.workers} if args.workers > 1 else {}))
         return np.asarray(scores, float).mean(axis=1)  # (n_candidates, 4): the nominal plant
 
     evaluate_batch.distributions = space_distributions
     say(f"tune: {args.trials} trial(s) per kernel ({', '.join(kernels)}), batches of {args.batch}, "
         f"{study_config.duration:g} s per reference; storage {_redacted(url)}")
-    previous = {signum: signal.signal(signum, _raise_interrupted) for signum in (signal.SIGINT, signal.SIGTERM)}
+    GATE.pending = None
+    previous = {signum: signal.signal(signum, GATE.handler) for signum in (signal.SIGINT, signal.SIGTERM)}
     started = time.perf_counter()
     try:
         with Heartbeat(storage, args.heartbeat) as heartbeat:

@@ -5,12 +5,14 @@
     best_<kernel>.yaml      the front's best point for the weighting, as a ROS parameter file
                             (`controller: ros__parameters: {...}`) for `controller --params-file`
     robustness.csv          with robustness draws: per kernel and tuning (the study's shared one
-                            and the tuned best), mean and 95 % interval of each metric and score
+                            and the tuned best), mean and 95 % interval (`robustness.interval`)
+                            of each metric and of the score over the draws
     figures/pareto_fronts.png   the fronts of all kernels, in the six pairwise projections of
                                 the four objectives; the study's shared tuning and the best marked
     figures/importances.png     per kernel, the parameters' importance for each objective and for
                                 the weighted score (PED-ANOVA, `optuna.importance`)
-    figures/robustness.png      per metric, mean and 95 % interval over the plant draws
+    figures/robustness.png      per metric, mean and 95 % interval over the plant draws, and
+                                the bootstrap win rates between kernels in report.md
     report.md               tables, figures, and how to open the studies in optuna-dashboard
 
 **The weighted score** of a point is Σ_k w_k f_k / f_k^ref, with f_k^ref the study's shared
@@ -235,7 +237,9 @@ def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dic
 
     out.mkdir(parents=True, exist_ok=True)
     kernels = list(studies)
-    parameters = list(space.variables)
+    from rbf_controller.tuning.cli import variables
+
+    parameters = [name for name, *_ in variables(space)]
     weight_vector = np.array([weights[name] for name in ("tracking", "overshoot", "settling", "effort")], float)
     trials_by_kernel = {k: complete_trials(s) for k, s in studies.items()}
     fronts = {k: (s.best_trials if trials_by_kernel[k] else []) for k, s in studies.items()}
@@ -278,7 +282,7 @@ def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dic
         per_plant_scores = {}
         for kernel in best:
             tuned = np.asarray(evaluation.evaluate(study_config, kernel, [dict(best[kernel].params)], plants,
-                                                   space=space, duration=study_config.duration), float)[0]
+                                                   space, study_config.duration), float)[0]
             base = np.asarray(evaluation.evaluate_study_tuning(study_config, kernel, plants, space), float)
             for tuning, values in (("shared", base), ("tuned", tuned)):
                 row = {"kernel": kernel, "tuning": tuning, "draws": len(plants)}
@@ -286,13 +290,19 @@ def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dic
                 per_plant_scores[(kernel, tuning)] = scores
                 for k, metric in enumerate([*objectives, SCORE]):
                     column = values[:, k] if metric != SCORE else scores
-                    row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"] = \
-                        robustness.interval(column, ROBUSTNESS_LEVEL)
+                    try:
+                        row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"] = \
+                            robustness.interval(column, ROBUSTNESS_LEVEL)
+                    except ValueError:  # a non-finite metric on some draw: no interval, shown as NaN
+                        row[f"{metric}_mean"] = row[f"{metric}_low"] = row[f"{metric}_high"] = float("nan")
                 robust_rows.append(row)
         for tuning in ("shared", "tuned"):
             for a, b in itertools.permutations(best, 2):
-                wins[(tuning, a, b)] = robustness.bootstrap_wins(per_plant_scores[(a, tuning)],
-                                                                 per_plant_scores[(b, tuning)], seed=0)
+                try:
+                    wins[(tuning, a, b)] = robustness.bootstrap_wins(per_plant_scores[(a, tuning)],
+                                                                     per_plant_scores[(b, tuning)], seed=0)
+                except ValueError:  # non-finite scores on some draw
+                    wins[(tuning, a, b)] = float("nan")
         buffer = io.StringIO()
         fields = list(robust_rows[0])
         writer = csv.DictWriter(buffer, fields, lineterminator="\n")
@@ -375,8 +385,9 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
         draws = robust_rows[0]["draws"]
         lines += ["", "## Robustness", "",
                   f"The shared tuning and the tuned best of each kernel, re-evaluated on {draws} plants drawn from the "
-                  "space's robustness ranges (payload, friction, torque per PWM, sensor noise; seeded). Mean and "
-                  f"{ROBUSTNESS_LEVEL:.0%} interval per metric (`robustness.csv`).", ""]
+                  "space's robustness ranges (payload, friction, torque per PWM, sensor noise; seeded): per metric the "
+                  f"mean over the draws and its {ROBUSTNESS_LEVEL:.0%} interval (`tuning.robustness.interval`; "
+                  "`robustness.csv`).", ""]
         rows = [[r["kernel"], r["tuning"], *(f"{_number(r[f'{m}_mean'])} [{_number(r[f'{m}_low'])}, {_number(r[f'{m}_high'])}]"
                                               for m in [*objectives, SCORE])] for r in robust_rows]
         lines.append(_table(["kernel", "tuning", *objectives, SCORE], rows))
