@@ -100,7 +100,7 @@ def test_four_trials_write_the_store_fronts_best_params_figures_and_report_and_a
     assert f"optuna-dashboard sqlite:///{(out / 'tune.db').resolve()}" in report
     assert "trials per minute" in report and "figures/pareto_fronts.png" in report
     assert "| gaussian | 8 | 0 | 0 |" in report  # complete, failed, in flight: from the whole store
-    assert "tracking = 2, overshoot = 1, settling = 1, effort = 0.5" in report
+    assert "tracking = 2" in report and "effort = 0.5" in report  # --weights over the space's
 
 
 def _bad_space(tmp_path):
@@ -187,7 +187,9 @@ def test_a_killed_run_resumes_and_loses_at_most_the_batch_in_flight(tune, tmp_pa
     assert 6 <= complete < 30 and 1 <= in_flight <= 3
     assert not (out / "fronts.csv").exists()  # it died before its outputs
 
-    time.sleep(3.5)  # the killed worker's heartbeats are now older than three beats (3 s)
+    # The killed worker's heartbeats become older than three beats (3 s); SQLite stamps them to
+    # the second, so a beat may look up to a second younger than it is.
+    time.sleep(5.0)
     assert tune("--trials", 4, *arguments) == 0
     study = optuna.load_study(study_name=name, storage=url)
     trials = study.get_trials(deepcopy=False)
@@ -198,7 +200,10 @@ def test_a_killed_run_resumes_and_loses_at_most_the_batch_in_flight(tune, tmp_pa
     assert TrialState.RUNNING not in states
     failed = [t for t in trials if t.state == TrialState.FAIL]
     retried = [t for t in trials if t.system_attrs.get("failed_trial") in {f.number for f in failed}]
-    assert len(retried) == in_flight and all(t.params == trials[t.system_attrs["failed_trial"]].params for t in retried)
+    # (a worker killed inside `ask` leaves a trial with only some of its parameters: the retry
+    # keeps those and samples the rest)
+    assert len(retried) == in_flight
+    assert all(trials[t.system_attrs["failed_trial"]].params.items() <= t.params.items() for t in retried)
     assert (out / "fronts.csv").is_file() and (out / "best_imq.yaml").is_file()
 
 

@@ -28,10 +28,12 @@ propose the same candidates.
 **Storage and resumption.** Default: `sqlite:///<out>/tune.db`; `--storage URL` any SQLAlchemy
 URL Optuna's RDBStorage takes (PostgreSQL for several machines). Every trial in flight has a
 heartbeat (`--heartbeat` seconds); a trial whose heartbeat is older than three beats belonged to
-a killed worker: the next batch of any worker marks it FAIL and queues its parameters again
-(`RetryHeartbeatStaleTrialCallback`), so a kill loses at most the batch in flight and never counts it as
-complete. Ctrl-C (SIGINT) and SIGTERM mark the batch in flight FAIL at once. A second run of the
-same command adds `--trials` more trials to the same studies.
+a killed worker: the next batch of any worker (or the end of its run) marks it FAIL and queues
+its parameters again (`RetryHeartbeatStaleTrialCallback`; `fail_dead_trials` also catches one
+killed before its first beat), so a kill loses at most the batch in flight and never counts it as
+complete. A run started within three beats of the kill finds them stale only later (at a
+following batch, or the next run). Ctrl-C (SIGINT) and SIGTERM mark the batch in flight FAIL at
+once. A second run of the same command adds `--trials` more trials to the same studies.
 
 **Outputs** (under `--out`, from every complete trial in the store, not only this run's):
 fronts.csv (each kernel's Pareto front), best_<kernel>.yaml (the best front point for
@@ -331,6 +333,35 @@ class RunCounts:
     seconds: float = 0.0
 
 
+def fail_dead_trials(study, grace_seconds: float) -> None:
+    """FAIL (and queue again) the trials of workers that died.
+
+    A trial with a heartbeat: Optuna's `fail_stale_trials` (no beat for `grace_seconds`). A
+    worker killed between creating a trial and its first beat leaves one that Optuna never finds
+    stale; every live worker names itself on its trial (user attribute "worker") right after
+    that first beat, so a RUNNING trial without a name, started more than `grace_seconds` ago
+    (by this machine's clock), is such an orphan."""
+    import datetime
+
+    import optuna
+    from optuna.exceptions import UpdateFinishedTrialError
+    from optuna.trial import TrialState
+
+    optuna.storages.fail_stale_trials(study)
+    now = datetime.datetime.now()
+    callback = study._storage.get_heartbeat_stale_trial_callback()
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if "worker" in trial.user_attrs or trial.datetime_start is None:
+            continue
+        if (now - trial.datetime_start).total_seconds() <= grace_seconds:
+            continue
+        try:
+            if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL) and callback:
+                callback(study, study._storage.get_trial(trial._trial_id))
+        except UpdateFinishedTrialError:  # another worker failed it first
+            pass
+
+
 def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch, heartbeat: Heartbeat,
                 log=None) -> dict[str, RunCounts]:
     """Ask/evaluate/tell `trials` trials per kernel, `batch` at a time, the kernels in turn.
@@ -346,7 +377,7 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
         for kernel, study in studies.items():
             if not remaining[kernel]:
                 continue
-            optuna.storages.fail_stale_trials(study)  # a killed worker's trials: FAIL, and queued again
+            fail_dead_trials(study, STALE_BEATS * heartbeat.interval)  # a killed worker's: FAIL, queued again
             size = min(batch, remaining[kernel])
             started = time.perf_counter()
             in_flight, told = [], set()
@@ -356,7 +387,8 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
                     trial = study.ask(fixed_distributions=evaluate_batch.distributions)
                     in_flight.append(trial)
                     heartbeat.add(trial._trial_id)
-                    trial.set_user_attr("worker", WORKER)  # which machine and process evaluated it
+                    # which machine and process evaluated it; after the first beat (fail_dead_trials)
+                    trial.set_user_attr("worker", WORKER)
                 with GATE.evaluation():
                     values = evaluate_batch(kernel, [trial.params for trial in in_flight])
                 for trial, objectives in zip(in_flight, values):
@@ -385,7 +417,7 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
                 log(f"  {kernel:9s} {trials - remaining[kernel]:5d}/{trials} trials "
                     f"({size} in {time.perf_counter() - started:5.1f} s)")
     for study in studies.values():
-        optuna.storages.fail_stale_trials(study)
+        fail_dead_trials(study, STALE_BEATS * heartbeat.interval)
     return counts
 
 
