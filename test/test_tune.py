@@ -1,8 +1,9 @@
 """`tune`: the Optuna studies, their store, resumption, workers on PostgreSQL, and what it writes.
 
 The evaluation is the cheap deterministic fake of `tune_fake` (objectives from the candidate's
-values), so these tests are about the command, not the controller's numbers. ROS domain id 90
-belongs to this file.
+values; the real search space and robustness draws), so these tests are about the command, not
+the controller's numbers; one end-to-end run checks the stored numbers against the real
+evaluation. ROS domain id 90 belongs to this file.
 """
 
 import csv
@@ -24,7 +25,11 @@ import sqlalchemy.exc
 from optuna.trial import TrialState
 
 import tune_fake
+from conftest import CONFIG
 from rbf_controller.core.config import ControllerConfig
+from rbf_controller.study.config import StudyConfig
+from rbf_controller.tuning.evaluate import evaluate
+from rbf_controller.tuning.space import SearchSpace
 
 HERE = Path(__file__).resolve().parent
 BIN = Path(sys.executable).parent
@@ -103,14 +108,43 @@ def test_four_trials_write_the_store_fronts_best_params_figures_and_report_and_a
     assert "tracking = 2" in report and "effort = 0.5" in report  # --weights over the space's
 
 
+def test_a_run_with_the_real_evaluation_stores_what_evaluate_gives_and_writes_every_output(tmp_path):
+    from rbf_controller.tuning.cli import main
+
+    out = tmp_path / "tune"
+    kernels = ("gaussian", "imq")
+    assert main(["--trials", "4", "--batch", "4", "--kernels", ",".join(kernels), "--duration", "2",
+                 "--robustness-draws", "2", "--out", str(out), "--quiet"]) == 0
+    for name in ("tune.db", "fronts.csv", "robustness.csv", "report.md", "figures/pareto_fronts.png",
+                 "figures/importances.png", "figures/robustness.png", *(f"best_{k}.yaml" for k in kernels)):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    rows = list(csv.DictReader((out / "fronts.csv").open()))
+    space = SearchSpace.from_file(CONFIG / "tune.yaml")
+    study = StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=2.0)
+    trials = {k: optuna.load_study(study_name=f"rbf-tune-{k}", storage=_sqlite(out)).get_trials(
+        states=(TrialState.COMPLETE,)) for k in kernels}
+    for kernel in kernels:
+        assert [t.number for t in trials[kernel]] == [0, 1, 2, 3]
+        (best,) = [r for r in rows if r["kernel"] == kernel and r["best"] == "1"]
+        params = trials[kernel][int(best["trial"])].params
+        assert ControllerConfig.from_params_file(out / f"best_{kernel}.yaml") == \
+            space.controller_config(study.controller, kernel, params)
+    # one trial's objectives in fronts.csv are evaluate's for its parameters, called directly
+    row = rows[0]
+    batch = trials[row["kernel"]]  # the one batch of 4 it was evaluated in
+    direct = evaluate(study, row["kernel"], [batch[int(row["trial"])].params], space=space)[0, 0]
+    in_csv = [float(row[o]) for o in OBJECTIVES]
+    if len({t.params["neurons"] for t in batch}) == 1:
+        assert in_csv == list(direct)
+    else:  # the batch padded every network to its largest: rounding (evaluate's docstring)
+        assert in_csv == pytest.approx(list(direct), rel=1e-9, abs=0)
+
+
 def _bad_space(tmp_path):
     """The package's search space with η's range reversed."""
     import yaml
 
-    from conftest import CONFIG
-
-    default = CONFIG / "tune.yaml"
-    document = yaml.safe_load(default.read_text()) if default.is_file() else {"tune_lambda": False, "space": {}}
+    document = yaml.safe_load((CONFIG / "tune.yaml").read_text())
     document["space"]["eta"] = {"low": 100.0, "high": 1.0, "log": True}
     path = tmp_path / "tune.yaml"
     path.write_text(yaml.safe_dump(document))

@@ -63,9 +63,9 @@ import numpy as np
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
+from rbf_controller.tuning.space import WEIGHT_NAMES, SearchSpace, Weights
 
 TUNED_KERNELS = tuple(k for k in KERNEL_NAMES if k != "none")  # "none" has no estimator to tune
-WEIGHT_NAMES = ("tracking", "overshoot", "settling", "effort")  # in the order of OBJECTIVES
 DATABASE = "tune.db"
 DEFAULT_STUDY_NAME = "rbf-tune"
 WORKER = f"{socket.gethostname()}:{os.getpid()}"
@@ -88,10 +88,10 @@ def _names(text: str) -> list[str]:
     return [name.strip() for name in text.split(",") if name.strip()]
 
 
-def parse_weights(text: str | None, defaults: dict) -> dict[str, float]:
+def parse_weights(text: str | None, defaults: Weights) -> Weights:
     """`tracking=1,overshoot=0.5` over `defaults` (the space's weights); refuses unknown names and
     negative or non-finite values, and all-zero weights."""
-    weights = {name: float(defaults.get(name, 1.0)) for name in WEIGHT_NAMES}
+    weights = {name: float(getattr(defaults, name)) for name in WEIGHT_NAMES}
     for item in _names(text or ""):
         name, sep, value = item.partition("=")
         name = name.strip()
@@ -106,7 +106,7 @@ def parse_weights(text: str | None, defaults: dict) -> dict[str, float]:
         weights[name] = number
     if not any(weights.values()):
         raise Refused("--weights: at least one weight must be > 0", 2)
-    return weights
+    return Weights(**weights)
 
 
 def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
@@ -258,30 +258,12 @@ def open_studies(storage, names: dict[str, str], objectives, batch: int, seed: i
     return studies
 
 
-def variables(space) -> list[tuple[str, float, float, bool, bool]]:
-    """(name, low, high, log, integer) of each decision variable of the space, in its order."""
-    if isinstance(space.variables, dict):  # {name: (low, high, log, integer)}
-        return [(name, *spec) for name, spec in space.variables.items()]
-    return [(v.name, v.low, v.high, v.log, v.integer) for v in space.variables]
-
-
-def space_weights(space) -> dict[str, float]:
-    """The space's default weights by name (a mapping, or an object with one attribute each)."""
-    weights = space.weights
-    if isinstance(weights, dict):
-        return {name: float(weights.get(name, 1.0)) for name in WEIGHT_NAMES}
-    return {name: float(getattr(weights, name)) for name in WEIGHT_NAMES}
-
-
 def distributions(space) -> dict:
-    """The Optuna distribution of each decision variable of the space."""
+    """The Optuna distribution of each decision variable of the space (`SearchSpace.variables`)."""
     from optuna.distributions import FloatDistribution, IntDistribution
 
-    result = {}
-    for name, low, high, log, integer in variables(space):
-        result[name] = IntDistribution(int(low), int(high), log=bool(log)) if integer else \
-            FloatDistribution(float(low), float(high), log=bool(log))
-    return result
+    return {v.name: IntDistribution(int(v.low), int(v.high), log=v.log) if v.integer else
+            FloatDistribution(float(v.low), float(v.high), log=v.log) for v in space.variables}
 
 
 # --------------------------------------------------------------------------------------------
@@ -465,7 +447,6 @@ GATE = InterruptGate()
 def load_inputs(args: argparse.Namespace):
     """The search space, the study, the kernels and the weights, or Refused (exit 2)."""
     from rbf_controller.study.config import StudyConfig
-    from rbf_controller.tuning.space import SearchSpace
 
     if args.trials < 1:
         raise Refused(f"--trials {args.trials}: must be >= 1", 2)
@@ -490,7 +471,7 @@ def load_inputs(args: argparse.Namespace):
             study = study.subset(duration=args.duration)
     except (ConfigError, FileNotFoundError) as error:
         raise Refused(str(error), 2) from None
-    weights = parse_weights(args.weights, space_weights(space))
+    weights = parse_weights(args.weights, space.weights)
     return space, study, list(dict.fromkeys(args.kernels)), weights
 
 
@@ -535,14 +516,11 @@ def _run(args: argparse.Namespace, say) -> int:
     check_existing(storage, names, objectives)
     studies = open_studies(storage, names, objectives, args.batch, args.seed, shared=args.storage is not None)
 
-    space_distributions = distributions(space)
-
     def evaluate_batch(kernel, candidates):
-        scores = evaluation.evaluate(study_config, kernel, candidates, None, space, study_config.duration,
-                                     **({"workers": args.workers} if args.workers > 1 else {}))
-        return np.asarray(scores, float).mean(axis=1)  # (n_candidates, 4): the nominal plant
+        # (n_candidates, 4): the nominal plant, the only one
+        return evaluation.evaluate(study_config, kernel, candidates, None, space, workers=args.workers)[:, 0]
 
-    evaluate_batch.distributions = space_distributions
+    evaluate_batch.distributions = distributions(space)
     say(f"tune: {args.trials} trial(s) per kernel ({', '.join(kernels)}), batches of {args.batch}, "
         f"{study_config.duration:g} s per reference; storage {_redacted(url)}")
     GATE.pending = None

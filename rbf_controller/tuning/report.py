@@ -27,6 +27,7 @@ Figures use matplotlib's object API on an Agg canvas, as `report.figures`. No RO
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import itertools
 import math
@@ -39,6 +40,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from rbf_controller.report.figures import DPI, controller_color, save_figure
+from rbf_controller.tuning import robustness
+from rbf_controller.tuning.space import SearchSpace, Weights
 
 FIGURES = "figures"
 LABELS = {"tracking_deg": "tracking RMS_e [deg]", "overshoot_pct": "overshoot [%]",
@@ -229,22 +232,20 @@ def _table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dict, objectives, robustness_draws: int,
-                  storage_url: str, run: dict) -> list[Path]:
+def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace, weights: Weights, objectives,
+                  robustness_draws: int, storage_url: str, run: dict) -> list[Path]:
     """Everything under `out`; returns the paths written."""
+    # evaluate through its module, so that test/tune_fake.py can replace it by a cheap fake
     from rbf_controller.tuning import evaluate as evaluation
-    from rbf_controller.tuning import robustness
 
     out.mkdir(parents=True, exist_ok=True)
     kernels = list(studies)
-    from rbf_controller.tuning.cli import variables
-
-    parameters = [name for name, *_ in variables(space)]
-    weight_vector = np.array([weights[name] for name in ("tracking", "overshoot", "settling", "effort")], float)
+    parameters = list(space.names)
+    weight_vector = weights.vector()
     trials_by_kernel = {k: complete_trials(s) for k, s in studies.items()}
     fronts = {k: (s.best_trials if trials_by_kernel[k] else []) for k, s in studies.items()}
-    shared = {k: np.asarray(evaluation.evaluate_study_tuning(study_config, k, None, space), float).mean(axis=0)
-              for k in kernels}
+    # (4,) each: on the nominal plant, the only one
+    shared = {k: evaluation.evaluate_study_tuning(study_config, k, None, space)[0] for k in kernels}
     reference = references(shared, trials_by_kernel)
 
     def score(values):
@@ -264,12 +265,10 @@ def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dic
     written.append(_write(out / "fronts.csv", buffer.getvalue()))
 
     # best_<kernel>.yaml
-    best_configs = {}
     for kernel, trial in best.items():
         config = space.controller_config(study_config.controller, kernel, dict(trial.params))
-        best_configs[kernel] = config
         header = (f"# tune: the best Pareto-front point of study {studies[kernel].study_name} (trial {trial.number}) for\n"
-                  f"# weights {weights}; objectives on the nominal plant: "
+                  f"# weights {dataclasses.asdict(weights)}; objectives on the nominal plant: "
                   + ", ".join(f"{o} {_number(v)}" for o, v in zip(objectives, trial.values))
                   + f"\n#   controller --ros-args --params-file best_{kernel}.yaml\n")
         document = {"controller": {"ros__parameters": controller_parameters(config)}}
@@ -278,12 +277,11 @@ def write_outputs(out: Path, *, studies: dict, study_config, space, weights: dic
     # robustness
     robust_rows, wins = [], {}
     if robustness_draws > 0 and best:
-        plants = robustness.plant_draws(study_config.plant, space.robustness, robustness_draws, space.robustness.seed)
+        plants = robustness.plant_draws(study_config.plant, space.robustness, robustness_draws)
         per_plant_scores = {}
         for kernel in best:
-            tuned = np.asarray(evaluation.evaluate(study_config, kernel, [dict(best[kernel].params)], plants,
-                                                   space, study_config.duration), float)[0]
-            base = np.asarray(evaluation.evaluate_study_tuning(study_config, kernel, plants, space), float)
+            tuned = evaluation.evaluate(study_config, kernel, [dict(best[kernel].params)], plants, space)[0]
+            base = evaluation.evaluate_study_tuning(study_config, kernel, plants, space)
             for tuning, values in (("shared", base), ("tuned", tuned)):
                 row = {"kernel": kernel, "tuning": tuning, "draws": len(plants)}
                 scores = score(values)
@@ -361,7 +359,7 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
                      str(sum(s in (TrialState.RUNNING, TrialState.WAITING) for s in states)), str(len(fronts[kernel]))])
     lines.append(_table(["kernel", "complete", "failed", "running or queued", "Pareto front"], rows))
     lines += ["", "## The study's shared tuning and the best point per kernel", ""]
-    weight_text = ", ".join(f"{k} = {v:g}" for k, v in weights.items())
+    weight_text = ", ".join(f"{k} = {v:g}" for k, v in dataclasses.asdict(weights).items())
     lines.append(f"Weighting: {weight_text}. The score is Σ w_k f_k / f_k^ref with f^ref = "
                  + ", ".join(f"{o} {_number(r)}" for o, r in zip(objectives, reference))
                  + " (the shared tuning's objectives averaged over the kernels): the shared tuning of an average kernel "
