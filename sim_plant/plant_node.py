@@ -286,6 +286,7 @@ class PlantNode(Node):
         self.counters = {"commands": 0, "invalid_commands": 0, "on_time": 0, "missed_slot": 0,
                          "command_timeouts": 0, "resends": 0, "lost_samples": 0, "stale_commands": 0}
         self._command_lateness = ArrivalDelay()
+        self.realtime = None  # what ros.realtime applied (RealtimeReport), set by the runner before spinning
 
         self._pwm = np.zeros(len(self.joint_names))
         self._command_received_ns: int | None = None
@@ -483,7 +484,7 @@ class PlantNode(Node):
             status.level = DiagnosticStatus.WARN
             status.message += ": invalid or missing commands"
         values = {"steps": self.step_count, "sim_time_s": f"{self.step_count * self.config.sample_period:.3f}",
-                  **self.counters}
+                  **self.counters, **(self.realtime.diagnostic_values() if self.realtime is not None else {})}
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         self._diagnostics_pub.publish(DiagnosticArray(status=[status]))
 

@@ -24,7 +24,9 @@ Topics (all relative, so namespaces and remapping work):
   `sample`: data[b·n·F + i·F + j]; a batch that is not full is sent when steps pause for 50 ms
   (steady clock) and on shutdown, with dim[0].size the samples it holds. Batching saves one
   publication (and one recorded message) per step, which the lock-step study uses;
-- publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second.
+- publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second (with the
+  real-time options applied, `ros.realtime`: realtime_scheduler, realtime_cpus,
+  realtime_memory_locked).
 
 Timing. With `trigger: joint_states` (default) one control step runs per JointState received: the
 driver's clock sets the rate (200 Hz for the QArm driver, 500 Hz for the simulated joint), the
@@ -276,6 +278,7 @@ class ControllerNode(Node):
         self._logged_rate_hz: float | None = None
         self._commanding_since_ns: int | None = None
         self._peer_warnings: set[str] = set()
+        self.realtime = None  # what ros.realtime applied (RealtimeReport), set by the runner before spinning
         self._commands = CommandPayloads(command_joints, command_index)
         self._state = state_message(self.config.joints, self.options.state_batch)
         self._batch = StateBatch(self.config.n_joints, self.options.state_batch, buffer=self._state.data)
@@ -613,6 +616,8 @@ class ControllerNode(Node):
                   "velocity_source": self._input.velocity_source or "none yet",
                   "joint_states_publishers": str(self._state_sub.get_publisher_count()),
                   "joint_pwm_cmd_subscribers": str(self._command_pub.get_subscription_count())}
+        if self.realtime is not None:
+            values.update(self.realtime.diagnostic_values())
         values.update({k: str(v) for k, v in sorted(self.counters.items())})
         status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
         array = DiagnosticArray(status=[status])

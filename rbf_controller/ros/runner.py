@@ -36,6 +36,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take
+from rbf_controller.ros.realtime import RealtimeRefused, configure_realtime
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
 CATCH_UP_LIMIT = 10  # periods a periodic call may fall behind before its schedule is re-based
@@ -139,6 +140,9 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         hot_loop_gc: bool = False) -> int:
     """Run the node built by `node_factory` until a signal or `node.done` becomes true.
 
+    Once the node is built its real-time options are declared and applied (`ros.realtime`:
+    thread_priority, cpu_affinity, lock_memory, realtime_required; the report is `node.realtime`);
+    a refused option the node requires makes it refuse to start (exit code 2), in one line.
     `hot_loop_gc`: set the garbage collector for a millisecond loop (`collect_for_hot_loop`) once
     the node is built; a node without such a loop (the reference, the recorder, whose keep-all
     queues absorb a pause) leaves Python's default.
@@ -154,7 +158,9 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
     try:
         try:
             node = node_factory()
-        except (ConfigError, StartupError, ParameterException) as error:
+            # After the build, so the threads it started get them too; before the first wait.
+            configure_realtime(node)
+        except (ConfigError, StartupError, ParameterException, RealtimeRefused) as error:
             print(f"{name}: refusing to start: {error}", file=sys.stderr, flush=True)
             return 2
         executor = SingleThreadedExecutor()
