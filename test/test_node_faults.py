@@ -556,7 +556,10 @@ def test_controller_commands_zero_when_the_plant_is_killed(loop_factory):
     time.sleep(0.5)
     last_state = loop.joint_states.items[-1][0]
     commands = loop.commands.items[:]
-    last_nonzero = max((t for t, m in commands if t >= killed and not is_zero(m)), default=killed)
+    # The last non-zero command and the PWM 0 after it, wherever they fall against the kill: a
+    # plant that stalled for a state timeout just before it was killed has already been answered
+    # with its PWM 0 (and then nothing more comes), which is the behaviour asked for.
+    last_nonzero = max((t for t, m in commands if not is_zero(m)), default=killed)
     assert last_nonzero - killed < 0.2, "non-zero commands went on after the plant died"
     zeros = [t for t, m in commands if t >= last_nonzero and is_zero(m)]
     assert zeros, f"no PWM 0 after the plant died\n{loop.details()}"
