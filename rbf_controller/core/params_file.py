@@ -15,14 +15,20 @@ import yaml
 from rbf_controller.core.validation import ConfigError, refuse_unknown_keys
 
 
+def read_yaml(path: str | Path, kind: str):
+    """The YAML document in the file at `path` (None if it is empty); ConfigError in one line,
+    naming the `kind` of file ("parameter file") and the path, if it cannot be read or parsed."""
+    try:
+        return yaml.safe_load(Path(path).read_text())
+    except OSError as error:
+        raise ConfigError(f"cannot read {kind} {path}: {error.strerror}") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{kind} {path} is not valid YAML: {' '.join(str(error).split())}") from None
+
+
 def node_parameters(path: str | Path, node_name: str) -> dict:
     """The parameters the file gives node `node_name` (a plain dict; {} if it names none)."""
-    try:
-        document = yaml.safe_load(Path(path).read_text()) or {}
-    except OSError as error:
-        raise ConfigError(f"cannot read parameter file {path}: {error.strerror}") from None
-    except yaml.YAMLError as error:
-        raise ConfigError(f"parameter file {path} is not valid YAML: {error}") from None
+    document = read_yaml(path, "parameter file") or {}
     if not isinstance(document, dict):
         raise ConfigError(f"parameter file {path} must map node names to ros__parameters")
     merged: dict = {}

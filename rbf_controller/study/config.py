@@ -29,13 +29,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from sim_plant.joint import PlantConfig, SimulatedJoint
 
 from rbf_controller.core.config import ControllerConfig, build_controller
 from rbf_controller.core.control_law import ControlStep
 from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.params_file import read_yaml
 from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
 from rbf_controller.core.trace import Trace
 from rbf_controller.core.trajectories import ReferenceConfig, check_phase_lags, phase_lagged, sample
@@ -159,10 +159,9 @@ class StudyConfig:
     @classmethod
     def from_file(cls, path: str | Path) -> "StudyConfig":
         path = Path(path)
-        try:
-            document = yaml.safe_load(path.read_text()) or {}
-        except OSError as error:
-            raise ConfigError(f"cannot read study file {path}: {error.strerror}") from None
+        document = read_yaml(path, "study file") or {}
+        if not isinstance(document, dict):
+            raise ConfigError(f"study file {path} must map keys to values; see config/study.yaml")
         refuse_unknown_keys("study", document, ("model", "controller_file", "plant_file", "plant", "phase_lags",
                                                 "duration", "kernels", "references"))
         model = check_choice("model", document.get("model", "single_link"), PLANT_MODELS)

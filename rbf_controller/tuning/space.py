@@ -28,9 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from rbf_controller.core.config import PER_JOINT_PARAMETERS, ControllerConfig
+from rbf_controller.core.params_file import read_yaml
 from rbf_controller.core.validation import ConfigError, check_int, check_real, describe_range, refuse_unknown_keys
 
 # The decision variables, by the controller's parameter names, in the order candidates list them.
@@ -148,13 +148,7 @@ class SearchSpace:
 
     @classmethod
     def from_file(cls, path: str | Path) -> "SearchSpace":
-        path = Path(path)
-        try:
-            document = yaml.safe_load(path.read_text())
-        except OSError as error:
-            raise ConfigError(f"cannot read tuning file {path}: {error.strerror}") from None
-        except yaml.YAMLError as error:
-            raise ConfigError(f"tuning file {path} is not valid YAML: {' '.join(str(error).split())}") from None
+        document = read_yaml(path, "tuning file")
         if not isinstance(document, dict):
             raise ConfigError(f"tuning file {path} must hold the sections tune_lambda, space, robustness, weights")
         return cls.from_mapping(document)
