@@ -1,9 +1,8 @@
 """The controller's plain parts, without ROS: the controller_state batch (rows by field name),
-the JointState watchdog, the reference clock and the state measurement."""
+the JointState watchdog, the reference clock and the state measurement. (The batch's test uses
+rclpy's serializer, not its middleware: it checks what subscribers decode.)"""
 
 from __future__ import annotations
-
-import array
 
 import numpy as np
 import pytest
@@ -26,12 +25,21 @@ def control_step(k: float, n: int = 2) -> ControlStep:
     return ControlStep(*[np.full(n, k + 0.1 * (i + 1)) for i in range(len(ControlStep._fields))])
 
 
-def test_rows_are_written_by_field_name_into_the_message_buffer():
-    buffer = array.array("d", [0.0] * (3 * 2 * len(STATE_FIELDS)))
-    batch = StateBatch(2, 3, buffer=buffer)
+def test_rows_are_written_by_field_name_into_the_serialized_message():
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64MultiArray
+
+    from rbf_controller.nodes.controller import state_message
+    from rbf_controller.ros.common import serialized_float64_data
+
+    payload, data = serialized_float64_data(state_message(["a_joint", "b_joint"], 3))
+    batch = StateBatch(2, 3, buffer=data)
     step = control_step(1.0)
     assert not batch.add(5, 0.25, [1.0, 2.0], [3.0, 4.0], [5.0, 6.0], [7.0, 8.0], step)
-    rows = np.frombuffer(buffer).reshape(3, 2, len(STATE_FIELDS))[0]
+    # what a subscriber decodes from the published bytes (rclpy's own deserializer)
+    message = deserialize_message(bytes(payload), Float64MultiArray)
+    assert [d.label for d in message.layout.dim] == ["sample", "a_joint,b_joint", ",".join(STATE_FIELDS)]
+    rows = np.array(message.data).reshape(3, 2, len(STATE_FIELDS))[0]
     assert list(rows[:, FIELD_INDEX["stamp"]]) == [0.25, 0.25]
     assert list(rows[:, FIELD_INDEX["reference"]]) == [1.0, 2.0]
     assert list(rows[:, FIELD_INDEX["reference_velocity"]]) == [3.0, 4.0]

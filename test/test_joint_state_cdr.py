@@ -76,3 +76,49 @@ def test_cut_or_damaged_payloads_are_refused_or_decoded_never_crash(message, dat
 def test_refusals_say_where_the_payload_breaks(payload, reason):
     with pytest.raises(MalformedJointState, match=reason):
         JointStateDecoder().decode(payload)
+
+
+@st.composite
+def streams_of_one_layout(draw):
+    """A driver's stream: mostly the same names, frame and counts with new stamps and values,
+    sometimes the counts moved between the arrays (the same size), other names of the same
+    length, or a damaged payload: what the decoder's layout cache must tell apart."""
+    base = draw(joint_states())
+    payloads = []
+    for _ in range(draw(st.integers(2, 12))):
+        names, arrays = list(base.name), [list(base.position), list(base.velocity), list(base.effort)]
+        kind = draw(st.sampled_from(["values", "values", "values", "moved", "renamed", "damaged"]))
+        if kind == "moved":  # one value from one array to another: same size, other layout
+            source, target = draw(st.permutations(range(3)))[:2]
+            if arrays[source]:
+                arrays[target].append(arrays[source].pop())
+        elif kind == "renamed" and names:
+            names[0] = "".join(chr(ord("a") + (ord(c) + 1) % 26) if c.isascii() else c for c in names[0])
+        arrays = [[draw(st.floats(allow_nan=True, allow_infinity=True)) for _ in values] for values in arrays]
+        variant = JointState(name=names, position=arrays[0], velocity=arrays[1], effort=arrays[2])
+        variant.header.frame_id = base.header.frame_id
+        variant.header.stamp.sec = draw(st.integers(0, 2**31 - 1))
+        payload = bytearray(serialize_message(variant))
+        if kind == "damaged":
+            payload[draw(st.integers(0, len(payload) - 1))] = draw(st.integers(0, 255))
+        payloads.append(bytes(payload))
+    return payloads
+
+
+def decoded_or_refused(decoder, payload):
+    try:
+        decoded = decoder.decode(payload)
+    except MalformedJointState as error:
+        return "refused", str(error)
+    return (decoded.stamp_ns, decoded.names,
+            *[[repr(float(v)) for v in array] for array in (decoded.position, decoded.velocity, decoded.effort)])
+
+
+@settings(max_examples=300, deadline=None)
+@given(streams_of_one_layout())
+def test_a_stream_decodes_as_each_message_alone(payloads):
+    # The decoder reuses the last layout when the bytes that fix it repeat; a decoder that has
+    # seen nothing before must read every payload the same way.
+    stream = JointStateDecoder()
+    for payload in payloads:
+        assert decoded_or_refused(stream, payload) == decoded_or_refused(JointStateDecoder(), payload)

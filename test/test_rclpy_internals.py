@@ -174,3 +174,46 @@ def test_the_module_is_the_only_one_importing_rclpy_internals():
             if any(word in text for word in ("rclpy.impl", "take_message", "_callback_type", "_rclpy.")):
                 offenders.append(str(path.relative_to(repo)))
     assert not offenders, f"rclpy internals used outside ros/rclpy_internals.py: {offenders}"
+
+
+QUICK_LOGGER_SCRIPT = """
+import rclpy
+from rclpy.logging import LoggingSeverity
+from rbf_controller.ros.rclpy_internals import QuickLogger, use_quick_logger
+rclpy.init()
+node = rclpy.create_node("quick_logger_test")
+node.get_logger().info("through rclpy")
+use_quick_logger(node)
+logger = node.get_logger()
+assert isinstance(logger, QuickLogger) and logger.name == "quick_logger_test"
+logger.info("through the quick logger")
+logger.warning("a warning")
+logger.debug("not shown at the default level")
+for i in range(3):
+    logger.info(f"throttled {i}", throttle_duration_sec=60.0)
+logger.set_level(LoggingSeverity.ERROR)
+logger.warning("not shown above the level")
+logger.error("an error")
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def test_the_quick_logger_writes_what_rclpy_writes(tmp_path):
+    import os
+    import re
+    import subprocess
+    import sys
+
+    env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    result = subprocess.run([sys.executable, "-c", QUICK_LOGGER_SCRIPT], capture_output=True, text=True,
+                            env=env, timeout=60, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    lines = [re.sub(r"\[\d+\.\d+\]", "[T]", line) for line in result.stderr.splitlines()]
+    assert lines == [
+        "[INFO] [T] [quick_logger_test]: through rclpy",
+        "[INFO] [T] [quick_logger_test]: through the quick logger",
+        "[WARN] [T] [quick_logger_test]: a warning",
+        "[INFO] [T] [quick_logger_test]: throttled 0",  # one line per call site per 60 s
+        "[ERROR] [T] [quick_logger_test]: an error",
+    ], result.stderr

@@ -59,6 +59,11 @@ class GravityLinks:
         self._inverse_inertia = 1.0 / self._inertia
         self._gravity_acceleration_peak = self._gravity_torque_peak * self._inverse_inertia
 
+    @property
+    def gravity_acceleration_peak(self) -> np.ndarray:
+        """m r g / M (payload included) [rad/s²], shape (n_joints,): f = this · sin(q)."""
+        return self._gravity_acceleration_peak
+
     def inertia(self, q: np.ndarray) -> np.ndarray:
         """M(q) [kg·m²], shape (n_joints,): the diagonal of a decoupled inertia matrix."""
         return self._inertia

@@ -101,7 +101,7 @@ from rbf_controller.nodes.reference_loader import RECOMMENDED_SWITCH_INTERVAL, R
 from rbf_controller.nodes.state_batch import StateBatch
 from rbf_controller.nodes.watchdog import TIMEOUT_PERIODS, Freshness, StateWatchdog
 from rbf_controller.ros.common import (LATCHED, QUIET_PUBLISHER, VOLATILE_REFERENCE, IncompatibleQosReport,
-                                       PayloadTemplate, stream_qos)
+                                       PayloadTemplate, serialized_float64_data, stream_qos)
 from rbf_controller.ros.parameters import ConfigParameters, Param
 from rbf_controller.ros.runner import FastPath, run
 from rbf_controller.wire.joint_state_cdr import DecodedJointState, JointStateDecoder, MalformedJointState
@@ -280,8 +280,9 @@ class ControllerNode(Node):
         self._peer_warnings: set[str] = set()
         self.realtime = None  # what ros.realtime applied (RealtimeReport), set by the runner before spinning
         self._commands = CommandPayloads(command_joints, command_index)
-        self._state = state_message(self.config.joints, self.options.state_batch)
-        self._batch = StateBatch(self.config.n_joints, self.options.state_batch, buffer=self._state.data)
+        self._state_payload, state_data = serialized_float64_data(
+            state_message(self.config.joints, self.options.state_batch))
+        self._batch = StateBatch(self.config.n_joints, self.options.state_batch, buffer=state_data)
         self._create_endpoints()
         self.create_timer(1.0, self._publish_diagnostics)
         if self.options.trigger == "timer" and self._sim_time:
@@ -294,7 +295,7 @@ class ControllerNode(Node):
             # Best effort matches every driver; lock-step needs every sample delivered.
             reliability = "reliable" if self._sim_time else "best_effort"
         self._state_reliability = reliability
-        qos = IncompatibleQosReport(self.get_logger())
+        qos = IncompatibleQosReport(self.get_logger())  # the runner makes it quick after the build: rare lines
         self._command_pub = self.create_publisher(
             Float64MultiArray, "joint_pwm_cmd", 10, event_callbacks=qos.publisher("joint_pwm_cmd", {
                 "DURABILITY": "joint_pwm_cmd is volatile (a stale command must never reach a late driver): "
@@ -516,7 +517,7 @@ class ControllerNode(Node):
         self._command_pub.publish(self._commands.of(out.pwm))
         self.counters.bump("steps")
         if self._batch.add(time.monotonic_ns(), control_ns * 1e-9, q_ref, qd_ref, q, q_dot, out):
-            self._state_pub.publish(self._state)
+            self._state_pub.publish(bytes(self._state_payload))
         self._compute_times.append(time.perf_counter() - started)
 
     def _flush_state(self) -> None:

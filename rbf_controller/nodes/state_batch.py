@@ -2,7 +2,7 @@
 
 One row per controlled joint and step, with the fields of `state_layout.STATE_FIELDS`; B steps
 (the controller's `state_batch`) fill one message. The rows are written in place into the
-message's own data buffer (a numpy view of it), so a full batch is published without a copy.
+serialized message (a numpy view of its data), so a full batch is published as it stands.
 Columns are found by field name (`FIELD_INDEX`), never by position, so fields can be added to
 the layout without touching the writer. No ROS import: testable on its own.
 """
@@ -25,14 +25,14 @@ _STAMP, _REFERENCE, _REFERENCE_VELOCITY, _POSITION, _VELOCITY = (
 class StateBatch:
     """`size` steps of rows for `n_joints` joints: `samples` has shape (size, n_joints, F).
 
-    buffer: the float64 storage to write into (the message's `data`, an array.array('d') of
-    size·n·F values); None: a buffer of its own. `count` steps are filled; `last_ns` is the
+    buffer: the float64 storage to write into, a flat numpy array of size·n·F values (the data
+    inside the serialized message, `ros.common.serialized_float64_data`); None: a buffer of its own. `count` steps are filled; `last_ns` is the
     steady-clock time [ns] of the latest.
     """
 
     def __init__(self, n_joints: int, size: int, buffer=None, flush_after_ns: int = FLUSH_AFTER_NS) -> None:
         shape = (size, n_joints, len(STATE_FIELDS))
-        self.samples = np.zeros(shape) if buffer is None else np.frombuffer(buffer, dtype=np.float64).reshape(shape)
+        self.samples = np.zeros(shape) if buffer is None else buffer.reshape(shape)
         self.count = 0
         self.last_ns = 0
         self.flush_after_ns = flush_after_ns

@@ -8,6 +8,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable, Sequence
 
+import numpy as np
 from rclpy.serialization import serialize_message
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile, ReliabilityPolicy
@@ -120,6 +121,30 @@ class PayloadTemplate:
         for (pack_into, offset), value in zip(self._packers, values):
             pack_into(buffer, offset, value)
         return bytes(buffer)
+
+
+def serialized_float64_data(message) -> tuple[bytearray, np.ndarray]:
+    """A message with a float64 sequence `data` (std_msgs/Float64MultiArray), serialized once:
+    (the payload's bytes, a writable numpy view of the data inside them, shape (len(data),)).
+
+    What is written into the view is what the next `bytes(payload)` publishes: the message's
+    layout is serialized once, not converted from Python at every publish (PayloadTemplate's
+    reason, for a message of a few dozen numbers). The data's offset is found from sentinel
+    values serialized by rclpy, and every value is checked to land where the view says.
+    """
+    count = len(message.data)
+    sentinels = [_sentinel("d", index % 256) for index in range(count)]
+    message.data = sentinels
+    payload = bytearray(serialize_message(message))
+    message.data = [0.0] * count
+    little_endian = payload[1] == 1  # CDR encapsulation: 0x0001 is little-endian CDR
+    dtype = np.dtype("<f8" if little_endian else ">f8")
+    offset = payload.find(np.array(sentinels[:1], dtype=dtype).tobytes()) if count else len(payload)
+    view = np.frombuffer(payload, dtype=dtype, count=count, offset=max(offset, 0))
+    if offset < 0 or not np.array_equal(view, sentinels):
+        raise RuntimeError(f"cannot locate the data of {type(message).__name__} in its serialization")
+    view[:] = 0.0
+    return payload, view
 
 
 def _sentinel(kind: str, index: int):

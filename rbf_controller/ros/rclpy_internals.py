@@ -13,7 +13,10 @@ directly. rclpy has no public API for that, so this module uses what its executo
 - `Subscription._callback_type` (`Subscription.CallbackType.MessageOnly` / `WithMessageInfo`):
   whether the callback takes the info too;
 - `Context.handle`, and every handle as a context manager (held while in use, so that rclpy does
-  not destroy it underneath).
+  not destroy it underneath);
+- `_rclpy.rclpy_logging_rcutils_log(severity, name, message, function, file, line)`, what
+  rclpy's logger calls once it has found its caller, and `Node._logger`, what
+  `Node.get_logger()` returns (`QuickLogger`).
 
 test/test_rclpy_internals.py asserts the shape of each for the installed rclpy: after an rclpy
 upgrade that test fails, naming what changed and this file, instead of the nodes failing.
@@ -22,9 +25,12 @@ upgrade that test fails, naming what changed and this file, instead of the nodes
 from __future__ import annotations
 
 import contextlib
+import sys
+import time
 from collections.abc import Sequence
 
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.logging import LoggingSeverity
 from rclpy.subscription import Subscription
 
 # The keys of the info dict of a taken message that this package reads.
@@ -98,3 +104,63 @@ class SubscriptionWaitSet:
     def destroy(self) -> None:
         """Free the rcl wait set (once no wait uses it)."""
         self._wait_set.destroy_when_not_in_use()
+
+
+class QuickLogger:
+    """A node's logger without rclpy's search for the caller's source line.
+
+    rclpy's `RcutilsLogger.log` identifies its caller with `inspect.getframeinfo`, which reads
+    the caller's source file: 0.5 ms per call here, throttled or not (benchmarks in issue 12's
+    note), a quarter of a 2 ms control period. A node that says "refused" and "valid again" on
+    alternate JointStates would miss its deadlines by logging them. This logger takes the caller
+    from the frame (function, file, line) and calls the same rcutils function, so the output,
+    the severity filter, the log files and /rosout are rclpy's. `throttle_duration_sec` is kept
+    per call site on the steady clock; other rclpy filters (once, skip_first) are not offered.
+    Everything else (`name`, `get_child`, `set_level`, ...) is the wrapped logger's.
+    """
+
+    def __init__(self, logger) -> None:
+        self._logger = logger
+        self._last_logged: dict[tuple[str, int], float] = {}
+
+    def __getattr__(self, name):
+        return getattr(self._logger, name)
+
+    def log(self, message, severity, throttle_duration_sec: float | None = None, *, _depth: int = 1) -> bool:
+        severity = LoggingSeverity(severity)
+        if not self._logger.is_enabled_for(severity):
+            return False
+        frame = sys._getframe(_depth)
+        code = frame.f_code
+        if throttle_duration_sec is not None:
+            site, now = (code.co_filename, frame.f_lineno), time.monotonic()
+            last = self._last_logged.get(site)
+            if last is not None and now - last < throttle_duration_sec:
+                return False
+            self._last_logged[site] = now
+        _rclpy.rclpy_logging_rcutils_log(severity, self._logger.name, str(message), code.co_name, code.co_filename,
+                                         frame.f_lineno)
+        return True
+
+    def debug(self, message, **filters) -> bool:
+        return self.log(message, LoggingSeverity.DEBUG, **filters, _depth=2)
+
+    def info(self, message, **filters) -> bool:
+        return self.log(message, LoggingSeverity.INFO, **filters, _depth=2)
+
+    def warning(self, message, **filters) -> bool:
+        return self.log(message, LoggingSeverity.WARN, **filters, _depth=2)
+
+    warn = warning
+
+    def error(self, message, **filters) -> bool:
+        return self.log(message, LoggingSeverity.ERROR, **filters, _depth=2)
+
+    def fatal(self, message, **filters) -> bool:
+        return self.log(message, LoggingSeverity.FATAL, **filters, _depth=2)
+
+
+def use_quick_logger(node) -> None:
+    """Make `node.get_logger()` a QuickLogger of the node's own logger (from now on)."""
+    if not isinstance(node._logger, QuickLogger):
+        node._logger = QuickLogger(node._logger)

@@ -35,7 +35,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from rbf_controller.core.validation import ConfigError
-from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take
+from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take, use_quick_logger
 from rbf_controller.ros.realtime import RealtimeRefused, configure_realtime
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
@@ -158,6 +158,7 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
     try:
         try:
             node = node_factory()
+            use_quick_logger(node)  # a log line costs microseconds, not half a control period
             # After the build, so the threads it started get them too; before the first wait.
             configure_realtime(node)
         except (ConfigError, StartupError, ParameterException, RealtimeRefused) as error:

@@ -53,8 +53,26 @@ class JointStateDecoder:
         self._name_key: tuple[int, int] | None = None
         self._name_block = b""
         self._names: tuple[str, ...] = ()
+        # The layout of the last payload decoded whole: (its size, its header and its bytes from
+        # the frame_id to the position count, the velocity count's (offset, bytes), the three
+        # arrays' (count, offset), the names). A driver's next message differs only in the stamp
+        # and the values: when the bytes that fix the layout are the same, so is the rest (the
+        # effort count is what the size leaves once the other two are known).
+        self._layout: tuple | None = None
 
     def decode(self, payload: bytes) -> DecodedJointState:
+        layout = self._layout
+        if layout is not None and len(payload) == layout[0] and payload[:4] == layout[1][:4]:
+            size, fixed, (velocity_at, velocity_count), arrays, names = layout
+            if payload[12:12 + len(fixed) - 4] == fixed[4:] and payload[velocity_at:velocity_at + 4] == velocity_count:
+                stamp_struct, _, float_dtype = _LITTLE if payload[1] == 1 else _BIG
+                sec, nanosec = stamp_struct.unpack_from(payload, 4)
+                return DecodedJointState(sec * 1_000_000_000 + nanosec, names,
+                                         *[np.frombuffer(payload, dtype=float_dtype, count=count, offset=offset)
+                                           for count, offset in arrays])
+        return self._decode_layout(payload)
+
+    def _decode_layout(self, payload: bytes) -> DecodedJointState:
         size = len(payload)
         if size < 4 or payload[0] != 0 or payload[1] not in (0, 1):
             raise MalformedJointState(f"not plain CDR: header {payload[:4].hex() or 'missing'}")
@@ -94,13 +112,19 @@ class JointStateDecoder:
             names = tuple(decoded)
             self._name_key, self._name_block, self._names = (
                 (payload[1], names_start), payload[4 + names_start:4 + position], names)
-        arrays = []
+        arrays, places, count_fields = [], [], []
         for field in ("position", "velocity", "effort"):
+            count_field = (position + 3) & ~3
             count, position = count_at(position)
             if count:
                 position = (position + 7) & ~7
                 if position + 8 * count > end:
                     raise MalformedJointState(f"payload of {size} bytes is too short for {count} {field} values")
             arrays.append(np.frombuffer(payload, dtype=float_dtype, count=count, offset=4 + position))
+            places.append((count, 4 + position))
+            count_fields.append((4 + count_field, payload[4 + count_field:8 + count_field]))
             position += 8 * count
+        # from the header to the position count, the stamp's 8 bytes left out
+        fixed = payload[:4] + payload[12:count_fields[0][0] + 4]
+        self._layout = (size, fixed, count_fields[1], tuple(places), names)
         return DecodedJointState(sec * 1_000_000_000 + nanosec, names, *arrays)
