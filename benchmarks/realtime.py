@@ -15,7 +15,12 @@ What runs, per condition (one after the other, each with fresh processes):
 `plant` (real time, defaults), `controller` (kernel gaussian, one step per JointState),
 `reference` (sine, published once as one latched trajectory covering warm-up + window + 10 s)
 and, unless --no-recorder, `recorder` (joint_states, joint_pwm_cmd, controller_state into an
-MCAP bag, deleted after the condition unless --keep-bags: ≈ 0.5 GB per 10⁶ cycles).
+MCAP bag, deleted after the condition unless --keep-bags: ≈ 0.75 GB per 10⁶ cycles).
+For 10⁶ cycles the trajectory is 2,013 s = 1,006,500 points, which the nodes take: the
+reference node needs ≈ 13 s of CPU and 1 GiB at its peak to build and publish it (230 MiB kept
+afterwards: the latched sample), the controller decodes it in ≈ 130 ms on its loader thread and
+holds ≈ 120 MiB more for it (locked, with lock_memory). All of it happens before the first
+command, so before the warm-up and the window (hence the --start-timeout of 120 s).
 
 Conditions (--conditions, comma-separated; default all four, in this order):
 - `quiet-off`: nothing else started; no real-time option (the nodes' defaults).
@@ -765,7 +770,7 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         f"(python `while True: pass`, nice 0, any CPU); recorder {'off' if args.no_recorder else 'on'}; "
         f"total wall time {wall_seconds:.0f} s.",
         "",
-        "| condition | load avg before | cycles | rate [Hz] | on time [%] (missed slots) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
+        "| condition | load avg before | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
         "| CPU controller / plant [%] |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -780,9 +785,9 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         lat = percentiles_us(f["latency"]) if "latency" in f else None
         latency = "–" if not lat or not lat["n"] else \
             f"{lat['p50']:,.0f} / {lat['p99']:,.0f} / {lat['p99.9']:,.0f} / {lat['p99.99']:,.0f} / {lat['max']:,.0f}"
-        on_time = "–" if "on_time" not in f else f"{f['on_time']:.4f} ({f['missed']})"
+        on_time = "–" if "on_time" not in f else f"{f['on_time']:.4f} ({f['missed']} of {f['cycles']:,})"
         cpu = f.get("cpu", {})
-        lines.append(f"| {result['condition'].name} | {result['loadavg'].split()[0]} | {f.get('cycles', '–')} | "
+        lines.append(f"| {result['condition'].name} | {result['loadavg'].split()[0]} | {len(result['commands']):,} | "
                      f"{fmt(f.get('rate'), 2)} | {on_time} | {latency} | {f.get('late_by_source', '–')} | "
                      f"{triple(f.get('command_deviation'))} | {triple(f.get('state_deviation'))} | "
                      f"{fmt(cpu.get('controller'))} / {fmt(cpu.get('plant'))} |")
@@ -906,7 +911,7 @@ def main() -> None:
                         help="[s] of the reference trajectory (default warm-up + window + 10 s, at least 70)")
     parser.add_argument("--domain-id", type=int, default=150, help="ROS_DOMAIN_ID (benchmarks: 150-199)")
     parser.add_argument("--no-recorder", action="store_true", help="do not run a recorder")
-    parser.add_argument("--keep-bags", action="store_true", help="keep each condition's bag (≈ 0.5 GB per 10^6 cycles)")
+    parser.add_argument("--keep-bags", action="store_true", help="keep each condition's bag (≈ 0.75 GB per 10^6 cycles)")
     parser.add_argument("--monitor-qos", choices=("best_effort", "reliable"), default="best_effort",
                         help="reliability of the monitor's subscriptions (best_effort: no acknowledgements "
                              "asked of the publishers; losses show as sequence gaps)")
