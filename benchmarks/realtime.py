@@ -464,7 +464,7 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         print(f"  background load: {condition.load} × `{Path(sys.executable).name} -c \"while True: pass\"` "
               "(nice 0, SCHED_OTHER, any CPU)")
     for name, arguments in specs.items():
-        print(f"  {name:10s} --ros-args {shlex.join(arguments)}")
+        print(f"  {name:10s} " + (f"--ros-args {shlex.join(arguments)}" if arguments else "(no arguments: its defaults)"))
     print(f"  window {window_ns / PERIOD_NS:.0f} cycles = {window_ns / 1e9:g} s after {args.warmup:g} s warm-up; "
           f"reference trajectory {reference_duration:g} s; logs in {logs}", flush=True)
 
@@ -488,7 +488,8 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         if dead or not monitor.seen["joint_pwm_cmd"]:
             for name in dead:
                 print(f"  {name} log: " + " | ".join(processes[name][1].read_text().splitlines()[-3:]))
-            raise SystemExit(f"no commands within {args.start_timeout:g} s; exited: {dead} (logs in {logs})")
+            raise SystemExit((f"a node exited before the first command: {dead}" if dead else
+                              f"no commands within {args.start_timeout:g} s") + f" (logs in {logs})")
         print(f"  first command {(time.monotonic_ns() - started) / 1e9:.1f} s after start", flush=True)
         monitor.spin_until(time.monotonic_ns() + int(args.warmup * 1e9))
         # Rows from here on (a little before the window: the latest state before its first command).
@@ -654,7 +655,7 @@ def analyse_condition(result: dict) -> dict:
               + ", ".join(f"{k} {v}" for k, v in plant_end.items() if not k.startswith("realtime")) + ")")
     else:
         print("  no plant diagnostics received")
-    applied = {part.split()[-1]: {k: v for k, v in values.items() if k.startswith("realtime")}
+    applied = {{"simulated joint": "plant", "rbf controller": "controller"}[part]: {k: v for k, v in values.items() if k.startswith("realtime")}
                for part, values in result["realtime_diagnostics"].items()}
     print("real-time options as the nodes report them (diagnostics): "
           + "; ".join(f"{n}: " + ", ".join(f"{k.removeprefix('realtime_')} {v}" for k, v in values.items())
@@ -760,15 +761,16 @@ def fmt(value, digits: int = 1) -> str:
     return "–" if value is None or (isinstance(value, float) and np.isnan(value)) else f"{value:,.{digits}f}"
 
 
-def summary_markdown(results: list[dict], anchors: list[dict], args, wall_seconds: float) -> str:
-    commit = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse", "--short", "HEAD"],
+def summary_markdown(results: list[dict], anchors: list[dict], args, wall_seconds: float,
+                     interrupted: str | None = None) -> str:
+    commit = subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "describe", "--always", "--dirty"],
                             capture_output=True, text=True).stdout.strip() or "?"
     lines = [
         f"Real-time benchmark ({Path(__file__).name}, commit {commit}, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}): "
         f"{os.cpu_count()} CPUs; conditions {args.window_ns // PERIOD_NS:,} cycles each, the anchor "
         f"{args.anchor_cycles:,} cycles (--anchor-cycles); load = {args.load} busy processes "
         f"(python `while True: pass`, nice 0, any CPU); recorder {'off' if args.no_recorder else 'on'}; "
-        f"total wall time {wall_seconds:.0f} s.",
+        f"total wall time {wall_seconds:.0f} s" + (f" (interrupted: {interrupted})." if interrupted else "."),
         "",
         "| condition | load avg before | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
@@ -794,7 +796,7 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
     for anchor in anchors:
         f = anchor["figures"]
         lines.append(f"| {anchor['name']} (naive rclpy timer) | {anchor['loadavg'].split()[0]} | "
-                     f"{len(f['deviation']) + 1} msgs | {fmt(f['rate'], 2)} | – | – | – | {triple(f['deviation'])} | – | "
+                     f"{len(f['deviation']) + 1:,} messages | {fmt(f['rate'], 2)} | – | – | – | {triple(f['deviation'])} | – | "
                      f"{fmt(f['cpu'].get('naive timer'))} (its node) |")
     lines += [
         "",
@@ -813,7 +815,8 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         a, s = percentiles_us(f["deviation_by_arrival"]), percentiles_us(f["deviation"])
         lines.append(f"- {anchor['name']}: {fmt(f['rate'], 2)} Hz; arrival {a['p50']:,.1f} / {a['p99']:,.1f} / "
                      f"{a['p99.9']:,.1f} / {a['max']:,.1f}; published {s['p50']:,.1f} / {s['p99']:,.1f} / "
-                     f"{s['p99.9']:,.1f} / {s['max']:,.1f}; CPU {fmt(f['cpu'].get('naive timer'))} %")
+                     f"{s['p99.9']:,.1f} / {s['max']:,.1f}; periods over 4 ms (a tick skipped) {f['late']}; "
+                     f"CPU {fmt(f['cpu'].get('naive timer'))} %")
     if not anchors:
         lines.append("- (no anchor run)")
     return "\n".join(lines) + "\n"
@@ -929,6 +932,8 @@ def main() -> None:
     def terminate(signum, _frame):
         raise KeyboardInterrupt(f"signal {signum}")
     signal.signal(signal.SIGTERM, terminate)
+    # Also when started in the background of a script, which leaves SIGINT ignored: kill -INT stops it.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     _check_cdr_readers()
     out = args.out or Path(tempfile.mkdtemp(prefix="rbf_realtime_"))
@@ -944,26 +949,46 @@ def main() -> None:
 
     results, anchors = [], []
     anchor_loads = [] if args.anchor_cycles <= 0 else list(dict.fromkeys(c.load for c in conditions))
-    # Each anchor just before the first condition of its load level.
-    for index, condition in enumerate(conditions):
-        if condition.load in anchor_loads:
-            anchor_loads.remove(condition.load)
-            anchors.append(run_anchor(condition.load, args, out, env))
-            time.sleep(args.pause)
-        result = run_condition(condition, args, out, env)
-        analyse_condition(result)
-        save_condition(result, out)
-        results.append(result)
-        if index + 1 < len(conditions):
-            time.sleep(args.pause)
+    interrupted = None
+    failures: list[tuple[str, str]] = []
+    try:
+        # Each anchor just before the first condition of its load level.
+        for index, condition in enumerate(conditions):
+            if condition.load in anchor_loads:
+                anchor_loads.remove(condition.load)
+                anchors.append(run_anchor(condition.load, args, out, env))
+                time.sleep(args.pause)
+            try:
+                result = run_condition(condition, args, out, env)
+            except (Exception, SystemExit) as error:  # the next conditions still run (a long run unattended)
+                print(f"\ncondition {condition.name} failed: {error}", flush=True)
+                failures.append((condition.name, str(error).splitlines()[0] if str(error) else type(error).__name__))
+            else:
+                analyse_condition(result)
+                save_condition(result, out)
+                results.append(result)
+            if index + 1 < len(conditions):
+                time.sleep(args.pause)
+    except KeyboardInterrupt as error:  # Ctrl-C or SIGTERM: the nodes and the load are stopped by now
+        interrupted = str(error) or "Ctrl-C"
+        print(f"\ninterrupted ({interrupted}): nodes and background load stopped; the summary covers the "
+              f"{len(results)} condition(s) and {len(anchors)} anchor run(s) finished", flush=True)
+        if not results and not anchors and not failures:
+            sys.exit(130)
     wall = time.monotonic() - began
-    summary = summary_markdown(results, anchors, args, wall)
+    summary = summary_markdown(results, anchors, args, wall, interrupted)
+    if failures:
+        summary += "\nFailed conditions:\n\n" + "".join(f"- {name}: {reason}\n" for name, reason in failures)
     (out / "summary.md").write_text(summary)
     plot_histograms(results, anchors, out / "realtime_histograms.png")
     print("\n" + summary)
     print(f"written: {out / 'summary.md'}, {out / 'realtime_histograms.png'}, "
           + ", ".join(f"{r['condition'].name}.npz" for r in results)
           + "".join(f", {a['name']}.npz" for a in anchors) + f" (in {out})")
+    if interrupted:
+        sys.exit(130)
+    if failures:
+        sys.exit(1)
 
 
 if __name__ == "__main__":
