@@ -35,7 +35,10 @@ Conditions (--conditions, comma-separated; default all four, in this order):
   (SIGKILL) after the nodes, also on Ctrl-C, SIGTERM or an error; they die with this process
   (PR_SET_PDEATHSIG) if it is killed. On 2 CPUs, 2 of them want the whole machine.
 The load average (1, 5, 15 min) is recorded before each condition: a loaded condition leaves it
-high for the next (the kernel's 1-min average decays with a time constant of 1 min).
+high for the next (the kernel's 1-min average decays with a time constant of 1 min); so is the
+number of user processes already under SCHED_FIFO/RR (another person's real-time nodes on a
+shared machine compete with these at the same priority). "Quiet" means that this benchmark
+starts nothing else; the load average says how quiet the machine was.
 --node-args NODE=ARGS (repeatable; NODE one of plant, controller, reference, recorder) appends
 ROS arguments to that node in every condition (the later of two `-p` of one name wins); the
 header of each condition prints every node's arguments.
@@ -68,9 +71,11 @@ benchmarks, not tests), with the targets beside the figures:
   whose command was published before the plant's next state;
 - every distribution as p50, p99, p99.9, p99.99 and max (p99.99 means something from 10⁵
   samples on: below that it is one of the few largest values);
-- the cycles on time from the plant's /diagnostics counters (`on_time`, `missed_slot`,
-  differenced over the window; a missed slot is a plant step that found no new command since
-  the previous step), with the number of missed slots: 99.999 % over 10⁶ cycles allows 10;
+- the cycles on time from the plant's /diagnostics counters (`steps`, `on_time`, `missed_slot`,
+  differenced between the first and the last of its 1 Hz diagnostics inside the window: all of
+  the window but < 2 s at its edges, nothing outside it; a missed slot is a plant step that found
+  no new command since the previous step), with the number of missed slots: 99.999 % over 10⁶
+  cycles allows 10;
 - CPU of each node (utime + stime from /proc/<pid>/stat over the window, % of one core) and its
   resident memory (VmRSS) every 10 s; the controller's compute time per step (its diagnostics).
 
@@ -380,6 +385,27 @@ class Condition:
         return "quiet" if self.load == 0 else f"load {self.load}"
 
 
+def realtime_processes(exclude: set[int] = frozenset()) -> list[str]:
+    """User processes (not kernel threads) with any thread under SCHED_FIFO or SCHED_RR, as
+    'pid name FIFO prio': on a shared machine another worker's real-time nodes compete with these."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) in exclude:
+            continue
+        try:
+            for task in (entry / "task").iterdir():
+                text = (task / "stat").read_text()
+                fields = text[text.rindex(")") + 2:].split()  # fields[0] is field 3 of proc(5)
+                ppid, priority, policy = int(fields[1]), int(fields[37]), int(fields[38])  # fields 4, 40, 41
+                if policy in (1, 2) and ppid != 2 and int(entry.name) != 2:
+                    name = text[text.index("(") + 1:text.rindex(")")]
+                    found.append(f"{entry.name} {name} {'FIFO' if policy == 1 else 'RR'} {priority}")
+                    break
+        except (OSError, ValueError, IndexError):
+            continue
+    return found
+
+
 def loadavg_text() -> str:
     return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
 
@@ -460,6 +486,9 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
     loadavg = loadavg_text()
     print(f"\n=== condition {condition.name}: {condition.load_label}, real-time options "
           f"{'on' if condition.realtime else 'off'}; load average before (1, 5, 15 min) {loadavg} ===")
+    others = realtime_processes()
+    print(f"  real-time processes already running on this machine: {len(others)}"
+          + (f" ({'; '.join(others[:6])}{' ...' if len(others) > 6 else ''})" if others else ""))
     if condition.load:
         print(f"  background load: {condition.load} × `{Path(sys.executable).name} -c \"while True: pass\"` "
               "(nice 0, SCHED_OTHER, any CPU)")
@@ -498,12 +527,11 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         monitor.spin_until(time.monotonic_ns() + 100_000_000)
         window = with_window(monitor, {n: p for n, (p, _) in processes.items()},
                              {f"load {i + 1}": pid for i, pid in enumerate(load.pids)}, window_ns, condition.name)
-        plant_start = monitor.last_diagnostics("simulated joint", window["start"])
-        # one more second so the plant's diagnostics of the window's end arrive
         monitor.recording = False
-        monitor.spin_until(time.monotonic_ns() + 1_200_000_000)
-        after = [(t, v) for t, n, v in monitor.diagnostics if "simulated joint" in n and t >= window["end"]]
-        plant_end = after[0][1] if after else monitor.last_diagnostics("simulated joint", window["end"])
+        # The plant's 1 Hz counters published inside the window, first and last: they cover all of
+        # it but < 2 s at its edges, and nothing outside it (the warm-up, the stop).
+        inside = [v for t, n, v in monitor.diagnostics if "simulated joint" in n and window["start"] <= t <= window["end"]]
+        plant_start, plant_end = (inside[0], inside[-1]) if len(inside) >= 2 else (None, None)
         controller_diagnostics = [v for t, n, v in monitor.diagnostics
                                   if "rbf controller" in n and window["start"] <= t <= window["end"]]
         realtime_diagnostics = {part: monitor.last_diagnostics(part, window["end"]) or {}
@@ -517,7 +545,7 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         if monitor is not None:
             monitor.close()
 
-    result = dict(condition=condition, loadavg=loadavg, specs=specs, window=window, codes=codes,
+    result = dict(condition=condition, loadavg=loadavg, other_realtime=len(others), specs=specs, window=window, codes=codes,
                   overflow=dict(monitor.overflow), clock_offset_ns=monitor.clock_offset_ns,
                   states=monitor.arrays("joint_states", window["start"], window["end"]),
                   commands=monitor.arrays("joint_pwm_cmd", window["start"], window["end"]),
@@ -648,13 +676,13 @@ def analyse_condition(result: dict) -> dict:
         figures.update(cycles=delta["steps"], missed=delta["missed_slot"],
                        on_time=100 * (1 - delta["missed_slot"] / cycles))
         print(f"  over {float(plant_end['sim_time_s']) - float(plant_start['sim_time_s']):.1f} s of plant time "
-              "(the 1 Hz diagnostics nearest the window's ends): " + ", ".join(f"{k} {v}" for k, v in delta.items()))
+              "(the first and last of its 1 Hz diagnostics inside the window): " + ", ".join(f"{k} {v}" for k, v in delta.items()))
         print(f"  on time: {figures['on_time']:.4f} % = {delta['missed_slot']} missed slots in {delta['steps']} "
               f"cycles    target ≥ 99.999 % (at most {delta['steps'] // 100_000} missed)")
         print(f"  (on_time / steps = {100 * delta['on_time'] / cycles:.4f} %; lifetime counters at the end: "
               + ", ".join(f"{k} {v}" for k, v in plant_end.items() if not k.startswith("realtime")) + ")")
     else:
-        print("  no plant diagnostics received")
+        print("  fewer than two plant diagnostics inside the window (it needs more than 2 s)")
     applied = {{"simulated joint": "plant", "rbf controller": "controller"}[part]: {k: v for k, v in values.items() if k.startswith("realtime")}
                for part, values in result["realtime_diagnostics"].items()}
     print("real-time options as the nodes report them (diagnostics): "
@@ -772,7 +800,7 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         f"(python `while True: pass`, nice 0, any CPU); recorder {'off' if args.no_recorder else 'on'}; "
         f"total wall time {wall_seconds:.0f} s" + (f" (interrupted: {interrupted})." if interrupted else "."),
         "",
-        "| condition | load avg before | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
+        "| condition | load avg before (other RT processes) | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
         "| CPU controller / plant [%] |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -789,7 +817,8 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
             f"{lat['p50']:,.0f} / {lat['p99']:,.0f} / {lat['p99.9']:,.0f} / {lat['p99.99']:,.0f} / {lat['max']:,.0f}"
         on_time = "–" if "on_time" not in f else f"{f['on_time']:.4f} ({f['missed']} of {f['cycles']:,})"
         cpu = f.get("cpu", {})
-        lines.append(f"| {result['condition'].name} | {result['loadavg'].split()[0]} | {len(result['commands']):,} | "
+        lines.append(f"| {result['condition'].name} | {result['loadavg'].split()[0]} ({result['other_realtime']}) | "
+                     f"{len(result['commands']):,} | "
                      f"{fmt(f.get('rate'), 2)} | {on_time} | {latency} | {f.get('late_by_source', '–')} | "
                      f"{triple(f.get('command_deviation'))} | {triple(f.get('state_deviation'))} | "
                      f"{fmt(cpu.get('controller'))} / {fmt(cpu.get('plant'))} |")
