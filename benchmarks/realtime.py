@@ -6,6 +6,10 @@
     .venv/bin/python benchmarks/realtime.py --conditions load-on --load 3 \\
         --node-args controller="-p kernel:=imq"
 
+With --cycles 1000000 and the defaults the whole run (four conditions of 2,000 s, each with
+≈ 30 s to start and stop, and the anchor's two runs of 200 s) takes ≈ 2 h 25 min; without
+--cycles or --seconds the window is 30,000 cycles (60 s), as before.
+
 Run it as root (or with CAP_SYS_NICE and CAP_IPC_LOCK) for the real-time conditions: a node
 refuses to start when the OS refuses an option (its log says what to change). Every process is
 in its own ROS domain (--domain-id, default 150; benchmarks use 150-199), discovery on this
