@@ -52,7 +52,7 @@ class InputBounds:
 
 def _outside(values: np.ndarray, bound: np.ndarray) -> bool:
     """True if any |value| exceeds its bound or is not a number (NaN compares False)."""
-    return bool(np.count_nonzero(~(np.abs(values) <= bound)))
+    return np.count_nonzero(np.abs(values) <= bound) != values.size
 
 
 class JointSelector:
