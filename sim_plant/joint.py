@@ -133,6 +133,25 @@ class Measurement(NamedTuple):
     effort: np.ndarray
 
 
+class LaneParameters(NamedTuple):
+    """`SimulatedJoint.lane_parameters`: per lane, shape (lanes,) — torque_per_pwm [N·m],
+    gravity_peak G [N·m], velocity_gain h/M [1/(kg·m²)·s], inverse_smoothing 1/v_s [s/rad],
+    coulomb_friction [N·m], viscous_friction [N·m·s/rad], position_min/max [rad], resolution of
+    the encoder [rad] (0: not quantised); for all lanes substep h [s] and substeps."""
+
+    torque_per_pwm: np.ndarray
+    gravity_peak: np.ndarray
+    velocity_gain: np.ndarray
+    inverse_smoothing: np.ndarray
+    coulomb_friction: np.ndarray
+    viscous_friction: np.ndarray
+    position_min: np.ndarray
+    position_max: np.ndarray
+    resolution: np.ndarray
+    substep: float
+    substeps: int
+
+
 class SimulatedJoint:
     """The simulated joint, as `lanes` copies that do not interact.
 
@@ -269,6 +288,42 @@ class SimulatedJoint:
             position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
         return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
 
+    def lane_parameters(self) -> "LaneParameters":
+        """Every lane's parameters as the vectorised `step` and `measure` use them, one float64
+        array of shape (lanes,) each (identical copies: the common value repeated), for a loop
+        that advances the lanes elementwise elsewhere (`rbf_controller.study.compiled_loop`)."""
+        def lanes(value):
+            return np.array(np.broadcast_to(np.asarray(value, dtype=float), (self.lanes,)))
+
+        resolution = (self._resolution if self._uniform else
+                      [2.0 * math.pi / c.encoder_counts_per_rev if c.encoder_counts_per_rev else 0.0 for c in self.configs])
+        return LaneParameters(
+            torque_per_pwm=lanes(self._torque_per_pwm), gravity_peak=lanes(self._gravity_peak),
+            velocity_gain=lanes(self._velocity_gain), inverse_smoothing=lanes(self._inverse_smoothing),
+            coulomb_friction=lanes(self._coulomb), viscous_friction=lanes(self._viscous),
+            position_min=lanes(self._position_min), position_max=lanes(self._position_max),
+            resolution=lanes(resolution), substep=float(self._substep), substeps=int(self.config.substeps))
+
+    def measurement_noise(self, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The noise of the next `samples` calls of `measure`, drawn now from the same generators
+        in the same order: (position increment [rad], shape (samples, lanes); lanes with position
+        noise, bool (lanes,); velocity increment [rad/s]; lanes with velocity noise). Each
+        increment is std · z, the product `measure` adds; a lane without that noise gets 0 and
+        must be left untouched (not x + 0). The generators advance as that many measurements
+        would have advanced them (a bank's by exactly `samples`, not to the next block)."""
+        if not self._uniform:
+            return self._lane_noise.increments(samples)
+        c = self.config
+        draws = int(bool(c.position_noise_std)) + int(bool(c.velocity_noise_std))
+        normal = self._rng.standard_normal(samples * draws).reshape(samples, draws)
+        position, velocity = np.zeros((samples, self.lanes)), np.zeros((samples, self.lanes))
+        if c.position_noise_std:
+            position[:] = (c.position_noise_std * normal[:, 0])[:, None]
+        if c.velocity_noise_std:
+            velocity[:] = (c.velocity_noise_std * normal[:, draws - 1])[:, None]
+        return (position, np.full(self.lanes, bool(c.position_noise_std)),
+                velocity, np.full(self.lanes, bool(c.velocity_noise_std)))
+
     def measure(self, state: JointState) -> Measurement:
         """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
         generator(s)); the effort is the state's torque."""
@@ -320,6 +375,7 @@ class _LaneNoise:
         resolution = np.array([2.0 * math.pi / c.encoder_counts_per_rev if c.encoder_counts_per_rev else 0.0
                                for c in configs])
         self._quantised = np.flatnonzero(resolution)
+        self._quantised_mask = resolution != 0.0
         self._resolution = resolution[self._quantised]
         self._all_quantised = len(self._quantised) == lanes
         self._offsets = np.concatenate([[0], np.cumsum(self._draws_per_measurement)[:-1]]).astype(np.intp)
@@ -347,6 +403,31 @@ class _LaneNoise:
         for generator, draws, offset in zip(self._generators, self._draws_per_measurement, self._offsets):
             block[:, offset:offset + draws] = generator.standard_normal(self.BLOCK * draws).reshape(self.BLOCK, draws)
         self._block, self._used = block, 0
+
+    def increments(self, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`SimulatedJoint.measurement_noise` of the bank: the next `samples` rows of draws (the
+        rows `measure` would take, from the same streams), as per-lane increments std · z."""
+        lanes = len(self._quantised_mask)
+        rows = np.empty((samples, sum(self._draws_per_measurement)))
+        start = self._used if self._block is not None else self.BLOCK
+        taken = min(samples, self.BLOCK - start) if self._generators else 0
+        if taken:  # rows of the current block not used yet come first
+            rows[:taken] = self._block[start:start + taken]
+            self._used += taken
+        rest = samples - taken
+        if rest:
+            for generator, draws, offset in zip(self._generators, self._draws_per_measurement, self._offsets):
+                rows[taken:, offset:offset + draws] = generator.standard_normal(rest * draws).reshape(rest, draws)
+            self._block, self._used = None, self.BLOCK  # the next measure draws a new block
+        position, velocity = np.zeros((samples, lanes)), np.zeros((samples, lanes))
+        position_noisy, velocity_noisy = np.zeros(lanes, dtype=bool), np.zeros(lanes, dtype=bool)
+        if len(self._position_lanes):
+            position[:, self._position_lanes] = self._position_std * rows[:, self._position_index]
+            position_noisy[self._position_lanes] = True
+        if len(self._velocity_lanes):
+            velocity[:, self._velocity_lanes] = self._velocity_std * rows[:, self._velocity_index]
+            velocity_noisy[self._velocity_lanes] = True
+        return position, position_noisy, velocity, velocity_noisy
 
     def measure(self, position: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(measured position [rad], measured velocity [rad/s]), shape (lanes,), from the true ones."""

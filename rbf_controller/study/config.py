@@ -41,6 +41,7 @@ from rbf_controller.core.trace import Trace
 from rbf_controller.core.trajectories import ReferenceConfig, check_phase_lags, phase_lagged, sample
 from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 from rbf_controller.core.velocity import FilteredDifference
+from rbf_controller.study import compiled_loop
 from rbf_controller.study.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 
 
@@ -228,7 +229,7 @@ _STEP_OUTPUTS = tuple(name for name in STATE_FIELDS if name in ControlStep._fiel
 
 def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[PlantConfig], samples: int,
              progress: Callable[[int, int], None] | None = None,
-             velocity_cutoff_hz: float | None = None) -> list[Trace]:
+             velocity_cutoff_hz: float | None = None, compiled: bool | None = None) -> list[Trace]:
     """Run `trials` side by side for `samples` control periods; one Trace per trial, in order.
 
     `plant_config`: one PlantConfig for every trial, or a sequence with one per trial (in the
@@ -244,6 +245,10 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
     controller does not see the plant's velocity but estimates it from the measured positions
     (`core.velocity.FilteredDifference`), as the controller node does for a position-only driver;
     the recorded velocity is then that estimate.
+
+    `compiled`: None runs the loop compiled (`compiled_loop`: the same numbers, bit for bit, 20×
+    faster) where numba is installed and the bank is one it covers, else in numpy; False always in
+    numpy; True compiled or ConfigError.
     """
     # Lanes are ordered by kernel so that each kernel is evaluated on one contiguous block.
     order = sorted(range(len(trials)), key=lambda i: KERNEL_NAMES.index(trials[i].kernel))
@@ -264,11 +269,33 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
         np.ascontiguousarray(np.stack([r[j] for r in reference_samples], axis=1)) for j in range(3)
     )
     log = {name: np.empty((samples, len(lanes))) for name in (*_MEASURED, *_STEP_OUTPUTS)}
+    estimator = FilteredDifference(velocity_cutoff_hz) if velocity_cutoff_hz is not None else None
+    report_every = max(1, samples // 20)
+    if compiled is not False and compiled_loop.supports(core, plant) and compiled_loop.available():
+        compiled_loop.run(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress,
+                          report_every)
+    elif compiled:
+        raise ConfigError("simulate: the compiled loop is not available here or does not cover this bank "
+                          "(see rbf_controller.study.compiled_loop)")
+    else:
+        _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress, report_every)
+    traces: list[Trace | None] = [None] * len(trials)
+    for lane, index in enumerate(order):
+        trial = trials[index]
+        recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
+                    **{name: log[name][:, lane] for name in log}}
+        traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, origin=trial, **trial.trace_labels())
+    return traces
+
+
+def _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress,
+                report_every) -> None:
+    """`simulate`'s closed loop in numpy: fills `log` ({name: (samples, lanes)})."""
+    dt = core.dt
+    samples, lanes = ref_position.shape
     state = plant.initial_state()
     weights = core.estimator.initial_weights()
-    estimator = FilteredDifference(velocity_cutoff_hz) if velocity_cutoff_hz is not None else None
-    velocity_state = estimator.initial_state(len(lanes)) if estimator is not None else None
-    report_every = max(1, samples // 20)
+    velocity_state = estimator.initial_state(lanes) if estimator is not None else None
     for k in range(samples):
         measured = plant.measure(state)
         velocity = measured.velocity
@@ -283,13 +310,6 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
         state = plant.step(state, out.pwm)
         if progress is not None and (k + 1) % report_every == 0:
             progress(k + 1, samples)
-    traces: list[Trace | None] = [None] * len(trials)
-    for lane, index in enumerate(order):
-        trial = trials[index]
-        recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
-                    **{name: log[name][:, lane] for name in log}}
-        traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, origin=trial, **trial.trace_labels())
-    return traces
 
 
 def simulate_arm(trials: Sequence[Trial], arm_config, samples: int,

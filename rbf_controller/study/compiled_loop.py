@@ -1,0 +1,161 @@
+"""The single-link offline study's closed loop compiled with numba: the same numbers, 20× faster.
+
+Why compiled code. The study runs 12 trials × 31,000 control periods as lanes of one numpy bank
+(`config.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
+a control period is about 50 ufunc calls in the controller and 4 substeps × 13 in the plant,
+93 µs in all, 2.9 s for the study. Fewer calls cannot reach the target (< 1 s): the loop itself
+is sequential in time, so a period needs at least one call per stage of the computation. This
+module runs the whole loop, plant and controller, one lane after another inside compiled code.
+
+Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
+same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element
+gets the same IEEE result, and the recorded traces are equal to the numpy path's, bit for bit
+(test/test_offline_compiled.py). Measured on the development machine (AMD EPYC, AVX2, glibc,
+numpy 2.5, numba 0.68) over millions of inputs in the study's ranges:
+
+- sin, exp, sqrt, abs compiled (libm) give numpy's bits: numpy uses libm's sin and exp for
+  float64 without AVX-512.
+- tanh does not: numpy's own SIMD tanh differs from libm's in the last bit for about a quarter of
+  the friction arguments. So the plant calls numpy's tanh loop itself, the C function numpy's
+  ufunc dispatches to (`ufunc.functions`, public in numpy's C API), on the lane vector of each
+  substep (0.3 µs per call of 12 lanes); it gives numpy's bits by construction.
+- np.vecdot over a row of n < 16 neurons is the plain sequential sum (0.0 + Σ x_j y_j, no fused
+  multiply-add); from 16 on, OpenBLAS's blocked kernel sums in another order. So the compiled
+  loop takes banks of at most 15 neurons; wider ones (tuning explores up to 24) run in numpy.
+
+`available()` says whether the loop can run here (numba importable, numpy's tanh loop found and
+agreeing with np.tanh on a sample, no SVML substitution); `config.simulate` falls back to the
+numpy bank otherwise, and for what this loop does not cover (see `supports`).
+
+Costs (development machine, 2 cores): the study 2.89 s → see benchmarks/offline_study.py; numba
+import about 0.3 s; compiling the loop about 3 s on the first run, then loaded from numba's cache
+(`cache=True`: __pycache__ beside this file, or the user's cache directory when the install is
+read-only, as under colcon's install/).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from collections.abc import Callable
+
+import numpy as np
+
+from rbf_controller.core.model import GravityLinks
+
+# The widest network whose np.vecdot is the plain sequential sum (module docstring).
+MAX_NEURONS = 15
+KERNEL_CODES = {"none": 0, "gaussian": 1, "laplacian": 2, "imq": 3}
+
+_state: dict = {}
+
+
+class _UFuncHead(ctypes.Structure):
+    """The start of numpy's PyUFuncObject (numpy/ufuncobject.h): the legacy loop table."""
+
+    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
+                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+                ("functions", ctypes.POINTER(ctypes.c_void_p)), ("data", ctypes.POINTER(ctypes.c_void_p)),
+                ("ntypes", ctypes.c_int), ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p),
+                ("types", ctypes.POINTER(ctypes.c_char))]
+
+
+def _numpy_loop_address(ufunc: np.ufunc) -> int:
+    """Address of `ufunc`'s float64 → float64 inner loop, void loop(char **args, npy_intp const
+    *dimensions, npy_intp const *steps, void *data); 0 when the table does not look as expected."""
+    head = _UFuncHead.from_address(id(ufunc))
+    if head.name != ufunc.__name__.encode() or (head.nin, head.nout) != (1, 1) or not 0 < head.ntypes < 64:
+        return 0
+    double = np.dtype(np.float64).num
+    for k in range(head.ntypes):
+        if head.types[2 * k][0] == head.types[2 * k + 1][0] == double:
+            return int(head.functions[k] or 0) if not head.data[k] else 0
+    return 0
+
+
+def available() -> bool:
+    """Whether the compiled loop runs here (module docstring); checked once, then remembered."""
+    if "available" not in _state:
+        _state["available"] = _load()
+    return _state["available"]
+
+
+def _load() -> bool:
+    try:
+        import numba
+    except ImportError:
+        return False
+    if getattr(numba.config, "USING_SVML", False):  # vectorised libm substitutes: other bits
+        return False
+    address = _numpy_loop_address(np.tanh)
+    if not address:
+        return False
+    from rbf_controller.study import _compiled_kernels as kernels
+
+    sample = np.concatenate([np.random.default_rng(0).uniform(-400.0, 400.0, 4000),
+                             np.random.default_rng(1).normal(0.0, 1.0, 4000),
+                             [0.0, -0.0, 1e-300, -1e-300, 5e-324, 20.0, -20.0, np.inf, -np.inf, np.nan]])
+    out = np.empty_like(sample)
+    kernels.numpy_loop(address, sample, out)
+    expected = np.tanh(sample)
+    if not np.array_equal(out.view(np.int64), expected.view(np.int64)):
+        return False
+    _state["tanh"], _state["kernels"] = address, kernels
+    return True
+
+
+def supports(core, plant) -> bool:
+    """Whether the loop computes this bank: the single link's model (GravityLinks), the
+    estimator's prepared same-shape path, at most MAX_NEURONS neurons, and a float dt."""
+    estimator = core.estimator
+    return (type(core.model) is GravityLinks and estimator.max_neurons <= MAX_NEURONS
+            and getattr(estimator, "_fast_shape", None) == (estimator.n_joints, estimator.max_neurons)
+            and all(name in KERNEL_CODES for name in estimator.kernel_names)
+            and isinstance(core.dt, float) and 0.0 <= core.dt <= 1.0 and plant.lanes == estimator.n_joints)
+
+
+def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
+        velocity_filter=None, progress: Callable[[int, int], None] | None = None, report_every: int = 0) -> None:
+    """Fill `log` ({name: (samples, lanes)}: position, velocity and the ControlStep fields) with
+    the closed loop of `config.simulate`, from the plant's initial state and zero weights.
+
+    The reference arrays have shape (samples, lanes); `velocity_filter` is a
+    core.velocity.FilteredDifference or None; `progress(done, samples)` every `report_every`.
+    """
+    kernels = _state["kernels"]
+    samples, lanes = reference_position.shape
+    estimator = core.estimator
+    p = plant.lane_parameters()
+    noise = plant.measurement_noise(samples)
+    model = core.model
+
+    def per_lane(values):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (lanes,)))
+
+    controller = (
+        per_lane(core.lam), per_lane(estimator._inverse_s_scale), np.ascontiguousarray(estimator.centres),
+        per_lane(estimator._inverse_width_column[:, 0]), np.ascontiguousarray(estimator._active_float),
+        np.array([KERNEL_CODES[name] for name in estimator.kernel_names], dtype=np.int64),
+        per_lane(model._gravity_acceleration_peak),
+        per_lane(model.inertia(None)), per_lane(core.torque_per_pwm), per_lane(core._lowest_pwm),
+        per_lane(core.pwm_limit), per_lane(core.s_bound), per_lane(core.dt * estimator.eta),
+        per_lane(estimator._boundary_sq), per_lane(estimator._ball_radius), bool(estimator._padded))
+    plant_operands = (p.torque_per_pwm, p.gravity_peak, p.velocity_gain, p.inverse_smoothing, p.coulomb_friction,
+                      p.viscous_friction, p.position_min, p.position_max, p.resolution, p.substep, p.substeps)
+    filtered = velocity_filter is not None
+    time_constant = velocity_filter.time_constant if filtered else 0.0
+    state = plant.initial_state()
+    position, velocity = np.array(state.position, dtype=float), np.array(state.velocity, dtype=float)
+    weights = estimator.initial_weights()
+    last_position = np.zeros(lanes)
+    filter_velocity = np.zeros(lanes)
+    out = [log[name] for name in ("position", "velocity", "error", "error_rate", "combined_error",
+                                  "disturbance_estimate", "weight_norm", "torque", "pwm")]
+    step = report_every if progress is not None and report_every > 0 else samples
+    for start in range(0, samples, step):
+        stop = min(samples, start + step)
+        kernels.closed_loop(start, stop, _state["tanh"], core.dt, filtered, time_constant,
+                            *plant_operands, *noise, *controller,
+                            reference_position, reference_velocity, reference_acceleration,
+                            position, velocity, weights, last_position, filter_velocity, *out)
+        if progress is not None and report_every > 0 and stop % report_every == 0:
+            progress(stop, samples)
