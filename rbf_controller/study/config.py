@@ -280,10 +280,16 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
     else:
         _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress, report_every)
     traces: list[Trace | None] = [None] * len(trials)
+    # Lane-major read-only copies, one per field: each Trace then takes its rows as they are
+    # (Trace copies only writeable arrays), instead of 12 strided copies per field.
+    by_lane = {"reference": ref_position, "reference_velocity": ref_velocity, **log}
+    by_lane = {name: np.ascontiguousarray(values.T) for name, values in by_lane.items()}
+    time.flags.writeable = False
+    for values in by_lane.values():
+        values.flags.writeable = False
     for lane, index in enumerate(order):
         trial = trials[index]
-        recorded = {STAMP_FIELD: time, "reference": ref_position[:, lane], "reference_velocity": ref_velocity[:, lane],
-                    **{name: log[name][:, lane] for name in log}}
+        recorded = {STAMP_FIELD: time, **{name: values[lane] for name, values in by_lane.items()}}
         traces[index] = Trace({name: recorded[name] for name in STATE_FIELDS}, origin=trial, **trial.trace_labels())
     return traces
 
