@@ -14,7 +14,7 @@ setup(
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
         (f"share/{PACKAGE}/urdf", sorted(glob("urdf/*.urdf"))),
     ],
-    install_requires=["setuptools", "numpy", "PyYAML", "mcap", "matplotlib",
+    install_requires=["setuptools", "numpy", "numba", "PyYAML", "mcap", "matplotlib",
                       "Markdown", "pin", "mujoco", "optuna", "optuna-dashboard",
                       "psycopg2-binary"],
     zip_safe=True,

@@ -47,7 +47,7 @@ if [ "$(cat "$venv/.setup-stamp" 2>/dev/null)" != "$(stamp)" ]; then
   echo "setup: installing dependencies into $venv (first run: about a minute)" >&2
   "$venv/bin/python" -m pip install --quiet -r "$repo/requirements.txt" 2>&1 | grep -v "is ignored" >&2 || true
   "$venv/bin/python" -m pip install --quiet --no-deps -e "$repo" 2>&1 | grep -v "is ignored" >&2 || true
-  "$venv/bin/python" -c 'import rclpy, numpy, yaml, mcap, mcap_ros2, pytest, hypothesis, mujoco, pinocchio, optuna, optuna_dashboard, psycopg2' \
+  "$venv/bin/python" -c 'import rclpy, numpy, numba, yaml, mcap, mcap_ros2, pytest, hypothesis, mujoco, pinocchio, optuna, optuna_dashboard, psycopg2' \
     || { echo "setup: the installation is incomplete (see the pip messages above)" >&2; exit 1; }
   stamp > "$venv/.setup-stamp"
 fi

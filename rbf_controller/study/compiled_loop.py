@@ -36,6 +36,7 @@ read-only, as under colcon's install/).
 from __future__ import annotations
 
 import ctypes
+import tempfile
 from collections.abc import Callable
 
 import numpy as np
@@ -73,34 +74,51 @@ def _numpy_loop_address(ufunc: np.ufunc) -> int:
 
 
 def available() -> bool:
-    """Whether the compiled loop runs here (module docstring); checked once, then remembered."""
+    """Whether the compiled loop runs here (module docstring); checked once, then remembered, with
+    the reason when not in `unavailable_reason()`."""
     if "available" not in _state:
-        _state["available"] = _load()
+        try:
+            _state["reason"] = _load()
+        except Exception as error:  # a numba that does not work with this numpy, say: the numpy bank runs
+            _state["reason"] = f"{type(error).__name__}: {error}"
+        _state["available"] = _state["reason"] is None
     return _state["available"]
 
 
-def _load() -> bool:
+def unavailable_reason() -> str | None:
+    """Why `available()` is False (None when it is True)."""
+    available()
+    return _state["reason"]
+
+
+def _load() -> str | None:
+    """Import and check the compiled functions; None when usable, else why not."""
     try:
         import numba
     except ImportError:
-        return False
-    if getattr(numba.config, "USING_SVML", False):  # vectorised libm substitutes: other bits
-        return False
+        return "numba is not installed"
+    if getattr(numba.config, "USING_SVML", False):
+        return "numba uses Intel SVML here, whose sin and exp are not numpy's"
     address = _numpy_loop_address(np.tanh)
     if not address:
-        return False
-    from rbf_controller.study import _compiled_kernels as kernels
-
+        return "numpy's float64 tanh loop was not found in np.tanh's loop table"
+    try:
+        from rbf_controller.study import _compiled_kernels as kernels
+    except RuntimeError as error:  # numba's "cannot cache function": no writable cache directory
+        if "cannot cache" not in str(error):
+            raise
+        # A read-only install and no writable user cache: compile into a directory of this run.
+        numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="rbf_controller-numba-")
+        from rbf_controller.study import _compiled_kernels as kernels
     sample = np.concatenate([np.random.default_rng(0).uniform(-400.0, 400.0, 4000),
                              np.random.default_rng(1).normal(0.0, 1.0, 4000),
                              [0.0, -0.0, 1e-300, -1e-300, 5e-324, 20.0, -20.0, np.inf, -np.inf, np.nan]])
     out = np.empty_like(sample)
     kernels.numpy_loop(address, sample, out)
-    expected = np.tanh(sample)
-    if not np.array_equal(out.view(np.int64), expected.view(np.int64)):
-        return False
+    if not np.array_equal(out.view(np.int64), np.tanh(sample).view(np.int64)):
+        return "numpy's tanh loop called directly disagrees with np.tanh"
     _state["tanh"], _state["kernels"] = address, kernels
-    return True
+    return None
 
 
 def supports(core, plant) -> bool:
