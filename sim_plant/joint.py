@@ -215,6 +215,11 @@ class SimulatedJoint:
                 per_lane("torque_per_pwm"), per_lane("coulomb_friction"), per_lane("viscous_friction"))
             self._position_min, self._position_max = per_lane("position_min"), per_lane("position_max")
             self._lane_noise = _LaneNoise(configs)
+        # The operands of the vectorised substep as arrays of the lanes' shape: a Python float
+        # operand costs a numpy call half again as much, and the products are the same.
+        self._substep_operands = tuple(
+            np.array(np.broadcast_to(np.asarray(value, dtype=float), (lanes,)))
+            for value in (self._inverse_smoothing, self._coulomb, self._viscous, self._substep))
 
     @classmethod
     def bank(cls, configs: Sequence[PlantConfig]) -> "SimulatedJoint":
@@ -244,21 +249,23 @@ class SimulatedJoint:
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
         # not per element, and this loop runs four times per control period.
         gravity, friction = self._gravity_buffer, self._friction_buffer
-        coulomb, viscous = self._coulomb, self._viscous
+        inverse_smoothing, coulomb, viscous, substep = self._substep_operands
+        gravity_peak, velocity_gain = self._gravity_peak, self._velocity_gain
+        # Positional out= (the keyword costs a numpy call more); same operations, same order.
         for _ in range(self.config.substeps):
-            np.sin(position, out=gravity)
-            gravity *= self._gravity_peak
-            np.multiply(velocity, self._inverse_smoothing, out=friction)
-            np.tanh(friction, out=friction)
-            friction *= coulomb
-            friction -= gravity  # h = +G sin(q) drives the link, friction opposes it
-            np.multiply(velocity, viscous, out=gravity)
-            friction += gravity
-            np.subtract(torque, friction, out=friction)
-            friction *= self._velocity_gain
-            velocity += friction
-            np.multiply(velocity, self._substep, out=gravity)
-            position += gravity
+            np.sin(position, gravity)
+            np.multiply(gravity, gravity_peak, gravity)
+            np.multiply(velocity, inverse_smoothing, friction)
+            np.tanh(friction, friction)
+            np.multiply(friction, coulomb, friction)
+            np.subtract(friction, gravity, friction)  # h = +G sin(q) drives the link, friction opposes it
+            np.multiply(velocity, viscous, gravity)
+            np.add(friction, gravity, friction)
+            np.subtract(torque, friction, friction)
+            np.multiply(friction, velocity_gain, friction)
+            np.add(velocity, friction, velocity)
+            np.multiply(velocity, substep, gravity)
+            np.add(position, gravity, position)
         below, above = position < self._position_min, position > self._position_max
         if below.any() or above.any():
             position = np.clip(position, self._position_min, self._position_max)
