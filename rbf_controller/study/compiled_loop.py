@@ -36,6 +36,7 @@ read-only, as under colcon's install/).
 from __future__ import annotations
 
 import ctypes
+import math
 import tempfile
 from collections.abc import Callable
 
@@ -126,9 +127,36 @@ def supports(core, plant) -> bool:
     estimator's prepared same-shape path, at most MAX_NEURONS neurons, and a float dt."""
     estimator = core.estimator
     return (type(core.model) is GravityLinks and estimator.max_neurons <= MAX_NEURONS
-            and getattr(estimator, "_fast_shape", None) == (estimator.n_joints, estimator.max_neurons)
             and all(name in KERNEL_CODES for name in estimator.kernel_names)
-            and isinstance(core.dt, float) and 0.0 <= core.dt <= 1.0 and plant.lanes == estimator.n_joints)
+            and isinstance(core.dt, float) and 0.0 <= core.dt <= 1.0 and plant.lanes == estimator.n_joints
+            and _controller_operands(core) is not None)
+
+
+def _controller_operands(core) -> tuple | None:
+    """The controller's per-lane operands, as ControllerCore.step and RBFEstimator use them (the
+    estimator's own prepared arrays where it keeps them), in closed_loop's order; None when the
+    estimator does not have them (a changed core: the numpy bank runs, test_offline_compiled fails)."""
+    estimator, lanes = core.estimator, core.estimator.n_joints
+    try:
+        fast_shape = estimator._fast_shape
+        inverse_s_scale, inverse_width = estimator._inverse_s_scale, estimator._inverse_width_column[:, 0]
+        boundary_sq, ball_radius = estimator._boundary_sq, estimator._ball_radius
+    except (AttributeError, IndexError, TypeError):
+        return None
+    if fast_shape != (lanes, estimator.max_neurons):
+        return None
+
+    def per_lane(values):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (lanes,)))
+
+    active = estimator.active.astype(float)
+    # G/M exactly: drift_acceleration(q) = (G/M)·sin(q), and sin(π/2) is 1.0 in float64.
+    gravity_acceleration_peak = core.model.drift_acceleration(np.full(lanes, math.pi / 2), np.zeros(lanes))
+    return (per_lane(core.lam), per_lane(inverse_s_scale), np.ascontiguousarray(estimator.centres),
+            per_lane(inverse_width), active, np.array([KERNEL_CODES[k] for k in estimator.kernel_names], dtype=np.int64),
+            per_lane(gravity_acceleration_peak), per_lane(core.model.inertia(None)), per_lane(core.torque_per_pwm),
+            per_lane(-core.pwm_limit), per_lane(core.pwm_limit), per_lane(core.s_bound),
+            per_lane(core.dt * estimator.eta), per_lane(boundary_sq), per_lane(ball_radius), not estimator.active.all())
 
 
 def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
@@ -144,19 +172,7 @@ def run(core, plant, reference_position, reference_velocity, reference_accelerat
     estimator = core.estimator
     p = plant.lane_parameters()
     noise = plant.measurement_noise(samples)
-    model = core.model
-
-    def per_lane(values):
-        return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (lanes,)))
-
-    controller = (
-        per_lane(core.lam), per_lane(estimator._inverse_s_scale), np.ascontiguousarray(estimator.centres),
-        per_lane(estimator._inverse_width_column[:, 0]), np.ascontiguousarray(estimator._active_float),
-        np.array([KERNEL_CODES[name] for name in estimator.kernel_names], dtype=np.int64),
-        per_lane(model._gravity_acceleration_peak),
-        per_lane(model.inertia(None)), per_lane(core.torque_per_pwm), per_lane(core._lowest_pwm),
-        per_lane(core.pwm_limit), per_lane(core.s_bound), per_lane(core.dt * estimator.eta),
-        per_lane(estimator._boundary_sq), per_lane(estimator._ball_radius), bool(estimator._padded))
+    controller = _controller_operands(core)
     plant_operands = (p.torque_per_pwm, p.gravity_peak, p.velocity_gain, p.inverse_smoothing, p.coulomb_friction,
                       p.viscous_friction, p.position_min, p.position_max, p.resolution, p.substep, p.substeps)
     filtered = velocity_filter is not None
