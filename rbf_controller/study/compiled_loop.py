@@ -1,36 +1,47 @@
-"""The single-link offline study's closed loop compiled with numba: the same numbers, 20× faster.
+"""The single-link offline study's closed loop compiled with numba: the same bits, 30× faster.
 
 Why compiled code. The study runs 12 trials × 31,000 control periods as lanes of one numpy bank
 (`config.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
-a control period is about 50 ufunc calls in the controller and 4 substeps × 13 in the plant,
-93 µs in all, 2.9 s for the study. Fewer calls cannot reach the target (< 1 s): the loop itself
-is sequential in time, so a period needs at least one call per stage of the computation. This
-module runs the whole loop, plant and controller, one lane after another inside compiled code.
+a period is about 50 ufunc calls in the controller (core.step 38 µs) and 4 substeps × 13 in the
+plant (34 µs), some 90 µs in all, 2.9 s for the study. Fewer calls cannot reach the target of
+issue 12 (< 1 s): core.step alone is 1.2 s of it, and the loop is sequential in time, so each
+period needs its calls. Nor do processes: splitting the lanes 2 × 6 over the 2 cores leaves the
+calls per period as they were (per-call cost): 6 lanes take 2.5 s of CPU against 2.8 s for 12,
+and with the workers' start and the traces' return the study took longer split than not. This
+module runs the whole loop, plant and controller, lane after lane inside compiled code:
+3 µs per period of 12 lanes, 0.1 s for the study.
 
 Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
 same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element
-gets the same IEEE result, and the recorded traces are equal to the numpy path's, bit for bit
-(test/test_offline_compiled.py). Measured on the development machine (AMD EPYC, AVX2, glibc,
-numpy 2.5, numba 0.68) over millions of inputs in the study's ranges:
+gets the same IEEE result and the traces equal the numpy bank's, bit for bit
+(test/test_offline_compiled.py), and with them the node runs (which the lock-step tests hold
+equal to the numpy bank). Measured on the development machine (AMD EPYC, AVX2 without AVX-512,
+glibc, numpy 2.5, numba 0.68) over 4 million inputs each in the study's ranges:
 
-- sin, exp, sqrt, abs compiled (libm) give numpy's bits: numpy uses libm's sin and exp for
-  float64 without AVX-512.
-- tanh does not: numpy's own SIMD tanh differs from libm's in the last bit for about a quarter of
-  the friction arguments. So the plant calls numpy's tanh loop itself, the C function numpy's
-  ufunc dispatches to (`ufunc.functions`, public in numpy's C API), on the lane vector of each
-  substep (0.3 µs per call of 12 lanes); it gives numpy's bits by construction.
-- np.vecdot over a row of n < 16 neurons is the plain sequential sum (0.0 + Σ x_j y_j, no fused
-  multiply-add); from 16 on, OpenBLAS's blocked kernel sums in another order. So the compiled
-  loop takes banks of at most 15 neurons; wider ones (tuning explores up to 24) run in numpy.
+- sin, exp, sqrt and abs compiled (libm's) give numpy's bits: without AVX-512 numpy's float64
+  sin and exp are libm's.
+- tanh does not: numpy's own SIMD tanh differs from libm's in the last bit for a quarter to a
+  half of the friction arguments (|q'/v_s| < 5). So the plant calls numpy's float64 tanh loop
+  itself, the C function np.tanh dispatches to (its PyUFuncObject loop table, public in numpy's
+  C API), on the lane vector of each substep; it gives numpy's bits by construction, and costs
+  what libm's tanh would (the study: 0.146 s CPU against 0.142 s with libm's, wrong, bits).
+- np.vecdot over a row of n < 16 elements is the plain sequential sum 0.0 + Σ x_j y_j (no
+  fused multiply-add); from 16 on OpenBLAS's blocked kernel sums in another order. So the loop
+  takes banks of at most MAX_NEURONS = 15 neurons; wider ones (tuning explores up to 24) run in
+  numpy.
 
 `available()` says whether the loop can run here (numba importable, numpy's tanh loop found and
-agreeing with np.tanh on a sample, no SVML substitution); `config.simulate` falls back to the
-numpy bank otherwise, and for what this loop does not cover (see `supports`).
+equal to np.tanh on a sample, no SVML substitution); `config.simulate` falls back to the numpy
+bank otherwise, and for banks this loop does not cover (`supports`). A change to the law's
+arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
+until it is.
 
-Costs (development machine, 2 cores): the study 2.89 s → see benchmarks/offline_study.py; numba
-import about 0.3 s; compiling the loop about 3 s on the first run, then loaded from numba's cache
-(`cache=True`: __pycache__ beside this file, or the user's cache directory when the install is
-read-only, as under colcon's install/).
+Costs per process (development machine, 2 shared cores): importing numba 0.3 s; the loop ready
+in 0.2 s from numba's cache (`cache=True`: __pycache__ beside the module, or the user's cache
+directory, ~/.cache/numba, when the install is read-only as under colcon's install/), about 3 s
+compiling into an empty cache (the first run after an install or an edit; with no writable cache
+at all, every run, into a temporary directory). Memory (max RSS): numba's import takes a process
+from 25 to 93 MB; after the full study 267 MB compiled against 161 MB in numpy.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ No ROS here. Two plants (the study file's `model`):
 - `single_link` (config/study.yaml): trials are independent, so they are simulated side by side
   as lanes of one vectorised controller bank and one plant with as many copies: the arithmetic
   of each lane is exactly that of a single trial (same operations, same order, same noise), only
-  numpy's per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds.
+  numpy's per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds;
+  compiled (`compiled_loop`, numba: the same lane-wise arithmetic, bit for bit) they take 0.1 s.
 - `qarm4` (config/study_qarm4.yaml): the 4-DOF MuJoCo twin (`sim_plant.arm`) against the coupled
   controller. Neither stacks into lanes: the nominal model is one Pinocchio call per arm state and
   the twin one MjData per arm (MuJoCo's batched `rollout` takes open-loop controls, not a feedback
