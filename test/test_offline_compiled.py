@@ -74,9 +74,19 @@ def test_saturation_projection_end_stops_padding_and_the_velocity_filter_compile
     assert_same_bits(*both_ways(slow.trials(), slow.plant, slow.samples, velocity_cutoff_hz=50.0))
 
 
-def test_a_bank_the_compiled_loop_does_not_cover_runs_in_numpy(study):
-    wide = [dataclasses.replace(t, controller=dataclasses.replace(t.controller, neurons=(compiled_loop.MAX_NEURONS + 1,)))
-            for t in study.trials()[:2]]
-    with pytest.raises(ConfigError, match="compiled loop"):
-        simulate(wide, study.plant, 50, compiled=True)
-    assert_same_bits(simulate(wide, study.plant, 50), simulate(wide, study.plant, 50, compiled=False))
+def test_networks_of_any_width_compiled_are_numpy_s(study):
+    # 16 neurons and more: numpy's vecdot sums in OpenBLAS's blocked order, which the loop gets by
+    # calling numpy's own vecdot loop (tuning explores up to 24 neurons)
+    trials = [dataclasses.replace(t, controller=dataclasses.replace(t.controller, neurons=(14 + i,)))
+              for i, t in enumerate(study.trials())]
+    assert_same_bits(*both_ways(trials, study.plant, study.samples))
+
+
+def test_without_the_compiled_loop_the_study_runs_in_numpy(study, monkeypatch):
+    trials = study.trials()[:4]
+    expected = simulate(trials, study.plant, 200, compiled=False)
+    monkeypatch.setitem(compiled_loop._state, "available", False)
+    monkeypatch.setitem(compiled_loop._state, "reason", "numba is not installed")
+    assert_same_bits(simulate(trials, study.plant, 200), expected)
+    with pytest.raises(ConfigError, match="compiled loop is not available"):
+        simulate(trials, study.plant, 200, compiled=True)

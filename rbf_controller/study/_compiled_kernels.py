@@ -4,7 +4,9 @@ Each stage is a loop over lanes that does, element by element, what the numpy ba
 whole arrays, in their order: sim_plant.joint.SimulatedJoint.measure and step, core.velocity.
 FilteredDifference.update, core.control_law.ControllerCore.step, core.estimator.RBFEstimator
 features, estimate and adapt. Where the numpy code decides for the whole bank (a row on the
-sphere, a row outside the ball) the same decision is taken for the whole bank here.
+sphere, a row outside the ball) the same decision is taken for the whole bank here. tanh and
+vecdot are numpy's own loops, called through their addresses (`compiled_loop` finds and checks
+them): a wrong address or argument layout here is a crash, not an exception.
 """
 
 from __future__ import annotations
@@ -43,6 +45,32 @@ def numpy_loop(address, x, out):
 
 
 @njit(cache=True)
+def vecdot(address, a, b, out):
+    """out = np.vecdot(a, b) by numpy's float64 vecdot loop at `address` (a, b C-contiguous)."""
+    _vecdot(address, a, b, out, np.empty(3, np.int64), np.empty(2, np.int64), np.empty(5, np.int64))
+
+
+@njit(cache=True)
+def _vecdot(address, a, b, out, arguments, dimensions, steps):
+    """out[i] = np.vecdot(a, b)[i] by numpy's float64 vecdot loop at `address`: a, b C-contiguous
+    (lanes, neurons), out (lanes,); `arguments` int64 (3,), `dimensions` (2,), `steps` (5,) scratch."""
+    arguments[0], arguments[1], arguments[2] = a.ctypes.data, b.ctypes.data, out.ctypes.data
+    dimensions[0], dimensions[1] = a.shape[0], a.shape[1]
+    steps[0], steps[1], steps[2], steps[3], steps[4] = 8 * a.shape[1], 8 * b.shape[1], 8, 8, 8
+    _call_loop(address, arguments.ctypes.data, dimensions.ctypes.data, steps.ctypes.data)
+
+
+@njit(cache=True)
+def elementary(x, out):
+    """out[0] = sin(x), out[1] = exp(x), out[2] = sqrt(|x|), out[3] = rint(x) as the loop computes them."""
+    for i in range(x.size):
+        out[0, i] = math.sin(x[i])
+        out[1, i] = math.exp(x[i])
+        out[2, i] = math.sqrt(abs(x[i]))
+        out[3, i] = np.rint(x[i])
+
+
+@njit(cache=True)
 def _kernel(code, rho):
     """κ(ρ) as core.kernels computes it: gaussian exp(-ρ²), laplacian exp(-|ρ|), imq 1/sqrt(1+ρ²), none 0."""
     if code == 1:
@@ -55,7 +83,7 @@ def _kernel(code, rho):
 
 
 @njit(cache=True)
-def closed_loop(start, stop, tanh_address, dt, filtered, time_constant,
+def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_constant,
                 plant_torque_per_pwm, gravity_peak, velocity_gain, inverse_smoothing, coulomb, viscous,
                 position_min, position_max, resolution, substep, substeps,
                 position_noise, position_noisy, velocity_noise, velocity_noisy,
@@ -70,18 +98,19 @@ def closed_loop(start, stop, tanh_address, dt, filtered, time_constant,
     lanes, neurons = weights.shape
     phi = np.empty((lanes, neurons))
     increment = np.empty((lanes, neurons))
-    norm_sq = np.empty(lanes)
-    adapted = np.empty(lanes)
+    estimate, norm_sq, radial, updated_norm_sq = np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes)
     motor_torque = np.empty(lanes)
     friction_argument = np.empty(lanes)
     friction_tanh = np.empty(lanes)
-    arguments = np.empty(2, np.int64)
-    dimensions = np.empty(1, np.int64)
-    steps = np.full(2, 8, np.int64)
-    arguments[0], arguments[1], dimensions[0] = friction_argument.ctypes.data, friction_tanh.ctypes.data, lanes
+    arguments = np.empty(3, np.int64)
+    dimensions = np.empty(2, np.int64)
+    steps = np.full(5, 8, np.int64)
+    tanh_arguments = np.empty(2, np.int64)
+    tanh_dimensions = np.empty(1, np.int64)
+    tanh_steps = np.full(2, 8, np.int64)
+    tanh_arguments[0], tanh_arguments[1], tanh_dimensions[0] = friction_argument.ctypes.data, friction_tanh.ctypes.data, lanes
     for k in range(start, stop):
-        # --- measure (SimulatedJoint.measure), velocity filter, error, features, estimate, law
-        any_on_sphere = False
+        # --- measure (SimulatedJoint.measure), velocity filter, errors, features φ
         for i in range(lanes):
             q = position[i]
             if position_noisy[i]:
@@ -107,16 +136,26 @@ def closed_loop(start, stop, tanh_address, dt, filtered, time_constant,
             if s_bar > 1.0:
                 s_bar = 1.0
             code = kernel_code[i]
-            estimate = 0.0
             for j in range(neurons):
                 value = _kernel(code, (s_bar - centres[i, j]) * inverse_width[i])
                 if padded:
                     value = value * active[i, j]
                 phi[i, j] = value
-                estimate += weights[i, j] * value
-            estimate = 0.0 + estimate
+            log_position[k, i] = q
+            log_velocity[k, i] = q_dot
+            log_error[k, i] = error
+            log_error_rate[k, i] = error_rate
+            log_combined_error[k, i] = s
+        # --- d^ = w·φ, the law, PWM, the raw adaptation step (RBFEstimator.estimate, ControllerCore.step)
+        _vecdot(vecdot_address, weights, phi, estimate, arguments, dimensions, steps)
+        _vecdot(vecdot_address, weights, weights, norm_sq, arguments, dimensions, steps)
+        any_on_sphere = False
+        for i in range(lanes):
+            q = log_position[k, i]
+            error_rate = log_error_rate[k, i]
+            s = log_combined_error[k, i]
             drift = gravity_acceleration_peak[i] * math.sin(q)
-            torque = inertia[i] * (reference_acceleration[k, i] - drift - estimate - lam[i] * (error_rate + s))
+            torque = inertia[i] * (reference_acceleration[k, i] - drift - estimate[i] - lam[i] * (error_rate + s))
             pwm = torque / torque_per_pwm[i]
             if pwm != pwm:
                 pwm = 0.0
@@ -125,47 +164,34 @@ def closed_loop(start, stop, tanh_address, dt, filtered, time_constant,
                     pwm = lowest_pwm[i]
                 if pwm > highest_pwm[i]:
                     pwm = highest_pwm[i]
-            if abs(s) <= s_bound[i]:
-                adapted[i] = s
-            else:  # NaN too: PWM 0, no adaptation
+            adapted = s
+            if not abs(s) <= s_bound[i]:  # NaN too: PWM 0, no adaptation
                 pwm = 0.0
-                adapted[i] = 0.0
-            gain = dt_eta[i] * adapted[i]
-            total = 0.0
+                adapted = 0.0
+            gain = dt_eta[i] * adapted
             for j in range(neurons):
                 increment[i, j] = gain * phi[i, j]
-                total += weights[i, j] * weights[i, j]
-            norm_sq[i] = 0.0 + total
             if norm_sq[i] >= boundary_sq[i]:
                 any_on_sphere = True
-            log_position[k, i] = q
-            log_velocity[k, i] = q_dot
-            log_error[k, i] = error
-            log_error_rate[k, i] = error_rate
-            log_combined_error[k, i] = s
-            log_disturbance_estimate[k, i] = estimate
+            log_disturbance_estimate[k, i] = estimate[i]
             log_torque[k, i] = torque
             log_pwm[k, i] = pwm
         # --- adapt (RBFEstimator.adapt): projection, update, back onto the ball
         if any_on_sphere:
+            _vecdot(vecdot_address, weights, increment, radial, arguments, dimensions, steps)
             for i in range(lanes):
-                total = 0.0
-                for j in range(neurons):
-                    total += weights[i, j] * increment[i, j]
-                radial = 0.0 + total
                 coefficient = 0.0
-                if norm_sq[i] >= boundary_sq[i] and radial > 0.0:
-                    coefficient = radial / norm_sq[i]
+                if norm_sq[i] >= boundary_sq[i] and radial[i] > 0.0:
+                    coefficient = radial[i] / norm_sq[i]
                 for j in range(neurons):
                     increment[i, j] = increment[i, j] - coefficient * weights[i, j]
+        for i in range(lanes):
+            for j in range(neurons):
+                weights[i, j] = weights[i, j] + increment[i, j]
+        _vecdot(vecdot_address, weights, weights, updated_norm_sq, arguments, dimensions, steps)
         any_outside = False
         for i in range(lanes):
-            total = 0.0
-            for j in range(neurons):
-                updated = weights[i, j] + increment[i, j]
-                weights[i, j] = updated
-                total += updated * updated
-            norm = math.sqrt(0.0 + total)
+            norm = math.sqrt(updated_norm_sq[i])
             log_weight_norm[k, i] = norm
             if not norm <= ball_radius[i]:
                 any_outside = True
@@ -195,7 +221,7 @@ def closed_loop(start, stop, tanh_address, dt, filtered, time_constant,
             for i in range(lanes):
                 friction_argument[i] = velocity[i] * inverse_smoothing[i]
             # numpy's own tanh on the lane vector: its bits, not libm's (compiled_loop docstring)
-            _call_loop(tanh_address, arguments.ctypes.data, dimensions.ctypes.data, steps.ctypes.data)
+            _call_loop(tanh_address, tanh_arguments.ctypes.data, tanh_dimensions.ctypes.data, tanh_steps.ctypes.data)
             for i in range(lanes):
                 gravity = math.sin(position[i]) * gravity_peak[i]
                 friction = friction_tanh[i] * coulomb[i]

@@ -18,21 +18,24 @@ gets the same IEEE result and the traces equal the numpy bank's, bit for bit
 equal to the numpy bank). Measured on the development machine (AMD EPYC, AVX2 without AVX-512,
 glibc, numpy 2.5, numba 0.68) over 4 million inputs each in the study's ranges:
 
-- sin, exp, sqrt and abs compiled (libm's) give numpy's bits: without AVX-512 numpy's float64
-  sin and exp are libm's.
+- sin, exp, sqrt and abs compiled (libm's) give numpy's bits: here numpy's float64 sin and
+  exp are libm's (where they are not, `available()` says so and the numpy bank runs).
 - tanh does not: numpy's own SIMD tanh differs from libm's in the last bit for a quarter to a
-  half of the friction arguments (|q'/v_s| < 5). So the plant calls numpy's float64 tanh loop
-  itself, the C function np.tanh dispatches to (its PyUFuncObject loop table, public in numpy's
-  C API), on the lane vector of each substep; it gives numpy's bits by construction, and costs
-  what libm's tanh would (the study: 0.146 s CPU against 0.142 s with libm's, wrong, bits).
-- np.vecdot over a row of n < 16 elements is the plain sequential sum 0.0 + Σ x_j y_j (no
-  fused multiply-add); from 16 on OpenBLAS's blocked kernel sums in another order. So the loop
-  takes banks of at most MAX_NEURONS = 15 neurons; wider ones (tuning explores up to 24) run in
-  numpy.
+  half of the friction arguments (|q'/v_s| < 5).
+- np.vecdot (d^ = w·φ and the norms of the projection) is OpenBLAS's ddot: for rows of fewer
+  than 16 neurons the plain sequential sum, from 16 on a blocked sum in another order (and
+  another machine's OpenBLAS kernel may differ again).
 
-`available()` says whether the loop can run here (numba importable, numpy's tanh loop found and
-equal to np.tanh on a sample, no SVML substitution); `config.simulate` falls back to the numpy
-bank otherwise, and for banks this loop does not cover (`supports`). A change to the law's
+So the loop calls numpy's own float64 loops for these two, the C functions np.tanh and np.vecdot
+dispatch to (their PyUFuncObject loop tables, public in numpy's C API): tanh on the lane vector of
+each substep, vecdot on the (lanes, neurons) arrays, which gives numpy's bits by construction, for
+any number of neurons. The calls cost next to nothing (the study: 0.146 s of CPU with numpy's tanh
+loop against 0.142 s with libm's tanh, whose bits are wrong).
+
+`available()` says whether the loop can run here: numba importable, no SVML substitution,
+numpy's loops found and equal to np.tanh and np.vecdot, the compiled sin, exp, sqrt and rint
+equal to numpy's, on samples; `config.simulate` falls back to the numpy bank otherwise, and for
+banks this loop does not cover (`supports`). A change to the law's
 arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
 until it is.
 
@@ -55,8 +58,6 @@ import numpy as np
 
 from rbf_controller.core.model import GravityLinks
 
-# The widest network whose np.vecdot is the plain sequential sum (module docstring).
-MAX_NEURONS = 15
 KERNEL_CODES = {"none": 0, "gaussian": 1, "laplacian": 2, "imq": 3}
 
 _state: dict = {}
@@ -73,14 +74,17 @@ class _UFuncHead(ctypes.Structure):
 
 
 def _numpy_loop_address(ufunc: np.ufunc) -> int:
-    """Address of `ufunc`'s float64 → float64 inner loop, void loop(char **args, npy_intp const
-    *dimensions, npy_intp const *steps, void *data); 0 when the table does not look as expected."""
+    """Address of `ufunc`'s all-float64 inner loop, void loop(char **args, npy_intp const
+    *dimensions, npy_intp const *steps, void *data), as np.<ufunc> runs it on float64 arrays; 0
+    when the loop table does not look as expected."""
     head = _UFuncHead.from_address(id(ufunc))
-    if head.name != ufunc.__name__.encode() or (head.nin, head.nout) != (1, 1) or not 0 < head.ntypes < 64:
+    arguments = ufunc.nin + ufunc.nout
+    if (head.name != ufunc.__name__.encode() or (head.nin, head.nout, head.nargs) != (ufunc.nin, ufunc.nout, arguments)
+            or head.ntypes != ufunc.ntypes):
         return 0
     double = np.dtype(np.float64).num
     for k in range(head.ntypes):
-        if head.types[2 * k][0] == head.types[2 * k + 1][0] == double:
+        if all(head.types[arguments * k + j][0] == double for j in range(arguments)):
             return int(head.functions[k] or 0) if not head.data[k] else 0
     return 0
 
@@ -111,9 +115,9 @@ def _load() -> str | None:
         return "numba is not installed"
     if getattr(numba.config, "USING_SVML", False):
         return "numba uses Intel SVML here, whose sin and exp are not numpy's"
-    address = _numpy_loop_address(np.tanh)
-    if not address:
-        return "numpy's float64 tanh loop was not found in np.tanh's loop table"
+    tanh, vecdot = _numpy_loop_address(np.tanh), _numpy_loop_address(np.vecdot)
+    if not (tanh and vecdot):
+        return "numpy's float64 tanh or vecdot loop was not found in its ufunc's loop table"
     try:
         from rbf_controller.study import _compiled_kernels as kernels
     except RuntimeError as error:  # numba's "cannot cache function": no writable cache directory
@@ -122,22 +126,39 @@ def _load() -> str | None:
         # A read-only install and no writable user cache: compile into a directory of this run.
         numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="rbf_controller-numba-")
         from rbf_controller.study import _compiled_kernels as kernels
-    sample = np.concatenate([np.random.default_rng(0).uniform(-400.0, 400.0, 4000),
-                             np.random.default_rng(1).normal(0.0, 1.0, 4000),
+    rng = np.random.default_rng(0)
+    sample = np.concatenate([rng.uniform(-400.0, 400.0, 4000), rng.normal(0.0, 1.0, 4000),
                              [0.0, -0.0, 1e-300, -1e-300, 5e-324, 20.0, -20.0, np.inf, -np.inf, np.nan]])
     out = np.empty_like(sample)
-    kernels.numpy_loop(address, sample, out)
+    kernels.numpy_loop(tanh, sample, out)
     if not np.array_equal(out.view(np.int64), np.tanh(sample).view(np.int64)):
         return "numpy's tanh loop called directly disagrees with np.tanh"
-    _state["tanh"], _state["kernels"] = address, kernels
+    # sin, exp, sqrt and rint are compiled as libm's: numpy's must be the same here (not, e.g.,
+    # numpy's own SIMD kernels on a CPU with AVX-512).
+    x = np.concatenate([rng.uniform(-4.0, 4.0, 20000), -np.square(rng.uniform(-6.0, 6.0, 20000)),
+                        rng.uniform(-40.0, 0.0, 20000), rng.uniform(-2000.0, 2000.0, 2000) + 0.5])
+    compiled = np.empty((4, x.size))
+    kernels.elementary(x, compiled)
+    with np.errstate(over="ignore"):  # exp of the rint sample overflows to inf, in both
+        for row, name, function in zip(compiled, ("sin", "exp", "sqrt", "rint"),
+                                       (np.sin, np.exp, lambda v: np.sqrt(np.abs(v)), np.rint)):
+            if not np.array_equal(row.view(np.int64), function(x).view(np.int64)):
+                return f"numpy's {name} is not libm's here"
+    for neurons in (2, 6, 16, 24):
+        a, b = rng.normal(0.0, 3.0, (12, neurons)), rng.normal(0.0, 1.0, (12, neurons))
+        out = np.empty(12)
+        kernels.vecdot(vecdot, a, b, out)
+        if not np.array_equal(out.view(np.int64), np.vecdot(a, b).view(np.int64)):
+            return "numpy's vecdot loop called directly disagrees with np.vecdot"
+    _state["tanh"], _state["vecdot"], _state["kernels"] = tanh, vecdot, kernels
     return None
 
 
 def supports(core, plant) -> bool:
     """Whether the loop computes this bank: the single link's model (GravityLinks), the
-    estimator's prepared same-shape path, at most MAX_NEURONS neurons, and a float dt."""
+    estimator's prepared same-shape path (positive finite bounds), the known kernels, a float dt."""
     estimator = core.estimator
-    return (type(core.model) is GravityLinks and estimator.max_neurons <= MAX_NEURONS
+    return (type(core.model) is GravityLinks
             and all(name in KERNEL_CODES for name in estimator.kernel_names)
             and isinstance(core.dt, float) and 0.0 <= core.dt <= 1.0 and plant.lanes == estimator.n_joints
             and _controller_operands(core) is not None)
@@ -198,7 +219,7 @@ def run(core, plant, reference_position, reference_velocity, reference_accelerat
     step = report_every if progress is not None and report_every > 0 else samples
     for start in range(0, samples, step):
         stop = min(samples, start + step)
-        kernels.closed_loop(start, stop, _state["tanh"], core.dt, filtered, time_constant,
+        kernels.closed_loop(start, stop, _state["tanh"], _state["vecdot"], core.dt, filtered, time_constant,
                             *plant_operands, *noise, *controller,
                             reference_position, reference_velocity, reference_acceleration,
                             position, velocity, weights, last_position, filter_velocity, *out)
