@@ -141,19 +141,19 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
                 if padded:
                     value = value * active[i, j]
                 phi[i, j] = value
-            log_position[k, i] = q
-            log_velocity[k, i] = q_dot
-            log_error[k, i] = error
-            log_error_rate[k, i] = error_rate
-            log_combined_error[k, i] = s
+            log_position[i, k] = q
+            log_velocity[i, k] = q_dot
+            log_error[i, k] = error
+            log_error_rate[i, k] = error_rate
+            log_combined_error[i, k] = s
         # --- d^ = w·φ, the law, PWM, the raw adaptation step (RBFEstimator.estimate, ControllerCore.step)
         _vecdot(vecdot_address, weights, phi, estimate, arguments, dimensions, steps)
         _vecdot(vecdot_address, weights, weights, norm_sq, arguments, dimensions, steps)
         any_on_sphere = False
         for i in range(lanes):
-            q = log_position[k, i]
-            error_rate = log_error_rate[k, i]
-            s = log_combined_error[k, i]
+            q = log_position[i, k]
+            error_rate = log_error_rate[i, k]
+            s = log_combined_error[i, k]
             drift = gravity_acceleration_peak[i] * math.sin(q)
             torque = inertia[i] * (reference_acceleration[k, i] - drift - estimate[i] - lam[i] * (error_rate + s))
             pwm = torque / torque_per_pwm[i]
@@ -173,9 +173,9 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
                 increment[i, j] = gain * phi[i, j]
             if norm_sq[i] >= boundary_sq[i]:
                 any_on_sphere = True
-            log_disturbance_estimate[k, i] = estimate[i]
-            log_torque[k, i] = torque
-            log_pwm[k, i] = pwm
+            log_disturbance_estimate[i, k] = estimate[i]
+            log_torque[i, k] = torque
+            log_pwm[i, k] = pwm
         # --- adapt (RBFEstimator.adapt): projection, update, back onto the ball
         if any_on_sphere:
             _vecdot(vecdot_address, weights, increment, radial, arguments, dimensions, steps)
@@ -192,12 +192,12 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
         any_outside = False
         for i in range(lanes):
             norm = math.sqrt(updated_norm_sq[i])
-            log_weight_norm[k, i] = norm
+            log_weight_norm[i, k] = norm
             if not norm <= ball_radius[i]:
                 any_outside = True
         if any_outside:
             for i in range(lanes):
-                norm = log_weight_norm[k, i]
+                norm = log_weight_norm[i, k]
                 if not math.isfinite(norm):
                     for j in range(neurons):
                         weights[i, j] = 0.0
@@ -206,10 +206,10 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
                 scale = radius / (norm if norm > radius else radius)
                 for j in range(neurons):
                     weights[i, j] = weights[i, j] * scale
-                log_weight_norm[k, i] = norm if norm < radius else radius
+                log_weight_norm[i, k] = norm if norm < radius else radius
         # --- the plant holds PWM over the period (SimulatedJoint.step)
         for i in range(lanes):
-            duty = log_pwm[k, i]
+            duty = log_pwm[i, k]
             if duty != duty:
                 duty = 0.0
             elif duty < -1.0:

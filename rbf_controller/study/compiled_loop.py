@@ -193,7 +193,7 @@ def _controller_operands(core) -> tuple | None:
 
 def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
         velocity_filter=None, progress: Callable[[int, int], None] | None = None, report_every: int = 0) -> None:
-    """Fill `log` ({name: (samples, lanes)}: position, velocity and the ControlStep fields) with
+    """Fill `log` ({name: (lanes, samples)}: position, velocity and the ControlStep fields) with
     the closed loop of `config.simulate`, from the plant's initial state and zero weights.
 
     The reference arrays have shape (samples, lanes); `velocity_filter` is a

@@ -269,7 +269,8 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
     ref_position, ref_velocity, ref_acceleration = (
         np.ascontiguousarray(np.stack([r[j] for r in reference_samples], axis=1)) for j in range(3)
     )
-    log = {name: np.empty((samples, len(lanes))) for name in (*_MEASURED, *_STEP_OUTPUTS)}
+    # Lane-major: each Trace takes its row as it is (Trace copies only arrays that are writeable).
+    log = {name: np.empty((len(lanes), samples)) for name in (*_MEASURED, *_STEP_OUTPUTS)}
     estimator = FilteredDifference(velocity_cutoff_hz) if velocity_cutoff_hz is not None else None
     report_every = max(1, samples // 20)
     if compiled is not False and compiled_loop.supports(core, plant) and compiled_loop.available():
@@ -281,10 +282,8 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
     else:
         _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress, report_every)
     traces: list[Trace | None] = [None] * len(trials)
-    # Lane-major read-only copies, one per field: each Trace then takes its rows as they are
-    # (Trace copies only writeable arrays), instead of 12 strided copies per field.
-    by_lane = {"reference": ref_position, "reference_velocity": ref_velocity, **log}
-    by_lane = {name: np.ascontiguousarray(values.T) for name, values in by_lane.items()}
+    by_lane = {"reference": np.stack([r[0] for r in reference_samples]),
+               "reference_velocity": np.stack([r[1] for r in reference_samples]), **log}
     time.flags.writeable = False
     for values in by_lane.values():
         values.flags.writeable = False
@@ -297,7 +296,7 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
 
 def _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, estimator, progress,
                 report_every) -> None:
-    """`simulate`'s closed loop in numpy: fills `log` ({name: (samples, lanes)})."""
+    """`simulate`'s closed loop in numpy: fills `log` ({name: (lanes, samples)})."""
     dt = core.dt
     samples, lanes = ref_position.shape
     state = plant.initial_state()
@@ -310,10 +309,10 @@ def _numpy_loop(core, plant, ref_position, ref_velocity, ref_acceleration, log, 
             velocity_state, velocity = estimator.update(velocity_state, measured.position, dt)
         weights, out = core.step(weights, measured.position, velocity,
                                  ref_position[k], ref_velocity[k], ref_acceleration[k])
-        log["position"][k] = measured.position
-        log["velocity"][k] = velocity
+        log["position"][:, k] = measured.position
+        log["velocity"][:, k] = velocity
         for name in _STEP_OUTPUTS:
-            log[name][k] = getattr(out, name)
+            log[name][:, k] = getattr(out, name)
         state = plant.step(state, out.pwm)
         if progress is not None and (k + 1) % report_every == 0:
             progress(k + 1, samples)
