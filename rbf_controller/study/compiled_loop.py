@@ -1,4 +1,4 @@
-"""The single-link offline study's closed loop compiled with numba: the same bits, 30× faster.
+"""The single-link offline study's closed loop compiled with numba: the same bits, 20× faster.
 
 Why compiled code. The study runs 12 trials × 31,000 control periods as lanes of one numpy bank
 (`config.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
@@ -9,7 +9,7 @@ period needs its calls. Nor do processes: splitting the lanes 2 × 6 over the 2 
 calls per period as they were (per-call cost): 6 lanes take 2.5 s of CPU against 2.8 s for 12,
 and with the workers' start and the traces' return the study took longer split than not. This
 module runs the whole loop, plant and controller, lane after lane inside compiled code:
-3 µs per period of 12 lanes, 0.1 s for the study.
+about 4 µs per period of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py).
 
 Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
 same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element

@@ -6,7 +6,7 @@ No ROS here. Two plants (the study file's `model`):
   as lanes of one vectorised controller bank and one plant with as many copies: the arithmetic
   of each lane is exactly that of a single trial (same operations, same order, same noise), only
   numpy's per-call overhead is shared. That is what makes the 12 × 31,000 steps take seconds;
-  compiled (`compiled_loop`, numba: the same lane-wise arithmetic, bit for bit) they take 0.1 s.
+  compiled (`compiled_loop`, numba: the same lane-wise arithmetic, bit for bit) about 0.12 s.
 - `qarm4` (config/study_qarm4.yaml): the 4-DOF MuJoCo twin (`sim_plant.arm`) against the coupled
   controller. Neither stacks into lanes: the nominal model is one Pinocchio call per arm state and
   the twin one MjData per arm (MuJoCo's batched `rollout` takes open-loop controls, not a feedback
@@ -247,9 +247,9 @@ def simulate(trials: Sequence[Trial], plant_config: PlantConfig | Sequence[Plant
     (`core.velocity.FilteredDifference`), as the controller node does for a position-only driver;
     the recorded velocity is then that estimate.
 
-    `compiled`: None runs the loop compiled (`compiled_loop`: the same numbers, bit for bit, 20×
-    faster) where numba is installed and the bank is one it covers, else in numpy; False always in
-    numpy; True compiled or ConfigError.
+    `compiled`: None runs the loop compiled (`compiled_loop`: the same numbers, bit for bit, about
+    20× faster) where it can (`compiled_loop.available()` and `supports`), else in numpy; False
+    always in numpy; True compiled or ConfigError.
     """
     # Lanes are ordered by kernel so that each kernel is evaluated on one contiguous block.
     order = sorted(range(len(trials)), key=lambda i: KERNEL_NAMES.index(trials[i].kernel))
