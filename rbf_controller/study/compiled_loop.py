@@ -49,8 +49,10 @@ from 25 to 93 MB; after the full study 267 MB compiled against 161 MB in numpy.
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import math
+import shutil
 import tempfile
 from collections.abc import Callable
 
@@ -125,6 +127,7 @@ def _load() -> str | None:
             raise
         # A read-only install and no writable user cache: compile into a directory of this run.
         numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="rbf_controller-numba-")
+        atexit.register(shutil.rmtree, numba.config.CACHE_DIR, ignore_errors=True)
         from rbf_controller.study import _compiled_kernels as kernels
     rng = np.random.default_rng(0)
     sample = np.concatenate([rng.uniform(-400.0, 400.0, 4000), rng.normal(0.0, 1.0, 4000),
