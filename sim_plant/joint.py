@@ -133,6 +133,25 @@ class Measurement(NamedTuple):
     effort: np.ndarray
 
 
+class LaneParameters(NamedTuple):
+    """`SimulatedJoint.lane_parameters`: per lane, shape (lanes,) — torque_per_pwm [N·m],
+    gravity_peak G [N·m], velocity_gain h/M [1/(kg·m²)·s], inverse_smoothing 1/v_s [s/rad],
+    coulomb_friction [N·m], viscous_friction [N·m·s/rad], position_min/max [rad], resolution of
+    the encoder [rad] (0: not quantised); for all lanes substep h [s] and substeps."""
+
+    torque_per_pwm: np.ndarray
+    gravity_peak: np.ndarray
+    velocity_gain: np.ndarray
+    inverse_smoothing: np.ndarray
+    coulomb_friction: np.ndarray
+    viscous_friction: np.ndarray
+    position_min: np.ndarray
+    position_max: np.ndarray
+    resolution: np.ndarray
+    substep: float
+    substeps: int
+
+
 class SimulatedJoint:
     """The simulated joint, as `lanes` copies that do not interact.
 
@@ -196,6 +215,11 @@ class SimulatedJoint:
                 per_lane("torque_per_pwm"), per_lane("coulomb_friction"), per_lane("viscous_friction"))
             self._position_min, self._position_max = per_lane("position_min"), per_lane("position_max")
             self._lane_noise = _LaneNoise(configs)
+        # The operands of the vectorised substep as arrays of the lanes' shape: a Python float
+        # operand costs a numpy call half again as much, and the products are the same.
+        self._substep_operands = tuple(
+            np.array(np.broadcast_to(np.asarray(value, dtype=float), (lanes,)))
+            for value in (self._inverse_smoothing, self._coulomb, self._viscous, self._substep))
 
     @classmethod
     def bank(cls, configs: Sequence[PlantConfig]) -> "SimulatedJoint":
@@ -225,21 +249,23 @@ class SimulatedJoint:
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
         # not per element, and this loop runs four times per control period.
         gravity, friction = self._gravity_buffer, self._friction_buffer
-        coulomb, viscous = self._coulomb, self._viscous
+        inverse_smoothing, coulomb, viscous, substep = self._substep_operands
+        gravity_peak, velocity_gain = self._gravity_peak, self._velocity_gain
+        # Positional out= (the keyword costs a numpy call more); same operations, same order.
         for _ in range(self.config.substeps):
-            np.sin(position, out=gravity)
-            gravity *= self._gravity_peak
-            np.multiply(velocity, self._inverse_smoothing, out=friction)
-            np.tanh(friction, out=friction)
-            friction *= coulomb
-            friction -= gravity  # h = +G sin(q) drives the link, friction opposes it
-            np.multiply(velocity, viscous, out=gravity)
-            friction += gravity
-            np.subtract(torque, friction, out=friction)
-            friction *= self._velocity_gain
-            velocity += friction
-            np.multiply(velocity, self._substep, out=gravity)
-            position += gravity
+            np.sin(position, gravity)
+            np.multiply(gravity, gravity_peak, gravity)
+            np.multiply(velocity, inverse_smoothing, friction)
+            np.tanh(friction, friction)
+            np.multiply(friction, coulomb, friction)
+            np.subtract(friction, gravity, friction)  # h = +G sin(q) drives the link, friction opposes it
+            np.multiply(velocity, viscous, gravity)
+            np.add(friction, gravity, friction)
+            np.subtract(torque, friction, friction)
+            np.multiply(friction, velocity_gain, friction)
+            np.add(velocity, friction, velocity)
+            np.multiply(velocity, substep, gravity)
+            np.add(position, gravity, position)
         below, above = position < self._position_min, position > self._position_max
         if below.any() or above.any():
             position = np.clip(position, self._position_min, self._position_max)
@@ -268,6 +294,42 @@ class SimulatedJoint:
         elif position > c.position_max:
             position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
         return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
+
+    def lane_parameters(self) -> "LaneParameters":
+        """Every lane's parameters as the vectorised `step` and `measure` use them, one float64
+        array of shape (lanes,) each (identical copies: the common value repeated), for a loop
+        that advances the lanes elementwise elsewhere (`rbf_controller.study.compiled_loop`)."""
+        def lanes(value):
+            return np.array(np.broadcast_to(np.asarray(value, dtype=float), (self.lanes,)))
+
+        resolution = (self._resolution if self._uniform else
+                      [2.0 * math.pi / c.encoder_counts_per_rev if c.encoder_counts_per_rev else 0.0 for c in self.configs])
+        return LaneParameters(
+            torque_per_pwm=lanes(self._torque_per_pwm), gravity_peak=lanes(self._gravity_peak),
+            velocity_gain=lanes(self._velocity_gain), inverse_smoothing=lanes(self._inverse_smoothing),
+            coulomb_friction=lanes(self._coulomb), viscous_friction=lanes(self._viscous),
+            position_min=lanes(self._position_min), position_max=lanes(self._position_max),
+            resolution=lanes(resolution), substep=float(self._substep), substeps=int(self.config.substeps))
+
+    def measurement_noise(self, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The noise of the next `samples` calls of `measure`, drawn now from the same generators
+        in the same order: (position increment [rad], shape (samples, lanes); lanes with position
+        noise, bool (lanes,); velocity increment [rad/s]; lanes with velocity noise). Each
+        increment is std · z, the product `measure` adds; a lane without that noise gets 0 and
+        must be left untouched (not x + 0). The generators advance as that many measurements
+        would have advanced them (a bank's by exactly `samples`, not to the next block)."""
+        if not self._uniform:
+            return self._lane_noise.increments(samples)
+        c = self.config
+        draws = int(bool(c.position_noise_std)) + int(bool(c.velocity_noise_std))
+        normal = self._rng.standard_normal(samples * draws).reshape(samples, draws)
+        position, velocity = np.zeros((samples, self.lanes)), np.zeros((samples, self.lanes))
+        if c.position_noise_std:
+            position[:] = (c.position_noise_std * normal[:, 0])[:, None]
+        if c.velocity_noise_std:
+            velocity[:] = (c.velocity_noise_std * normal[:, draws - 1])[:, None]
+        return (position, np.full(self.lanes, bool(c.position_noise_std)),
+                velocity, np.full(self.lanes, bool(c.velocity_noise_std)))
 
     def measure(self, state: JointState) -> Measurement:
         """The driver's reading of `state`: quantised, optionally noisy (draws from the seeded
@@ -320,6 +382,7 @@ class _LaneNoise:
         resolution = np.array([2.0 * math.pi / c.encoder_counts_per_rev if c.encoder_counts_per_rev else 0.0
                                for c in configs])
         self._quantised = np.flatnonzero(resolution)
+        self._quantised_mask = resolution != 0.0
         self._resolution = resolution[self._quantised]
         self._all_quantised = len(self._quantised) == lanes
         self._offsets = np.concatenate([[0], np.cumsum(self._draws_per_measurement)[:-1]]).astype(np.intp)
@@ -347,6 +410,31 @@ class _LaneNoise:
         for generator, draws, offset in zip(self._generators, self._draws_per_measurement, self._offsets):
             block[:, offset:offset + draws] = generator.standard_normal(self.BLOCK * draws).reshape(self.BLOCK, draws)
         self._block, self._used = block, 0
+
+    def increments(self, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`SimulatedJoint.measurement_noise` of the bank: the next `samples` rows of draws (the
+        rows `measure` would take, from the same streams), as per-lane increments std · z."""
+        lanes = len(self._quantised_mask)
+        rows = np.empty((samples, sum(self._draws_per_measurement)))
+        start = self._used if self._block is not None else self.BLOCK
+        taken = min(samples, self.BLOCK - start) if self._generators else 0
+        if taken:  # rows of the current block not used yet come first
+            rows[:taken] = self._block[start:start + taken]
+            self._used += taken
+        rest = samples - taken
+        if rest:
+            for generator, draws, offset in zip(self._generators, self._draws_per_measurement, self._offsets):
+                rows[taken:, offset:offset + draws] = generator.standard_normal(rest * draws).reshape(rest, draws)
+            self._block, self._used = None, self.BLOCK  # the next measure draws a new block
+        position, velocity = np.zeros((samples, lanes)), np.zeros((samples, lanes))
+        position_noisy, velocity_noisy = np.zeros(lanes, dtype=bool), np.zeros(lanes, dtype=bool)
+        if len(self._position_lanes):
+            position[:, self._position_lanes] = self._position_std * rows[:, self._position_index]
+            position_noisy[self._position_lanes] = True
+        if len(self._velocity_lanes):
+            velocity[:, self._velocity_lanes] = self._velocity_std * rows[:, self._velocity_index]
+            velocity_noisy[self._velocity_lanes] = True
+        return position, position_noisy, velocity, velocity_noisy
 
     def measure(self, position: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(measured position [rad], measured velocity [rad/s]), shape (lanes,), from the true ones."""

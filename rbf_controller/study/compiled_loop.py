@@ -1,0 +1,230 @@
+"""The single-link offline study's closed loop compiled with numba: the same bits, 20× faster.
+
+Why compiled code. The study runs 12 trials × 31,000 control periods as lanes of one numpy bank
+(`config.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
+a period is about 50 ufunc calls in the controller (core.step 38 µs) and 4 substeps × 13 in the
+plant (34 µs), some 90 µs in all, 2.9 s for the study. Fewer calls cannot reach the target of
+issue 12 (< 1 s): core.step alone is 1.2 s of it, and the loop is sequential in time, so each
+period needs its calls. Nor do processes: splitting the lanes 2 × 6 over the 2 cores leaves the
+calls per period as they were (per-call cost): 6 lanes take 2.5 s of CPU against 2.8 s for 12,
+and with the workers' start and the traces' return the study took longer split than not. This
+module runs the whole loop, plant and controller, lane after lane inside compiled code:
+about 4 µs per period of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py).
+
+Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
+same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element
+gets the same IEEE result and the traces equal the numpy bank's, bit for bit
+(test/test_offline_compiled.py), and with them the node runs (which the lock-step tests hold
+equal to the numpy bank). Measured on the development machine (AMD EPYC, AVX2 without AVX-512,
+glibc, numpy 2.5, numba 0.68) over 4 million inputs each in the study's ranges:
+
+- sin, exp, sqrt and abs compiled (libm's) give numpy's bits: here numpy's float64 sin and
+  exp are libm's (where they are not, `available()` says so and the numpy bank runs).
+- tanh does not: numpy's own SIMD tanh differs from libm's in the last bit for a quarter to a
+  half of the friction arguments (|q'/v_s| < 5).
+- np.vecdot (d^ = w·φ and the norms of the projection) is OpenBLAS's ddot: for rows of fewer
+  than 16 neurons the plain sequential sum, from 16 on a blocked sum in another order (and
+  another machine's OpenBLAS kernel may differ again).
+
+So the loop calls numpy's own float64 loops for these two, the C functions np.tanh and np.vecdot
+dispatch to (their PyUFuncObject loop tables, public in numpy's C API): tanh on the lane vector of
+each substep, vecdot on the (lanes, neurons) arrays, which gives numpy's bits by construction, for
+any number of neurons. The calls cost next to nothing (the study: 0.146 s of CPU with numpy's tanh
+loop against 0.142 s with libm's tanh, whose bits are wrong).
+
+`available()` says whether the loop can run here: numba importable, no SVML substitution,
+numpy's loops found and equal to np.tanh and np.vecdot, the compiled sin, exp, sqrt and rint
+equal to numpy's, on samples; `config.simulate` falls back to the numpy bank otherwise, and for
+banks this loop does not cover (`supports`). A change to the law's
+arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
+until it is.
+
+Costs per process (development machine, 2 shared cores): importing numba 0.3 s; the loop ready
+in 0.2 s from numba's cache (`cache=True`: __pycache__ beside the module, or the user's cache
+directory, ~/.cache/numba, when the install is read-only as under colcon's install/), about 3 s
+compiling into an empty cache (the first run after an install or an edit; with no writable cache
+at all, every run, into a temporary directory). Memory (max RSS): numba's import takes a process
+from 25 to 93 MB; after the full study 267 MB compiled against 161 MB in numpy.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import math
+import shutil
+import tempfile
+from collections.abc import Callable
+
+import numpy as np
+
+from rbf_controller.core.model import GravityLinks
+
+KERNEL_CODES = {"none": 0, "gaussian": 1, "laplacian": 2, "imq": 3}
+
+_state: dict = {}
+
+
+class _UFuncHead(ctypes.Structure):
+    """The start of numpy's PyUFuncObject (numpy/ufuncobject.h): the legacy loop table."""
+
+    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
+                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
+                ("functions", ctypes.POINTER(ctypes.c_void_p)), ("data", ctypes.POINTER(ctypes.c_void_p)),
+                ("ntypes", ctypes.c_int), ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p),
+                ("types", ctypes.POINTER(ctypes.c_char))]
+
+
+def _numpy_loop_address(ufunc: np.ufunc) -> int:
+    """Address of `ufunc`'s all-float64 inner loop, void loop(char **args, npy_intp const
+    *dimensions, npy_intp const *steps, void *data), as np.<ufunc> runs it on float64 arrays; 0
+    when the loop table does not look as expected."""
+    head = _UFuncHead.from_address(id(ufunc))
+    arguments = ufunc.nin + ufunc.nout
+    if (head.name != ufunc.__name__.encode() or (head.nin, head.nout, head.nargs) != (ufunc.nin, ufunc.nout, arguments)
+            or head.ntypes != ufunc.ntypes):
+        return 0
+    double = np.dtype(np.float64).num
+    for k in range(head.ntypes):
+        if all(head.types[arguments * k + j][0] == double for j in range(arguments)):
+            return int(head.functions[k] or 0) if not head.data[k] else 0
+    return 0
+
+
+def available() -> bool:
+    """Whether the compiled loop runs here (module docstring); checked once, then remembered, with
+    the reason when not in `unavailable_reason()`."""
+    if "available" not in _state:
+        try:
+            _state["reason"] = _load()
+        except Exception as error:  # a numba that does not work with this numpy, say: the numpy bank runs
+            _state["reason"] = f"{type(error).__name__}: {error}"
+        _state["available"] = _state["reason"] is None
+    return _state["available"]
+
+
+def unavailable_reason() -> str | None:
+    """Why `available()` is False (None when it is True)."""
+    available()
+    return _state["reason"]
+
+
+def _load() -> str | None:
+    """Import and check the compiled functions; None when usable, else why not."""
+    try:
+        import numba
+    except ImportError:
+        return "numba is not installed"
+    if getattr(numba.config, "USING_SVML", False):
+        return "numba uses Intel SVML here, whose sin and exp are not numpy's"
+    tanh, vecdot = _numpy_loop_address(np.tanh), _numpy_loop_address(np.vecdot)
+    if not (tanh and vecdot):
+        return "numpy's float64 tanh or vecdot loop was not found in its ufunc's loop table"
+    try:
+        from rbf_controller.study import _compiled_kernels as kernels
+    except RuntimeError as error:  # numba's "cannot cache function": no writable cache directory
+        if "cannot cache" not in str(error):
+            raise
+        # A read-only install and no writable user cache: compile into a directory of this run.
+        numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="rbf_controller-numba-")
+        atexit.register(shutil.rmtree, numba.config.CACHE_DIR, ignore_errors=True)
+        from rbf_controller.study import _compiled_kernels as kernels
+    rng = np.random.default_rng(0)
+    sample = np.concatenate([rng.uniform(-400.0, 400.0, 4000), rng.normal(0.0, 1.0, 4000),
+                             [0.0, -0.0, 1e-300, -1e-300, 5e-324, 20.0, -20.0, np.inf, -np.inf, np.nan]])
+    out = np.empty_like(sample)
+    kernels.numpy_loop(tanh, sample, out)
+    if not np.array_equal(out.view(np.int64), np.tanh(sample).view(np.int64)):
+        return "numpy's tanh loop called directly disagrees with np.tanh"
+    # sin, exp, sqrt and rint are compiled as libm's: numpy's must be the same here (not, e.g.,
+    # numpy's own SIMD kernels on a CPU with AVX-512).
+    x = np.concatenate([rng.uniform(-4.0, 4.0, 20000), -np.square(rng.uniform(-6.0, 6.0, 20000)),
+                        rng.uniform(-40.0, 0.0, 20000), rng.uniform(-2000.0, 2000.0, 2000) + 0.5])
+    compiled = np.empty((4, x.size))
+    kernels.elementary(x, compiled)
+    with np.errstate(over="ignore"):  # exp of the rint sample overflows to inf, in both
+        for row, name, function in zip(compiled, ("sin", "exp", "sqrt", "rint"),
+                                       (np.sin, np.exp, lambda v: np.sqrt(np.abs(v)), np.rint)):
+            if not np.array_equal(row.view(np.int64), function(x).view(np.int64)):
+                return f"numpy's {name} is not libm's here"
+    for neurons in (2, 6, 16, 24):
+        a, b = rng.normal(0.0, 3.0, (12, neurons)), rng.normal(0.0, 1.0, (12, neurons))
+        out = np.empty(12)
+        kernels.vecdot(vecdot, a, b, out)
+        if not np.array_equal(out.view(np.int64), np.vecdot(a, b).view(np.int64)):
+            return "numpy's vecdot loop called directly disagrees with np.vecdot"
+    _state["tanh"], _state["vecdot"], _state["kernels"] = tanh, vecdot, kernels
+    return None
+
+
+def supports(core, plant) -> bool:
+    """Whether the loop computes this bank: the single link's model (GravityLinks), the
+    estimator's prepared same-shape path (positive finite bounds), the known kernels, a float dt."""
+    estimator = core.estimator
+    return (type(core.model) is GravityLinks
+            and all(name in KERNEL_CODES for name in estimator.kernel_names)
+            and isinstance(core.dt, float) and 0.0 <= core.dt <= 1.0 and plant.lanes == estimator.n_joints
+            and _controller_operands(core) is not None)
+
+
+def _controller_operands(core) -> tuple | None:
+    """The controller's per-lane operands, as ControllerCore.step and RBFEstimator use them (the
+    estimator's own prepared arrays where it keeps them), in closed_loop's order; None when the
+    estimator does not have them (a changed core: the numpy bank runs, test_offline_compiled fails)."""
+    estimator, lanes = core.estimator, core.estimator.n_joints
+    try:
+        fast_shape = estimator._fast_shape
+        inverse_s_scale, inverse_width = estimator._inverse_s_scale, estimator._inverse_width_column[:, 0]
+        boundary_sq, ball_radius = estimator._boundary_sq, estimator._ball_radius
+    except (AttributeError, IndexError, TypeError):
+        return None
+    if fast_shape != (lanes, estimator.max_neurons):
+        return None
+
+    def per_lane(values):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (lanes,)))
+
+    active = estimator.active.astype(float)
+    # G/M exactly: drift_acceleration(q) = (G/M)·sin(q), and sin(π/2) is 1.0 in float64.
+    gravity_acceleration_peak = core.model.drift_acceleration(np.full(lanes, math.pi / 2), np.zeros(lanes))
+    return (per_lane(core.lam), per_lane(inverse_s_scale), np.ascontiguousarray(estimator.centres),
+            per_lane(inverse_width), active, np.array([KERNEL_CODES[k] for k in estimator.kernel_names], dtype=np.int64),
+            per_lane(gravity_acceleration_peak), per_lane(core.model.inertia(None)), per_lane(core.torque_per_pwm),
+            per_lane(-core.pwm_limit), per_lane(core.pwm_limit), per_lane(core.s_bound),
+            per_lane(core.dt * estimator.eta), per_lane(boundary_sq), per_lane(ball_radius), not estimator.active.all())
+
+
+def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
+        velocity_filter=None, progress: Callable[[int, int], None] | None = None, report_every: int = 0) -> None:
+    """Fill `log` ({name: (lanes, samples)}: position, velocity and the ControlStep fields) with
+    the closed loop of `config.simulate`, from the plant's initial state and zero weights.
+
+    The reference arrays have shape (samples, lanes); `velocity_filter` is a
+    core.velocity.FilteredDifference or None; `progress(done, samples)` every `report_every`.
+    """
+    kernels = _state["kernels"]
+    samples, lanes = reference_position.shape
+    estimator = core.estimator
+    p = plant.lane_parameters()
+    noise = plant.measurement_noise(samples)
+    controller = _controller_operands(core)
+    plant_operands = (p.torque_per_pwm, p.gravity_peak, p.velocity_gain, p.inverse_smoothing, p.coulomb_friction,
+                      p.viscous_friction, p.position_min, p.position_max, p.resolution, p.substep, p.substeps)
+    filtered = velocity_filter is not None
+    time_constant = velocity_filter.time_constant if filtered else 0.0
+    state = plant.initial_state()
+    position, velocity = np.array(state.position, dtype=float), np.array(state.velocity, dtype=float)
+    weights = estimator.initial_weights()
+    last_position = np.zeros(lanes)
+    filter_velocity = np.zeros(lanes)
+    out = [log[name] for name in ("position", "velocity", "error", "error_rate", "combined_error",
+                                  "disturbance_estimate", "weight_norm", "torque", "pwm")]
+    step = report_every if progress is not None and report_every > 0 else samples
+    for start in range(0, samples, step):
+        stop = min(samples, start + step)
+        kernels.closed_loop(start, stop, _state["tanh"], _state["vecdot"], core.dt, filtered, time_constant,
+                            *plant_operands, *noise, *controller,
+                            reference_position, reference_velocity, reference_acceleration,
+                            position, velocity, weights, last_position, filter_velocity, *out)
+        if progress is not None and report_every > 0 and stop % report_every == 0:
+            progress(stop, samples)
