@@ -99,9 +99,9 @@ def test_executables_are_where_ros2_run_looks(prefix):
 
 def test_share_files_and_resource_index_installed(prefix):
     share = prefix / "share" / PACKAGE
-    shipped = sorted(p.name for p in (REPO / "config").glob("*.yaml"))
-    assert shipped, "no config/*.yaml in the source tree"
-    installed = sorted(p.name for p in (share / "config").glob("*.yaml"))
+    shipped = sorted(p.name for p in (REPO / "config").iterdir() if p.suffix in (".yaml", ".xml"))
+    assert shipped and "fastdds_discovery.xml" in shipped, "no config/*.yaml, *.xml in the source tree"
+    installed = sorted(p.name for p in (share / "config").iterdir() if p.suffix in (".yaml", ".xml"))
     assert installed == shipped
     for name in shipped:
         assert (share / "config" / name).read_bytes() == (REPO / "config" / name).read_bytes()

@@ -199,3 +199,24 @@ def test_experiment_reports_a_failed_trial_in_one_line_and_exits_nonzero(tmp_pat
     monkeypatch.setattr(experiment, "run_nodes", failing_study)
     assert main(["--duration", "2", "--quiet", "--out", str(tmp_path)]) == 1
     assert capsys.readouterr().err == f"experiment: {reason}\n"
+
+
+def test_trial_nodes_get_the_discovery_profile_unless_the_user_chose_one(monkeypatch):
+    import xml.etree.ElementTree as ElementTree
+
+    from rbf_controller.paths import config_file
+    from rbf_controller.study.node_trials import DISCOVERY_PROFILE, PROFILE_VARIABLES, ros_environment
+
+    for name in PROFILE_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    env = ros_environment(7)
+    assert env["ROS_DOMAIN_ID"] == "7" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    profile = config_file(DISCOVERY_PROFILE)
+    assert all(env[name] == str(profile) for name in PROFILE_VARIABLES)
+    namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    participant = ElementTree.parse(profile).getroot().find("dds:participant", namespace)
+    assert participant.get("is_default_profile") == "true"
+    assert participant.find(".//dds:initialAnnouncements/dds:count", namespace).text == "20"
+    monkeypatch.setenv("FASTDDS_DEFAULT_PROFILES_FILE", "/etc/my_profiles.xml")  # the user's own
+    env = ros_environment(7)
+    assert env["FASTDDS_DEFAULT_PROFILES_FILE"] == "/etc/my_profiles.xml" and "FASTRTPS_DEFAULT_PROFILES_FILE" not in env

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import yaml
 
+from rbf_controller.paths import config_file
 from rbf_controller.study.config import StudyConfig, Trial
 from rbf_controller.study.naming import LOGS_FOLDER, bag_folder, parameter_file
 
@@ -70,10 +71,20 @@ def executable(name: str) -> str:
     return found
 
 
+DISCOVERY_PROFILE = "fastdds_discovery.xml"  # in config/: faster discovery for the trials' nodes
+PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
 def ros_environment(domain_id: int) -> dict:
+    """The environment of a trial's nodes: this process's, on the loopback interface only, in
+    `domain_id`, and with config/fastdds_discovery.xml as Fast DDS's default profile unless the
+    user chose one (the file says why)."""
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(domain_id)
+    if not any(env.get(name) for name in PROFILE_VARIABLES):
+        profile = str(config_file(DISCOVERY_PROFILE))
+        env.update({name: profile for name in PROFILE_VARIABLES})
     # Unbuffered output, so a failing node's last words reach its log before it is killed.
     env["PYTHONUNBUFFERED"] = "1"
     return env

@@ -1,0 +1,31 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!--
+  Fast DDS participant defaults for the node trials of the study (`experiment` through the nodes): the
+  study runner points FASTRTPS_DEFAULT_PROFILES_FILE (and FASTDDS_DEFAULT_PROFILES_FILE) at this
+  file for the nodes it starts, unless the user already set one.
+
+  Why: a trial's four nodes start within a second of each other, and with Fast DDS's defaults
+  (5 initial announcements 100 ms apart, then one every 3 s) the plant often did not see the
+  controller's endpoints until the next periodic announcement: in 9 of 12 trials the plant waited
+  3.2-3.9 s instead of 0.6 s before the first lock-step sample (benchmarks/lockstep_study.py,
+  issue 12's note). Announcing 20 times 50 ms apart, then every 0.5 s, removed those waits: the 12
+  trials of 2 s went from 40.9 s to 29.0 s. The traffic is a few hundred bytes per participant and
+  announcement, on the loopback interface (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST).
+
+  Only discovery timing is set here; everything else keeps rmw_fastrtps's defaults.
+-->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="rbf_controller_trial" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>20</count>
+            <period><nanosec>50000000</nanosec></period>
+          </initialAnnouncements>
+          <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
+</profiles>
