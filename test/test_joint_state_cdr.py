@@ -122,3 +122,16 @@ def test_a_stream_decodes_as_each_message_alone(payloads):
     stream = JointStateDecoder()
     for payload in payloads:
         assert decoded_or_refused(stream, payload) == decoded_or_refused(JointStateDecoder(), payload)
+
+
+def test_a_changed_effort_count_of_the_same_size_is_read_anew():
+    # Bytes after the last array are allowed, so the size alone does not fix the effort count
+    # (found by the stream test above): a payload like the last one but for that count.
+    decoder = JointStateDecoder()
+    message = JointState(name=["a"], position=[1.0], velocity=[2.0], effort=[3.0])
+    payload = bytearray(serialize_message(message))
+    assert list(decoder.decode(bytes(payload)).effort) == [3.0]
+    effort_count_at = payload.rfind(b"\x01\x00\x00\x00", 0, len(payload) - 8)  # then padding, the float64
+    assert effort_count_at > 0
+    payload[effort_count_at] = 0
+    assert list(decoder.decode(bytes(payload)).effort) == list(JointStateDecoder().decode(bytes(payload)).effort) == []

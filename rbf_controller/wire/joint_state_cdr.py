@@ -54,17 +54,18 @@ class JointStateDecoder:
         self._name_block = b""
         self._names: tuple[str, ...] = ()
         # The layout of the last payload decoded whole: (its size, its header and its bytes from
-        # the frame_id to the position count, the velocity count's (offset, bytes), the three
-        # arrays' (count, offset), the names). A driver's next message differs only in the stamp
-        # and the values: when the bytes that fix the layout are the same, so is the rest (the
-        # effort count is what the size leaves once the other two are known).
+        # the frame_id to the position count, the velocity and effort counts' (offset, bytes),
+        # the three arrays' (count, offset), the names). A driver's next message differs only in
+        # the stamp and the values: when the bytes that fix the layout are the same, so is the
+        # rest. (The size does not fix the effort count: bytes after the last array are allowed.)
         self._layout: tuple | None = None
 
     def decode(self, payload: bytes) -> DecodedJointState:
         layout = self._layout
         if layout is not None and len(payload) == layout[0] and payload[:4] == layout[1][:4]:
-            size, fixed, (velocity_at, velocity_count), arrays, names = layout
-            if payload[12:12 + len(fixed) - 4] == fixed[4:] and payload[velocity_at:velocity_at + 4] == velocity_count:
+            size, fixed, (velocity_at, velocity_count), (effort_at, effort_count), arrays, names = layout
+            if (payload[12:12 + len(fixed) - 4] == fixed[4:] and payload[velocity_at:velocity_at + 4] == velocity_count
+                    and payload[effort_at:effort_at + 4] == effort_count):
                 stamp_struct, _, float_dtype = _LITTLE if payload[1] == 1 else _BIG
                 sec, nanosec = stamp_struct.unpack_from(payload, 4)
                 return DecodedJointState(sec * 1_000_000_000 + nanosec, names,
@@ -126,5 +127,5 @@ class JointStateDecoder:
             position += 8 * count
         # from the header to the position count, the stamp's 8 bytes left out
         fixed = payload[:4] + payload[12:count_fields[0][0] + 4]
-        self._layout = (size, fixed, count_fields[1], tuple(places), names)
+        self._layout = (size, fixed, count_fields[1], count_fields[2], tuple(places), names)
         return DecodedJointState(sec * 1_000_000_000 + nanosec, names, *arrays)
