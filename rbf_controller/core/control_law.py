@@ -120,9 +120,9 @@ class ControllerCore:
         self._one_link = None
         if (isinstance(model, GravityLinks) and estimator.n_joints == 1 == self.lam.size == self.torque_per_pwm.size
                 and self.pwm_limit.size == 1 and self.s_bound.size == 1 and float(self.torque_per_pwm[0]) != 0.0):
-            self._one_link = (float(self.lam[0]), float(self.s_bound[0]), float(self.torque_per_pwm[0]),
-                              float(self._lowest_pwm.reshape(1)[0]), float(self.pwm_limit.reshape(1)[0]),
-                              float(model.inertia(None)[0]), float(model.gravity_acceleration_peak[0]))
+            highest = float(self.pwm_limit.reshape(1)[0])
+            self._one_link = (float(self.lam[0]), float(self.s_bound[0]), float(self.torque_per_pwm[0]), -highest,
+                              highest, float(model.inertia(None)[0]), float(model.gravity_acceleration_peak[0]))
 
     def step(self, weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt: float | None = None) -> tuple[np.ndarray, ControlStep]:
         """One sample: returns (weights for the next sample, what was computed now).
