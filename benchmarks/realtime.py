@@ -80,6 +80,11 @@ benchmarks, not tests), with the targets beside the figures:
   the window but < 2 s at its edges, nothing outside it; a missed slot is a plant step that found
   no new command since the previous step), with the number of missed slots: 99.999 % over 10⁶
   cycles allows 10;
+- steal time: the `steal` column of /proc/stat sampled every second of the window (time the
+  hypervisor gave this virtual machine's CPUs to someone else), its total, the seconds that had
+  any, and how many of the gaps > 3 ms between published states (the anchor: between its
+  messages) start or end in such a second, against the share of such seconds: a tail that sits
+  in stolen seconds far above their share is the host's, not the loop's;
 - CPU of each node (utime + stime from /proc/<pid>/stat over the window, % of one core) and its
   resident memory (VmRSS) every 10 s; the controller's compute time per step (its diagnostics).
 
@@ -163,6 +168,14 @@ def rss_kib(pid: int) -> int:
         return 0
     match = re.search(r"^VmRSS:\s+(\d+) kB", text, re.MULTILINE)
     return int(match.group(1)) if match else 0
+
+
+def steal_ticks() -> int:
+    """Time the hypervisor ran something else while this machine's CPUs wanted to run, summed over
+    CPUs, in clock ticks (the `steal` column of /proc/stat's `cpu` line, proc(5)); 0 where the
+    kernel does not count it."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return int(fields[8]) if len(fields) > 8 else 0
 
 
 PERCENTILES = (50, 99, 99.9, 99.99)
@@ -425,16 +438,21 @@ def with_window(monitor: Monitor, processes: dict[str, subprocess.Popen], extra_
     cpu_start = {name: cpu_ticks(pid) for name, pid in pids.items()}
     rss_series = {name: [rss_kib(pid)] for name, pid in pids.items()}
     window_end = window_start + window_ns
-    next_sample = window_start + 10_000_000_000
+    # Steal time each second, to tell a stall of the whole (virtual) machine from one of the loop.
+    steal_times, steal_series = [window_start], [steal_ticks()]
+    next_sample = window_start + 1_000_000_000
     next_progress = window_start + 300_000_000_000
     while True:
         monitor.spin_until(min(next_sample, window_end))
         now = time.monotonic_ns()
         if now >= window_end:
             break
-        for name, pid in pids.items():
-            rss_series[name].append(rss_kib(pid))
-        next_sample += 10_000_000_000
+        steal_times.append(now)
+        steal_series.append(steal_ticks())
+        if len(steal_times) % 10 == 1:
+            for name, pid in pids.items():
+                rss_series[name].append(rss_kib(pid))
+        next_sample += 1_000_000_000
         if now >= next_progress:
             print(f"  ... {progress}: {(now - window_start) / 1e9:.0f} of {window_ns / 1e9:.0f} s, "
                   + ", ".join(f"{n} {monitor.seen[n]}" for n in monitor.names)
@@ -448,7 +466,10 @@ def with_window(monitor: Monitor, processes: dict[str, subprocess.Popen], extra_
     cpu = {name: 100 * (cpu_ticks(pid) - cpu_start[name]) / CLK_TCK / seconds for name, pid in pids.items()}
     for name, pid in pids.items():
         rss_series[name].append(rss_kib(pid))
-    return dict(start=window_start, end=window_end, seconds=seconds, cpu=cpu, rss=rss_series)
+    steal_times.append(window_end)
+    steal_series.append(steal_ticks())
+    return dict(start=window_start, end=window_end, seconds=seconds, cpu=cpu, rss=rss_series,
+                steal_times=np.array(steal_times, dtype=np.int64), steal_ticks=np.array(steal_series, dtype=np.int64))
 
 
 def capacity_for(window_ns: int, warmup_s: float) -> int:
@@ -582,6 +603,32 @@ def latest_before(earlier_ns: np.ndarray, later_ns: np.ndarray) -> np.ndarray:
     return later_ns[valid] - earlier_ns[latest[valid]]
 
 
+def steal_coincidence(window: dict, states: np.ndarray) -> dict:
+    """Steal time over the window and how many of the gaps > 3 ms between published states fell
+    in a second (of the 1 s samples of /proc/stat) in which the hypervisor stole time, against
+    the share of such seconds: far above that share, the tail is the host's, not the loop's."""
+    stolen = np.diff(window["steal_ticks"])  # per interval; the window's start and end are samples
+    seconds_with_steal = stolen > 0
+    periods = np.diff(states[:, 1]) if len(states) > 1 else np.zeros(0, dtype=np.int64)
+    gap_end = states[1:, 0][periods > 3_000_000]  # arrival of the state after the gap (monotonic)
+    gap_start = gap_end - periods[periods > 3_000_000]
+
+    def interval(times):
+        return np.clip(np.searchsorted(window["steal_times"], times, side="right") - 1, 0, len(stolen) - 1)
+    # a gap counts if the second holding its start or its end had steal
+    in_steal = seconds_with_steal[interval(gap_start)] | seconds_with_steal[interval(gap_end)]
+    return dict(steal_s=float(stolen.sum()) / CLK_TCK, steal_max_ms=1e3 * float(stolen.max(initial=0)) / CLK_TCK,
+                intervals=len(stolen), intervals_with_steal=int(seconds_with_steal.sum()),
+                gaps=len(gap_end), gaps_in_steal=int(in_steal.sum()))
+
+
+def steal_text(steal: dict) -> str:
+    share = 100 * steal["intervals_with_steal"] / max(steal["intervals"], 1)
+    return (f"{steal['steal_s']:.2f} s in the window, in {steal['intervals_with_steal']} of its {steal['intervals']} "
+            f"seconds ({share:.1f} %), at most {steal['steal_max_ms']:.0f} ms in one second; gaps > 3 ms starting "
+            f"or ending in such a second: {steal['gaps_in_steal']} of {steal['gaps']}")
+
+
 def analyse_condition(result: dict) -> dict:
     """The figures of one condition (also kept in `result`), printed as they are computed."""
     window, states, commands, answers = result["window"], result["states"], result["commands"], result["answers"]
@@ -624,6 +671,8 @@ def analyse_condition(result: dict) -> dict:
         f"> {limit} ms: {int(np.sum(periods > limit * 1_000_000))}" for limit in (3, 5, 10, 20, 50))
         + f"; sum of the excess over 2 ms in gaps > 3 ms: "
           f"{np.sum(periods[periods > 3_000_000] - PERIOD_NS) / 1e6:.1f} ms")
+    figures["steal"] = steal_coincidence(window, states)
+    print(f"  steal time (/proc/stat, all CPUs): {steal_text(figures['steal'])}")
 
     # -- latency: for each command, the time since the latest JointState (from just before the window)
     before = result["states_before"]
@@ -770,7 +819,8 @@ def run_anchor(load_count: int, args, out: Path, env: dict) -> dict:
     lost = int(np.sum(np.clip(np.diff(sequence) - 1, 0, None))) if len(sequence) > 1 else 0
     figures = dict(rate=rate_hz(messages[:, 0]), rate_source=rate_hz(np.sort(messages[:, 1])),
                    deviation=by_source, deviation_by_arrival=by_arrival, cpu=window["cpu"], lost=lost,
-                   late=int(np.sum(np.diff(messages[:, 1]) > 2 * PERIOD_NS)))
+                   late=int(np.sum(np.diff(messages[:, 1]) > 2 * PERIOD_NS)),
+                   steal=steal_coincidence(window, messages))
     print(f"--- {name}: window {window['seconds']:.2f} s; exit code after SIGINT: "
           f"{f'killed after {STOP_TIMEOUT:g} s' if code is None else code}")
     print(f"  {len(messages)} messages, lost (sequence gaps) {lost}")
@@ -779,15 +829,22 @@ def run_anchor(load_count: int, args, out: Path, env: dict) -> dict:
     print(f"  |period − 2 ms|, arrival [µs]     {stats_us(by_arrival)}")
     print(f"  |period − 2 ms|, published [µs]   {stats_us(by_source)}")
     print(f"  periods over 4 ms (a slot skipped), published: {figures['late']}")
+    print(f"  steal time: {steal_text(figures['steal'])}")
     print("  CPU (% of one core): " + ", ".join(f"{n} {c:.1f}" for n, c in window["cpu"].items())
           + f"; naive timer RSS {window['rss']['naive timer'][-1] / 1024:.1f} MiB")
     np.savez_compressed(out / f"{name}.npz", messages=messages, columns=np.array(COLUMNS),
                         deviation_by_source_ns=by_source, deviation_by_arrival_ns=by_arrival,
-                        cpu=json.dumps(window["cpu"]), loadavg_before=loadavg, load=load_count)
+                        cpu=json.dumps(window["cpu"]), loadavg_before=loadavg, load=load_count,
+                        steal_sample_ns=window["steal_times"], steal_ticks=window["steal_ticks"])
     return dict(name=name, load=load_count, loadavg=loadavg, figures=figures, window=window)
 
 
 # -- summary and figure -------------------------------------------------------------------------
+
+def steal_cell(steal: dict | None) -> str:
+    return "–" if not steal else (f"{steal['steal_s']:.2f} ({steal['intervals_with_steal']} of {steal['intervals']}; "
+                                  f"{steal['gaps_in_steal']} / {steal['gaps']})")
+
 
 def fmt(value, digits: int = 1) -> str:
     return "–" if value is None or (isinstance(value, float) and np.isnan(value)) else f"{value:,.{digits}f}"
@@ -806,8 +863,8 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         "",
         "| condition | load avg before (other RT processes) | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
-        "| CPU controller / plant [%] |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| CPU controller / plant [%] | steal [s] (seconds with steal; gaps > 3 ms there / all) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def triple(values):
@@ -825,12 +882,12 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
                      f"{len(result['commands']):,} | "
                      f"{fmt(f.get('rate'), 2)} | {on_time} | {latency} | {f.get('late_by_source', '–')} | "
                      f"{triple(f.get('command_deviation'))} | {triple(f.get('state_deviation'))} | "
-                     f"{fmt(cpu.get('controller'))} / {fmt(cpu.get('plant'))} |")
+                     f"{fmt(cpu.get('controller'))} / {fmt(cpu.get('plant'))} | {steal_cell(f.get('steal'))} |")
     for anchor in anchors:
         f = anchor["figures"]
         lines.append(f"| {anchor['name']} (naive rclpy timer) | {anchor['loadavg'].split()[0]} | "
                      f"{len(f['deviation']) + 1:,} messages | {fmt(f['rate'], 2)} | – | – | – | {triple(f['deviation'])} | – | "
-                     f"{fmt(f['cpu'].get('naive timer'))} (its node) |")
+                     f"{fmt(f['cpu'].get('naive timer'))} (its node) | {steal_cell(f.get('steal'))} |")
     lines += [
         "",
         "Latency: JointState → command, for each command the time since the latest JointState, by publisher "
@@ -909,6 +966,7 @@ def save_condition(result: dict, out: Path) -> None:
         state_deviation_ns=f.get("state_deviation", empty), clock_offset_ns=result["clock_offset_ns"],
         window_start_ns=result["window"]["start"], window_end_ns=result["window"]["end"],
         cpu=json.dumps(result["window"]["cpu"]), loadavg_before=result["loadavg"],
+        steal_sample_ns=result["window"]["steal_times"], steal_ticks=result["window"]["steal_ticks"],
         node_arguments=json.dumps(result["specs"]),
         plant_counters=json.dumps({"start": result["plant_start"], "end": result["plant_end"]}))
 
