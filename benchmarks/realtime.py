@@ -83,8 +83,10 @@ benchmarks, not tests), with the targets beside the figures:
 - steal time: the `steal` column of /proc/stat sampled every second of the window (time the
   hypervisor gave this virtual machine's CPUs to someone else), its total, the seconds that had
   any, and how many of the gaps > 3 ms between published states (the anchor: between its
-  messages) start or end in such a second, against the share of such seconds: a tail that sits
-  in stolen seconds far above their share is the host's, not the loop's;
+  messages) start or end in such a second, and how many missed slots fall in one (estimated from
+  the streams: state intervals, by publisher stamps, with no command published in them), against
+  the share of such seconds: a tail that sits in stolen seconds far above their share is the
+  host's, not the loop's;
 - CPU of each node (utime + stime from /proc/<pid>/stat over the window, % of one core) and its
   resident memory (VmRSS) every 10 s; the controller's compute time per step (its diagnostics).
 
@@ -603,30 +605,43 @@ def latest_before(earlier_ns: np.ndarray, later_ns: np.ndarray) -> np.ndarray:
     return later_ns[valid] - earlier_ns[latest[valid]]
 
 
-def steal_coincidence(window: dict, states: np.ndarray) -> dict:
-    """Steal time over the window and how many of the gaps > 3 ms between published states fell
-    in a second (of the 1 s samples of /proc/stat) in which the hypervisor stole time, against
-    the share of such seconds: far above that share, the tail is the host's, not the loop's."""
+def steal_coincidence(window: dict, states: np.ndarray, commands: np.ndarray | None = None) -> dict:
+    """Steal time over the window, and how many of the gaps > 3 ms between published states and
+    of the missed slots fell in a second (of the 1 s samples of /proc/stat) in which the
+    hypervisor stole time, against the share of such seconds: far above that share, the tail is
+    the host's, not the loop's. A missed slot is estimated from the streams as a state interval
+    (by publisher stamps) in which no command was published; the plant's counters say how many
+    there were but not when."""
     stolen = np.diff(window["steal_ticks"])  # per interval; the window's start and end are samples
     seconds_with_steal = stolen > 0
+
+    def in_stolen_second(times):
+        where = np.clip(np.searchsorted(window["steal_times"], times, side="right") - 1, 0, len(stolen) - 1)
+        return seconds_with_steal[where]
+
     periods = np.diff(states[:, 1]) if len(states) > 1 else np.zeros(0, dtype=np.int64)
     gap_end = states[1:, 0][periods > 3_000_000]  # arrival of the state after the gap (monotonic)
     gap_start = gap_end - periods[periods > 3_000_000]
-
-    def interval(times):
-        return np.clip(np.searchsorted(window["steal_times"], times, side="right") - 1, 0, len(stolen) - 1)
     # a gap counts if the second holding its start or its end had steal
-    in_steal = seconds_with_steal[interval(gap_start)] | seconds_with_steal[interval(gap_end)]
-    return dict(steal_s=float(stolen.sum()) / CLK_TCK, steal_max_ms=1e3 * float(stolen.max(initial=0)) / CLK_TCK,
-                intervals=len(stolen), intervals_with_steal=int(seconds_with_steal.sum()),
-                gaps=len(gap_end), gaps_in_steal=int(in_steal.sum()))
+    gaps_in_steal = in_stolen_second(gap_start) | in_stolen_second(gap_end)
+    figures = dict(steal_s=float(stolen.sum()) / CLK_TCK, steal_max_ms=1e3 * float(stolen.max(initial=0)) / CLK_TCK,
+                   intervals=len(stolen), intervals_with_steal=int(seconds_with_steal.sum()),
+                   gaps=len(gap_end), gaps_in_steal=int(gaps_in_steal.sum()))
+    if commands is not None and len(states) > 1:
+        published_before = np.searchsorted(np.sort(commands[:, 1]), states[:, 1])
+        missed_at = states[1:, 0][np.diff(published_before) == 0]
+        figures.update(missed_estimate=len(missed_at), missed_in_steal=int(in_stolen_second(missed_at).sum()))
+    return figures
 
 
 def steal_text(steal: dict) -> str:
     share = 100 * steal["intervals_with_steal"] / max(steal["intervals"], 1)
     return (f"{steal['steal_s']:.2f} s in the window, in {steal['intervals_with_steal']} of its {steal['intervals']} "
             f"seconds ({share:.1f} %), at most {steal['steal_max_ms']:.0f} ms in one second; gaps > 3 ms starting "
-            f"or ending in such a second: {steal['gaps_in_steal']} of {steal['gaps']}")
+            f"or ending in such a second: {steal['gaps_in_steal']} of {steal['gaps']}"
+            + ("" if "missed_estimate" not in steal else
+               f"; missed slots (estimated from the streams) in such a second: {steal['missed_in_steal']} of "
+               f"{steal['missed_estimate']}"))
 
 
 def analyse_condition(result: dict) -> dict:
@@ -671,7 +686,7 @@ def analyse_condition(result: dict) -> dict:
         f"> {limit} ms: {int(np.sum(periods > limit * 1_000_000))}" for limit in (3, 5, 10, 20, 50))
         + f"; sum of the excess over 2 ms in gaps > 3 ms: "
           f"{np.sum(periods[periods > 3_000_000] - PERIOD_NS) / 1e6:.1f} ms")
-    figures["steal"] = steal_coincidence(window, states)
+    figures["steal"] = steal_coincidence(window, states, commands)
     print(f"  steal time (/proc/stat, all CPUs): {steal_text(figures['steal'])}")
 
     # -- latency: for each command, the time since the latest JointState (from just before the window)
@@ -843,7 +858,9 @@ def run_anchor(load_count: int, args, out: Path, env: dict) -> dict:
 
 def steal_cell(steal: dict | None) -> str:
     return "–" if not steal else (f"{steal['steal_s']:.2f} ({steal['intervals_with_steal']} of {steal['intervals']}; "
-                                  f"{steal['gaps_in_steal']} / {steal['gaps']})")
+                                  f"{steal['gaps_in_steal']} / {steal['gaps']}"
+                                  + ("" if "missed_estimate" not in steal else
+                                     f"; missed {steal['missed_in_steal']} / {steal['missed_estimate']}") + ")")
 
 
 def fmt(value, digits: int = 1) -> str:
@@ -863,7 +880,7 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         "",
         "| condition | load avg before (other RT processes) | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
-        "| CPU controller / plant [%] | steal [s] (seconds with steal; gaps > 3 ms there / all) |",
+        "| CPU controller / plant [%] | steal [s] (seconds with steal; gaps > 3 ms there / all; missed slots there / all, estimated) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
