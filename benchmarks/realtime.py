@@ -83,10 +83,10 @@ benchmarks, not tests), with the targets beside the figures:
 - steal time: the `steal` column of /proc/stat sampled every second of the window (time the
   hypervisor gave this virtual machine's CPUs to someone else), its total, the seconds that had
   any, and how many of the gaps > 3 ms between published states (the anchor: between its
-  messages) start or end in such a second, and how many missed slots fall in one (estimated from
-  the streams: state intervals, by publisher stamps, with no command published in them), against
-  the share of such seconds: a tail that sits in stolen seconds far above their share is the
-  host's, not the loop's;
+  messages) start or end in such a second, and how many missed slots fall in one (the plant's
+  counter per 1 Hz diagnostic, and an estimate from the streams: state intervals, by publisher
+  stamps, with no command published in them), against the share of such seconds: a tail that
+  sits in stolen seconds far above their share is the host's, not the loop's;
 - CPU of each node (utime + stime from /proc/<pid>/stat over the window, % of one core) and its
   resident memory (VmRSS) every 10 s; the controller's compute time per step (its diagnostics).
 
@@ -559,6 +559,9 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         # it but < 2 s at its edges, and nothing outside it (the warm-up, the stop).
         inside = [v for t, n, v in monitor.diagnostics if "simulated joint" in n and window["start"] <= t <= window["end"]]
         plant_start, plant_end = (inside[0], inside[-1]) if len(inside) >= 2 else (None, None)
+        plant_missed = np.array([(t, int(v["missed_slot"])) for t, n, v in monitor.diagnostics
+                                 if "simulated joint" in n and window["start"] <= t <= window["end"]],
+                                dtype=np.int64).reshape(-1, 2)
         controller_diagnostics = [v for t, n, v in monitor.diagnostics
                                   if "rbf controller" in n and window["start"] <= t <= window["end"]]
         realtime_diagnostics = {part: monitor.last_diagnostics(part, window["end"]) or {}
@@ -579,7 +582,7 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
                   answers=monitor.arrays("controller_state", window["start"], window["end"]),
                   # the latest state before the window's first command
                   states_before=monitor.arrays("joint_states", window["start"] - 50_000_000, window["start"]),
-                  plant_start=plant_start, plant_end=plant_end, controller_diagnostics=controller_diagnostics,
+                  plant_start=plant_start, plant_end=plant_end, plant_missed=plant_missed, controller_diagnostics=controller_diagnostics,
                   realtime_diagnostics=realtime_diagnostics,
                   exit_lines={name: [line for line in path.read_text().splitlines() if "stopping:" in line][-1:]
                               for name, (_, path) in processes.items()},
@@ -605,13 +608,16 @@ def latest_before(earlier_ns: np.ndarray, later_ns: np.ndarray) -> np.ndarray:
     return later_ns[valid] - earlier_ns[latest[valid]]
 
 
-def steal_coincidence(window: dict, states: np.ndarray, commands: np.ndarray | None = None) -> dict:
+def steal_coincidence(window: dict, states: np.ndarray, commands: np.ndarray | None = None,
+                      plant_missed: np.ndarray | None = None) -> dict:
     """Steal time over the window, and how many of the gaps > 3 ms between published states and
     of the missed slots fell in a second (of the 1 s samples of /proc/stat) in which the
     hypervisor stole time, against the share of such seconds: far above that share, the tail is
     the host's, not the loop's. A missed slot is estimated from the streams as a state interval
     (by publisher stamps) in which no command was published; the plant's counters say how many
-    there were but not when."""
+    there were, once a second: `plant_missed` is (n, 2) [monotonic receipt time [ns], missed_slot
+    counter] of its diagnostics, and a second's count is attributed to steal if the second of
+    /proc/stat at either end of it had any."""
     stolen = np.diff(window["steal_ticks"])  # per interval; the window's start and end are samples
     seconds_with_steal = stolen > 0
 
@@ -631,6 +637,11 @@ def steal_coincidence(window: dict, states: np.ndarray, commands: np.ndarray | N
         published_before = np.searchsorted(np.sort(commands[:, 1]), states[:, 1])
         missed_at = states[1:, 0][np.diff(published_before) == 0]
         figures.update(missed_estimate=len(missed_at), missed_in_steal=int(in_stolen_second(missed_at).sum()))
+    if plant_missed is not None and len(plant_missed) > 1:
+        per_interval = np.diff(plant_missed[:, 1])
+        touches_steal = in_stolen_second(plant_missed[:-1, 0]) | in_stolen_second(plant_missed[1:, 0])
+        figures.update(counted_missed=int(per_interval.sum()), counted_in_steal=int(per_interval[touches_steal].sum()),
+                       counted_intervals=len(per_interval), counted_intervals_with_steal=int(touches_steal.sum()))
     return figures
 
 
@@ -641,7 +652,11 @@ def steal_text(steal: dict) -> str:
             f"or ending in such a second: {steal['gaps_in_steal']} of {steal['gaps']}"
             + ("" if "missed_estimate" not in steal else
                f"; missed slots (estimated from the streams) in such a second: {steal['missed_in_steal']} of "
-               f"{steal['missed_estimate']}"))
+               f"{steal['missed_estimate']}")
+            + ("" if "counted_missed" not in steal else
+               f"; missed slots the plant counted in its 1 Hz intervals touching such a second: "
+               f"{steal['counted_in_steal']} of {steal['counted_missed']} ({steal['counted_intervals_with_steal']} of "
+               f"{steal['counted_intervals']} intervals)"))
 
 
 def analyse_condition(result: dict) -> dict:
@@ -686,7 +701,7 @@ def analyse_condition(result: dict) -> dict:
         f"> {limit} ms: {int(np.sum(periods > limit * 1_000_000))}" for limit in (3, 5, 10, 20, 50))
         + f"; sum of the excess over 2 ms in gaps > 3 ms: "
           f"{np.sum(periods[periods > 3_000_000] - PERIOD_NS) / 1e6:.1f} ms")
-    figures["steal"] = steal_coincidence(window, states, commands)
+    figures["steal"] = steal_coincidence(window, states, commands, result.get("plant_missed"))
     print(f"  steal time (/proc/stat, all CPUs): {steal_text(figures['steal'])}")
 
     # -- latency: for each command, the time since the latest JointState (from just before the window)
@@ -860,7 +875,9 @@ def steal_cell(steal: dict | None) -> str:
     return "–" if not steal else (f"{steal['steal_s']:.2f} ({steal['intervals_with_steal']} of {steal['intervals']}; "
                                   f"{steal['gaps_in_steal']} / {steal['gaps']}"
                                   + ("" if "missed_estimate" not in steal else
-                                     f"; missed {steal['missed_in_steal']} / {steal['missed_estimate']}") + ")")
+                                     f"; missed {steal['missed_in_steal']} / {steal['missed_estimate']}")
+                                  + ("" if "counted_missed" not in steal else
+                                     f"; counted {steal['counted_in_steal']} / {steal['counted_missed']}") + ")")
 
 
 def fmt(value, digits: int = 1) -> str:
@@ -880,7 +897,7 @@ def summary_markdown(results: list[dict], anchors: list[dict], args, wall_second
         "",
         "| condition | load avg before (other RT processes) | commands in the window | rate [Hz] | on time [%] (missed slots of plant steps) | latency p50 / p99 / p99.9 / p99.99 / max [µs] "
         "| commands > 2 ms | command period dev. p99 / p99.9 / max [µs] | state period dev. p99 / p99.9 / max [µs] "
-        "| CPU controller / plant [%] | steal [s] (seconds with steal; gaps > 3 ms there / all; missed slots there / all, estimated) |",
+        "| CPU controller / plant [%] | steal [s] (seconds with steal; gaps > 3 ms there / all; missed slots there / all, estimated; counted) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
@@ -984,7 +1001,7 @@ def save_condition(result: dict, out: Path) -> None:
         window_start_ns=result["window"]["start"], window_end_ns=result["window"]["end"],
         cpu=json.dumps(result["window"]["cpu"]), loadavg_before=result["loadavg"],
         steal_sample_ns=result["window"]["steal_times"], steal_ticks=result["window"]["steal_ticks"],
-        node_arguments=json.dumps(result["specs"]),
+        plant_missed_slots=result["plant_missed"], node_arguments=json.dumps(result["specs"]),
         plant_counters=json.dumps({"start": result["plant_start"], "end": result["plant_end"]}))
 
 
