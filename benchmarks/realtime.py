@@ -557,11 +557,9 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         monitor.recording = False
         # The plant's 1 Hz counters published inside the window, first and last: they cover all of
         # it but < 2 s at its edges, and nothing outside it (the warm-up, the stop).
-        inside = [v for t, n, v in monitor.diagnostics if "simulated joint" in n and window["start"] <= t <= window["end"]]
-        plant_start, plant_end = (inside[0], inside[-1]) if len(inside) >= 2 else (None, None)
-        plant_missed = np.array([(t, int(v["missed_slot"])) for t, n, v in monitor.diagnostics
-                                 if "simulated joint" in n and window["start"] <= t <= window["end"]],
-                                dtype=np.int64).reshape(-1, 2)
+        inside = [(t, v) for t, n, v in monitor.diagnostics if "simulated joint" in n and window["start"] <= t <= window["end"]]
+        plant_start, plant_end = (inside[0][1], inside[-1][1]) if len(inside) >= 2 else (None, None)
+        plant_missed = np.array([(t, int(v["missed_slot"])) for t, v in inside], dtype=np.int64).reshape(-1, 2)
         controller_diagnostics = [v for t, n, v in monitor.diagnostics
                                   if "rbf controller" in n and window["start"] <= t <= window["end"]]
         realtime_diagnostics = {part: monitor.last_diagnostics(part, window["end"]) or {}
