@@ -1,0 +1,1 @@
+"""The pure numerical core, no rclpy: kernels, estimator, control law, models, configs, trajectories, metrics."""

@@ -1,0 +1,1 @@
+"""The thin ROS node adapters (controller, reference, recorder) and their ROS-free parts."""

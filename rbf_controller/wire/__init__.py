@@ -1,0 +1,1 @@
+"""Hand-written readers of the hot messages' plain CDR (JointState, Float64MultiArray layout, JointTrajectory); no rclpy."""
