@@ -354,6 +354,16 @@ def start_node(name: str, arguments: list[str], env: dict, logs: Path) -> tuple[
     return process, log_path
 
 
+def wait_for_recorder(recorder: tuple[subprocess.Popen, Path], topics, deadline_ns: int) -> None:
+    """Wait until the recorder's log says it matched a publisher on each of `topics`."""
+    process, log_path = recorder
+    while not all(f"matched on /{topic}" in log_path.read_text() for topic in topics):
+        if process.poll() is not None or time.monotonic_ns() > deadline_ns:
+            raise SystemExit(f"the recorder did not match {', '.join(topics)}: "
+                             + " | ".join(log_path.read_text().splitlines()[-3:]))
+        time.sleep(0.05)
+
+
 class BackgroundLoad:
     """`count` busy processes (BUSY_LOOP) from `start()` to `stop()`; a context manager."""
 
@@ -534,8 +544,16 @@ def run_condition(condition: Condition, args, out: Path, env: dict) -> dict:
         load.start()
         monitor = Monitor(args.domain_id, args.monitor_qos, topics, capacity_for(window_ns, args.warmup))
         started = time.monotonic_ns()
+        # The reference last, once the recorder has matched every topic: the controller commands
+        # only once it has a reference, so the bag holds every command from the first (its count
+        # can then be set against the controller's `steps`).
         for name, arguments in specs.items():
-            processes[name] = start_node(name, arguments, env, logs)
+            if name != "reference":
+                processes[name] = start_node(name, arguments, env, logs)
+        if bag is not None:
+            wait_for_recorder(processes["recorder"], ("joint_states", "joint_pwm_cmd", "controller_state"),
+                              started + int(args.start_timeout * 1e9))
+        processes["reference"] = start_node("reference", specs["reference"], env, logs)
         # Wait for commands to flow (the controller needs the reference), then warm up.
         monitor.spin_until(started + int(args.start_timeout * 1e9),
                            lambda: monitor.seen["joint_pwm_cmd"] > 0

@@ -183,6 +183,21 @@ def running(command: list[str], env: dict, cwd: Path):
         process.communicate(timeout=PROCESS_TIMEOUT)
 
 
+@contextmanager
+def running_to(command: list, env: dict, log: Path):
+    """Start `command` with its output into the file `log`; it is not left running (nor stopped)
+    after the block."""
+    with open(log, "w") as output:
+        process = subprocess.Popen([str(c) for c in command], env=env, stdout=output, stderr=subprocess.STDOUT)
+        try:
+            yield process
+        finally:
+            if process.poll() is None:
+                process.send_signal(signal.SIGCONT)
+                process.kill()
+            process.wait(timeout=PROCESS_TIMEOUT)
+
+
 def recorder_command(*parameters: str) -> list[str]:
     assert RECORDER.exists(), f"{RECORDER} is missing: install the package (bash scripts/setup.sh test)"
     command = [RECORDER, "--ros-args"]
@@ -998,3 +1013,143 @@ def test_a_killed_recorder_loses_at_most_flush_interval(tmp_path, domain_id):
     loss = killed_at - series["stamp"][-1]
     assert loss <= flush_interval + margin, f"the newest message kept was sent {loss:.3f} s before the kill"
     assert len(indices) >= rate * (2.3 - flush_interval - margin)
+
+
+# ---------------------------------------------------------------------------------------------
+# A stalled recorder process (SIGSTOP), with the loop it records
+
+
+def test_the_recorder_brings_its_transport_profile_unless_the_user_set_one():
+    """The executable's Fast DDS profile is config/fastdds_recorder.xml, with the port size the
+    node reports; a profile the user named in either variable is left as it is."""
+    import xml.etree.ElementTree as ElementTree
+
+    from rbf_controller.nodes.recorder import SHM_PORT_QUEUE_CAPACITY, transport_profile_note, use_transport_profile
+    from rbf_controller.paths import config_file
+
+    environ = {"ROS_DOMAIN_ID": "40"}
+    use_transport_profile(environ)
+    profile = config_file("fastdds_recorder.xml")
+    assert environ["FASTRTPS_DEFAULT_PROFILES_FILE"] == environ["FASTDDS_DEFAULT_PROFILES_FILE"] == str(profile)
+    assert f"{SHM_PORT_QUEUE_CAPACITY}-message shared-memory port" in transport_profile_note(environ)
+    namespace = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    capacities = [int(e.text) for e in ElementTree.parse(profile).getroot().iterfind(".//f:port_queue_capacity", namespace)]
+    assert capacities == [SHM_PORT_QUEUE_CAPACITY]
+    for variable in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        users = {variable: "/etc/my_fastdds.xml"}
+        use_transport_profile(users)
+        assert users == {variable: "/etc/my_fastdds.xml"}
+        assert "/etc/my_fastdds.xml from the environment" in transport_profile_note(users)
+
+
+STALLED_TOPICS = ("joint_states", "joint_pwm_cmd", "controller_state")
+STALL_RATE_HZ = 100.0  # the loop's rate here: the stalls below are in steps, whatever the machine's load
+STALL_SECONDS = 2.0  # 200 steps: within the 250 doc/nodes.md promises for joint_pwm_cmd
+
+
+def test_a_recorder_stopped_for_200_steps_still_records_every_message(tmp_path, domain_id):
+    """The recorder's process is stopped (SIGSTOP) twice for 2 s while plant, controller and
+    reference run at 100 Hz: 200 steps each time, within the ~250 steps doc/nodes.md says the
+    recorder survives (the controller's shared-memory buffers hold them; its own port, 8192
+    messages, and port health timeout, 10 s, from config/fastdds_recorder.xml). With Fast DDS's
+    defaults its 512-message port overflows after ~170 steps of these three topics and the
+    writers drop it as unhealthy after 1-2 s; joint_pwm_cmd's writer keeps 10, so commands were lost.
+
+    The bag must hold every message a never-stopped subscriber in this process received (the
+    writers' sequence numbers show it missed none): every command, every controller_state row
+    (by stamp), every JointState; and the recorder must report no loss."""
+    import threading
+    from collections import Counter
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    from rbf_controller.bags.reader import read_controller_state
+
+    env = {**ros_env(domain_id), "PYTHONUNBUFFERED": "1"}
+    for variable in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        env.pop(variable, None)  # the recorder's own profile, as a user starting it gets
+    bag = tmp_path / "bag"
+    received = {topic: [] for topic in STALLED_TOPICS}  # (source time [ns], sequence number, bytes)
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = rclpy.create_node("stall_witness", context=context)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    for topic in STALLED_TOPICS:
+        node.create_subscription(JointState if topic == "joint_states" else Float64MultiArray, topic,
+                                 lambda data, info, into=received[topic]: into.append(
+                                     (info["source_timestamp"], info["publication_sequence_number"], data)),
+                                 qos, raw=True)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stop_spinning = threading.Event()
+    spinner = threading.Thread(target=lambda: [executor.spin_once(timeout_sec=0.05)
+                                               for _ in iter(stop_spinning.is_set, True)], daemon=True)
+    spinner.start()
+    logs = {}
+
+    def start(name, *parameters):
+        logs[name] = tmp_path / f"{name}.log"
+        command = [Path(sys.executable).parent / name, "--ros-args", *(a for p in parameters for a in ("-p", p))]
+        return stack.enter_context(running_to(command, env, logs[name]))
+
+    def wait_for(condition, what):
+        deadline = time.monotonic() + PROCESS_TIMEOUT
+        while not condition():
+            assert time.monotonic() < deadline, f"{what}:\n" + "\n".join(
+                f"--- {name}\n{path.read_text()[-1500:]}" for name, path in logs.items())
+            time.sleep(0.05)
+
+    stalls = []  # (stopped, continued) [ns, system clock, as the source timestamps]
+    try:
+        with ExitStack() as stack:
+            recorder = start("recorder", f"topics:=[{','.join(STALLED_TOPICS)}]", f"output:={bag}")
+            processes = {"recorder": recorder,
+                         "plant": start("plant", f"sample_period:={1 / STALL_RATE_HZ}"),
+                         "controller": start("controller", "kernel:=gaussian")}
+            wait_for(lambda: all(f"matched on /{t}" in logs["recorder"].read_text() for t in STALLED_TOPICS),
+                     "the recorder did not match every topic")
+            processes["reference"] = start("reference", "shape:=sine", "duration:=60.0")
+            wait_for(lambda: len(received["joint_pwm_cmd"]) > STALL_RATE_HZ / 2, "no commands")
+            for _ in range(2):
+                stopped = time.time_ns()
+                recorder.send_signal(signal.SIGSTOP)
+                time.sleep(STALL_SECONDS)
+                recorder.send_signal(signal.SIGCONT)
+                stalls.append((stopped, time.time_ns()))
+                time.sleep(1.0)
+            for name in ("controller", "reference", "plant", "recorder"):  # the recorder last: it gets all
+                processes[name].send_signal(signal.SIGINT)
+                assert processes[name].wait(timeout=PROCESS_TIMEOUT) == 0, logs[name].read_text()[-2000:]
+    finally:
+        stop_spinning.set()
+        spinner.join(timeout=5.0)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+    recorder_log = logs["recorder"].read_text()
+    assert "lost in transport" not in recorder_log, recorder_log[-2000:]
+    with open(bag / "bag_0.mcap", "rb") as stream:
+        in_bag = {topic: Counter() for topic in STALLED_TOPICS}
+        for _schema, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            in_bag[channel.topic.lstrip("/")][message.data] += 1
+    for topic in STALLED_TOPICS:
+        sequences = [sequence for _, sequence, _ in received[topic]]
+        assert sequences == list(range(sequences[0], sequences[0] + len(sequences))), f"the witness missed {topic}"
+        during = [t for t, _, _ in received[topic] if any(a <= t < b for a, b in stalls)]
+        assert len(during) >= 2 * 0.9 * STALL_RATE_HZ * STALL_SECONDS, f"{topic}: too few sent while stopped"
+        missing = Counter(data for _, _, data in received[topic]) - in_bag[topic]
+        # JointStates published before the recorder matched are the only ones it may lack.
+        first_recorded = next(i for i, (_, _, data) in enumerate(received[topic]) if in_bag[topic][data])
+        assert sum(missing.values()) <= (first_recorded if topic == "joint_states" else 0), \
+            f"{topic}: {sum(missing.values())} of {len(received[topic])} missing from the bag"
+    assert received["joint_pwm_cmd"][0][1] == 1  # the witness has every command from the first
+    rows = read_controller_state(bag)
+    summary = next(line for line in logs["controller"].read_text().splitlines() if "summary:" in line)
+    steps = int(summary.split("steps ")[1].split(",")[0])
+    assert len(rows) == steps and len(set(rows["stamp"])) == steps  # every step's row, once

@@ -20,6 +20,16 @@ Parameters (all read-only: the bag's topics, file and compression are fixed once
 `topics` (required), `output` (default rosbag2_<YYYY_MM_DD-HH_MM_SS>), `compression`
 (none, zstd, lz4), `types`, `flush_interval` [s] (default 1.0).
 
+What a stalled process can lose: while the whole process is stopped (SIGSTOP, starved of CPU,
+its CPU taken by the host) messages wait in the middleware's shared memory, not in Python. The
+executable loads config/fastdds_recorder.xml as its Fast DDS profile unless one is set in the
+environment (FASTRTPS_DEFAULT_PROFILES_FILE / FASTDDS_DEFAULT_PROFILES_FILE): its
+shared-memory port holds `SHM_PORT_QUEUE_CAPACITY` messages instead of 512 and is not dropped
+as unhealthy for 10 s instead of 1-2, so what bounds a stall is each writer's own buffer
+(doc/nodes.md, recorder, gives the figures). A message the middleware reports lost (a reliable
+writer no longer had it when the recorder asked for it again) is counted per topic, logged, and
+named in the closing line, so no loss is silent.
+
 What a crash can lose: a chunk of the MCAP file is written when it holds 1 MiB or when its first
 message is `flush_interval` seconds old (steady clock), whichever comes first, so a recorder
 killed outright (SIGKILL, a crash) leaves every message it received more than about
@@ -39,12 +49,14 @@ when the node runs on system time, and log_time under sim time (one time base pe
 from __future__ import annotations
 
 import importlib
+import os
 import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -60,6 +72,8 @@ from rbf_controller.bags.writer import (
 )
 from rbf_controller.bags.rosbag2_format import QosOffer, default_bag_name, serialize_offered_qos_profiles, split_type_name
 from rbf_controller.core.validation import ConfigError
+from rbf_controller.paths import config_file
+from rbf_controller.ros.common import FASTDDS_PROFILE_VARIABLES
 from rbf_controller.ros.parameters import Param, declare_parameters
 from rbf_controller.ros.rclpy_internals import take
 from rbf_controller.ros.runner import FastPath, StartupError, run
@@ -74,6 +88,9 @@ MAX_BATCH = 256
 FLUSH_CHECK_PERIOD = 0.05
 MIN_FLUSH_CHECK_PERIOD = 0.001
 WRITE_FAILED_EXIT_CODE = 3  # the bag could not be written: it holds less than was received
+TRANSPORT_PROFILE = "fastdds_recorder.xml"  # in config/: the executable's Fast DDS profile (see the file)
+SHM_PORT_QUEUE_CAPACITY = 8192  # [messages] its shared-memory port, as the file sets it (Fast DDS: 512)
+LOSS_LOG_INTERVAL = 5.0  # [s] at most one line per topic this often about messages lost in transport
 
 # All read-only: the bag's topics, file and compression are fixed once it is open.
 RECORDER_PARAMETERS = tuple(Param(name, default, description, read_only=True) for name, default, description in (
@@ -214,6 +231,8 @@ class _TopicRecording:
         self.subscription = None
         self.channel_id: int | None = None  # registered in the bag once the offers are known
         self.count = 0
+        self.lost = 0  # messages the middleware reported lost before they reached this subscription
+        self.loss_logged_at = -LOSS_LOG_INTERVAL  # [s, monotonic] when the last loss line was logged
         self.qos_adapted = False  # subscribed with QoS adapted to publishers' offers
         self.given_up = False  # its type cannot be imported: not retried
         self.multiple_types_reported = False
@@ -253,7 +272,8 @@ class Recorder(Node):
 
         self.get_logger().info(
             f"recording {', '.join(r.name for r in self._recordings)} into {self._bag.folder.resolve()} "
-            f"(compression {config.compression}, written at least every {config.flush_interval:g} s)"
+            f"(compression {config.compression}, written at least every {config.flush_interval:g} s; "
+            f"{transport_profile_note(os.environ)})"
         )
         for recording in self._recordings:
             if recording.type_name:
@@ -392,12 +412,26 @@ class Recorder(Node):
             self._take_queued(recording, MAX_BATCH - 1)
 
         recording.subscription = self.create_subscription(
-            self._message_classes[recording.type_name], recording.name, on_message, qos, raw=True
+            self._message_classes[recording.type_name], recording.name, on_message, qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(message_lost=lambda status: self._on_lost(recording, status)),
         )
         self.get_logger().info(
             f"subscribed to {recording.name} ({recording.type_name}, {qos.reliability.short_key}, "
             f"{qos.durability.short_key}, {qos.history.short_key})"
         )
+
+    def _on_lost(self, recording: _TopicRecording, status) -> None:
+        """The middleware gave up on messages of `recording` (QoSMessageLostInfo): a reliable
+        writer no longer had them when this subscription asked for them again, or a best-effort
+        one's never arrived. Counted, and said at most every LOSS_LOG_INTERVAL per topic."""
+        recording.lost += status.total_count_change
+        now = time.monotonic()
+        if now - recording.loss_logged_at >= LOSS_LOG_INTERVAL:
+            recording.loss_logged_at = now
+            self.get_logger().warning(
+                f"{recording.name}: {status.total_count_change} message(s) lost in transport before reaching "
+                f"the recorder ({recording.lost} so far): its process was stopped or starved for longer than "
+                "the publishers' buffers last (doc/nodes.md, recorder)")
 
     def _add_channel(self, recording: _TopicRecording, publishers) -> None:
         """Put the topic in the bag, with what its `publishers` (graph endpoint infos) offer."""
@@ -522,11 +556,14 @@ class Recorder(Node):
             for topic in metadata["topics_with_message_count"]
         )
         not_seen = [r.name for r in self._recordings if r.subscription is None]
-        self.get_logger().info(
-            f"recorded {metadata['message_count']} messages ({counts or 'no topic had a publisher'}; "
-            f"{drained} taken from the queues at stop) into {self._bag.folder.resolve()}"
-            + (f"; no publisher ever seen on {', '.join(not_seen)}" if not_seen else "")
-        )
+        lost = [f"{r.name}: {r.lost}" for r in self._recordings if r.lost]
+        line = (f"recorded {metadata['message_count']} messages ({counts or 'no topic had a publisher'}; "
+                f"{drained} taken from the queues at stop) into {self._bag.folder.resolve()}"
+                + (f"; no publisher ever seen on {', '.join(not_seen)}" if not_seen else ""))
+        if lost:
+            self.get_logger().warning(f"{line}; lost in transport, never received: {', '.join(lost)}")
+        else:
+            self.get_logger().info(line)
 
     def _report_unfinished(self, failed: BagWriteFailed) -> None:
         """One line on what is left of a bag whose writing failed (at close or before)."""
@@ -545,7 +582,26 @@ class Recorder(Node):
         )
 
 
+def use_transport_profile(environ) -> None:
+    """Make config/fastdds_recorder.xml Fast DDS's profile in `environ` (os.environ: before the
+    first participant is created) unless one of FASTDDS_PROFILE_VARIABLES names one already."""
+    if not any(environ.get(name) for name in FASTDDS_PROFILE_VARIABLES):
+        profile = str(config_file(TRANSPORT_PROFILE))
+        environ.update({name: profile for name in FASTDDS_PROFILE_VARIABLES})
+
+
+def transport_profile_note(environ) -> str:
+    """What the recording line says of the Fast DDS profile in `environ`."""
+    profile = next((environ[name] for name in FASTDDS_PROFILE_VARIABLES if environ.get(name)), None)
+    if profile is None:
+        return "Fast DDS defaults: a 512-message shared-memory port"
+    if Path(profile).name == TRANSPORT_PROFILE:
+        return f"Fast DDS profile {TRANSPORT_PROFILE}: a {SHM_PORT_QUEUE_CAPACITY}-message shared-memory port"
+    return f"the Fast DDS profile {profile} from the environment, not {TRANSPORT_PROFILE}"
+
+
 def main(argv: list[str] | None = None) -> int:
+    use_transport_profile(os.environ)
     return run(NODE_NAME, Recorder, argv, hot_loop_gc=False)
 
 
