@@ -1,4 +1,5 @@
-"""The control core, the plant model and the offline study never import ROS."""
+"""The control core, the plant model and the offline study never import ROS; core/ and report/
+import nothing from the layers above them."""
 
 import ast
 import subprocess
@@ -37,3 +38,41 @@ def test_no_core_source_file_mentions_an_rclpy_import():
             else:
                 continue
             assert not any(name.split(".")[0] == "rclpy" for name in names), f"{path} imports rclpy"
+
+
+# The layers below may not import the layers above: `core/` is the bottom, `report/` draws and
+# tabulates what `study/` and `tuning/` hand it as plain traces, metrics and arrays. An import
+# upward (e.g. report → study, as `study.naming` once was) makes a circle, since study and tuning
+# import report. `paths` (where the installed package's files are; it imports nothing of ours) is
+# below every layer.
+ALLOWED_IMPORTS = {
+    "core": {"core", "paths"},
+    "report": {"core", "report", "paths"},
+}
+
+
+def _rbf_controller_imports(path):
+    """The rbf_controller subpackages `path` imports anywhere in it (also inside functions)."""
+    imported = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            assert node.level == 0, f"{path}: relative import (the check reads absolute names)"
+            names = [node.module or ""]
+            if node.module == "rbf_controller":
+                names = [f"rbf_controller.{alias.name}" for alias in node.names]
+        else:
+            continue
+        imported.update(name.split(".")[1] for name in names
+                        if name.startswith("rbf_controller.") and len(name.split(".")) > 1)
+    return imported
+
+
+def test_core_and_report_import_nothing_from_the_layers_above_them():
+    for package, allowed in ALLOWED_IMPORTS.items():
+        files = sorted((REPO / "rbf_controller" / package).glob("*.py"))
+        assert files, package
+        for path in files:
+            upward = _rbf_controller_imports(path) - allowed
+            assert not upward, f"{path.relative_to(REPO)} imports rbf_controller.{sorted(upward)}"

@@ -13,8 +13,8 @@ import pytest
 from rbf_controller.report import figures
 from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.core import metrics
+from rbf_controller.core import naming
 from rbf_controller.core.trace import Trace
-from rbf_controller.study import naming
 from rbf_controller.study.config import StudyConfig, simulate
 from rbf_controller.study.results import REPORT_FIELDS
 

@@ -32,8 +32,8 @@ import markdown
 import yaml
 from markdown.treeprocessors import Treeprocessor
 
+from rbf_controller.core.naming import parameter_file_of_bag
 from rbf_controller.report.figures import figure_caption
-from rbf_controller.study.naming import parameter_file_of_bag
 
 REPORT_MARKDOWN = "report.md"
 REPORT_HTML = "report.html"

@@ -14,7 +14,7 @@ grouped by its `reference_name`, labelled by its `label` (its `shape`, `pwm_limi
 without `pwm` (a raw trial recorded without its commands) the PWM panel stays empty, and
 without `weight_norm` the trace is left out of the weights figure. Signals are SI (s, rad);
 angles are drawn in degrees. Each controller keeps its colour in every figure (`controller_color`),
-and controllers are drawn in the study's order (`study.naming.CONTROLLER_ORDER`).
+and controllers are drawn in the study's order (`core.naming.CONTROLLER_ORDER`).
 
 Long series are decimated for drawing by a min/max envelope (`envelope_indices`): every bucket
 of samples keeps its smallest and largest value, so a spike is never lost and a line looks as the
@@ -47,8 +47,8 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from rbf_controller.core import metrics
+from rbf_controller.core.naming import controller_rank, kernel_in_label
 from rbf_controller.core.trace import Trace
-from rbf_controller.study.naming import controller_rank, kernel_in_label
 
 FIGSIZE = (10.0, 7.0)  # [in]
 DPI = 120  # 1200 × 840 pixels

@@ -36,6 +36,7 @@ from sim_plant.joint import PlantConfig, SimulatedJoint
 from rbf_controller.core.config import ControllerConfig, build_controller
 from rbf_controller.core.control_law import ControlStep
 from rbf_controller.core.kernels import KERNEL_NAMES
+from rbf_controller.core.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 from rbf_controller.core.params_file import read_yaml
 from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
 from rbf_controller.core.trace import Trace
@@ -43,7 +44,6 @@ from rbf_controller.core.trajectories import ReferenceConfig, check_phase_lags, 
 from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 from rbf_controller.core.velocity import FilteredDifference
 from rbf_controller.study import compiled_loop
-from rbf_controller.study.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 
 
 # The plants a study can run on (the study file's `model`), and the study file of each.

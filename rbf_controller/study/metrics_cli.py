@@ -62,8 +62,8 @@ from rbf_controller.bags.reader import (
     topics,
 )
 from rbf_controller.core import metrics
+from rbf_controller.core.naming import BASELINE, REFERENCE_ORDER, in_study_order, split_trial_names
 from rbf_controller.core.trace import Trace
-from rbf_controller.study.naming import BASELINE, REFERENCE_ORDER, in_study_order, split_trial_names
 from rbf_controller.study.results import METRIC_FIELDS, Results, Scored, metric_tables, steps_table, trace_metrics
 
 SHAPES = ("auto", *REFERENCE_ORDER)

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import yaml
 
+from rbf_controller.core.naming import LOGS_FOLDER, bag_folder, parameter_file
 from rbf_controller.paths import config_file
 from rbf_controller.study.config import StudyConfig, Trial
-from rbf_controller.study.naming import LOGS_FOLDER, bag_folder, parameter_file
 
 # The controller's state holds everything the metrics and figures need (reference, position,
 # velocity, e, s, d^, ‖w‖, u, PWM) once per step; joint_states and joint_pwm_cmd repeat part of it

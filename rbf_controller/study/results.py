@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rbf_controller.core import metrics
+from rbf_controller.core.naming import BASELINE
 from rbf_controller.core.trace import Trace
 from rbf_controller.report.tables import (
     STEP_COLUMNS,
@@ -32,7 +33,6 @@ from rbf_controller.report.tables import (
     step_table,
 )
 from rbf_controller.study.config import StudyConfig
-from rbf_controller.study.naming import BASELINE
 
 # The fields the metrics need, and with them what the figures draw, by name.
 METRIC_FIELDS = ("stamp", "reference", "position", "pwm")

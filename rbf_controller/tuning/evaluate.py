@@ -35,10 +35,10 @@ import numpy as np
 
 from sim_plant.joint import PlantConfig
 
+from rbf_controller.core.naming import BASELINE
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
 from rbf_controller.study.config import StudyConfig, Trial, simulate
-from rbf_controller.study.naming import BASELINE
 from rbf_controller.study.results import trace_metrics
 from rbf_controller.tuning.space import SearchSpace
 

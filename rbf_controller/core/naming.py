@@ -10,7 +10,9 @@
                        where `experiment` through the nodes puts a trial's files under its --out:
                        bags/<trial>/, params/<trial>.yaml, logs/<trial>.<node>.log
 
-Tables, figures, the node trials and the `metrics` command all take these from here.
+Tables, figures, the node trials and the `metrics` command all take these from here. They are a
+fact of the trial (its kernel and reference), not of the study pipeline, so they live in core/,
+where both report/ and study/ import them from below.
 """
 
 from __future__ import annotations
