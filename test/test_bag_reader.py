@@ -122,7 +122,7 @@ def state_message(joints, fields, values) -> dict:
 
 
 def smooth_trial(duration=6.0, error_scale=1.0, t0=12.5, shift=0.0) -> dict[str, np.ndarray]:
-    """Sine reference tracked with a known error e = r - y; every field a distinct signal [SI]."""
+    """Sine reference tracked with a known error e = q - q_d; every field a distinct signal [SI]."""
     stamp = t0 + DT * np.arange(round(duration / DT))
     tau = stamp - t0
     reference = 0.35 * np.sin(2 * np.pi * tau / 2.0) + shift

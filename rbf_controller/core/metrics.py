@@ -4,13 +4,15 @@ Pure numpy and no ROS, so live runs, bag replays and offline simulations are sco
 code. The tables built from these numbers are in `report.tables`; the definitions below are
 those of doc/method.md.
 
-Units. Inputs are SI, as on the wire: time t [s], reference r and measured position y [rad], PWM u
+Units. Inputs are SI, as on the wire: time t [s], reference q_d and measured position q [rad], PWM u
 as a normalised duty command [-]. Every reported angle is in degrees.
 
 Signals. All series are 1-D arrays of shape (N,), N >= 2, finite, with t strictly increasing and
 nominally uniform. The sample period is dt = median(diff(t)), so that timestamp jitter in a log
 does not bias the integrals. Integrals use the rectangle rule over the record length T = N·dt.
-The tracking error is e = r - y; its sign never matters, every metric uses |e| or e².
+The tracking error is e = q - q_d, as in the control law (`core.control_law`) and the figures; its
+sign never matters to RMS_e, IAE or settling (they use |e| or e²), and overshoot is measured
+in the step's own direction.
 
 Time base. Give t as seconds since the first sample when the stamps are wall-clock times:
 float64 seconds near 1.8e9 s (the epoch today) resolve only 2.4e-7 s, so each 2 ms interval is
@@ -31,14 +33,14 @@ A trial recorded without its PWM (a bag without the command topic) has RMS_PWM a
 
 Step metrics (square reference only).
 
-    A step is a sample k >= 1 of the reference with |r[k] - r[k-1]| > step_threshold. Its signed
-    amplitude A = r[k] - r[k-1] is measured against the reference value before the step. The
-    reference must jump within one sample: an edge spread over several samples counts as several
-    steps. A step's evaluation window runs from sample k up to, not including, the next step's
+    A step is a sample k >= 1 of the reference with |q_d[k] - q_d[k-1]| > step_threshold. Its
+    signed amplitude A = q_d[k] - q_d[k-1] is measured against the reference value before the
+    step. The reference must jump within one sample: an edge spread over several samples counts
+    as several steps. A step's evaluation window runs from sample k up to, not including, the next step's
     sample, or to the end of the record.
 
-    overshoot [%] = 100 · max(0, max over the window of sign(A)·(y - r[k])) / |A|, so a downward
-    step is judged by how far y goes below the new reference.
+    overshoot [%] = 100 · max(0, max over the window of sign(A)·(q - q_d[k])) / |A|, so a downward
+    step is judged by how far q goes below the new reference.
 
     settling time [s] = time from t[k] until |e| enters the band band_fraction·|A| (2 % by
     default) and stays in it for the rest of the window. With `outside` the window samples where
@@ -192,7 +194,7 @@ class StepResponse:
     """Per-step results of a square-reference trial, one entry per detected step (K >= 0).
 
     step_times_s     (K,) time of the step sample t[k] [s]
-    amplitudes_deg   (K,) signed amplitude r[k] - r[k-1] [deg]
+    amplitudes_deg   (K,) signed amplitude q_d[k] - q_d[k-1] [deg]
     overshoot_pct    (K,) overshoot beyond the new reference, in the step's direction [%] >= 0
     settling_time_s  (K,) settling time into the band [s]; NaN where the step did not settle
 
@@ -251,10 +253,10 @@ def step_response(
     """Detect the steps of a square reference and measure overshoot and settling time of each.
 
     t          (N,) sample times [s], strictly increasing, N >= 2
-    reference  (N,) reference position r [rad]
-    position   (N,) measured position y [rad]
+    reference  (N,) reference position q_d [rad]
+    position   (N,) measured position q [rad]
     band_fraction   settling band half-width as a fraction of |A| [-] > 0, default 0.02 (2 %)
-    step_threshold  smallest |r[k] - r[k-1]| counted as a step [rad] >= 0, default 1e-6
+    step_threshold  smallest |q_d[k] - q_d[k-1]| counted as a step [rad] >= 0, default 1e-6
 
     See the module docstring for the definitions. Raises ValueError on invalid input.
     """
@@ -331,8 +333,8 @@ def trial_metrics(
     """Compute the metrics of one trial.
 
     t          (N,) sample times [s], strictly increasing, nominally uniform, N >= 2
-    reference  (N,) reference position r [rad]
-    position   (N,) measured position y [rad]
+    reference  (N,) reference position q_d [rad]
+    position   (N,) measured position q [rad]
     pwm        (N,) PWM command u [-], or None when it was not recorded: RMS_PWM and sat_frac
                are then NaN and `pwm_recorded` is False
     pwm_limit  |u| at which the actuator saturates [-] > 0, default 1.0
@@ -348,7 +350,7 @@ def trial_metrics(
     else:
         time, ref, pos, command = _trial_series(t, reference=reference, position=position, pwm=pwm)
         rms_pwm, sat_frac = rms(command), saturation_fraction(command, pwm_limit=pwm_limit)
-    error_deg = np.degrees(ref - pos)
+    error_deg = np.degrees(pos - ref)  # e = q - q_d
     dt = float(np.median(np.diff(time)))
     steps = None
     if with_steps:

@@ -270,7 +270,7 @@ def definitions_markdown(
     return f"""\
 **Metric definitions.** Inputs are SI (s, rad); angles are reported in degrees. Samples are
 uniform with period `dt = median(diff(t))`; integrals use the rectangle rule over `T = N·dt`.
-Tracking error `e = r − y` (reference minus measured position).
+Tracking error `e = q − q_d` (measured position minus reference, as in the control law).
 
 - `RMS_e = sqrt((1/T) ∫ e² dt) = sqrt(mean(e²))` [deg]
 - `IAE = ∫ |e| dt = sum(|e|)·dt` [deg·s]
@@ -281,10 +281,10 @@ Tracking error `e = r − y` (reference minus measured position).
 
 Square reference only:
 
-- A step is a sample `k` with `|r[k] − r[k−1]| > {step_threshold:g} rad`; its signed amplitude
-  `A = r[k] − r[k−1]` is measured against the reference value before the step. Each step is
+- A step is a sample `k` with `|q_d[k] − q_d[k−1]| > {step_threshold:g} rad`; its signed
+  amplitude `A = q_d[k] − q_d[k−1]` is measured against the reference value before the step. Each step is
   evaluated from sample `k` up to the next step, or the end of the record.
-- Overshoot [%] = `100 · max(0, max(sign(A)·(y − r[k]))) / |A|` over the step's window, i.e. in
+- Overshoot [%] = `100 · max(0, max(sign(A)·(q − q_d[k]))) / |A|` over the step's window, i.e. in
   the direction of the step.
 - Settling time [s]: time from the step until `|e|` enters the band
   `{100 * band_fraction:g} % · |A|` and stays inside it up to the next step; a step still outside
