@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from matplotlib.lines import Line2D
 
 from rbf_controller.report import figures
 from rbf_controller.bags.reader import read_controller_state
@@ -65,6 +66,19 @@ def line_colors(ax) -> dict[str, str]:
     return {line.get_label(): to_hex(line.get_color()) for line in ax.get_lines()}
 
 
+def columns(figure) -> dict[str, tuple]:
+    """The reference figure's panels by controller: {label: (ax_q, ax_e, ax_pwm)}, from the column
+    titles (figure.axes is row-major: the q row, the e row, the PWM row)."""
+    count = len(figure.axes) // 3
+    rows = [figure.axes[r * count:(r + 1) * count] for r in range(3)]
+    return {rows[0][c].get_title(): tuple(row[c] for row in rows) for c in range(count)}
+
+
+def drawn(ax) -> list:
+    """The labelled (legend-worthy) lines of a panel, in drawing order."""
+    return [line for line in ax.get_lines() if not line.get_label().startswith("_")]
+
+
 # --------------------------------------------------------------------------------------------
 # The study's set of figures
 
@@ -85,18 +99,20 @@ def test_no_square_reference_means_no_step_zoom(trials, tmp_path):
     assert names == ["reference_triangle.png", "reference_sine.png", "weight_norm.png"]
 
 
-def test_reference_figure_overlays_every_controller_with_units_and_title(trials, tmp_path):
+def test_reference_figure_has_a_column_per_controller_with_units_and_title(trials, tmp_path):
     sine = of_reference(trials, "sine")
     figure = figures.build_reference_figure(sine, "sine reference, trial X")
-    labels = legend_labels(figure)
-    assert set(CONTROLLERS) <= set(labels)
-    assert any("reference" in label for label in labels)
+    panels = columns(figure)
+    assert list(panels) == list(CONTROLLERS)
+    assert any("reference" in label for label in legend_labels(figure))
     assert figure._suptitle.get_text() == "sine reference, trial X"
-    ax_q, ax_e, ax_u = figure.axes
-    assert "[deg]" in ax_q.get_ylabel() and "[deg]" in ax_e.get_ylabel() and "[-]" in ax_u.get_ylabel()
-    assert "[s]" in ax_u.get_xlabel()
-    for ax in (ax_q, ax_e, ax_u):
-        assert any(line.get_visible() for line in ax.get_xgridlines() + ax.get_ygridlines())
+    ax_q, ax_e, ax_u = panels["none"]
+    assert "[deg]" in ax_q.get_ylabel() and "e = q - q_d" in ax_e.get_ylabel() and "[deg]" in ax_e.get_ylabel()
+    assert "[-]" in ax_u.get_ylabel()
+    for column in panels.values():
+        assert "[s]" in column[2].get_xlabel()
+        for ax in column:
+            assert any(line.get_visible() for line in ax.get_xgridlines() + ax.get_ygridlines())
     # Angles drawn in degrees: the reference line's extreme is the amplitude in degrees.
     reference = [line for line in ax_q.get_lines() if "reference" in line.get_label()][0]
     assert np.max(reference.get_ydata()) == pytest.approx(np.degrees(np.max(sine[0].reference)))
@@ -108,19 +124,89 @@ def test_reference_figure_overlays_every_controller_with_units_and_title(trials,
     assert path == tmp_path / "sine.png" and png_size(path) == (1200, 840)
 
 
-def test_each_controller_keeps_its_colour_in_every_figure(trials):
+@pytest.mark.parametrize("name", ["square", "sine"])
+def test_no_controller_s_curve_lies_under_another_s_in_the_reference_figure(trials, name):
+    """Each controller's q, e and PWM are alone in their panels (only the reference, and the
+    baseline's e and PWM pale and below, share them), on the y scale of their row."""
+    trials_of = {t.label: t for t in of_reference(trials, name)}
+    panels = columns(figures.build_reference_figure(list(trials_of.values()), name))
+    assert list(panels) == list(CONTROLLERS)
+    for label, (ax_q, ax_e, ax_u) in panels.items():
+        for ax, alone_with in ((ax_q, ["reference $q_d$"]), (ax_e, []), (ax_u, [])):
+            assert sorted(line.get_label() for line in drawn(ax)) == sorted([label, *alone_with])
+            (line,) = [line for line in drawn(ax) if line.get_label() == label]
+            behind = [other for other in ax.get_lines() if other.get_label() == "_none behind"]
+            assert all(other.get_zorder() < line.get_zorder() and other.get_alpha() < 1 for other in behind)
+            # any other line is a constant: the PWM limits
+            rest = [other for other in ax.get_lines() if other not in (*behind, *drawn(ax))]
+            assert all(np.ptp(other.get_ydata()) == 0 for other in rest)
+        # e is the controller's, as the study computed it (the bucket means of its samples).
+        (e_line,) = [line for line in drawn(ax_e) if line.get_label() == label]
+        error = np.degrees(trials_of[label].position - trials_of[label].reference)
+        assert np.min(e_line.get_ydata()) >= error.min() and np.max(e_line.get_ydata()) <= error.max()
+        assert np.max(np.abs(e_line.get_ydata())) > 0.5 * np.max(np.abs(error))
+        if label != "none":  # the baseline is drawn pale behind every kernel's e and PWM
+            assert any(other.get_label() == "_none behind" for other in ax_e.get_lines())
+            assert any(other.get_label() == "_none behind" for other in ax_u.get_lines())
+    # One y scale per row, one time axis for all: the columns compare by eye.
+    for row in range(3):
+        limits = {tuple(column[row].get_ylim()) for column in panels.values()}
+        assert len(limits) == 1
+    assert len({tuple(ax.get_xlim()) for column in panels.values() for ax in column}) == 1
+
+
+def test_each_controller_keeps_its_colour_and_line_style_in_every_figure(trials, square_trials):
     expected = {name: figures.CONTROLLER_COLORS[name] for name in CONTROLLERS}
     for name in ("square", "sine"):
-        colours = line_colors(figures.build_reference_figure(of_reference(trials, name), name).axes[0])
-        assert {k: colours[k] for k in CONTROLLERS} == expected
+        for label, column in columns(figures.build_reference_figure(of_reference(trials, name), name)).items():
+            for ax in column:
+                assert line_colors(ax)[label] == expected[label]
     weights = figures.build_weight_norm_figure(trials, "weights")
-    for ax in weights.axes:
+    zoom, _ = figures.build_step_zoom_figure(square_trials, "zoom")
+    overlaid = [*weights.axes, zoom.axes[0]]
+    for ax in overlaid:
         colours = line_colors(ax)
-        assert {k: colours[k] for k in ("gaussian", "laplacian", "imq")} == {
-            k: expected[k] for k in ("gaussian", "laplacian", "imq")}
-    # A bag label naming the kernel gets the kernel's colour.
+        for line in drawn(ax):
+            label = line.get_label().split(":")[0]
+            if label in CONTROLLERS:
+                assert colours[line.get_label()] == expected[label]
+                assert line.get_linestyle() == Line2D([], [], linestyle=figures.controller_linestyle(label)).get_linestyle()
+    # A bag label naming the kernel gets the kernel's colour and style.
     assert figures.controller_color("run2/square_imq") == expected["imq"]
+    assert figures.controller_linestyle("run2/square_imq") == figures.CONTROLLER_LINESTYLES["imq"]
     assert figures.controller_color("my_controller") == figures.controller_color("my_controller")
+
+
+def _assert_each_overlaid_curve_shows(ax, labels):
+    """Lines drawn over others are broken (gaps through which the ones below show) and thinner
+    than every line below them (which shows at their edges too), each in a colour of its own."""
+    from matplotlib.colors import to_hex
+    lines = [line for line in drawn(ax) if line.get_label().split(":")[0] in labels]
+    assert [line.get_label().split(":")[0] for line in lines] == list(labels)
+    assert len({to_hex(line.get_color()) for line in lines}) == len(lines)
+    for below, above in zip(lines, lines[1:]):
+        assert above.get_linestyle() not in ("-", "solid"), above.get_label()
+        assert above.get_linewidth() < below.get_linewidth()
+        assert above.get_zorder() >= below.get_zorder()
+
+
+def test_the_weights_figure_shows_kernels_whose_weights_coincide(trials):
+    """gaussian's and laplacian's ‖w‖ coincide on the square reference (both at the bound μ): the
+    one drawn over the other must leave it visible."""
+    square = of_reference(trials, "square")
+    gaussian = next(t for t in square if t.label == "gaussian")
+    twin = gaussian.labelled(label="laplacian")  # exactly the same curve
+    figure = figures.build_weight_norm_figure([gaussian, twin], "weights")
+    (ax,) = figure.axes
+    _assert_each_overlaid_curve_shows(ax, ("gaussian", "laplacian"))
+    for ax in figures.build_weight_norm_figure(trials, "weights").axes:
+        _assert_each_overlaid_curve_shows(ax, ("gaussian", "laplacian", "imq"))
+
+
+def test_the_step_zoom_shows_every_controller_s_curve(square_trials):
+    figure, _ = figures.build_step_zoom_figure(square_trials, "zoom")
+    for ax in figure.axes:
+        _assert_each_overlaid_curve_shows(ax, CONTROLLERS)
 
 
 def test_weight_figure_has_a_panel_per_reference_and_a_line_per_kernel(trials):
@@ -161,7 +247,8 @@ def test_step_zoom_draws_the_band_and_annotates_the_numbers_of_step_response(squ
     assert len(spans) == 1
     y0, y1 = spans[0].get_y(), spans[0].get_y() + spans[0].get_height()
     assert (y0, y1) == (pytest.approx(new_reference - band), pytest.approx(new_reference + band))
-    dashed = sorted(line.get_ydata()[0] for line in ax_d.get_lines() if line.get_linestyle() == "--")
+    dashed = sorted(line.get_ydata()[0] for line in ax_d.get_lines()
+                    if line.get_linestyle() == "--" and line.get_label().startswith("_"))
     assert dashed == [pytest.approx(-band), pytest.approx(band)]
 
     labels = legend_labels(figure)
@@ -344,7 +431,7 @@ def test_bag_labels_of_the_study_are_split_into_reference_and_controller():
 def test_controllers_are_drawn_in_study_order_whatever_the_input_order(trials):
     sine = of_reference(trials, "sine")[::-1]
     figure = figures.build_reference_figure(sine, "sine")
-    assert [label for label in legend_labels(figure) if label in CONTROLLERS] == list(CONTROLLERS)
+    assert list(columns(figure)) == list(CONTROLLERS)
     shuffled = sorted(trials, key=lambda t: (t.label, t.reference_name))
     assert [(t.reference_name, t.label) for t in naming.in_study_order(shuffled)] == [
         (r, k) for r in ("square", "triangle", "sine") for k in CONTROLLERS]

@@ -1,8 +1,9 @@
 """Figures of the kernel study, as in a controls paper: PNG files readable without zooming.
 
-    reference_figure    one reference: q and q_d [deg], tracking error e [deg] and PWM [-] over
-                        the trial, every controller overlaid
-    weight_norm_figure  ‖w‖ over time, one line per kernel, one panel per reference
+    reference_figure    one reference: q and q_d [deg], tracking error e = q − q_d [deg] and
+                        PWM [-] over the trial, a column per controller on shared axes
+    weight_norm_figure  ‖w‖ over time, one line per kernel (its colour and dash), one panel per
+                        reference
     step_zoom_figure    one step of a square reference: overshoot and settling into the ±2 % band,
                         annotated with the numbers of `metrics.step_response`
     study_figures       all of them for a study
@@ -13,8 +14,10 @@ grouped by its `reference_name`, labelled by its `label` (its `shape`, `pwm_limi
 `weight_bound` are drawn when known). Without an `error` field e is position − reference,
 without `pwm` (a raw trial recorded without its commands) the PWM panel stays empty, and
 without `weight_norm` the trace is left out of the weights figure. Signals are SI (s, rad);
-angles are drawn in degrees. Each controller keeps its colour in every figure (`controller_color`),
-and controllers are drawn in the study's order (`core.naming.CONTROLLER_ORDER`).
+angles are drawn in degrees. Each controller keeps its colour in every figure (`controller_color`)
+and, where controllers are overlaid, its line style (`controller_linestyle`); controllers are drawn
+in the study's order (`core.naming.CONTROLLER_ORDER`). No curve may hide another: the whole-trial
+figure gives each controller its own column, the overlaid ones draw broken lines over solid ones.
 
 Long series are decimated for drawing by a min/max envelope (`envelope_indices`): every bucket
 of samples keeps its smallest and largest value, so a spike is never lost and a line looks as the
@@ -47,7 +50,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from rbf_controller.core import metrics
-from rbf_controller.core.naming import controller_rank, kernel_in_label
+from rbf_controller.core.naming import BASELINE, controller_rank, kernel_in_label
 from rbf_controller.core.trace import Trace
 
 FIGSIZE = (10.0, 7.0)  # [in]
@@ -62,9 +65,19 @@ CONTROLLER_COLORS = {
     "laplacian": "#ff7f0e",
     "imq": "#2ca02c",
 }
+# ... and, where controllers are overlaid (weights, step zoom), a line style each: the baseline
+# solid, the kernels drawn over it broken, each with its own dash, so a curve that coincides with
+# another still shows through the gaps of the ones drawn over it.
+CONTROLLER_LINESTYLES = {
+    "none": "-",
+    "gaussian": (0, (4.0, 1.5)),
+    "laplacian": (0, (8.0, 3.0)),
+    "imq": (0, (7.0, 2.0, 1.5, 2.0)),
+}
 REFERENCE_COLOR = "black"
+BASELINE_BEHIND_ALPHA = 0.45  # the baseline's curve drawn pale behind each kernel's column
 _EXTRA_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728")
-_LINESTYLES = ("-", "--", "-.", ":")
+_LINESTYLES = ("-", (0, (6.0, 2.5)), (0, (7.0, 2.0, 1.5, 2.0)), (0, (1.5, 1.5)))
 _LINEWIDTHS = (2.2, 1.75, 1.35, 1.0, 0.8)
 
 _STYLE = {
@@ -119,12 +132,19 @@ def in_controller_order(trials: Sequence[Trace]) -> list[Trace]:
     return sorted(trials, key=lambda t: controller_rank(t.label))
 
 
-def _styles(labels: Sequence[str]) -> list[dict]:
-    """Colour, line style and width per label, in drawing order.
+def controller_linestyle(label: str):
+    """The line style of a controller where controllers are overlaid, fixed per kernel (other
+    labels solid)."""
+    return CONTROLLER_LINESTYLES.get(kernel_in_label(label), "-")
 
-    Each line is a little thinner than the one drawn before it, so that a controller whose
-    response nearly coincides with another's still shows at its edges. A colour repeated within
-    one figure (two bags of one kernel) changes line style.
+
+def _styles(labels: Sequence[str]) -> list[dict]:
+    """Colour, line style and width per label, for lines overlaid in this order.
+
+    Each kernel has its colour and line style (`controller_linestyle`); each line is thinner than
+    the one drawn before it. So a curve that coincides with one drawn over it still shows, in the
+    gaps of the broken line on top and at its edges, and the two differ in colour and dash. A
+    colour repeated within one figure (two bags of one kernel) takes the next line style.
     """
     seen: dict[str, int] = {}
     styles = []
@@ -132,7 +152,8 @@ def _styles(labels: Sequence[str]) -> list[dict]:
         color = controller_color(label)
         count = seen.get(color, 0)
         seen[color] = count + 1
-        styles.append({"color": color, "linestyle": _LINESTYLES[count % len(_LINESTYLES)],
+        linestyle = controller_linestyle(label) if count == 0 else _LINESTYLES[count % len(_LINESTYLES)]
+        styles.append({"color": color, "linestyle": linestyle,
                        "linewidth": _LINEWIDTHS[min(i, len(_LINEWIDTHS) - 1)]})
     return styles
 
@@ -277,44 +298,82 @@ def _pwm_limit(trials: Sequence[Trace]) -> float | None:
 # Reference figure
 
 
+def _is_baseline(trial: Trace) -> bool:
+    return kernel_in_label(trial.label) == BASELINE
+
+
+def _draw_behind(ax, time: np.ndarray, values: np.ndarray, max_points: int) -> None:
+    """The baseline's curve, pale and thin under a kernel's: its bucket mean when the series is
+    drawn as a band, else the decimated series (so it is the line of the baseline's own column)."""
+    if values.size > max_points:
+        summary = envelope(time, values, max_points)
+        time, values = summary.time, summary.mean
+    else:
+        time, values = decimate(time, values, max_points)
+    ax.plot(time, values, color=controller_color(BASELINE), alpha=BASELINE_BEHIND_ALPHA, linewidth=1.0,
+            zorder=1, label=f"_{BASELINE} behind")
+
+
 def build_reference_figure(trials: Sequence[Trace], title: str, *,
                            max_points: int = DEFAULT_MAX_POINTS) -> Figure:
-    """q vs q_d [deg], e [deg] and PWM [-] over time for every controller on one reference."""
+    """q vs q_d [deg], e = q − q_d [deg] and PWM [-] over time, as small multiples: a column per
+    controller (in CONTROLLER_ORDER, titled with its label in its colour), a row per signal, every
+    row on one y scale and every column on one time axis. figure.axes is row-major: the q row,
+    then the e row, then the PWM row, each left to right.
+
+    Why not one overlaid panel per signal: over a whole trial the controllers differ by less than
+    a line width almost everywhere (on the square reference all four make the same ±40° error
+    spike at each step and differ only in the tails that follow), so whichever is drawn last hides
+    the others, and no line style gives back a curve lying under three. A column per controller
+    shows each curve whole; the shared axes keep magnitudes comparable across columns; and the
+    baseline `none`'s error and PWM are drawn pale behind each kernel's, so every column reads as
+    "this kernel against no estimator", the comparison the study is about. The overlaid
+    comparison, where the differences are visible, is the step zoom's (`build_step_zoom_figure`).
+    """
     trials = _one_reference(trials)
+    baseline = next((t for t in trials if _is_baseline(t)), None)
+    banded = max(t.time.size for t in trials) > max_points
     with matplotlib.rc_context(_STYLE):
-        figure, (ax_q, ax_e, ax_u) = _new_figure(3, (1.4, 1.0, 1.0))
-        styles = _styles([t.label for t in trials])
-        handles = []
-        for trial, style in zip(trials, styles):
-            t = trial.time
-            (line,) = ax_q.plot(*decimate(t, np.degrees(trial.position), max_points), label=trial.label, **style)
-            _draw_band(ax_e, t, np.degrees(_error(trial)), max_points, trial.label, style)
-            _draw_band(ax_u, t, _pwm(trial), max_points, trial.label, style)
-            handles.append(line)
-        first = trials[0]
-        (ref_line,) = ax_q.plot(*decimate(first.time, np.degrees(first.reference), max_points),
-                                color=REFERENCE_COLOR, linestyle=(0, (4, 3)), linewidth=1.2,
-                                label="reference $q_d$", zorder=5)
-        handles.insert(0, ref_line)
+        figure = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+        FigureCanvasAgg(figure)
+        grid = figure.subplots(3, len(trials), sharex=True, sharey="row", squeeze=False,
+                               gridspec_kw={"height_ratios": (1.4, 1.0, 1.0)})
         limit = _pwm_limit(trials)
+        for column, (trial, style) in enumerate(zip(trials, _styles([t.label for t in trials]))):
+            ax_q, ax_e, ax_u = grid[:, column]
+            style = {**style, "linestyle": "-", "linewidth": 1.3}  # alone in its panel
+            t = trial.time
+            ax_q.plot(*decimate(t, np.degrees(trial.position), max_points), label=trial.label, zorder=3, **style)
+            ax_q.plot(*decimate(t, np.degrees(trial.reference), max_points), color=REFERENCE_COLOR,
+                      linestyle=(0, (4, 3)), linewidth=1.2, label="reference $q_d$", zorder=5)
+            if baseline is not None and trial is not baseline:
+                _draw_behind(ax_e, baseline.time, np.degrees(_error(baseline)), max_points)
+                if "pwm" in baseline:
+                    _draw_behind(ax_u, baseline.time, _pwm(baseline), max_points)
+            _draw_band(ax_e, t, np.degrees(_error(trial)), max_points, trial.label, {**style, "zorder": 3})
+            _draw_band(ax_u, t, _pwm(trial), max_points, trial.label, {**style, "zorder": 3})
+            if limit is not None:
+                for sign in (1, -1):
+                    ax_u.axhline(sign * limit, color="0.35", linestyle=":", linewidth=1.0)
+            ax_q.set_title(trial.label, color=style["color"], fontweight="bold")
+            ax_u.set_xlabel("time $t$ [s]")
+        grid[0, 0].set_ylabel("position $q$ [deg]")
+        grid[1, 0].set_ylabel("error $e = q - q_d$ [deg]")
+        grid[2, 0].set_ylabel("PWM [-]")
+        grid[2, 0].set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
+        handles = [Line2D([], [], color=REFERENCE_COLOR, linestyle=(0, (4, 3)), linewidth=1.2,
+                          label="reference $q_d$")]
+        if baseline is not None and len(trials) > 1:
+            handles.append(Line2D([], [], color=controller_color(BASELINE), alpha=BASELINE_BEHIND_ALPHA,
+                                  linewidth=1.0, label=f"{baseline.label}, pale behind every other column's e and PWM"))
+        if banded:
+            handles.append(Patch(facecolor="0.55", alpha=0.35,
+                                 label=f"e, PWM: min/max band over {_bucket_seconds(trials, max_points) * 1e3:.0f} ms "
+                                       "(pale) and its mean (line)"))
         if limit is not None:
-            for sign in (1, -1):
-                ax_u.axhline(sign * limit, color="0.35", linestyle=":", linewidth=1.0)
-            handles.append(Line2D([], [], color="0.35", linestyle=":", linewidth=1.0,
-                                  label=f"PWM limit ±{limit:g}"))
-        ax_q.set_ylabel("position $q$ [deg]")
-        ax_e.set_ylabel("error $e = q - q_d$ [deg]")
-        ax_u.set_ylabel("PWM [-]")
-        ax_u.set_xlabel("time $t$ [s]")
-        ax_q.set_title("joint position and reference", loc="left")
-        banded = (": min/max band (pale) and mean over "
-                  f"{_bucket_seconds(trials, max_points) * 1e3:.0f} ms (line)"
-                  if max(t.time.size for t in trials) > max_points else "")
-        ax_e.set_title("tracking error" + banded, loc="left")
-        ax_u.set_title("PWM command" + banded, loc="left")
-        ax_u.set_xlim(min(t.time[0] for t in trials), max(t.time[-1] for t in trials))
+            handles.append(Line2D([], [], color="0.35", linestyle=":", linewidth=1.0, label=f"PWM limit ±{limit:g}"))
         figure.suptitle(title)
-        _figure_legend(figure, handles)
+        _figure_legend(figure, handles, ncols=2)
     return figure
 
 
@@ -518,7 +577,7 @@ def build_step_zoom_figure(square_trials: Sequence[Trace], title: str, step_inde
             t = trial.time[inside]
             q = np.degrees(trial.position[inside])
             (line,) = ax_q.plot(*decimate(t, q, max_points), label=note.text, **style)
-            ax_d.plot(*decimate(t, q - after, max_points), **style)
+            ax_d.plot(*decimate(t, q - after, max_points), label=trial.label, **style)
             handles.append(line)
             marker = "^" if zoom.amplitude_deg > 0 else "v"
             if note.overshoot_pct > 0:
@@ -623,9 +682,10 @@ def _render(job) -> Path:
 
 FIGURE_CAPTIONS = {
     "reference": "{name} reference: joint position q against the reference q_d, tracking error e = q − q_d "
-                 "(degrees) and PWM command of every controller over the trial.",
-    "weight_norm": "Norm ‖w‖ of the RBF weights over time, one line per kernel, one panel per reference "
-                   "(the baseline has no weights).",
+                 "(degrees) and PWM command over the trial, one column per controller on shared axes; the "
+                 "baseline's error and PWM drawn pale behind each kernel's.",
+    "weight_norm": "Norm ‖w‖ of the RBF weights over time, one line per kernel (its colour and dash), one panel "
+                   "per reference (the baseline has no weights).",
     "step_zoom": "{name} reference, zoom on one step: response of every controller with the ±2 % settling "
                  "band around the new reference; markers at the overshoot peaks, dotted lines at the settling "
                  "times, values in the legend as computed by the metrics for this step.",
