@@ -80,7 +80,8 @@ _EXTRA_COLORS = ("#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf", "#d62728
 _LINESTYLES = ("-", (0, (6.0, 2.5)), (0, (7.0, 2.0, 1.5, 2.0)), (0, (1.5, 1.5)))
 _LINEWIDTHS = (2.2, 1.75, 1.35, 1.0, 0.8)
 
-_STYLE = {
+# matplotlib rc parameters of every figure of the package (also `report.tuning_figures`).
+STYLE = {
     "font.size": 11,
     "axes.titlesize": 11,
     "axes.labelsize": 11,
@@ -247,7 +248,7 @@ def save_figure(figure: Figure, path: str | Path) -> Path:
     """Write `figure` as PNG at the figure's size (10 × 7 in at 120 dpi); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(STYLE):
         figure.savefig(path, format="png", dpi=DPI, metadata={"Software": None})
     return path
 
@@ -333,7 +334,7 @@ def build_reference_figure(trials: Sequence[Trace], title: str, *,
     trials = _one_reference(trials)
     baseline = next((t for t in trials if _is_baseline(t)), None)
     banded = max(t.time.size for t in trials) > max_points
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(STYLE):
         figure = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
         FigureCanvasAgg(figure)
         grid = figure.subplots(3, len(trials), sharex=True, sharey="row", squeeze=False,
@@ -401,7 +402,7 @@ def build_weight_norm_figure(trials: Sequence[Trace], title: str, *,
     groups = _group(trials)
     if not groups:
         raise ValueError("no trials to draw")
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(STYLE):
         figure, axes = _new_figure(len(groups))
         handles: dict[str, Line2D] = {}
         all_labels = list(dict.fromkeys(t.label for t in in_controller_order(trials) if _adaptive(t)))
@@ -561,7 +562,7 @@ def build_step_zoom_figure(square_trials: Sequence[Trace], title: str, step_inde
     zoom = step_zoom_data(trials, step_index, band_fraction=band_fraction)
     start, end = zoom.window_s
     after, band = zoom.reference_after_deg, zoom.band_deg
-    with matplotlib.rc_context(_STYLE):
+    with matplotlib.rc_context(STYLE):
         figure, (ax_q, ax_d) = _new_figure(2, (1.3, 1.0))
         band_style = {"color": "0.55", "alpha": 0.25, "linewidth": 0}
         band_label = f"±{100 * band_fraction:g} % band (±{band:.2f}°)"

@@ -38,7 +38,8 @@ once. A second run of the same command adds `--trials` more trials to the same s
 **Outputs** (under `--out`, from every complete trial in the store, not only this run's):
 fronts.csv (each kernel's Pareto front), best_<kernel>.yaml (the best front point for
 `--weights`, a ROS parameter file for `controller --params-file`), robustness.csv (with
-`--robustness-draws` > 0), figures/*.png and report.md (see `tuning.report`).
+`--robustness-draws` > 0), figures/*.png (drawn by `report.tuning_figures`) and report.md (see
+`tuning.report`).
 
 Refusals (one line on stderr, nothing written or overwritten): a bad search space or option
 (exit 2), an unreachable storage (exit 1), a study name that exists with other objectives or

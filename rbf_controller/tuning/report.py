@@ -21,7 +21,7 @@ kernels, so scores compare across kernels; 1 per objective = as good as the shar
 objective whose reference is not a positive finite number (no overshoot at all, a step that
 never settles) is referred to the median over the complete trials instead.
 
-Figures use matplotlib's object API on an Agg canvas, as `report.figures`. No ROS import.
+The figures are drawn by `report.tuning_figures`, from the arrays this module computes. No ROS import.
 """
 
 from __future__ import annotations
@@ -35,11 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-
-from rbf_controller.report.figures import DPI, controller_color, save_figure
+from rbf_controller.report import tuning_figures
 from rbf_controller.tuning import robustness
 from rbf_controller.tuning.space import SearchSpace, Weights
 
@@ -52,12 +48,6 @@ ROBUSTNESS_LEVEL = 0.95
 
 def _label(objective: str) -> str:
     return LABELS.get(objective, objective)
-
-
-def _new_figure(rows: int, cols: int, size=(12.0, 7.5)):
-    figure = Figure(figsize=size, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(figure)
-    return figure, figure.subplots(rows, cols, squeeze=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -128,91 +118,6 @@ def controller_parameters(config) -> dict:
             node = node.setdefault(parent, {})
         node[leaf] = value
     return nested
-
-
-# --------------------------------------------------------------------------------------------
-# Figures
-
-
-def pareto_figure(path: Path, objectives, fronts: dict, trials_by_kernel: dict, shared: dict, best: dict) -> Path:
-    """Six panels, one per pair of objectives: every complete trial faint, the 4-D Pareto front
-    of each kernel solid, the shared tuning (x) and the best point for the weighting (star)."""
-    pairs = list(itertools.combinations(range(len(objectives)), 2))
-    cols = 3
-    rows = math.ceil(len(pairs) / cols)
-    figure, axes = _new_figure(rows, cols)
-    for (i, j), ax in zip(pairs, axes.flat):
-        for kernel, trials in trials_by_kernel.items():
-            color = controller_color(kernel)
-            everything = np.array([t.values for t in trials], float).reshape(-1, len(objectives))
-            front = np.array([t.values for t in fronts[kernel]], float).reshape(-1, len(objectives))
-            ax.scatter(everything[:, i], everything[:, j], s=8, color=color, alpha=0.18, linewidths=0)
-            ax.scatter(front[:, i], front[:, j], s=22, color=color, alpha=0.9, linewidths=0)
-            ax.scatter(*shared[kernel][[i, j]], marker="X", s=110, color=color, edgecolors="black", linewidths=0.8)
-            if kernel in best:
-                ax.scatter(*np.asarray(best[kernel].values)[[i, j]], marker="*", s=220, color=color,
-                           edgecolors="black", linewidths=0.8)
-        ax.set_xlabel(_label(objectives[i]))
-        ax.set_ylabel(_label(objectives[j]))
-    for ax in list(axes.flat)[len(pairs):]:
-        ax.set_visible(False)
-    handles = [Line2D([], [], marker="o", linestyle="", color=controller_color(k), label=f"{k} front")
-               for k in trials_by_kernel]
-    handles += [Line2D([], [], marker="X", linestyle="", color="grey", markeredgecolor="black", markersize=10,
-                       label="study's shared tuning"),
-                Line2D([], [], marker="*", linestyle="", color="grey", markeredgecolor="black", markersize=14,
-                       label="best for the weighting"),
-                Line2D([], [], marker="o", linestyle="", color="grey", alpha=0.3, label="other trials")]
-    figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-    figure.suptitle("Pareto fronts per kernel (nominal plant), pairwise projections of the four objectives")
-    return save_figure(figure, path)
-
-
-def importance_figure(path: Path, by_kernel: dict[str, dict], parameters) -> Path:
-    """One panel per kernel: grouped bars, a group per parameter, a bar per target."""
-    kernels = list(by_kernel)
-    figure, axes = _new_figure(1, max(1, len(kernels)), size=(4.5 * max(1, len(kernels)), 5.0))
-    for ax, kernel in zip(axes[0], kernels):
-        table = by_kernel[kernel]
-        if not table:
-            ax.text(0.5, 0.5, "too few trials", ha="center", va="center", transform=ax.transAxes)
-            ax.set_title(kernel)
-            continue
-        targets = list(table)
-        width = 0.8 / len(targets)
-        x = np.arange(len(parameters))
-        for t, target in enumerate(targets):
-            ax.bar(x + (t - (len(targets) - 1) / 2) * width, [table[target].get(p, 0.0) for p in parameters],
-                   width, label=_label(target).split(" [")[0])
-        ax.set_xticks(x, parameters)
-        ax.set_ylim(0, 1)
-        ax.set_title(kernel)
-        ax.set_ylabel("importance (PED-ANOVA) [-]")
-    axes[0][0].legend(loc="upper right", fontsize=8)
-    figure.suptitle("Parameter importances per kernel, per objective and for the weighted score")
-    return save_figure(figure, path)
-
-
-def robustness_figure(path: Path, rows: list[dict], objectives) -> Path:
-    """One panel per metric (and the score): per kernel, mean and 95 % interval over the plant
-    draws, the shared tuning (x) beside the tuned best (star)."""
-    metrics = [*objectives, SCORE]
-    figure, axes = _new_figure(1, len(metrics), size=(3.2 * len(metrics), 4.8))
-    kernels = list(dict.fromkeys(r["kernel"] for r in rows))
-    for ax, metric in zip(axes[0], metrics):
-        for k, kernel in enumerate(kernels):
-            for offset, tuning, marker in ((-0.15, "shared", "X"), (0.15, "tuned", "*")):
-                row = next(r for r in rows if r["kernel"] == kernel and r["tuning"] == tuning)
-                mean, low, high = row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"]
-                ax.errorbar(k + offset, mean, yerr=[[mean - low], [high - mean]], marker=marker, markersize=10,
-                            color=controller_color(kernel), capsize=4, linestyle="")
-        ax.set_xticks(range(len(kernels)), kernels)
-        ax.set_title(_label(metric) if metric != SCORE else "weighted score [-]", fontsize=9)
-    handles = [Line2D([], [], marker="X", linestyle="", color="grey", label="study's shared tuning"),
-               Line2D([], [], marker="*", linestyle="", color="grey", markersize=12, label="tuned best")]
-    figure.legend(handles=handles, loc="outside lower center", ncols=2, frameon=False)
-    figure.suptitle(f"Robustness: mean and {ROBUSTNESS_LEVEL:.0%} interval over the plant draws")
-    return save_figure(figure, path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,13 +216,23 @@ def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace,
     # figures
     figures = out / FIGURES
     figure_paths = []
+    labels = {o: _label(o) for o in objectives}
     if any(trials_by_kernel.values()):
-        figure_paths.append(pareto_figure(figures / "pareto_fronts.png", objectives, fronts, trials_by_kernel, shared, best))
+        points = [tuning_figures.KernelPoints(
+            kernel=k, trials=np.array([t.values for t in trials_by_kernel[k]], float),
+            front=np.array([t.values for t in fronts[k]], float), shared=np.asarray(shared[k], float),
+            best=np.asarray(best[k].values, float) if k in best else None) for k in kernels]
+        figure_paths.append(tuning_figures.pareto_figure(figures / tuning_figures.PARETO_FIGURE, objectives, labels,
+                                                         points))
     importance_tables = {k: importances(s, objectives, score) if len(trials_by_kernel[k]) >= 2 else {}
                          for k, s in studies.items()}
-    figure_paths.append(importance_figure(figures / "importances.png", importance_tables, parameters))
+    figure_paths.append(tuning_figures.importance_figure(
+        figures / tuning_figures.IMPORTANCE_FIGURE, importance_tables, parameters,
+        {target: _label(target).split(" [")[0] for target in [*objectives, SCORE]}))
     if robust_rows:
-        figure_paths.append(robustness_figure(figures / "robustness.png", robust_rows, objectives))
+        figure_paths.append(tuning_figures.robustness_figure(
+            figures / tuning_figures.ROBUSTNESS_FIGURE, robust_rows, [*objectives, SCORE],
+            {**labels, SCORE: "weighted score [-]"}, ROBUSTNESS_LEVEL))
     written += figure_paths
 
     written.append(_write(out / "report.md", _report(
@@ -407,11 +322,8 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
                      f"after tuning, {verdict[nominal_shared == robust_shared]} under uncertainty at the shared tuning, "
                      f"and {verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty.")
     lines += ["", "## Figures", ""]
-    captions = {"pareto_fronts.png": "Pareto fronts, pairwise projections (x: shared tuning, star: best for the weighting)",
-                "importances.png": "Parameter importances (PED-ANOVA) per kernel",
-                "robustness.png": "Robustness intervals over the plant draws"}
     for path in figure_paths:
-        lines += [f"![{captions.get(path.name, path.stem)}]({path.relative_to(out).as_posix()})", ""]
+        lines += [f"![{tuning_figures.tuning_caption(path)}]({path.relative_to(out).as_posix()})", ""]
     if any(importance_tables.values()):
         lines += ["Importances for the weighted score:", ""]
         rows = [[k, *(f"{t[SCORE].get(p, 0.0):.2f}" for p in parameters)] for k, t in importance_tables.items() if t]
