@@ -82,3 +82,52 @@ def test_importances_and_robustness_draw_what_they_are_given(tmp_path):
         path = build(tmp_path / name)
         assert path.is_file() and png_size(path)[0] > 0
     assert tuning_figures.tuning_caption(tmp_path / "importances.png").startswith("Parameter importances")
+
+
+def test_the_pareto_axes_zoom_to_the_fronts_and_the_trials_beyond_are_counted(kernels):
+    """A trial far off every front (94 % overshoot, 7× the effort) must not set the axes: they
+    span the fronts, shared tunings and best points with a margin, and what is left out is said."""
+    worst = np.array([[0.9, 94.0, 2.5, 7.0], [0.12, 3.1, 0.31, 7.0]])  # off in all, off in effort only
+    kernels[2] = KernelPoints("imq", trials=np.concatenate([kernels[2].trials, worst]), front=kernels[2].front,
+                              shared=kernels[2].shared, best=kernels[2].best)
+    zoom = tuning_figures.pareto_zoom(4, kernels)
+    marked = np.concatenate([*(k.front for k in kernels), *(k.shared[None] for k in kernels),
+                             *(k.best[None] for k in kernels)])
+    low, high = marked.min(axis=0), marked.max(axis=0)
+    margin = tuning_figures.ZOOM_MARGIN * (high - low)
+    np.testing.assert_allclose(zoom.limits, np.stack([low - margin, high + margin], axis=1))
+    everything = np.concatenate([k.trials for k in kernels])
+    expected_outside = int(np.count_nonzero(np.any((everything < zoom.limits[:, 0]) | (everything > zoom.limits[:, 1]),
+                                                   axis=1)))
+    assert zoom.outside["imq"] >= 2 and zoom.total_outside == expected_outside
+    assert zoom.trials == {"gaussian": 40, "laplacian": 40, "imq": 42}
+    assert f"{expected_outside} of 122 trials lie beyond the drawn range" in zoom.text
+    assert "imq " + str(zoom.outside["imq"]) + " of 42" in zoom.text
+
+    figure = tuning_figures.build_pareto_figure(OBJECTIVES, LABELS, kernels)
+    panels = [ax for ax in figure.axes if ax.get_visible()]
+    index = {LABELS[o]: k for k, o in enumerate(OBJECTIVES)}
+    for ax in panels:
+        i, j = index[ax.get_xlabel()], index[ax.get_ylabel()]
+        assert ax.get_xlim() == pytest.approx(tuple(zoom.limits[i]))
+        assert ax.get_ylim() == pytest.approx(tuple(zoom.limits[j]))
+        # every front point is inside the panel, and the panel counts what it leaves out
+        for points in kernels:
+            front = points.front[:, [i, j]]
+            assert np.all((front >= zoom.limits[[i, j], 0]) & (front <= zoom.limits[[i, j], 1]))
+        pair = everything[:, [i, j]]
+        beyond = int(np.count_nonzero(np.any((pair < zoom.limits[[i, j], 0]) | (pair > zoom.limits[[i, j], 1]), axis=1)))
+        notes = [t.get_text() for t in ax.texts if "beyond these axes" in t.get_text()]
+        assert notes == ([f"{beyond} of 122 trials beyond these axes"] if beyond else [])
+    # the effort axis stops well short of the 7× trial
+    effort_panel = next(ax for ax in panels if ax.get_ylabel() == LABELS["effort_ratio"])
+    assert effort_panel.get_ylim()[1] < 7.0
+    caption = tuning_figures.tuning_caption(tuning_figures.PARETO_FIGURE, zoom)
+    assert caption.startswith("Pareto fronts") and zoom.text in caption
+
+
+def test_with_nothing_off_the_fronts_the_caption_says_every_trial_is_drawn():
+    points = np.array([[0.1, 3.0, 0.3, 1.0], [0.2, 2.0, 0.4, 1.1]])
+    zoom = tuning_figures.pareto_zoom(4, [KernelPoints("gaussian", trials=points, front=points,
+                                                       shared=points[0], best=points[0])])
+    assert zoom.total_outside == 0 and zoom.text == "All 2 trials lie inside the drawn range."

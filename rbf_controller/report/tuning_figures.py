@@ -2,7 +2,8 @@
 fonts, `save_figure`), from plain arrays and records, so report/ imports nothing from tuning/.
 
     pareto_figure      the fronts of all kernels, in the pairwise projections of the objectives;
-                       the study's shared tuning (x) and the best point for the weighting (star)
+                       the study's shared tuning (x) and the best point for the weighting (star),
+                       zoomed to the fronts (`pareto_zoom`), the trials beyond counted
     importance_figure  per kernel, the parameters' importance for each target (grouped bars)
     robustness_figure  per metric, mean and interval over the plant draws, shared and tuned
     tuning_caption     the caption of each, by file name
@@ -62,17 +63,91 @@ def _points(values, count: int) -> np.ndarray:
     return np.asarray(values, float).reshape(-1, count)
 
 
+ZOOM_MARGIN = 0.08  # the drawn range is the fronts' span widened by this fraction of it, each side
+
+
+@dataclass(frozen=True)
+class ParetoZoom:
+    """What the Pareto figure draws: limits (k, 2) the low and high of each objective's axis;
+    per kernel its complete trials and those beyond the drawn range in at least one objective
+    (or not finite), which no panel can show whole."""
+
+    limits: np.ndarray
+    trials: dict[str, int]
+    outside: dict[str, int]
+
+    @property
+    def total_outside(self) -> int:
+        return sum(self.outside.values())
+
+    @property
+    def text(self) -> str:
+        """The sentence a caption or report gives: what was left out."""
+        total = sum(self.trials.values())
+        if not self.total_outside:
+            return f"All {total} trials lie inside the drawn range."
+        per_kernel = ", ".join(f"{kernel} {self.outside[kernel]} of {self.trials[kernel]}" for kernel in self.trials)
+        return (f"Axes zoomed to the fronts (their span + {100 * ZOOM_MARGIN:g} % each side, the shared tuning and "
+                f"the best points included): {self.total_outside} of {total} trials lie beyond the drawn range in at "
+                f"least one objective and are not drawn in full ({per_kernel}); each panel states how many it "
+                "leaves out. fronts.csv has every front point.")
+
+
+def pareto_zoom(count: int, kernels: Sequence[KernelPoints]) -> ParetoZoom:
+    """The axes' limits from the fronts, the shared tunings and the best points (every trial
+    else is dominated by a front point, so the fronts are what the figure is about), and the
+    trials beyond them.
+
+    A trial far off the fronts (94 % overshoot, 7× the baseline's effort) would otherwise set the
+    axes, and the fronts would lie squashed in a corner. Log axes would not help an objective that
+    is 0 (no overshoot). An objective whose points all agree gets ±5 % of its value (±1 at 0).
+    """
+    marked = [_points(p.front, count) for p in kernels]
+    marked += [_points(p.shared, count) for p in kernels]
+    marked += [_points(p.best, count) for p in kernels if p.best is not None]
+    points = np.concatenate(marked) if marked else np.empty((0, count))
+    limits = np.empty((count, 2))
+    for k in range(count):
+        column = points[:, k][np.isfinite(points[:, k])]
+        if column.size == 0:
+            limits[k] = (0.0, 1.0)
+            continue
+        low, high = float(column.min()), float(column.max())
+        pad = ZOOM_MARGIN * (high - low) if high > low else (0.05 * abs(high) or 1.0)
+        limits[k] = (low - pad, high + pad)
+    trials, outside = {}, {}
+    for p in kernels:
+        values = _points(p.trials, count)
+        inside = np.all(np.isfinite(values) & (values >= limits[:, 0]) & (values <= limits[:, 1]), axis=1)
+        trials[p.kernel], outside[p.kernel] = int(values.shape[0]), int(np.count_nonzero(~inside))
+    return ParetoZoom(limits=limits, trials=trials, outside=outside)
+
+
 def build_pareto_figure(objectives: Sequence[str], labels: Mapping[str, str],
                         kernels: Sequence[KernelPoints]) -> Figure:
     """One panel per pair of objectives: every complete trial faint, the Pareto front of each
-    kernel solid, the shared tuning (x) and the best point for the weighting (star)."""
+    kernel solid, the shared tuning (x) and the best point for the weighting (star), on axes
+    zoomed to the fronts (`pareto_zoom`); each panel states how many trials lie beyond it."""
     count = len(objectives)
+    zoom = pareto_zoom(count, kernels)
     pairs = list(itertools.combinations(range(count), 2))
     cols = 3
     rows = math.ceil(len(pairs) / cols)
+    total = sum(zoom.trials.values())
     with matplotlib.rc_context(STYLE):
         figure, axes = _new_figure(rows, cols)
         for (i, j), ax in zip(pairs, axes.flat):
+            beyond = 0
+            for points in kernels:
+                values = _points(points.trials, count)[:, [i, j]]
+                low, high = zoom.limits[[i, j], 0], zoom.limits[[i, j], 1]
+                beyond += int(np.count_nonzero(~np.all(np.isfinite(values) & (values >= low) & (values <= high),
+                                                       axis=1)))
+            ax.set_xlim(*zoom.limits[i])
+            ax.set_ylim(*zoom.limits[j])
+            if beyond:
+                ax.text(0.98, 0.98, f"{beyond} of {total} trials beyond these axes", transform=ax.transAxes,
+                        ha="right", va="top", fontsize=10, color="0.3")
             for points in kernels:
                 color = controller_color(points.kernel)
                 everything, front = _points(points.trials, count), _points(points.front, count)
@@ -96,7 +171,8 @@ def build_pareto_figure(objectives: Sequence[str], labels: Mapping[str, str],
                            label="best for the weighting"),
                     Line2D([], [], marker="o", linestyle="", color="grey", alpha=0.3, label="other trials")]
         figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-        figure.suptitle("Pareto fronts per kernel (nominal plant), pairwise projections of the objectives")
+        figure.suptitle("Pareto fronts per kernel (nominal plant), pairwise projections of the objectives, "
+                        "zoomed to the fronts")
     return figure
 
 
@@ -181,7 +257,11 @@ TUNING_CAPTIONS = {
 }
 
 
-def tuning_caption(path: str | Path) -> str:
-    """The caption of a figure written by this module, from its file name."""
+def tuning_caption(path: str | Path, zoom: ParetoZoom | None = None) -> str:
+    """The caption of a figure written by this module, from its file name; the Pareto figure's
+    says what its zoom left out (`zoom`, from `pareto_zoom` on the figure's points)."""
     name = Path(path).name
-    return TUNING_CAPTIONS.get(name, Path(path).stem.replace("_", " "))
+    caption = TUNING_CAPTIONS.get(name, Path(path).stem.replace("_", " "))
+    if name == PARETO_FIGURE and zoom is not None:
+        caption += ". " + zoom.text
+    return caption

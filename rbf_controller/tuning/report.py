@@ -217,6 +217,7 @@ def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace,
     figures = out / FIGURES
     figure_paths = []
     labels = {o: _label(o) for o in objectives}
+    zoom = None
     if any(trials_by_kernel.values()):
         points = [tuning_figures.KernelPoints(
             kernel=k, trials=np.array([t.values for t in trials_by_kernel[k]], float),
@@ -224,6 +225,7 @@ def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace,
             best=np.asarray(best[k].values, float) if k in best else None) for k in kernels]
         figure_paths.append(tuning_figures.pareto_figure(figures / tuning_figures.PARETO_FIGURE, objectives, labels,
                                                          points))
+        zoom = tuning_figures.pareto_zoom(len(objectives), points)
     importance_tables = {k: importances(s, objectives, score) if len(trials_by_kernel[k]) >= 2 else {}
                          for k, s in studies.items()}
     figure_paths.append(tuning_figures.importance_figure(
@@ -239,7 +241,7 @@ def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace,
         out, studies=studies, kernels=kernels, objectives=objectives, parameters=parameters, weights=weights,
         reference=reference, trials_by_kernel=trials_by_kernel, fronts=fronts, shared=shared, best=best,
         score=score, robust_rows=robust_rows, wins=wins, importance_tables=importance_tables,
-        figure_paths=figure_paths, storage_url=storage_url, run=run, study_config=study_config)))
+        figure_paths=figure_paths, zoom=zoom, storage_url=storage_url, run=run, study_config=study_config)))
     return written
 
 
@@ -256,7 +258,7 @@ def _ranking(values: dict[str, float]) -> str:
 
 
 def _report(out: Path, *, studies, kernels, objectives, parameters, weights, reference, trials_by_kernel, fronts,
-            shared, best, score, robust_rows, wins, importance_tables, figure_paths, storage_url, run,
+            shared, best, score, robust_rows, wins, importance_tables, figure_paths, zoom, storage_url, run,
             study_config) -> str:
     from optuna.trial import TrialState
 
@@ -322,8 +324,10 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
                      f"after tuning, {verdict[nominal_shared == robust_shared]} under uncertainty at the shared tuning, "
                      f"and {verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty.")
     lines += ["", "## Figures", ""]
-    for path in figure_paths:
-        lines += [f"![{tuning_figures.tuning_caption(path)}]({path.relative_to(out).as_posix()})", ""]
+    for path in figure_paths:  # the image, then its caption (the Pareto figure's says what its zoom left out)
+        caption = tuning_figures.tuning_caption(path, zoom)
+        lines += [f"![{tuning_figures.tuning_caption(path)}]({path.relative_to(out).as_posix()})", "",
+                  f"*{caption if caption.endswith('.') else caption + '.'}*", ""]
     if any(importance_tables.values()):
         lines += ["Importances for the weighted score:", ""]
         rows = [[k, *(f"{t[SCORE].get(p, 0.0):.2f}" for p in parameters)] for k, t in importance_tables.items() if t]
