@@ -106,6 +106,20 @@ def test_four_trials_write_the_store_fronts_best_params_figures_and_report_and_a
     assert "trials per minute" in report and "figures/pareto_fronts.png" in report
     assert "| gaussian | 8 | 0 | 0 |" in report  # complete, failed, in flight: from the whole store
     assert "tracking = 2" in report and "effort = 0.5" in report  # --weights over the space's
+    # 8 complete trials per kernel: the tuned kernels are not ranked, and the report says why
+    assert "**Too few trials to rank the tuned kernels**: gaussian 8, laplacian 8, imq 8 complete trial(s)" in report
+    assert "Ranking of the tuned best points" not in report and "not judged: too few trials" in report
+    header = "| kernel | complete trials | best score | 95 % interval |"
+    lines = report.splitlines()
+    tuned_table = lines[lines.index(header) + 2:lines.index(header) + 2 + len(KERNELS)]
+    for kernel, row in zip(KERNELS, tuned_table):
+        assert row.startswith(f"| {kernel} | 8 | ")
+        best = float(row.split("|")[3])
+        low = float(row.split("|")[4].strip(" []").split(",")[0])
+        (in_csv,) = [r for r in rows if r["kernel"] == kernel and r["best"] == "1"]
+        assert best == low == pytest.approx(float(in_csv["score"]), rel=1e-3)  # 4 significant digits
+    # the Pareto figure's caption says what its zoom left out
+    assert "lie beyond the drawn range" in report or "trials lie inside the drawn range" in report
 
 
 def test_a_run_with_the_real_evaluation_stores_what_evaluate_gives_and_writes_every_output(tmp_path):

@@ -13,6 +13,7 @@ from rbf_controller.core.validation import ConfigError
 from rbf_controller.study.config import StudyConfig, Trial, simulate
 from rbf_controller.study.results import trace_metrics
 from rbf_controller.tuning.evaluate import OBJECTIVES, evaluate, evaluate_study_tuning
+from rbf_controller.tuning import report as tuning_report
 from rbf_controller.tuning.robustness import bootstrap_wins, interval, plant_draws
 from rbf_controller.tuning.space import SearchSpace
 from sim_plant.joint import SimulatedJoint
@@ -279,3 +280,42 @@ def test_interval_brackets_the_mean_and_narrows_with_more_draws():
     many_mean, many_low, many_high = interval(many)
     assert many_high - many_low < (high - low) / 4 and many_low < 2.0 < many_high
     assert interval(few) == interval(few)  # seeded
+
+
+def test_the_best_score_s_bootstrap_interval_runs_from_the_best_trial_to_about_the_fourth_best():
+    """The reason for MIN_TRIALS_TO_RANK: a resample misses the k best of n trials with
+    probability (1 − k/n)^n ≈ e^−k, so the interval's 97.5 % end is about the 4th best trial."""
+    scores = np.linspace(1.0, 2.0, 100)[np.random.default_rng(1).permutation(100)]
+    bests = tuning_report.best_score_bootstrap(scores, samples=4000, seed=3)
+    low, high = tuning_report.bootstrap_interval(bests)
+    ordered = np.sort(scores)
+    assert low == ordered[0]
+    assert ordered[2] <= high <= ordered[4]
+    # non-finite scores are never best; none finite gives NaN
+    mixed = tuning_report.best_score_bootstrap([np.nan, 2.0, np.inf], seed=0)
+    assert set(mixed[np.isfinite(mixed)]) == {2.0} and np.isnan(mixed).any()  # a resample without the 2.0
+    assert np.isnan(tuning_report.best_score_bootstrap([np.nan, np.inf])).all()
+
+
+def test_tuned_kernels_are_ranked_only_from_enough_trials_and_only_where_separated():
+    rng = np.random.default_rng(0)
+    clear = {"gaussian": 1.0 + rng.uniform(0, 1, 40), "laplacian": 3.0 + rng.uniform(0, 1, 40),
+             "imq": 3.0 + rng.uniform(0, 1, 40)}
+    rows, sentence = tuning_report.tuned_ranking(clear)
+    assert [row[:2] for row in rows] == [["gaussian", "40"], ["laplacian", "40"], ["imq", "40"]]
+    assert rows[0][2] == clear["gaussian"].min()
+    # gaussian is far below both; laplacian and imq are drawn from one distribution
+    assert "gaussian < " in sentence and "≈" in sentence and "Too few" not in sentence
+    assert "gaussian lower than" in sentence and "100 % of resamples" in sentence
+    few = {**clear, "imq": clear["imq"][:39]}
+    rows, sentence = tuning_report.tuned_ranking(few)
+    assert rows[2][1] == "39"
+    assert sentence.startswith("**Too few trials to rank the tuned kernels**: imq 39 complete trial(s), fewer than 40")
+    assert "<" not in sentence and "≈" not in sentence
+
+
+def test_a_ranking_marks_each_neighbouring_pair_separated_or_not():
+    shares = {("a", "b"): 0.99, ("b", "c"): 0.6}
+    text, notes = tuning_report.separated_ranking({"c": 3.0, "a": 1.0, "b": 2.0}, lambda x, y: shares[(x, y)])
+    assert text == "a < b ≈ c"
+    assert notes == ["a lower than b in 99 % of resamples", "b lower than c in 60 % of resamples"]

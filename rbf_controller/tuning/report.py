@@ -15,6 +15,21 @@
                                 the bootstrap win rates between kernels in report.md
     report.md               tables, figures, and how to open the studies in optuna-dashboard
 
+**Ranking the tuned kernels.** A kernel's tuned best is the lowest score among its complete
+trials, a minimum over however many trials the sampler has drawn, so its order between kernels is
+stated only with its spread: per kernel the number of complete trials, the best score and its
+95 % bootstrap interval over the trials (`best_score_bootstrap`: each kernel's trials resampled
+with replacement, the best of each resample), and for each pair of neighbours in the order the
+share of resamples in which the better one's best is lower (`bootstrap_share_lower`); they are
+"<" from RANK_LEVEL = 95 %, "≈" (not separated) below. No order is given at all while a kernel has
+fewer than MIN_TRIALS_TO_RANK = 40 complete trials: a resample misses the k best trials with
+probability (1 − k/n)^n ≈ e^−k, so the interval's 97.5 % end is about the 4th best trial whatever
+n is; only from n = 40 are those four the best 10 % of the kernel's trials, and below that the
+interval (and the "best") says more about which trials happened to be drawn than about the
+kernel. The shared tuning's scores are single evaluations on the nominal plant (nothing is
+sampled), so their order is exact for that plant; the robustness ranking marks "≈" where the
+bootstrap over the plant draws does not separate a pair at RANK_LEVEL.
+
 **The weighted score** of a point is Σ_k w_k f_k / f_k^ref, with f_k^ref the study's shared
 tuning's objective k on the nominal plant, averaged over the tuned kernels (one reference for all
 kernels, so scores compare across kernels; 1 per objective = as good as the shared tuning). An
@@ -44,6 +59,9 @@ LABELS = {"tracking_deg": "tracking RMS_e [deg]", "overshoot_pct": "overshoot [%
           "settling_s": "settling [s]", "effort_ratio": "effort RMS_PWM / baseline [-]"}
 SCORE = "score"
 ROBUSTNESS_LEVEL = 0.95
+MIN_TRIALS_TO_RANK = 40  # complete trials per kernel before the tuned kernels are ranked (module docstring)
+RANK_LEVEL = 0.95  # share of bootstrap resamples that separates two kernels ("<"), else "≈"
+BEST_LEVEL = 0.95  # the best score's bootstrap interval
 
 
 def _label(objective: str) -> str:
@@ -76,6 +94,80 @@ def references(shared: dict[str, np.ndarray], trials_by_kernel: dict[str, list])
 def weighted_score(values, weights: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Σ_k w_k f_k / f_k^ref over the last axis."""
     return np.sum(np.asarray(values, float) * (weights / reference), axis=-1)
+
+
+def best_score_bootstrap(scores, samples: int = 2000, seed: int = 0) -> np.ndarray:
+    """(samples,) the lowest score of each bootstrap resample of one kernel's trials.
+
+    scores: (n,) the weighted score of each complete trial; non-finite ones (an objective that
+    could not be computed) count as never best. Each resample draws n trials with replacement.
+    All NaN when no score is finite."""
+    values = np.asarray(scores, dtype=float).ravel()
+    values = np.where(np.isfinite(values), values, np.inf)
+    if values.size == 0 or not np.isfinite(values).any():
+        return np.full(int(samples), np.nan)
+    rows = np.random.default_rng(seed).integers(0, values.size, size=(int(samples), values.size))
+    best = values[rows].min(axis=1)
+    return np.where(np.isfinite(best), best, np.nan)
+
+
+def bootstrap_interval(bests: np.ndarray, level: float = BEST_LEVEL) -> tuple[float, float]:
+    """(low, high): the percentile interval at `level` of bootstrap values (NaN ones ignored)."""
+    tail = 100.0 * (1.0 - level) / 2.0
+    finite = bests[np.isfinite(bests)]
+    if finite.size == 0:
+        return math.nan, math.nan
+    low, high = np.percentile(finite, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def bootstrap_share_lower(bests_a: np.ndarray, bests_b: np.ndarray) -> float:
+    """The share of resamples in which a's best is lower than b's (independent resamples of two
+    kernels' trials, pairs taken in order), ties counting half; NaN where either is NaN."""
+    valid = np.isfinite(bests_a) & np.isfinite(bests_b)
+    if not valid.any():
+        return math.nan
+    a, b = bests_a[valid], bests_b[valid]
+    return float(np.mean(a < b) + 0.5 * np.mean(a == b))
+
+
+def separated_ranking(values: dict[str, float], share_lower) -> tuple[str, list[str]]:
+    """The kernels by `values` (lowest first) joined by "<" where `share_lower(a, b)` (the share
+    of resamples in which a beats b) reaches RANK_LEVEL and "≈" where it does not, and a note per
+    neighbouring pair with its share."""
+    order = [k for k, _ in sorted(values.items(), key=lambda item: item[1])]
+    text, notes = order[0] if order else "", []
+    for better, worse in zip(order, order[1:]):
+        share = share_lower(better, worse)
+        text += f" {'<' if share >= RANK_LEVEL else '≈'} {worse}"
+        notes.append(f"{better} lower than {worse} in {100 * share:.0f} % of resamples")
+    return text, notes
+
+
+def tuned_ranking(scores_by_kernel: dict[str, np.ndarray], samples: int = 2000) -> tuple[list[list], str]:
+    """The rows (kernel, complete trials, best score, its interval) and the sentence on the
+    ranking of the tuned best points, from each kernel's complete trials' scores (n_k,).
+
+    Too few complete trials (< MIN_TRIALS_TO_RANK for any kernel): no order, and why."""
+    bests = {k: best_score_bootstrap(scores, samples, seed=i) for i, (k, scores) in enumerate(scores_by_kernel.items())}
+    rows = []
+    for kernel, scores in scores_by_kernel.items():
+        finite = np.asarray(scores, float)[np.isfinite(np.asarray(scores, float))]
+        low, high = bootstrap_interval(bests[kernel])
+        rows.append([kernel, str(len(scores)), float(finite.min()) if finite.size else math.nan,
+                     f"[{_number(low)}, {_number(high)}]"])
+    few = {k: len(s) for k, s in scores_by_kernel.items() if len(s) < MIN_TRIALS_TO_RANK}
+    if few:
+        counts = ", ".join(f"{k} {n}" for k, n in few.items())
+        return rows, (f"**Too few trials to rank the tuned kernels**: {counts} complete trial(s), fewer than "
+                      f"{MIN_TRIALS_TO_RANK} per kernel. Their best scores above are the lowest of few random draws; "
+                      "the interval's upper end is about the 4th best trial, which with so few trials is not near "
+                      "the kernel's best. Run more trials (the same command adds them) before comparing.")
+    text, notes = separated_ranking({k: float(np.nanmin(b)) if np.isfinite(b).any() else math.inf
+                                     for k, b in bests.items()},
+                                    lambda a, b: bootstrap_share_lower(bests[a], bests[b]))
+    return rows, (f"Ranking of the tuned best points by score, nominal plant: **{text}** (< separated in at least "
+                  f"{100 * RANK_LEVEL:g} % of bootstrap resamples of the trials, ≈ not; " + "; ".join(notes) + ").")
 
 
 def importances(study, objectives, score) -> dict[str, dict[str, float]]:
@@ -290,9 +382,18 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
             rows.append([kernel, f"tuned (trial {trial.number})", *trial.values, float(score(trial.values)),
                          *(_number(trial.params[p]) if p in trial.params else "" for p in parameters)])
     lines.append(_table(["kernel", "tuning", *objectives, SCORE, *parameters], rows))
+    rankable = bool(best)
     if best:
-        lines += ["", f"Ranking by score, nominal plant: shared tuning {_ranking({k: float(score(shared[k])) for k in kernels})}; "
-                      f"tuned {_ranking({k: float(score(best[k].values)) for k in best})}.",
+        scores_by_kernel = {k: np.array([float(score(t.values)) for t in trials_by_kernel[k]]) for k in best}
+        rows, sentence = tuned_ranking(scores_by_kernel)
+        rankable = all(len(s) >= MIN_TRIALS_TO_RANK for s in scores_by_kernel.values())
+        lines += ["", f"Ranking by score, nominal plant, of the shared tuning (one evaluation per kernel, exact for "
+                      f"this plant): {_ranking({k: float(score(shared[k])) for k in kernels})}.", "",
+                  f"The tuned best points: each kernel's best score over its complete trials, and its "
+                  f"{100 * BEST_LEVEL:g} % bootstrap interval (each kernel's trials resampled with replacement, the "
+                  "best of each resample; its lower end is the best trial itself):", "",
+                  _table(["kernel", "complete trials", "best score", f"{100 * BEST_LEVEL:g} % interval"], rows), "",
+                  sentence,
                   "", "The best points are written as ROS parameter files: "
                   + ", ".join(f"`best_{k}.yaml`" for k in best)
                   + " (`controller --ros-args --params-file best_<kernel>.yaml`); every front point is in `fronts.csv`."]
@@ -319,10 +420,22 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
         nominal_shared = _ranking({k: float(score(shared[k])) for k in best})
         nominal_tuned = _ranking({k: float(score(best[k].values)) for k in best})
         verdict = {True: "holds", False: "does **not** hold"}
-        lines.append(f"Ranking by mean score over the draws: shared tuning {robust_shared}; tuned {robust_tuned}. "
-                     f"The shared tuning's nominal ranking ({nominal_shared}) {verdict[nominal_shared == nominal_tuned]} "
-                     f"after tuning, {verdict[nominal_shared == robust_shared]} under uncertainty at the shared tuning, "
-                     f"and {verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty.")
+
+        def separated(tuning):
+            text, _ = separated_ranking({k: means[(k, tuning)] for k in best},
+                                        lambda a, b: wins.get((tuning, a, b), math.nan))
+            return text
+
+        lines.append(f"Ranking by mean score over the {draws} draws (< where the bootstrap over the draws separates "
+                     f"the pair in at least {100 * RANK_LEVEL:g} % of resamples, ≈ where it does not): shared tuning "
+                     f"{separated('shared')}; tuned {separated('tuned')}. The shared tuning's nominal ranking "
+                     f"({nominal_shared}) {verdict[nominal_shared == robust_shared]} under uncertainty at the shared "
+                     "tuning" + (
+                         f", {verdict[nominal_shared == nominal_tuned]} after tuning, and "
+                         f"{verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty."
+                         if rankable else
+                         f"; whether it holds after tuning is not judged: too few trials to rank the tuned points "
+                         f"(fewer than {MIN_TRIALS_TO_RANK} per kernel)."))
     lines += ["", "## Figures", ""]
     for path in figure_paths:  # the image, then its caption (the Pareto figure's says what its zoom left out)
         caption = tuning_figures.tuning_caption(path, zoom)
