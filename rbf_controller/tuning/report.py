@@ -15,13 +15,28 @@
                                 the bootstrap win rates between kernels in report.md
     report.md               tables, figures, and how to open the studies in optuna-dashboard
 
+**Ranking the tuned kernels.** A kernel's tuned best is the lowest score among its complete
+trials, a minimum over however many trials the sampler has drawn, so its order between kernels is
+stated only with its spread: per kernel the number of complete trials, the best score and its
+95 % bootstrap interval over the trials (`best_score_bootstrap`: each kernel's trials resampled
+with replacement, the best of each resample), and for each pair of neighbours in the order the
+share of resamples in which the better one's best is lower (`bootstrap_share_lower`); they are
+"<" from RANK_LEVEL = 95 %, "≈" (not separated) below. No order is given at all while a kernel has
+fewer than MIN_TRIALS_TO_RANK = 40 complete trials: a resample misses the k best trials with
+probability (1 − k/n)^n ≈ e^−k, so the interval's 97.5 % end is about the 4th best trial whatever
+n is; only from n = 40 are those four the best 10 % of the kernel's trials, and below that the
+interval (and the "best") says more about which trials happened to be drawn than about the
+kernel. The shared tuning's scores are single evaluations on the nominal plant (nothing is
+sampled), so their order is exact for that plant; the robustness ranking marks "≈" where the
+bootstrap over the plant draws does not separate a pair at RANK_LEVEL.
+
 **The weighted score** of a point is Σ_k w_k f_k / f_k^ref, with f_k^ref the study's shared
 tuning's objective k on the nominal plant, averaged over the tuned kernels (one reference for all
 kernels, so scores compare across kernels; 1 per objective = as good as the shared tuning). An
 objective whose reference is not a positive finite number (no overshoot at all, a step that
 never settles) is referred to the median over the complete trials instead.
 
-Figures use matplotlib's object API on an Agg canvas, as `report.figures`. No ROS import.
+The figures are drawn by `report.tuning_figures`, from the arrays this module computes. No ROS import.
 """
 
 from __future__ import annotations
@@ -35,11 +50,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-
-from rbf_controller.report.figures import DPI, controller_color, save_figure
+from rbf_controller.report import tuning_figures
 from rbf_controller.tuning import robustness
 from rbf_controller.tuning.space import SearchSpace, Weights
 
@@ -48,16 +59,13 @@ LABELS = {"tracking_deg": "tracking RMS_e [deg]", "overshoot_pct": "overshoot [%
           "settling_s": "settling [s]", "effort_ratio": "effort RMS_PWM / baseline [-]"}
 SCORE = "score"
 ROBUSTNESS_LEVEL = 0.95
+MIN_TRIALS_TO_RANK = 40  # complete trials per kernel before the tuned kernels are ranked (module docstring)
+RANK_LEVEL = 0.95  # share of bootstrap resamples that separates two kernels ("<"), else "≈"
+BEST_LEVEL = 0.95  # the best score's bootstrap interval
 
 
 def _label(objective: str) -> str:
     return LABELS.get(objective, objective)
-
-
-def _new_figure(rows: int, cols: int, size=(12.0, 7.5)):
-    figure = Figure(figsize=size, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(figure)
-    return figure, figure.subplots(rows, cols, squeeze=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -86,6 +94,80 @@ def references(shared: dict[str, np.ndarray], trials_by_kernel: dict[str, list])
 def weighted_score(values, weights: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Σ_k w_k f_k / f_k^ref over the last axis."""
     return np.sum(np.asarray(values, float) * (weights / reference), axis=-1)
+
+
+def best_score_bootstrap(scores, samples: int = 2000, seed: int = 0) -> np.ndarray:
+    """(samples,) the lowest score of each bootstrap resample of one kernel's trials.
+
+    scores: (n,) the weighted score of each complete trial; non-finite ones (an objective that
+    could not be computed) count as never best. Each resample draws n trials with replacement.
+    All NaN when no score is finite."""
+    values = np.asarray(scores, dtype=float).ravel()
+    values = np.where(np.isfinite(values), values, np.inf)
+    if values.size == 0 or not np.isfinite(values).any():
+        return np.full(int(samples), np.nan)
+    rows = np.random.default_rng(seed).integers(0, values.size, size=(int(samples), values.size))
+    best = values[rows].min(axis=1)
+    return np.where(np.isfinite(best), best, np.nan)
+
+
+def bootstrap_interval(bests: np.ndarray, level: float = BEST_LEVEL) -> tuple[float, float]:
+    """(low, high): the percentile interval at `level` of bootstrap values (NaN ones ignored)."""
+    tail = 100.0 * (1.0 - level) / 2.0
+    finite = bests[np.isfinite(bests)]
+    if finite.size == 0:
+        return math.nan, math.nan
+    low, high = np.percentile(finite, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def bootstrap_share_lower(bests_a: np.ndarray, bests_b: np.ndarray) -> float:
+    """The share of resamples in which a's best is lower than b's (independent resamples of two
+    kernels' trials, pairs taken in order), ties counting half; NaN where either is NaN."""
+    valid = np.isfinite(bests_a) & np.isfinite(bests_b)
+    if not valid.any():
+        return math.nan
+    a, b = bests_a[valid], bests_b[valid]
+    return float(np.mean(a < b) + 0.5 * np.mean(a == b))
+
+
+def separated_ranking(values: dict[str, float], share_lower) -> tuple[str, list[str]]:
+    """The kernels by `values` (lowest first) joined by "<" where `share_lower(a, b)` (the share
+    of resamples in which a beats b) reaches RANK_LEVEL and "≈" where it does not, and a note per
+    neighbouring pair with its share."""
+    order = [k for k, _ in sorted(values.items(), key=lambda item: item[1])]
+    text, notes = order[0] if order else "", []
+    for better, worse in zip(order, order[1:]):
+        share = share_lower(better, worse)
+        text += f" {'<' if share >= RANK_LEVEL else '≈'} {worse}"
+        notes.append(f"{better} lower than {worse} in {100 * share:.0f} % of resamples")
+    return text, notes
+
+
+def tuned_ranking(scores_by_kernel: dict[str, np.ndarray], samples: int = 2000) -> tuple[list[list], str]:
+    """The rows (kernel, complete trials, best score, its interval) and the sentence on the
+    ranking of the tuned best points, from each kernel's complete trials' scores (n_k,).
+
+    Too few complete trials (< MIN_TRIALS_TO_RANK for any kernel): no order, and why."""
+    bests = {k: best_score_bootstrap(scores, samples, seed=i) for i, (k, scores) in enumerate(scores_by_kernel.items())}
+    rows = []
+    for kernel, scores in scores_by_kernel.items():
+        finite = np.asarray(scores, float)[np.isfinite(np.asarray(scores, float))]
+        low, high = bootstrap_interval(bests[kernel])
+        rows.append([kernel, str(len(scores)), float(finite.min()) if finite.size else math.nan,
+                     f"[{_number(low)}, {_number(high)}]"])
+    few = {k: len(s) for k, s in scores_by_kernel.items() if len(s) < MIN_TRIALS_TO_RANK}
+    if few:
+        counts = ", ".join(f"{k} {n}" for k, n in few.items())
+        return rows, (f"**Too few trials to rank the tuned kernels**: {counts} complete trial(s), fewer than "
+                      f"{MIN_TRIALS_TO_RANK} per kernel. Their best scores above are the lowest of few random draws; "
+                      "the interval's upper end is about the 4th best trial, which with so few trials is not near "
+                      "the kernel's best. Run more trials (the same command adds them) before comparing.")
+    text, notes = separated_ranking({k: float(np.nanmin(b)) if np.isfinite(b).any() else math.inf
+                                     for k, b in bests.items()},
+                                    lambda a, b: bootstrap_share_lower(bests[a], bests[b]))
+    return rows, (f"Ranking of the tuned best points by score, nominal plant: **{text}** (< separated in at least "
+                  f"{100 * RANK_LEVEL:g} % of bootstrap resamples of the trials, ≈ not; " + "; ".join(notes) + ").")
 
 
 def importances(study, objectives, score) -> dict[str, dict[str, float]]:
@@ -128,91 +210,6 @@ def controller_parameters(config) -> dict:
             node = node.setdefault(parent, {})
         node[leaf] = value
     return nested
-
-
-# --------------------------------------------------------------------------------------------
-# Figures
-
-
-def pareto_figure(path: Path, objectives, fronts: dict, trials_by_kernel: dict, shared: dict, best: dict) -> Path:
-    """Six panels, one per pair of objectives: every complete trial faint, the 4-D Pareto front
-    of each kernel solid, the shared tuning (x) and the best point for the weighting (star)."""
-    pairs = list(itertools.combinations(range(len(objectives)), 2))
-    cols = 3
-    rows = math.ceil(len(pairs) / cols)
-    figure, axes = _new_figure(rows, cols)
-    for (i, j), ax in zip(pairs, axes.flat):
-        for kernel, trials in trials_by_kernel.items():
-            color = controller_color(kernel)
-            everything = np.array([t.values for t in trials], float).reshape(-1, len(objectives))
-            front = np.array([t.values for t in fronts[kernel]], float).reshape(-1, len(objectives))
-            ax.scatter(everything[:, i], everything[:, j], s=8, color=color, alpha=0.18, linewidths=0)
-            ax.scatter(front[:, i], front[:, j], s=22, color=color, alpha=0.9, linewidths=0)
-            ax.scatter(*shared[kernel][[i, j]], marker="X", s=110, color=color, edgecolors="black", linewidths=0.8)
-            if kernel in best:
-                ax.scatter(*np.asarray(best[kernel].values)[[i, j]], marker="*", s=220, color=color,
-                           edgecolors="black", linewidths=0.8)
-        ax.set_xlabel(_label(objectives[i]))
-        ax.set_ylabel(_label(objectives[j]))
-    for ax in list(axes.flat)[len(pairs):]:
-        ax.set_visible(False)
-    handles = [Line2D([], [], marker="o", linestyle="", color=controller_color(k), label=f"{k} front")
-               for k in trials_by_kernel]
-    handles += [Line2D([], [], marker="X", linestyle="", color="grey", markeredgecolor="black", markersize=10,
-                       label="study's shared tuning"),
-                Line2D([], [], marker="*", linestyle="", color="grey", markeredgecolor="black", markersize=14,
-                       label="best for the weighting"),
-                Line2D([], [], marker="o", linestyle="", color="grey", alpha=0.3, label="other trials")]
-    figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), frameon=False)
-    figure.suptitle("Pareto fronts per kernel (nominal plant), pairwise projections of the four objectives")
-    return save_figure(figure, path)
-
-
-def importance_figure(path: Path, by_kernel: dict[str, dict], parameters) -> Path:
-    """One panel per kernel: grouped bars, a group per parameter, a bar per target."""
-    kernels = list(by_kernel)
-    figure, axes = _new_figure(1, max(1, len(kernels)), size=(4.5 * max(1, len(kernels)), 5.0))
-    for ax, kernel in zip(axes[0], kernels):
-        table = by_kernel[kernel]
-        if not table:
-            ax.text(0.5, 0.5, "too few trials", ha="center", va="center", transform=ax.transAxes)
-            ax.set_title(kernel)
-            continue
-        targets = list(table)
-        width = 0.8 / len(targets)
-        x = np.arange(len(parameters))
-        for t, target in enumerate(targets):
-            ax.bar(x + (t - (len(targets) - 1) / 2) * width, [table[target].get(p, 0.0) for p in parameters],
-                   width, label=_label(target).split(" [")[0])
-        ax.set_xticks(x, parameters)
-        ax.set_ylim(0, 1)
-        ax.set_title(kernel)
-        ax.set_ylabel("importance (PED-ANOVA) [-]")
-    axes[0][0].legend(loc="upper right", fontsize=8)
-    figure.suptitle("Parameter importances per kernel, per objective and for the weighted score")
-    return save_figure(figure, path)
-
-
-def robustness_figure(path: Path, rows: list[dict], objectives) -> Path:
-    """One panel per metric (and the score): per kernel, mean and 95 % interval over the plant
-    draws, the shared tuning (x) beside the tuned best (star)."""
-    metrics = [*objectives, SCORE]
-    figure, axes = _new_figure(1, len(metrics), size=(3.2 * len(metrics), 4.8))
-    kernels = list(dict.fromkeys(r["kernel"] for r in rows))
-    for ax, metric in zip(axes[0], metrics):
-        for k, kernel in enumerate(kernels):
-            for offset, tuning, marker in ((-0.15, "shared", "X"), (0.15, "tuned", "*")):
-                row = next(r for r in rows if r["kernel"] == kernel and r["tuning"] == tuning)
-                mean, low, high = row[f"{metric}_mean"], row[f"{metric}_low"], row[f"{metric}_high"]
-                ax.errorbar(k + offset, mean, yerr=[[mean - low], [high - mean]], marker=marker, markersize=10,
-                            color=controller_color(kernel), capsize=4, linestyle="")
-        ax.set_xticks(range(len(kernels)), kernels)
-        ax.set_title(_label(metric) if metric != SCORE else "weighted score [-]", fontsize=9)
-    handles = [Line2D([], [], marker="X", linestyle="", color="grey", label="study's shared tuning"),
-               Line2D([], [], marker="*", linestyle="", color="grey", markersize=12, label="tuned best")]
-    figure.legend(handles=handles, loc="outside lower center", ncols=2, frameon=False)
-    figure.suptitle(f"Robustness: mean and {ROBUSTNESS_LEVEL:.0%} interval over the plant draws")
-    return save_figure(figure, path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,20 +308,32 @@ def write_outputs(out: Path, *, studies: dict, study_config, space: SearchSpace,
     # figures
     figures = out / FIGURES
     figure_paths = []
+    labels = {o: _label(o) for o in objectives}
+    zoom = None
     if any(trials_by_kernel.values()):
-        figure_paths.append(pareto_figure(figures / "pareto_fronts.png", objectives, fronts, trials_by_kernel, shared, best))
+        points = [tuning_figures.KernelPoints(
+            kernel=k, trials=np.array([t.values for t in trials_by_kernel[k]], float),
+            front=np.array([t.values for t in fronts[k]], float), shared=np.asarray(shared[k], float),
+            best=np.asarray(best[k].values, float) if k in best else None) for k in kernels]
+        figure_paths.append(tuning_figures.pareto_figure(figures / tuning_figures.PARETO_FIGURE, objectives, labels,
+                                                         points))
+        zoom = tuning_figures.pareto_zoom(len(objectives), points)
     importance_tables = {k: importances(s, objectives, score) if len(trials_by_kernel[k]) >= 2 else {}
                          for k, s in studies.items()}
-    figure_paths.append(importance_figure(figures / "importances.png", importance_tables, parameters))
+    figure_paths.append(tuning_figures.importance_figure(
+        figures / tuning_figures.IMPORTANCE_FIGURE, importance_tables, parameters,
+        {target: _label(target).split(" [")[0] for target in [*objectives, SCORE]}))
     if robust_rows:
-        figure_paths.append(robustness_figure(figures / "robustness.png", robust_rows, objectives))
+        figure_paths.append(tuning_figures.robustness_figure(
+            figures / tuning_figures.ROBUSTNESS_FIGURE, robust_rows, [*objectives, SCORE],
+            {**labels, SCORE: "weighted score [-]"}, ROBUSTNESS_LEVEL))
     written += figure_paths
 
     written.append(_write(out / "report.md", _report(
         out, studies=studies, kernels=kernels, objectives=objectives, parameters=parameters, weights=weights,
         reference=reference, trials_by_kernel=trials_by_kernel, fronts=fronts, shared=shared, best=best,
         score=score, robust_rows=robust_rows, wins=wins, importance_tables=importance_tables,
-        figure_paths=figure_paths, storage_url=storage_url, run=run, study_config=study_config)))
+        figure_paths=figure_paths, zoom=zoom, storage_url=storage_url, run=run, study_config=study_config)))
     return written
 
 
@@ -341,7 +350,7 @@ def _ranking(values: dict[str, float]) -> str:
 
 
 def _report(out: Path, *, studies, kernels, objectives, parameters, weights, reference, trials_by_kernel, fronts,
-            shared, best, score, robust_rows, wins, importance_tables, figure_paths, storage_url, run,
+            shared, best, score, robust_rows, wins, importance_tables, figure_paths, zoom, storage_url, run,
             study_config) -> str:
     from optuna.trial import TrialState
 
@@ -373,9 +382,18 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
             rows.append([kernel, f"tuned (trial {trial.number})", *trial.values, float(score(trial.values)),
                          *(_number(trial.params[p]) if p in trial.params else "" for p in parameters)])
     lines.append(_table(["kernel", "tuning", *objectives, SCORE, *parameters], rows))
+    rankable = bool(best)
     if best:
-        lines += ["", f"Ranking by score, nominal plant: shared tuning {_ranking({k: float(score(shared[k])) for k in kernels})}; "
-                      f"tuned {_ranking({k: float(score(best[k].values)) for k in best})}.",
+        scores_by_kernel = {k: np.array([float(score(t.values)) for t in trials_by_kernel[k]]) for k in best}
+        rows, sentence = tuned_ranking(scores_by_kernel)
+        rankable = all(len(s) >= MIN_TRIALS_TO_RANK for s in scores_by_kernel.values())
+        lines += ["", f"Ranking by score, nominal plant, of the shared tuning (one evaluation per kernel, exact for "
+                      f"this plant): {_ranking({k: float(score(shared[k])) for k in kernels})}.", "",
+                  f"The tuned best points: each kernel's best score over its complete trials, and its "
+                  f"{100 * BEST_LEVEL:g} % bootstrap interval (each kernel's trials resampled with replacement, the "
+                  "best of each resample; its lower end is the best trial itself):", "",
+                  _table(["kernel", "complete trials", "best score", f"{100 * BEST_LEVEL:g} % interval"], rows), "",
+                  sentence,
                   "", "The best points are written as ROS parameter files: "
                   + ", ".join(f"`best_{k}.yaml`" for k in best)
                   + " (`controller --ros-args --params-file best_<kernel>.yaml`); every front point is in `fronts.csv`."]
@@ -402,16 +420,27 @@ def _report(out: Path, *, studies, kernels, objectives, parameters, weights, ref
         nominal_shared = _ranking({k: float(score(shared[k])) for k in best})
         nominal_tuned = _ranking({k: float(score(best[k].values)) for k in best})
         verdict = {True: "holds", False: "does **not** hold"}
-        lines.append(f"Ranking by mean score over the draws: shared tuning {robust_shared}; tuned {robust_tuned}. "
-                     f"The shared tuning's nominal ranking ({nominal_shared}) {verdict[nominal_shared == nominal_tuned]} "
-                     f"after tuning, {verdict[nominal_shared == robust_shared]} under uncertainty at the shared tuning, "
-                     f"and {verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty.")
+
+        def separated(tuning):
+            text, _ = separated_ranking({k: means[(k, tuning)] for k in best},
+                                        lambda a, b: wins.get((tuning, a, b), math.nan))
+            return text
+
+        lines.append(f"Ranking by mean score over the {draws} draws (< where the bootstrap over the draws separates "
+                     f"the pair in at least {100 * RANK_LEVEL:g} % of resamples, ≈ where it does not): shared tuning "
+                     f"{separated('shared')}; tuned {separated('tuned')}. The shared tuning's nominal ranking "
+                     f"({nominal_shared}) {verdict[nominal_shared == robust_shared]} under uncertainty at the shared "
+                     "tuning" + (
+                         f", {verdict[nominal_shared == nominal_tuned]} after tuning, and "
+                         f"{verdict[nominal_shared == robust_tuned]} for the tuned points under uncertainty."
+                         if rankable else
+                         f"; whether it holds after tuning is not judged: too few trials to rank the tuned points "
+                         f"(fewer than {MIN_TRIALS_TO_RANK} per kernel)."))
     lines += ["", "## Figures", ""]
-    captions = {"pareto_fronts.png": "Pareto fronts, pairwise projections (x: shared tuning, star: best for the weighting)",
-                "importances.png": "Parameter importances (PED-ANOVA) per kernel",
-                "robustness.png": "Robustness intervals over the plant draws"}
-    for path in figure_paths:
-        lines += [f"![{captions.get(path.name, path.stem)}]({path.relative_to(out).as_posix()})", ""]
+    for path in figure_paths:  # the image, then its caption (the Pareto figure's says what its zoom left out)
+        caption = tuning_figures.tuning_caption(path, zoom)
+        lines += [f"![{tuning_figures.tuning_caption(path)}]({path.relative_to(out).as_posix()})", "",
+                  f"*{caption if caption.endswith('.') else caption + '.'}*", ""]
     if any(importance_tables.values()):
         lines += ["Importances for the weighted score:", ""]
         rows = [[k, *(f"{t[SCORE].get(p, 0.0):.2f}" for p in parameters)] for k, t in importance_tables.items() if t]
