@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rbf_controller.bags.reader import read_controller_state
+from rbf_controller.bags.reader import read_controller_state, read_raw_trial
 from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.trajectories import ReferenceConfig
 from rbf_controller.study.config import Trial, simulate
@@ -103,6 +103,37 @@ def tracking_against_offline(bag: Path, controller: ControllerConfig, plant: Pla
     return rms_deg(recorded["error"][window]), rms_deg(twin.error[offline_window]), int(window.sum())
 
 
+def raw_score_against_controller_state(bag: Path, output: str, joint: str = "shoulder_joint") -> tuple[float, float]:
+    """(RMS_e the recipe's `metrics` printed from the raw topics [deg], of the bag's controller
+    state [deg]), after checking that they agree.
+
+    The raw trial rebuilds the reference the controller used, bit for bit on every state both
+    have (its unstamped reference starts where the controller started it). Its score is the
+    controller state's within 2 %; the raw topics also hold the states the controller never saw
+    (newer ones replaced them: its skipped_states, seen on this shared machine): when they are
+    more than 1 %, the 2 % hold over the states it answered.
+    """
+    table_row = next(line for line in output.splitlines() if line.startswith("qarm_run "))
+    printed = float(table_row.split()[1])
+    raw = read_raw_trial(bag, state_topic="/qarm/joint_states", reference_topic="/reference",
+                         pwm_topic="/qarm/joint_pwm_cmd", joint=joint)
+    controller = read_controller_state(bag, joint=joint)
+    raw_stamps = raw.origin.stamp_origin_ns * 1e-9 + raw["stamp"]
+    nearest = np.clip(np.searchsorted(raw_stamps, controller["stamp"]), 1, raw_stamps.size - 1)
+    nearest = np.where(np.abs(raw_stamps[nearest] - controller["stamp"])
+                       < np.abs(raw_stamps[nearest - 1] - controller["stamp"]), nearest, nearest - 1)
+    both = np.abs(raw_stamps[nearest] - controller["stamp"]) < 1e-6
+    assert both.mean() > 0.99, f"only {both.sum()} of {both.size} controller steps are states of the raw topics"
+    np.testing.assert_array_equal(raw["reference"][nearest[both]], controller["reference"][both])
+    controller_rms = rms_deg(controller["error"])
+    assert printed == pytest.approx(rms_deg(raw["error"]), abs=6e-4)  # the table's 3 decimals
+    unseen = raw_stamps.size - both.sum()
+    scored = rms_deg(raw["error"]) if unseen <= 0.01 * raw_stamps.size else rms_deg(raw["error"][nearest[both]])
+    assert scored == pytest.approx(controller_rms, rel=0.02), (
+        f"raw {scored:.4f} deg vs controller_state {controller_rms:.4f} deg ({unseen} states unseen)\n{output[-6000:]}")
+    return printed, controller_rms
+
+
 # The README's stand-in makes the hardest driver: 200 Hz, best effort, no velocity. The other modes
 # append parameters to the stand-in's command (never to the controller's).
 DRIVER_MODES = {
@@ -128,7 +159,8 @@ def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mod
     result = run_script(runnable(stand_in + recipe), tmp_path, domain)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
-    assert "RMS_e" in output, output[-6000:]  # metrics printed its table
+    raw_rms, controller_rms = raw_score_against_controller_state(tmp_path / "qarm_run", output)
+    print(f"{mode}: the recipe's raw-topic RMS_e {raw_rms:.4f} deg, its controller_state {controller_rms:.4f} deg")
 
     plant_parameters = dict(p.split(":=") for p in extra)
     plant = dataclasses.replace(PlantConfig.from_params_file(CONFIG / "plant.yaml"),

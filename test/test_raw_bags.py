@@ -37,7 +37,10 @@ from rbf_controller.bags.reader import (
     topics,
 )
 from rbf_controller.bags.rosbag2_format import TopicRecord, bag_metadata, message_definition, metadata_yaml
+from rbf_controller.bags.writer import BagWriter
 from rbf_controller.core import metrics
+from rbf_controller.core.inputs import SampledTrajectory
+from rbf_controller.core.state_layout import STATE_FIELDS
 from rbf_controller.core.trajectories import sample
 from rbf_controller.report.tables import STEP_COLUMNS
 from rbf_controller.study.config import StudyConfig, simulate
@@ -517,7 +520,8 @@ NO_PWM = {STATE_TOPIC: JOINT_STATE_TYPE, REFERENCE_TOPIC: JOINT_TRAJECTORY_TYPE}
 
 def test_the_reference_is_sampled_as_the_controller_samples_it(tmp_path):
     """10 ms states from t = 1000 s. A 3-point trajectory with a zero stamp arrives at 1000.5 s:
-    it starts (τ = 0) at the first state logged after it, holds each point until the next and
+    with neither commands nor controller state to say where the controller started it, it
+    starts (τ = 0) at the first state logged after it, holds each point until the next and
     its last one after the end. A trajectory naming another joint at 1002 s is skipped (the
     controller refuses it) and the previous one kept. A setpoint at 1003 s holds from its
     arrival. A trajectory stamped 1003.995 s at 1004 s is sampled from its own stamp."""
@@ -543,9 +547,11 @@ def test_the_reference_is_sampled_as_the_controller_samples_it(tmp_path):
     np.testing.assert_array_equal(series["error"], -expected)
     assert "pwm" not in series
     assert series.origin.notes == (
-        f"{STATE_TOPIC}: scored 550 JointStates; left out 50 logged before the first reference",
+        f"{STATE_TOPIC}: scored 550 JointStates; left out 50 before the first reference started",
         f"{REFERENCE_TOPIC}: skipped a reference logged at 1002.000000 s, as the controller would: message lacks "
-        "joint(s) shoulder_joint; it has: elbow_joint")
+        "joint(s) shoulder_joint; it has: elbow_joint",
+        f"{REFERENCE_TOPIC}: 1 unstamped reference(s) assumed to start at the first state logged after them: the "
+        "bag has neither the controller state nor the commands to tell (--reference-start gives it)")
 
 
 def test_repeated_and_unusable_states_are_left_out_and_said(tmp_path):
@@ -582,7 +588,9 @@ def test_the_pwm_is_the_latest_command_at_or_before_each_state(tmp_path):
     gets the latest command logged at or before it (by log time), PWM 0 before the first."""
     stamps = 2_000_000 * np.arange(10, dtype=np.int64)
     joints = ("base_joint", JOINT, "elbow_joint")
-    messages = _states(stamps, np.zeros(10), joints=joints) + [_reference(0, [0], [0.0], joints=joints)]
+    # A stamped setpoint applies from its log time (an unstamped one would start at the state the
+    # first command answers, leaving out the first state).
+    messages = _states(stamps, np.zeros(10), joints=joints) + [_reference(0, [0], [0.0], joints=joints, stamp_ns=1)]
     # states logged at 0.1, 2.1, 4.1, ... ms; commands at 2.3, 4.3, 5.0 (two between the same
     # states), 8.3, 10.3 and 16.3 ms (none between 10.3 and 16.3)
     command_times = np.array([2_000_000, 4_000_000, 4_700_000, 8_000_000, 10_000_000, 16_000_000], dtype=np.int64)
@@ -798,3 +806,190 @@ def test_a_report_of_raw_bags_is_written_also_without_pwm(tmp_path, capsys, sine
     assert code == 0, stderr
     assert (report / "report.html").is_file() and any((report / "figures").iterdir())
     assert "vendor" in (report / "report.md").read_text()
+
+
+# --------------------------------------------------------------------------------------------
+# An unstamped reference starts where the controller started it
+
+
+IDLE_STATES = 1250  # 2.5 s of 2 ms states before the controller's first step
+START_BASE_NS = 1_000 * 1_000_000_000  # the states' clock: from 1000 s
+CONTROLLER_STATE_TOPIC_NAME = "/controller_state"
+WITH_STEPS = {**TOPIC_TYPES, CONTROLLER_STATE_TOPIC_NAME: MULTIARRAY_TYPE}
+
+
+def controller_state_message(joints, rows: np.ndarray) -> dict:
+    """One control step of our controller: rows (n joints, F fields) in STATE_FIELDS order."""
+    n, fields = rows.shape
+    return {"layout": {"dim": [{"label": ",".join(joints), "size": n, "stride": n * fields},
+                               {"label": ",".join(STATE_FIELDS), "size": fields, "stride": fields}],
+                       "data_offset": 0},
+            "data": rows.ravel().tolist()}
+
+
+def late_start_messages(trials: dict[str, Trial], *, idle: int = IDLE_STATES, from_sample: int = 0,
+                        commands=True, steps=True, period_ns: int = DT_NS) -> list[BagMessage]:
+    """The driver's states from 1000 s, the unstamped reference logged with the first of them,
+    and a controller that starts `idle` states later (it waited for the driver): its commands
+    and, with `steps`, its controller_state from then on, each the sample of `trials` (one per
+    joint, same length) that its offline run made, the joints held before. `from_sample`: the
+    recording begins that many samples into the trial (a recorder that joined late: idle 0);
+    `period_ns`: the states' period."""
+    joints = tuple(trials)
+    first = next(iter(trials.values()))
+    count = first.stamps_ns.size - from_sample
+    stamps = START_BASE_NS + period_ns * np.arange(idle + count, dtype=np.int64)
+    times_ns, _, _, _ = first.reference_points
+    positions = np.stack([t.reference_points[1] for t in trials.values()], axis=1)
+    velocities = np.stack([t.reference_points[2] for t in trials.values()], axis=1)
+    accelerations = np.stack([t.reference_points[3] for t in trials.values()], axis=1)
+    messages = [BagMessage(REFERENCE_TOPIC, int(stamps[0]) + 50_000,
+                           trajectory_message(joints, times_ns, positions, velocities, accelerations))]
+    for k, stamp in enumerate(stamps.tolist()):
+        sample = k - idle + from_sample
+        held = sample < from_sample
+        position = [t.position[0] if held else t.position[sample] for t in trials.values()]
+        velocity = [0.0 if held else t.velocity[sample] for t in trials.values()]
+        messages.append(BagMessage(STATE_TOPIC, stamp + STATE_LATENCY_NS,
+                                   joint_state_message(stamp, joints, position, velocity)))
+        if held:
+            continue
+        if commands:
+            messages.append(BagMessage(PWM_TOPIC, stamp + COMMAND_LATENCY_NS,
+                                       command_message([t.pwm[sample] for t in trials.values()], ",".join(joints))))
+        if steps:
+            rows = np.array([[_state_field(t, name, sample, stamp) for name in STATE_FIELDS] for t in trials.values()])
+            messages.append(BagMessage(CONTROLLER_STATE_TOPIC_NAME, stamp + COMMAND_LATENCY_NS + 1000,
+                                       controller_state_message(joints, rows)))
+    return messages
+
+
+def _state_field(trial: Trial, name: str, k: int, stamp_ns: int) -> float:
+    values = {"stamp": stamp_ns * 1e-9, "reference": trial.reference[k],
+              "reference_velocity": trial.reference_velocity[k], "position": trial.position[k],
+              "velocity": trial.velocity[k], "error": trial.position[k] - trial.reference[k], "pwm": trial.pwm[k]}
+    return float(values.get(name, 0.0))
+
+
+def write_with_bag_writer(folder: Path, messages: list[BagMessage], topic_types) -> Path:
+    """`messages` of the `topic_types` ({topic: type}; others are not recorded) as our recorder
+    writes a bag: the package's BagWriter, CDR by mcap_ros2."""
+    with BagWriter(folder, compression="zstd") as bag:
+        channels = {topic: bag.add_topic(topic, type_name, QOS) for topic, type_name in topic_types.items()}
+        for item in sorted((m for m in messages if m.topic in topic_types), key=lambda m: m.log_time_ns):
+            payload = ENCODERS[topic_types[item.topic]](item.message)
+            bag.write(channels[item.topic], payload, int(item.log_time_ns), int(item.log_time_ns))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def sine_trial() -> Trial:
+    return ours_trial("sine", 12.0)
+
+
+def _controller_scores(tmp_path, name, trials: dict[str, Trial]) -> dict[str, metrics.TrialMetrics]:
+    """What the controller state of the same run scores, per joint (the reference it used)."""
+    bag = write_with_bag_writer(tmp_path / name, late_start_messages(trials, commands=False),
+                                {CONTROLLER_STATE_TOPIC_NAME: MULTIARRAY_TYPE, STATE_TOPIC: JOINT_STATE_TYPE})
+    return {joint: bag_metrics(bag, joint=joint, with_steps=False) for joint in trials}
+
+
+@pytest.mark.parametrize("evidence", ["controller_state", "commands"])
+def test_an_unstamped_reference_logged_seconds_before_the_first_command_starts_at_it(
+        tmp_path, square_trial, evidence):
+    """The reference is logged 2.5 s before the controller's first step (it waited for the
+    driver's states). Its start, from the controller state or else from the first command, is
+    the state that first step answered: the rebuilt reference is the one the controller used,
+    sample for sample, the idle states before are left out, and the score is the controller
+    state's. The old rule (the first state logged after the reference) scored it 2.5 s late."""
+    trials = {JOINT: square_trial}
+    with_steps = evidence == "controller_state"
+    messages = late_start_messages(trials, steps=with_steps, commands=not with_steps)
+    topic_types = {**NO_PWM, CONTROLLER_STATE_TOPIC_NAME: MULTIARRAY_TYPE} if with_steps else TOPIC_TYPES
+    bag = write_with_bag_writer(tmp_path / "late_start", messages, topic_types)
+    series = _raw(bag, pwm_topic=PWM_TOPIC if evidence == "commands" else None)
+    np.testing.assert_array_equal(series["reference"], square_trial.reference)
+    np.testing.assert_array_equal(series["position"], square_trial.position)
+    assert series.origin.stamp_origin_ns == START_BASE_NS + IDLE_STATES * DT_NS
+    source = "the controller state" if evidence == "controller_state" else "the first command"
+    assert f"{REFERENCE_TOPIC}: 1 unstamped reference(s) started at the controller's first step with them (1 from " \
+           f"{source}); the first 2.500 s after the first state logged after it" in series.origin.notes
+    assert any(f"left out {IDLE_STATES} before the first reference started" in note for note in series.origin.notes)
+
+    expected = _controller_scores(tmp_path, "ours", trials)[JOINT]
+    got = metrics.trial_metrics(series["stamp"], series["reference"], series["position"], None)
+    assert got.rms_error_deg == pytest.approx(expected.rms_error_deg, rel=1e-12)
+    # (IAE's dt: the controller state's stamps are seconds from 1000 s in float64, the states' integer ns)
+    assert got.iae_deg_s == pytest.approx(expected.iae_deg_s, rel=1e-9)
+    assert expected.rms_error_deg > 1.0  # a real square trial, not a flat line
+
+
+def test_a_recorder_that_joined_late_finds_the_start_from_the_recorded_reference(tmp_path, sine_trial):
+    """The controller started the reference 3.1 s before the recording began (the recorder met
+    it late): the bag's first state is mid-wave, and the start lies before the bag. The
+    controller state's recorded reference gives it: the rebuilt reference is the one used."""
+    late = 1550
+    trials = {JOINT: sine_trial}
+    bag = write_with_bag_writer(tmp_path / "late_recorder", late_start_messages(trials, idle=0, from_sample=late),
+                                WITH_STEPS)
+    series = _raw(bag)
+    np.testing.assert_array_equal(series["reference"], sine_trial.reference[late:])
+    assert np.ptp(series["reference"]) > 0.5  # the wave itself
+
+
+def test_a_late_recorder_of_a_200_hz_driver_finds_the_start_between_two_points(tmp_path):
+    """A 200 Hz driver (5 ms states) on a 500 Hz reference (2 ms points): the controller started
+    the reference at a state 3.0002 s before the recording began, so the first change the bag
+    shows came up to a point interval after the point it holds. The start found reproduces the
+    recorded reference at every state, not one point early on every other."""
+    period_ns, late_ns = 5_000_000, 3_000_200_000
+    study = _study("sine", 8.0)
+    times_ns = DT_NS * np.arange(4000, dtype=np.int64)
+    q_ref, qd_ref, qdd_ref = sample(study.trials()[0].reference, times_ns * 1e-9)
+    trajectory = SampledTrajectory(times_ns, q_ref[:, None], qd_ref[:, None], qdd_ref[:, None])
+    t0 = START_BASE_NS - late_ns  # a state stamp before the bag's first
+    stamps = START_BASE_NS + period_ns * np.arange(1000, dtype=np.int64)
+    reference = np.array([trajectory.at(int(stamp) - t0)[0][0] for stamp in stamps])
+    trial = Trial(stamps - START_BASE_NS, reference + 1e-3, np.zeros(stamps.size), np.zeros(stamps.size), reference,
+                  np.zeros(stamps.size), (times_ns, q_ref, qd_ref, qdd_ref))
+    messages = late_start_messages({JOINT: trial}, idle=0, period_ns=period_ns)
+    series = _raw(write_with_bag_writer(tmp_path / "late", messages, WITH_STEPS))
+    np.testing.assert_array_equal(series["reference"], reference)
+
+
+def test_every_joint_of_an_arm_starts_where_the_controller_started(tmp_path, square_trial, sine_trial):
+    """Two joints on one reference, the controller starting 2.5 s after it was logged: each
+    joint's raw score is its controller-state score (from the controller state, or from the
+    first command when the bag has none)."""
+    trials = {"base_joint": square_trial, JOINT: sine_trial}
+    expected = _controller_scores(tmp_path, "ours", trials)
+    with_steps = write_with_bag_writer(tmp_path / "arm_steps", late_start_messages(trials), WITH_STEPS)
+    commands_only = write_with_bag_writer(tmp_path / "arm_commands", late_start_messages(trials, steps=False),
+                                          TOPIC_TYPES)
+    for bag in (with_steps, commands_only):
+        for joint, trial in trials.items():
+            series = _raw(bag, joint=joint)
+            np.testing.assert_array_equal(series["reference"], trial.reference)
+            got = metrics.trial_metrics(series["stamp"], series["reference"], series["position"], None)
+            assert got.rms_error_deg == pytest.approx(expected[joint].rms_error_deg, rel=1e-12), (bag.name, joint)
+
+
+def test_reference_start_gives_the_start_of_another_controllers_bag(tmp_path, square_trial, capsys):
+    """A bag with neither the controller state nor the commands: the start is assumed (and said)
+    at the first state after the reference, and --reference-start 2.5 (seconds from the first
+    JointState) puts it where the controller started it."""
+    trials = {JOINT: square_trial}
+    bag = write_with_bag_writer(tmp_path / "vendor", late_start_messages(trials, commands=False, steps=False), NO_PWM)
+    expected = _controller_scores(tmp_path, "ours", trials)[JOINT]
+    options = ["--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC, "--joint", JOINT]
+    code, _, stderr = _run([bag, *options, "--out", tmp_path / "assumed"], capsys)
+    assert code == 0 and "1 unstamped reference(s) assumed to start at the first state logged after them" in stderr
+    code, _, stderr = _run([bag, *options, "--reference-start", "2.5", "--out", tmp_path / "given"], capsys)
+    assert code == 0, stderr
+    (row,) = _read_csv(tmp_path / "given" / "square.csv")
+    assert float(row["rms_e_deg"]) == pytest.approx(expected.rms_error_deg, rel=1e-12)
+    (assumed,) = _read_csv(tmp_path / "assumed" / "square.csv")
+    assert float(assumed["rms_e_deg"]) > 2 * expected.rms_error_deg  # 2.5 s late
+    with pytest.raises(SystemExit, match="2"):
+        _run([bag, *options, "--reference-start", "nan"], capsys)
+    assert "--reference-start: must be a finite number, got nan" in capsys.readouterr().err

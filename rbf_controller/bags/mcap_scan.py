@@ -44,7 +44,7 @@ import math
 import os
 import struct
 from array import array
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -258,7 +258,8 @@ class _Scanner:
     every length is checked before it is used (the module's "Hostile files").
 
     sinks                {topic: sink}; the topics wanted (none: only channels are listed)
-    check_channel        called with (file, channel) for each channel of a wanted topic
+    check_channel        called with (file, channel) for each channel of a wanted topic; it
+                         raises to refuse the channel, or returns False to pass over its messages
     message_compression  the bag's per-message compression ("" to recognise frames by magic)
     """
 
@@ -266,7 +267,7 @@ class _Scanner:
         self,
         file: Path,
         sinks: Mapping[str, BatchSink] | None = None,
-        check_channel: Callable[[Path, ChannelInfo], None] | None = None,
+        check_channel: Callable[[Path, ChannelInfo], bool | None] | None = None,
         message_compression: str = "",
     ) -> None:
         self.file = file
@@ -300,8 +301,8 @@ class _Scanner:
         info = ChannelInfo(topic, schema_name, encoding)
         self.scan.channels[channel_id] = info
         if topic in self.sinks:
-            if self.check_channel is not None:
-                self.check_channel(self.file, info)
+            if self.check_channel is not None and self.check_channel(self.file, info) is False:
+                return
             self.wanted_topics[channel_id] = topic
 
     def _add_schema(self, record: bytes, body: int, end: int) -> None:
@@ -579,18 +580,21 @@ class BagScan:
                                              f"{_describe_topics(found)}")
 
 
-def scan_bag(source: Path, sinks: Mapping[str, BatchSink], expected_types: Mapping[str, str]) -> BagScan:
+def scan_bag(source: Path, sinks: Mapping[str, BatchSink], expected_types: Mapping[str, str],
+             optional: Collection[str] = ()) -> BagScan:
     """Run one `_Scanner` pass over each file of the bag at `source`, in recording order.
 
     sinks           {topic: sink}: where the payloads of each wanted topic go
     expected_types  {topic: message type} of the wanted topics; a channel of a wanted topic
                     that is not CDR or has another type (when it names one) is refused
+    optional        wanted topics read only if they are what is expected: a channel of one of
+                    them that is not is passed over (its sink gets nothing), not refused
 
     Raises NothingReadable if every file was cut before its first message, BagError for an
     empty bag or a damaged file.
     """
     layout = bag_layout(source)
-    check_channel = partial(_check_channel_type, source, expected_types)
+    check_channel = partial(_check_channel_type, source, expected_types, frozenset(optional))
     found_topics: dict[str, str] = {}
     wanted_counts = dict.fromkeys(sinks, 0)
     total_messages = 0
@@ -612,8 +616,20 @@ def scan_bag(source: Path, sinks: Mapping[str, BatchSink], expected_types: Mappi
     return BagScan(source, layout.files, found_topics, wanted_counts, unclosed)
 
 
-def _check_channel_type(source: Path, expected: Mapping[str, str], file: Path, channel: ChannelInfo) -> None:
-    """Refuse a wanted channel that is not CDR or not of the type expected for its topic."""
+def _check_channel_type(source: Path, expected: Mapping[str, str], optional: frozenset[str], file: Path,
+                        channel: ChannelInfo) -> bool:
+    """Refuse a wanted channel that is not CDR or not of the type expected for its topic (an
+    optional topic's: False, pass it over); True to read it."""
+    try:
+        _refuse_unexpected_channel(source, expected, file, channel)
+    except BagError:
+        if channel.topic in optional:
+            return False
+        raise
+    return True
+
+
+def _refuse_unexpected_channel(source: Path, expected: Mapping[str, str], file: Path, channel: ChannelInfo) -> None:
     if channel.message_encoding != "cdr":
         raise BagError(f"{source}: {channel.topic} in {file.name} is encoded as {channel.message_encoding!r}, not cdr")
     # An empty schema name (a channel without schema) is given the benefit of the doubt.

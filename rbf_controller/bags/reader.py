@@ -496,6 +496,8 @@ def read_raw_trial(
     pwm_topic: str | None = None,
     joint: str | None = None,
     pwm_joints: Sequence[str] | None = None,
+    controller_state_topic: str | None = CONTROLLER_STATE_TOPIC,
+    reference_start: float | None = None,
 ) -> Trace:
     """Rebuild one joint's trial from a robot's own topics, as the controller saw it.
 
@@ -505,6 +507,14 @@ def read_raw_trial(
     pwm_topic        std_msgs/msg/Float64MultiArray commands, one value per joint; None if not recorded
     joint            the joint to score; needed when the JointStates carry several
     pwm_joints       the joint of each command value, for commands whose layout does not name them
+    controller_state_topic  our controller's state topic in the same bag (std_msgs/msg/
+                     Float64MultiArray, `core.state_layout`), read only to find where the
+                     controller started each unstamped reference; a bag without it (or with
+                     another type there) is read without it; None: not used
+    reference_start  [s] where the bag's one unstamped reference started, counted from the
+                     header stamp of the bag's first JointState of the joint (the states' clock,
+                     negative if it started before the recording); for bags of another
+                     controller; None: found from the bag
 
     Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, sorted
     by stamp, and a BagOrigin as `origin`; stamp [s] counts from the first sample
@@ -514,13 +524,24 @@ def read_raw_trial(
       bag whose states are all unstamped is timed by log time). A repeated stamp is dropped (the
       controller makes no new step for it), as are states without the joint or with arrays of
       mismatched length (the controller refuses them).
-    - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`.
-      A reference applies to the states logged at or after it, until the next one; states logged
-      before the first are dropped (nothing was tracked yet). A one-point trajectory is a
-      setpoint. A longer one is sampled at τ = t − t0, t0 its header stamp or, when zero, the
-      stamp of the first state it applies to; between points the last point at or before τ is
-      held, past the end its position at rest. A reference the controller would refuse (no such
-      joint, bad lengths, NaN, decreasing times) is skipped and the previous one kept.
+    - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`,
+      at τ = t − t0; between points the last point at or before τ is held, past the end its
+      position at rest (a one-point trajectory is a setpoint). A reference with a header stamp
+      applies to the states logged at or after it, t0 its stamp. An unstamped one (stamp 0:
+      "start on receipt") is started by the controller at its first step that uses it, t0 the
+      stamp of the JointState that step answers (`nodes.reference_clock`), which can be seconds
+      after the reference was logged (a controller started late, or waiting for the driver's
+      states); it applies from that state on. That state is, in order: `reference_start`; from
+      the controller state, the t0 that reproduces its recorded reference over its steps at or
+      after the latest state logged before the reference (`_start_from_steps`: one of the first
+      of those steps, or, when the recorder joined after the controller had started it, found
+      from the recorded reference's first change); the one the first command logged after the
+      reference answers (the latest state logged at or before it; to within a step for a switch
+      while the controller runs, and wrong for a recording that began after the controller had
+      started it: give `reference_start` then); else, with neither topic, the first state
+      logged after the reference, assumed (a note says so). States before the first reference
+      starts are dropped (nothing was tracked yet). A reference the controller would refuse (no
+      such joint, bad lengths, NaN, decreasing times) is skipped and the previous one kept.
     - error: position − reference (the controller's e).
     - pwm: the latest command logged at or before each state's log time, i.e. the command in
       force when the joint was measured (the one computed from that measurement comes after
@@ -532,7 +553,8 @@ def read_raw_trial(
 
     What was dropped or assumed is listed in `origin.notes`. Raises BagError as `read_controller_state`
     does (a missing topic is a MissingTopic naming it and listing the bag's topics), and when
-    --joint is needed, the joint is not in the messages or no state follows a usable reference.
+    --joint is needed, the joint is not in the messages, no state follows a usable reference, or
+    `reference_start` is given for a bag with no or several unstamped references.
     """
     source = Path(path)
     topics = RawTopics(_absolute_topic(state_topic), _absolute_topic(reference_topic),
@@ -550,17 +572,186 @@ def read_raw_trial(
         commands = _CommandCollector(source, topics.pwm)
         sinks[topics.pwm] = commands.add_batch
         expected[topics.pwm] = CONTROLLER_STATE_TYPE
-    scans = scan_bag(source, sinks, expected)
+    steps = None
+    if controller_state_topic is not None and _absolute_topic(controller_state_topic) not in named:
+        steps = _ControllerSteps(source, _absolute_topic(controller_state_topic), joint)
+        sinks[steps.topic] = steps.add_batch
+        expected[steps.topic] = CONTROLLER_STATE_TYPE
+    scans = scan_bag(source, sinks, expected, optional=() if steps is None else (steps.topic,))
     scans.require(topics.state, "--state-topic")
     scans.require(topics.reference, "--reference-topic")
     if topics.pwm:
         scans.require(topics.pwm, "--pwm-topic")
     states.check_joint()
-    return _raw_series(source, topics, scans, states, references, commands)
+    if reference_start is not None and not math.isfinite(reference_start):
+        raise BagError(f"{source}: the reference start must be a finite number of seconds, got {reference_start}")
+    return _raw_series(source, topics, scans, states, references, commands, steps, reference_start)
+
+
+class _ControllerSteps(_StateCollector):
+    """The stamps (and the recorded reference of the joint) of our controller's steps, from its
+    state topic in a raw bag, to find where it started each unstamped reference. A topic that
+    turns out not to be our controller state's (another layout) is set aside, not an error."""
+
+    def __init__(self, source: Path, topic: str, joint: str | None) -> None:
+        super().__init__(source, topic, joint, (STAMP_FIELD, "reference"))
+        self.unusable: str | None = None
+
+    def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
+                  file: Path) -> None:
+        if self.unusable is not None:
+            return
+        try:
+            super().add_batch(buffer, starts, sizes, log_times, file)
+        except BagError as error:
+            self.unusable = str(error)
+            self.blocks.clear()
+
+    def stamps_and_reference(self, joint: str) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """(step stamps [s] (S,) sorted, the joint's recorded reference [rad] (S,) or None when
+        the controller state is of another joint), or None without usable steps."""
+        if self.unusable is not None or not self.blocks:
+            return None
+        trace = self.trace((), {})
+        return trace["stamp"], trace["reference"] if trace.joint == joint else None
+
+
+# Where an unstamped reference's start came from (`_reference_starts`), for the note.
+_START_SOURCES = {"option": "--reference-start", "steps": "the controller state", "command": "the first command"}
+# How many of our controller's steps after the latest state logged before a reference are
+# tried as its first step (the loader decodes a reference within a few steps), and as many
+# starts before the recording; the steps compared: up to the recorded reference's first change
+# and this many after it, of at most _MAX_FIT_STEPS (bounds the fit's memory: 64 · 2 · 20,000).
+_FIRST_STEP_CANDIDATES = 64
+_FIT_MARGIN_STEPS = 2000
+_MAX_FIT_STEPS = 20_000
+
+
+def _reference_starts(accepted: Sequence[tuple[int, int, SampledTrajectory]], stamps: np.ndarray,
+                      log_times: np.ndarray, steps: tuple[np.ndarray, np.ndarray | None] | None,
+                      command_logs: np.ndarray | None, reference_start: float | None, source: Path,
+                      reference_topic: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(t0 [ns] (R,), first stamp of each reference's reign [ns] (R,), the sources used) of the
+    accepted references (log time [ns], header stamp [ns], trajectory), in log order; states
+    sorted by stamp: stamps, log_times (N,) [ns]. See `read_raw_trial` for the rules."""
+    # The first state (in stamp order) logged at or after x, and the latest logged at or before
+    # x, exact whatever the order of the log times: through their running max and min.
+    logged_by = np.maximum.accumulate(log_times)
+    logged_from = np.minimum.accumulate(log_times[::-1])[::-1]
+    never = np.iinfo(np.int64).max
+
+    def first_logged_after(x: int) -> int:
+        k = int(np.searchsorted(logged_by, x, side="left"))
+        return int(stamps[k]) if k < stamps.size else never
+
+    def latest_logged_before(x: int) -> int | None:
+        k = int(np.searchsorted(logged_from, x, side="right")) - 1
+        return int(stamps[k]) if k >= 0 else None
+
+    unstamped = [k for k, (_, stamp_ns, _) in enumerate(accepted) if stamp_ns == 0]
+    if reference_start is not None and len(unstamped) != 1:
+        raise BagError(f"{source}: --reference-start gives the start of one unstamped reference, but "
+                       f"{reference_topic} has {len(unstamped)} usable unstamped reference(s)")
+    starts = np.empty(len(accepted), dtype=np.int64)
+    begins = np.empty(len(accepted), dtype=np.int64)
+    sources = []
+    for k, (log_time, stamp_ns, trajectory) in enumerate(accepted):
+        if stamp_ns:
+            starts[k], begins[k] = stamp_ns, first_logged_after(log_time)
+            continue
+        waiting = latest_logged_before(log_time)
+        lower = int(stamps[0]) if waiting is None else waiting
+        start, how = None, None
+        if reference_start is not None:
+            start, how = int(stamps[0]) + round(reference_start * 1e9), "option"
+        if start is None and steps is not None:
+            start, how = _start_from_steps(trajectory, lower, *steps, stamps), "steps"
+        if start is None and command_logs is not None:
+            c = int(np.searchsorted(command_logs, log_time, side="right"))
+            answered = latest_logged_before(int(command_logs[c])) if c < command_logs.size else None
+            if answered is not None:
+                start, how = max(answered, lower), "command"
+        if start is None:  # (a setpoint's start moves nothing but where it begins: not worth a note)
+            start, how = first_logged_after(log_time), "assumed" if len(trajectory) > 1 else "setpoint"
+        starts[k] = begins[k] = start
+        sources.append(how)
+    return starts, np.maximum.accumulate(begins), sources
+
+
+def _start_from_steps(trajectory: SampledTrajectory, lower_ns: int, step_stamps: np.ndarray,
+                      step_reference: np.ndarray | None, stamps: np.ndarray) -> int | None:
+    """t0 [ns] of an unstamped `trajectory` from our controller's steps at or after the state
+    `lower_ns` [ns] (stamps [s] and recorded reference [rad] of the joint; None: of another
+    joint, then the first step's stamp): the t0 whose samples of the trajectory are the recorded
+    reference over the steps up to a little past its first change. Tried: the first steps'
+    stamps (the controller started it at one of them), then, for a controller that started it
+    before the recording did, the starts that put the first change at a point where the
+    trajectory takes that value; fewest mismatches wins, the earliest on a tie. None: no step
+    at or after `lower_ns`."""
+    # The controller writes its control time [ns] · 1e-9: compared as it computed them.
+    first = int(np.searchsorted(step_stamps, lower_ns * 1e-9 - 5e-7, side="left"))
+    if first >= step_stamps.size:
+        return None
+    steps = _state_stamps(step_stamps[first : first + _MAX_FIT_STEPS], stamps)
+    if step_reference is None:
+        return int(steps[0])
+    recorded = step_reference[first : first + steps.size]
+    times, positions = trajectory.times_ns, trajectory.positions[:, 0]
+    candidates = steps[:_FIRST_STEP_CANDIDATES]
+    changes = np.flatnonzero(recorded[1:] != recorded[:-1]) + 1
+    window = _FIT_MARGIN_STEPS
+    if changes.size:
+        change = int(changes[0])
+        window += change
+        run_starts = np.flatnonzero((positions == recorded[change]) & np.r_[True, positions[1:] != positions[:-1]])
+        candidates = np.concatenate((candidates, steps[change] - times[run_starts[:_FIRST_STEP_CANDIDATES]]))
+    steps, recorded = steps[:window], recorded[:window]
+    index = np.searchsorted(times, steps[None, :] - candidates[:, None], side="right") - 1
+    mismatches = (positions[np.maximum(index, 0)] != recorded).sum(axis=1)
+    best = int(np.argmin(mismatches))
+    at_steps = min(_FIRST_STEP_CANDIDATES, steps.size)  # the candidates that are step stamps
+    if mismatches[best] == 0 or candidates.size == at_steps:
+        return int(candidates[best])
+    # A start before the recording lies between the best such candidate and up to a point
+    # interval earlier (the first change came that long after the point it shows): the point
+    # each step recorded is the predicted one or a neighbour with its value, and τ ≥ that
+    # point's time wherever it begins a run of its value. The latest t0 under those bounds puts
+    # every step at the point it recorded.
+    before = at_steps + int(np.argmin(mismatches[at_steps:]))
+    held = np.maximum(index[before], 0)
+    matched = positions[held] == recorded
+    for shift in (1, -1):
+        neighbour = np.clip(held + shift, 0, times.size - 1)
+        found = ~matched & (positions[neighbour] == recorded)
+        held[found], matched = neighbour[found], matched | found
+    begins_run = matched & ((held == 0) | (positions[held] != positions[np.maximum(held - 1, 0)]))
+    if not begins_run.any():
+        return int(candidates[best])
+    refined = int(np.min(steps[begins_run] - times[held[begins_run]]))
+    again = positions[np.maximum(np.searchsorted(times, steps - refined, side="right") - 1, 0)] != recorded
+    return refined if again.sum() < mismatches[best] else int(candidates[best])
+
+
+def _state_stamps(seconds: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """(S,) int64 [ns]: each time [s] as the nearest state stamp when one is within 1 µs (the
+    float's rounding of a wall-clock stamp is ~0.24 µs), else rounded to ns."""
+    target = np.round(seconds * 1e9).astype(np.int64)
+    k = np.clip(np.searchsorted(stamps, target), 1, max(stamps.size - 1, 1))
+    below, above = stamps[np.minimum(k - 1, stamps.size - 1)], stamps[np.minimum(k, stamps.size - 1)]
+    nearest = np.where(np.abs(above - target) < np.abs(target - below), above, below)
+    return np.where(np.abs(nearest - target) <= 1000, nearest, target)
+
+
+def _first_state_after(stamps: np.ndarray, log_times: np.ndarray, log_time: int) -> int:
+    """The stamp [ns] of the first state (in stamp order) logged at or after `log_time` [ns]
+    (the last state's when none is)."""
+    logged = np.flatnonzero(log_times >= log_time)
+    return int(stamps[logged[0]] if logged.size else stamps[-1])
 
 
 def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointStateCollector,
-                references: _TrajectoryCollector, commands: _CommandCollector | None) -> Trace:
+                references: _TrajectoryCollector, commands: _CommandCollector | None,
+                steps: _ControllerSteps | None, reference_start: float | None) -> Trace:
     notes: list[str] = []
     joint = states.joint
     stamps, log_times, position, velocity = states.arrays()
@@ -588,12 +779,27 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
         accepted.append((log_time, message.stamp_ns, trajectory))
     if not accepted:
         raise BagError(f"{source}: no usable reference on {topics.reference} for joint {joint}: {notes[-1]}")
-    reference_logs = np.array([log_time for log_time, _, _ in accepted], dtype=np.int64)
-    which = np.searchsorted(reference_logs, log_times, side="right") - 1
+    command_column = commands.column(joint, topics.pwm_joints, notes) if commands is not None else None
+    t0s, begins, start_sources = _reference_starts(
+        accepted, stamps, log_times, steps.stamps_and_reference(joint) if steps is not None else None,
+        command_column[0] if command_column is not None else None, reference_start, source, topics.reference)
+    found = [how for how in start_sources if how in _START_SOURCES]
+    if found:
+        # How late the first one started, on the states' clock: after the first state logged after it.
+        first = next(k for k, (_, stamp_ns, _) in enumerate(accepted) if not stamp_ns)
+        delay = (int(t0s[first]) - _first_state_after(stamps, log_times, accepted[first][0])) * 1e-9
+        how = ", ".join(f"{found.count(key)} from {text}" for key, text in _START_SOURCES.items() if key in found)
+        notes.append(f"{topics.reference}: {len(found)} unstamped reference(s) started at the controller's first "
+                     f"step with them ({how}); the first {delay:.3f} s after the first state logged after it")
+    if "assumed" in start_sources:
+        notes.append(f"{topics.reference}: {start_sources.count('assumed')} unstamped reference(s) assumed to start "
+                     "at the first state logged after them: the bag has neither the controller state nor the "
+                     "commands to tell (--reference-start gives it)")
+    which = np.searchsorted(begins, stamps, side="right") - 1
     scored = np.flatnonzero(first_of_stamp & (which >= 0))
     if scored.size == 0:
         raise BagError(f"{source}: no JointState on {topics.state} is logged after the first reference on "
-                       f"{topics.reference}; nothing was tracked")
+                       f"{topics.reference} starts; nothing was tracked")
 
     # The reference at each scored state, by the controller's own lookup. States are in stamp
     # order; a stable sort by reference keeps that order within each reference.
@@ -602,8 +808,8 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     reference = np.empty(stamps.size)
     reference_velocity = np.empty(stamps.size)
     for members in groups:
-        _, start_ns, trajectory = accepted[int(which[members[0]])]
-        t0 = start_ns or int(stamps[members[0]])
+        _, _, trajectory = accepted[int(which[members[0]])]
+        t0 = int(t0s[int(which[members[0]])])
         at = trajectory.at
         for k, stamp in zip(members.tolist(), stamps[members].tolist()):
             q_ref, qd_ref, _ = at(stamp - t0)
@@ -618,15 +824,15 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
         "velocity": velocity[scored],
     }
     arrays["error"] = arrays["position"] - arrays["reference"]
-    if commands is not None:
-        command_logs, command_values = commands.column(joint, topics.pwm_joints, notes)
+    if command_column is not None:
+        command_logs, command_values = command_column
         latest = np.searchsorted(command_logs, log_times[scored], side="right") - 1
         arrays["pwm"] = np.where(latest >= 0, command_values[np.maximum(latest, 0)], 0.0)
         # The first state always precedes the first command (computed from it): only more is news.
         if (latest < 0).sum() > 1:
             notes.append(f"{topics.pwm}: PWM 0 for the {int((latest < 0).sum())} state(s) before the first command")
     dropped = {
-        "logged before the first reference": int(((which < 0) & first_of_stamp).sum()),
+        "before the first reference started": int(((which < 0) & first_of_stamp).sum()),
         "with a repeated stamp": int((~first_of_stamp).sum()),
         f"without joint {joint}": states.skipped["missing_joint"],
         "with fewer positions than names": states.skipped["length_mismatch"],

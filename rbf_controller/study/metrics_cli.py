@@ -17,7 +17,12 @@ of the vendor's controller) have no controller state. --state-topic (sensor_msgs
 --reference-topic (trajectory_msgs/JointTrajectory), with --pwm-topic (std_msgs/Float64MultiArray)
 if the commands were recorded, rebuild the trial as the controller saw it
 (`bags.reader.read_raw_trial`: the reference sampled at the JointState stamps by the controller's
-own lookup, the latest command at each state) and score it with the same metrics. The rule when
+own lookup, the latest command at each state) and score it with the same metrics. A reference
+with header stamp 0 ("start on receipt") starts where the controller started it, at its first
+step with it: found from the bag's controller state (--topic) if it has it, else from the first
+command after the reference; --reference-start SECONDS gives it for other controllers' bags (in
+the JointState stamps' clock, from the bag's first JointState). A stamped reference starts at
+its stamp. The rule when
 they are given: a bag that has the state topic is read from the raw topics; a bag without it but
 with the controller state (--topic) is scored from that, with one line saying so; any other bag
 is an error naming the state topic. So our bag and the vendor's go in one table. --joint names
@@ -187,7 +192,22 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     raw.add_argument("--pwm-joints", type=_joint_list, default=None, metavar="a,b,c",
                      help="the joint of each command value, for commands whose layout's dim[0].label "
                           "does not name the joints (one value needs none)")
+    raw.add_argument("--reference-start", type=_finite_float, default=None, metavar="SECONDS",
+                     help="where the controller started the bag's one unstamped reference (header stamp 0), "
+                          "in seconds of the JointState stamps' clock from the bag's first JointState; for "
+                          "bags of another controller (default: from --topic's controller state if the bag "
+                          "has it, else from the first command after the reference)")
     return parser.parse_args(argv)
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
 
 
 def _joint_list(text: str) -> tuple[str, ...]:
@@ -201,7 +221,8 @@ def _check_raw_options(args: argparse.Namespace) -> None:
     if args.state_topic is None:
         given = [option for option, value in (("--reference-topic", args.reference_topic),
                                               ("--pwm-topic", args.pwm_topic),
-                                              ("--pwm-joints", args.pwm_joints)) if value is not None]
+                                              ("--pwm-joints", args.pwm_joints),
+                                              ("--reference-start", args.reference_start)) if value is not None]
         if given:
             raise _UsageError(f"{given[0]} needs --state-topic (and --reference-topic): "
                               "the raw robot topics go together")
@@ -256,7 +277,8 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
         if state_topic in found or controller_topic not in found:
             # (without either, this names the state topic and lists what the bag has)
             trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
-                                   pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
+                                   pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints,
+                                   controller_state_topic=args.topic, reference_start=args.reference_start)
             for note in trace.origin.notes:
                 print(printable(f"metrics: note: {bag}: {note}"), file=sys.stderr)
             return trace
@@ -307,7 +329,8 @@ def _bags_markdown(scored: Sequence[Scored], args: argparse.Namespace) -> str:
     if args.state_topic is not None:
         read = (f"Raw robot topics where the bag has `{args.state_topic}`: the trial rebuilt from the "
                 f"JointStates, the reference `{args.reference_topic}` sampled at their stamps as the controller "
-                f"samples it, and " + (f"the latest command on `{args.pwm_topic}` at each state (by log time)"
+                f"samples it (an unstamped one from where the controller started it), and "
+                + (f"the latest command on `{args.pwm_topic}` at each state (by log time)"
                                        if args.pwm_topic else "no PWM (RMS_PWM and sat_frac: –, not recorded)")
                 + f"; other bags: `{args.topic}`")
     lines = ["## Bags", "", f"{read}; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
