@@ -216,7 +216,7 @@ def main() -> None:
             compare_readers(bags, args.against, args.repeat, scratch)
 
         tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
-        report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),
+        report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"), "--force",
                                                                  "--report", str(scratch / "report")])
         print(f"metrics on the {len(bags)} bags, tables only: {tables:.2f} s; with the report and figures: "
               f"{report:.2f} s (target < 10 s); peak memory {memory:.0f} MiB")

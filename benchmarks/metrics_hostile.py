@@ -59,9 +59,10 @@ print(os.waitstatus_to_exitcode(status), time.perf_counter() - started, usage.ru
 
 def run_metrics(arguments: list[str], cwd: Path, timeout: float = 300) -> tuple[int, float, float, str]:
     """(exit status, wall time [s], peak resident memory [MiB], stderr) of one `metrics` run."""
+    # (--force: each case writes its tables over the last one's)
     result = subprocess.run([sys.executable, "-c", _LAUNCHER, str(METRICS_EXECUTABLE), *arguments,
-                             "--out", str(cwd / "out")], cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                            check=True)
+                             "--out", str(cwd / "out"), "--force"], cwd=cwd, capture_output=True, text=True,
+                            timeout=timeout, check=True)
     code, wall, maxrss_kib = result.stdout.split()
     return int(code), float(wall), int(maxrss_kib) / 1024, (cwd / "stderr.txt").read_text()
 

@@ -503,8 +503,9 @@ def test_any_metadata_bytes_read_or_refuse_in_one_line(seeds, tmp_path, raw):
 
 
 def _metrics(*arguments, cwd: Path, timeout: float = 30) -> subprocess.CompletedProcess:
-    return subprocess.run([METRICS_EXECUTABLE, *map(str, arguments), "--out", cwd / "out"], capture_output=True,
-                          text=True, timeout=timeout, cwd=cwd, preexec_fn=_limit_address_space)
+    # (--force: a case that reads leaves its tables for the next to overwrite)
+    return subprocess.run([METRICS_EXECUTABLE, *map(str, arguments), "--out", cwd / "out", "--force"],
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd, preexec_fn=_limit_address_space)
 
 
 def _assert_refused_in_one_line(result: subprocess.CompletedProcess, *needles: str) -> str:

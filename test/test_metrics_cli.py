@@ -17,7 +17,7 @@ from rbf_controller.core import metrics
 from rbf_controller.report.tables import SQUARE_COLUMNS
 from rbf_controller.study.config import StudyConfig, simulate
 from rbf_controller.study.experiment import main as experiment
-from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
+from rbf_controller.study.metrics_cli import bag_metrics, default_out, detect_shape, main
 
 from conftest import CONFIG
 
@@ -124,7 +124,7 @@ def test_several_bags_make_one_table_with_a_row_per_bag_and_imp_relative_to_the_
     # RMS_e scales with the error: half the error is +50 %, twice the error -100 %
     assert [float(row["imp_pct"]) for row in rows] == pytest.approx([50.0, 0.0, -100.0])
 
-    code, stdout, _ = _run([*paths, "--out", out, "--baseline", "gaussian"], capsys)
+    code, stdout, _ = _run([*paths, "--out", out, "--baseline", "gaussian", "--force"], capsys)
     assert code == 0 and "Imp relative to gaussian" in stdout
     assert [float(row["imp_pct"]) for row in _read_csv(out / "smooth.csv")] == pytest.approx([0.0, -100.0, -300.0])
     markdown = (out / "metrics.md").read_text()
@@ -150,7 +150,7 @@ def test_square_and_smooth_bags_get_their_own_tables(tmp_path, capsys):
     assert float(smooth_rows[0]["imp_pct"]) == 0.0  # the only row is its own baseline
 
     # an explicit shape puts every bag in one table
-    code, _, _ = _run([sine, "--out", out, "--shape", "triangle"], capsys)
+    code, _, _ = _run([sine, "--out", out, "--shape", "triangle", "--force"], capsys)
     assert code == 0 and (out / "triangle.csv").is_file()
 
 
@@ -196,7 +196,7 @@ def test_an_empty_bag_gives_one_line_through_the_installed_executable(tmp_path):
         writer.finish()
     result = subprocess.run([METRICS_EXECUTABLE, empty], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     _assert_one_line_error(result.returncode, result.stderr, "empty bag: no messages")
-    assert result.stdout == "" and not (tmp_path / "metrics_out").exists()
+    assert result.stdout == "" and sorted(tmp_path.iterdir()) == [empty]  # nothing written
 
 
 @pytest.mark.parametrize("name", FIXTURE_NAMES)
@@ -205,7 +205,7 @@ def test_real_rosbag2_bags_name_the_missing_topic_and_list_theirs(name, tmp_path
                             timeout=60, cwd=tmp_path)
     listed = bags.topics(bags.FIXTURES / name)
     _assert_one_line_error(result.returncode, result.stderr, "/controller_state", *listed)
-    assert not (tmp_path / "metrics_out").exists()
+    assert not any(tmp_path.iterdir()) and not default_out(bags.FIXTURES / name).exists()
 
 
 def test_the_installed_executable_writes_the_tables(tmp_path):
@@ -214,8 +214,37 @@ def test_the_installed_executable_writes_the_tables(tmp_path):
     result = subprocess.run([METRICS_EXECUTABLE, sine, square], capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "RMS_e [deg]" in result.stdout and "Overshoot [%]" in result.stdout
-    written = sorted(path.name for path in (tmp_path / "metrics_out").iterdir())
+    written = sorted(path.name for path in (tmp_path / "none_metrics").iterdir())
     assert written == ["metrics.md", "smooth.csv", "square.csv"]
+
+
+def test_the_tables_go_beside_the_first_bag_and_are_not_overwritten_without_force(tmp_path, capsys,
+                                                                                  monkeypatch):
+    """Without --out the tables go to <first bag>_metrics beside it, not into the current folder;
+    a second run refuses to write into it (one line, exit 2, nothing changed), --force does."""
+    run_folder = tmp_path / "runs"
+    bag = _write(run_folder, "qarm_run", bags.smooth_trial(2.0))
+    elsewhere = tmp_path / "cwd"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    code, _, stderr = _run([bag], capsys)
+    assert code == 0, stderr
+    out = run_folder / "qarm_run_metrics"
+    assert default_out(bag) == out and (out / "metrics.md").is_file() and not any(elsewhere.iterdir())
+    before = {path: path.read_bytes() for path in out.iterdir()}
+    (out / "smooth.csv").write_text("edited by hand\n")
+    code, stdout, stderr = _run([bag], capsys)
+    _assert_one_line_error(code, stderr, f"{out} (--out) exists and is not empty", "--force")
+    assert stdout == "" and (out / "smooth.csv").read_text() == "edited by hand\n"
+    report = tmp_path / "report"
+    report.mkdir()
+    (report / "notes.md").write_text("mine\n")
+    code, _, stderr = _run([bag, "--out", tmp_path / "new", "--report", report], capsys)
+    _assert_one_line_error(code, stderr, f"{report} (--report) exists and is not empty")
+    assert not (tmp_path / "new").exists()
+    code, _, stderr = _run([bag, "--force"], capsys)
+    assert code == 0, stderr
+    assert {path: path.read_bytes() for path in out.iterdir()} == before
 
 
 
@@ -248,7 +277,7 @@ def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_pat
     assert "samples of /controller_state kept" in stderr and "0 %" not in stderr
     dead = tmp_path / "dead.mcap"
     dead.write_bytes(whole[:200])
-    code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = _run([dead, "--out", tmp_path / "out_dead"], capsys)
     assert code == 3 and stderr.count("\n") == 1 and "nothing readable" in stderr
 
 

@@ -1,8 +1,10 @@
 """`metrics`: score recorded bags with the study's metrics and write the tables.
 
     metrics BAG [BAG ...] [--topic /controller_state] [--joint NAME] [--baseline LABEL]
-            [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--label LABEL ...]
-            [--state-topic TOPIC --reference-topic TOPIC [--pwm-topic TOPIC [--pwm-joints a,b,c]]]
+            [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--report DIR] [--force]
+            [--label LABEL ...]
+            [--state-topic TOPIC --reference-topic TOPIC [--pwm-topic TOPIC [--pwm-joints a,b,c]]
+             [--reference-start SECONDS]]
             [--steps]
 
 Each BAG is a rosbag2 bag folder (with or without metadata.yaml) or a .mcap file holding the
@@ -32,10 +34,12 @@ the joint when the JointStates carry several. Without --pwm-topic, RMS_PWM and s
 --steps also prints and writes the per-step table of square-reference trials: per bag and step,
 step time (from the bag's first scored sample), amplitude, overshoot and settling time.
 
-Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
-metric definitions and which bag each row came from) and one CSV per table at full precision
-(steps.csv with --steps); with --report DIR also the figures and report.md / report.html, by the
-pipeline `experiment` uses (`study.results`).
+Prints the tables and writes into --out (default `<first bag>_metrics` beside the first bag, e.g.
+qarm_run_metrics/ for qarm_run/): metrics.md (the tables, the metric definitions and which bag each
+row came from) and one CSV per table at full precision (steps.csv with --steps); with --report DIR
+also the figures and report.md / report.html, by the pipeline `experiment` uses (`study.results`).
+An --out or --report folder that exists and is not empty is refused (one line, exit status 2,
+nothing written) unless --force is given, as the recorder refuses an existing bag.
 Bad input gives one line `metrics: <path>: <reason>` on stderr and exit status 2, never a
 traceback, in bounded time and memory whatever the files hold (`bags.reader`'s "Damaged and
 hostile files"); a bag cut short before its first complete message (nothing readable) exit
@@ -170,8 +174,12 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
                              "(default: %(default)s)")
     parser.add_argument("--pwm-limit", type=_positive_float, default=1.0,
                         help="|PWM| at which the actuator saturates, for sat_frac (default: %(default)s)")
-    parser.add_argument("--out", type=Path, default=Path("metrics_out"),
-                        help="folder for metrics.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for metrics.md and the CSV files (default: <first bag>_metrics beside "
+                             "the first bag)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into --out and --report even if they exist and are not empty "
+                             "(default: refuse, write nothing)")
     parser.add_argument("--report", type=Path, default=None, metavar="DIR",
                         help="also write report.md and report.html (tables, figures in DIR/figures, "
                              "definitions, parameter files found beside the bags, versions) into DIR")
@@ -352,11 +360,34 @@ def _title(table: str) -> str:
     return _SMOOTH_TITLE if table == SMOOTH else f"{table} reference"
 
 
+def default_out(first_bag: Path) -> Path:
+    """Where the tables go without --out: `<bag name>_metrics` beside the first bag (a folder or
+    an .mcap file), not the current folder."""
+    bag = first_bag.resolve() if first_bag.name in ("", ".", "..") else first_bag
+    if bag.name == "metadata.yaml":
+        bag = bag.parent
+    return bag.parent / f"{_default_label(bag)}_metrics"
+
+
+def _refuse_existing_outputs(args: argparse.Namespace) -> None:
+    """Like the recorder with an existing bag: an output folder that exists and is not empty is
+    not written into without --force (nothing is written at all)."""
+    if args.force:
+        return
+    for option, folder in (("--out", args.out), ("--report", args.report)):
+        if folder is not None and folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise _UsageError(f"{folder} ({option}) exists and is not empty; give another {option} "
+                              "or --force to write into it")
+
+
 def run(args: argparse.Namespace) -> int:
     _check_raw_options(args)
     labels = _labels(args.bags, args.label)
     if args.baseline is not None and args.baseline not in labels:
         raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
+    if args.out is None:
+        args.out = default_out(args.bags[0])
+    _refuse_existing_outputs(args)
     scored = _score(args.bags, labels, args)
     if not args.label and args.shape == "auto":
         scored = _group_study_bags(scored)
