@@ -295,3 +295,26 @@ def test_the_bags_of_a_study_give_the_very_tables_of_the_offline_study(tmp_path,
         offline = _read_csv(tmp_path / "offline" / f"{reference}.csv")
         assert [row["controller"] for row in offline] == ["none", "imq"]
         assert _read_csv(tmp_path / "metrics" / f"{reference}.csv") == offline
+
+
+def test_a_bag_of_several_joints_is_scored_on_each_joint_and_the_whole_arm(tmp_path, capsys):
+    """Not on its first joint only: a table per joint (its row that joint's controller state),
+    the whole arm's before them, and per-step rows that name their joint; --joint: one joint."""
+    joints = ("base_joint", "shoulder_joint")
+    signals = [bags.square_trial(6.0), bags.square_trial(6.0, amplitude=0.2)]
+    bag = bags.write_bag(tmp_path, "arm", bags.as_rows(signals), joints=joints)
+    code, stdout, stderr = _run([bag, "--steps", "--out", tmp_path / "out"], capsys)
+    assert code == 0, stderr
+    assert [line for line in stdout.splitlines() if line.startswith("square reference")] == [
+        "square reference, whole arm", "square reference, base_joint", "square reference, shoulder_joint"]
+    for joint in joints:
+        (row,) = _read_csv(tmp_path / "out" / f"square_{joint}.csv")
+        assert float(row["rms_e_deg"]) == bag_metrics(bag, joint=joint, with_steps=True).rms_error_deg
+    (arm,) = _read_csv(tmp_path / "out" / "square_whole_arm.csv")
+    each = [bag_metrics(bag, joint=joint, with_steps=True) for joint in joints]
+    assert float(arm["rms_e_deg"]) == metrics.whole_arm_metrics(each).rms_error_deg
+    steps = _read_csv(tmp_path / "out" / "steps.csv")
+    assert {row["trial"] for row in steps} == {"arm, base_joint", "arm, shoulder_joint"}
+    code, stdout, stderr = _run([bag, "--joint", "shoulder_joint", "--out", tmp_path / "one"], capsys)
+    assert code == 0, stderr
+    assert sorted(path.name for path in (tmp_path / "one").glob("*.csv")) == ["square.csv"]

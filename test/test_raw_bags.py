@@ -770,15 +770,27 @@ def test_real_rosbag2_bags_name_the_missing_state_topic_and_list_theirs(name, tm
     _one_line_exit_2(code, stderr, f"no topic {STATE_TOPIC}", *listed)
 
 
-def test_several_joints_need_joint_in_one_line(tmp_path, capsys, square_trial):
+def test_without_joint_the_joints_the_reference_names_are_scored(tmp_path, capsys, square_trial):
+    """The QArm's states carry five joints, the reference one: without --joint that one is
+    scored (as with --joint); a joint not in the states, or a reference naming none of them,
+    is one line."""
     bag = write_raw_bag(tmp_path / "qarm", trial_messages(square_trial)[:300])
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
-    _one_line_exit_2(code, stderr,
-                     f"{STATE_TOPIC} carries 5 joints ({', '.join(QARM_JOINTS)}); choose one with --joint")
+    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "all"], capsys)
+    assert code == 0, stderr
+    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "one"], capsys)
+    assert code == 0, stderr
+    tables = {path.name: path.read_text() for path in (tmp_path / "all").glob("*.csv")}
+    assert tables and tables == {path.name: path.read_text() for path in (tmp_path / "one").glob("*.csv")}
+    assert f"| qarm | `{bag}` | {STATE_TOPIC} + {REFERENCE_TOPIC} + {PWM_TOPIC} | smooth | {JOINT} |" in \
+        (tmp_path / "all" / "metrics.md").read_text()
     code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", "wrist", "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no joint 'wrist' in {STATE_TOPIC}; its joints: {', '.join(QARM_JOINTS)}")
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "out"], capsys)
-    assert code == 0, stderr
+    other = trial_messages(square_trial)[:300]
+    other[0] = _reference(other[0].log_time_ns, [0], [0.0], joints=("tool_joint",))
+    code, _, stderr = _run([write_raw_bag(tmp_path / "other", other), *RAW_OPTIONS, "--out", tmp_path / "out"],
+                           capsys)
+    _one_line_exit_2(code, stderr, f"no reference on {REFERENCE_TOPIC} names a joint of {STATE_TOPIC} "
+                                   f"({', '.join(QARM_JOINTS)}); choose one with --joint")
 
 
 def test_the_raw_options_go_together(tmp_path, capsys):
@@ -993,3 +1005,34 @@ def test_reference_start_gives_the_start_of_another_controllers_bag(tmp_path, sq
     with pytest.raises(SystemExit, match="2"):
         _run([bag, *options, "--reference-start", "nan"], capsys)
     assert "--reference-start: must be a finite number, got nan" in capsys.readouterr().err
+
+
+def test_a_bag_of_several_joints_is_scored_on_each_and_the_whole_arm(tmp_path, capsys, square_trial, sine_trial):
+    """Without --joint the raw topics of a two-joint arm make a table per joint, each row its
+    controller-state score, and before them the whole arm's (as the 4-DOF study makes it); the
+    Bags table has a row per joint. The same bag scored from its controller state gives the same
+    tables."""
+    trials = {"base_joint": square_trial, JOINT: sine_trial}
+    bag = write_with_bag_writer(tmp_path / "arm", late_start_messages(trials), WITH_STEPS)
+    expected = _controller_scores(tmp_path, "ours", trials)
+    code, stdout, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "raw"], capsys)
+    assert code == 0, stderr
+    assert "smooth reference (sine or triangle), whole arm" in stdout and "smooth reference (sine or triangle), " \
+        "base_joint" in stdout
+    written = sorted(path.name for path in (tmp_path / "raw").glob("*.csv"))
+    assert written == ["smooth_base_joint.csv", "smooth_shoulder_joint.csv", "smooth_whole_arm.csv"]
+    for joint in trials:
+        (row,) = _read_csv(tmp_path / "raw" / f"smooth_{joint}.csv")
+        assert row["controller"] == "arm"
+        assert float(row["rms_e_deg"]) == pytest.approx(expected[joint].rms_error_deg, rel=1e-12)
+    (arm,) = _read_csv(tmp_path / "raw" / "smooth_whole_arm.csv")
+    assert float(arm["rms_e_deg"]) == pytest.approx(math.hypot(*(m.rms_error_deg for m in expected.values())),
+                                                    rel=1e-12)
+    markdown = (tmp_path / "raw" / "metrics.md").read_text()
+    for joint in trials:
+        assert f"| arm | `{bag}` | {STATE_TOPIC} + {REFERENCE_TOPIC} + {PWM_TOPIC} | smooth | {joint} |" in markdown
+    code, _, stderr = _run([bag, "--out", tmp_path / "state"], capsys)
+    assert code == 0, stderr
+    assert sorted(path.name for path in (tmp_path / "state").glob("*.csv")) == written
+    (arm_state,) = _read_csv(tmp_path / "state" / "smooth_whole_arm.csv")
+    assert float(arm_state["rms_e_deg"]) == pytest.approx(float(arm["rms_e_deg"]), rel=1e-9)

@@ -488,6 +488,29 @@ class _CommandCollector:
         return times[order], command[order]
 
 
+def raw_joints(path: str | Path, *, state_topic: str, reference_topic: str) -> tuple[str, ...]:
+    """The joints a raw trial can be rebuilt for (`read_raw_trial`): those of the JointStates
+    (of the first message; all of them for one joint) that a reference names, in the order the
+    references name them. One pass over the two topics; raises BagError as `read_raw_trial`
+    does, and when no reference names a joint of the states."""
+    source = Path(path)
+    state, reference = _absolute_topic(state_topic), _absolute_topic(reference_topic)
+    states = _JointStateCollector(source, state, None)
+    references = _TrajectoryCollector(source, reference)
+    scans = scan_bag(source, {state: states.add_batch, reference: references.add_batch},
+                     {state: JOINT_STATE_TYPE, reference: JOINT_TRAJECTORY_TYPE})
+    scans.require(state, "--state-topic")
+    scans.require(reference, "--reference-topic")
+    if len(states.joints) == 1:
+        return states.joints
+    named = dict.fromkeys(name for _, message in references.messages for name in message.joint_names)
+    joints = tuple(name for name in named if name in states.joints)
+    if not joints:
+        raise BagError(f"{source}: no reference on {reference} names a joint of {state} "
+                       f"({', '.join(states.joints) or 'none'}); choose one with --joint")
+    return joints
+
+
 def read_raw_trial(
     path: str | Path,
     *,
@@ -784,10 +807,12 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
         accepted, stamps, log_times, steps.stamps_and_reference(joint) if steps is not None else None,
         command_column[0] if command_column is not None else None, reference_start, source, topics.reference)
     found = [how for how in start_sources if how in _START_SOURCES]
-    if found:
+    unstamped_t0s = [int(t0) for (_, stamp_ns, _), t0 in zip(accepted, t0s) if not stamp_ns]
+    first_logged = [_first_state_after(stamps, log_times, log_time) for log_time, stamp_ns, _ in accepted
+                    if not stamp_ns][:1]
+    if found and unstamped_t0s[0] != first_logged[0]:  # (said when the start is not the obvious one)
         # How late the first one started, on the states' clock: after the first state logged after it.
-        first = next(k for k, (_, stamp_ns, _) in enumerate(accepted) if not stamp_ns)
-        delay = (int(t0s[first]) - _first_state_after(stamps, log_times, accepted[first][0])) * 1e-9
+        delay = (unstamped_t0s[0] - first_logged[0]) * 1e-9
         how = ", ".join(f"{found.count(key)} from {text}" for key, text in _START_SOURCES.items() if key in found)
         notes.append(f"{topics.reference}: {len(found)} unstamped reference(s) started at the controller's first "
                      f"step with them ({how}); the first {delay:.3f} s after the first state logged after it")
@@ -866,6 +891,7 @@ __all__ = [
     "decode_joint_trajectory",
     "load_metadata",
     "printable",
+    "raw_joints",
     "read_controller_state",
     "read_raw_trial",
     "topics",

@@ -9,7 +9,9 @@
 
 Each BAG is a rosbag2 bag folder (with or without metadata.yaml) or a .mcap file holding the
 controller's state topic. Each bag is one row, labelled with the bag's folder or file name unless
---label is given. With --shape auto (the default) a bag whose reference jumps is scored as a
+--label is given. A bag of several joints is scored on each (--joint: on that one only): a table
+per joint and before them one for the whole arm (`study.results.with_whole_arm`), as the 4-DOF
+study makes them; the Bags table and the per-step table name each row's joint. With --shape auto (the default) a bag whose reference jumps is scored as a
 square-wave trial (with overshoot, settling time and saturation) and any other as a smooth one
 (sine or triangle); bags of each kind get their own table. Imp is relative to the --baseline row
 (default: the row labelled `none` if there is one, else the table's first row).
@@ -27,8 +29,8 @@ the JointState stamps' clock, from the bag's first JointState). A stamped refere
 its stamp. The rule when
 they are given: a bag that has the state topic is read from the raw topics; a bag without it but
 with the controller state (--topic) is scored from that, with one line saying so; any other bag
-is an error naming the state topic. So our bag and the vendor's go in one table. --joint names
-the joint when the JointStates carry several. Without --pwm-topic, RMS_PWM and sat_frac are "–"
+is an error naming the state topic. So our bag and the vendor's go in one table. Without --joint
+the joints scored are those of the JointStates that the references name. Without --pwm-topic, RMS_PWM and sat_frac are "–"
 (NaN in CSV): not recorded, not made up.
 
 --steps also prints and writes the per-step table of square-reference trials: per bag and step,
@@ -66,6 +68,7 @@ from rbf_controller.bags.reader import (
     BagError,
     NothingReadable,
     printable,
+    raw_joints,
     read_controller_state,
     read_raw_trial,
     topics,
@@ -73,7 +76,9 @@ from rbf_controller.bags.reader import (
 from rbf_controller.core import metrics
 from rbf_controller.core.trace import Trace
 from rbf_controller.study.naming import BASELINE, REFERENCE_ORDER, in_study_order, split_trial_names
-from rbf_controller.study.results import METRIC_FIELDS, Results, Scored, metric_tables, steps_table, trace_metrics
+from rbf_controller.study.results import (
+    METRIC_FIELDS, WHOLE_ARM_NOTE, Results, Scored, metric_tables, steps_table, trace_metrics, with_whole_arm,
+)
 
 SHAPES = ("auto", *REFERENCE_ORDER)
 # A square reference holds still between its jumps: at most this fraction of the sample-to-sample
@@ -166,7 +171,8 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--topic", default=CONTROLLER_STATE_TOPIC,
                         help="controller-state topic (default: %(default)s)")
     parser.add_argument("--joint", default=None,
-                        help="joint to score, by name (default: the first joint of the controller)")
+                        help="joint to score, by name (default: every joint of the bag, each in its own "
+                             "table, with a whole-arm table for several)")
     parser.add_argument("--baseline", default=None, metavar="LABEL",
                         help="row that Imp is relative to (default: `none` if present, else the first)")
     parser.add_argument("--shape", choices=SHAPES, default="auto",
@@ -273,8 +279,9 @@ def _table_baseline(labels: Sequence[str], requested: str | None) -> str | None:
     return BASELINE if BASELINE in labels else labels[0]
 
 
-def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
-    """The bag's trace: from the raw topics if asked for and present, else the controller state."""
+def _read_bag(bag: Path, args: argparse.Namespace) -> list[Trace]:
+    """The bag's traces, one per joint scored (--joint, else every joint of the bag): from the
+    raw topics if asked for and present, else the controller state."""
     # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
     # still gets its figures, e from position − reference, no ‖w‖ line).
     fields = None if args.report is not None else METRIC_FIELDS
@@ -284,33 +291,52 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
         controller_topic = "/" + args.topic.lstrip("/")
         if state_topic in found or controller_topic not in found:
             # (without either, this names the state topic and lists what the bag has)
-            trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
-                                   pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints,
-                                   controller_state_topic=args.topic, reference_start=args.reference_start)
-            for note in trace.origin.notes:
-                print(printable(f"metrics: note: {bag}: {note}"), file=sys.stderr)
-            return trace
+            joints = (args.joint,) if args.joint is not None else raw_joints(
+                bag, state_topic=args.state_topic, reference_topic=args.reference_topic)
+            traces = []
+            for joint in joints:
+                trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
+                                       pwm_topic=args.pwm_topic, joint=joint, pwm_joints=args.pwm_joints,
+                                       controller_state_topic=args.topic, reference_start=args.reference_start)
+                for note in trace.origin.notes:
+                    about = f" ({joint})" if len(joints) > 1 else ""
+                    print(printable(f"metrics: note: {bag}{about}: {note}"), file=sys.stderr)
+                traces.append(trace)
+            return traces
         print(f"metrics: {bag}: no {state_topic}; scoring its {controller_topic} instead", file=sys.stderr)
-    return read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+    first = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+    if args.joint is not None:
+        return [first]
+    return [first, *(read_controller_state(bag, topic=args.topic, joint=joint, fields=fields)
+                     for joint in first.origin.joints[1:])]
+
+
+def _bag_shape(traces: Sequence[Trace], requested: str) -> str:
+    """The table of a bag's traces: --shape, or "square" when every joint's reference jumps and
+    holds, else SMOOTH (one table per bag, so that its joints make one whole-arm row)."""
+    if requested != "auto":
+        return requested
+    return "square" if all(detect_shape(trace["reference"]) == "square" for trace in traces) else SMOOTH
 
 
 def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[Scored]:
-    """Each bag's trace, labelled, in the table of its shape (`SMOOTH` for an auto-detected
-    smooth one), with its metrics."""
+    """Each bag's traces (a joint each), labelled by the bag, in the table of its shape
+    (`SMOOTH` for an auto-detected smooth one), with their metrics."""
     scored = []
     for bag, label in zip(bags, labels):
         try:
-            trace = _read_bag(bag, args)
+            traces = _read_bag(bag, args)
         except MemoryError:  # a bag within the reader's bounds, on a machine with less memory
             raise BagError(f"{bag}: out of memory while reading it") from None
-        for unclosed in trace.origin.unclosed_files.values():
+        for unclosed in traces[0].origin.unclosed_files.values():
             # A file not closed has no count of what its writer never wrote: never "lost 0 %".
-            print(printable(f"metrics: warning: {unclosed.describe()}; {len(trace)} samples of {trace.origin.topic} "
-                            f"kept from the bag"), file=sys.stderr)
-        table = detect_shape(trace["reference"]) if args.shape == "auto" else args.shape
-        trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
-                               pwm_limit=args.pwm_limit)
-        scored.append(Scored(trace, bag_trace_metrics(trace)))
+            print(printable(f"metrics: warning: {unclosed.describe()}; {len(traces[0])} samples of "
+                            f"{traces[0].origin.topic} kept from the bag"), file=sys.stderr)
+        table = _bag_shape(traces, args.shape)
+        for trace in traces:
+            trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
+                                   pwm_limit=args.pwm_limit)
+            scored.append(Scored(trace, bag_trace_metrics(trace)))
     return scored
 
 
@@ -322,14 +348,18 @@ def _group_study_bags(scored: list[Scored]) -> list[Scored]:
     distinct and the detected shape agrees with the name (a square name on a square reference);
     otherwise the bags stay as they are.
     """
-    pairs = split_trial_names([s.trace.label for s in scored])
+    labels = list(dict.fromkeys(s.trace.label for s in scored))  # a bag of several joints: one label
+    pairs = split_trial_names(labels)
     if pairs is None or any(reference not in REFERENCE_ORDER for reference, _ in pairs):
         return scored
-    if any((reference == "square") != (s.trace.reference_name == "square") for s, (reference, _) in zip(scored, pairs)):
+    of_label = dict(zip(labels, pairs))
+    if any((of_label[s.trace.label][0] == "square") != (s.trace.reference_name == "square") for s in scored):
         return scored
-    grouped = [Scored(s.trace.labelled(label=kernel, reference_name=reference, shape=reference), s.metrics)
-               for s, (reference, kernel) in zip(scored, pairs)]
-    return in_study_order(grouped, lambda s: s.trace)
+    grouped = []
+    for s in scored:
+        reference, kernel = of_label[s.trace.label]
+        grouped.append(Scored(s.trace.labelled(label=kernel, reference_name=reference, shape=reference), s.metrics))
+    return in_study_order(grouped, lambda s: s.trace)  # (stable: a bag's joints stay in order)
 
 
 def _bags_markdown(scored: Sequence[Scored], args: argparse.Namespace) -> str:
@@ -391,20 +421,25 @@ def run(args: argparse.Namespace) -> int:
     scored = _score(args.bags, labels, args)
     if not args.label and args.shape == "auto":
         scored = _group_study_bags(scored)
+    several_joints = len({s.trace.joint for s in scored}) > 1
 
-    tables = metric_tables(scored, row_header="Bag", baseline=lambda labels: _table_baseline(labels, args.baseline),
-                           title=_title, name_baseline=True)
+    # Several joints: a table per joint and, first, the whole arm's, as the study makes them.
+    tables = metric_tables(with_whole_arm(scored), row_header="Bag",
+                           baseline=lambda labels: _table_baseline(labels, args.baseline), title=_title,
+                           name_baseline=True)
     if args.steps:
-        steps = steps_table(scored)
+        steps = steps_table([Scored(s.trace.labelled(label=f"{s.trace.label}, {s.trace.joint}"), s.metrics)
+                             for s in scored] if several_joints else scored)
         if steps is not None:
             tables.append(steps)
         else:
             print("metrics: --steps: no square-reference bag, so no per-step table", file=sys.stderr)
+    notes = (NOT_RECORDED_NOTE,) if any(not s.metrics.pwm_recorded for s in scored) else ()
     results = Results(
         TITLE, tuple(tables), tuple(in_study_order(s.trace for s in scored)), _bags_markdown(scored, args),
-        pwm_limit=args.pwm_limit,
-        notes=(NOT_RECORDED_NOTE,) if any(not s.metrics.pwm_recorded for s in scored) else (),
-        sources=tuple(f"{s.trace.label}: {s.trace.origin.source}" for s in scored), bags=tuple(args.bags))
+        pwm_limit=args.pwm_limit, notes=notes + ((WHOLE_ARM_NOTE,) if several_joints else ()),
+        sources=tuple(dict.fromkeys(f"{s.trace.label}: {s.trace.origin.source}" for s in scored)),
+        bags=tuple(args.bags))
     results.print_tables()
     writes = [(lambda: results.write_tables(args.out, METRICS_MARKDOWN), f"into {args.out}")]
     if args.report is not None:
