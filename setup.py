@@ -30,7 +30,7 @@ setup(
             f"plant = sim_plant.plant_node:main",
             f"reference = {PACKAGE}.nodes.reference:main",
             f"recorder = {PACKAGE}.nodes.recorder:main",
-            f"metrics = {PACKAGE}.study.metrics_cli:main",
+            f"metrics = {PACKAGE}.scoring.metrics_cli:main",
             f"tune = {PACKAGE}.tuning.cli:main",
         ],
     },

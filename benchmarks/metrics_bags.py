@@ -174,7 +174,7 @@ def library_speeds(bags: list[Path], repeat: int) -> None:
 
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
     """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
-    code = ("import resource, sys\nfrom rbf_controller.study.metrics_cli import main\n"
+    code = ("import resource, sys\nfrom rbf_controller.scoring.metrics_cli import main\n"
             f"code = main({arguments!r})\n"
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(code)\n")
     started = time.perf_counter()

@@ -6,9 +6,9 @@ import sys
 
 from conftest import REPO
 
-# The subpackages that never import ROS: the math, the wire formats, the bag tools, the study and
-# the report (they run where no ROS is installed), and the nodes' plain parts.
-PURE_PACKAGES = ("core", "wire", "bags", "study", "report")
+# The subpackages that never import ROS: the math, the wire formats, the bag tools, the study, the
+# report and the scoring of bags (they run where no ROS is installed), and the nodes' plain parts.
+PURE_PACKAGES = ("core", "wire", "bags", "study", "report", "scoring")
 PURE_MODULES = sorted(
     f"rbf_controller.{path.parent.name}.{path.stem}"
     for package in PURE_PACKAGES for path in (REPO / "rbf_controller" / package).glob("*.py")

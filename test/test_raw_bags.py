@@ -43,8 +43,8 @@ from rbf_controller.core.inputs import SampledTrajectory
 from rbf_controller.core.state_layout import STATE_FIELDS
 from rbf_controller.core.trajectories import sample
 from rbf_controller.report.tables import STEP_COLUMNS
+from rbf_controller.scoring.metrics_cli import bag_metrics
 from rbf_controller.study.config import StudyConfig, simulate
-from rbf_controller.study.metrics_cli import bag_metrics
 from sim_plant.joint import SimulatedJoint
 
 MULTIARRAY_TYPE = "std_msgs/msg/Float64MultiArray"

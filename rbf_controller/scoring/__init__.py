@@ -1,0 +1,1 @@
+"""Scoring recorded bags of any controller: the `metrics` command (no ROS)."""
