@@ -174,7 +174,7 @@ def library_speeds(bags: list[Path], repeat: int) -> None:
 
 def timed_metrics(arguments: list[str]) -> tuple[float, float]:
     """(wall time [s], peak resident memory [MiB]) of the metrics command in a fresh process."""
-    code = ("import resource, sys\nfrom rbf_controller.study.metrics_cli import main\n"
+    code = ("import resource, sys\nfrom rbf_controller.scoring.metrics_cli import main\n"
             f"code = main({arguments!r})\n"
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(code)\n")
     started = time.perf_counter()
@@ -216,7 +216,7 @@ def main() -> None:
             compare_readers(bags, args.against, args.repeat, scratch)
 
         tables, _ = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables")])
-        report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"),
+        report, memory = timed_metrics([str(b) for b in bags] + ["--out", str(scratch / "tables"), "--force",
                                                                  "--report", str(scratch / "report")])
         print(f"metrics on the {len(bags)} bags, tables only: {tables:.2f} s; with the report and figures: "
               f"{report:.2f} s (target < 10 s); peak memory {memory:.0f} MiB")

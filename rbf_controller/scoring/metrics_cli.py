@@ -1,13 +1,17 @@
 """`metrics`: score recorded bags with the study's metrics and write the tables.
 
     metrics BAG [BAG ...] [--topic /controller_state] [--joint NAME] [--baseline LABEL]
-            [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--label LABEL ...]
-            [--state-topic TOPIC --reference-topic TOPIC [--pwm-topic TOPIC [--pwm-joints a,b,c]]]
+            [--shape square|triangle|sine|auto] [--pwm-limit 1.0] [--out DIR] [--report DIR] [--force]
+            [--label LABEL ...]
+            [--state-topic TOPIC --reference-topic TOPIC [--pwm-topic TOPIC [--pwm-joints a,b,c]]
+             [--reference-start SECONDS]]
             [--steps]
 
 Each BAG is a rosbag2 bag folder (with or without metadata.yaml) or a .mcap file holding the
 controller's state topic. Each bag is one row, labelled with the bag's folder or file name unless
---label is given. With --shape auto (the default) a bag whose reference jumps is scored as a
+--label is given. A bag of several joints is scored on each (--joint: on that one only): a table
+per joint and before them one for the whole arm (`study.results.with_whole_arm`), as the 4-DOF
+study makes them; the Bags table and the per-step table name each row's joint. With --shape auto (the default) a bag whose reference jumps is scored as a
 square-wave trial (with overshoot, settling time and saturation) and any other as a smooth one
 (sine or triangle); bags of each kind get their own table. Imp is relative to the --baseline row
 (default: the row labelled `none` if there is one, else the table's first row).
@@ -17,20 +21,27 @@ of the vendor's controller) have no controller state. --state-topic (sensor_msgs
 --reference-topic (trajectory_msgs/JointTrajectory), with --pwm-topic (std_msgs/Float64MultiArray)
 if the commands were recorded, rebuild the trial as the controller saw it
 (`bags.reader.read_raw_trial`: the reference sampled at the JointState stamps by the controller's
-own lookup, the latest command at each state) and score it with the same metrics. The rule when
+own lookup, the latest command at each state) and score it with the same metrics. A reference
+with header stamp 0 ("start on receipt") starts where the controller started it, at its first
+step with it: found from the bag's controller state (--topic) if it has it, else from the first
+command after the reference; --reference-start SECONDS gives it for other controllers' bags (in
+the JointState stamps' clock, from the bag's first JointState). A stamped reference starts at
+its stamp. The rule when
 they are given: a bag that has the state topic is read from the raw topics; a bag without it but
 with the controller state (--topic) is scored from that, with one line saying so; any other bag
-is an error naming the state topic. So our bag and the vendor's go in one table. --joint names
-the joint when the JointStates carry several. Without --pwm-topic, RMS_PWM and sat_frac are "–"
+is an error naming the state topic. So our bag and the vendor's go in one table. Without --joint
+the joints scored are those of the JointStates that the references name. Without --pwm-topic, RMS_PWM and sat_frac are "–"
 (NaN in CSV): not recorded, not made up.
 
 --steps also prints and writes the per-step table of square-reference trials: per bag and step,
 step time (from the bag's first scored sample), amplitude, overshoot and settling time.
 
-Prints the tables and writes into --out (default ./metrics_out): metrics.md (the tables, the
-metric definitions and which bag each row came from) and one CSV per table at full precision
-(steps.csv with --steps); with --report DIR also the figures and report.md / report.html, by the
-pipeline `experiment` uses (`study.results`).
+Prints the tables and writes into --out (default `<first bag>_metrics` beside the first bag, e.g.
+qarm_run_metrics/ for qarm_run/): metrics.md (the tables, the metric definitions and which bag each
+row came from) and one CSV per table at full precision (steps.csv with --steps); with --report DIR
+also the figures and report.md / report.html, by the pipeline `experiment` uses (`study.results`).
+An --out or --report folder that exists and is not empty is refused (one line, exit status 2,
+nothing written) unless --force is given, as the recorder refuses an existing bag.
 Bad input gives one line `metrics: <path>: <reason>` on stderr and exit status 2, never a
 traceback, in bounded time and memory whatever the files hold (`bags.reader`'s "Damaged and
 hostile files"); a bag cut short before its first complete message (nothing readable) exit
@@ -57,6 +68,7 @@ from rbf_controller.bags.reader import (
     BagError,
     NothingReadable,
     printable,
+    raw_joints,
     read_controller_state,
     read_raw_trial,
     topics,
@@ -64,7 +76,9 @@ from rbf_controller.bags.reader import (
 from rbf_controller.core import metrics
 from rbf_controller.core.naming import BASELINE, REFERENCE_ORDER, in_study_order, split_trial_names
 from rbf_controller.core.trace import Trace
-from rbf_controller.study.results import METRIC_FIELDS, Results, Scored, metric_tables, steps_table, trace_metrics
+from rbf_controller.study.results import (
+    METRIC_FIELDS, WHOLE_ARM_NOTE, Results, Scored, metric_tables, steps_table, trace_metrics, with_whole_arm,
+)
 
 SHAPES = ("auto", *REFERENCE_ORDER)
 # A square reference holds still between its jumps: at most this fraction of the sample-to-sample
@@ -157,7 +171,8 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--topic", default=CONTROLLER_STATE_TOPIC,
                         help="controller-state topic (default: %(default)s)")
     parser.add_argument("--joint", default=None,
-                        help="joint to score, by name (default: the first joint of the controller)")
+                        help="joint to score, by name (default: every joint of the bag, each in its own "
+                             "table, with a whole-arm table for several)")
     parser.add_argument("--baseline", default=None, metavar="LABEL",
                         help="row that Imp is relative to (default: `none` if present, else the first)")
     parser.add_argument("--shape", choices=SHAPES, default="auto",
@@ -165,8 +180,12 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
                              "(default: %(default)s)")
     parser.add_argument("--pwm-limit", type=_positive_float, default=1.0,
                         help="|PWM| at which the actuator saturates, for sat_frac (default: %(default)s)")
-    parser.add_argument("--out", type=Path, default=Path("metrics_out"),
-                        help="folder for metrics.md and the CSV files (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="folder for metrics.md and the CSV files (default: <first bag>_metrics beside "
+                             "the first bag)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into --out and --report even if they exist and are not empty "
+                             "(default: refuse, write nothing)")
     parser.add_argument("--report", type=Path, default=None, metavar="DIR",
                         help="also write report.md and report.html (tables, figures in DIR/figures, "
                              "definitions, parameter files found beside the bags, versions) into DIR")
@@ -187,7 +206,22 @@ def parse_arguments(argv: Sequence[str] | None) -> argparse.Namespace:
     raw.add_argument("--pwm-joints", type=_joint_list, default=None, metavar="a,b,c",
                      help="the joint of each command value, for commands whose layout's dim[0].label "
                           "does not name the joints (one value needs none)")
+    raw.add_argument("--reference-start", type=_finite_float, default=None, metavar="SECONDS",
+                     help="where the controller started the bag's one unstamped reference (header stamp 0), "
+                          "in seconds of the JointState stamps' clock from the bag's first JointState; for "
+                          "bags of another controller (default: from --topic's controller state if the bag "
+                          "has it, else from the first command after the reference)")
     return parser.parse_args(argv)
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
 
 
 def _joint_list(text: str) -> tuple[str, ...]:
@@ -201,7 +235,8 @@ def _check_raw_options(args: argparse.Namespace) -> None:
     if args.state_topic is None:
         given = [option for option, value in (("--reference-topic", args.reference_topic),
                                               ("--pwm-topic", args.pwm_topic),
-                                              ("--pwm-joints", args.pwm_joints)) if value is not None]
+                                              ("--pwm-joints", args.pwm_joints),
+                                              ("--reference-start", args.reference_start)) if value is not None]
         if given:
             raise _UsageError(f"{given[0]} needs --state-topic (and --reference-topic): "
                               "the raw robot topics go together")
@@ -244,8 +279,9 @@ def _table_baseline(labels: Sequence[str], requested: str | None) -> str | None:
     return BASELINE if BASELINE in labels else labels[0]
 
 
-def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
-    """The bag's trace: from the raw topics if asked for and present, else the controller state."""
+def _read_bag(bag: Path, args: argparse.Namespace) -> list[Trace]:
+    """The bag's traces, one per joint scored (--joint, else every joint of the bag): from the
+    raw topics if asked for and present, else the controller state."""
     # The report's figures also draw e and ‖w‖: then every field is read (a bag without them
     # still gets its figures, e from position − reference, no ‖w‖ line).
     fields = None if args.report is not None else METRIC_FIELDS
@@ -255,32 +291,52 @@ def _read_bag(bag: Path, args: argparse.Namespace) -> Trace:
         controller_topic = "/" + args.topic.lstrip("/")
         if state_topic in found or controller_topic not in found:
             # (without either, this names the state topic and lists what the bag has)
-            trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
-                                   pwm_topic=args.pwm_topic, joint=args.joint, pwm_joints=args.pwm_joints)
-            for note in trace.origin.notes:
-                print(printable(f"metrics: note: {bag}: {note}"), file=sys.stderr)
-            return trace
+            joints = (args.joint,) if args.joint is not None else raw_joints(
+                bag, state_topic=args.state_topic, reference_topic=args.reference_topic)
+            traces = []
+            for joint in joints:
+                trace = read_raw_trial(bag, state_topic=args.state_topic, reference_topic=args.reference_topic,
+                                       pwm_topic=args.pwm_topic, joint=joint, pwm_joints=args.pwm_joints,
+                                       controller_state_topic=args.topic, reference_start=args.reference_start)
+                for note in trace.origin.notes:
+                    about = f" ({joint})" if len(joints) > 1 else ""
+                    print(printable(f"metrics: note: {bag}{about}: {note}"), file=sys.stderr)
+                traces.append(trace)
+            return traces
         print(f"metrics: {bag}: no {state_topic}; scoring its {controller_topic} instead", file=sys.stderr)
-    return read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+    first = read_controller_state(bag, topic=args.topic, joint=args.joint, fields=fields)
+    if args.joint is not None:
+        return [first]
+    return [first, *(read_controller_state(bag, topic=args.topic, joint=joint, fields=fields)
+                     for joint in first.origin.joints[1:])]
+
+
+def _bag_shape(traces: Sequence[Trace], requested: str) -> str:
+    """The table of a bag's traces: --shape, or "square" when every joint's reference jumps and
+    holds, else SMOOTH (one table per bag, so that its joints make one whole-arm row)."""
+    if requested != "auto":
+        return requested
+    return "square" if all(detect_shape(trace["reference"]) == "square" for trace in traces) else SMOOTH
 
 
 def _score(bags: Sequence[Path], labels: Sequence[str], args: argparse.Namespace) -> list[Scored]:
-    """Each bag's trace, labelled, in the table of its shape (`SMOOTH` for an auto-detected
-    smooth one), with its metrics."""
+    """Each bag's traces (a joint each), labelled by the bag, in the table of its shape
+    (`SMOOTH` for an auto-detected smooth one), with their metrics."""
     scored = []
     for bag, label in zip(bags, labels):
         try:
-            trace = _read_bag(bag, args)
+            traces = _read_bag(bag, args)
         except MemoryError:  # a bag within the reader's bounds, on a machine with less memory
             raise BagError(f"{bag}: out of memory while reading it") from None
-        for unclosed in trace.origin.unclosed_files.values():
+        for unclosed in traces[0].origin.unclosed_files.values():
             # A file not closed has no count of what its writer never wrote: never "lost 0 %".
-            print(printable(f"metrics: warning: {unclosed.describe()}; {len(trace)} samples of {trace.origin.topic} "
-                            f"kept from the bag"), file=sys.stderr)
-        table = detect_shape(trace["reference"]) if args.shape == "auto" else args.shape
-        trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
-                               pwm_limit=args.pwm_limit)
-        scored.append(Scored(trace, bag_trace_metrics(trace)))
+            print(printable(f"metrics: warning: {unclosed.describe()}; {len(traces[0])} samples of "
+                            f"{traces[0].origin.topic} kept from the bag"), file=sys.stderr)
+        table = _bag_shape(traces, args.shape)
+        for trace in traces:
+            trace = trace.labelled(label=label, reference_name=table, shape=None if table == SMOOTH else table,
+                                   pwm_limit=args.pwm_limit)
+            scored.append(Scored(trace, bag_trace_metrics(trace)))
     return scored
 
 
@@ -292,14 +348,18 @@ def _group_study_bags(scored: list[Scored]) -> list[Scored]:
     distinct and the detected shape agrees with the name (a square name on a square reference);
     otherwise the bags stay as they are.
     """
-    pairs = split_trial_names([s.trace.label for s in scored])
+    labels = list(dict.fromkeys(s.trace.label for s in scored))  # a bag of several joints: one label
+    pairs = split_trial_names(labels)
     if pairs is None or any(reference not in REFERENCE_ORDER for reference, _ in pairs):
         return scored
-    if any((reference == "square") != (s.trace.reference_name == "square") for s, (reference, _) in zip(scored, pairs)):
+    of_label = dict(zip(labels, pairs))
+    if any((of_label[s.trace.label][0] == "square") != (s.trace.reference_name == "square") for s in scored):
         return scored
-    grouped = [Scored(s.trace.labelled(label=kernel, reference_name=reference, shape=reference), s.metrics)
-               for s, (reference, kernel) in zip(scored, pairs)]
-    return in_study_order(grouped, lambda s: s.trace)
+    grouped = []
+    for s in scored:
+        reference, kernel = of_label[s.trace.label]
+        grouped.append(Scored(s.trace.labelled(label=kernel, reference_name=reference, shape=reference), s.metrics))
+    return in_study_order(grouped, lambda s: s.trace)  # (stable: a bag's joints stay in order)
 
 
 def _bags_markdown(scored: Sequence[Scored], args: argparse.Namespace) -> str:
@@ -307,7 +367,8 @@ def _bags_markdown(scored: Sequence[Scored], args: argparse.Namespace) -> str:
     if args.state_topic is not None:
         read = (f"Raw robot topics where the bag has `{args.state_topic}`: the trial rebuilt from the "
                 f"JointStates, the reference `{args.reference_topic}` sampled at their stamps as the controller "
-                f"samples it, and " + (f"the latest command on `{args.pwm_topic}` at each state (by log time)"
+                f"samples it (an unstamped one from where the controller started it), and "
+                + (f"the latest command on `{args.pwm_topic}` at each state (by log time)"
                                        if args.pwm_topic else "no PWM (RMS_PWM and sat_frac: –, not recorded)")
                 + f"; other bags: `{args.topic}`")
     lines = ["## Bags", "", f"{read}; shape `{args.shape}`; PWM limit {args.pwm_limit:g}.", "",
@@ -329,28 +390,56 @@ def _title(table: str) -> str:
     return _SMOOTH_TITLE if table == SMOOTH else f"{table} reference"
 
 
+def default_out(first_bag: Path) -> Path:
+    """Where the tables go without --out: `<bag name>_metrics` beside the first bag (a folder or
+    an .mcap file), not the current folder."""
+    bag = first_bag.resolve() if first_bag.name in ("", ".", "..") else first_bag
+    if bag.name == "metadata.yaml":
+        bag = bag.parent
+    return bag.parent / f"{_default_label(bag)}_metrics"
+
+
+def _refuse_existing_outputs(args: argparse.Namespace) -> None:
+    """Like the recorder with an existing bag: an output folder that exists and is not empty is
+    not written into without --force (nothing is written at all)."""
+    if args.force:
+        return
+    for option, folder in (("--out", args.out), ("--report", args.report)):
+        if folder is not None and folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise _UsageError(f"{folder} ({option}) exists and is not empty; give another {option} "
+                              "or --force to write into it")
+
+
 def run(args: argparse.Namespace) -> int:
     _check_raw_options(args)
     labels = _labels(args.bags, args.label)
     if args.baseline is not None and args.baseline not in labels:
         raise _UsageError(f"--baseline {args.baseline} is not a bag label; labels: {', '.join(labels)}")
+    if args.out is None:
+        args.out = default_out(args.bags[0])
+    _refuse_existing_outputs(args)
     scored = _score(args.bags, labels, args)
     if not args.label and args.shape == "auto":
         scored = _group_study_bags(scored)
+    several_joints = len({s.trace.joint for s in scored}) > 1
 
-    tables = metric_tables(scored, row_header="Bag", baseline=lambda labels: _table_baseline(labels, args.baseline),
-                           title=_title, name_baseline=True)
+    # Several joints: a table per joint and, first, the whole arm's, as the study makes them.
+    tables = metric_tables(with_whole_arm(scored), row_header="Bag",
+                           baseline=lambda labels: _table_baseline(labels, args.baseline), title=_title,
+                           name_baseline=True)
     if args.steps:
-        steps = steps_table(scored)
+        steps = steps_table([Scored(s.trace.labelled(label=f"{s.trace.label}, {s.trace.joint}"), s.metrics)
+                             for s in scored] if several_joints else scored)
         if steps is not None:
             tables.append(steps)
         else:
             print("metrics: --steps: no square-reference bag, so no per-step table", file=sys.stderr)
+    notes = (NOT_RECORDED_NOTE,) if any(not s.metrics.pwm_recorded for s in scored) else ()
     results = Results(
         TITLE, tuple(tables), tuple(in_study_order(s.trace for s in scored)), _bags_markdown(scored, args),
-        pwm_limit=args.pwm_limit,
-        notes=(NOT_RECORDED_NOTE,) if any(not s.metrics.pwm_recorded for s in scored) else (),
-        sources=tuple(f"{s.trace.label}: {s.trace.origin.source}" for s in scored), bags=tuple(args.bags))
+        pwm_limit=args.pwm_limit, notes=notes + ((WHOLE_ARM_NOTE,) if several_joints else ()),
+        sources=tuple(dict.fromkeys(f"{s.trace.label}: {s.trace.origin.source}" for s in scored)),
+        bags=tuple(args.bags))
     results.print_tables()
     writes = [(lambda: results.write_tables(args.out, METRICS_MARKDOWN), f"into {args.out}")]
     if args.report is not None:
