@@ -15,6 +15,7 @@ ROS domain ids 80–89 belong to this file.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import re
 import signal
@@ -218,3 +219,23 @@ def test_the_readme_manual_pipeline_runs_as_pasted(tmp_path):
     assert "RMS_e" in output and "Overshoot" in output, output[-6000:]
     recorded = read_controller_state(tmp_path / "mybag")
     assert len(recorded) > 2000  # 500 Hz for several seconds
+
+
+def test_the_readme_whole_arm_block_runs_as_pasted_and_scores_every_joint(tmp_path):
+    """The whole-arm block as pasted: it returns (no node left in the foreground), and `metrics`
+    without `--joint` scores the whole arm and each of the four joints."""
+    result = run_script(runnable(readme_block("whole arm")), tmp_path, 87)
+    output = result.stdout
+    assert result.returncode == 0, output[-6000:]
+    rms = {}
+    for joint in ("whole arm", "base_joint", "shoulder_joint", "arm_joint", "wrist_joint"):
+        table = re.search(rf"smooth reference \(sine or triangle\), {joint},.*?\n.*?\n.*?\narm_run +(\S+)", output)
+        assert table, f"no {joint} table in metrics' output:\n{output[-6000:]}"
+        rms[joint] = float(table.group(1))
+    print("whole arm as pasted, RMS_e [deg]:", rms)
+    assert all(math.isfinite(value) for value in rms.values()), rms
+    # The base and the wrist carry no gravity torque: they track within degrees even when a loaded
+    # machine makes the real-time loop skip states (measured at load 11: 0.45 and 0.21 deg); the
+    # shoulder and the elbow fall back on every missed deadline, so only the lock-step tests bound them.
+    assert rms["base_joint"] < 3.0 and rms["wrist_joint"] < 3.0, output[-6000:]
+    assert (tmp_path / "arm_run_metrics" / "smooth_whole_arm.csv").is_file()
