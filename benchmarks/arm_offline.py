@@ -5,7 +5,7 @@
 
 Prints figures; asserts nothing. Per control step the arm costs the coupled controller (Pinocchio
 CRBA + RNEA, four estimators) and the MuJoCo twin (4 RK4 steps); neither stacks into the
-vectorised lanes the single-link study uses (study.config), so the arm's trials run one loop each,
+vectorised lanes the single-link study uses (study.closed_loop), so the arm's trials run one loop each,
 in parallel worker processes. Reported: control steps/s (trial-steps per wall second) of the arm
 with 1 worker and with one per core, and of the single-link bank on the same trials, and the
 ratio.
@@ -22,7 +22,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from rbf_controller.study.config import StudyConfig, simulate, simulate_arm  # noqa: E402
+from rbf_controller.study.closed_loop import simulate, simulate_arm  # noqa: E402
+from rbf_controller.study.config import StudyConfig  # noqa: E402
 
 
 def timed(function):

@@ -39,7 +39,8 @@ sys.path.insert(0, str(REPO))
 from rbf_controller.bags.reader import read_controller_state  # noqa: E402
 from rbf_controller.bags.writer import BagWriter  # noqa: E402
 from rbf_controller.core.state_layout import STATE_FIELDS  # noqa: E402
-from rbf_controller.study.config import StudyConfig, simulate  # noqa: E402
+from rbf_controller.study.closed_loop import simulate  # noqa: E402
+from rbf_controller.study.config import StudyConfig  # noqa: E402
 
 STATE_TYPE = "std_msgs/msg/Float64MultiArray"
 QOS = "- history: keep_last\n  depth: 10\n  reliability: reliable\n  durability: volatile\n"

@@ -22,7 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from rbf_controller.study import compiled_loop  # noqa: E402
-from rbf_controller.study.config import StudyConfig, simulate  # noqa: E402
+from rbf_controller.study.closed_loop import simulate  # noqa: E402
+from rbf_controller.study.config import StudyConfig  # noqa: E402
 from rbf_controller.study.results import study_results  # noqa: E402
 
 
@@ -42,7 +43,8 @@ import numba
 imported = time.perf_counter()
 sys.path.insert(0, sys.argv[1])
 from rbf_controller.study import compiled_loop
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 study = StudyConfig.from_file(sys.argv[1] + "/config/study.yaml")
 trials = study.trials()
 loaded = time.perf_counter()

@@ -28,7 +28,8 @@ import pytest
 from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.trajectories import ReferenceConfig
-from rbf_controller.study.config import Trial, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import Trial
 from sim_plant.joint import PlantConfig
 
 from conftest import CONFIG, REPO

@@ -15,7 +15,8 @@ from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.core import metrics
 from rbf_controller.core.trace import Trace
 from rbf_controller.study import naming
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.results import REPORT_FIELDS
 
 import test_bag_reader as bags

@@ -15,7 +15,8 @@ import test_bag_reader as bags
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
 from rbf_controller.report.tables import SQUARE_COLUMNS
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.experiment import main as experiment
 from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
 

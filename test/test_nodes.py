@@ -15,7 +15,8 @@ import pytest
 
 from rbf_controller.bags.reader import read_controller_state
 from rbf_controller.study.node_trials import run_trial
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 
 from conftest import CONFIG
 

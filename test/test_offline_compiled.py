@@ -12,7 +12,8 @@ import pytest
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.study import compiled_loop
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 
 from conftest import CONFIG
 

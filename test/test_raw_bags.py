@@ -40,7 +40,8 @@ from rbf_controller.bags.rosbag2_format import TopicRecord, bag_metadata, messag
 from rbf_controller.core import metrics
 from rbf_controller.core.trajectories import sample
 from rbf_controller.report.tables import STEP_COLUMNS
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.metrics_cli import bag_metrics
 from sim_plant.joint import SimulatedJoint
 

@@ -14,7 +14,8 @@ from rbf_controller.report import figures
 
 from rbf_controller.report import document as report
 from rbf_controller.report.tables import definitions_markdown
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.results import configuration_markdown, study_results
 
 from conftest import CONFIG

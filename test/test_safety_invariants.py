@@ -18,7 +18,8 @@ from hypothesis import strategies as st
 from rbf_controller.core.config import PER_JOINT_PARAMETERS, ControllerConfig, build_controller
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.validation import check_int
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from sim_plant.joint import SimulatedJoint
 
 from conftest import CONFIG

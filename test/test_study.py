@@ -10,7 +10,8 @@ import pytest
 
 from rbf_controller.core.state_layout import STATE_FIELDS
 from rbf_controller.study.experiment import main
-from rbf_controller.study.config import StudyConfig, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.results import trace_metrics
 from rbf_controller.core.validation import ConfigError
 

@@ -10,7 +10,8 @@ import pytest
 import yaml
 
 from rbf_controller.core.validation import ConfigError
-from rbf_controller.study.config import StudyConfig, Trial, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig, Trial
 from rbf_controller.study.results import trace_metrics
 from rbf_controller.tuning.evaluate import OBJECTIVES, evaluate, evaluate_study_tuning
 from rbf_controller.tuning.robustness import bootstrap_wins, interval, plant_draws

@@ -93,7 +93,7 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
                 position, velocity, weights, last_position, filter_velocity,
                 log_position, log_velocity, log_error, log_error_rate, log_combined_error,
                 log_disturbance_estimate, log_weight_norm, log_torque, log_pwm):
-    """Control periods start..stop-1 of config.simulate's loop; the plant state (position,
+    """Control periods start..stop-1 of closed_loop.simulate's loop; the plant state (position,
     velocity), the weights and the velocity filter's state are updated in place."""
     lanes, neurons = weights.shape
     phi = np.empty((lanes, neurons))

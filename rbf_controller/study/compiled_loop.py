@@ -1,7 +1,7 @@
 """The single-link offline study's closed loop compiled with numba: the same bits, 20× faster.
 
 Why compiled code. The study runs 12 trials × 31,000 control periods as lanes of one numpy bank
-(`config.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
+(`closed_loop.simulate`). At 12 lanes the bank's cost is numpy's per-call overhead, not arithmetic:
 a period is about 50 ufunc calls in the controller (core.step 38 µs) and 4 substeps × 13 in the
 plant (34 µs), some 90 µs in all, 2.9 s for the study. Fewer calls cannot reach the target of
 issue 12 (< 1 s): core.step alone is 1.2 s of it, and the loop is sequential in time, so each
@@ -34,7 +34,7 @@ loop against 0.142 s with libm's tanh, whose bits are wrong).
 
 `available()` says whether the loop can run here: numba importable, no SVML substitution,
 numpy's loops found and equal to np.tanh and np.vecdot, the compiled sin, exp, sqrt and rint
-equal to numpy's, on samples; `config.simulate` falls back to the numpy bank otherwise, and for
+equal to numpy's, on samples; `closed_loop.simulate` falls back to the numpy bank otherwise, and for
 banks this loop does not cover (`supports`). A change to the law's
 arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
 until it is.
@@ -197,7 +197,7 @@ def _controller_operands(core) -> tuple | None:
 def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
         velocity_filter=None, progress: Callable[[int, int], None] | None = None, report_every: int = 0) -> None:
     """Fill `log` ({name: (lanes, samples)}: position, velocity and the ControlStep fields) with
-    the closed loop of `config.simulate`, from the plant's initial state and zero weights.
+    the closed loop of `closed_loop.simulate`, from the plant's initial state and zero weights.
 
     The reference arrays have shape (samples, lanes); `velocity_filter` is a
     core.velocity.FilteredDifference or None; `progress(done, samples)` every `report_every`.

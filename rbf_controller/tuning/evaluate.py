@@ -2,7 +2,7 @@
 
 A candidate is {variable: value} in a `SearchSpace`'s names (eta, gamma, neurons, mu, s_scale,
 and lambda when tuned). `evaluate` runs every candidate on every reference and plant, plus the
-baseline `none` controller once per plant and reference, as lanes of ONE `study.config.simulate`
+baseline `none` controller once per plant and reference, as lanes of ONE `study.closed_loop.simulate`
 call (one controller bank and one plant bank), and scores the traces with
 `study.results.trace_metrics`, the tables' own metrics. Objectives, all minimised:
 
@@ -37,7 +37,8 @@ from sim_plant.joint import PlantConfig
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from rbf_controller.study.config import StudyConfig, Trial, simulate
+from rbf_controller.study.closed_loop import simulate
+from rbf_controller.study.config import StudyConfig, Trial
 from rbf_controller.study.naming import BASELINE
 from rbf_controller.study.results import trace_metrics
 from rbf_controller.tuning.space import SearchSpace
@@ -170,7 +171,7 @@ def penalised_settling_s(steps, end_s: float) -> float:
 def _in_workers(jobs) -> list[np.ndarray]:
     """_score of each job in its own process, results in order."""
     # Forked workers start at once with everything imported; a process with other threads is
-    # not forked (fork copies their locks), as study.config.simulate_arm.
+    # not forked (fork copies their locks), as study.closed_loop.simulate_arm.
     start = "fork" if threading.active_count() == 1 else "spawn"
     with ProcessPoolExecutor(len(jobs), mp_context=multiprocessing.get_context(start)) as pool:
         return list(pool.map(_score, jobs))
