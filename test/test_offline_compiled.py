@@ -91,3 +91,17 @@ def test_without_the_compiled_loop_the_study_runs_in_numpy(study, monkeypatch):
     assert_same_bits(simulate(trials, study.plant, 200), expected)
     with pytest.raises(ConfigError, match="compiled loop is not available"):
         simulate(trials, study.plant, 200, compiled=True)
+
+
+def test_numpys_loops_are_taken_through_its_documented_access_and_a_wrong_object_raises(monkeypatch):
+    # The loops' addresses come from the capsule numpy documents for this (ufunc._get_strided_loop);
+    # its name is checked before it is read, so a wrong object is an exception, not a crash.
+    _, capsule = np.tanh._resolve_dtypes_and_context((np.dtype(np.float64),) * 2)
+    for wrong in (object(), capsule):
+        with pytest.raises(ValueError):
+            compiled_loop._capsule_pointer(wrong, b"numpy_0.0_not_this_struct")
+    with pytest.raises((AttributeError, TypeError)):
+        compiled_loop.numpy_float64_loop(np.linalg.norm)  # not a ufunc
+    # A numpy whose capsule is not the documented one: the loop is refused with the reason.
+    monkeypatch.setattr(compiled_loop, "_CALL_INFO_CAPSULE", b"numpy_0.0_not_this_struct")
+    assert "tanh or vecdot loop is not available as documented" in compiled_loop._load()

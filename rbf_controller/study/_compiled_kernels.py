@@ -5,8 +5,9 @@ whole arrays, in their order: sim_plant.joint.SimulatedJoint.measure and step, c
 FilteredDifference.update, core.control_law.ControllerCore.step, core.estimator.RBFEstimator
 features, estimate and adapt. Where the numpy code decides for the whole bank (a row on the
 sphere, a row outside the ball) the same decision is taken for the whole bank here. tanh and
-vecdot are numpy's own loops, called through their addresses (`compiled_loop` finds and checks
-them): a wrong address or argument layout here is a crash, not an exception.
+vecdot are numpy's own loops, called by the symbols `compiled_loop` registers (it gets them from
+numpy's documented low-level access and checks them against np.tanh and np.vecdot before any of
+these functions runs).
 """
 
 from __future__ import annotations
@@ -16,48 +17,66 @@ import math
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 
-@intrinsic
-def _call_loop(typingctx, address, arguments, dimensions, steps):
-    """Call the C function at `address` as a numpy inner loop: loop(args, dimensions, steps, NULL)."""
-    signature = types.void(types.int64, types.int64, types.int64, types.int64)
+def _numpy_loop_call(name: str):
+    """An intrinsic f(data, dimensions, strides) that calls numpy's float64 loop of ufunc `name`
+    (compiled_loop.numpy_float64_loop) as numpy does: loop(context, data, dimensions, strides,
+    auxdata), the three arguments addresses of its intp arrays. The loop, its context and auxdata
+    are the symbols rbf_controller_numpy_<name>_loop, _context and _auxdata, which compiled_loop
+    registers with LLVM before any of these functions runs."""
 
-    def codegen(context, builder, sig, args):
-        pointer = ir.IntType(8).as_pointer()
-        function_type = ir.FunctionType(ir.VoidType(), [pointer, pointer, pointer, pointer])
-        function = builder.inttoptr(args[0], function_type.as_pointer())
-        builder.call(function, [builder.inttoptr(a, pointer) for a in args[1:]] + [pointer(None)])
-        return context.get_dummy_value()
+    @intrinsic
+    def call(typingctx, data, dimensions, strides):
+        signature = types.int32(types.intp, types.intp, types.intp)
 
-    return signature, codegen
+        def codegen(context, builder, sig, args):
+            pointer = ir.IntType(8).as_pointer()
+            function_type = ir.FunctionType(ir.IntType(32), [pointer] * 5)
+            loop = cgutils.get_or_insert_function(builder.module, function_type, f"rbf_controller_numpy_{name}_loop")
+            # The context and auxdata symbols are addresses; declared as external bytes, their
+            # addresses are those pointers.
+            loop_context, auxdata = (cgutils.add_global_variable(builder.module, ir.IntType(8),
+                                                                 f"rbf_controller_numpy_{name}_{part}")
+                                     for part in ("context", "auxdata"))
+            loop_context.linkage = auxdata.linkage = "external"
+            return builder.call(loop, [loop_context] + [builder.inttoptr(a, pointer) for a in args] + [auxdata])
+
+        return signature, codegen
+
+    return call
+
+
+_tanh_loop = _numpy_loop_call("tanh")
+_vecdot_loop = _numpy_loop_call("vecdot")
 
 
 @njit(cache=True)
-def numpy_loop(address, x, out):
-    """out = f(x) by the numpy inner loop at `address` (float64 → float64), x and out contiguous."""
-    arguments = np.empty(2, np.int64)
-    dimensions = np.empty(1, np.int64)
-    steps = np.full(2, 8, np.int64)
-    arguments[0], arguments[1], dimensions[0] = x.ctypes.data, out.ctypes.data, x.size
-    _call_loop(address, arguments.ctypes.data, dimensions.ctypes.data, steps.ctypes.data)
+def numpy_tanh(x, out):
+    """out = np.tanh(x) by numpy's float64 tanh loop, x and out contiguous float64 of one size."""
+    data = np.empty(2, np.intp)
+    dimensions = np.empty(1, np.intp)
+    strides = np.full(2, 8, np.intp)
+    data[0], data[1], dimensions[0] = x.ctypes.data, out.ctypes.data, x.size
+    _tanh_loop(data.ctypes.data, dimensions.ctypes.data, strides.ctypes.data)
 
 
 @njit(cache=True)
-def vecdot(address, a, b, out):
-    """out = np.vecdot(a, b) by numpy's float64 vecdot loop at `address` (a, b C-contiguous)."""
-    _vecdot(address, a, b, out, np.empty(3, np.int64), np.empty(2, np.int64), np.empty(5, np.int64))
+def vecdot(a, b, out):
+    """out = np.vecdot(a, b) by numpy's float64 vecdot loop (a, b C-contiguous)."""
+    _vecdot(a, b, out, np.empty(3, np.intp), np.empty(2, np.intp), np.empty(5, np.intp))
 
 
 @njit(cache=True)
-def _vecdot(address, a, b, out, arguments, dimensions, steps):
-    """out[i] = np.vecdot(a, b)[i] by numpy's float64 vecdot loop at `address`: a, b C-contiguous
-    (lanes, neurons), out (lanes,); `arguments` int64 (3,), `dimensions` (2,), `steps` (5,) scratch."""
-    arguments[0], arguments[1], arguments[2] = a.ctypes.data, b.ctypes.data, out.ctypes.data
+def _vecdot(a, b, out, data, dimensions, strides):
+    """out[i] = np.vecdot(a, b)[i] by numpy's float64 vecdot loop: a, b C-contiguous
+    (lanes, neurons), out (lanes,); `data` intp (3,), `dimensions` (2,), `strides` (5,) scratch."""
+    data[0], data[1], data[2] = a.ctypes.data, b.ctypes.data, out.ctypes.data
     dimensions[0], dimensions[1] = a.shape[0], a.shape[1]
-    steps[0], steps[1], steps[2], steps[3], steps[4] = 8 * a.shape[1], 8 * b.shape[1], 8, 8, 8
-    _call_loop(address, arguments.ctypes.data, dimensions.ctypes.data, steps.ctypes.data)
+    strides[0], strides[1], strides[2], strides[3], strides[4] = 8 * a.shape[1], 8 * b.shape[1], 8, 8, 8
+    _vecdot_loop(data.ctypes.data, dimensions.ctypes.data, strides.ctypes.data)
 
 
 @njit(cache=True)
@@ -83,7 +102,7 @@ def _kernel(code, rho):
 
 
 @njit(cache=True)
-def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_constant,
+def closed_loop(start, stop, dt, filtered, time_constant,
                 plant_torque_per_pwm, gravity_peak, velocity_gain, inverse_smoothing, coulomb, viscous,
                 position_min, position_max, resolution, substep, substeps,
                 position_noise, position_noisy, velocity_noise, velocity_noisy,
@@ -102,12 +121,12 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
     motor_torque = np.empty(lanes)
     friction_argument = np.empty(lanes)
     friction_tanh = np.empty(lanes)
-    arguments = np.empty(3, np.int64)
-    dimensions = np.empty(2, np.int64)
-    steps = np.full(5, 8, np.int64)
-    tanh_arguments = np.empty(2, np.int64)
-    tanh_dimensions = np.empty(1, np.int64)
-    tanh_steps = np.full(2, 8, np.int64)
+    arguments = np.empty(3, np.intp)
+    dimensions = np.empty(2, np.intp)
+    steps = np.full(5, 8, np.intp)
+    tanh_arguments = np.empty(2, np.intp)
+    tanh_dimensions = np.empty(1, np.intp)
+    tanh_steps = np.full(2, 8, np.intp)
     tanh_arguments[0], tanh_arguments[1], tanh_dimensions[0] = friction_argument.ctypes.data, friction_tanh.ctypes.data, lanes
     for k in range(start, stop):
         # --- measure (SimulatedJoint.measure), velocity filter, errors, features φ
@@ -147,8 +166,8 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
             log_error_rate[i, k] = error_rate
             log_combined_error[i, k] = s
         # --- d^ = w·φ, the law, PWM, the raw adaptation step (RBFEstimator.estimate, ControllerCore.step)
-        _vecdot(vecdot_address, weights, phi, estimate, arguments, dimensions, steps)
-        _vecdot(vecdot_address, weights, weights, norm_sq, arguments, dimensions, steps)
+        _vecdot(weights, phi, estimate, arguments, dimensions, steps)
+        _vecdot(weights, weights, norm_sq, arguments, dimensions, steps)
         any_on_sphere = False
         for i in range(lanes):
             q = log_position[i, k]
@@ -178,7 +197,7 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
             log_pwm[i, k] = pwm
         # --- adapt (RBFEstimator.adapt): projection, update, back onto the ball
         if any_on_sphere:
-            _vecdot(vecdot_address, weights, increment, radial, arguments, dimensions, steps)
+            _vecdot(weights, increment, radial, arguments, dimensions, steps)
             for i in range(lanes):
                 coefficient = 0.0
                 if norm_sq[i] >= boundary_sq[i] and radial[i] > 0.0:
@@ -188,7 +207,7 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
         for i in range(lanes):
             for j in range(neurons):
                 weights[i, j] = weights[i, j] + increment[i, j]
-        _vecdot(vecdot_address, weights, weights, updated_norm_sq, arguments, dimensions, steps)
+        _vecdot(weights, weights, updated_norm_sq, arguments, dimensions, steps)
         any_outside = False
         for i in range(lanes):
             norm = math.sqrt(updated_norm_sq[i])
@@ -221,7 +240,7 @@ def closed_loop(start, stop, tanh_address, vecdot_address, dt, filtered, time_co
             for i in range(lanes):
                 friction_argument[i] = velocity[i] * inverse_smoothing[i]
             # numpy's own tanh on the lane vector: its bits, not libm's (compiled_loop docstring)
-            _call_loop(tanh_address, tanh_arguments.ctypes.data, tanh_dimensions.ctypes.data, tanh_steps.ctypes.data)
+            _tanh_loop(tanh_arguments.ctypes.data, tanh_dimensions.ctypes.data, tanh_steps.ctypes.data)
             for i in range(lanes):
                 gravity = math.sin(position[i]) * gravity_peak[i]
                 friction = friction_tanh[i] * coulomb[i]

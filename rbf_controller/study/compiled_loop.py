@@ -27,13 +27,21 @@ glibc, numpy 2.5, numba 0.68) over 4 million inputs each in the study's ranges:
   another machine's OpenBLAS kernel may differ again).
 
 So the loop calls numpy's own float64 loops for these two, the C functions np.tanh and np.vecdot
-dispatch to (their PyUFuncObject loop tables, public in numpy's C API): tanh on the lane vector of
-each substep, vecdot on the (lanes, neurons) arrays, which gives numpy's bits by construction, for
-any number of neurons. The calls cost next to nothing (the study: 0.146 s of CPU with numpy's tanh
-loop against 0.142 s with libm's tanh, whose bits are wrong).
+dispatch to: tanh on the lane vector of each substep, vecdot on the (lanes, neurons) arrays,
+which gives numpy's bits by construction, for any number of neurons. They are found through
+numpy's documented low-level access to its loops (`ufunc._resolve_dtypes_and_context` and
+`ufunc._get_strided_loop`, numpy >= 1.24, meant for JIT compilers: a named capsule holding the
+loop, its context and auxdata; `numpy_float64_loop`), not by reading numpy's structs: a numpy
+that does not offer it raises, the capsule's name is checked before it is read (a wrong object
+raises ValueError, test_offline_compiled), and `available()` then says why and the numpy bank
+runs. The compiled code calls them by symbol name, registered with LLVM at load, so a function
+loaded from numba's cache links to this process's loops. Without them the compiled loop could
+not be used at all (its bits would differ: the numpy bank would run, 2.9 s); they cost little
+against libm's tanh and plain sequential sums (the study compiled: 0.105 s of CPU with numpy's
+loops against 0.093 s, best of 5, whose traces differ from numpy's in the last bits).
 
 `available()` says whether the loop can run here: numba importable, no SVML substitution,
-numpy's loops found and equal to np.tanh and np.vecdot, the compiled sin, exp, sqrt and rint
+numpy's loops available and equal to np.tanh and np.vecdot, the compiled sin, exp, sqrt and rint
 equal to numpy's, on samples; `closed_loop.simulate` falls back to the numpy bank otherwise, and for
 banks this loop does not cover (`supports`). A change to the law's
 arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
@@ -65,30 +73,42 @@ KERNEL_CODES = {"none": 0, "gaussian": 1, "laplacian": 2, "imq": 3}
 _state: dict = {}
 
 
-class _UFuncHead(ctypes.Structure):
-    """The start of numpy's PyUFuncObject (numpy/ufuncobject.h): the legacy loop table."""
-
-    _fields_ = [("ob_refcnt", ctypes.c_ssize_t), ("ob_type", ctypes.c_void_p), ("nin", ctypes.c_int),
-                ("nout", ctypes.c_int), ("nargs", ctypes.c_int), ("identity", ctypes.c_int),
-                ("functions", ctypes.POINTER(ctypes.c_void_p)), ("data", ctypes.POINTER(ctypes.c_void_p)),
-                ("ntypes", ctypes.c_int), ("reserved1", ctypes.c_int), ("name", ctypes.c_char_p),
-                ("types", ctypes.POINTER(ctypes.c_char))]
+# numpy's low-level access to its ufunc loops (`ufunc._resolve_dtypes_and_context` and
+# `ufunc._get_strided_loop`, documented in their docstrings since numpy 1.24 for JIT compilers):
+# a capsule of this name holding a `ufunc_call_info` struct.
+_CALL_INFO_CAPSULE = b"numpy_1.24_ufunc_call_info"
 
 
-def _numpy_loop_address(ufunc: np.ufunc) -> int:
-    """Address of `ufunc`'s all-float64 inner loop, void loop(char **args, npy_intp const
-    *dimensions, npy_intp const *steps, void *data), as np.<ufunc> runs it on float64 arrays; 0
-    when the loop table does not look as expected."""
-    head = _UFuncHead.from_address(id(ufunc))
-    arguments = ufunc.nin + ufunc.nout
-    if (head.name != ufunc.__name__.encode() or (head.nin, head.nout, head.nargs) != (ufunc.nin, ufunc.nout, arguments)
-            or head.ntypes != ufunc.ntypes):
-        return 0
-    double = np.dtype(np.float64).num
-    for k in range(head.ntypes):
-        if all(head.types[arguments * k + j][0] == double for j in range(arguments)):
-            return int(head.functions[k] or 0) if not head.data[k] else 0
-    return 0
+class _CallInfo(ctypes.Structure):
+    """numpy's ufunc_call_info as `ufunc._get_strided_loop`'s docstring gives it (its first three
+    fields: the loop and the two pointers it is called with)."""
+
+    _fields_ = [("strided_loop", ctypes.c_void_p), ("context", ctypes.c_void_p), ("auxdata", ctypes.c_void_p)]
+
+
+def _capsule_pointer(capsule, name: bytes) -> int:
+    """The pointer a PyCapsule holds; ValueError (not a crash) when `capsule` is not a capsule of
+    that name, as PyCapsule_GetPointer raises."""
+    get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
+    get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
+    return get_pointer(capsule, name)
+
+
+def numpy_float64_loop(ufunc: np.ufunc, fixed_strides: tuple[int, ...] | None = None) -> tuple[object, int, int, int]:
+    """numpy's own all-float64 loop of `ufunc`, the one np.<ufunc> runs on float64 arrays, through
+    numpy's documented low-level access: (the capsule, which owns the loop's data and must be kept
+    alive while the loop is used; the address of the loop, int loop(context, char *const *data,
+    npy_intp const *dimensions, npy_intp const *strides, auxdata), 0 on success; its context;
+    its auxdata). `fixed_strides` [bytes]: the strides every call will use (numpy may pick a
+    loop specialised for them). Raises (AttributeError, TypeError, ValueError) where this numpy
+    does not offer that access as documented; the capsule's name is checked before it is read."""
+    double = np.dtype(np.float64)
+    _, capsule = ufunc._resolve_dtypes_and_context((double,) * (ufunc.nin + ufunc.nout))
+    ufunc._get_strided_loop(capsule, fixed_strides=fixed_strides)
+    info = _CallInfo.from_address(_capsule_pointer(capsule, _CALL_INFO_CAPSULE))
+    if not info.strided_loop:
+        raise ValueError(f"numpy gave no float64 loop for {ufunc.__name__}")
+    return capsule, info.strided_loop, info.context or 0, info.auxdata or 0
 
 
 def available() -> bool:
@@ -117,9 +137,18 @@ def _load() -> str | None:
         return "numba is not installed"
     if getattr(numba.config, "USING_SVML", False):
         return "numba uses Intel SVML here, whose sin and exp are not numpy's"
-    tanh, vecdot = _numpy_loop_address(np.tanh), _numpy_loop_address(np.vecdot)
-    if not (tanh and vecdot):
-        return "numpy's float64 tanh or vecdot loop was not found in its ufunc's loop table"
+    try:
+        loops = {"tanh": numpy_float64_loop(np.tanh, (8, 8)), "vecdot": numpy_float64_loop(np.vecdot)}
+    except (AttributeError, TypeError, ValueError) as error:
+        return f"numpy's float64 tanh or vecdot loop is not available as documented: {error}"
+    import llvmlite.binding
+
+    # The compiled functions call these loops by name (`_compiled_kernels.NUMPY_LOOP_SYMBOLS`); the
+    # names are resolved when a function is linked, so a cached function gets this process's addresses.
+    for name, (_, loop, context, auxdata) in loops.items():
+        for suffix, address in (("loop", loop), ("context", context), ("auxdata", auxdata)):
+            llvmlite.binding.add_symbol(f"rbf_controller_numpy_{name}_{suffix}", address)
+    _state["numpy_loops"] = loops  # the capsules own the loops' data
     try:
         from rbf_controller.study import _compiled_kernels as kernels
     except RuntimeError as error:  # numba's "cannot cache function": no writable cache directory
@@ -133,7 +162,7 @@ def _load() -> str | None:
     sample = np.concatenate([rng.uniform(-400.0, 400.0, 4000), rng.normal(0.0, 1.0, 4000),
                              [0.0, -0.0, 1e-300, -1e-300, 5e-324, 20.0, -20.0, np.inf, -np.inf, np.nan]])
     out = np.empty_like(sample)
-    kernels.numpy_loop(tanh, sample, out)
+    kernels.numpy_tanh(sample, out)
     if not np.array_equal(out.view(np.int64), np.tanh(sample).view(np.int64)):
         return "numpy's tanh loop called directly disagrees with np.tanh"
     # sin, exp, sqrt and rint are compiled as libm's: numpy's must be the same here (not, e.g.,
@@ -150,10 +179,10 @@ def _load() -> str | None:
     for neurons in (2, 6, 16, 24):
         a, b = rng.normal(0.0, 3.0, (12, neurons)), rng.normal(0.0, 1.0, (12, neurons))
         out = np.empty(12)
-        kernels.vecdot(vecdot, a, b, out)
+        kernels.vecdot(a, b, out)
         if not np.array_equal(out.view(np.int64), np.vecdot(a, b).view(np.int64)):
             return "numpy's vecdot loop called directly disagrees with np.vecdot"
-    _state["tanh"], _state["vecdot"], _state["kernels"] = tanh, vecdot, kernels
+    _state["kernels"] = kernels
     return None
 
 
@@ -222,7 +251,7 @@ def run(core, plant, reference_position, reference_velocity, reference_accelerat
     step = report_every if progress is not None and report_every > 0 else samples
     for start in range(0, samples, step):
         stop = min(samples, start + step)
-        kernels.closed_loop(start, stop, _state["tanh"], _state["vecdot"], core.dt, filtered, time_constant,
+        kernels.closed_loop(start, stop, core.dt, filtered, time_constant,
                             *plant_operands, *noise, *controller,
                             reference_position, reference_velocity, reference_acceleration,
                             position, velocity, weights, last_position, filter_velocity, *out)
