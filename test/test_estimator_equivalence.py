@@ -318,3 +318,22 @@ def test_features_are_new_arrays_and_inputs_are_left_alone():
     np.testing.assert_array_equal(weights, np.full((12, 6), 0.4))
     np.testing.assert_array_equal(s, s_before)
     np.testing.assert_array_equal(phi, phi_before)
+
+
+def test_the_arrays_handed_over_are_those_the_estimator_computes_with():
+    # study.compiled_loop computes the law elementwise from them: they must be the formulas' values.
+    parameters = bank(["gaussian", "imq", "none"], neurons=[3, 6, 4], gamma=[0.5, 1.0, 3.0], mu=[0.5, 1.0, 2.0],
+                      s_scale=[0.1, 1.0, 2.0], eta=[1.0, 10.0, 0.0])
+    estimator, reference = RBFEstimator(*parameters), ReferenceEstimator(*parameters)
+    arrays = estimator.arrays()
+    assert arrays.kernel_names == ("gaussian", "imq", "none") and arrays.same_shape
+    for name, expected in (("centres", reference.centres), ("active", reference.active),
+                           ("inverse_width", reference._inverse_width[:, 0]),
+                           ("inverse_s_scale", reference._inverse_s_scale), ("eta", reference.eta),
+                           ("ball_radius", reference._ball_radius), ("boundary_sq", reference._boundary_sq)):
+        assert_same_bits(getattr(arrays, name), expected, name)
+    for values in arrays[1:-1]:
+        values[...] = 0  # copies: the estimator is left as it was
+    s = np.array([0.03, -0.4, 1.5])
+    assert_same_bits(estimator.features(s), reference.features(s), "features after the copies were changed")
+    assert not RBFEstimator(*bank(["gaussian"] * 2, mu=[0.0, 1.0])).arrays().same_shape

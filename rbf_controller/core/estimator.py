@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,6 +56,35 @@ _BALL_MARGIN = 1e-12
 _BOUNDARY_TOLERANCE = 1e-9
 _FLOAT64, _NDARRAY = np.dtype(np.float64), np.ndarray
 _TINY, _HUGE = float(np.finfo(np.float64).tiny), float(np.finfo(np.float64).max)
+
+
+class EstimatorArrays(NamedTuple):
+    """`RBFEstimator.arrays()`: the fixed structure as the estimator computes with it, copies, n =
+    n_joints, m = max_neurons; for code that computes the same law elementwise elsewhere
+    (`study.compiled_loop`, which must give the same bits, so it needs these values, not the
+    parameters they are derived from).
+
+    kernel_names     the kernel of each joint, n names
+    centres          c_ij, shape (n, m), 0 in the padding
+    active           bool (n, m): the joint's real neurons (padding False, its φ held at 0)
+    inverse_width    1/σ_i, shape (n,) [-]
+    inverse_s_scale  1/s_scale_i, shape (n,) [s/rad]: s̄ = clip(s · inverse_s_scale, -1, 1)
+    eta              η_i, shape (n,)
+    ball_radius      μ_i (1 - 1e-12), shape (n,) [rad/s²]: the discrete projection keeps ‖w_i‖ ≤ it
+    boundary_sq      (μ_i (1 - 1e-9))², shape (n,) [(rad/s²)²]: from ‖w_i‖² ≥ it the tangential rule applies
+    same_shape       whether `adapt` takes its prepared path for float64 (n, m) inputs (every
+                     bound positive and finite); when False it takes the formulas broadcast
+    """
+
+    kernel_names: tuple[str, ...]
+    centres: np.ndarray
+    active: np.ndarray
+    inverse_width: np.ndarray
+    inverse_s_scale: np.ndarray
+    eta: np.ndarray
+    ball_radius: np.ndarray
+    boundary_sq: np.ndarray
+    same_shape: bool
 
 
 def centres_and_width(neurons: int, gamma: float) -> tuple[np.ndarray, float]:
@@ -99,7 +129,7 @@ class RBFEstimator:
         for i, (count, g) in enumerate(zip(neurons, gamma)):
             self.centres[i, :count], widths[i] = centres_and_width(count, g)
             self.active[i, :count] = True
-        inverse_width = 1.0 / widths
+        inverse_width = self._inverse_width = 1.0 / widths
         self._inverse_s_scale = 1.0 / np.asarray(s_scale, dtype=float)
         # Read-only copies: the bounds below and the reused dt·η are derived from them once.
         self.eta = np.array(eta, dtype=float)
@@ -150,6 +180,12 @@ class RBFEstimator:
         for name, rows in groups.items():
             is_block = rows[-1] - rows[0] + 1 == len(rows)
             self._kernel_rows.append((kernel(name), slice(rows[0], rows[-1] + 1) if is_block else np.array(rows)))
+
+    def arrays(self) -> EstimatorArrays:
+        """The prepared arrays of the fixed structure (copies; see `EstimatorArrays`)."""
+        return EstimatorArrays(self.kernel_names, self.centres.copy(), self.active.copy(), self._inverse_width.copy(),
+                               self._inverse_s_scale.copy(), self.eta.copy(), self._ball_radius.copy(),
+                               self._boundary_sq.copy(), self._fast_shape is not None)
 
     def initial_weights(self) -> np.ndarray:
         """W(0) = 0, shape (n_joints, max_neurons): inside every ball, as the law requires."""

@@ -198,29 +198,26 @@ def supports(core, plant) -> bool:
 
 def _controller_operands(core) -> tuple | None:
     """The controller's per-lane operands, as ControllerCore.step and RBFEstimator use them (the
-    estimator's own prepared arrays where it keeps them), in closed_loop's order; None when the
-    estimator does not have them (a changed core: the numpy bank runs, test_offline_compiled fails)."""
+    estimator's prepared arrays, `RBFEstimator.arrays()`), in closed_loop's order; None when the
+    estimator does not take its prepared same-shape path (a bound that is not positive and finite:
+    the numpy bank runs)."""
     estimator, lanes = core.estimator, core.estimator.n_joints
-    try:
-        fast_shape = estimator._fast_shape
-        inverse_s_scale, inverse_width = estimator._inverse_s_scale, estimator._inverse_width_column[:, 0]
-        boundary_sq, ball_radius = estimator._boundary_sq, estimator._ball_radius
-    except (AttributeError, IndexError, TypeError):
-        return None
-    if fast_shape != (lanes, estimator.max_neurons):
+    arrays = estimator.arrays()
+    if not arrays.same_shape:
         return None
 
     def per_lane(values):
         return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=float), (lanes,)))
 
-    active = estimator.active.astype(float)
     # G/M exactly: drift_acceleration(q) = (G/M)·sin(q), and sin(π/2) is 1.0 in float64.
     gravity_acceleration_peak = core.model.drift_acceleration(np.full(lanes, math.pi / 2), np.zeros(lanes))
-    return (per_lane(core.lam), per_lane(inverse_s_scale), np.ascontiguousarray(estimator.centres),
-            per_lane(inverse_width), active, np.array([KERNEL_CODES[k] for k in estimator.kernel_names], dtype=np.int64),
+    return (per_lane(core.lam), per_lane(arrays.inverse_s_scale), np.ascontiguousarray(arrays.centres),
+            per_lane(arrays.inverse_width), arrays.active.astype(float),
+            np.array([KERNEL_CODES[k] for k in arrays.kernel_names], dtype=np.int64),
             per_lane(gravity_acceleration_peak), per_lane(core.model.inertia(None)), per_lane(core.torque_per_pwm),
             per_lane(-core.pwm_limit), per_lane(core.pwm_limit), per_lane(core.s_bound),
-            per_lane(core.dt * estimator.eta), per_lane(boundary_sq), per_lane(ball_radius), not estimator.active.all())
+            per_lane(core.dt * arrays.eta), per_lane(arrays.boundary_sq), per_lane(arrays.ball_radius),
+            not arrays.active.all())
 
 
 def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
