@@ -17,6 +17,11 @@ Gaussian noise; velocity as the true velocity plus optional noise (the vendor dr
 filtered velocity estimate, not a finite difference); effort as the motor torque [N·m] applied
 over the last period.
 
+Two forms: `SimulatedJoint.step` on arrays of lanes (the definition, the offline study's numpy
+bank) and `hold_one_lane` in floats, bit for bit the same per lane, which the plant node runs for
+its one lane (ten times cheaper) and the offline study's compiled loop compiles
+(`rbf_controller.study.compiled_loop`).
+
 State is explicit (`JointState` tuples in and out, python-control style), the torque applied
 over the last period included, since the measurement reports it; only the measurement noise
 generator lives in the plant, seeded from the configuration so runs repeat exactly.
@@ -152,6 +157,60 @@ class LaneParameters(NamedTuple):
     substeps: int
 
 
+class LaneConstants(NamedTuple):
+    """One lane's parameters as `hold_one_lane` takes them, Python floats (compiled: float64), the
+    units of `LaneParameters`' fields of the same names; substep h [s] and substeps."""
+
+    torque_per_pwm: float
+    gravity_peak: float
+    velocity_gain: float
+    inverse_smoothing: float
+    coulomb_friction: float
+    viscous_friction: float
+    position_min: float
+    position_max: float
+    substep: float
+    substeps: int
+
+
+def numpy_tanh(x: float) -> float:
+    """numpy's tanh of one float [-]: its own SIMD kernel, which differs from libm's (math.tanh) in
+    the last bit for a quarter to a half of the friction arguments. Compiled (`hold_one_lane` in
+    the offline study's loop), `study._compiled_kernels` calls numpy's same float64 loop."""
+    return float(np.tanh(x))
+
+
+def hold_one_lane(lane: LaneConstants, position: float, velocity: float, pwm: float) -> tuple[float, float, float]:
+    """One lane of `SimulatedJoint.step`: from position [rad] and velocity [rad/s], hold `pwm` [-]
+    over one sample period; returns (position, velocity, motor torque [N·m]).
+
+    The one form of the plant besides the vectorised `step`: the plant node runs it interpreted
+    (one lane), the offline study's compiled loop compiles this function (numba, `study.
+    _compiled_kernels`), so both give the bits of a lane of the vectorised loop: the same
+    operations in its order on the same operands, sin and tanh numpy's own (numpy_tanh; compiled,
+    sin is libm's, which `study.compiled_loop.available()` checks equal to numpy's), NaN and the
+    end stops taking the same branches. Tested against the vectorised loop through the study
+    (test_offline_compiled) and the node runs (test_nodes)."""
+    torque_per_pwm, gravity_peak, velocity_gain, inverse_smoothing, coulomb, viscous, low, high, substep, substeps = lane
+    duty = 0.0 if pwm != pwm else min(max(pwm, -1.0), 1.0)  # as motor_torque: NaN is no torque
+    torque = torque_per_pwm * duty
+    for _ in range(substeps):
+        gravity = float(np.sin(position)) * gravity_peak
+        friction = numpy_tanh(velocity * inverse_smoothing) * coulomb
+        friction = friction - gravity + velocity * viscous
+        velocity += (torque - friction) * velocity_gain
+        position += velocity * substep
+    if position < low:  # the inelastic stop of the vectorised loop
+        position = low
+        if velocity < 0.0:
+            velocity = 0.0
+    elif position > high:
+        position = high
+        if velocity > 0.0:
+            velocity = 0.0
+    return position, velocity, torque
+
+
 class SimulatedJoint:
     """The simulated joint, as `lanes` copies that do not interact.
 
@@ -220,6 +279,9 @@ class SimulatedJoint:
         self._substep_operands = tuple(
             np.array(np.broadcast_to(np.asarray(value, dtype=float), (lanes,)))
             for value in (self._inverse_smoothing, self._coulomb, self._viscous, self._substep))
+        # One lane (the plant node): its step in Python floats, ten times cheaper than the
+        # vectorised loop, where each numpy call costs far more than its arithmetic.
+        self._one_lane = self.lane_constants(0) if lanes == 1 else None
 
     @classmethod
     def bank(cls, configs: Sequence[PlantConfig]) -> "SimulatedJoint":
@@ -242,8 +304,10 @@ class SimulatedJoint:
     def step(self, state: JointState, pwm: np.ndarray) -> JointState:
         """Advance one sample period holding `pwm` (shape (lanes,)); returns the new state, with
         the torque that was applied."""
-        if self.lanes == 1:
-            return self._step_one_lane(state, float(pwm[0]))
+        if self._one_lane is not None:
+            position, velocity, torque = hold_one_lane(self._one_lane, float(state.position[0]),
+                                                       float(state.velocity[0]), float(pwm[0]))
+            return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
         torque = self.motor_torque(pwm)
         position, velocity = state.position.copy(), state.velocity.copy()
         # In-place ufuncs on preallocated buffers: at a dozen lanes the cost is per numpy call,
@@ -272,29 +336,6 @@ class SimulatedJoint:
             velocity = np.where((below & (velocity < 0)) | (above & (velocity > 0)), 0.0, velocity)
         return JointState(position, velocity, torque)
 
-    def _step_one_lane(self, state: JointState, pwm: float) -> JointState:
-        """`step` for one lane (the plant node) in Python floats, ten times cheaper: at one lane
-        a numpy call costs far more than its arithmetic. The operations and their order are those
-        of the vectorised loop, and sin and tanh are numpy's own (numpy's tanh kernel differs
-        from libm's in the last bit), so the result is bit-identical to the lane of a
-        vectorised run, which keeps node runs equal to the offline study."""
-        c = self.config
-        duty = 0.0 if math.isnan(pwm) else min(max(pwm, -1.0), 1.0)  # as motor_torque
-        torque = c.torque_per_pwm * duty
-        gravity_peak, velocity_gain = float(self._gravity_peak[0]), float(self._velocity_gain[0])
-        position, velocity = float(state.position[0]), float(state.velocity[0])
-        for _ in range(c.substeps):
-            gravity = float(np.sin(position)) * gravity_peak
-            friction = float(np.tanh(velocity * self._inverse_smoothing)) * c.coulomb_friction
-            friction = friction - gravity + velocity * c.viscous_friction
-            velocity += (torque - friction) * velocity_gain
-            position += velocity * self._substep
-        if position < c.position_min:  # the inelastic stop of the vectorised loop
-            position, velocity = c.position_min, 0.0 if velocity < 0 else velocity
-        elif position > c.position_max:
-            position, velocity = c.position_max, 0.0 if velocity > 0 else velocity
-        return JointState(np.array([position]), np.array([velocity]), np.array([torque]))
-
     def lane_parameters(self) -> "LaneParameters":
         """Every lane's parameters as the vectorised `step` and `measure` use them, one float64
         array of shape (lanes,) each (identical copies: the common value repeated), for a loop
@@ -310,6 +351,12 @@ class SimulatedJoint:
             coulomb_friction=lanes(self._coulomb), viscous_friction=lanes(self._viscous),
             position_min=lanes(self._position_min), position_max=lanes(self._position_max),
             resolution=lanes(resolution), substep=float(self._substep), substeps=int(self.config.substeps))
+
+    def lane_constants(self, lane: int) -> "LaneConstants":
+        """`lane`'s parameters as Python floats, as `hold_one_lane` takes them."""
+        p = self.lane_parameters()
+        return LaneConstants(*(float(getattr(p, name)[lane]) for name in LaneConstants._fields[:-2]),
+                             p.substep, p.substeps)
 
     def measurement_noise(self, samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The noise of the next `samples` calls of `measure`, drawn now from the same generators

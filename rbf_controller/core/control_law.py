@@ -21,6 +21,10 @@ tests pin).
 `ControllerCore` is the whole controller of one sample: it takes the explicit weight state and
 returns the next one, so the same code serves the ROS node, the offline study and the tests.
 
+It is the law's one definition: the nodes run it for any number of joints, the offline study's
+numpy bank too, and its only other form is the study's compiled loop (`study.compiled_loop`,
+bit for bit; its docstring gives the figures of why the single link has no scalar copy here).
+
 Total for any float64 input. For inputs inside the joint's bounds (|q|, |q_d| ≤ max_position,
 |q'|, |q_d'| ≤ max_velocity) |s| ≤ 2·max_velocity + 2·λ·max_position; a joint whose s is beyond that,
 or NaN, measured nothing real: it gets PWM 0 and its weights do not move (what the node does for
@@ -38,10 +42,8 @@ from typing import NamedTuple
 import numpy as np
 
 from rbf_controller.core.estimator import RBFEstimator
-from rbf_controller.core.model import GravityLinks
 
 MAX_STEP_DT = 1.0  # [s] the longest interval one adaptation step may integrate over
-_FLOAT64, _NDARRAY = np.dtype(np.float64), np.ndarray
 
 
 class ControlStep(NamedTuple):
@@ -114,15 +116,6 @@ class ControllerCore:
         self._lowest_pwm = -self.pwm_limit
         self.estimator = estimator
         self.dt = float(dt)
-        # One independent link (a node on one joint): its per-joint arithmetic in Python floats
-        # (`_step_one_link`), where each numpy call on a 1-element array costs 20 to 50 times its
-        # arithmetic. The divisor must be nonzero, as Python floats raise where numpy gives inf.
-        self._one_link = None
-        if (isinstance(model, GravityLinks) and estimator.n_joints == 1 == self.lam.size == self.torque_per_pwm.size
-                and self.pwm_limit.size == 1 and self.s_bound.size == 1 and float(self.torque_per_pwm[0]) != 0.0):
-            highest = float(self.pwm_limit.reshape(1)[0])
-            self._one_link = (float(self.lam[0]), float(self.s_bound[0]), float(self.torque_per_pwm[0]), -highest,
-                              highest, float(model.inertia(None)[0]), float(model.gravity_acceleration_peak[0]))
 
     def step(self, weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt: float | None = None) -> tuple[np.ndarray, ControlStep]:
         """One sample: returns (weights for the next sample, what was computed now).
@@ -131,11 +124,6 @@ class ControllerCore:
         `dt` [s] (default: the nominal period; the node passes the measured interval), so the
         update takes effect at the next sample, as a causal discrete implementation must.
         """
-        if (self._one_link is not None and type(q) is type(q_dot) is type(q_ref) is type(qd_ref) is type(qdd_ref)
-                is _NDARRAY and q.shape == q_dot.shape == q_ref.shape == qd_ref.shape == qdd_ref.shape == (1,)
-                and q.dtype is q_dot.dtype is q_ref.dtype is qd_ref.dtype is qdd_ref.dtype is _FLOAT64):
-            return self._step_one_link(weights, float(q[0]), float(q_dot[0]), float(q_ref[0]), float(qd_ref[0]),
-                                       float(qdd_ref[0]), dt)
         error = q - q_ref
         error_rate = q_dot - qd_ref
         combined_error = error_rate + self.lam * error
@@ -158,36 +146,3 @@ class ControllerCore:
         next_weights, weight_norm = self.estimator.adapt(weights, adapted_error, phi, dt)
         return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm,
                                          torque, pwm)
-
-    def _step_one_link(self, weights, q: float, q_dot: float, q_ref: float, qd_ref: float, qdd_ref: float,
-                       dt: float | None):
-        """`step` for one independent link, its per-joint values in Python floats: the operations
-        of the general path in its order, so the same IEEE results bit for bit (+, -, *, / on
-        floats are numpy's on float64 elements; sin is numpy's own; NaN and ±inf take the same
-        branches), which test/test_one_link_step.py checks against the general path. The neuron
-        vectors (φ, d^, the adaptation) are numpy's as in the general path."""
-        lam, s_bound, torque_per_pwm, lowest, highest, inertia, gravity_peak = self._one_link
-        error = q - q_ref
-        error_rate = q_dot - qd_ref
-        combined_error = error_rate + lam * error
-        estimator = self.estimator
-        phi = estimator.features_of_one_joint(combined_error)
-        disturbance_estimate = float(estimator.estimate(weights, phi)[0])
-        drift = gravity_peak * float(np.sin(q))
-        torque = inertia * (qdd_ref - drift - disturbance_estimate - lam * (error_rate + combined_error))
-        pwm = torque / torque_per_pwm
-        if pwm != pwm:  # NaN: no torque
-            pwm = 0.0
-        elif pwm > highest:
-            pwm = highest
-        elif pwm < lowest:
-            pwm = lowest
-        dt = self.dt if dt is None else dt
-        if not 0.0 <= dt <= MAX_STEP_DT:  # NaN fails too
-            dt = 0.0
-        adapted_error = combined_error
-        if not abs(combined_error) <= s_bound:  # NaN too
-            pwm = adapted_error = 0.0
-        next_weights, weight_norm = estimator.adapt_one_joint(weights, adapted_error, phi, dt)
-        values = np.array([error, error_rate, combined_error, disturbance_estimate, weight_norm, torque, pwm])
-        return next_weights, ControlStep(*(values[i:i + 1] for i in range(7)))

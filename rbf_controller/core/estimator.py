@@ -41,7 +41,6 @@ changes at every call), the whole 4-joint step 49.5 → 38.8 µs.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -156,9 +155,6 @@ class RBFEstimator:
             self._kernel_blocks.append((kernel(name), slice(start, start + len(rows))))
             start += len(rows)
         self._single_kernel = kernel(kernels[0]) if len(groups) == 1 else None
-        self._inverse_s_scale_one = float(self._inverse_s_scale[0]) if n_joints == 1 else None
-        self._ball_radius_one = float(self._ball_radius[0]) if n_joints == 1 else None
-        self._boundary_sq_one = float(self._boundary_sq[0]) if n_joints == 1 else None
         # The rescale onto the ball below uses min/max against the radius, equal to the
         # formula's selection for a positive finite radius (what the configs validate).
         usable = np.all((self._ball_radius > 0.0) & np.isfinite(self._ball_radius) & (self._boundary_sq > 0.0))
@@ -215,19 +211,6 @@ class RBFEstimator:
         if self._padded:
             phi *= self._active_float  # 1.0 or 0.0: the products of the bool mask, without its cast
         return phi
-
-    def features_of_one_joint(self, s: float) -> np.ndarray:
-        """φ, shape (1, neurons), of one joint's combined error s [rad/s] (a Python float), for an
-        estimator of one joint: `features` with s̄ computed on the float, the same values bit for
-        bit (fmax/fmin's NaN rule included), at a third of the numpy calls."""
-        s_bar = s * self._inverse_s_scale_one
-        if not s_bar >= -1.0:  # NaN too, as fmax(NaN, -1) = -1
-            s_bar = -1.0
-        elif s_bar > 1.0:
-            s_bar = 1.0
-        rho = np.subtract(s_bar, self._sorted_centres)
-        np.multiply(rho, self._sorted_inverse_width, rho)
-        return self._single_kernel(rho, rho)
 
     def _features_of_any_shape(self, s_bar: np.ndarray) -> np.ndarray:
         """`features` for an s̄ that is not float64 of shape (n_joints,): the formulas broadcast as numpy does."""
@@ -293,36 +276,6 @@ class RBFEstimator:
             radius = self._ball_radius
             updated *= (radius / np.maximum(updated_norm, radius))[lane_index]
             updated_norm = np.minimum(updated_norm, radius)
-        return updated, updated_norm
-
-    def adapt_one_joint(self, weights: np.ndarray, s: float, phi: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
-        """`adapt` for an estimator of one joint with its s [rad/s] a Python float: (W(k+1),
-        ‖w(k+1)‖ as a float). The same operations in the same order on the neuron vector, the
-        per-joint scalars in floats (sqrt is correctly rounded in both), so the same bits."""
-        if not (type(weights) is type(phi) is _NDARRAY and weights.shape == phi.shape == self._fast_shape
-                and weights.dtype is phi.dtype is _FLOAT64 and self.n_joints == 1):
-            updated, norm = self.adapt(weights, np.array([s]), phi, dt)
-            return updated, float(norm[0])
-        last_dt, dt_eta = self._last_dt_eta
-        if type(dt) is not float or dt != last_dt:
-            dt_eta = dt * self.eta
-            if type(dt) is float and self._cached_dt_range[0] <= dt <= self._cached_dt_range[1]:
-                self._last_dt_eta = dt, dt_eta
-        increment = np.multiply(float(dt_eta[0]) * s, phi)
-        norm_sq = float(np.vecdot(weights, weights)[0])
-        if norm_sq >= self._boundary_sq_one:
-            radial = float(np.vecdot(weights, increment)[0])
-            # subtracted even when 0 (inward): adapt does, and it can turn a -0.0 into +0.0
-            increment -= (radial / norm_sq if radial > 0.0 else 0.0) * weights
-        updated = weights + increment
-        updated_norm = math.sqrt(float(np.vecdot(updated, updated)[0]))
-        radius = self._ball_radius_one
-        if not updated_norm <= radius:
-            if not math.isfinite(updated_norm):
-                updated[:] = 0.0
-                updated_norm = 0.0
-            updated *= radius / max(updated_norm, radius)
-            updated_norm = min(updated_norm, radius)
         return updated, updated_norm
 
     def _adapt_any_shape(self, weights, gain, phi) -> tuple[np.ndarray, np.ndarray]:

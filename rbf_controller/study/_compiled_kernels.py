@@ -18,7 +18,9 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
+
+from sim_plant import joint
 
 
 def _numpy_loop_call(name: str):
@@ -51,6 +53,57 @@ def _numpy_loop_call(name: str):
 
 _tanh_loop = _numpy_loop_call("tanh")
 _vecdot_loop = _numpy_loop_call("vecdot")
+
+
+@intrinsic
+def _tanh_of(typingctx, x):
+    """np.tanh(x) of one float64 by numpy's float64 tanh loop on a one-element vector (operands,
+    dimensions and strides on the stack), as np.tanh computes it on a Python float."""
+    signature = types.float64(types.float64)
+
+    def codegen(context, builder, sig, args):
+        double, intp, pointer = ir.DoubleType(), ir.IntType(64), ir.IntType(8).as_pointer()
+        values = cgutils.alloca_once(builder, double, size=2)  # [x, tanh(x)]
+        data = cgutils.alloca_once(builder, pointer, size=2)
+        dimensions = cgutils.alloca_once(builder, intp, size=1)
+        strides = cgutils.alloca_once(builder, intp, size=2)
+        builder.store(args[0], values)
+        result = builder.gep(values, [ir.Constant(intp, 1)])
+        builder.store(builder.bitcast(values, pointer), data)
+        builder.store(builder.bitcast(result, pointer), builder.gep(data, [ir.Constant(intp, 1)]))
+        builder.store(ir.Constant(intp, 1), dimensions)
+        builder.store(ir.Constant(intp, 8), strides)
+        builder.store(ir.Constant(intp, 8), builder.gep(strides, [ir.Constant(intp, 1)]))
+        function_type = ir.FunctionType(ir.IntType(32), [pointer] * 5)
+        loop = cgutils.get_or_insert_function(builder.module, function_type, "rbf_controller_numpy_tanh_loop")
+        loop_context, auxdata = (cgutils.add_global_variable(builder.module, ir.IntType(8),
+                                                             f"rbf_controller_numpy_tanh_{part}")
+                                 for part in ("context", "auxdata"))
+        loop_context.linkage = auxdata.linkage = "external"
+        builder.call(loop, [loop_context, builder.bitcast(data, pointer), builder.bitcast(dimensions, pointer),
+                            builder.bitcast(strides, pointer), auxdata])
+        return builder.load(result)
+
+    return signature, codegen
+
+
+@overload(joint.numpy_tanh)
+def _numpy_tanh_compiled(x):
+    """sim_plant.joint.numpy_tanh compiled: numpy's own tanh loop, not libm's tanh."""
+    def numpy_tanh(x):
+        return _tanh_of(x)
+
+    return numpy_tanh
+
+
+# The plant's one-lane form compiled: the function the plant node runs interpreted.
+hold_one_lane = njit(cache=True)(joint.hold_one_lane)
+
+
+@njit(cache=True)
+def plant_lane(lane, position, velocity, pwm, out):
+    """out[0:3] = hold_one_lane(lane, position, velocity, pwm), for compiled_loop's check."""
+    out[0], out[1], out[2] = hold_one_lane(lane, position, velocity, pwm)
 
 
 @njit(cache=True)
@@ -118,16 +171,9 @@ def closed_loop(start, stop, dt, filtered, time_constant,
     phi = np.empty((lanes, neurons))
     increment = np.empty((lanes, neurons))
     estimate, norm_sq, radial, updated_norm_sq = np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes)
-    motor_torque = np.empty(lanes)
-    friction_argument = np.empty(lanes)
-    friction_tanh = np.empty(lanes)
     arguments = np.empty(3, np.intp)
     dimensions = np.empty(2, np.intp)
     steps = np.full(5, 8, np.intp)
-    tanh_arguments = np.empty(2, np.intp)
-    tanh_dimensions = np.empty(1, np.intp)
-    tanh_steps = np.full(2, 8, np.intp)
-    tanh_arguments[0], tanh_arguments[1], tanh_dimensions[0] = friction_argument.ctypes.data, friction_tanh.ctypes.data, lanes
     for k in range(start, stop):
         # --- measure (SimulatedJoint.measure), velocity filter, errors, features φ
         for i in range(lanes):
@@ -226,35 +272,8 @@ def closed_loop(start, stop, dt, filtered, time_constant,
                 for j in range(neurons):
                     weights[i, j] = weights[i, j] * scale
                 log_weight_norm[i, k] = norm if norm < radius else radius
-        # --- the plant holds PWM over the period (SimulatedJoint.step)
+        # --- the plant holds PWM over the period (SimulatedJoint.step, lane by lane)
         for i in range(lanes):
-            duty = log_pwm[i, k]
-            if duty != duty:
-                duty = 0.0
-            elif duty < -1.0:
-                duty = -1.0
-            elif duty > 1.0:
-                duty = 1.0
-            motor_torque[i] = plant_torque_per_pwm[i] * duty
-        for _ in range(substeps):
-            for i in range(lanes):
-                friction_argument[i] = velocity[i] * inverse_smoothing[i]
-            # numpy's own tanh on the lane vector: its bits, not libm's (compiled_loop docstring)
-            _tanh_loop(tanh_arguments.ctypes.data, tanh_dimensions.ctypes.data, tanh_steps.ctypes.data)
-            for i in range(lanes):
-                gravity = math.sin(position[i]) * gravity_peak[i]
-                friction = friction_tanh[i] * coulomb[i]
-                friction = friction - gravity
-                friction = friction + velocity[i] * viscous[i]
-                friction = motor_torque[i] - friction
-                velocity[i] = velocity[i] + friction * velocity_gain[i]
-                position[i] = position[i] + velocity[i] * substep
-        for i in range(lanes):
-            if position[i] < position_min[i]:
-                position[i] = position_min[i]
-                if velocity[i] < 0.0:
-                    velocity[i] = 0.0
-            elif position[i] > position_max[i]:
-                position[i] = position_max[i]
-                if velocity[i] > 0.0:
-                    velocity[i] = 0.0
+            lane = joint.LaneConstants(plant_torque_per_pwm[i], gravity_peak[i], velocity_gain[i], inverse_smoothing[i],
+                                       coulomb[i], viscous[i], position_min[i], position_max[i], substep, substeps)
+            position[i], velocity[i], _ = hold_one_lane(lane, position[i], velocity[i], log_pwm[i, k])

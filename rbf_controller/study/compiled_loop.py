@@ -11,6 +11,18 @@ and with the workers' start and the traces' return the study took longer split t
 module runs the whole loop, plant and controller, lane after lane inside compiled code:
 about 4 µs per period of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py).
 
+Two forms of the loop, no more. The numpy code is the definition (ControllerCore.step with
+RBFEstimator, SimulatedJoint.measure and step, FilteredDifference), and this module is its one
+compiled form (`_compiled_kernels`). The plant node's single lane runs the plant's one-lane form
+`sim_plant.joint.hold_one_lane` in Python floats, and the compiled loop's plant stage is that very
+function compiled, so it is not a copy. The controller node's single link had a third copy of
+the law and the estimator in Python floats (ControllerCore._step_one_link, RBFEstimator.
+features_of_one_joint and adapt_one_joint); it was removed (issue 20), since it saves little:
+core.step on one link, in-process, p50 of 20,000 steps (development machine, loaded): 19 µs with
+it, 33 µs without, so 14 µs per step, 0.7 % of a core at 500 Hz. The plant's one-lane form was
+kept because it is shared and saves much: 6 µs per step against 66 µs for the vectorised step
+at one lane (52 numpy calls per period).
+
 Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
 same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element
 gets the same IEEE result and the traces equal the numpy bank's, bit for bit
@@ -45,7 +57,8 @@ numpy's loops available and equal to np.tanh and np.vecdot, the compiled sin, ex
 equal to numpy's, on samples; `closed_loop.simulate` falls back to the numpy bank otherwise, and for
 banks this loop does not cover (`supports`). A change to the law's
 arithmetic in the core must be mirrored in `_compiled_kernels`: test_offline_compiled fails
-until it is.
+until it is. The plant is not mirrored: its one-lane form, `sim_plant.joint.hold_one_lane`, which
+the plant node runs, is compiled as it is, lane after lane.
 
 Costs per process (development machine, 2 shared cores): importing numba 0.3 s; the loop ready
 in 0.2 s from numba's cache (`cache=True`: __pycache__ beside the module, or the user's cache
@@ -176,6 +189,18 @@ def _load() -> str | None:
                                        (np.sin, np.exp, lambda v: np.sqrt(np.abs(v)), np.rint)):
             if not np.array_equal(row.view(np.int64), function(x).view(np.int64)):
                 return f"numpy's {name} is not libm's here"
+    # The plant's one-lane form compiled is the interpreted one, bit for bit (also after an edit of
+    # sim_plant/joint.py: numba's cache of this module's functions does not follow that file).
+    from sim_plant.joint import LaneConstants, hold_one_lane
+
+    out = np.empty(3)
+    for position, velocity, pwm in zip(rng.uniform(-3.0, 3.0, 500), rng.normal(0.0, 4.0, 500),
+                                       np.concatenate([rng.uniform(-1.5, 1.5, 499), [np.nan]])):
+        lane = LaneConstants(1.2, 2.5, 2.2e-4, 50.0, 0.3, 0.05, -2.5, 2.5, 5e-4, 4)
+        kernels.plant_lane(lane, position, velocity, pwm, out)
+        if out.tobytes() != np.array(hold_one_lane(lane, position, velocity, pwm)).tobytes():
+            return ("the compiled plant differs from sim_plant.joint.hold_one_lane (numba's cache of "
+                    "rbf_controller/study/_compiled_kernels.py older than sim_plant/joint.py? delete its *.nbi/*.nbc)")
     for neurons in (2, 6, 16, 24):
         a, b = rng.normal(0.0, 3.0, (12, neurons)), rng.normal(0.0, 1.0, (12, neurons))
         out = np.empty(12)
