@@ -1,18 +1,24 @@
 """The numba functions of `compiled_loop` (imported only where numba is; see its docstring).
 
-Each stage is a loop over lanes that does, element by element, what the numpy bank's calls do to
-whole arrays, in their order: sim_plant.joint.SimulatedJoint.measure and step, core.velocity.
-FilteredDifference.update, core.control_law.ControllerCore.step, core.estimator.RBFEstimator
-features, estimate and adapt. Where the numpy code decides for the whole bank (a row on the
-sphere, a row outside the ball) the same decision is taken for the whole bank here. tanh and
-vecdot are numpy's own loops, called by the symbols `compiled_loop` registers (it gets them from
-numpy's documented low-level access and checks them against np.tanh and np.vecdot before any of
-these functions runs).
+One function per stage of a control period, called by `closed_loop` in the numpy bank's order:
+`measure` (SimulatedJoint.measure), `filter_velocity` (core.velocity.FilteredDifference.update),
+`features` (the errors of core.control_law.ControllerCore.step, core.estimator.RBFEstimator.
+features), `law` (RBFEstimator.estimate, the torque and PWM of ControllerCore.step, the raw
+adaptation step), `adapt` (RBFEstimator.adapt) and `hold` (SimulatedJoint.step, by the plant's
+one-lane form sim_plant.joint.hold_one_lane compiled, lane by lane). Each does, element by
+element, what the numpy bank's calls do to whole arrays, in their order. Their operands are
+records, NamedTuples read by field name: compiled_loop's ControllerOperands, MeasurementNoise,
+VelocityFilter, Reference, LoopState and Log, and sim_plant.joint.LaneParameters. Where the
+numpy code decides for the whole bank (a row on the sphere, a row outside the ball) the same
+decision is taken for the whole bank here. tanh and vecdot are numpy's own loops, called by the
+symbols `compiled_loop` registers (it gets them from numpy's documented low-level access and
+checks them against np.tanh and np.vecdot before any of these functions runs).
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from llvmlite import ir
@@ -154,126 +160,196 @@ def _kernel(code, rho):
     return 0.0
 
 
+class Scratch(NamedTuple):
+    """closed_loop's working arrays, made once per call: φ and the adaptation increment (lanes,
+    neurons); d^, ‖w‖², w·Δw and the updated ‖w‖² (lanes,); the vecdot loop's operand addresses,
+    dimensions and strides (intp (3,), (2,), (5,))."""
+
+    phi: np.ndarray
+    increment: np.ndarray
+    estimate: np.ndarray
+    norm_sq: np.ndarray
+    radial: np.ndarray
+    updated_norm_sq: np.ndarray
+    vecdot_data: np.ndarray
+    vecdot_dimensions: np.ndarray
+    vecdot_strides: np.ndarray
+
+
 @njit(cache=True)
-def closed_loop(start, stop, dt, filtered, time_constant,
-                plant_torque_per_pwm, gravity_peak, velocity_gain, inverse_smoothing, coulomb, viscous,
-                position_min, position_max, resolution, substep, substeps,
-                position_noise, position_noisy, velocity_noise, velocity_noisy,
-                lam, inverse_s_scale, centres, inverse_width, active, kernel_code, gravity_acceleration_peak,
-                inertia, torque_per_pwm, lowest_pwm, highest_pwm, s_bound, dt_eta, boundary_sq, ball_radius, padded,
-                reference_position, reference_velocity, reference_acceleration,
-                position, velocity, weights, last_position, filter_velocity,
-                log_position, log_velocity, log_error, log_error_rate, log_combined_error,
-                log_disturbance_estimate, log_weight_norm, log_torque, log_pwm):
-    """Control periods start..stop-1 of closed_loop.simulate's loop; the plant state (position,
-    velocity), the weights and the velocity filter's state are updated in place."""
-    lanes, neurons = weights.shape
-    phi = np.empty((lanes, neurons))
-    increment = np.empty((lanes, neurons))
-    estimate, norm_sq, radial, updated_norm_sq = np.empty(lanes), np.empty(lanes), np.empty(lanes), np.empty(lanes)
-    arguments = np.empty(3, np.intp)
-    dimensions = np.empty(2, np.intp)
-    steps = np.full(5, 8, np.intp)
+def closed_loop(start, stop, plant, noise, velocity_filter, controller, reference, state, log):
+    """Control periods start..stop-1 of closed_loop.simulate's loop, stage after stage as the
+    numpy bank runs them; `state` (the plant's position and velocity, the weights, the velocity
+    filter's) is updated in place and `log` filled at columns start..stop-1. The records are
+    compiled_loop's (plant: sim_plant.joint.LaneParameters)."""
+    lanes, neurons = state.weights.shape
+    scratch = Scratch(np.empty((lanes, neurons)), np.empty((lanes, neurons)), np.empty(lanes), np.empty(lanes),
+                      np.empty(lanes), np.empty(lanes), np.empty(3, np.intp), np.empty(2, np.intp),
+                      np.full(5, 8, np.intp))
     for k in range(start, stop):
-        # --- measure (SimulatedJoint.measure), velocity filter, errors, features φ
+        measure(k, plant, noise, state, log)
+        filter_velocity(k, velocity_filter, state, log)
+        features(k, controller, reference, log, scratch)
+        on_sphere = law(k, controller, reference, state, log, scratch)
+        adapt(k, controller, state, log, scratch, on_sphere)
+        hold(k, plant, state, log)
+
+
+@njit(cache=True)
+def _vecdot_rows(a, b, out, scratch):
+    """out = np.vecdot(a, b) for (lanes, neurons) a and b, by numpy's loop, with scratch's operands."""
+    _vecdot(a, b, out, scratch.vecdot_data, scratch.vecdot_dimensions, scratch.vecdot_strides)
+
+
+@njit(cache=True)
+def measure(k, plant, noise, state, log):
+    """SimulatedJoint.measure: log.position and log.velocity[:, k], the driver's reading of the
+    true state (noise added where the lane has it, the position quantised to the encoder)."""
+    for i in range(state.position.size):
+        q = state.position[i]
+        if noise.position_noisy[i]:
+            q = q + noise.position[k, i]
+        if plant.resolution[i] != 0.0:
+            q = np.rint(q / plant.resolution[i]) * plant.resolution[i]
+        q_dot = state.velocity[i]
+        if noise.velocity_noisy[i]:
+            q_dot = q_dot + noise.velocity[k, i]
+        log.position[i, k] = q
+        log.velocity[i, k] = q_dot
+
+
+@njit(cache=True)
+def filter_velocity(k, velocity_filter, state, log):
+    """core.velocity.FilteredDifference.update, when the filter is on: log.velocity[:, k] becomes
+    the estimate from the measured positions; the filter's state is updated."""
+    if not velocity_filter.on:
+        return
+    dt, time_constant = velocity_filter.dt, velocity_filter.time_constant
+    for i in range(state.position.size):
+        q = log.position[i, k]
+        if k == 0:
+            q_dot = state.filter_velocity[i]
+        else:
+            q_dot = state.filter_velocity[i] + (q - state.last_position[i] - dt * state.filter_velocity[i]) / (
+                time_constant + dt)
+            state.filter_velocity[i] = q_dot
+        state.last_position[i] = q
+        log.velocity[i, k] = q_dot
+
+
+@njit(cache=True)
+def features(k, controller, reference, log, scratch):
+    """The errors e, e' and s (ControllerCore.step) into log[:, k], and φ (RBFEstimator.features)
+    into scratch.phi."""
+    c, phi = controller, scratch.phi
+    lanes, neurons = phi.shape
+    for i in range(lanes):
+        error = log.position[i, k] - reference.position[k, i]
+        error_rate = log.velocity[i, k] - reference.velocity[k, i]
+        s = error_rate + c.lam[i] * error
+        s_bar = s * c.inverse_s_scale[i]
+        if not s_bar >= -1.0:  # fmax(x, -1): NaN gives -1
+            s_bar = -1.0
+        if s_bar > 1.0:
+            s_bar = 1.0
+        code = c.kernel_code[i]
+        for j in range(neurons):
+            value = _kernel(code, (s_bar - c.centres[i, j]) * c.inverse_width[i])
+            if c.padded:
+                value = value * c.active[i, j]
+            phi[i, j] = value
+        log.error[i, k] = error
+        log.error_rate[i, k] = error_rate
+        log.combined_error[i, k] = s
+
+
+@njit(cache=True)
+def law(k, controller, reference, state, log, scratch):
+    """d^ = w·φ (RBFEstimator.estimate), the torque and the PWM (ControllerCore.step) into
+    log[:, k], the raw adaptation step dt·η·s·φ into scratch.increment (none where s is beyond its
+    bound or NaN, which also commands PWM 0); ‖w‖² into scratch.norm_sq. Returns whether a row of
+    weights is on its sphere (then adapt projects the step)."""
+    c, weights, phi, increment = controller, state.weights, scratch.phi, scratch.increment
+    lanes, neurons = weights.shape
+    _vecdot_rows(weights, phi, scratch.estimate, scratch)
+    _vecdot_rows(weights, weights, scratch.norm_sq, scratch)
+    any_on_sphere = False
+    for i in range(lanes):
+        error_rate = log.error_rate[i, k]
+        s = log.combined_error[i, k]
+        drift = c.gravity_acceleration_peak[i] * math.sin(log.position[i, k])
+        torque = c.inertia[i] * (reference.acceleration[k, i] - drift - scratch.estimate[i] - c.lam[i] * (error_rate + s))
+        pwm = torque / c.torque_per_pwm[i]
+        if pwm != pwm:
+            pwm = 0.0
+        else:
+            if pwm < c.lowest_pwm[i]:
+                pwm = c.lowest_pwm[i]
+            if pwm > c.highest_pwm[i]:
+                pwm = c.highest_pwm[i]
+        adapted = s
+        if not abs(s) <= c.s_bound[i]:  # NaN too: PWM 0, no adaptation
+            pwm = 0.0
+            adapted = 0.0
+        gain = c.dt_eta[i] * adapted
+        for j in range(neurons):
+            increment[i, j] = gain * phi[i, j]
+        if scratch.norm_sq[i] >= c.boundary_sq[i]:
+            any_on_sphere = True
+        log.disturbance_estimate[i, k] = scratch.estimate[i]
+        log.torque[i, k] = torque
+        log.pwm[i, k] = pwm
+    return any_on_sphere
+
+
+@njit(cache=True)
+def adapt(k, controller, state, log, scratch, any_on_sphere):
+    """RBFEstimator.adapt: on the sphere the outward part of the step is removed, the weights are
+    updated in place, and a row outside the ball is pulled back onto it (a non-finite row reset to
+    zero); ‖w‖ after the step into log.weight_norm[:, k]. Where the numpy code decides for the
+    whole bank (a row on the sphere, a row outside the ball) so does this."""
+    c, weights, increment = controller, state.weights, scratch.increment
+    lanes, neurons = weights.shape
+    norm_sq, radial = scratch.norm_sq, scratch.radial
+    if any_on_sphere:
+        _vecdot_rows(weights, increment, radial, scratch)
         for i in range(lanes):
-            q = position[i]
-            if position_noisy[i]:
-                q = q + position_noise[k, i]
-            if resolution[i] != 0.0:
-                q = np.rint(q / resolution[i]) * resolution[i]
-            q_dot = velocity[i]
-            if velocity_noisy[i]:
-                q_dot = q_dot + velocity_noise[k, i]
-            if filtered:
-                if k == 0:
-                    q_dot = filter_velocity[i]
-                else:
-                    q_dot = filter_velocity[i] + (q - last_position[i] - dt * filter_velocity[i]) / (time_constant + dt)
-                    filter_velocity[i] = q_dot
-                last_position[i] = q
-            error = q - reference_position[k, i]
-            error_rate = q_dot - reference_velocity[k, i]
-            s = error_rate + lam[i] * error
-            s_bar = s * inverse_s_scale[i]
-            if not s_bar >= -1.0:  # fmax(x, -1): NaN gives -1
-                s_bar = -1.0
-            if s_bar > 1.0:
-                s_bar = 1.0
-            code = kernel_code[i]
+            coefficient = 0.0
+            if norm_sq[i] >= c.boundary_sq[i] and radial[i] > 0.0:
+                coefficient = radial[i] / norm_sq[i]
             for j in range(neurons):
-                value = _kernel(code, (s_bar - centres[i, j]) * inverse_width[i])
-                if padded:
-                    value = value * active[i, j]
-                phi[i, j] = value
-            log_position[i, k] = q
-            log_velocity[i, k] = q_dot
-            log_error[i, k] = error
-            log_error_rate[i, k] = error_rate
-            log_combined_error[i, k] = s
-        # --- d^ = w·φ, the law, PWM, the raw adaptation step (RBFEstimator.estimate, ControllerCore.step)
-        _vecdot(weights, phi, estimate, arguments, dimensions, steps)
-        _vecdot(weights, weights, norm_sq, arguments, dimensions, steps)
-        any_on_sphere = False
+                increment[i, j] = increment[i, j] - coefficient * weights[i, j]
+    for i in range(lanes):
+        for j in range(neurons):
+            weights[i, j] = weights[i, j] + increment[i, j]
+    _vecdot_rows(weights, weights, scratch.updated_norm_sq, scratch)
+    any_outside = False
+    for i in range(lanes):
+        norm = math.sqrt(scratch.updated_norm_sq[i])
+        log.weight_norm[i, k] = norm
+        if not norm <= c.ball_radius[i]:
+            any_outside = True
+    if any_outside:
         for i in range(lanes):
-            q = log_position[i, k]
-            error_rate = log_error_rate[i, k]
-            s = log_combined_error[i, k]
-            drift = gravity_acceleration_peak[i] * math.sin(q)
-            torque = inertia[i] * (reference_acceleration[k, i] - drift - estimate[i] - lam[i] * (error_rate + s))
-            pwm = torque / torque_per_pwm[i]
-            if pwm != pwm:
-                pwm = 0.0
-            else:
-                if pwm < lowest_pwm[i]:
-                    pwm = lowest_pwm[i]
-                if pwm > highest_pwm[i]:
-                    pwm = highest_pwm[i]
-            adapted = s
-            if not abs(s) <= s_bound[i]:  # NaN too: PWM 0, no adaptation
-                pwm = 0.0
-                adapted = 0.0
-            gain = dt_eta[i] * adapted
-            for j in range(neurons):
-                increment[i, j] = gain * phi[i, j]
-            if norm_sq[i] >= boundary_sq[i]:
-                any_on_sphere = True
-            log_disturbance_estimate[i, k] = estimate[i]
-            log_torque[i, k] = torque
-            log_pwm[i, k] = pwm
-        # --- adapt (RBFEstimator.adapt): projection, update, back onto the ball
-        if any_on_sphere:
-            _vecdot(weights, increment, radial, arguments, dimensions, steps)
-            for i in range(lanes):
-                coefficient = 0.0
-                if norm_sq[i] >= boundary_sq[i] and radial[i] > 0.0:
-                    coefficient = radial[i] / norm_sq[i]
+            norm = log.weight_norm[i, k]
+            if not math.isfinite(norm):
                 for j in range(neurons):
-                    increment[i, j] = increment[i, j] - coefficient * weights[i, j]
-        for i in range(lanes):
+                    weights[i, j] = 0.0
+                norm = 0.0
+            radius = c.ball_radius[i]
+            scale = radius / (norm if norm > radius else radius)
             for j in range(neurons):
-                weights[i, j] = weights[i, j] + increment[i, j]
-        _vecdot(weights, weights, updated_norm_sq, arguments, dimensions, steps)
-        any_outside = False
-        for i in range(lanes):
-            norm = math.sqrt(updated_norm_sq[i])
-            log_weight_norm[i, k] = norm
-            if not norm <= ball_radius[i]:
-                any_outside = True
-        if any_outside:
-            for i in range(lanes):
-                norm = log_weight_norm[i, k]
-                if not math.isfinite(norm):
-                    for j in range(neurons):
-                        weights[i, j] = 0.0
-                    norm = 0.0
-                radius = ball_radius[i]
-                scale = radius / (norm if norm > radius else radius)
-                for j in range(neurons):
-                    weights[i, j] = weights[i, j] * scale
-                log_weight_norm[i, k] = norm if norm < radius else radius
-        # --- the plant holds PWM over the period (SimulatedJoint.step, lane by lane)
-        for i in range(lanes):
-            lane = joint.LaneConstants(plant_torque_per_pwm[i], gravity_peak[i], velocity_gain[i], inverse_smoothing[i],
-                                       coulomb[i], viscous[i], position_min[i], position_max[i], substep, substeps)
-            position[i], velocity[i], _ = hold_one_lane(lane, position[i], velocity[i], log_pwm[i, k])
+                weights[i, j] = weights[i, j] * scale
+            log.weight_norm[i, k] = norm if norm < radius else radius
+
+
+@njit(cache=True)
+def hold(k, plant, state, log):
+    """SimulatedJoint.step: each lane holds its PWM log.pwm[:, k] over the period, by the plant's
+    one-lane form (sim_plant.joint.hold_one_lane, compiled); state's position and velocity in place."""
+    for i in range(state.position.size):
+        lane = joint.LaneConstants(plant.torque_per_pwm[i], plant.gravity_peak[i], plant.velocity_gain[i],
+                                   plant.inverse_smoothing[i], plant.coulomb_friction[i], plant.viscous_friction[i],
+                                   plant.position_min[i], plant.position_max[i], plant.substep, plant.substeps)
+        state.position[i], state.velocity[i], _ = hold_one_lane(lane, state.position[i], state.velocity[i],
+                                                                log.pwm[i, k])

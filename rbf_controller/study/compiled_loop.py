@@ -8,8 +8,11 @@ issue 12 (< 1 s): core.step alone is 1.2 s of it, and the loop is sequential in 
 period needs its calls. Nor do processes: splitting the lanes 2 × 6 over the 2 cores leaves the
 calls per period as they were (per-call cost): 6 lanes take 2.5 s of CPU against 2.8 s for 12,
 and with the workers' start and the traces' return the study took longer split than not. This
-module runs the whole loop, plant and controller, lane after lane inside compiled code:
-about 4 µs per period of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py).
+module runs the whole loop, plant and controller, inside compiled code: about 4 µs per period
+of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py). It is one numba function per
+stage of a period (`_compiled_kernels`: measure, filter_velocity, features, law, adapt, hold),
+each taking its operands as records by field name (this module's NamedTuples and the plant's
+LaneParameters), not one function of 55 positional parameters.
 
 Two forms of the loop, no more. The numpy code is the definition (ControllerCore.step with
 RBFEstimator, SimulatedJoint.measure and step, FilteredDifference), and this module is its one
@@ -76,12 +79,93 @@ import math
 import shutil
 import tempfile
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
 from rbf_controller.core.model import GravityLinks
 
 KERNEL_CODES = {"none": 0, "gaussian": 1, "laplacian": 2, "imq": 3}
+
+
+# The records the compiled stages take (`_compiled_kernels`; the plant's is sim_plant.joint.
+# LaneParameters). Arrays of shape (lanes,) unless said otherwise, float64; n = neurons.
+
+class ControllerOperands(NamedTuple):
+    """The controller's operands as ControllerCore.step and RBFEstimator compute with them: Λ
+    [1/s], 1/s_scale [s/rad], the centres (lanes, n), 1/σ, the active neurons as 1.0/0.0 (lanes,
+    n), the kernel codes (KERNEL_CODES, int64), G/M [rad/s²], M [kg·m²], k_pwm [N·m], -PWM_max and
+    PWM_max [-], the bound of |s| [rad/s], dt·η, (μ(1 - 1e-9))², μ(1 - 1e-12), and whether any
+    row is padded."""
+
+    lam: np.ndarray
+    inverse_s_scale: np.ndarray
+    centres: np.ndarray
+    inverse_width: np.ndarray
+    active: np.ndarray
+    kernel_code: np.ndarray
+    gravity_acceleration_peak: np.ndarray
+    inertia: np.ndarray
+    torque_per_pwm: np.ndarray
+    lowest_pwm: np.ndarray
+    highest_pwm: np.ndarray
+    s_bound: np.ndarray
+    dt_eta: np.ndarray
+    boundary_sq: np.ndarray
+    ball_radius: np.ndarray
+    padded: bool
+
+
+class MeasurementNoise(NamedTuple):
+    """SimulatedJoint.measurement_noise: the increments (samples, lanes) [rad], [rad/s] and the
+    lanes that have each noise (bool)."""
+
+    position: np.ndarray
+    position_noisy: np.ndarray
+    velocity: np.ndarray
+    velocity_noisy: np.ndarray
+
+
+class VelocityFilter(NamedTuple):
+    """core.velocity.FilteredDifference's operands: whether it runs, dt [s], its time constant [s]."""
+
+    on: bool
+    dt: float
+    time_constant: float
+
+
+class Reference(NamedTuple):
+    """The reference position [rad], velocity [rad/s], acceleration [rad/s²], (samples, lanes) each."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+
+
+class LoopState(NamedTuple):
+    """What the loop carries from one period to the next, updated in place: the plant's position
+    [rad] and velocity [rad/s], the weights (lanes, n), the velocity filter's last position and
+    estimate."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    weights: np.ndarray
+    last_position: np.ndarray
+    filter_velocity: np.ndarray
+
+
+class Log(NamedTuple):
+    """What the loop records, (lanes, samples) each: the measurement and the ControlStep fields."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    error: np.ndarray
+    error_rate: np.ndarray
+    combined_error: np.ndarray
+    disturbance_estimate: np.ndarray
+    weight_norm: np.ndarray
+    torque: np.ndarray
+    pwm: np.ndarray
 
 _state: dict = {}
 
@@ -221,9 +305,9 @@ def supports(core, plant) -> bool:
             and _controller_operands(core) is not None)
 
 
-def _controller_operands(core) -> tuple | None:
+def _controller_operands(core) -> ControllerOperands | None:
     """The controller's per-lane operands, as ControllerCore.step and RBFEstimator use them (the
-    estimator's prepared arrays, `RBFEstimator.arrays()`), in closed_loop's order; None when the
+    estimator's prepared arrays, `RBFEstimator.arrays()`); None when the
     estimator does not take its prepared same-shape path (a bound that is not positive and finite:
     the numpy bank runs)."""
     estimator, lanes = core.estimator, core.estimator.n_joints
@@ -236,7 +320,7 @@ def _controller_operands(core) -> tuple | None:
 
     # G/M exactly: drift_acceleration(q) = (G/M)·sin(q), and sin(π/2) is 1.0 in float64.
     gravity_acceleration_peak = core.model.drift_acceleration(np.full(lanes, math.pi / 2), np.zeros(lanes))
-    return (per_lane(core.lam), per_lane(arrays.inverse_s_scale), np.ascontiguousarray(arrays.centres),
+    return ControllerOperands(per_lane(core.lam), per_lane(arrays.inverse_s_scale), np.ascontiguousarray(arrays.centres),
             per_lane(arrays.inverse_width), arrays.active.astype(float),
             np.array([KERNEL_CODES[k] for k in arrays.kernel_names], dtype=np.int64),
             per_lane(gravity_acceleration_peak), per_lane(core.model.inertia(None)), per_lane(core.torque_per_pwm),
@@ -255,27 +339,18 @@ def run(core, plant, reference_position, reference_velocity, reference_accelerat
     """
     kernels = _state["kernels"]
     samples, lanes = reference_position.shape
-    estimator = core.estimator
-    p = plant.lane_parameters()
-    noise = plant.measurement_noise(samples)
-    controller = _controller_operands(core)
-    plant_operands = (p.torque_per_pwm, p.gravity_peak, p.velocity_gain, p.inverse_smoothing, p.coulomb_friction,
-                      p.viscous_friction, p.position_min, p.position_max, p.resolution, p.substep, p.substeps)
+    noise = MeasurementNoise(*plant.measurement_noise(samples))
     filtered = velocity_filter is not None
-    time_constant = velocity_filter.time_constant if filtered else 0.0
-    state = plant.initial_state()
-    position, velocity = np.array(state.position, dtype=float), np.array(state.velocity, dtype=float)
-    weights = estimator.initial_weights()
-    last_position = np.zeros(lanes)
-    filter_velocity = np.zeros(lanes)
-    out = [log[name] for name in ("position", "velocity", "error", "error_rate", "combined_error",
-                                  "disturbance_estimate", "weight_norm", "torque", "pwm")]
+    velocity_filter = VelocityFilter(filtered, core.dt, velocity_filter.time_constant if filtered else 0.0)
+    reference = Reference(reference_position, reference_velocity, reference_acceleration)
+    initial = plant.initial_state()
+    state = LoopState(np.array(initial.position, dtype=float), np.array(initial.velocity, dtype=float),
+                      core.estimator.initial_weights(), np.zeros(lanes), np.zeros(lanes))
+    records = (plant.lane_parameters(), noise, velocity_filter, _controller_operands(core), reference, state,
+               Log(*(log[name] for name in Log._fields)))
     step = report_every if progress is not None and report_every > 0 else samples
     for start in range(0, samples, step):
         stop = min(samples, start + step)
-        kernels.closed_loop(start, stop, core.dt, filtered, time_constant,
-                            *plant_operands, *noise, *controller,
-                            reference_position, reference_velocity, reference_acceleration,
-                            position, velocity, weights, last_position, filter_velocity, *out)
+        kernels.closed_loop(start, stop, *records)
         if progress is not None and report_every > 0 and stop % report_every == 0:
             progress(stop, samples)
