@@ -184,31 +184,54 @@ def hold_one_lane(lane: LaneConstants, position: float, velocity: float, pwm: fl
     """One lane of `SimulatedJoint.step`: from position [rad] and velocity [rad/s], hold `pwm` [-]
     over one sample period; returns (position, velocity, motor torque [N·m]).
 
-    The one form of the plant besides the vectorised `step`: the plant node runs it interpreted
-    (one lane), the offline study's compiled loop compiles this function (numba, `study.
-    _compiled_kernels`), so both give the bits of a lane of the vectorised loop: the same
-    operations in its order on the same operands, sin and tanh numpy's own (numpy_tanh; compiled,
-    sin is libm's, which `study.compiled_loop.available()` checks equal to numpy's), NaN and the
-    end stops taking the same branches. Tested against the vectorised loop through the study
-    (test_offline_compiled) and the node runs (test_nodes)."""
-    torque_per_pwm, gravity_peak, velocity_gain, inverse_smoothing, coulomb, viscous, low, high, substep, substeps = lane
-    duty = 0.0 if pwm != pwm else min(max(pwm, -1.0), 1.0)  # as motor_torque: NaN is no torque
-    torque = torque_per_pwm * duty
-    for _ in range(substeps):
-        gravity = float(np.sin(position)) * gravity_peak
-        friction = numpy_tanh(velocity * inverse_smoothing) * coulomb
-        friction = friction - gravity + velocity * viscous
-        velocity += (torque - friction) * velocity_gain
-        position += velocity * substep
-    if position < low:  # the inelastic stop of the vectorised loop
-        position = low
+    The one form of the plant besides the vectorised `step`, in three pieces (motor torque,
+    substep, end stop): the plant node runs it interpreted (one lane); the offline study's compiled
+    loop compiles the pieces (numba, `study._compiled_kernels`) and runs them lane after lane, with
+    each substep's tanh taken on the vector of lanes (numpy's loop costs ~80 ns a call: one call
+    per lane doubled the study's time). Both give the bits of a lane of the vectorised loop: the
+    same operations in its order on the same operands, sin and tanh numpy's own (numpy_tanh;
+    compiled, sin is libm's, which `study.compiled_loop.available()` checks equal to numpy's), NaN
+    and the end stops taking the same branches. Tested against the vectorised loop through the
+    study (test_offline_compiled) and the node runs (test_nodes)."""
+    torque = motor_torque_one_lane(lane, pwm)
+    for _ in range(lane.substeps):
+        friction_tanh = numpy_tanh(velocity * lane.inverse_smoothing)
+        position, velocity = substep_one_lane(lane, position, velocity, torque, friction_tanh)
+    position, velocity = end_stop_one_lane(lane, position, velocity)
+    return position, velocity, torque
+
+
+def motor_torque_one_lane(lane: LaneConstants, pwm: float) -> float:
+    """τ_motor [N·m] for the duty cycle `pwm`, as `SimulatedJoint.motor_torque`: saturated at
+    |PWM| = 1, NaN is no torque."""
+    duty = 0.0 if pwm != pwm else min(max(pwm, -1.0), 1.0)
+    return lane.torque_per_pwm * duty
+
+
+def substep_one_lane(lane: LaneConstants, position: float, velocity: float, torque: float,
+                     friction_tanh: float) -> tuple[float, float]:
+    """One semi-implicit Euler substep of `SimulatedJoint.step` under the motor torque [N·m];
+    friction_tanh = numpy_tanh(velocity · lane.inverse_smoothing) of the velocity given."""
+    gravity = float(np.sin(position)) * lane.gravity_peak
+    friction = friction_tanh * lane.coulomb_friction
+    friction = friction - gravity + velocity * lane.viscous_friction
+    velocity += (torque - friction) * lane.velocity_gain
+    position += velocity * lane.substep
+    return position, velocity
+
+
+def end_stop_one_lane(lane: LaneConstants, position: float, velocity: float) -> tuple[float, float]:
+    """The inelastic end stop of `SimulatedJoint.step`: a position beyond a limit is held at it and
+    the velocity into the limit removed."""
+    if position < lane.position_min:
+        position = lane.position_min
         if velocity < 0.0:
             velocity = 0.0
-    elif position > high:
-        position = high
+    elif position > lane.position_max:
+        position = lane.position_max
         if velocity > 0.0:
             velocity = 0.0
-    return position, velocity, torque
+    return position, velocity
 
 
 class SimulatedJoint:

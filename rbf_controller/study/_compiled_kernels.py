@@ -4,8 +4,8 @@ One function per stage of a control period, called by `closed_loop` in the numpy
 `measure` (SimulatedJoint.measure), `filter_velocity` (core.velocity.FilteredDifference.update),
 `features` (the errors of core.control_law.ControllerCore.step, core.estimator.RBFEstimator.
 features), `law` (RBFEstimator.estimate, the torque and PWM of ControllerCore.step, the raw
-adaptation step), `adapt` (RBFEstimator.adapt) and `hold` (SimulatedJoint.step, by the plant's
-one-lane form sim_plant.joint.hold_one_lane compiled, lane by lane). Each does, element by
+adaptation step), `adapt` (RBFEstimator.adapt) and `hold` (SimulatedJoint.step, by the pieces
+of the plant's one-lane form sim_plant.joint.hold_one_lane compiled, lane by lane). Each does, element by
 element, what the numpy bank's calls do to whole arrays, in their order. Their operands are
 records, NamedTuples read by field name: compiled_loop's ControllerOperands, MeasurementNoise,
 VelocityFilter, Reference, LoopState and Log, and sim_plant.joint.LaneParameters. Where the
@@ -24,7 +24,7 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core import cgutils
-from numba.extending import intrinsic, overload
+from numba.extending import intrinsic, overload, register_jitable
 
 from sim_plant import joint
 
@@ -102,7 +102,10 @@ def _numpy_tanh_compiled(x):
     return numpy_tanh
 
 
-# The plant's one-lane form compiled: the function the plant node runs interpreted.
+# The plant's one-lane form compiled: the functions the plant node runs interpreted, compiled
+# wherever compiled code calls them.
+for _piece in (joint.motor_torque_one_lane, joint.substep_one_lane, joint.end_stop_one_lane):
+    register_jitable(_piece)
 hold_one_lane = njit(cache=True)(joint.hold_one_lane)
 
 
@@ -163,7 +166,8 @@ def _kernel(code, rho):
 class Scratch(NamedTuple):
     """closed_loop's working arrays, made once per call: φ and the adaptation increment (lanes,
     neurons); d^, ‖w‖², w·Δw and the updated ‖w‖² (lanes,); the vecdot loop's operand addresses,
-    dimensions and strides (intp (3,), (2,), (5,))."""
+    dimensions and strides (intp (3,), (2,), (5,)); the plant's motor torque, the friction's tanh
+    argument and its tanh (lanes,), and the tanh loop's operands (intp (2,), (1,), (2,))."""
 
     phi: np.ndarray
     increment: np.ndarray
@@ -174,6 +178,12 @@ class Scratch(NamedTuple):
     vecdot_data: np.ndarray
     vecdot_dimensions: np.ndarray
     vecdot_strides: np.ndarray
+    motor_torque: np.ndarray
+    friction_argument: np.ndarray
+    friction_tanh: np.ndarray
+    tanh_data: np.ndarray
+    tanh_dimensions: np.ndarray
+    tanh_strides: np.ndarray
 
 
 @njit(cache=True)
@@ -185,14 +195,17 @@ def closed_loop(start, stop, plant, noise, velocity_filter, controller, referenc
     lanes, neurons = state.weights.shape
     scratch = Scratch(np.empty((lanes, neurons)), np.empty((lanes, neurons)), np.empty(lanes), np.empty(lanes),
                       np.empty(lanes), np.empty(lanes), np.empty(3, np.intp), np.empty(2, np.intp),
-                      np.full(5, 8, np.intp))
+                      np.full(5, 8, np.intp), np.empty(lanes), np.empty(lanes), np.empty(lanes),
+                      np.empty(2, np.intp), np.empty(1, np.intp), np.full(2, 8, np.intp))
+    scratch.tanh_data[0], scratch.tanh_data[1] = scratch.friction_argument.ctypes.data, scratch.friction_tanh.ctypes.data
+    scratch.tanh_dimensions[0] = lanes
     for k in range(start, stop):
         measure(k, plant, noise, state, log)
         filter_velocity(k, velocity_filter, state, log)
         features(k, controller, reference, log, scratch)
         on_sphere = law(k, controller, reference, state, log, scratch)
         adapt(k, controller, state, log, scratch, on_sphere)
-        hold(k, plant, state, log)
+        hold(k, plant, state, log, scratch)
 
 
 @njit(cache=True)
@@ -344,12 +357,27 @@ def adapt(k, controller, state, log, scratch, any_on_sphere):
 
 
 @njit(cache=True)
-def hold(k, plant, state, log):
-    """SimulatedJoint.step: each lane holds its PWM log.pwm[:, k] over the period, by the plant's
-    one-lane form (sim_plant.joint.hold_one_lane, compiled); state's position and velocity in place."""
-    for i in range(state.position.size):
-        lane = joint.LaneConstants(plant.torque_per_pwm[i], plant.gravity_peak[i], plant.velocity_gain[i],
-                                   plant.inverse_smoothing[i], plant.coulomb_friction[i], plant.viscous_friction[i],
-                                   plant.position_min[i], plant.position_max[i], plant.substep, plant.substeps)
-        state.position[i], state.velocity[i], _ = hold_one_lane(lane, state.position[i], state.velocity[i],
-                                                                log.pwm[i, k])
+def _lane(plant, i):
+    """Lane i's LaneConstants from the plant's LaneParameters."""
+    return joint.LaneConstants(plant.torque_per_pwm[i], plant.gravity_peak[i], plant.velocity_gain[i],
+                               plant.inverse_smoothing[i], plant.coulomb_friction[i], plant.viscous_friction[i],
+                               plant.position_min[i], plant.position_max[i], plant.substep, plant.substeps)
+
+
+@njit(cache=True)
+def hold(k, plant, state, log, scratch):
+    """SimulatedJoint.step: each lane holds its PWM log.pwm[:, k] over the period, by the pieces of
+    the plant's one-lane form (sim_plant.joint.hold_one_lane) compiled, lane after lane, each
+    substep's tanh on the lane vector (numpy's loop); state's position and velocity in place."""
+    lanes = state.position.size
+    for i in range(lanes):
+        scratch.motor_torque[i] = joint.motor_torque_one_lane(_lane(plant, i), log.pwm[i, k])
+    for _ in range(plant.substeps):
+        for i in range(lanes):
+            scratch.friction_argument[i] = state.velocity[i] * plant.inverse_smoothing[i]  # as hold_one_lane
+        _tanh_loop(scratch.tanh_data.ctypes.data, scratch.tanh_dimensions.ctypes.data, scratch.tanh_strides.ctypes.data)
+        for i in range(lanes):
+            state.position[i], state.velocity[i] = joint.substep_one_lane(
+                _lane(plant, i), state.position[i], state.velocity[i], scratch.motor_torque[i], scratch.friction_tanh[i])
+    for i in range(lanes):
+        state.position[i], state.velocity[i] = joint.end_stop_one_lane(_lane(plant, i), state.position[i], state.velocity[i])
