@@ -6,6 +6,9 @@ the estimator was before that work (kernels included): the offline study's numbe
 runs and the controller node all rest on those values, so the two must agree exactly: the same
 bits in φ, d^, the weights and their norms (NaN in the same places), the same floating-point
 warnings, the same exceptions, over sequences of steps, for 1, 4 and 12 joints and every kernel.
+For inputs of other shapes and types `adapt` runs the formulas broadcast, the very lines of
+`ReferenceEstimator.adapt`, so there the adaptation is checked against the projection law's
+properties instead (`assert_the_projection_law`).
 """
 
 from __future__ import annotations
@@ -266,10 +269,38 @@ def test_long_runs_on_the_weight_sphere_give_the_same_bits(lanes):
         assert (norms >= np.asarray(parameters[4]) * (1 - 1e-9)).any(axis=0).all()
 
 
+def assert_the_projection_law(estimator, weights, s, phi, dt, updated, norm) -> None:
+    """doc/method.md's projection law checked on its own terms, not against a copy of its code, row
+    by row (a row: one joint's neurons; leading axes broadcast as numpy does): ‖w‖ ≤ μ, the reported
+    norm is the result's; a row strictly inside the ball whose raw step stays inside gets the raw
+    step w + dt η s φ exactly; a row on or outside the sphere does not grow outward, (w⁺ - w)·w ≤ 0;
+    a row that is not finite is reset to zero. Rows whose bound is not positive and finite (which
+    the configurations refuse) are not checked."""
+    weights = np.asarray(weights)
+    raw = weights + (dt * estimator.eta * s)[..., None] * phi  # the raw law, w + dt η s φ
+    assert updated.shape == raw.shape and np.shape(norm) == raw.shape[:-1]
+    neurons = raw.shape[-1]
+    bounds = np.broadcast_to(estimator.mu, np.shape(norm)).ravel()
+    rows = zip(np.broadcast_to(weights, raw.shape).reshape(-1, neurons), raw.reshape(-1, neurons),
+               updated.reshape(-1, neurons), np.ravel(norm), bounds)
+    for row, (w, raw_step, result, reported, mu) in enumerate(rows):
+        if not 0.0 < mu < math.inf:
+            continue
+        assert reported <= mu and abs(reported - np.linalg.norm(result)) <= 1e-12 * mu, row
+        if not np.isfinite(w).all():
+            assert not result.any() and reported == 0.0, row
+        elif np.linalg.norm(w) < mu * (1.0 - 1e-9) and np.linalg.norm(raw_step) < mu * (1.0 - 1e-12):
+            assert_same_bits(result, raw_step, f"row {row}: the raw law inside the ball")
+        elif np.linalg.norm(w) >= mu * (1.0 - 1e-9):
+            assert (result - w) @ w <= 0.0, row
+
+
 @pytest.mark.parametrize("kernel", KERNEL_NAMES)
-def test_inputs_of_other_shapes_and_types_give_the_same_results(kernel):
-    # Not what the law passes, but what the methods accepted before: a scalar s, an s of one entry
-    # for every joint, float32 and list weights, a 2-D s for one joint, a bound that is not positive.
+def test_inputs_of_other_shapes_and_types_follow_the_estimator_law(kernel):
+    # Not what the law passes, but what the methods accept: a scalar s, an s of one entry for every
+    # joint, float32 and list weights, a 2-D s for one joint, a bound that is not positive. φ is
+    # compared with the plain formulas; the adaptation is checked against the projection law's
+    # properties (its broadcast code and ReferenceEstimator.adapt are the same lines).
     for parameters, s, weights, phi_dtype in [
         (bank([kernel] * 3), 0.4, None, None),
         (bank([kernel] * 3), np.array([-0.7]), None, None),
@@ -294,12 +325,14 @@ def test_inputs_of_other_shapes_and_types_give_the_same_results(kernel):
             phi = phi.astype(phi_dtype)
         if weights is None:
             weights = np.full(phi.shape, 0.05)
-        copy = (lambda w: w.copy() if isinstance(w, np.ndarray) else [list(row) for row in w])
         for _ in range(3):
-            (weights, _), _ = compare(estimator.adapt, reference.adapt, (copy(weights), s, phi, 0.002),
-                                      (copy(weights), s, phi.copy(), 0.002), f"adapt for {s!r}")
-            if weights is None:
-                break
+            with np.errstate(invalid="ignore"):  # the non-finite row: inf·0 on the way to its reset
+                updated, norm = estimator.adapt(weights, s, phi, 0.002)
+            # The law is real and per joint: a complex s is carried through, and a 2-D s of several
+            # joints pairs its gains with the neurons (gain[:, None] · φ), as before: neither is the law.
+            if not np.iscomplexobj(updated) and (np.ndim(s) < 2 or estimator.n_joints == 1):
+                assert_the_projection_law(estimator, weights, s, phi, 0.002, updated, norm)
+            weights = updated
 
 
 def test_features_are_new_arrays_and_inputs_are_left_alone():
