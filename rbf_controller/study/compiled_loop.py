@@ -12,7 +12,11 @@ module runs the whole loop, plant and controller, inside compiled code: about 4 
 of 12 lanes, 0.12 s for the study (benchmarks/offline_study.py). It is one numba function per
 stage of a period (`_compiled_kernels`: measure, filter_velocity, features, law, adapt, hold),
 each taking its operands as records by field name (this module's NamedTuples and the plant's
-LaneParameters), not one function of 55 positional parameters.
+LaneParameters), not one function of 55 positional parameters. What that structure costs,
+measured in CPU seconds on the loaded development machine (best of 7): the study 0.136 s as one
+function, 0.168 s in stages with the plant's shared one-lane pieces; compiling into an empty
+cache, in a new process, 4.1 s of CPU as one function against about 9 s in stages (once per
+install or edit; loading from the cache about 1 s either way, Python's start and imports included).
 
 Two forms of the loop, no more. The numpy code is the definition (ControllerCore.step with
 RBFEstimator, SimulatedJoint.measure and step, FilteredDifference), and this module is its one
