@@ -27,8 +27,9 @@ the law and the estimator in Python floats (ControllerCore._step_one_link, RBFEs
 features_of_one_joint and adapt_one_joint); it was removed (issue 20), since it saves little:
 core.step on one link, in-process, p50 of 20,000 steps (development machine, loaded): 19 µs with
 it, 33 µs without, so 14 µs per step, 0.7 % of a core at 500 Hz. The plant's one-lane form was
-kept because it is shared and saves much: 6 µs per step against 66 µs for the vectorised step
-at one lane (52 numpy calls per period).
+kept because it is shared and saves much: 7 µs per step (6 µs before it was cut into the
+pieces the compiled loop calls) against 66 µs for the vectorised step at one lane (52 numpy
+calls per period).
 
 Bit for bit. Every lane is computed with the operations of the numpy path, in its order, on the
 same operands (the plant's `lane_parameters`, the controller's prepared arrays), so each element
