@@ -62,6 +62,32 @@ PLANT_LIMITS = {
 }
 
 
+# What each parameter is (the node's descriptors and doc/nodes.md's table); the values and their
+# sources are in config/plant.yaml.
+PLANT_DESCRIPTIONS = {
+    "joint_name": "name of the simulated joint in joint_states and joint_pwm_cmd",
+    "mass": "link mass m [kg]",
+    "com_distance": "axis-to-COM distance r [m]",
+    "link_length": "axis-to-tip distance l [m] (where a payload sits)",
+    "inertia": "inertia about the COM I [kg·m²]",
+    "gravity": "gravity g [m/s²]",
+    "payload_mass": "payload at the tip m_p [kg], unknown to the controller's nominal model",
+    "viscous_friction": "viscous friction b [N·m·s/rad]",
+    "coulomb_friction": "Coulomb friction F_c [N·m]",
+    "friction_smoothing_velocity": "v_s [rad/s] in F_c tanh(q'/v_s)",
+    "torque_per_pwm": "motor torque per unit duty cycle [N·m], saturating at |PWM| = 1",
+    "position_min": "lower joint limit [rad] (< position_max)",
+    "position_max": "upper joint limit [rad]",
+    "encoder_counts_per_rev": "encoder resolution of the published position; 0 = no quantisation",
+    "position_noise_std": "standard deviation of the position noise [rad] (seeded)",
+    "velocity_noise_std": "standard deviation of the velocity noise [rad/s] (seeded)",
+    "noise_seed": "seed of the sensor noise",
+    "sample_period": "[s] period of the published states (sample and hold of the command)",
+    "substeps": "integration steps per sample period",
+    "home_position": "[rad] position every run starts from, at rest; within the joint limits",
+}
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Every parameter of the simulated joint, SI units.

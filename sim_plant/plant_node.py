@@ -81,7 +81,7 @@ from rbf_controller.ros.parameters import ConfigParameters, Param
 from rbf_controller.ros.runner import FastPath, run
 from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
 
-from sim_plant.joint import PLANT_LIMITS, PlantConfig, SimulatedJoint
+from sim_plant.joint import PLANT_DESCRIPTIONS, PLANT_LIMITS, PlantConfig, SimulatedJoint
 
 _LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
@@ -96,7 +96,7 @@ def joint_parameters(shipped: dict) -> tuple[Param, ...]:
     rows = []
     for field in dataclasses.fields(PlantConfig):
         check, limits = PLANT_LIMITS.get(field.name, (None, {}))
-        rows.append(Param(field.name, shipped[field.name], f"simulated joint: {field.name} (see plant.yaml)",
+        rows.append(Param(field.name, shipped[field.name], f"simulated joint: {PLANT_DESCRIPTIONS[field.name]}",
                           check=check, limits=limits, read_only=True))
     return tuple(rows)
 
@@ -155,8 +155,10 @@ OPTION_PARAMETERS = (
     # Above one period: a command is held for a period, so a shorter timeout would never apply one.
     Param("command_timeout", 0.02, "[s] zero torque when the last command is older than this (real time)",
           constraints="> sample_period, <= 10"),
-    Param("published_joints", QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them"),
-    Param("command_joints", ["shoulder_joint"], "joint order of the values in joint_pwm_cmd"),
+    Param("published_joints", QARM_JOINTS, "joint names in joint_states, as the vendor driver publishes them",
+          constraints="must contain the simulated joints"),
+    Param("command_joints", ["shoulder_joint"], "joint order of the values in joint_pwm_cmd (qarm4: its four "
+          "joints by default)", constraints="must contain the simulated joints"),
     Param("startup_delay", 0.5, "[s] lock-step: wait after discovery before the first state",
           check=check_real, limits=NOT_NEGATIVE),
     Param("resend_timeout", 0.0, "[s] lock-step: publish the state again when no command came for this long; "

@@ -3,8 +3,10 @@
 Parameter names are those of the ROS node (`lambda`, `nominal.mass`, ...); per-joint values may
 be one number for all joints or a list with one entry per joint. Constructing a
 `ControllerConfig` validates it, so `ControllerConfig.from_parameters(changes, base=running)` is
-also the check a parameter change must pass before it is applied (the node declares its
-parameters from `PER_JOINT_PARAMETERS`, see `ros.parameters`).
+also the check a parameter change must pass before it is applied. The parameters are written
+once, as the `Param` rows of `CONTROL_PARAMETERS` (name, default, range, flags, description):
+the node declares them from it (`ros.parameters`) and scripts/parameter_docs.py writes
+doc/nodes.md's table from it.
 """
 
 from __future__ import annotations
@@ -21,84 +23,121 @@ from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.rigid_body import RigidBodyArm
+from rbf_controller.core.parameter_table import Param
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+
 
 def _range(low, high, low_open=False):
     return dict(low=low, high=high, low_open=low_open)
 
 
-# Per-joint numeric parameters: field name -> (ROS parameter name, checker, limits, description).
-# The ranges are physical, not float64's: every product the law forms (λ·e, η·s·dt, m·r², u/k_pwm)
-# then stays far inside the float64 range, so no accepted value can make a NaN (a subnormal
-# s_scale made 1/s_scale inf; a 1e308 mass made M^ inf and 0·inf NaN). Each bound is orders of
-# magnitude beyond any joint a user will control.
-PER_JOINT_PARAMETERS = {
-    "lam": ("lambda", check_real, _range(0.0, 1e4, low_open=True), "Λ: error-dynamics bandwidth λ_i [1/s]"),
-    "eta": ("eta", check_real, _range(0.0, 1e6), "η: adaptation gain (0 freezes the weights)"),
-    "mu": ("mu", check_real, _range(1e-6, 1e6), "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
-    "neurons": ("neurons", check_int, dict(low=2, high=1000), "n_i: neurons per joint"),
-    "gamma": ("gamma", check_real, _range(1e-3, 1e3), "γ: RBF width factor, σ = γ·2/(n-1)"),
-    "s_scale": ("s_scale", check_real, _range(1e-6, 1e6), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
-    "torque_per_pwm": ("torque_per_pwm", check_real, _range(1e-6, 1e6),
-                       "estimate of motor torque per unit duty [N·m]"),
-    "pwm_limit": ("pwm_limit", check_real, _range(0.0, 1.0, low_open=True), "PWM saturation [-]"),
-    "max_position": ("max_position", check_real, _range(0.0, 1e3, low_open=True),
-                     "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin"),
-    "max_velocity": ("max_velocity", check_real, _range(0.0, 1e4, low_open=True),
-                     "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s]"),
-    "max_acceleration": ("max_acceleration", check_real, _range(0.0, 1e6, low_open=True),
-                         "|q_ref''| beyond this is refused [rad/s²]"),
-    "nominal_mass": ("nominal.mass", check_real, _range(0.0, 1e4, low_open=True), "nominal link mass m [kg]"),
-    "nominal_com_distance": ("nominal.com_distance", check_real, _range(0.0, 100.0),
-                             "nominal axis-to-COM distance r [m]"),
-    "nominal_link_length": ("nominal.link_length", check_real, _range(0.0, 100.0, low_open=True),
-                            "nominal link length l [m]"),
-    "nominal_inertia": ("nominal.inertia", check_real, _range(0.0, 1e4), "nominal inertia about the COM I [kg·m²]"),
-    "nominal_payload_mass": ("nominal.payload_mass", check_real, _range(0.0, 1e4), "nominal payload at the tip [kg]"),
-    "gravity": ("nominal.gravity", check_real, _range(0.0, 100.0), "gravity g [m/s²]"),
-    "nominal_armature": ("nominal.armature", check_real, _range(0.0, 1e4),
-                         "model urdf: rotor inertia reflected to the joint, added to M^'s diagonal [kg·m²]"),
-}
-# Bounds that protect the motor: a running controller accepts a lower value, never a higher one,
-# so the limits set at start-up hold whatever is changed later (the node declares them lower-only).
-SAFETY_LIMITS = ("pwm_limit", "max_position", "max_velocity", "max_acceleration")
-RATE_LIMITS = dict(low=1.0, high=10000.0)  # rate_hz [Hz]
 # The nominal model M^, f^: independent gravity-loaded links from the nominal.* parameters (the
 # study's single link), or the coupled rigid-body model of a URDF (the whole arm, by Pinocchio).
 MODELS = ("single_link", "urdf")
 
 
-@dataclass(frozen=True)
-class ControllerConfig:
-    """Validated controller settings; per-joint fields are tuples with one entry per joint."""
+def _per_joint(name, field, default, limits, description, check=check_real, **flags) -> Param:
+    return Param(name, default, description, check=check, limits=limits, per_joint=True, field=field, **flags)
 
-    joints: tuple = ("shoulder_joint",)
-    kernel: str = "gaussian"
-    rate_hz: float = 500.0
-    model: str = "single_link"
-    urdf: str = "qarm.urdf"  # with model "urdf": a file of the package's urdf/ folder, or a path
-    lam: tuple | float = 30.0
-    eta: tuple | float = 10.0
-    mu: tuple | float = 100.0
-    neurons: tuple | int = 6
-    gamma: tuple | float = 1.0
-    s_scale: tuple | float = 1.0
-    torque_per_pwm: tuple | float = 40.0
-    pwm_limit: tuple | float = 1.0
+
+# The controller's parameters, the one definition of their ROS names, defaults (ControllerConfig's
+# field defaults are read from here), checkers, ranges, flags and descriptions: the node declares
+# them (nodes.controller, ros.parameters), scripts/parameter_docs.py writes doc/nodes.md's table.
+# The ranges of the per-joint values are physical, not float64's: every product the law forms
+# (λ·e, η·s·dt, m·r², u/k_pwm) then stays far inside the float64 range, so no accepted value can
+# make a NaN (a subnormal s_scale made 1/s_scale inf; a 1e308 mass made M^ inf and 0·inf NaN).
+# Each bound is orders of magnitude beyond any joint a user will control. The safety limits
+# (lower_only) protect the motor: a running controller accepts a lower value, never a higher one,
+# so the limits set at start-up hold whatever is changed later.
+CONTROL_PARAMETERS = (
+    Param("joints", ["shoulder_joint"], "joints to control, picked by name from joint_states; PWM is published "
+          "in this order", constraints="distinct, non-empty names", read_only=True),
+    Param("kernel", "gaussian", "RBF activation kernel; none = baseline without estimator",
+          check=check_choice, limits=dict(choices=KERNEL_NAMES)),
+    Param("rate_hz", 500.0, "nominal control rate [Hz]: the timer trigger's rate; with trigger "
+          "joint_states the first step's dt and the timeout base until the rate is measured",
+          check=check_real, limits=dict(low=1.0, high=10000.0), read_only=True),
+    Param("model", "single_link", "nominal model M^, f^: single_link = independent gravity-loaded links "
+          "from the nominal.* parameters; urdf = the coupled rigid-body model of the urdf file (Pinocchio; "
+          "the nominal.* values but nominal.armature are then unused)",
+          check=check_choice, limits=dict(choices=MODELS), read_only=True),
+    Param("urdf", "qarm.urdf", "robot description for model urdf: a file of the package's urdf/ folder "
+          "(qarm.urdf) or a path; the joints not controlled are locked at 0. A file that does not load, or a "
+          "joint not in it, is refused at start, naming file, element and value",
+          constraints="a file name or path", read_only=True),
+    _per_joint("lambda", "lam", 30.0, _range(0.0, 1e4, low_open=True), "Λ: error-dynamics bandwidth λ_i [1/s]"),
+    _per_joint("eta", "eta", 10.0, _range(0.0, 1e6), "η: adaptation gain (0 freezes the weights)"),
+    _per_joint("mu", "mu", 100.0, _range(1e-6, 1e6), "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
+    _per_joint("neurons", "neurons", 6, dict(low=2, high=1000), "n_i: neurons per joint", check=check_int),
+    _per_joint("gamma", "gamma", 1.0, _range(1e-3, 1e3), "γ: RBF width factor, σ = γ·2/(n-1)"),
+    _per_joint("s_scale", "s_scale", 1.0, _range(1e-6, 1e6), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
+    _per_joint("torque_per_pwm", "torque_per_pwm", 40.0, _range(1e-6, 1e6), "estimate of motor torque per unit duty [N·m]"),
+    _per_joint("pwm_limit", "pwm_limit", 1.0, _range(0.0, 1.0, low_open=True), "PWM saturation [-]", lower_only=True),
     # Input bounds: the QArm's widest joint (the base, ±170°) plus 30°; about three times the
     # fastest motion of the study (6.1 rad/s on a square step); reference accelerations.
-    max_position: tuple | float = 3.5
-    max_velocity: tuple | float = 20.0
-    max_acceleration: tuple | float = 1000.0
-    nominal_mass: tuple | float = 5.0
-    nominal_com_distance: tuple | float = 0.35
-    nominal_link_length: tuple | float = 0.7
-    nominal_inertia: tuple | float = 0.051
-    nominal_payload_mass: tuple | float = 0.0
-    gravity: tuple | float = 9.81
+    _per_joint("max_position", "max_position", 3.5, _range(0.0, 1e3, low_open=True),
+               "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin (the "
+               "default: the QArm's widest joint, ±170°, plus 30°)", lower_only=True),
+    _per_joint("max_velocity", "max_velocity", 20.0, _range(0.0, 1e4, low_open=True),
+               "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s] (the default: about 3 times the "
+               "study's fastest motion, 6.1 rad/s)", lower_only=True),
+    _per_joint("max_acceleration", "max_acceleration", 1000.0, _range(0.0, 1e6, low_open=True),
+               "|q_ref''| beyond this is refused [rad/s²]", lower_only=True),
+    _per_joint("nominal.mass", "nominal_mass", 5.0, _range(0.0, 1e4, low_open=True), "nominal link mass m [kg]"),
+    _per_joint("nominal.com_distance", "nominal_com_distance", 0.35, _range(0.0, 100.0),
+               "nominal axis-to-COM distance r [m]"),
+    _per_joint("nominal.link_length", "nominal_link_length", 0.7, _range(0.0, 100.0, low_open=True),
+               "nominal link length l [m]"),
+    _per_joint("nominal.inertia", "nominal_inertia", 0.051, _range(0.0, 1e4), "nominal inertia about the COM I [kg·m²]"),
+    _per_joint("nominal.payload_mass", "nominal_payload_mass", 0.0, _range(0.0, 1e4),
+               "nominal payload at the tip m_p [kg]"),
+    _per_joint("nominal.gravity", "gravity", 9.81, _range(0.0, 100.0), "gravity g [m/s²]"),
     # The motors' reflected rotor inertia J_rotor N² (model urdf only): the URDF holds the links,
     # not the gearmotors, and on the QArm's wrist the armature is most of what the joint moves.
-    nominal_armature: tuple | float = 0.0
+    _per_joint("nominal.armature", "nominal_armature", 0.0, _range(0.0, 1e4),
+               "model urdf: rotor inertia reflected to the joint, J_rotor N², added to M^'s diagonal [kg·m²]; "
+               "refused with model single_link (add it to nominal.inertia there)"),
+)
+_ROWS = {param.attribute: param for param in CONTROL_PARAMETERS}  # by config field
+PER_JOINT_FIELDS = tuple(field for field, param in _ROWS.items() if param.per_joint)
+# A view of the rows: field -> (ROS name, checker, limits, description) of the per-joint values.
+PER_JOINT_PARAMETERS = {field: (_ROWS[field].name, _ROWS[field].check, _ROWS[field].limits, _ROWS[field].description)
+                        for field in PER_JOINT_FIELDS}
+
+
+def _default(field: str):
+    default = _ROWS[field].default
+    return tuple(default) if isinstance(default, list) else default
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Validated controller settings; per-joint fields are tuples with one entry per joint.
+    Defaults, ranges and ROS names: `CONTROL_PARAMETERS`."""
+
+    joints: tuple = _default("joints")
+    kernel: str = _default("kernel")
+    rate_hz: float = _default("rate_hz")
+    model: str = _default("model")
+    urdf: str = _default("urdf")  # with model "urdf": a file of the package's urdf/ folder, or a path
+    lam: tuple | float = _default("lam")
+    eta: tuple | float = _default("eta")
+    mu: tuple | float = _default("mu")
+    neurons: tuple | int = _default("neurons")
+    gamma: tuple | float = _default("gamma")
+    s_scale: tuple | float = _default("s_scale")
+    torque_per_pwm: tuple | float = _default("torque_per_pwm")
+    pwm_limit: tuple | float = _default("pwm_limit")
+    max_position: tuple | float = _default("max_position")
+    max_velocity: tuple | float = _default("max_velocity")
+    max_acceleration: tuple | float = _default("max_acceleration")
+    nominal_mass: tuple | float = _default("nominal_mass")
+    nominal_com_distance: tuple | float = _default("nominal_com_distance")
+    nominal_link_length: tuple | float = _default("nominal_link_length")
+    nominal_inertia: tuple | float = _default("nominal_inertia")
+    nominal_payload_mass: tuple | float = _default("nominal_payload_mass")
+    gravity: tuple | float = _default("gravity")
+    nominal_armature: tuple | float = _default("nominal_armature")
 
     def __post_init__(self) -> None:
         joints = self.joints
@@ -107,11 +146,11 @@ class ControllerConfig:
         if not all(isinstance(j, str) and j for j in joints) or len(set(joints)) != len(joints):
             raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
         object.__setattr__(self, "joints", tuple(joints))
-        check_choice("kernel", self.kernel, KERNEL_NAMES)
-        check_choice("model", self.model, MODELS)
+        _ROWS["kernel"].checked(self.kernel)
+        _ROWS["model"].checked(self.model)
         if not isinstance(self.urdf, str) or not self.urdf:
             raise ConfigError(f"urdf = {self.urdf!r} must be a file name or path")
-        object.__setattr__(self, "rate_hz", check_real("rate_hz", self.rate_hz, **RATE_LIMITS))
+        object.__setattr__(self, "rate_hz", _ROWS["rate_hz"].checked(self.rate_hz))
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
         if self.model == "urdf":
@@ -139,15 +178,14 @@ class ControllerConfig:
     @classmethod
     def from_parameters(cls, parameters: dict, base: "ControllerConfig | None" = None) -> "ControllerConfig":
         """A config from ROS-named parameters, each overriding `base` (the defaults if None)."""
-        by_ros_name = {name: name for name in ("joints", "kernel", "rate_hz", "model", "urdf")}
-        by_ros_name.update({ros: field for field, (ros, *_) in PER_JOINT_PARAMETERS.items()})
+        by_ros_name = {param.name: field for field, param in _ROWS.items()}
         refuse_unknown_keys("controller", parameters, by_ros_name)
         changes = {by_ros_name[name]: value for name, value in parameters.items()}
         base = base or cls()
         if "joints" in changes and len(changes["joints"]) != base.n_joints:
             # A new joint count re-broadcasts the per-joint values that were given as one for all.
             base = dataclasses.replace(base, joints=changes["joints"], **{
-                f: getattr(base, f)[0] for f in PER_JOINT_PARAMETERS if len(set(getattr(base, f))) == 1
+                f: getattr(base, f)[0] for f in PER_JOINT_FIELDS if len(set(getattr(base, f))) == 1
             })
         return dataclasses.replace(base, **changes)
 
@@ -157,11 +195,12 @@ class ControllerConfig:
 
     def as_parameters(self) -> dict:
         """The config as ROS-named parameters (scalars where every joint has the same value)."""
-        values = {"joints": list(self.joints), "kernel": self.kernel, "rate_hz": self.rate_hz,
-                  "model": self.model, "urdf": self.urdf}
-        for field, (name, *_) in PER_JOINT_PARAMETERS.items():
-            per = getattr(self, field)
-            values[name] = per[0] if len(set(per)) == 1 else list(per)
+        values = {}
+        for field, param in _ROWS.items():
+            value = getattr(self, field)
+            if param.per_joint:
+                value = value[0] if len(set(value)) == 1 else list(value)
+            values[param.name] = list(value) if isinstance(value, tuple) else value
         return values
 
     def nominal_links(self) -> list[LinkParameters]:

@@ -65,7 +65,8 @@ every quarter of the timeout after until data returns; control resumes with the 
 valid JointState. Without a reference no command is sent at all: the driver's own command
 timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
 
-Parameters are declared from `CONTROL_PARAMETERS` and `OPTION_PARAMETERS` (`ros.parameters`).
+Parameters are declared from `CONTROL_PARAMETERS` (the control law's, `core.config`) and
+`OPTION_PARAMETERS` (the node's own, below; `ros.parameters`).
 Parameter changes at run time are validated by the same `ControllerConfig` as at start-up; a
 refused change leaves the running configuration as it was. The safety limits (`pwm_limit`,
 `max_position`, `max_velocity`, `max_acceleration`) may only be lowered, so the start-up values
@@ -90,10 +91,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
-from rbf_controller.core.config import (MODELS, PER_JOINT_PARAMETERS, RATE_LIMITS, SAFETY_LIMITS, ControllerConfig,
-                                        build_controller, carried_weights)
+from rbf_controller.core.config import CONTROL_PARAMETERS, ControllerConfig, build_controller, carried_weights
 from rbf_controller.core.inputs import VELOCITY_SOURCES, InputBounds, InputRejected, StateMeasurement
-from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.nodes.reference_clock import ReferenceClock
@@ -116,31 +115,6 @@ PEER_WARNING_AFTER = 3.0  # [s] of commanding before a missing driver (no reader
 RATE_LOG_CHANGE = 0.1  # the measured rate is logged again when it moves by this fraction
 SHUTDOWN_ACK_TIMEOUT = 0.5  # [s]
 STATE_HISTORY = 1000  # controller_state messages kept for slow readers (2 s of steps unbatched; 40 s at 20 per message)
-
-
-def _control_parameters() -> tuple[Param, ...]:
-    defaults = ControllerConfig().as_parameters()
-    return (
-        Param("joints", defaults["joints"], "joints to control, picked by name from joint_states; PWM is published "
-              "in this order", read_only=True),
-        Param("kernel", defaults["kernel"], "RBF activation kernel; none = baseline without estimator",
-              check=check_choice, limits=dict(choices=KERNEL_NAMES)),
-        Param("rate_hz", defaults["rate_hz"], "nominal control rate [Hz]: the timer trigger's rate; with trigger "
-              "joint_states the first step's dt and the timeout base until the rate is measured",
-              check=check_real, limits=RATE_LIMITS, read_only=True),
-        Param("model", defaults["model"], "nominal model M^, f^: single_link = independent gravity-loaded links "
-              "from the nominal.* parameters; urdf = the coupled rigid-body model of the urdf file (Pinocchio)",
-              check=check_choice, limits=dict(choices=MODELS), read_only=True),
-        Param("urdf", defaults["urdf"], "robot description for model urdf: a file of the package's urdf/ folder "
-              "(qarm.urdf) or a path; the joints not controlled are locked at 0", read_only=True),
-        *(Param(name, defaults[name], description, check=check, limits=limits, per_joint=True, field=field,
-                lower_only=field in SAFETY_LIMITS)
-          for field, (name, check, limits, description) in PER_JOINT_PARAMETERS.items()),
-    )
-
-
-# The control law's parameters: validated by ControllerConfig, at start-up and at run time.
-CONTROL_PARAMETERS = _control_parameters()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +177,8 @@ OPTION_PARAMETERS = (
           "the velocity estimate", check=check_real, limits=dict(low=0.0, low_open=True, high=10000.0),
           read_only=True),
     Param("command_joints", [""], "joint order of joint_pwm_cmd, for a driver that takes a value per joint "
-          "(others get 0); empty: the controlled joints", read_only=True),
+          "(others get 0); [\"\"] (not set): the controlled joints",
+          constraints="distinct names including every controlled joint", read_only=True),
 )
 
 

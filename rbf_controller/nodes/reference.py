@@ -52,10 +52,10 @@ WAVE_PARAMETERS = (
           limits=dict(low=0.0), read_only=True),
 )
 PUBLISHING_PARAMETERS = (
-    Param("joints", ["shoulder_joint"], "joint names of the reference", read_only=True),
+    Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty", read_only=True),
     # A typed declaration: an empty list has no ROS type. Not given, it is unset: 0 for every joint.
     Param("phase_lags", Parameter.Type.DOUBLE_ARRAY, "[periods] delay of each joint's wave, one per joint "
-          "(not given: 0 for all)", constraints="each in [0, 1)", read_only=True),
+          "(not given: 0 for all)", constraints="each in [0, 1); reals ([0.0,0.25], not [0,1])", read_only=True),
     Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
           check=check_choice, limits=dict(choices=MODES), read_only=True),
     Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=POSITIVE,

@@ -1,8 +1,8 @@
 """A node's parameters declared from one table, validated by its config's own function.
 
 The idea of generate_parameter_library, in Python: each parameter is one `Param` row (ROS name,
-default, description, checker and range, read-only, lower-only); from the table the node gets
-its descriptors (`ros2 param describe` shows the range and the constraints), its start-up values
+default, description, checker and range, read-only, lower-only; `core.parameter_table`, beside
+the config it fills); from the table the node gets its descriptors (`ros2 param describe` shows the range and the constraints), its start-up values
 and its run-time checks. The validation is the config's own function (a frozen dataclass whose
 construction checks every value), the same at start-up and in the on-set-parameters callback:
 
@@ -62,73 +62,28 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
     ParameterUninitializedException
 from rclpy.parameter import Parameter
 
-from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, describe_range
+from rbf_controller.core.parameter_table import Param
+from rbf_controller.core.validation import ConfigError, check_int, check_real
 
 C = TypeVar("C")
 INT64_MIN, INT64_MAX = -2**63, 2**63 - 1
 
 
-@dataclasses.dataclass(frozen=True)
-class Param:
-    """One parameter of a node.
-
-    name: the ROS name (`nominal.mass`); field: the config attribute it fills ("" = name).
-    default: its value when not given; a `rclpy.parameter.Parameter.Type` declares it without a
-    value (read as None, e.g. a required list of topics). check, limits: the project's checker
-    (`check_real`, `check_int`, `check_choice`) and its keyword arguments (`low`, `high`,
-    `low_open`, `high_open`, `choices`): they make the descriptor's range and text, and `checked`.
-    per_joint: one value for all joints or a list with one per joint (dynamically typed).
-    constraints: further text for `additional_constraints`.
-    """
-
-    name: str
-    default: Any
-    description: str
-    check: Callable | None = None
-    limits: Mapping = dataclasses.field(default_factory=dict)
-    read_only: bool = False
-    lower_only: bool = False
-    per_joint: bool = False
-    field: str = ""
-    constraints: str = ""
-
-    @property
-    def attribute(self) -> str:
-        return self.field or self.name
-
-    def checked(self, value):
-        """`value` checked by the row's checker (for a scalar; per-joint values are the config's)."""
-        return value if self.check is None else self.check(self.name, value, **self.limits)
-
-    def allowed(self) -> str:
-        """The allowed values as text: "(0, 1]", "integers [2, 1000]", "one of: a, b"."""
-        if self.check is check_choice:
-            return "one of: " + ", ".join(self.limits["choices"])
-        if self.check in (check_real, check_int):
-            text = describe_range(self.limits.get("low"), self.limits.get("high"),
-                                   self.limits.get("low_open", False), self.limits.get("high_open", False))
-            return ("integers " if self.check is check_int else "") + text
-        return ""
-
-    def descriptor(self, with_range: bool = True) -> ParameterDescriptor:
-        description = self.description
-        if self.per_joint:
-            description += " (one value or one per joint)"
-        if self.lower_only:
-            description += "; at run time it may only be lowered"
-        constraints = [text for text in (self.allowed(), self.constraints) if text]
-        descriptor = ParameterDescriptor(
-            name=self.name, description=description, read_only=self.read_only,
-            dynamic_typing=self.per_joint or isinstance(self.default, float),
-            additional_constraints="; ".join(constraints))
-        low, high = self.limits.get("low"), self.limits.get("high")
-        if with_range and not self.per_joint and low is not None and high is not None:
-            if self.check is check_real:
-                descriptor.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high))]
-            elif self.check is check_int:
-                descriptor.integer_range = [IntegerRange(from_value=max(int(low), INT64_MIN),
-                                                         to_value=min(int(high), INT64_MAX), step=1)]
-        return descriptor
+def descriptor(param: Param, with_range: bool = True) -> ParameterDescriptor:
+    """The ROS descriptor of `param`: its text, read-only flag, constraints and (for a scalar of
+    fixed type, unless `with_range` is false) its ROS range."""
+    descriptor = ParameterDescriptor(
+        name=param.name, description=param.full_description(), read_only=param.read_only,
+        dynamic_typing=param.per_joint or isinstance(param.default, float),
+        additional_constraints=param.constraints_text())
+    low, high = param.limits.get("low"), param.limits.get("high")
+    if with_range and not param.per_joint and low is not None and high is not None:
+        if param.check is check_real:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(low), to_value=float(high))]
+        elif param.check is check_int:
+            descriptor.integer_range = [IntegerRange(from_value=max(int(low), INT64_MIN),
+                                                     to_value=min(int(high), INT64_MAX), step=1)]
+    return descriptor
 
 
 def plain(value):
@@ -150,10 +105,10 @@ def declare_parameters(node, params: Sequence[Param], defaults: Mapping | None =
         default = param.default if defaults is None else defaults.get(param.name, param.default)
         try:
             try:
-                declared = node.declare_parameter(param.name, default, param.descriptor())
+                declared = node.declare_parameter(param.name, default, descriptor(param))
             except InvalidParameterValueException:
                 # Outside the ROS range: read it without the range and let the checker say why.
-                declared = node.declare_parameter(param.name, default, param.descriptor(with_range=False))
+                declared = node.declare_parameter(param.name, default, descriptor(param, with_range=False))
                 param.checked(plain(declared.value))
                 raise
             values[param.name] = plain(declared.value)
@@ -240,5 +195,5 @@ class ConfigParameters(Generic[C]):
         return SetParametersResult(successful=True)
 
 
-__all__ = ["Param", "ConfigParameters", "declare_parameters", "dataclass_builder", "refuse_raised", "plain",
+__all__ = ["Param", "ConfigParameters", "declare_parameters", "descriptor", "dataclass_builder", "refuse_raised", "plain",
            "Parameter"]
