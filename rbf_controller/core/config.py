@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,9 +23,11 @@ from rbf_controller.core.estimator import RBFEstimator
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
-from rbf_controller.core.rigid_body import RigidBodyArm
 from rbf_controller.core.parameter_table import Param
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+
+if TYPE_CHECKING:
+    from rbf_controller.core.rigid_body import RigidBodyArm
 
 
 def _range(low, high, low_open=False):
@@ -211,6 +214,8 @@ class ControllerConfig:
     def rigid_body_model(self) -> RigidBodyArm:
         """The URDF's coupled model of `joints` (the file's other joints locked at 0), with the
         motors' `nominal.armature` on M^'s diagonal."""
+        # Pinocchio only for model urdf: importing it costs every single-link node about 0.13 s.
+        from rbf_controller.core.rigid_body import RigidBodyArm
         from rbf_controller.paths import resolve_urdf  # where the package's files are: not a core concern
         return RigidBodyArm(resolve_urdf(self.urdf), self.joints, armature=self.nominal_armature)
 
