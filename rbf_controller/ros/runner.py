@@ -35,6 +35,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from rbf_controller.core.validation import ConfigError
+from rbf_controller.ros.domain import domain_id_refusal
 from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take, use_quick_logger
 from rbf_controller.ros.realtime import RealtimeRefused, configure_realtime
 
@@ -140,13 +141,19 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         hot_loop_gc: bool = False) -> int:
     """Run the node built by `node_factory` until a signal or `node.done` becomes true.
 
-    Once the node is built its real-time options are declared and applied (`ros.realtime`:
+    A ROS_DOMAIN_ID that DDS cannot use (`ros.domain`) makes it refuse to start (exit code 2), in
+    one line, before rclpy starts. Once the node is built its real-time options are declared and
+    applied (`ros.realtime`:
     thread_priority, cpu_affinity, lock_memory, realtime_required; the report is `node.realtime`);
     a refused option the node requires makes it refuse to start (exit code 2), in one line.
     `hot_loop_gc`: set the garbage collector for a millisecond loop (`collect_for_hot_loop`) once
     the node is built; a node without such a loop (the reference, the recorder, whose keep-all
     queues absorb a pause) leaves Python's default.
     """
+    refusal = domain_id_refusal()  # before rclpy, whose own error would not name the variable
+    if refusal is not None:
+        print(f"{name}: refusing to start: {refusal}", file=sys.stderr, flush=True)
+        return 2
     stop_requested = []
 
     def request_stop(signum, _frame):

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
+from rbf_controller.ros.domain import DOMAIN_ID_MAX, STUDY_DOMAIN_BASE, domain_range_refusal
 from rbf_controller.study.config import PLANT_MODELS, STUDY_FILES, StudyConfig
 from rbf_controller.study.results import REPORT_FIELDS, Results, study_results
 
@@ -51,8 +52,9 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
                         help="through the nodes at 500 Hz on the wall clock instead of lock-step")
     parser.add_argument("--parallel", type=int, default=3,
                         help="lock-step trials run at the same time, each in its own ROS domain (default: 3)")
-    parser.add_argument("--domain-base", type=int, default=100,
-                        help="ROS_DOMAIN_ID of the first trial; trial i uses base + i (default: 100)")
+    parser.add_argument("--domain-base", type=int, default=STUDY_DOMAIN_BASE,
+                        help=f"ROS_DOMAIN_ID of the first trial; trial i uses base + i, all in 0-{DOMAIN_ID_MAX} "
+                             f"(default: {STUDY_DOMAIN_BASE})")
     parser.add_argument("--out", type=Path, default=None,
                         help="output folder (default: results/offline or results/nodes)")
     parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
@@ -178,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from rbf_controller.study.node_trials import TrialFailed  # imported here: the offline path must not need ROS
 
+    refusal = domain_range_refusal(args.domain_base, len(study.trials()))
+    if refusal is not None:
+        print(f"experiment: {refusal}", file=sys.stderr)
+        return 2
     try:
         run_nodes(study, out, realtime=args.realtime, parallel=args.parallel, domain_base=args.domain_base,
                   quiet=args.quiet, with_report=not args.no_report)

@@ -33,6 +33,7 @@ from pathlib import Path
 import yaml
 
 from rbf_controller.paths import config_file
+from rbf_controller.ros.domain import STUDY_DOMAIN_BASE
 from rbf_controller.study.config import StudyConfig, Trial
 from rbf_controller.study.naming import LOGS_FOLDER, bag_folder, parameter_file
 
@@ -261,7 +262,7 @@ def run_trial(study: StudyConfig, trial: Trial, out: Path, domain_id: int, realt
 
 
 def run_trials(study: StudyConfig, out: Path, *, realtime: bool = False, parallel: int = 3,
-               domain_base: int = 100, progress=None) -> list[TrialResult]:
+               domain_base: int = STUDY_DOMAIN_BASE, progress=None) -> list[TrialResult]:
     """All trials of `study`, `parallel` at a time; results in trial order."""
     trials = study.trials()
     parallel = 1 if realtime else max(1, parallel)  # real-time trials must not compete for the CPU

@@ -1,0 +1,44 @@
+"""The ROS_DOMAIN_ID a process may use, checked before rclpy starts.
+
+Fast DDS maps domain d to UDP port 7400 + 250 d + offsets (the RTPS default port mapping), which
+stays below 65536 only for d <= 232; above that, rclpy fails with a Fast DDS error line that
+says nothing about the variable. Every executable that starts ROS refuses such a value itself,
+in one line that gives the valid range and the ranges this package uses (`ros.runner.run` for
+the nodes, `experiment` for its trials' domains). No rclpy import: the study imports it too.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+DOMAIN_ID_MAX = 232  # the largest domain id whose ports fit in 16 bits (Fast DDS, RTPS port mapping)
+STUDY_DOMAIN_BASE = 100  # experiment through the nodes: trial i runs in domain --domain-base + i
+TEST_DOMAINS = (1, 94)  # the ROS domains the test suite uses, each test file its own
+
+
+def domain_ids_used() -> str:
+    """What the study and the tests use, for a refusal's text."""
+    return (f"the study's trials use {STUDY_DOMAIN_BASE} + trial index (experiment --domain-base), "
+            f"the tests {TEST_DOMAINS[0]}-{TEST_DOMAINS[1]}")
+
+
+def domain_id_refusal(environ: Mapping[str, str] = os.environ) -> str | None:
+    """Why `environ`'s ROS_DOMAIN_ID cannot be used (one line), or None if it can (unset or
+    empty: rcl's default, 0)."""
+    text = environ.get("ROS_DOMAIN_ID", "").strip()
+    if not text:
+        return None
+    if text.isdigit() and int(text) <= DOMAIN_ID_MAX:
+        return None
+    return (f"ROS_DOMAIN_ID={text} is not a domain id: use an integer in 0-{DOMAIN_ID_MAX} "
+            f"({domain_ids_used()})")
+
+
+def domain_range_refusal(first: int, count: int) -> str | None:
+    """Why domains first .. first + count - 1 cannot all be used (one line), or None."""
+    last = first + count - 1
+    if 0 <= first and last <= DOMAIN_ID_MAX:
+        return None
+    return (f"--domain-base {first} gives {count} trial(s) the domains {first}-{last}; they must lie in "
+            f"0-{DOMAIN_ID_MAX} ({domain_ids_used()})")
