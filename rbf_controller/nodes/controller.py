@@ -1,80 +1,14 @@
-"""`controller`: the ROS 2 adapter around `ControllerCore`.
+"""`controller`: the ROS 2 adapter around `ControllerCore` (the control law of `core/`).
 
     controller --ros-args -p kernel:=laplacian
     controller --ros-args --params-file config/controller.yaml -p use_sim_time:=true
 
-Topics (all relative, so namespaces and remapping work):
-
-- subscribes `joint_states` (sensor_msgs/JointState): the controlled joints are picked by name
-  (parameter `joints`), so a driver publishing more joints works unchanged;
-- subscribes `reference` (trajectory_msgs/JointTrajectory, latched QoS accepted): a one-point
-  message is a setpoint used as is; a longer one is a trajectory sampled at the control time
-  τ = t − t0, where t0 is header.stamp, or, when the stamp is zero, the control time of the
-  first step that uses it (the trajectory starts when control does; `reference_clock`). Between
-  points the last point at or before τ is held; after the last point its position is held at rest. It is taken raw and decoded and
-  checked on a thread of its own (`reference_loader`: 1.2 ms for 31,000 points), so a long
-  trajectory arriving mid-run never stalls the loop; the switch happens between two steps;
-- publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
-  order (or `command_joints` order), in [-pwm_limit, pwm_limit]; dim[0].label names the joints;
-- publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis
-  (layout in `state_layout`; rows written by field name, `state_batch`): dim[0].label = the joint
-  names, comma-separated; dim[1].label = the field names, comma-separated (`STATE_FIELDS`);
-  data[i·F + j] = field j of joint i. With
-  `state_batch` B > 1 one message carries B consecutive steps, with an outer dimension labelled
-  `sample`: data[b·n·F + i·F + j]; a batch that is not full is sent when steps pause for 50 ms
-  (steady clock) and on shutdown, with dim[0].size the samples it holds. Batching saves one
-  publication (and one recorded message) per step, which the lock-step study uses;
-- publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second (with the
-  real-time options applied, `ros.realtime`: realtime_scheduler, realtime_cpus,
-  realtime_memory_locked).
-
-Timing. With `trigger: joint_states` (default) one control step runs per JointState received: the
-driver's clock sets the rate (200 Hz for the QArm driver, 500 Hz for the simulated joint), the
-command follows the measurement it was computed from as soon as possible, and lock-step
-simulation needs nothing else. The control time is the JointState's header stamp (the
-measurement time; the node clock if the stamp is zero), and the adaptation integrates over the
-interval since the previous JointState's stamp (`SampleClock`; the first step uses
-1 / rate_hz), bounded by the state timeout. The rate the stamps show is measured (median of the
-last 64 intervals), logged and reported in diagnostics. With `trigger: timer` the node runs its
-own `rate_hz` timer on the node clock, uses the latest JointState and adapts over 1 / rate_hz.
-
-Inputs from a real driver. The state subscription is best effort on the wall clock (it matches
-best-effort and reliable drivers alike) and reliable on sim time (a lock-step run must not lose
-a sample); `state_reliability` overrides it. A QoS mismatch on any topic is logged once, with
-what to change. A driver that publishes no velocity (an empty `velocity` array) gets it estimated
-from the positions (`core.velocity.FilteredDifference`, cut-off `velocity_cutoff_hz`); the log
-and diagnostics say so. `command_joints` lays the command out for a driver that wants a value for
-each of its joints (the ones this controller does not control get 0).
-
-Faults. A JointState that lacks a controlled joint, names one twice, has arrays of mismatched
-length, carries non-finite values for a controlled joint or values beyond `max_position` /
-`max_velocity`, whose stamp goes backwards or jumps forward by more than 1 s, or that is taken
-later than the state timeout after it was sent (`stale`: this process was stalled; the lateness
-is the DDS transit time minus the quickest of the last 2 s, `core.inputs.ArrivalDelay`; checked
-again before a computed command is published, so a stall in the middle of a step is caught too)
-is not used: PWM 0 is published in its place (no torque rather than a
-torque computed from nothing), the weights do not move, the reason is counted in diagnostics and
-logged once per episode; a stamp that jumped becomes the new time base, so control resumes by
-itself with the next good JointState. A repeated JointState (same stamp) re-sends the last
-command without a new step. When no JointState has arrived for the state timeout (`state_timeout`
-seconds, or by default 5 periods of the measured rate: 10 ms at 500 Hz, 25 ms at 200 Hz; node
-clock, and on sim time measured from the JointState stamps, so a lock-step run never times out;
-`watchdog`),
-PWM 0 is published when it expires (on the wall clock an alarm due at exactly that time) and
-every quarter of the timeout after until data returns; control resumes with the next
-valid JointState. Without a reference no command is sent at all: the driver's own command
-timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
-
+It takes `joint_states` and `reference` and publishes `joint_pwm_cmd`, `controller_state` and
+`/diagnostics`: one control step per JointState (or per period of its own timer). Its topics,
+QoS, message layouts, timing, parameters and run-time changes are in doc/nodes.md#controller;
+what it does with every bad, late or missing input is in doc/nodes.md#faults-and-timeouts.
 Parameters are declared from `CONTROL_PARAMETERS` (the control law's, `core.config`) and
-`OPTION_PARAMETERS` (the node's own, below; `ros.parameters`).
-Parameter changes at run time are validated by the same `ControllerConfig` as at start-up; a
-refused change leaves the running configuration as it was. The safety limits (`pwm_limit`,
-`max_position`, `max_velocity`, `max_acceleration`) may only be lowered, so the start-up values
-bound every command whatever is changed later; a bound lowered below the active reference
-drops it (PWM 0). An accepted change takes effect at
-the next step. Weights policy: a change of `kernel` or `neurons` resets the weights to zero (they
-were learned for other basis functions); a smaller `mu` scales them back into the new ball;
-any other change keeps them.
+`OPTION_PARAMETERS` (the node's own, below) by `ros.parameters`.
 """
 
 from __future__ import annotations
@@ -183,7 +117,8 @@ OPTION_PARAMETERS = (
 
 
 def state_message(joints, samples: int) -> Float64MultiArray:
-    """An empty controller_state message for `samples` steps (zeros; layout as documented above)."""
+    """An empty controller_state message for `samples` steps (zeros; layout: `core.state_layout`,
+    doc/nodes.md#controller_state-layout)."""
     n, fields = len(joints), len(STATE_FIELDS)
     dims = [MultiArrayDimension(label=",".join(joints), size=n, stride=n * fields),
             MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields)]
