@@ -542,15 +542,19 @@ class ControllerNode(Node):
     def shutdown(self) -> None:
         """Leave the joint unpowered: a last PWM 0; publish the steps still batched.
 
-        Both are waited for until every matched reader acknowledged them (at most
-        SHUTDOWN_ACK_TIMEOUT each): a process that exits right after publishing can take its
-        last samples with it before the readers fetched them.
+        Both are waited for until every matched reader acknowledged them, SHUTDOWN_ACK_TIMEOUT
+        at most for the two: a process that exits right after publishing can take its last
+        samples with it before the readers fetched them. The wait ends with the last
+        acknowledgement, which a reader sends in answer to the writer's heartbeat (Fast DDS:
+        every 3 s by default, so the bound is reached unless the heartbeat is shorter; the study's
+        trials set 50 ms for controller_state, config/fastdds_discovery.xml).
         """
         self._publish_zero()
         self._flush_state()
         self.get_logger().info("summary: " + ", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())))
+        deadline_ns = time.monotonic_ns() + int(SHUTDOWN_ACK_TIMEOUT * 1e9)
         for publisher in (self._command_pub, self._state_pub):
-            publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_TIMEOUT))
+            publisher.wait_for_all_acked(Duration(nanoseconds=max(0, deadline_ns - time.monotonic_ns())))
         self._reference.loader.close()
 
 
