@@ -68,9 +68,10 @@ def test_a_partial_batch_is_due_after_the_flush_delay_and_taken_as_a_copy():
     batch.add(100 * MS, 0.0, zeros, zeros, zeros, zeros, control_step(0.0, 1))
     batch.add(110 * MS, 0.002, zeros, zeros, zeros, zeros, control_step(1.0, 1))
     assert not batch.due(160 * MS) and batch.due(160 * MS + 1)
+    assert batch.due_ns() == 160 * MS + 1  # when the controller's alarm flushes it
     rows = batch.take_partial()
     assert rows.shape == (2, 1, len(STATE_FIELDS)) and list(rows[:, 0, FIELD_INDEX["stamp"]]) == [0.0, 0.002]
-    assert batch.count == 0 and not batch.due(10**12)
+    assert batch.count == 0 and not batch.due(10**12) and batch.due_ns() is None
     batch.add(200 * MS, 9.0, zeros, zeros, zeros, zeros, control_step(0.0, 1))
     assert rows[0, 0, FIELD_INDEX["stamp"]] == 0.0  # the taken rows are not the buffer
 
@@ -97,6 +98,35 @@ def test_the_timeout_is_fixed_or_periods_of_the_measured_rate():
     for k in range(SampleClock.MIN_INTERVALS + 1):
         sample_clock.interval(k * 5 * MS)
     assert watchdog.timeout() == pytest.approx(TIMEOUT_PERIODS * 0.005)
+
+
+def test_the_alarm_is_due_at_expiry_then_every_quarter_timeout_until_a_fresh_state():
+    clocks = Clocks()
+    watchdog = clocks.watchdog()  # timeout 10 ms: PWM 0 again every 2.5 ms while silent
+    assert watchdog.alarm_ns() is None
+    watchdog.received(stamp_ns=1)
+    expiry = clocks.steady + 10 * MS + 1
+    assert watchdog.alarm_ns() == expiry
+    clocks.steady = expiry + MS // 10  # the alarm wakes 0.1 ms late
+    assert watchdog.check()[0] is Freshness.EXPIRED
+    assert watchdog.alarm_ns() == clocks.steady + 2500 * 1000
+    for _ in range(3):  # on a fixed schedule: a late wake-up does not delay the next repetition
+        due = watchdog.alarm_ns()
+        clocks.steady = due + MS // 5
+        assert watchdog.check()[0] is Freshness.SILENT and watchdog.alarm_ns() == due + 2500 * 1000
+    clocks.steady = watchdog.alarm_ns() - MS  # a check before it is due keeps the schedule
+    due = watchdog.alarm_ns()
+    assert watchdog.check()[0] is Freshness.SILENT and watchdog.alarm_ns() == due
+    clocks.steady = due + 6 * MS  # a wake-up 2.4 periods late: the missed repetitions are made up at once
+    for missed in range(3):
+        assert watchdog.check()[0] is Freshness.SILENT and watchdog.alarm_ns() == due + (missed + 1) * 2500 * 1000
+    assert watchdog.alarm_ns() > clocks.steady
+    clocks.steady = watchdog.alarm_ns() + 30 * MS  # more than 10 periods late: re-based on now
+    assert watchdog.check()[0] is Freshness.SILENT and watchdog.alarm_ns() == clocks.steady + 2500 * 1000
+    watchdog.received(stamp_ns=2)
+    assert watchdog.check()[0] is Freshness.RESUMED and watchdog.alarm_ns() == clocks.steady + 10 * MS + 1
+    assert watchdog.repeat_period() == pytest.approx(0.0025)
+    assert clocks.watchdog(fixed_timeout=0.1).repeat_period() == 0.005  # at most 5 ms
 
 
 def test_on_the_wall_clock_a_state_expires_once_stays_silent_and_resumes():

@@ -42,8 +42,10 @@ from rbf_controller.wire.joint_state_cdr import DecodedJointState, JointStateDec
 TRIGGERS = ("joint_states", "timer")
 RELIABILITIES = ("auto", "reliable", "best_effort")
 DURABILITIES = ("transient_local", "volatile")
-WATCHDOG_CHECKS_PER_TIMEOUT = 4  # PWM 0 at most a quarter of a timeout after it expired
-WATCHDOG_PERIOD_MAX = 0.005  # [s]
+# [s] the periodic check on the wall clock, where the watchdog and partial batches are alarms: it
+# only picks up references decoded while no JointState comes (a step takes them itself) and logs
+# the measured rate, so it need not wake the node 400 times a second.
+WALL_CLOCK_CHECK_PERIOD = 0.05
 STAMP_JUMP_LIMIT = 1.0  # [s] a JointState stamped later than this after the previous one is a jump, not a sample
 PEER_WARNING_AFTER = 3.0  # [s] of commanding before a missing driver (no reader, no writer) is reported
 RATE_LOG_CHANGE = 0.1  # the measured rate is logged again when it moves by this fraction
@@ -157,8 +159,9 @@ class Counters(dict):
 class ControllerNode(Node):
     """The adapter: parameters in, joint_states and reference in, joint_pwm_cmd and controller_state
     out. A control step (`_step`) runs for each JointState (`_on_joint_state`), or on the node's
-    own timer; the periodic check (`_check`) switches references, flushes partial batches and
-    runs the watchdog, and answers a state that waited for its reference."""
+    own timer; the checks (`_check`, `_check_inputs`; see `fast_path` for when they run) switch
+    references, flush partial batches, run the watchdog and answer a state that waited for its
+    reference."""
 
     def __init__(self) -> None:
         super().__init__("controller")
@@ -251,24 +254,30 @@ class ControllerNode(Node):
             f"|q'| <= {list(config.max_velocity)} rad/s")
 
     def fast_path(self) -> FastPath:
-        """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm due
-        exactly when the latest JointState expires (`_state_expiry_ns`), so PWM 0 follows the
-        timeout by the scheduler's wake-up latency, not by a check period. The periodic check,
-        every quarter of the state timeout at start-up (at most 5 ms), repeats PWM 0 while no data
-        comes, picks up decoded references, and is the watchdog on sim time (it measures the age
-        of the last JointState on the node clock, so it never fires while the clock stands).
-        In timer mode on the wall clock the control period is an absolute deadline too; on sim
-        time the node clock's timer paces the steps."""
-        timers = [(min(self.state_timeout() / WATCHDOG_CHECKS_PER_TIMEOUT, WATCHDOG_PERIOD_MAX), self._check)]
-        if self.options.trigger == "timer" and not self._sim_time:
+        """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm
+        (`_alarm_ns`): due exactly when the latest JointState expires, so PWM 0 follows the
+        timeout by the scheduler's wake-up latency, not by a check period; then re-armed every
+        quarter of the timeout (at most 5 ms) while no data comes, each time repeating PWM 0; the
+        same alarm flushes a partial batch when it is due. The periodic check then only picks up
+        references decoded while no state comes, every WALL_CLOCK_CHECK_PERIOD. On sim time the
+        periodic check, every quarter of the state timeout at start-up (at most 5 ms), is the
+        watchdog (it measures the age of the last JointState on the node clock, so it never
+        fires while the clock stands). In timer mode on the wall clock the control period is an
+        absolute deadline too; on sim time the node clock's timer paces the steps."""
+        if self._sim_time:
+            return FastPath([self._state_sub], [(self._watchdog.repeat_period(), self._check)])
+        timers = [(WALL_CLOCK_CHECK_PERIOD, self._check_inputs)]
+        if self.options.trigger == "timer":
             timers.insert(0, (self.config.dt, self._step))
-        alarm = None if self._sim_time else self._state_expiry_ns
-        return FastPath([self._state_sub], timers, alarm=alarm, on_alarm=self._check)
+        return FastPath([self._state_sub], timers, alarm=self._alarm_ns, on_alarm=self._check)
 
-    def _state_expiry_ns(self) -> int | None:
-        """Steady-clock time [ns] at which the latest JointState is older than the timeout; None
-        when there is nothing to guard (no state or no reference yet, or PWM 0 already sent)."""
-        return None if self._reference.trajectory is None else self._watchdog.expiry_ns()
+    def _alarm_ns(self) -> int | None:
+        """Steady-clock time [ns] of the next check due (wall clock): the latest JointState's
+        expiry or, once expired, the next repetition of PWM 0 (none before a state and a
+        reference), or a partial batch's flush, whichever comes first; None for none."""
+        due = None if self._reference.trajectory is None else self._watchdog.alarm_ns()
+        flush = self._batch.due_ns()
+        return flush if due is None else due if flush is None else min(due, flush)
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -447,17 +456,9 @@ class ControllerNode(Node):
         return 1.0 / period if period else None
 
     def _check(self) -> None:
-        """The periodic check (and the expiry alarm): references, partial batches, the rate, the watchdog."""
-        if self._take_reference():
-            self._answer_waiting_state()
-        if self._batch.due(time.monotonic_ns()):
-            self._flush_state()
-        rate = self.measured_rate_hz()
-        if rate is not None and (self._logged_rate_hz is None
-                                 or abs(rate - self._logged_rate_hz) > RATE_LOG_CHANGE * self._logged_rate_hz):
-            self._logged_rate_hz = rate
-            self.get_logger().info(f"joint_states arrive at {rate:.1f} Hz by their stamps (rate_hz "
-                                   f"{self.config.rate_hz:g}): state timeout {self.state_timeout() * 1e3:.1f} ms")
+        """The watchdog's check (the periodic check on sim time, the alarm on the wall clock),
+        after `_check_inputs`."""
+        self._check_inputs()
         if self._reference.trajectory is None:
             return  # nothing commanded yet: stay silent, as without a reference
         checked = self._watchdog.check()
@@ -472,6 +473,19 @@ class ControllerNode(Node):
             self.get_logger().info("joint_states back: control resumes")
         if freshness in (Freshness.EXPIRED, Freshness.SILENT):
             self._publish_zero()
+
+    def _check_inputs(self) -> None:
+        """References decoded meanwhile, partial batches due, the measured rate."""
+        if self._take_reference():
+            self._answer_waiting_state()
+        if self._batch.due(time.monotonic_ns()):
+            self._flush_state()
+        rate = self.measured_rate_hz()
+        if rate is not None and (self._logged_rate_hz is None
+                                 or abs(rate - self._logged_rate_hz) > RATE_LOG_CHANGE * self._logged_rate_hz):
+            self._logged_rate_hz = rate
+            self.get_logger().info(f"joint_states arrive at {rate:.1f} Hz by their stamps (rate_hz "
+                                   f"{self.config.rate_hz:g}): state timeout {self.state_timeout() * 1e3:.1f} ms")
 
     # -- diagnostics and shutdown ------------------------------------------------------------------
 

@@ -60,6 +60,10 @@ class StateBatch:
         """Whether a partial batch has waited longer than `flush_after_ns` since its last step."""
         return bool(self.count) and now_ns - self.last_ns > self.flush_after_ns
 
+    def due_ns(self) -> int | None:
+        """Steady-clock time [ns] at which the partial batch becomes `due`; None when no step waits."""
+        return self.last_ns + self.flush_after_ns + 1 if self.count else None
+
     def take_partial(self) -> np.ndarray | None:
         """The rows of a batch that is not full, (count, n_joints, F) (a copy), and start a new
         batch; None when no step is waiting."""

@@ -14,6 +14,10 @@ too old when it is older than the state timeout (`state_timeout` seconds, or by 
 - the step that answers it (`stalled`): a step that finished later than the timeout after the
   state's origin (its arrival less its lateness) answers an old measurement.
 
+On the wall clock the controller checks it by an alarm (`alarm_ns`): due when the latest state
+expires, then, while no fresh state comes, every `repeat_period` (a quarter of the timeout, at
+most 5 ms), so PWM 0 is repeated on a schedule rather than found by a fast periodic check.
+
 No ROS import: the clocks are passed in, so the class is tested with fake ones.
 """
 
@@ -26,6 +30,9 @@ from collections.abc import Callable
 from rbf_controller.core.inputs import ArrivalDelay, SampleClock
 
 TIMEOUT_PERIODS = 5  # the automatic state timeout, in periods of the measured rate
+REPEATS_PER_TIMEOUT = 4  # while silent, PWM 0 again every quarter of the timeout...
+REPEAT_PERIOD_MAX = 0.005  # [s] ...or every 5 ms if that is shorter
+REPEAT_CATCH_UP = 10  # repetitions made up after a late wake-up before the schedule is re-based (as ros.runner's periodic calls)
 LATENESS_WINDOW = 2.0  # [s] over which the quickest JointState transit is the reference for lateness
 
 
@@ -62,6 +69,7 @@ class StateWatchdog:
         self._received_ns = 0  # node clock; kept only for unstamped states on sim time
         self._received_steady_ns = 0
         self._origin_steady_ns = 0  # arrival less the time it waited in queues (its lateness)
+        self._repeat_due_ns = 0  # steady clock: when a silent check is due next (while stale)
 
     def timeout(self) -> float:
         """[s] the age of the latest JointState at which the joint is commanded PWM 0."""
@@ -99,14 +107,34 @@ class StateWatchdog:
             return None
         return self._received_steady_ns + int(self.timeout() * 1e9) + 1
 
+    def repeat_period(self) -> float:
+        """[s] between two silent checks: a quarter of the timeout, at most REPEAT_PERIOD_MAX."""
+        return min(self.timeout() / REPEATS_PER_TIMEOUT, REPEAT_PERIOD_MAX)
+
+    def alarm_ns(self) -> int | None:
+        """Steady-clock time [ns] of the next check the latest state needs (wall clock): its
+        expiry, then, after a check found it expired, every `repeat_period` until a fresh state
+        comes; None before the first state."""
+        return self._repeat_due_ns if self.stale else self.expiry_ns()
+
     def check(self) -> tuple[Freshness, float] | None:
-        """(what the latest state's age means now, the age [s]); None before the first state."""
+        """(what the latest state's age means now, the age [s]); None before the first state.
+        An expired or silent verdict schedules the next silent check (`alarm_ns`) one
+        `repeat_period` after the one due now: on a fixed schedule, so repetitions a late wake-up
+        missed are made up at once, unless REPEAT_CATCH_UP were missed (then it starts again
+        from now)."""
         age = self.age()
         if age is None:
             return None
         if age >= self.timeout():
             verdict = Freshness.SILENT if self.stale else Freshness.EXPIRED
             self.stale = True
+            now, period = self._steady_ns(), int(self.repeat_period() * 1e9)
+            due = self._repeat_due_ns
+            if verdict is Freshness.EXPIRED or now - due > REPEAT_CATCH_UP * period:
+                self._repeat_due_ns = now + period  # the first repetition, or the schedule was lost
+            elif now >= due:
+                self._repeat_due_ns = due + period
             return verdict, age
         if self.stale:
             self.stale = False
