@@ -1,79 +1,14 @@
-"""`controller`: the ROS 2 adapter around `ControllerCore`.
+"""`controller`: the ROS 2 adapter around `ControllerCore` (the control law of `core/`).
 
     controller --ros-args -p kernel:=laplacian
     controller --ros-args --params-file config/controller.yaml -p use_sim_time:=true
 
-Topics (all relative, so namespaces and remapping work):
-
-- subscribes `joint_states` (sensor_msgs/JointState): the controlled joints are picked by name
-  (parameter `joints`), so a driver publishing more joints works unchanged;
-- subscribes `reference` (trajectory_msgs/JointTrajectory, latched QoS accepted): a one-point
-  message is a setpoint used as is; a longer one is a trajectory sampled at the control time
-  τ = t − t0, where t0 is header.stamp, or, when the stamp is zero, the control time of the
-  first step that uses it (the trajectory starts when control does; `reference_clock`). Between
-  points the last point at or before τ is held; after the last point its position is held at rest. It is taken raw and decoded and
-  checked on a thread of its own (`reference_loader`: 1.2 ms for 31,000 points), so a long
-  trajectory arriving mid-run never stalls the loop; the switch happens between two steps;
-- publishes `joint_pwm_cmd` (std_msgs/Float64MultiArray): one duty cycle per joint, in `joints`
-  order (or `command_joints` order), in [-pwm_limit, pwm_limit]; dim[0].label names the joints;
-- publishes `controller_state` (std_msgs/Float64MultiArray) once per step, for analysis
-  (layout in `state_layout`; rows written by field name, `state_batch`): dim[0].label = the joint
-  names, comma-separated; dim[1].label = the field names, comma-separated (`STATE_FIELDS`);
-  data[i·F + j] = field j of joint i. With
-  `state_batch` B > 1 one message carries B consecutive steps, with an outer dimension labelled
-  `sample`: data[b·n·F + i·F + j]; a batch that is not full is sent when steps pause for 50 ms
-  (steady clock) and on shutdown, with dim[0].size the samples it holds. Batching saves one
-  publication (and one recorded message) per step, which the lock-step study uses;
-- publishes `/diagnostics` (diagnostic_msgs/DiagnosticArray) once per second (with the
-  real-time options applied, `ros.realtime`: realtime_scheduler, realtime_cpus,
-  realtime_memory_locked).
-
-Timing. With `trigger: joint_states` (default) one control step runs per JointState received: the
-driver's clock sets the rate (200 Hz for the QArm driver, 500 Hz for the simulated joint), the
-command follows the measurement it was computed from as soon as possible, and lock-step
-simulation needs nothing else. The control time is the JointState's header stamp (the
-measurement time; the node clock if the stamp is zero), and the adaptation integrates over the
-interval since the previous JointState's stamp (`SampleClock`; the first step uses
-1 / rate_hz), bounded by the state timeout. The rate the stamps show is measured (median of the
-last 64 intervals), logged and reported in diagnostics. With `trigger: timer` the node runs its
-own `rate_hz` timer on the node clock, uses the latest JointState and adapts over 1 / rate_hz.
-
-Inputs from a real driver. The state subscription is best effort on the wall clock (it matches
-best-effort and reliable drivers alike) and reliable on sim time (a lock-step run must not lose
-a sample); `state_reliability` overrides it. A QoS mismatch on any topic is logged once, with
-what to change. A driver that publishes no velocity (an empty `velocity` array) gets it estimated
-from the positions (`core.velocity.FilteredDifference`, cut-off `velocity_cutoff_hz`); the log
-and diagnostics say so. `command_joints` lays the command out for a driver that wants a value for
-each of its joints (the ones this controller does not control get 0).
-
-Faults. A JointState that lacks a controlled joint, names one twice, has arrays of mismatched
-length, carries non-finite values for a controlled joint or values beyond `max_position` /
-`max_velocity`, whose stamp goes backwards or jumps forward by more than 1 s, or that is taken
-later than the state timeout after it was sent (`stale`: this process was stalled; the lateness
-is the DDS transit time minus the quickest of the last 2 s, `core.inputs.ArrivalDelay`; checked
-again before a computed command is published, so a stall in the middle of a step is caught too)
-is not used: PWM 0 is published in its place (no torque rather than a
-torque computed from nothing), the weights do not move, the reason is counted in diagnostics and
-logged once per episode; a stamp that jumped becomes the new time base, so control resumes by
-itself with the next good JointState. A repeated JointState (same stamp) re-sends the last
-command without a new step. When no JointState has arrived for the state timeout (`state_timeout`
-seconds, or by default 5 periods of the measured rate: 10 ms at 500 Hz, 25 ms at 200 Hz; node
-clock, and on sim time measured from the JointState stamps, so a lock-step run never times out;
-`watchdog`),
-PWM 0 is published when it expires (on the wall clock an alarm due at exactly that time) and
-every quarter of the timeout after until data returns; control resumes with the next
-valid JointState. Without a reference no command is sent at all: the driver's own command
-timeout keeps the joint unpowered. On shutdown a last PWM 0 is sent.
-
-Parameters are declared from `CONTROL_PARAMETERS` and `OPTION_PARAMETERS` (`ros.parameters`).
-Parameter changes at run time are validated by the same `ControllerConfig` as at start-up; a
-refused change leaves the running configuration as it was. The safety limits (`pwm_limit`,
-`max_position`, `max_velocity`, `max_acceleration`) may only be lowered, so the start-up values
-bound every command whatever is changed later; a bound lowered below the active reference
-drops it (PWM 0). An accepted change takes effect at
-the next step. Weights policy: a change of `kernel` or `neurons` resets the weights to zero (they
-were learned for other basis functions); a smaller `mu` scales them back into the new ball;
-any other change keeps them.
+It takes `joint_states` and `reference` and publishes `joint_pwm_cmd`, `controller_state` and
+`/diagnostics`: one control step per JointState (or per period of its own timer). Its topics,
+QoS, message layouts, timing, parameters and run-time changes are in doc/nodes.md#controller;
+what it does with every bad, late or missing input is in doc/nodes.md#faults-and-timeouts.
+Parameters are declared from `CONTROL_PARAMETERS` (the control law's, `core.config`) and
+`OPTION_PARAMETERS` (the node's own, below) by `ros.parameters`.
 """
 
 from __future__ import annotations
@@ -90,10 +25,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory
 
-from rbf_controller.core.config import (MODELS, PER_JOINT_PARAMETERS, RATE_LIMITS, SAFETY_LIMITS, ControllerConfig,
-                                        build_controller, carried_weights)
+from rbf_controller.core.config import CONTROL_PARAMETERS, ControllerConfig, build_controller, carried_weights
 from rbf_controller.core.inputs import VELOCITY_SOURCES, InputBounds, InputRejected, StateMeasurement
-from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.nodes.reference_clock import ReferenceClock
@@ -109,38 +42,15 @@ from rbf_controller.wire.joint_state_cdr import DecodedJointState, JointStateDec
 TRIGGERS = ("joint_states", "timer")
 RELIABILITIES = ("auto", "reliable", "best_effort")
 DURABILITIES = ("transient_local", "volatile")
-WATCHDOG_CHECKS_PER_TIMEOUT = 4  # PWM 0 at most a quarter of a timeout after it expired
-WATCHDOG_PERIOD_MAX = 0.005  # [s]
+# [s] the periodic check on the wall clock, where the watchdog and partial batches are alarms: it
+# only picks up references decoded while no JointState comes (a step takes them itself) and logs
+# the measured rate, so it need not wake the node 400 times a second.
+WALL_CLOCK_CHECK_PERIOD = 0.05
 STAMP_JUMP_LIMIT = 1.0  # [s] a JointState stamped later than this after the previous one is a jump, not a sample
 PEER_WARNING_AFTER = 3.0  # [s] of commanding before a missing driver (no reader, no writer) is reported
 RATE_LOG_CHANGE = 0.1  # the measured rate is logged again when it moves by this fraction
 SHUTDOWN_ACK_TIMEOUT = 0.5  # [s]
 STATE_HISTORY = 1000  # controller_state messages kept for slow readers (2 s of steps unbatched; 40 s at 20 per message)
-
-
-def _control_parameters() -> tuple[Param, ...]:
-    defaults = ControllerConfig().as_parameters()
-    return (
-        Param("joints", defaults["joints"], "joints to control, picked by name from joint_states; PWM is published "
-              "in this order", read_only=True),
-        Param("kernel", defaults["kernel"], "RBF activation kernel; none = baseline without estimator",
-              check=check_choice, limits=dict(choices=KERNEL_NAMES)),
-        Param("rate_hz", defaults["rate_hz"], "nominal control rate [Hz]: the timer trigger's rate; with trigger "
-              "joint_states the first step's dt and the timeout base until the rate is measured",
-              check=check_real, limits=RATE_LIMITS, read_only=True),
-        Param("model", defaults["model"], "nominal model M^, f^: single_link = independent gravity-loaded links "
-              "from the nominal.* parameters; urdf = the coupled rigid-body model of the urdf file (Pinocchio)",
-              check=check_choice, limits=dict(choices=MODELS), read_only=True),
-        Param("urdf", defaults["urdf"], "robot description for model urdf: a file of the package's urdf/ folder "
-              "(qarm.urdf) or a path; the joints not controlled are locked at 0", read_only=True),
-        *(Param(name, defaults[name], description, check=check, limits=limits, per_joint=True, field=field,
-                lower_only=field in SAFETY_LIMITS)
-          for field, (name, check, limits, description) in PER_JOINT_PARAMETERS.items()),
-    )
-
-
-# The control law's parameters: validated by ControllerConfig, at start-up and at run time.
-CONTROL_PARAMETERS = _control_parameters()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,12 +113,14 @@ OPTION_PARAMETERS = (
           "the velocity estimate", check=check_real, limits=dict(low=0.0, low_open=True, high=10000.0),
           read_only=True),
     Param("command_joints", [""], "joint order of joint_pwm_cmd, for a driver that takes a value per joint "
-          "(others get 0); empty: the controlled joints", read_only=True),
+          "(others get 0); [\"\"] (not set): the controlled joints",
+          constraints="distinct names including every controlled joint", read_only=True),
 )
 
 
 def state_message(joints, samples: int) -> Float64MultiArray:
-    """An empty controller_state message for `samples` steps (zeros; layout as documented above)."""
+    """An empty controller_state message for `samples` steps (zeros; layout: `core.state_layout`,
+    doc/nodes.md#controller_state-layout)."""
     n, fields = len(joints), len(STATE_FIELDS)
     dims = [MultiArrayDimension(label=",".join(joints), size=n, stride=n * fields),
             MultiArrayDimension(label=",".join(STATE_FIELDS), size=fields, stride=fields)]
@@ -247,8 +159,9 @@ class Counters(dict):
 class ControllerNode(Node):
     """The adapter: parameters in, joint_states and reference in, joint_pwm_cmd and controller_state
     out. A control step (`_step`) runs for each JointState (`_on_joint_state`), or on the node's
-    own timer; the periodic check (`_check`) switches references, flushes partial batches and
-    runs the watchdog, and answers a state that waited for its reference."""
+    own timer; the checks (`_check`, `_check_inputs`; see `fast_path` for when they run) switch
+    references, flush partial batches, run the watchdog and answer a state that waited for its
+    reference."""
 
     def __init__(self) -> None:
         super().__init__("controller")
@@ -341,24 +254,30 @@ class ControllerNode(Node):
             f"|q'| <= {list(config.max_velocity)} rad/s")
 
     def fast_path(self) -> FastPath:
-        """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm due
-        exactly when the latest JointState expires (`_state_expiry_ns`), so PWM 0 follows the
-        timeout by the scheduler's wake-up latency, not by a check period. The periodic check,
-        every quarter of the state timeout at start-up (at most 5 ms), repeats PWM 0 while no data
-        comes, picks up decoded references, and is the watchdog on sim time (it measures the age
-        of the last JointState on the node clock, so it never fires while the clock stands).
-        In timer mode on the wall clock the control period is an absolute deadline too; on sim
-        time the node clock's timer paces the steps."""
-        timers = [(min(self.state_timeout() / WATCHDOG_CHECKS_PER_TIMEOUT, WATCHDOG_PERIOD_MAX), self._check)]
-        if self.options.trigger == "timer" and not self._sim_time:
+        """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm
+        (`_alarm_ns`): due exactly when the latest JointState expires, so PWM 0 follows the
+        timeout by the scheduler's wake-up latency, not by a check period; then re-armed every
+        quarter of the timeout (at most 5 ms) while no data comes, each time repeating PWM 0; the
+        same alarm flushes a partial batch when it is due. The periodic check then only picks up
+        references decoded while no state comes, every WALL_CLOCK_CHECK_PERIOD. On sim time the
+        periodic check, every quarter of the state timeout at start-up (at most 5 ms), is the
+        watchdog (it measures the age of the last JointState on the node clock, so it never
+        fires while the clock stands). In timer mode on the wall clock the control period is an
+        absolute deadline too; on sim time the node clock's timer paces the steps."""
+        if self._sim_time:
+            return FastPath([self._state_sub], [(self._watchdog.repeat_period(), self._check)])
+        timers = [(WALL_CLOCK_CHECK_PERIOD, self._check_inputs)]
+        if self.options.trigger == "timer":
             timers.insert(0, (self.config.dt, self._step))
-        alarm = None if self._sim_time else self._state_expiry_ns
-        return FastPath([self._state_sub], timers, alarm=alarm, on_alarm=self._check)
+        return FastPath([self._state_sub], timers, alarm=self._alarm_ns, on_alarm=self._check)
 
-    def _state_expiry_ns(self) -> int | None:
-        """Steady-clock time [ns] at which the latest JointState is older than the timeout; None
-        when there is nothing to guard (no state or no reference yet, or PWM 0 already sent)."""
-        return None if self._reference.trajectory is None else self._watchdog.expiry_ns()
+    def _alarm_ns(self) -> int | None:
+        """Steady-clock time [ns] of the next check due (wall clock): the latest JointState's
+        expiry or, once expired, the next repetition of PWM 0 (none before a state and a
+        reference), or a partial batch's flush, whichever comes first; None for none."""
+        due = None if self._reference.trajectory is None else self._watchdog.alarm_ns()
+        flush = self._batch.due_ns()
+        return flush if due is None else due if flush is None else min(due, flush)
 
     # -- parameters ---------------------------------------------------------------------------
 
@@ -537,17 +456,9 @@ class ControllerNode(Node):
         return 1.0 / period if period else None
 
     def _check(self) -> None:
-        """The periodic check (and the expiry alarm): references, partial batches, the rate, the watchdog."""
-        if self._take_reference():
-            self._answer_waiting_state()
-        if self._batch.due(time.monotonic_ns()):
-            self._flush_state()
-        rate = self.measured_rate_hz()
-        if rate is not None and (self._logged_rate_hz is None
-                                 or abs(rate - self._logged_rate_hz) > RATE_LOG_CHANGE * self._logged_rate_hz):
-            self._logged_rate_hz = rate
-            self.get_logger().info(f"joint_states arrive at {rate:.1f} Hz by their stamps (rate_hz "
-                                   f"{self.config.rate_hz:g}): state timeout {self.state_timeout() * 1e3:.1f} ms")
+        """The watchdog's check (the periodic check on sim time, the alarm on the wall clock),
+        after `_check_inputs`."""
+        self._check_inputs()
         if self._reference.trajectory is None:
             return  # nothing commanded yet: stay silent, as without a reference
         checked = self._watchdog.check()
@@ -562,6 +473,19 @@ class ControllerNode(Node):
             self.get_logger().info("joint_states back: control resumes")
         if freshness in (Freshness.EXPIRED, Freshness.SILENT):
             self._publish_zero()
+
+    def _check_inputs(self) -> None:
+        """References decoded meanwhile, partial batches due, the measured rate."""
+        if self._take_reference():
+            self._answer_waiting_state()
+        if self._batch.due(time.monotonic_ns()):
+            self._flush_state()
+        rate = self.measured_rate_hz()
+        if rate is not None and (self._logged_rate_hz is None
+                                 or abs(rate - self._logged_rate_hz) > RATE_LOG_CHANGE * self._logged_rate_hz):
+            self._logged_rate_hz = rate
+            self.get_logger().info(f"joint_states arrive at {rate:.1f} Hz by their stamps (rate_hz "
+                                   f"{self.config.rate_hz:g}): state timeout {self.state_timeout() * 1e3:.1f} ms")
 
     # -- diagnostics and shutdown ------------------------------------------------------------------
 
@@ -632,15 +556,19 @@ class ControllerNode(Node):
     def shutdown(self) -> None:
         """Leave the joint unpowered: a last PWM 0; publish the steps still batched.
 
-        Both are waited for until every matched reader acknowledged them (at most
-        SHUTDOWN_ACK_TIMEOUT each): a process that exits right after publishing can take its
-        last samples with it before the readers fetched them.
+        Both are waited for until every matched reader acknowledged them, SHUTDOWN_ACK_TIMEOUT
+        at most for the two: a process that exits right after publishing can take its last
+        samples with it before the readers fetched them. The wait ends with the last
+        acknowledgement, which a reader sends in answer to the writer's heartbeat (Fast DDS:
+        every 3 s by default, so the bound is reached unless the heartbeat is shorter; the study's
+        trials set 50 ms for controller_state, config/fastdds_discovery.xml).
         """
         self._publish_zero()
         self._flush_state()
         self.get_logger().info("summary: " + ", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())))
+        deadline_ns = time.monotonic_ns() + int(SHUTDOWN_ACK_TIMEOUT * 1e9)
         for publisher in (self._command_pub, self._state_pub):
-            publisher.wait_for_all_acked(Duration(seconds=SHUTDOWN_ACK_TIMEOUT))
+            publisher.wait_for_all_acked(Duration(nanoseconds=max(0, deadline_ns - time.monotonic_ns())))
         self._reference.loader.close()
 
 
