@@ -179,15 +179,61 @@ def test_the_joint_state_decoder_refuses_any_bytes_it_cannot_read_with_its_own_e
     assert len(decoded.position) <= len(payload) and len(decoded.names) <= len(payload)
 
 
-@settings(max_examples=400, deadline=None)
-@given(payload=st.binary(max_size=400))
-def test_the_trajectory_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
-    from rbf_controller.wire.trajectory_cdr import MalformedTrajectory, decode_trajectory
+def _decoded_or_refused(payload: bytes):
+    """decode_trajectory's result as plain comparable values, or None if it refused the bytes."""
+    from rbf_controller.wire.trajectory_cdr import FIELDS, MalformedTrajectory, decode_trajectory
 
     try:
-        decode_trajectory(payload)
+        decoded = decode_trajectory(payload)
     except MalformedTrajectory:
-        pass
+        return None
+    # per point, each field's values as a tuple (bit patterns, so NaN equals NaN)
+    points = tuple(tuple(tuple(np.asarray(row, dtype=np.float64).view(np.int64).tolist())
+                         for row in getattr(decoded, field)) for field in FIELDS)
+    return decoded.stamp_ns, decoded.frame_id, decoded.joint_names, tuple(decoded.times_ns.tolist()), points
+
+
+@st.composite
+def trajectory_bytes(draw) -> bytes:
+    """Any bytes, or a small valid trajectory (with bytes after it), cut short or with bytes
+    overwritten: most random bytes are refused at the header, the others reach what lies behind it."""
+    from rbf_controller.wire.trajectory_cdr import serialize_trajectory
+
+    kind = draw(st.sampled_from(["any", "valid", "cut", "overwritten"]))
+    if kind == "any":
+        return draw(st.binary(max_size=400))
+    points, width = draw(st.integers(1, 4)), draw(st.integers(0, 3))
+    values = st.lists(st.sampled_from(EXTREMES) | any_float, min_size=points * width, max_size=points * width)
+    payload = bytearray(serialize_trajectory(
+        [f"j{k}" for k in range(width)], draw(st.lists(st.integers(0, 2**40), min_size=points, max_size=points)),
+        np.reshape(draw(values), (points, width)), velocities=np.reshape(draw(values), (points, width)),
+        big_endian=draw(st.booleans()))) + draw(st.binary(max_size=16))
+    if kind == "cut":
+        return bytes(payload[:draw(st.integers(0, len(payload) - 1))])
+    if kind == "overwritten":
+        payload[draw(st.integers(0, len(payload) - 1))] = draw(st.sampled_from([0, 1, 0x7F, 0xFF]) | st.integers(0, 255))
+    return bytes(payload)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(payload=trajectory_bytes())
+def test_the_trajectory_decoder_refuses_any_bytes_it_cannot_read_with_its_own_error(payload):
+    """Any bytes are decoded or refused with MalformedTrajectory (any other exception fails the
+    test); what is decoded is bounded by the payload's size, and was read from the message alone:
+    every shorter prefix of the payload is refused or decodes to the same trajectory (bytes after
+    the message are ignored, none before its end is)."""
+    from rbf_controller.wire.trajectory_cdr import MIN_POINT_SIZE
+
+    decoded = _decoded_or_refused(payload)
+    if decoded is None:
+        return
+    _, frame_id, names, times, points = decoded
+    assert len(times) * MIN_POINT_SIZE <= len(payload) - 4
+    assert 4 * len(names) + len(frame_id) <= len(payload)
+    assert all(len(field) == len(times) for field in points)
+    assert 8 * sum(len(row) for field in points for row in field) <= len(payload)
+    for end in range(len(payload)):
+        assert _decoded_or_refused(payload[:end]) in (None, decoded), f"the first {end} bytes decode otherwise"
 
 
 @settings(max_examples=300, deadline=None)
