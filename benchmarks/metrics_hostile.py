@@ -116,7 +116,7 @@ def hostile_cases(where: Path, seeds: dict) -> dict[str, list[str]]:
     _zeros(bag / "metadata.yaml", 10 * GiB, sparse=True)
     cases["sparse 10 GiB metadata.yaml"] = [str(bag)]
 
-    chunk = fuzz._first_chunk(state)
+    chunk = fuzz.first_chunk(state)
     declared = bytearray(state)
     struct.pack_into("<Q", declared, chunk + 9 + 16, 2 * 10**9)
     (where / "chunk_2gb.mcap").write_bytes(declared)
@@ -166,8 +166,8 @@ def hostile_cases(where: Path, seeds: dict) -> dict[str, list[str]]:
     _zeros(bag / "metadata.yaml", GiB, sparse=False)
     cases["1 GiB of zeros as metadata.yaml"] = [str(bag)]
 
-    whole = fuzz._recorder_like_file(where / "recorder_whole.mcap", flush_interval="1.0", seconds=4.0)
-    (where / "recorder_killed.mcap").write_bytes(fuzz._killed_after_chunk(whole, 5))
+    whole = fuzz.recorder_like_file(where / "recorder_whole.mcap", flush_interval="1.0", seconds=4.0)
+    (where / "recorder_killed.mcap").write_bytes(fuzz.killed_after_chunk(whole, 5))
     cases["killed recorder's bag (reads, with the loss bound)"] = [str(where / "recorder_killed.mcap")]
     (where / "cut_mid_chunk.mcap").write_bytes(whole[: len(whole) * 2 // 3])
     cases["bag cut inside a chunk (reads)"] = [str(where / "cut_mid_chunk.mcap")]

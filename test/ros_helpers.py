@@ -25,8 +25,10 @@ PROCESS_TIMEOUT = 10.0  # [s] longest wait for a process to exit after a signal
 
 
 def ros_env(domain: int, log_dir: Path | None = None) -> dict:
-    """The environment of a ROS process of a test: its own domain, discovery on localhost."""
-    assert 1 <= domain <= 30, "this test file uses ROS_DOMAIN_ID 1-30"
+    """The environment of a ROS process of a test: its own domain, discovery on localhost,
+    unbuffered Python output (a log read while the process runs is up to date), and its ROS logs
+    in `log_dir` if given."""
+    assert 0 <= domain <= 232, f"ROS_DOMAIN_ID {domain} is outside 0-232"
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(domain)

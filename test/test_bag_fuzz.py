@@ -612,14 +612,14 @@ def test_zero_filled_files_are_refused_at_once_even_10_gib_sparse_ones(tmp_path)
     assert time.perf_counter() - started < 5.0  # interpreter start-up included
 
 
-def _first_chunk(data: bytes) -> int:
+def first_chunk(data: bytes) -> int:
     return next(position for position, opcode, _ in records(data) if opcode == 0x06)
 
 
 def test_a_chunk_declaring_2_gb_in_a_65_kb_file_is_refused_without_allocating_it(seeds, tmp_path):
     data = seeds["state_zstd"][0]
     assert len(data) < 65_000
-    chunk = _first_chunk(data)
+    chunk = first_chunk(data)
     for offset, value, needle in ((16, 2 * 10**9, "declares 2000000000 bytes uncompressed"),
                                   (16, 500 * 2**20, "more than zstd can expand to"),
                                   (-8, 2 * 10**9, "record")):
@@ -730,7 +730,7 @@ def test_a_yaml_syntax_error_is_one_line_with_its_line_and_column(seeds, tmp_pat
 # A bag whose recorder was killed: what it says was lost
 
 
-def _recorder_like_file(path: Path, *, flush_interval: str | None, seconds: float = 2.0) -> bytes:
+def recorder_like_file(path: Path, *, flush_interval: str | None, seconds: float = 2.0) -> bytes:
     """A controller-state file as our recorder writes it: its loss-bound metadata record at
     open (unless flush_interval is None), zstd chunks of about 8 KiB."""
     rows = state_bags.as_rows([state_bags.smooth_trial(seconds)])
@@ -751,7 +751,7 @@ def _recorder_like_file(path: Path, *, flush_interval: str | None, seconds: floa
     return path.read_bytes()
 
 
-def _killed_after_chunk(data: bytes, which: int) -> bytes:
+def killed_after_chunk(data: bytes, which: int) -> bytes:
     """The file cut after its `which`-th chunk (from 0) and that chunk's message indexes: what
     a SIGKILL leaves when the next chunk had not been written yet (a record boundary)."""
     top = records(data)
@@ -764,9 +764,9 @@ def _killed_after_chunk(data: bytes, which: int) -> bytes:
 
 
 def test_a_killed_recorders_bag_states_the_flush_interval_bound_and_never_0_percent(tmp_path):
-    data = _recorder_like_file(tmp_path / "whole.mcap", flush_interval="0.5")
+    data = recorder_like_file(tmp_path / "whole.mcap", flush_interval="0.5")
     killed = tmp_path / "killed.mcap"
-    killed.write_bytes(_killed_after_chunk(data, 3))
+    killed.write_bytes(killed_after_chunk(data, 3))
     series = read_controller_state(killed)
     unclosed = series.origin.unclosed_files[killed]
     assert unclosed.partial_bytes == 0 and unclosed.flush_interval_s == 0.5 and unclosed.chunk_size_bytes == 8192
@@ -781,22 +781,22 @@ def test_a_killed_recorders_bag_states_the_flush_interval_bound_and_never_0_perc
     assert "0 bytes" not in result.stderr and "0 %" not in result.stderr and "(0.0 %)" not in result.stderr
 
     cut = tmp_path / "cut_in_a_chunk.mcap"  # killed while a chunk was being written
-    boundary = len(_killed_after_chunk(data, 3))
+    boundary = len(killed_after_chunk(data, 3))
     cut.write_bytes(data[: boundary + 100])
     unclosed = read_controller_state(cut).origin.unclosed_files[cut]
     assert unclosed.partial_bytes == 100 and "100 bytes of a partial record after it were dropped" in unclosed.describe()
 
 
 def test_a_killed_bag_without_the_recorders_metadata_says_the_bound_is_unknown(tmp_path):
-    data = _recorder_like_file(tmp_path / "whole.mcap", flush_interval=None)
+    data = recorder_like_file(tmp_path / "whole.mcap", flush_interval=None)
     killed = tmp_path / "killed.mcap"
-    killed.write_bytes(_killed_after_chunk(data, 2))
+    killed.write_bytes(killed_after_chunk(data, 2))
     unclosed = read_controller_state(killed).origin.unclosed_files[killed]
     assert unclosed.flush_interval_s is None
     assert "how much is unknown: up to one chunk" in unclosed.describe()
     for damaged in ("-1", "nan", "soon"):  # a damaged record states no bound
-        data = _recorder_like_file(tmp_path / f"whole{damaged}.mcap", flush_interval=damaged, seconds=0.5)
-        killed.write_bytes(_killed_after_chunk(data, 0))
+        data = recorder_like_file(tmp_path / f"whole{damaged}.mcap", flush_interval=damaged, seconds=0.5)
+        killed.write_bytes(killed_after_chunk(data, 0))
         assert read_controller_state(killed).origin.unclosed_files[killed].flush_interval_s is None
 
 

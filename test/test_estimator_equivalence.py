@@ -21,6 +21,8 @@ from hypothesis import strategies as st
 from rbf_controller.core.estimator import RBFEstimator, centres_and_width
 from rbf_controller.core.kernels import KERNEL_NAMES, kernel
 
+from helpers import assert_same_bits
+
 # --- the reference: the formulas written plainly ------------------------------------------------
 
 REFERENCE_KERNELS = {
@@ -100,17 +102,6 @@ class ReferenceEstimator:
 
 
 # --- comparing the two ---------------------------------------------------------------------------
-
-def assert_same_bits(actual, expected, what: str) -> None:
-    actual, expected = np.asarray(actual), np.asarray(expected)
-    assert actual.shape == expected.shape and actual.dtype == expected.dtype, what
-    assert np.array_equal(actual, expected, equal_nan=True), what  # values and NaN positions
-    # ... and the bits: the sign of every zero, every NaN's payload.
-    if actual.dtype in (np.longdouble, np.clongdouble) and np.finfo(np.longdouble).nmant == 63:
-        # x87 extended precision: 10 bytes of value in 16, the rest is padding that holds anything.
-        actual, expected = (np.ascontiguousarray(a).view(np.uint8).reshape(-1, 16)[:, :10] for a in (actual, expected))
-    assert actual.tobytes() == expected.tobytes(), what
-
 
 def outcome(call, *arguments):
     """(result, floating-point warnings, exception type) of one call."""

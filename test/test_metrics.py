@@ -20,6 +20,8 @@ from rbf_controller.core.metrics import (
     trial_metrics,
 )
 
+from helpers import square_steps_with_known_answers
+
 DT = 0.01  # s
 
 
@@ -152,38 +154,8 @@ def test_settling_time_is_exact_for_a_signal_that_leaves_the_band_last_at_a_know
     assert result.overshoot_pct[0] == pytest.approx(1.9)
 
 
-def square_trial() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
-    """Square reference 0 → a → -a → a → 0 with a constructed response of known answers.
-
-    In each window the error relative to the signed amplitude A is -0.5 (approaching), then the
-    overshoot p (or -0.3 when p = 0: still lagging, no overshoot), each for half of n samples,
-    then -0.01 (inside the 2 % band on the near side). Settling time is therefore n·dt exactly.
-    """
-    a, segment = 0.1, 200
-    levels = np.array([0.0, a, -a, a, 0.0])
-    overshoot_fraction = np.array([0.10, 0.25, 0.0, 0.05])
-    outside_samples = np.array([40, 60, 30, 25])
-    t = sample_times(segment * levels.size)
-    reference = np.repeat(levels, segment)
-    position = reference.copy()
-    for i, (p, n) in enumerate(zip(overshoot_fraction, outside_samples)):
-        start = (i + 1) * segment
-        amplitude = levels[i + 1] - levels[i]
-        relative_error = np.full(segment, -0.01)
-        relative_error[: n // 2] = -0.5
-        relative_error[n // 2: n] = p if p > 0 else -0.3
-        position[start: start + segment] = levels[i + 1] + amplitude * relative_error
-    expected = {
-        "step_times_s": np.array([2.0, 4.0, 6.0, 8.0]),
-        "amplitudes_deg": np.degrees([a, -2 * a, 2 * a, -a]),
-        "overshoot_pct": 100 * overshoot_fraction,
-        "settling_time_s": outside_samples * DT,
-    }
-    return t, reference, position, expected
-
-
 def test_square_reference_per_step_results_and_means():
-    t, reference, position, expected = square_trial()
+    t, reference, position, expected = square_steps_with_known_answers()
     result = step_response(t, reference, position)
     for name, values in expected.items():
         np.testing.assert_allclose(getattr(result, name), values, rtol=1e-12, atol=1e-12)
@@ -204,7 +176,7 @@ def test_downward_step_overshoot_is_measured_downwards():
 
 
 def test_perfect_tracking_settles_at_once():
-    t, reference, _, _ = square_trial()
+    t, reference, _, _ = square_steps_with_known_answers()
     result = step_response(t, reference, reference)
     np.testing.assert_array_equal(result.settling_time_s, 0.0)
     np.testing.assert_array_equal(result.overshoot_pct, 0.0)
@@ -228,7 +200,7 @@ def test_sustained_oscillation_never_settles():
 
 
 def test_mean_settling_uses_settled_steps_and_counts_the_others():
-    t, reference, position, expected = square_trial()
+    t, reference, position, expected = square_steps_with_known_answers()
     last_window = slice(800, None)
     position[last_window] = reference[last_window] + 0.05 * np.cos(np.pi * np.arange(200))
     result = step_response(t, reference, position)
@@ -260,14 +232,14 @@ def test_band_fraction_sets_the_band():
 
 
 def test_step_arrays_are_read_only():
-    t, reference, position, _ = square_trial()
+    t, reference, position, _ = square_steps_with_known_answers()
     result = step_response(t, reference, position)
     with pytest.raises(ValueError):
         result.overshoot_pct[0] = 0.0
 
 
 def test_trial_metrics_attaches_steps_only_when_asked():
-    t, reference, position, expected = square_trial()
+    t, reference, position, expected = square_steps_with_known_answers()
     pwm = np.zeros_like(t)
     assert trial_metrics(t, reference, position, pwm).steps is None
     steps = trial_metrics(t, reference, position, pwm, with_steps=True).steps

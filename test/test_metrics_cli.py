@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import math
 import subprocess
 import sys
@@ -12,12 +11,13 @@ import numpy as np
 import pytest
 
 import test_bag_reader as bags
+from helpers import read_csv, run_metrics
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
 from rbf_controller.report.tables import SQUARE_COLUMNS
 from rbf_controller.study.config import StudyConfig, simulate
 from rbf_controller.study.experiment import main as experiment
-from rbf_controller.study.metrics_cli import bag_metrics, detect_shape, main
+from rbf_controller.study.metrics_cli import bag_metrics, detect_shape
 
 from conftest import CONFIG
 
@@ -37,17 +37,6 @@ def _assert_same_metrics(got: metrics.TrialMetrics, expected: metrics.TrialMetri
 
 def _write(tmp_path, name, signals, **options) -> Path:
     return bags.write_bag(tmp_path, name, bags.as_rows([signals]), **options)
-
-
-def _run(argv, capsys):
-    code = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    return code, captured.out, captured.err
-
-
-def _read_csv(path: Path) -> list[dict[str, str]]:
-    with open(path, newline="") as stream:
-        return list(csv.DictReader(stream))
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,19 +103,19 @@ def test_several_bags_make_one_table_with_a_row_per_bag_and_imp_relative_to_the_
     paths = [_write(tmp_path, name, bags.smooth_trial(3.0, error_scale=scale)) for name, scale in scales.items()]
     out = tmp_path / "out"
 
-    code, stdout, stderr = _run([*paths, "--out", out], capsys)
+    code, stdout, stderr = run_metrics([*paths, "--out", out], capsys)
     assert code == 0, stderr
     assert "Imp relative to none" in stdout
-    rows = _read_csv(out / "smooth.csv")
+    rows = read_csv(out / "smooth.csv")
     assert [row["controller"] for row in rows] == list(scales)
     for row, path in zip(rows, paths):
         assert float(row["rms_e_deg"]) == bag_metrics(path, with_steps=False).rms_error_deg
     # RMS_e scales with the error: half the error is +50 %, twice the error -100 %
     assert [float(row["imp_pct"]) for row in rows] == pytest.approx([50.0, 0.0, -100.0])
 
-    code, stdout, _ = _run([*paths, "--out", out, "--baseline", "gaussian"], capsys)
+    code, stdout, _ = run_metrics([*paths, "--out", out, "--baseline", "gaussian"], capsys)
     assert code == 0 and "Imp relative to gaussian" in stdout
-    assert [float(row["imp_pct"]) for row in _read_csv(out / "smooth.csv")] == pytest.approx([0.0, -100.0, -300.0])
+    assert [float(row["imp_pct"]) for row in read_csv(out / "smooth.csv")] == pytest.approx([0.0, -100.0, -300.0])
     markdown = (out / "metrics.md").read_text()
     assert "| gaussian | " in markdown and "**Metric definitions.**" in markdown
     assert "Imp = 100 (1 − RMS_e / RMS_e(baseline))" in markdown
@@ -136,33 +125,33 @@ def test_square_and_smooth_bags_get_their_own_tables(tmp_path, capsys):
     square = _write(tmp_path, "square_none", bags.square_trial(6.0), layout="split_without_metadata")
     sine = _write(tmp_path, "sine_none", bags.smooth_trial(3.0), compression="none")
     out = tmp_path / "out"
-    code, stdout, stderr = _run([square, sine, "--out", out, "--label", "none", "gaussian"], capsys)
+    code, stdout, stderr = run_metrics([square, sine, "--out", out, "--label", "none", "gaussian"], capsys)
     assert code == 0, stderr
     assert "square reference" in stdout and "smooth reference (sine or triangle)" in stdout
-    square_rows = _read_csv(out / "square.csv")
+    square_rows = read_csv(out / "square.csv")
     assert [row["controller"] for row in square_rows] == ["none"]
     assert set(square_rows[0]) == {column.key for column in SQUARE_COLUMNS} | {"unsettled_steps"}
     expected = bag_metrics(square, with_steps=True)
     assert float(square_rows[0]["overshoot_pct"]) == expected.steps.mean_overshoot_pct
     assert float(square_rows[0]["sat_frac"]) == expected.sat_frac
-    smooth_rows = _read_csv(out / "smooth.csv")
+    smooth_rows = read_csv(out / "smooth.csv")
     assert [row["controller"] for row in smooth_rows] == ["gaussian"]
     assert float(smooth_rows[0]["imp_pct"]) == 0.0  # the only row is its own baseline
 
     # an explicit shape puts every bag in one table
-    code, _, _ = _run([sine, "--out", out, "--shape", "triangle"], capsys)
+    code, _, _ = run_metrics([sine, "--out", out, "--shape", "triangle"], capsys)
     assert code == 0 and (out / "triangle.csv").is_file()
 
 
 def test_default_labels_are_the_bag_names(tmp_path, capsys):
     folder = _write(tmp_path, "run_a", bags.smooth_trial(1.0))
     single = _write(tmp_path, "run_b", bags.smooth_trial(1.0), layout="single_file")
-    code, _, stderr = _run([folder, single, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([folder, single, "--out", tmp_path / "out"], capsys)
     assert code == 0, stderr
-    assert [row["controller"] for row in _read_csv(tmp_path / "out" / "smooth.csv")] == ["run_a", "run_b"]
-    code, _, stderr = _run([folder, single, "--label", "x", "--out", tmp_path / "out"], capsys)
+    assert [row["controller"] for row in read_csv(tmp_path / "out" / "smooth.csv")] == ["run_a", "run_b"]
+    code, _, stderr = run_metrics([folder, single, "--label", "x", "--out", tmp_path / "out"], capsys)
     assert code == 2 and stderr.strip() == "metrics: 1 --label value(s) for 2 bag(s); give one per bag"
-    code, _, stderr = _run([folder, single, "--baseline", "nope", "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([folder, single, "--baseline", "nope", "--out", tmp_path / "out"], capsys)
     assert code == 2 and "--baseline nope is not a bag label; labels: run_a, run_b" in stderr
 
 
@@ -177,7 +166,7 @@ def _assert_one_line_error(code: int, stderr: str, *needles: str) -> None:
 
 def test_bad_input_gives_one_line_and_exit_status_2(tmp_path, capsys):
     def check(argv, *needles):
-        code, _, stderr = _run(argv, capsys)
+        code, _, stderr = run_metrics(argv, capsys)
         _assert_one_line_error(code, stderr, *needles)
 
     check([tmp_path / "missing_bag"], "missing_bag", "no such file or folder")
@@ -227,28 +216,28 @@ def test_bags_named_as_the_study_names_them_give_one_table_per_reference(tmp_pat
               for kernel, scale in (("none", 1.0), ("gaussian", 0.25))]
     paths.append(_write(tmp_path, "square_none", bags.square_trial(6.0)))
     out = tmp_path / "out"
-    code, stdout, stderr = _run([*paths, "--out", out], capsys)
+    code, stdout, stderr = run_metrics([*paths, "--out", out], capsys)
     assert code == 0, stderr
     assert "sine reference" in stdout and "triangle reference" in stdout and "square reference" in stdout
-    sine = _read_csv(out / "sine.csv")
+    sine = read_csv(out / "sine.csv")
     assert [row["controller"] for row in sine] == ["none", "imq"]
     assert [float(row["imp_pct"]) for row in sine] == pytest.approx([0.0, 50.0])
-    triangle = _read_csv(out / "triangle.csv")
+    triangle = read_csv(out / "triangle.csv")
     assert [float(row["imp_pct"]) for row in triangle] == pytest.approx([0.0, 75.0])
-    assert [row["controller"] for row in _read_csv(out / "square.csv")] == ["none"]
+    assert [row["controller"] for row in read_csv(out / "square.csv")] == ["none"]
 
 
 def test_a_cut_bag_warns_how_much_was_lost_and_an_unreadable_one_exits_3(tmp_path, capsys):
     whole = bags.write_state_mcap(tmp_path / "whole.mcap", bags.as_rows([bags.smooth_trial(4.0)])).read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(whole[: len(whole) * 2 // 3])
-    code, stdout, stderr = _run([cut, "--out", tmp_path / "out"], capsys)
+    code, stdout, stderr = run_metrics([cut, "--out", tmp_path / "out"], capsys)
     assert code == 0 and stderr.count("metrics: warning:") == 1
     assert "was not closed" in stderr and "bytes of a partial record" in stderr and "cannot be counted" in stderr
     assert "samples of /controller_state kept" in stderr and "0 %" not in stderr
     dead = tmp_path / "dead.mcap"
     dead.write_bytes(whole[:200])
-    code, _, stderr = _run([dead, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([dead, "--out", tmp_path / "out"], capsys)
     assert code == 3 and stderr.count("\n") == 1 and "nothing readable" in stderr
 
 
@@ -260,9 +249,9 @@ def test_the_bags_of_a_study_give_the_very_tables_of_the_offline_study(tmp_path,
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["none", "imq"], duration=3)
     paths = [bags.write_bag(tmp_path / "bags", trace.origin.name, bags.as_rows([{f: trace[f] for f in bags.FIELDS}]))
              for trace in simulate(study.trials(), study.plant, study.samples)]
-    code, _, stderr = _run([*paths[::-1], "--out", tmp_path / "metrics"], capsys)  # any order: the study's is restored
+    code, _, stderr = run_metrics([*paths[::-1], "--out", tmp_path / "metrics"], capsys)  # any order: the study's is restored
     assert code == 0, stderr
     for reference in ("square", "triangle", "sine"):
-        offline = _read_csv(tmp_path / "offline" / f"{reference}.csv")
+        offline = read_csv(tmp_path / "offline" / f"{reference}.csv")
         assert [row["controller"] for row in offline] == ["none", "imq"]
-        assert _read_csv(tmp_path / "metrics" / f"{reference}.csv") == offline
+        assert read_csv(tmp_path / "metrics" / f"{reference}.csv") == offline

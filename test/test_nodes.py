@@ -3,7 +3,6 @@
 ROS domain ids 31–39 belong to this file.
 """
 
-import os
 import re
 import subprocess
 import sys
@@ -18,12 +17,9 @@ from rbf_controller.study.node_trials import run_trial
 from rbf_controller.study.config import StudyConfig, simulate
 
 from conftest import CONFIG
+from ros_helpers import ros_env
 
 BIN = Path(sys.executable).parent
-
-
-def ros_env(domain_id):
-    return {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain_id)}
 
 
 @pytest.mark.parametrize("kernel, reference", [("gaussian", "square"), ("imq", "sine")])

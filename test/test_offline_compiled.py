@@ -15,20 +15,13 @@ from rbf_controller.study import compiled_loop
 from rbf_controller.study.config import StudyConfig, simulate
 
 from conftest import CONFIG
+from helpers import assert_same_trace_bits as assert_same_bits
 
 
 @pytest.fixture(scope="module")
 def study():
     assert compiled_loop.available(), compiled_loop.unavailable_reason()
     return StudyConfig.from_file(CONFIG / "study.yaml").subset(duration=3.0)
-
-
-def assert_same_bits(compiled, reference):
-    assert len(compiled) == len(reference)
-    for lane, (ours, theirs) in enumerate(zip(compiled, reference)):
-        assert ours.fields == theirs.fields and ours.label == theirs.label
-        for name in theirs.fields:
-            assert np.array_equal(ours[name].view(np.int64), theirs[name].view(np.int64)), f"lane {lane}: {name}"
 
 
 def both_ways(trials, plant, samples, **options):

@@ -25,7 +25,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 import test_bag_reader as state_bags
-from test_metrics_cli import _read_csv, _run
+from helpers import read_csv, run_metrics
 from rbf_controller.bags.reader import (
     JOINT_STATE_TYPE,
     JOINT_TRAJECTORY_TYPE,
@@ -383,7 +383,7 @@ def test_malformed_trajectories_are_refused_in_one_line():
 
 
 @pytest.fixture(scope="module")
-def square_trial() -> Trial:
+def ours_square_trial() -> Trial:
     return ours_trial("square", 12.0)
 
 
@@ -392,16 +392,16 @@ def _shifted_pwm(pwm: np.ndarray) -> np.ndarray:
     return np.concatenate(([0.0], pwm[:-1]))
 
 
-def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, square_trial):
+def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, ours_square_trial):
     """Same trial, recorded both ways. RMS_e, IAE and the steps agree exactly (same positions,
     same reference samples, same stamps); RMS_PWM is that of the command in force at each
     state, i.e. shifted by one sample, so it agrees to 1e-3 relative over a 12 s trial."""
-    raw = write_raw_bag(tmp_path / "vendor_style", trial_messages(square_trial), message_compression="zstd")
-    ours = write_controller_state_bag(tmp_path, "ours", square_trial)
+    raw = write_raw_bag(tmp_path / "vendor_style", trial_messages(ours_square_trial), message_compression="zstd")
+    ours = write_controller_state_bag(tmp_path, "ours", ours_square_trial)
     series = _raw(raw)
-    np.testing.assert_array_equal(series["reference"], square_trial.reference)
-    np.testing.assert_array_equal(series["position"], square_trial.position)
-    np.testing.assert_array_equal(series["pwm"], _shifted_pwm(square_trial.pwm))
+    np.testing.assert_array_equal(series["reference"], ours_square_trial.reference)
+    np.testing.assert_array_equal(series["position"], ours_square_trial.position)
+    np.testing.assert_array_equal(series["pwm"], _shifted_pwm(ours_square_trial.pwm))
     assert series.origin.stamp_origin_ns == 0 and series.joint == JOINT and series.origin.joints == QARM_JOINTS
 
     expected = bag_metrics(ours, with_steps=True)
@@ -410,7 +410,7 @@ def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, 
     assert got.rms_error_deg == pytest.approx(expected.rms_error_deg, rel=1e-12)
     assert got.iae_deg_s == pytest.approx(expected.iae_deg_s, rel=1e-12)
     assert got.rms_pwm == pytest.approx(expected.rms_pwm, rel=1e-3)
-    assert got.rms_pwm == metrics.rms(_shifted_pwm(square_trial.pwm))
+    assert got.rms_pwm == metrics.rms(_shifted_pwm(ours_square_trial.pwm))
     assert got.sat_frac == pytest.approx(expected.sat_frac, abs=2 / len(series))
     for name in ("step_times_s", "amplitudes_deg", "overshoot_pct", "settling_time_s"):
         np.testing.assert_array_equal(getattr(got.steps, name), getattr(expected.steps, name))
@@ -419,10 +419,10 @@ def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, 
 
 @pytest.mark.parametrize("codec", ["zstd", "lz4"])
 @pytest.mark.parametrize("metadata", [True, False], ids=["metadata", "no_metadata"])
-def test_messages_compressed_one_by_one_are_read(tmp_path, square_trial, codec, metadata):
+def test_messages_compressed_one_by_one_are_read(tmp_path, ours_square_trial, codec, metadata):
     """`ros2 bag record --compression-mode message`: every payload a whole frame. Decided by
     metadata.yaml when there is one, by the frame magic when not."""
-    messages = trial_messages(square_trial)
+    messages = trial_messages(ours_square_trial)
     plain = _raw(write_raw_bag(tmp_path / "plain", messages))
     bag = write_raw_bag(tmp_path / "packed", messages, message_compression=codec, metadata=metadata,
                         chunk_compression="none")
@@ -463,10 +463,10 @@ def test_a_controller_state_bag_compressed_per_message_is_read(tmp_path, metadat
         np.testing.assert_array_equal(series[name], signals[name], err_msg=name)
 
 
-def test_a_payload_that_is_not_plain_cdr_names_compression_as_a_cause(tmp_path, square_trial):
+def test_a_payload_that_is_not_plain_cdr_names_compression_as_a_cause(tmp_path, ours_square_trial):
     import bz2
 
-    messages = trial_messages(square_trial)[:50]
+    messages = trial_messages(ours_square_trial)[:50]
     folder = write_raw_bag(tmp_path / "bz2", messages, metadata=False)
     with pytest.raises(BagError) as caught:
         # a format the reader does not know: rewrite the bag with bz2 payloads
@@ -644,10 +644,10 @@ def test_wall_clock_stamps_give_the_iae_of_stamps_from_zero():
     assert abs(naive.iae_deg_s / exact.iae_deg_s - 1) > 1e-5  # the bias the integer path removes
 
 
-def test_a_wall_clock_stamped_bag_gives_the_iae_of_the_same_bag_stamped_from_zero(tmp_path, square_trial):
+def test_a_wall_clock_stamped_bag_gives_the_iae_of_the_same_bag_stamped_from_zero(tmp_path, ours_square_trial):
     wall = 1_800_000_000_123_456_789
-    from_zero = bag_metrics_raw(write_raw_bag(tmp_path / "zero", trial_messages(square_trial)))
-    from_wall = bag_metrics_raw(write_raw_bag(tmp_path / "wall", trial_messages(square_trial.shifted(wall))))
+    from_zero = bag_metrics_raw(write_raw_bag(tmp_path / "zero", trial_messages(ours_square_trial)))
+    from_wall = bag_metrics_raw(write_raw_bag(tmp_path / "wall", trial_messages(ours_square_trial.shifted(wall))))
     assert from_wall.iae_deg_s == pytest.approx(from_zero.iae_deg_s, rel=1e-12, abs=0)
     assert from_wall.rms_error_deg == from_zero.rms_error_deg
 
@@ -673,12 +673,12 @@ def sine_bags(tmp_path_factory):
 def test_our_bag_and_a_vendor_bag_land_in_one_table_with_imp_against_the_baseline(tmp_path, capsys, sine_bags):
     ours, vendor = sine_bags
     out = tmp_path / "out"
-    code, stdout, stderr = _run([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--baseline", "vendor",
+    code, stdout, stderr = run_metrics([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--baseline", "vendor",
                                  "--out", out], capsys)
     assert code == 0, stderr
     assert f"metrics: {ours}: no {STATE_TOPIC}; scoring its /controller_state instead" in stderr.splitlines()
     assert "Imp relative to vendor" in stdout
-    rows = {row["controller"]: row for row in _read_csv(out / "smooth.csv")}
+    rows = {row["controller"]: row for row in read_csv(out / "smooth.csv")}
     assert list(rows) == ["ours", "vendor"]
     ours_metrics = bag_metrics(ours, with_steps=False)
     vendor_series = _raw(vendor)
@@ -699,10 +699,10 @@ def test_our_bag_and_a_vendor_bag_land_in_one_table_with_imp_against_the_baselin
 def test_without_the_pwm_topic_rms_pwm_is_not_recorded_rather_than_invented(tmp_path, capsys, sine_bags):
     _, vendor = sine_bags
     out = tmp_path / "out"
-    code, stdout, stderr = _run([vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+    code, stdout, stderr = run_metrics([vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
                                  "--joint", JOINT, "--out", out], capsys)
     assert code == 0, stderr
-    (row,) = _read_csv(out / "smooth.csv")
+    (row,) = read_csv(out / "smooth.csv")
     assert row["rms_pwm"] == "NaN" and float(row["rms_e_deg"]) > 0
     table_line = next(line for line in stdout.splitlines() if line.startswith("vendor"))
     assert table_line.split()[-1] == "–"
@@ -710,15 +710,15 @@ def test_without_the_pwm_topic_rms_pwm_is_not_recorded_rather_than_invented(tmp_
     assert "| –" in markdown and "–: not recorded (the bag has no PWM topic)." in markdown
 
 
-def test_steps_writes_the_per_step_table(tmp_path, capsys, square_trial):
-    ours = write_controller_state_bag(tmp_path, "ours", square_trial)
+def test_steps_writes_the_per_step_table(tmp_path, capsys, ours_square_trial):
+    ours = write_controller_state_bag(tmp_path, "ours", ours_square_trial)
     vendor_run = vendor_trial("square", 12.0).shifted(1_765_000_000_000_000_000)  # stamped by the wall clock
     vendor = write_raw_bag(tmp_path / "vendor", trial_messages(vendor_run), message_compression="lz4")
     out = tmp_path / "out"
-    code, stdout, stderr = _run([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--steps", "--out", out], capsys)
+    code, stdout, stderr = run_metrics([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--steps", "--out", out], capsys)
     assert code == 0, stderr
     assert "per-step response of square-reference trials" in stdout
-    rows = _read_csv(out / "steps.csv")
+    rows = read_csv(out / "steps.csv")
     assert [column.key for column in STEP_COLUMNS] == list(rows[0])
     assert [(row["trial"], row["step"]) for row in rows] == [("ours", "1"), ("ours", "2"), ("ours", "3"),
                                                              ("vendor", "1"), ("vendor", "2"), ("vendor", "3")]
@@ -732,18 +732,18 @@ def test_steps_writes_the_per_step_table(tmp_path, capsys, square_trial):
     assert "### per-step response" in (out / "metrics.md").read_text()
     # a smooth bag alone: no steps to list, said in one line, no steps.csv
     sine = write_controller_state_bag(tmp_path, "sine", ours_trial("sine", 2.0))
-    code, _, stderr = _run([sine, "--steps", "--out", tmp_path / "smooth"], capsys)
+    code, _, stderr = run_metrics([sine, "--steps", "--out", tmp_path / "smooth"], capsys)
     assert code == 0 and "no square-reference bag, so no per-step table" in stderr
     assert not (tmp_path / "smooth" / "steps.csv").exists()
 
 
-def test_a_missing_raw_topic_is_named_with_the_topics_the_bag_has(tmp_path, capsys, square_trial):
-    messages = trial_messages(square_trial)[:200]
+def test_a_missing_raw_topic_is_named_with_the_topics_the_bag_has(tmp_path, capsys, ours_square_trial):
+    messages = trial_messages(ours_square_trial)[:200]
     no_pwm = write_raw_bag(tmp_path / "no_pwm", [m for m in messages if m.topic != PWM_TOPIC], topic_types=NO_PWM)
-    code, _, stderr = _run([no_pwm, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([no_pwm, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no topic {PWM_TOPIC}", f"{STATE_TOPIC} ({JOINT_STATE_TYPE})",
                      f"{REFERENCE_TOPIC} ({JOINT_TRAJECTORY_TYPE})")
-    code, _, stderr = _run([no_pwm, *RAW_OPTIONS[:2], "--reference-topic", "/qarm/reference",
+    code, _, stderr = run_metrics([no_pwm, *RAW_OPTIONS[:2], "--reference-topic", "/qarm/reference",
                             "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, "no topic /qarm/reference", "did you mean --reference-topic /reference?")
     with pytest.raises(MissingTopic) as caught:
@@ -758,18 +758,18 @@ def test_real_rosbag2_bags_name_the_missing_state_topic_and_list_theirs(name, tm
     bag = FIXTURES / name
     listed = topics(bag)
     assert JOINT_STATE_TYPE not in listed.values()
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no topic {STATE_TOPIC}", *listed)
 
 
-def test_several_joints_need_joint_in_one_line(tmp_path, capsys, square_trial):
-    bag = write_raw_bag(tmp_path / "qarm", trial_messages(square_trial)[:300])
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
+def test_several_joints_need_joint_in_one_line(tmp_path, capsys, ours_square_trial):
+    bag = write_raw_bag(tmp_path / "qarm", trial_messages(ours_square_trial)[:300])
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr,
                      f"{STATE_TOPIC} carries 5 joints ({', '.join(QARM_JOINTS)}); choose one with --joint")
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", "wrist", "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--joint", "wrist", "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no joint 'wrist' in {STATE_TOPIC}; its joints: {', '.join(QARM_JOINTS)}")
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "out"], capsys)
     assert code == 0, stderr
 
 
@@ -782,9 +782,9 @@ def test_the_raw_options_go_together(tmp_path, capsys):
             (["--state-topic", "/s", "--reference-topic", "/r", "--pwm-joints", "a,b"],
              "--pwm-joints needs --pwm-topic"),
     ):
-        code, _, stderr = _run([bag, *argv], capsys)
+        code, _, stderr = run_metrics([bag, *argv], capsys)
         _one_line_exit_2(code, stderr, needle)
-    code, _, stderr = _run([bag, "--state-topic", "/s", "--reference-topic", "/s"], capsys)
+    code, _, stderr = run_metrics([bag, "--state-topic", "/s", "--reference-topic", "/s"], capsys)
     assert code == 2  # the bag is missing: named first
     with pytest.raises(BagError, match="must differ"):
         read_raw_trial(tmp_path, state_topic="/s", reference_topic="/s")
@@ -793,7 +793,7 @@ def test_the_raw_options_go_together(tmp_path, capsys):
 def test_a_report_of_raw_bags_is_written_also_without_pwm(tmp_path, capsys, sine_bags):
     ours, vendor = sine_bags
     report = tmp_path / "report"
-    code, _, stderr = _run([ours, vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+    code, _, stderr = run_metrics([ours, vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
                             "--joint", JOINT, "--out", tmp_path / "out", "--report", report], capsys)
     assert code == 0, stderr
     assert (report / "report.html").is_file() and any((report / "figures").iterdir())

@@ -18,6 +18,8 @@ import pytest
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.ros.realtime import (OsCalls, RealtimeOptions, RealtimeRefused, apply_realtime, enforce)
 
+from ros_helpers import ros_env
+
 BIN = Path(sys.executable).parent
 START_TIMEOUT = 30.0  # [s] for a node to build (imports, DDS) on a busy machine
 
@@ -137,12 +139,6 @@ def test_bad_option_values_are_refused(options, message):
 
 
 # -- real nodes -----------------------------------------------------------------------------------
-
-def ros_env(domain_id: int) -> dict:
-    assert 91 <= domain_id <= 94, "this test file uses ROS_DOMAIN_ID 91-94"
-    return {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain_id),
-            "PYTHONUNBUFFERED": "1"}
-
 
 def wait_for_line(log: Path, text: str, process: subprocess.Popen, timeout: float = START_TIMEOUT) -> str:
     deadline = time.monotonic() + timeout

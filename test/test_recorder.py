@@ -13,7 +13,6 @@ from __future__ import annotations
 import array
 import inspect
 import itertools
-import os
 import signal
 import subprocess
 import sys
@@ -45,6 +44,7 @@ from rbf_controller.bags.writer import (
 
 REPO = Path(__file__).resolve().parents[1]
 from conftest import FIXTURES  # noqa: E402
+from ros_helpers import ros_env
 RECORDER = Path(sys.executable).parent / "recorder"
 DOMAIN_IDS = itertools.cycle(range(40, 60))  # this test file's share of the ROS domains
 # RIHS01 hash of sensor_msgs/msg/JointState as the ROS graph reports it (Jazzy).
@@ -161,13 +161,6 @@ def write_publisher_script(folder: Path) -> Path:
 @pytest.fixture
 def domain_id() -> int:
     return next(DOMAIN_IDS)
-
-
-def ros_env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(domain)
-    return env
 
 
 @contextmanager

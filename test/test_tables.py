@@ -25,7 +25,7 @@ from rbf_controller.report.tables import (
     metrics_table,
 )
 
-from test_metrics import square_trial
+from helpers import square_steps_with_known_answers
 
 
 def metrics(rms_error_deg: float, steps=None) -> TrialMetrics:
@@ -48,7 +48,7 @@ def test_sine_table_improvement_is_relative_to_the_baseline_row():
 
 
 def test_square_table_reports_step_means_and_unsettled_count():
-    t, reference, position, expected = square_trial()
+    t, reference, position, expected = square_steps_with_known_answers()
     position[800:] = reference[800:] + 0.05 * np.cos(np.pi * np.arange(200))
     trial = trial_metrics(t, reference, position, np.zeros_like(t), with_steps=True)
     (row,) = metrics_table([("rbf", trial)], reference_shape="square")
@@ -105,7 +105,7 @@ def test_markdown_table_layout_precision_and_nan():
 
 
 def test_square_markdown_with_unsettled_column_and_text_table():
-    t, reference, position, _ = square_trial()
+    t, reference, position, _ = square_steps_with_known_answers()
     trial = trial_metrics(t, reference, position, np.zeros_like(t), with_steps=True)
     table = metrics_table([("rbf", trial)], reference_shape="square")
     columns = SQUARE_COLUMNS + (UNSETTLED_STEPS_COLUMN,)
