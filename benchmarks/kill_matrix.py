@@ -269,9 +269,11 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # ros_helpers (why there: its docstring)
+import ros_helpers  # noqa: E402
 
 BIN = Path(sys.executable).parent
 JOINT = "shoulder_joint"
@@ -285,15 +287,18 @@ MS = 1e-6  # ns -> ms
 
 # -- the probe ---------------------------------------------------------------------------------------
 
-class Probe:
-    """An rclpy node in its own context; a thread takes every message of its subscriptions from a
-    wait set and records (reception timestamp [ns, system clock], message)."""
+class Probe(ros_helpers.Probe):
+    """The tests' probe (test/ros_helpers.py: its own context, a thread, the teardown order), served
+    by a lean loop instead of the executor: the thread takes every message of its subscriptions
+    from a wait set and records (reception timestamp [ns, system clock], message)."""
 
     def __init__(self, domain: int, with_state: bool) -> None:
-        import rclpy
+        self._with_state = with_state
+        super().__init__(domain, "kill_matrix_probe")
+
+    def _prepare(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -301,53 +306,35 @@ class Probe:
         from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, take
 
         self._take = take
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("kill_matrix_probe", context=self.context)
         stream = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)
         topics = [("joint_states", JointState), ("joint_pwm_cmd", Float64MultiArray), ("/diagnostics", DiagnosticArray)]
-        if with_state:
+        if self._with_state:
             topics.append(("controller_state", Float64MultiArray))
         self.records: dict[str, list] = {name: [] for name, _ in topics}  # (reception time [ns], message)
         self.sources: dict[str, list] = {name: [] for name, _ in topics}  # the publisher's timestamps [ns]
         self._subscriptions = [self.node.create_subscription(t, name, lambda *_: None, stream) for name, t in topics]
         self._names = [name for name, _ in topics]
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._reference_pub = self.node.create_publisher(JointTrajectory, "reference", latched)
+        self._reference_pub = self.node.create_publisher(JointTrajectory, "reference", ros_helpers.latched())
         point = JointTrajectoryPoint(positions=[SETPOINT], velocities=[0.0], accelerations=[0.0])
         self._reference_pub.publish(JointTrajectory(joint_names=[JOINT], points=[point]))
         # held with the context while waiting: close() may run on another thread
         self._wait_set = SubscriptionWaitSet(len(self._subscriptions), self.context, hold_context=True)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
 
-    def _spin(self) -> None:
-        subscriptions, wait_set = self._subscriptions, self._wait_set
-        while not self._stop.is_set():
-            for i in wait_set.wait(subscriptions, 50_000_000):
-                subscription, record = subscriptions[i], self.records[self._names[i]]
-                while True:
-                    taken = self._take(subscription)
-                    if taken is None:
-                        break
-                    message, info = taken
-                    record.append((info["received_timestamp"] or time.time_ns(), message))
-                    self.sources[self._names[i]].append(info["source_timestamp"])
+    def _spin_once(self) -> None:
+        subscriptions = self._subscriptions
+        for i in self._wait_set.wait(subscriptions, int(self.SPIN_PERIOD * 1e9)):
+            subscription, record = subscriptions[i], self.records[self._names[i]]
+            while True:
+                taken = self._take(subscription)
+                if taken is None:
+                    break
+                message, info = taken
+                record.append((info["received_timestamp"] or time.time_ns(), message))
+                self.sources[self._names[i]].append(info["source_timestamp"])
 
-    def close(self) -> None:
-        """Stop the thread, then free the wait set, the node and the context, in that order."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
-            return
-        try:
-            self._wait_set.destroy()
-            self.node.destroy_node()
-        finally:
-            self.context.try_shutdown()
+    def _release(self) -> None:
+        self._wait_set.destroy()
 
 
 def is_zero(message) -> bool:
@@ -389,8 +376,7 @@ class Run:
 
     def __init__(self, domain: int, folder: Path, with_state: bool) -> None:
         self.folder = folder
-        self.env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
-                        PYTHONUNBUFFERED="1", ROS_LOG_DIR=str(folder / "ros_log"))
+        self.env = ros_helpers.ros_env(domain, folder / "ros_log")
         self.processes: dict[str, subprocess.Popen] = {}
         self.probe = Probe(domain, with_state)
         try:

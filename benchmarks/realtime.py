@@ -128,6 +128,8 @@ import numpy as np
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # ros_helpers (why there: its docstring)
+from ros_helpers import ros_env  # noqa: E402
 from rbf_controller.study.node_trials import STOP_TIMEOUT, executable  # noqa: E402
 from rbf_controller.study.node_trials import stop as stop_process  # noqa: E402
 
@@ -1061,8 +1063,7 @@ def main() -> None:
     _check_cdr_readers()
     out = args.out or Path(tempfile.mkdtemp(prefix="rbf_realtime_"))
     out.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(args.domain_id),
-               PYTHONUNBUFFERED="1")
+    env = ros_env(args.domain_id)
     began = time.monotonic()
     print(f"real-time benchmark: plant + controller (gaussian) + reference (sine)"
           f"{'' if args.no_recorder else ' + recorder'}, ROS_DOMAIN_ID {args.domain_id}; conditions "

@@ -35,16 +35,12 @@ from pathlib import Path
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "test"))  # ros_helpers (why there: its docstring)
+from ros_helpers import DiskUnavailable, ros_env, small_disk  # noqa: E402
 
 DOMAINS = itertools.cycle(range(140, 150))  # this benchmark's share of the ROS domains
 RECORDER = Path(sys.executable).parent / "recorder"
 TIMEOUT = 30.0  # [s] longest wait for the recorder
-
-
-def recorder_env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(domain)
-    return env
 
 
 def sender(domain: int, topic: str, message_type):
@@ -76,59 +72,58 @@ def close(context, node) -> None:
 
 
 def enospc(work: Path) -> None:
+    try:
+        with small_disk(work / "disk", "3m") as disk:
+            fill(disk)
+    except DiskUnavailable as error:
+        raise SystemExit(str(error)) from None
+
+
+def fill(disk: Path) -> None:
+    """The recorder writing into `disk` until it stops by itself: what it says and leaves."""
     import yaml
     from mcap.reader import make_reader
     from std_msgs.msg import Float64MultiArray
 
-    disk = work / "disk"
-    disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)],
-                             capture_output=True, text=True)
-    if mounted.returncode != 0:
-        raise SystemExit(f"cannot mount a tmpfs (needs root): {mounted.stderr.strip()}")
+    domain = next(DOMAINS)
+    context, node, publisher = sender(domain, "joint_pwm_cmd", Float64MultiArray)
+    command = [str(RECORDER), "--ros-args", "-p", "topics:=[joint_pwm_cmd]",
+               "-p", "types:=[std_msgs/msg/Float64MultiArray]", "-p", f"output:={disk / 'bag'}"]
+    process = subprocess.Popen(command, env=ros_env(domain), stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
     try:
-        domain = next(DOMAINS)
-        context, node, publisher = sender(domain, "joint_pwm_cmd", Float64MultiArray)
-        command = [str(RECORDER), "--ros-args", "-p", "topics:=[joint_pwm_cmd]",
-                   "-p", "types:=[std_msgs/msg/Float64MultiArray]", "-p", f"output:={disk / 'bag'}"]
-        process = subprocess.Popen(command, env=recorder_env(domain), stdout=subprocess.PIPE,
-                                   stderr=subprocess.PIPE, text=True)
-        try:
-            wait_for_subscriber(publisher, process)
-            message = Float64MultiArray(data=[float(i) for i in range(2000)])
-            sent, started = 0, time.monotonic()
-            while process.poll() is None and time.monotonic() < started + TIMEOUT:
-                message.data[0] = float(sent)
-                publisher.publish(message)
-                sent += 1
-                time.sleep(0.001)
-            _out, log = process.communicate(timeout=TIMEOUT)
-        finally:
-            if process.poll() is None:
-                process.kill()
-                process.communicate()
-            close(context, node)
-        print(f"enospc: 3 MiB tmpfs, {sent} messages of 16 KiB sent; recorder exit code {process.returncode}")
-        for line in log.splitlines():
-            if not line.startswith("[INFO]") or "stopping" in line:
-                print(f"  log: {line}")
-        folder = disk / "bag"
-        for path in sorted(folder.iterdir()):
-            print(f"  {path.name}: {path.stat().st_size} bytes")
-        mcap_path = folder / "bag_0.mcap"
-        with open(mcap_path, "rb") as stream:
-            reader = make_reader(stream, validate_crcs=True)
-            summary = reader.get_summary()
-            read_back = sum(1 for _ in reader.iter_messages(log_time_order=False))
-        in_summary = summary.statistics.message_count if summary is not None else "no summary"
-        in_metadata = "no metadata.yaml"
-        if (folder / "metadata.yaml").exists():
-            in_metadata = yaml.safe_load((folder / "metadata.yaml").read_text())[
-                "rosbag2_bagfile_information"]["message_count"]
-        print(f"  messages read back {read_back}; summary statistics {in_summary}; metadata.yaml {in_metadata}")
+        wait_for_subscriber(publisher, process)
+        message = Float64MultiArray(data=[float(i) for i in range(2000)])
+        sent, started = 0, time.monotonic()
+        while process.poll() is None and time.monotonic() < started + TIMEOUT:
+            message.data[0] = float(sent)
+            publisher.publish(message)
+            sent += 1
+            time.sleep(0.001)
+        _out, log = process.communicate(timeout=TIMEOUT)
     finally:
-        if subprocess.run(["umount", str(disk)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        close(context, node)
+    print(f"enospc: 3 MiB tmpfs, {sent} messages of 16 KiB sent; recorder exit code {process.returncode}")
+    for line in log.splitlines():
+        if not line.startswith("[INFO]") or "stopping" in line:
+            print(f"  log: {line}")
+    folder = disk / "bag"
+    for path in sorted(folder.iterdir()):
+        print(f"  {path.name}: {path.stat().st_size} bytes")
+    mcap_path = folder / "bag_0.mcap"
+    with open(mcap_path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        read_back = sum(1 for _ in reader.iter_messages(log_time_order=False))
+    in_summary = summary.statistics.message_count if summary is not None else "no summary"
+    in_metadata = "no metadata.yaml"
+    if (folder / "metadata.yaml").exists():
+        in_metadata = yaml.safe_load((folder / "metadata.yaml").read_text())[
+            "rosbag2_bagfile_information"]["message_count"]
+    print(f"  messages read back {read_back}; summary statistics {in_summary}; metadata.yaml {in_metadata}")
 
 
 def one_kill(work: Path, index: int, flush_interval: float, rate: float) -> tuple[float, int, int]:
@@ -144,7 +139,7 @@ def one_kill(work: Path, index: int, flush_interval: float, rate: float) -> tupl
     command = [str(RECORDER), "--ros-args", "-p", "topics:=[controller_state]",
                "-p", "types:=[std_msgs/msg/Float64MultiArray]", "-p", f"output:={output}",
                "-p", f"flush_interval:={flush_interval}"]
-    process = subprocess.Popen(command, env=recorder_env(domain), stdout=subprocess.DEVNULL,
+    process = subprocess.Popen(command, env=ros_env(domain), stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE, text=True)
     try:
         wait_for_subscriber(publisher, process)

@@ -1,11 +1,25 @@
-"""Helpers for tests that run real nodes over real DDS.
+"""Helpers for tests and benchmarks that run real nodes over real DDS, or need a small disk.
 
+- `ros_env`: the environment of a ROS process: its own domain, discovery kept on this machine.
 - `NodeProcess`: an executable of this package started as a subprocess in its own ROS domain,
   with discovery kept on this machine, its output going to a file (shown when a test fails), and
   killed when the test ends, whatever happens.
 - `Probe`: the test's own rclpy node, in its own `Context` (so tests do not share DDS state),
   spun by a background thread. It records what arrives (with the monotonic time of arrival) and
-  publishes what the test drives the node under test with.
+  publishes what the test drives the node under test with. benchmarks/kill_matrix.py's probe is
+  a subclass (a lean wait-set loop instead of the executor).
+- `ros_context`: an rclpy context of its own in a domain, shut down after the block.
+- `small_disk`: a tmpfs of a given size, for what a full disk does (test_recorder.py,
+  benchmarks/recorder_faults.py).
+
+Why this module lives in test/ and how both sides import it: pytest puts test/ on sys.path for
+every test file (rootdir is the repository; test/ has no __init__.py), so tests import it as
+`ros_helpers` with nothing else. A benchmark is run as `python benchmarks/x.py` (sys.path[0] is
+benchmarks/); the few that use it add test/ once, next to the line through which they already
+import the package from the checkout (`sys.path.insert(0, str(REPO / "test"))`, as
+metrics_hostile.py does for test_bag_fuzz). The other way round (a module in benchmarks/) would
+need a path entry in conftest.py for every test run, for helpers that are test instruments first.
+Nothing here imports pytest, so a benchmark does not need it.
 """
 
 from __future__ import annotations
@@ -17,7 +31,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
@@ -129,33 +144,51 @@ class Recording:
 
 
 class Probe:
-    """The test's node, in its own context and domain, spun by a background thread."""
+    """The test's node, in its own context and domain, spun by a background thread.
+
+    Subclasses (the kill-matrix benchmark's lean probe) replace how the thread serves the node:
+    `_prepare` makes what it waits on (here an executor), `_spin_once` waits once (at most
+    SPIN_PERIOD), `_release` frees what `_prepare` made once the thread has stopped.
+    """
+
+    SPIN_PERIOD = 0.05  # [s] longest wait of the thread before it checks whether to stop
+    JOIN_TIMEOUT = 5.0  # [s] longest wait in close() for the thread to stop
 
     def __init__(self, domain: int, name: str = "fault_probe") -> None:
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        assert 1 <= domain <= 30
+        assert 0 <= domain <= 232, f"ROS_DOMAIN_ID {domain} is outside 0-232"
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         try:
             self.node = rclpy.create_node(name, context=self.context)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
+            self._prepare()
         except Exception:
             self.context.try_shutdown()
             raise
         self._parameter_clients = {}  # node name -> AsyncParameterClient, made on first use
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread = threading.Thread(target=self._spin, name=f"{name} spin", daemon=True)
         self._thread.start()
+
+    def _prepare(self) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _spin_once(self) -> None:
+        self.executor.spin_once(timeout_sec=self.SPIN_PERIOD)
+
+    def _release(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
 
     def _spin(self) -> None:
         while not self._stop.is_set() and self.context.ok():
             try:
-                self.executor.spin_once(timeout_sec=0.05)
+                self._spin_once()
             except Exception:  # the context was shut down under us: the test is over
                 if self._stop.is_set() or not self.context.ok():
                     return
@@ -168,10 +201,13 @@ class Probe:
         self.close()
 
     def close(self) -> None:
+        """Stop the thread, then free the executor, the node and the context, in that order."""
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=self.JOIN_TIMEOUT)
+        if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
+            return
         try:
-            self.executor.shutdown(timeout_sec=1.0)
+            self._release()
             self.node.destroy_node()
         finally:
             self.context.try_shutdown()
@@ -312,3 +348,41 @@ def wait_for_status(recording: Recording, name_part: str, condition: Callable[[o
         return f"{last}\n{details()}"
 
     return wait_until(found, timeout, what, explain, period=0.02)
+
+
+# -- contexts and disks ----------------------------------------------------------------------------
+
+@contextmanager
+def ros_context(domain: int):
+    """An rclpy Context of its own on `domain`, shut down when the block ends."""
+    import rclpy
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+class DiskUnavailable(RuntimeError):
+    """A tmpfs could not be mounted (needs root or CAP_SYS_ADMIN)."""
+
+
+@contextmanager
+def small_disk(mount_point: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of `size` (mount's syntax, e.g. 3m) at `mount_point`, unmounted after the block
+    (lazily if still busy). Raises DiskUnavailable, with mount's reason, if it cannot be mounted:
+    in a test that is a failure, not a skip, so the full-disk behaviour never goes untested unseen."""
+    mount_point.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        raise DiskUnavailable(f"cannot mount a {size} tmpfs at {mount_point} (needs root or CAP_SYS_ADMIN, as "
+                              f"in CI): {mounted.stderr.strip() or mounted.returncode}")
+    try:
+        yield mount_point
+    finally:
+        if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)

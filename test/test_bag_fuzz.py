@@ -40,7 +40,6 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 import test_bag_reader as state_bags  # noqa: E402
 from conftest import FIXTURES  # noqa: E402
 from mcap.writer import CompressionType  # noqa: E402

@@ -44,7 +44,7 @@ from rbf_controller.bags.writer import (
 
 REPO = Path(__file__).resolve().parents[1]
 from conftest import FIXTURES  # noqa: E402
-from ros_helpers import ros_env
+from ros_helpers import ros_context, ros_env, small_disk
 RECORDER = Path(sys.executable).parent / "recorder"
 DOMAIN_IDS = itertools.cycle(range(40, 60))  # this test file's share of the ROS domains
 # RIHS01 hash of sensor_msgs/msg/JointState as the ROS graph reports it (Jazzy).
@@ -564,19 +564,6 @@ def test_bad_parameters_are_refused_with_a_reason(tmp_path, domain_id, parameter
 
 
 @contextmanager
-def ros_context(domain: int):
-    import rclpy
-    from rclpy.context import Context
-
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
-@contextmanager
 def sender_and_recorder_context(domain: int):
     """(recorder context, `sender` node in a context of its own, owned): both contexts on
     `domain`; `owned(node)` returns the node and destroys it when the block ends, as the sender."""
@@ -769,25 +756,6 @@ def test_with_sim_time_the_bag_carries_sim_time(tmp_path, domain_id):
 
 # ---------------------------------------------------------------------------------------------
 # Faults: a disk that fills, a recorder that is killed
-
-
-@contextmanager
-def small_disk(mount_point: Path, size: str):
-    """A tmpfs of `size` (mount's syntax, e.g. 3m) at `mount_point`, unmounted after the block.
-
-    Not a skip when it cannot be mounted: the full-disk behaviour would go untested unseen.
-    """
-    mount_point.mkdir(parents=True, exist_ok=True)
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
-                             capture_output=True, text=True)
-    if mounted.returncode != 0:
-        pytest.fail(f"cannot mount a {size} tmpfs at {mount_point} for the full-disk test (needs root or "
-                    f"CAP_SYS_ADMIN, as in CI): {mounted.stderr.strip() or mounted.returncode}")
-    try:
-        yield mount_point
-    finally:
-        if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)
 
 
 def records_of(mcap_path: Path) -> list:
