@@ -5,7 +5,7 @@
 
 Each run starts a fresh `plant` (real time, 500 Hz, defaults) and `controller` (defaults: state
 timeout 5 periods = 10 ms) as subprocesses of the venv's executables, in a ROS domain of their own
-(125-129 in turn, discovery on this machine), from a worker process of its own (see
+(its row of test/ros_helpers.DOMAINS in turn, discovery on this machine), from a worker process of its own (see
 run_isolated). The worker's probe publishes a latched setpoint (0.2 rad on shoulder_joint) and
 records joint_states, joint_pwm_cmd, /diagnostics (and controller_state for controller-stall) on
 a lean wait-set loop in a thread. Every time below is the middleware's reception timestamp of a
@@ -278,7 +278,7 @@ import ros_helpers  # noqa: E402
 BIN = Path(sys.executable).parent
 JOINT = "shoulder_joint"
 SETPOINT = 0.2  # [rad]
-DOMAINS = (125, 126, 127, 128, 129)
+DOMAINS = tuple(ros_helpers.domains_of(__file__))  # this benchmark's row of ros_helpers.DOMAINS
 CONTROLLER_STATUS = "rbf controller"
 PLANT_STATUS = "simulated joint"
 SCENARIOS = ("plant-kill", "plant-stop", "controller-kill", "controller-int", "controller-term", "controller-stall")
@@ -676,7 +676,7 @@ def main() -> None:
     parser.add_argument("--scenarios", default=",".join(SCENARIOS),
                         help=f"comma-separated, of: {', '.join(SCENARIOS)} (default: all)")
     parser.add_argument("--domains", default=",".join(map(str, DOMAINS)),
-                        help="ROS_DOMAIN_IDs used in turn (default 125-129)")
+                        help=f"ROS_DOMAIN_IDs used in turn (default {DOMAINS[0]}-{DOMAINS[-1]})")
     parser.add_argument("--settle", type=float, default=0.3, help="[s] of control before the fault")
     parser.add_argument("--observe", type=float, default=0.5, help="[s] observed after the fault (or SIGCONT)")
     parser.add_argument("--freeze", type=float, default=0.3, help="[s] the plant stays SIGSTOPped")

@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
     parser.add_argument("--parallel", type=int, default=None, help="trials at a time (default: experiment's, 3)")
     parser.add_argument("--domain-base", type=int, default=160,
-                        help="ROS_DOMAIN_ID of the first trial; trial i uses base + i (benchmarks: 150-199)")
+                        help="ROS_DOMAIN_ID of the first trial; trial i uses base + i (this benchmark: 160-199, its row of test/ros_helpers.DOMAINS)")
     parser.add_argument("--model", default=None, help="passed to experiment: single_link (default) or qarm4")
     parser.add_argument("--kernels", default=None, help="passed to experiment (default: all four)")
     parser.add_argument("--references", default=None, help="passed to experiment (default: all three)")
@@ -74,7 +74,7 @@ def main() -> None:
     trials_count = 12 if args.kernels is None and args.references is None else None
     if trials_count is not None and args.domain_base + trials_count - 1 > 199:
         print(f"note: domains {args.domain_base}..{args.domain_base + trials_count - 1} leave the "
-              "benchmarks' range 150-199", file=sys.stderr)
+              "benchmark's range 160-199 (test/ros_helpers.DOMAINS)", file=sys.stderr)
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     print("lock-step study through the nodes: " + " ".join(command[1:]), flush=True)
     print(f"machine: {os.cpu_count()} CPUs, load average before start {os.getloadavg()[0]:.2f}", flush=True)

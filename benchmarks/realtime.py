@@ -12,7 +12,7 @@ With --cycles 1000000 and the defaults the whole run (four conditions of 2,000 s
 
 Run it as root (or with CAP_SYS_NICE and CAP_IPC_LOCK) for the real-time conditions: a node
 refuses to start when the OS refuses an option (its log says what to change). Every process is
-in its own ROS domain (--domain-id, default 150; benchmarks use 150-199), discovery on this
+in its own ROS domain (--domain-id, default: its row of test/ros_helpers.DOMAINS, 150-159), discovery on this
 machine only.
 
 What runs, per condition (one after the other, each with fresh processes):
@@ -129,7 +129,7 @@ import numpy as np
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # ros_helpers (why there: its docstring)
-from ros_helpers import ros_env  # noqa: E402
+from ros_helpers import domains_of, ros_env  # noqa: E402
 from rbf_controller.study.node_trials import STOP_TIMEOUT, executable  # noqa: E402
 from rbf_controller.study.node_trials import stop as stop_process  # noqa: E402
 
@@ -1037,7 +1037,8 @@ def main() -> None:
                         help="[s] for the first command (a 2,000 s reference takes ≈ 15 s to build)")
     parser.add_argument("--reference-duration", type=float, default=None,
                         help="[s] of the reference trajectory (default warm-up + window + 10 s, at least 70)")
-    parser.add_argument("--domain-id", type=int, default=150, help="ROS_DOMAIN_ID (benchmarks: 150-199)")
+    parser.add_argument("--domain-id", type=int, default=domains_of(__file__)[0],
+                        help="ROS_DOMAIN_ID (default: the first of this benchmark's row of test/ros_helpers.DOMAINS)")
     parser.add_argument("--no-recorder", action="store_true", help="do not run a recorder")
     parser.add_argument("--keep-bags", action="store_true", help="keep each condition's bag (≈ 0.75 GB per 10^6 cycles)")
     parser.add_argument("--monitor-qos", choices=("best_effort", "reliable"), default="best_effort",

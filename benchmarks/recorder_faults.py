@@ -4,7 +4,7 @@
     .venv/bin/python benchmarks/recorder_faults.py --sections kill --kills 10 --flush-interval 0.5
 
 Prints figures, asserting nothing (the tests in test/test_recorder.py assert the bounds). Runs as
-root (it mounts a tmpfs for the full disk); ROS domains 140-149, discovery on localhost.
+root (it mounts a tmpfs for the full disk); ROS domains: its row of test/ros_helpers.DOMAINS, discovery on localhost.
 
 Sections:
 - `enospc`: the recorder writes into a 3 MiB tmpfs while this process sends 16 KiB
@@ -36,9 +36,9 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "test"))  # ros_helpers (why there: its docstring)
-from ros_helpers import DiskUnavailable, ros_env, small_disk  # noqa: E402
+from ros_helpers import DiskUnavailable, domains_of, ros_env, small_disk  # noqa: E402
 
-DOMAINS = itertools.cycle(range(140, 150))  # this benchmark's share of the ROS domains
+DOMAINS = itertools.cycle(domains_of(__file__))  # this benchmark's row of ros_helpers.DOMAINS
 RECORDER = Path(sys.executable).parent / "recorder"
 TIMEOUT = 30.0  # [s] longest wait for the recorder
 

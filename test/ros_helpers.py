@@ -11,6 +11,16 @@
 - `ros_context`: an rclpy context of its own in a domain, shut down after the block.
 - `small_disk`: a tmpfs of a given size, for what a full disk does (test_recorder.py,
   benchmarks/recorder_faults.py).
+- `DOMAINS`, `domains_of`: which ROS_DOMAIN_IDs each file may use.
+
+ROS domains. Every file (test or benchmark) that starts ROS processes or contexts has its own
+range of ROS_DOMAIN_IDs in `DOMAINS` (the file's name without .py -> range), and takes them from
+there: `DOMAIN = domains_of(__file__)`, then `DOMAIN[0]`, `DOMAIN[1]`, ... (or a number written
+inside its own range, as test_node_faults.py does). test/test_ros_domains.py fails when two rows
+share a domain, when one lies outside 0-232, when a file that uses ROS has no row, or when a
+domain number written in a file (`domain=`, `domain_id=`, `ROS_DOMAIN_ID`, `--domain-base`, the
+first argument of ros_env, Probe, ...) is outside that file's range. To give a new file domains,
+add a row with a free range; to give a file more, widen its row where nothing else lies.
 
 Why this module lives in test/ and how both sides import it: pytest puts test/ on sys.path for
 every test file (rootdir is the repository; test/ has no __init__.py), so tests import it as
@@ -38,12 +48,47 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 PROCESS_TIMEOUT = 10.0  # [s] longest wait for a process to exit after a signal
 
+#: ROS_DOMAIN_IDs per file (name without .py); see the module docstring.
+DOMAINS: dict[str, range] = {
+    # tests
+    "test_node_faults": range(1, 31),
+    "test_nodes": range(31, 40),
+    "test_recorder": range(40, 60),
+    "test_colcon": range(60, 61),
+    "test_rclpy_internals": range(61, 62),
+    "test_ros_parameters": range(62, 63),
+    "test_tune": range(63, 64),
+    "test_study": range(64, 65),
+    "test_arm_nodes": range(65, 67),
+    "test_driver_modes": range(80, 88),
+    "test_arm_study": range(88, 90),
+    "test_realtime_options": range(91, 95),
+    "test_metrics_cli": range(100, 110),
+    # benchmarks
+    "reference_switch": range(121, 122),
+    "kill_matrix": range(125, 130),
+    "recorder_faults": range(140, 150),
+    "realtime": range(150, 160),
+    "lockstep_study": range(160, 200),
+}
+
+
+def domains_of(file: str) -> range:
+    """The ROS_DOMAIN_IDs of the test or benchmark `file` (pass `__file__`)."""
+    return DOMAINS[Path(file).stem]
+
+
+def check_domain(domain: int) -> int:
+    """`domain`, if some file's row in DOMAINS holds it."""
+    assert any(domain in row for row in DOMAINS.values()), f"ROS_DOMAIN_ID {domain} is in no row of DOMAINS"
+    return domain
+
 
 def ros_env(domain: int, log_dir: Path | None = None) -> dict:
     """The environment of a ROS process of a test: its own domain, discovery on localhost,
     unbuffered Python output (a log read while the process runs is up to date), and its ROS logs
     in `log_dir` if given."""
-    assert 0 <= domain <= 232, f"ROS_DOMAIN_ID {domain} is outside 0-232"
+    check_domain(domain)
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(domain)
@@ -159,7 +204,7 @@ class Probe:
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
 
-        assert 0 <= domain <= 232, f"ROS_DOMAIN_ID {domain} is outside 0-232"
+        check_domain(domain)
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         try:

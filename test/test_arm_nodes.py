@@ -3,7 +3,7 @@ the controller's coupled URDF model (`model:=urdf`) and the reference node in lo
 plant alone in real time (per-joint commands, zero torque without them); its refusal of a bad
 arm_config.
 
-ROS domain ids 38 and 39 belong to this file.
+ROS domains: this file's row of ros_helpers.DOMAINS.
 """
 
 from __future__ import annotations
@@ -22,6 +22,9 @@ from rbf_controller.paths import config_file
 from rbf_controller.study.node_trials import executable, ros_environment, stop
 from sim_plant.arm import ArmConfig
 
+from ros_helpers import domains_of
+
+DOMAIN = domains_of(__file__)
 ARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint"]
 QARM_JOINTS = [*ARM_JOINTS, "gripper_joint"]  # as the QArm driver publishes them
 DURATION = 4.0  # [s] simulated
@@ -106,7 +109,7 @@ class Watcher:
         self.context.try_shutdown()
 
 def test_the_whole_arm_tracks_a_sine_on_every_joint_in_lock_step(tmp_path):
-    domain = 38
+    domain = DOMAIN[0]
     params_file = tmp_path / "arm.yaml"
     params_file.write_text(yaml.safe_dump(trial_parameters(), sort_keys=False))
     env = ros_environment(domain)
@@ -176,7 +179,7 @@ def test_the_arm_plant_refuses_a_bad_arm_config_with_one_line(tmp_path, damping)
     for arm_config, message in [(bad, "damping"), (tmp_path / "missing.yaml", "cannot read parameter file")]:
         result = subprocess.run([executable("plant"), "--ros-args", "-p", "model:=qarm4",
                                  "-p", f"arm_config:={arm_config}"], capture_output=True, text=True, timeout=60,
-                                env=ros_environment(39))
+                                env=ros_environment(DOMAIN[1]))
         assert result.returncode == 2, result.stderr
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0] and str(arm_config) in lines[0], result.stderr
@@ -184,7 +187,7 @@ def test_the_arm_plant_refuses_a_bad_arm_config_with_one_line(tmp_path, damping)
 def test_the_arm_plant_in_real_time_applies_each_joint_s_command_and_stops_without_one(tmp_path):
     """Real time, the test as the controller: each joint's effort is its own PWM times its torque
     per PWM; a command of the wrong length and commands that stop give zero torque on every joint."""
-    domain = 39
+    domain = DOMAIN[1]
     timeout = 0.05  # [s] command_timeout
     arm = ArmConfig.from_params_file(config_file("qarm4.yaml"))
     watcher = Watcher(domain)

@@ -1,6 +1,6 @@
 """The 4-DOF study (`experiment --model qarm4`): offline and through the nodes, per joint and whole arm.
 
-ROS domain ids 88–89 belong to this file.
+ROS domains: this file's row of ros_helpers.DOMAINS.
 """
 
 import dataclasses
@@ -18,6 +18,7 @@ from rbf_controller.study.experiment import main
 from rbf_controller.study.results import WHOLE_ARM, trace_metrics
 
 from conftest import CONFIG
+from ros_helpers import domains_of
 
 ARM_JOINTS = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint")
 
@@ -112,7 +113,7 @@ def test_the_arm_study_through_the_nodes_writes_the_offline_numbers_naming_each_
     options = ["--model", "qarm4", "--kernels", "none,gaussian", "--references", "square", "--duration", "4",
                "--quiet"]
     assert main([*options, "--offline", "--out", str(tmp_path / "offline")]) == 0
-    assert main([*options, "--parallel", "2", "--domain-base", "88", "--out", str(tmp_path / "nodes")]) == 0
+    assert main([*options, "--parallel", "2", "--domain-base", str(domains_of(__file__)[0]), "--out", str(tmp_path / "nodes")]) == 0
     names = [f"square_{joint}.csv" for joint in (WHOLE_ARM, *ARM_JOINTS)]
     for name in names:
         offline, nodes = (tmp_path / run / name for run in ("offline", "nodes"))

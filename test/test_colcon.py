@@ -7,7 +7,7 @@ scripts run that Python 3.12 with its rclpy wheels). The tests then check the in
 `ros2 run rbf_controller <exe>` and `ros2 pkg` rely on, that the installed code is the code that
 runs (the venv also holds an editable install of the source tree, which must not be picked up
 once the workspace is sourced), and that the installed `controller` runs, talks over DDS
-(diagnostics, in its own ROS_DOMAIN_ID 60, discovery on this machine) and exits with 0 on SIGINT.
+(diagnostics, in this file's ROS domain from ros_helpers.DOMAINS, discovery on this machine) and exits with 0 on SIGINT.
 """
 
 from __future__ import annotations
@@ -25,13 +25,15 @@ from pathlib import Path
 
 import pytest
 
+from ros_helpers import domains_of
+
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = "rbf_controller"
 PACKAGE_SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "config", "urdf", "rbf_controller", "sim_plant"]
 EXECUTABLES = ["controller", "plant", "reference", "recorder", "metrics", "experiment"]
 VENV_BIN = Path(sys.executable).parent
 COLCON = VENV_BIN / "colcon"
-DOMAIN_ID = 60  # this file's ROS domain (tests use 60-79)
+DOMAIN_ID = domains_of(__file__)[0]
 BUILD_TIMEOUT = 600.0  # [s]
 NODE_TIMEOUT = 30.0  # [s] for the controller to start and publish; it takes a few seconds
 

@@ -9,7 +9,7 @@ the /qarm topic names, and another joint in another order. The controller's comm
 README's, unchanged, in every mode. Each run must track as well as the offline study run at the
 same rate (with the same velocity estimate where the driver sends none).
 
-ROS domain ids 80–89 belong to this file.
+ROS domains: this file's row of ros_helpers.DOMAINS.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from rbf_controller.study.config import Trial, simulate
 from sim_plant.joint import PlantConfig
 
 from conftest import CONFIG, REPO
+from ros_helpers import domains_of, ros_env
 
 BIN = Path(sys.executable).parent
 # In place of the README's `sleep`: process start-up, discovery and at least 2.5 s of tracking.
@@ -56,8 +57,7 @@ def runnable(script: str, seconds: int = RUN_SECONDS) -> str:
 
 
 def run_script(script: str, folder: Path, domain: int, timeout: float = 90.0) -> subprocess.CompletedProcess:
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": str(domain),
-           "ROS_LOG_DIR": str(folder / "ros_log"), "PYTHONUNBUFFERED": "1"}
+    env = ros_env(domain, folder / "ros_log")
     log_path = folder / "script.log"
     # Its own process group, so a failed run leaves no node behind; output to a file, so that a
     # run that hangs still shows what it printed.
@@ -105,6 +105,7 @@ def tracking_against_offline(bag: Path, controller: ControllerConfig, plant: Pla
 
 # The README's stand-in makes the hardest driver: 200 Hz, best effort, no velocity. The other modes
 # append parameters to the stand-in's command (never to the controller's).
+DOMAIN = domains_of(__file__)
 DRIVER_MODES = {
     "200Hz-best_effort-no_velocity": [],
     "200Hz-reliable-velocity": ["state_reliability:=reliable", "publish_velocity:=true"],
@@ -113,7 +114,7 @@ DRIVER_MODES = {
 }
 
 
-@pytest.mark.parametrize("mode, domain", [(mode, 80 + i) for i, mode in enumerate(DRIVER_MODES)])
+@pytest.mark.parametrize("mode, domain", [(mode, DOMAIN[i]) for i, mode in enumerate(DRIVER_MODES)])
 def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mode, domain):
     extra = DRIVER_MODES[mode]
     stand_in = readme_block("driver stand-in").rstrip().removesuffix("&").rstrip()

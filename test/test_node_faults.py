@@ -1,7 +1,7 @@
 """Fault behaviour of the `controller` and `plant` nodes, over real DDS.
 
 Each test starts the node(s) under test as subprocesses (the executables of the venv) in its own
-ROS_DOMAIN_ID (1-30, one per test) with discovery kept on this machine, and drives and observes
+ROS_DOMAIN_ID (one per test, inside this file's row of ros_helpers.DOMAINS) with discovery kept on this machine, and drives and observes
 them from the test process through a `Probe` node in its own rclpy context (test/ros_helpers.py).
 
 The per-message tests (invalid joint states, extra joints, refused references) start the

@@ -1,6 +1,6 @@
 """The nodes over real DDS: they add nothing to the core, and refuse bad parameters with a reason.
 
-ROS domain ids 31–39 belong to this file.
+ROS domains: this file's row of ros_helpers.DOMAINS.
 """
 
 import re
@@ -17,16 +17,17 @@ from rbf_controller.study.node_trials import run_trial
 from rbf_controller.study.config import StudyConfig, simulate
 
 from conftest import CONFIG
-from ros_helpers import ros_env
+from ros_helpers import domains_of, ros_env
 
 BIN = Path(sys.executable).parent
+DOMAIN = domains_of(__file__)
 
 
 @pytest.mark.parametrize("kernel, reference", [("gaussian", "square"), ("imq", "sine")])
 def test_a_lock_step_trial_through_the_nodes_equals_the_offline_trial(tmp_path, kernel, reference):
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset([kernel], [reference], duration=3.0)
     trial = study.trials()[0]
-    result = run_trial(study, trial, tmp_path, domain_id=31 if kernel == "gaussian" else 32)
+    result = run_trial(study, trial, tmp_path, domain_id=DOMAIN[0] if kernel == "gaussian" else DOMAIN[1])
     recorded = read_controller_state(result.bag)
     offline = simulate([trial], study.plant, study.samples)[0]
     assert len(recorded) == study.samples
@@ -46,7 +47,7 @@ def test_a_lock_step_trial_at_200_hz_without_velocity_equals_the_offline_trial(t
     study = dataclasses.replace(study, controller=dataclasses.replace(study.controller, rate_hz=200.0),
                                 plant=dataclasses.replace(study.plant, sample_period=0.005))
     trial = study.trials()[0]
-    result = run_trial(study, trial, tmp_path, domain_id=37, overrides={"plant": {"publish_velocity": False}})
+    result = run_trial(study, trial, tmp_path, domain_id=DOMAIN[6], overrides={"plant": {"publish_velocity": False}})
     recorded = read_controller_state(result.bag)
     offline = simulate([trial], study.plant, study.samples, velocity_cutoff_hz=50.0)[0]
     assert len(recorded) == study.samples == 600
@@ -59,7 +60,7 @@ def test_a_lock_step_trial_at_200_hz_without_velocity_equals_the_offline_trial(t
     assert "joint_states arrive at 200.0 Hz" in log
 
 
-def _start_refusal(executable, *arguments, domain_id=33):
+def _start_refusal(executable, *arguments, domain_id=DOMAIN[2]):
     return subprocess.run([str(BIN / executable), "--ros-args", *arguments], capture_output=True, text=True,
                           timeout=60, env=ros_env(domain_id))
 
@@ -83,7 +84,7 @@ def test_the_controller_refuses_to_start_with_a_bad_parameter(arguments, message
 
 
 def test_the_plant_refuses_to_start_with_a_bad_parameter():
-    result = _start_refusal("plant", "-p", "coulomb_friction:=-1.0", domain_id=34)
+    result = _start_refusal("plant", "-p", "coulomb_friction:=-1.0", domain_id=DOMAIN[3])
     assert result.returncode == 2 and "coulomb_friction = -1 is out of range" in result.stderr
 
 
@@ -96,7 +97,7 @@ def test_the_reference_node_gives_each_joint_its_own_phase_lagged_wave():
     from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
     from rbf_controller.ros.common import LATCHED
 
-    domain_id = 34  # shared with the plant's refusal, whose process ends before this starts
+    domain_id = DOMAIN[7]
     joints = ["shoulder_joint", "arm_joint"]
     process = subprocess.Popen([str(BIN / "reference"), "--ros-args", "-p", f"joints:=[{','.join(joints)}]",
                                 "-p", "phase_lags:=[0.0,0.25]", "-p", "shape:=triangle", "-p", "duration:=12.0"],
@@ -141,7 +142,7 @@ def test_the_reference_node_gives_each_joint_its_own_phase_lagged_wave():
     (["-p", "phase_lags:=[0,1]"], "phase_lags must be a list of reals with decimal points, e.g. phase_lags:=[0.0,"),
 ])
 def test_the_reference_node_refuses_bad_phase_lags_in_one_line(arguments, message):
-    result = _start_refusal("reference", "-p", "joints:=[shoulder_joint,arm_joint]", *arguments)
+    result = _start_refusal("reference", "-p", "joints:=[shoulder_joint,arm_joint]", *arguments, domain_id=DOMAIN[8])
     assert result.returncode == 2, result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith("reference: refusing to start: ") and message in line
@@ -158,7 +159,7 @@ def running_controller():
 
     from rbf_controller.ros.common import LATCHED
 
-    domain_id = 35
+    domain_id = DOMAIN[4]
     process = subprocess.Popen([str(BIN / "controller")], env=ros_env(domain_id),
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     context = rclpy.Context()
@@ -281,7 +282,7 @@ def test_a_kernel_change_takes_effect_at_the_next_step_and_resets_the_weights(ru
 def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(tmp_path):
     study = StudyConfig.from_file(CONFIG / "study.yaml").subset(["gaussian"], ["sine"], duration=3.0)
     trial = study.trials()[0]
-    result = run_trial(study, trial, tmp_path, domain_id=36, realtime=True)
+    result = run_trial(study, trial, tmp_path, domain_id=DOMAIN[5], realtime=True)
     recorded = read_controller_state(result.bag)
     # States are stamped with their sample time, so a span of the whole duration means the
     # controller answered the first sample (the plant waited for it: nothing lost to discovery)

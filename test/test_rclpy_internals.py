@@ -3,7 +3,7 @@
 The nodes' fast path and the benchmarks' monitors wait and take through that module, which uses
 rclpy's internals (the pybind WaitSet, a subscription handle's take_message, the callback type).
 After an rclpy upgrade these tests fail first, each naming what changed, instead of a node
-failing in a trial. Runs one node in its own Context, in ROS domain 80 (this file's).
+failing in a trial. Runs one node in its own Context, in this file's ROS domain (ros_helpers.DOMAINS).
 """
 
 from __future__ import annotations
@@ -22,8 +22,9 @@ from std_msgs.msg import Float64MultiArray  # noqa: E402
 
 from rbf_controller.ros import rclpy_internals  # noqa: E402
 from rbf_controller.ros.rclpy_internals import MESSAGE_INFO_KEYS, SubscriptionWaitSet, run_callback, take  # noqa: E402
+from ros_helpers import domains_of  # noqa: E402
 
-DOMAIN_ID = 80
+DOMAIN_ID = domains_of(__file__)[0]
 WAIT_SET_METHODS = ("clear_entities", "add_subscription", "wait", "is_ready", "destroy_when_not_in_use")
 
 

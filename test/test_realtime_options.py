@@ -3,7 +3,7 @@
 The policy is tested through `apply_realtime` with OS calls that refuse as an unprivileged
 process would be refused (EPERM, ENOMEM); the real calls through real nodes (these tests run as
 root, where SCHED_FIFO and mlockall are allowed, and a CPU that does not exist is refused even
-so). ROS domain ids 91–94 belong to this file.
+so). ROS domains: this file's row of ros_helpers.DOMAINS.
 """
 
 import errno
@@ -18,7 +18,9 @@ import pytest
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.ros.realtime import (OsCalls, RealtimeOptions, RealtimeRefused, apply_realtime, enforce)
 
-from ros_helpers import ros_env
+from ros_helpers import domains_of, ros_env
+
+DOMAIN = domains_of(__file__)
 
 BIN = Path(sys.executable).parent
 START_TIMEOUT = 30.0  # [s] for a node to build (imports, DDS) on a busy machine
@@ -167,7 +169,7 @@ def test_a_controller_started_with_the_options_runs_sched_fifo_pinned_and_locked
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
 
-    domain_id = 91
+    domain_id = DOMAIN[0]
     log = tmp_path / "controller.log"
     with open(log, "w") as output:
         process = subprocess.Popen([str(BIN / "controller"), "--ros-args", "-p", "thread_priority:=10",
@@ -211,7 +213,7 @@ def test_a_controller_started_with_the_options_runs_sched_fifo_pinned_and_locked
 
 def test_a_cpu_that_does_not_exist_stops_the_node_in_one_line():
     result = subprocess.run([str(BIN / "plant"), "--ros-args", "-p", "cpu_affinity:=[64]"], capture_output=True,
-                            text=True, timeout=60, env=ros_env(92))
+                            text=True, timeout=60, env=ros_env(DOMAIN[1]))
     assert result.returncode == 2, result.stderr
     lines = [line for line in result.stderr.splitlines() if "refusing to start" in line]
     assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
@@ -223,7 +225,7 @@ def test_a_node_not_requiring_real_time_starts_without_the_refused_option(tmp_pa
     with open(log, "w") as output:
         process = subprocess.Popen([str(BIN / "reference"), "--ros-args", "-p", "cpu_affinity:=[64]",
                                     "-p", "realtime_required:=false", "-p", "duration:=1.0"],
-                                   env=ros_env(93), stdout=output, stderr=subprocess.STDOUT)
+                                   env=ros_env(DOMAIN[2]), stdout=output, stderr=subprocess.STDOUT)
     try:
         text = wait_for_line(log, "real time: none applied", process)
         warnings = [line for line in text.splitlines() if "WARN" in line]

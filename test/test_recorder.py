@@ -2,7 +2,7 @@
 
 The bag writer tests are pure (no DDS): they check the format against what rosbag2 writes, using
 the real rosbag2 bags in ../shared/fixtures/rosbag2 as reference. The node tests run real nodes
-over real DDS, each in its own ROS_DOMAIN_ID (40-59) with discovery kept on this machine: the
+over real DDS, each in a ROS_DOMAIN_ID of this file's row of ros_helpers.DOMAINS with discovery kept on this machine: the
 `recorder` executable and a publisher script as separate processes for the start/stop
 behaviour, and recorder nodes inside the test process where the test needs to control exactly
 when messages are taken.
@@ -44,9 +44,9 @@ from rbf_controller.bags.writer import (
 
 REPO = Path(__file__).resolve().parents[1]
 from conftest import FIXTURES  # noqa: E402
-from ros_helpers import ros_context, ros_env, small_disk
+from ros_helpers import domains_of, ros_context, ros_env, small_disk
 RECORDER = Path(sys.executable).parent / "recorder"
-DOMAIN_IDS = itertools.cycle(range(40, 60))  # this test file's share of the ROS domains
+DOMAIN_IDS = itertools.cycle(domains_of(__file__))  # this test file's share of the ROS domains
 # RIHS01 hash of sensor_msgs/msg/JointState as the ROS graph reports it (Jazzy).
 JOINT_STATE_HASH = "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
 PROCESS_TIMEOUT = 20.0  # [s] longest wait for a test process; the tests take a few seconds

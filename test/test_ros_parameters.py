@@ -1,7 +1,7 @@
 """ros.parameters on a real rclpy node: descriptors from the table, start-up refusals with the
 config's message, run-time changes validated by the same function, lower-only limits.
 
-The nodes exchange no messages; ROS domain id 90 belongs to this file.
+The nodes exchange no messages; its ROS domain is this file's row of ros_helpers.DOMAINS.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 
 from rbf_controller.ros.parameters import ConfigParameters, Param, declare_parameters, refuse_raised  # noqa: E402
+from ros_helpers import domains_of  # noqa: E402
 
-DOMAIN_ID = 90
+DOMAIN_ID = domains_of(__file__)[0]
 
 
 @dataclasses.dataclass(frozen=True)

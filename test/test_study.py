@@ -15,6 +15,7 @@ from rbf_controller.study.results import trace_metrics
 from rbf_controller.core.validation import ConfigError
 
 from conftest import CONFIG
+from ros_helpers import domains_of
 
 
 @pytest.fixture(scope="module")
@@ -209,8 +210,9 @@ def test_trial_nodes_get_the_discovery_profile_unless_the_user_chose_one(monkeyp
 
     for name in PROFILE_VARIABLES:
         monkeypatch.delenv(name, raising=False)
-    env = ros_environment(7)
-    assert env["ROS_DOMAIN_ID"] == "7" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    domain = domains_of(__file__)[0]
+    env = ros_environment(domain)
+    assert env["ROS_DOMAIN_ID"] == str(domain) and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     profile = config_file(DISCOVERY_PROFILE)
     assert all(env[name] == str(profile) for name in PROFILE_VARIABLES)
     namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
@@ -218,5 +220,5 @@ def test_trial_nodes_get_the_discovery_profile_unless_the_user_chose_one(monkeyp
     assert participant.get("is_default_profile") == "true"
     assert participant.find(".//dds:initialAnnouncements/dds:count", namespace).text == "20"
     monkeypatch.setenv("FASTDDS_DEFAULT_PROFILES_FILE", "/etc/my_profiles.xml")  # the user's own
-    env = ros_environment(7)
+    env = ros_environment(domain)
     assert env["FASTDDS_DEFAULT_PROFILES_FILE"] == "/etc/my_profiles.xml" and "FASTRTPS_DEFAULT_PROFILES_FILE" not in env

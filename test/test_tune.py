@@ -3,7 +3,7 @@
 The evaluation is the cheap deterministic fake of `tune_fake` (objectives from the candidate's
 values; the real search space and robustness draws), so these tests are about the command, not
 the controller's numbers; one end-to-end run checks the stored numbers against the real
-evaluation. ROS domain id 90 belongs to this file.
+evaluation. Its ROS domain: this file's row of ros_helpers.DOMAINS.
 """
 
 import csv
@@ -30,6 +30,8 @@ from rbf_controller.core.config import ControllerConfig
 from rbf_controller.study.config import StudyConfig
 from rbf_controller.tuning.evaluate import evaluate
 from rbf_controller.tuning.space import SearchSpace
+
+from ros_helpers import domains_of, ros_env
 
 HERE = Path(__file__).resolve().parent
 BIN = Path(sys.executable).parent
@@ -352,7 +354,7 @@ def test_the_controller_starts_with_a_best_params_file(tune, tmp_path):
     assert tune("--trials", 2, "--out", out, "--kernels", "laplacian", "--batch", 2, "--robustness-draws", 0,
                 "--quiet") == 0
     config = ControllerConfig.from_params_file(out / "best_laplacian.yaml")
-    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "ROS_DOMAIN_ID": "90"}
+    env = ros_env(domains_of(__file__)[0])
     process = subprocess.Popen([str(BIN / "controller"), "--ros-args", "--params-file", str(out / "best_laplacian.yaml")],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     output = []
