@@ -18,6 +18,9 @@ Sections:
   the same ticker idle (what the machine gives anyway), while rclpy deserializes in a thread
   (raw subscription plus rclpy off the control thread: not enough), and the control-thread cost
   of take(). Target: no gap above 2 periods (4 ms).
+- `close`: how long ReferenceLoader.close() takes while it decodes a 31,000-point payload in
+  its per-point loop (about 0.4 s of work): min, median and max over --repeat loads, started
+  50 ms into the decode (test_reference_loader checks that close() abandons the decode).
 - `memory`: growth of peak resident memory (VmHWM, what ru_maxrss gives for a process started
   from a shell) for the 600 s case, from when the payload has been received, in a fresh process
   per path, and tracemalloc's peak and size of the loader's result. Target: well under 100 MiB.
@@ -216,6 +219,22 @@ def section_gaps(repeat: int) -> None:
     loader.close()
 
 
+def section_close(repeat: int) -> None:
+    payload = ragged_payload(SIZES[0])
+    times_ms = []
+    for _ in range(repeat):
+        loader = ReferenceLoader([JOINT])
+        loader.submit(payload)
+        time.sleep(0.05)
+        started = time.perf_counter()
+        stopped = loader.close()
+        times_ms.append((time.perf_counter() - started) * 1e3)
+        if not stopped:
+            print("  close() returned False: the loader's thread did not stop")
+    print(f"close() 50 ms into the per-point decode of {SIZES[0]:,} points, {repeat} loads: "
+          f"min {min(times_ms):.2f} ms, median {np.median(times_ms):.2f} ms, max {max(times_ms):.2f} ms")
+
+
 # -- memory ----------------------------------------------------------------------------------------
 
 def peak_rss_kib() -> int:
@@ -367,7 +386,7 @@ def section_end_to_end() -> None:
             process.wait(timeout=10)
 
 
-SECTIONS = {"decode": section_decode, "gaps": section_gaps, "memory": section_memory,
+SECTIONS = {"decode": section_decode, "gaps": section_gaps, "close": section_close, "memory": section_memory,
             "end-to-end": section_end_to_end}
 
 
@@ -385,7 +404,7 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
     for name in args.sections.split(","):
         section = SECTIONS[name]
-        section(args.repeat) if name in ("decode", "gaps") else section()
+        section(args.repeat) if name in ("decode", "gaps", "close") else section()
 
 
 if __name__ == "__main__":

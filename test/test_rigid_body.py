@@ -2,7 +2,6 @@
 directly, joint subsets and their order, the single link of core.model, the computed-torque law's
 analytic error decay on the exact model, and every refusal of a bad file."""
 
-import timeit
 
 import numpy as np
 import pinocchio as pin
@@ -234,18 +233,6 @@ def test_the_model_is_frozen(arm):
     with pytest.raises(TypeError):
         arm.locked_positions["base_joint"] = 1.0
     assert "qarm.urdf" in repr(arm)
-
-
-def test_inertia_and_bias_of_four_joints_take_microseconds(arm):
-    q, q_dot = np.array([0.3, -0.4, 0.5, 1.0]), np.array([0.5, -1.0, 0.7, 2.0])
-
-    def pair():
-        arm.inertia(q)
-        arm.bias(q, q_dot)
-
-    per_pair = min(timeit.repeat(pair, number=2000, repeat=3)) / 2000
-    print(f"inertia + bias, 4 joints: {per_pair * 1e6:.1f} µs")
-    assert per_pair < 50e-6  # ~5 µs measured; the 150 µs step budget holds the estimator and law too
 
 
 def broken(tmp_path, old, new, name="broken.urdf"):

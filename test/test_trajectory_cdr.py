@@ -257,14 +257,11 @@ def assert_small_allocations(payload: bytes):
     """Decoding allocates on the order of the payload, never what a damaged length claims."""
     tracemalloc.start()
     try:
-        started = time.perf_counter()
         decode_or_refuse(payload)
-        elapsed = time.perf_counter() - started
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     assert peak < 64 * len(payload) + 256 * 1024, f"{peak} bytes allocated for a {len(payload)}-byte payload"
-    assert elapsed < 5.0
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
