@@ -424,6 +424,8 @@ class Run:
 
     def close(self) -> None:
         try:
+            self.probe.close()  # before the nodes are killed: see test/ros_helpers.Probe
+        finally:
             for process in self.processes.values():
                 if process.poll() is None:
                     process.kill()  # SIGKILL ends a stopped process too
@@ -432,8 +434,6 @@ class Run:
                     process.wait(timeout=10.0)
                 except subprocess.TimeoutExpired:
                     pass
-        finally:
-            self.probe.close()
 
 
 def wait_exit(process: subprocess.Popen, timeout: float) -> int | None:
@@ -591,7 +591,9 @@ def measure(run: Run, name: str, args) -> dict[str, float]:
 
 # -- each run in a process of its own ----------------------------------------------------------------
 # A run's probe is a DDS participant created and destroyed in the process; ~100 of them in one
-# process ended twice in a segfault in libc (at probe shutdown or creation). So every run is a worker
+# process ended twice in a segfault in libc (at probe shutdown or creation; the cause of the one at shutdown, a
+# peer killed just before the probe's participant was deleted, is in test/ros_helpers.Probe, and Run.close now
+# closes the probe first). So every run is a worker
 # process in a session of its own: a crash costs one run, and whatever it left behind (its plant
 # and controller) is killed with its process group.
 

@@ -41,6 +41,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -64,6 +65,7 @@ DOMAINS: dict[str, range] = {
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
     "test_metrics_cli": range(100, 110),
+    "test_probe_teardown": range(110, 111),
     # benchmarks
     "reference_switch": range(121, 122),
     "kill_matrix": range(125, 130),
@@ -191,6 +193,20 @@ class Recording:
 class Probe:
     """The test's node, in its own context and domain, spun by a background thread.
 
+    Teardown, and why in this order. close() stops the thread and joins it (bounded by
+    JOIN_TIMEOUT; a thread still running is left with everything it uses, never freed under it:
+    rclpy crashes when a node is destroyed while another thread waits on it), then frees the
+    executor, the node and the context. Close a probe *before* stopping the node processes it
+    talks to (`closed_first`, or a bench's close() that does so). The segfault seen in
+    `Probe.close` -> `destroy_node` (a test teardown, a kill-matrix worker) was not the thread:
+    reproduced (a probe recording a plant, the plant SIGKILLed, the probe closed at once, two busy
+    processes beside: 2 crashes in ~160 rounds), the spin thread had been joined, and the core
+    dump shows the main thread alone in rclpy: destroy_node of the context's last node deletes
+    the DDS participant, whose shared-memory input channel, on release, locks the port's mutex
+    in a shared segment (Fast DDS 2.14 SharedMemChannelResource::release) and faults there: the
+    segment's state was left behind by the peer killed mid-write a few ms before. With the probe
+    closed first and the plant killed after it, 300 rounds ran without a crash.
+
     Subclasses (the kill-matrix benchmark's lean probe) replace how the thread serves the node:
     `_prepare` makes what it waits on (here an executor), `_spin_once` waits once (at most
     SPIN_PERIOD), `_release` frees what `_prepare` made once the thread has stopped.
@@ -246,10 +262,15 @@ class Probe:
         self.close()
 
     def close(self) -> None:
-        """Stop the thread, then free the executor, the node and the context, in that order."""
+        """Stop the thread, then free the executor, the node and the context, in that order
+        (once: later calls do nothing)."""
+        if self._stop.is_set():
+            return
         self._stop.set()
         self._thread.join(timeout=self.JOIN_TIMEOUT)
         if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
+            warnings.warn(f"{self._thread.name} still runs {self.JOIN_TIMEOUT:g} s after close(); its node and "
+                          "context are left as they are", RuntimeWarning, stacklevel=2)
             return
         try:
             self._release()
@@ -277,6 +298,17 @@ class Probe:
         future = client.set_parameters([rclpy.parameter.Parameter(k, value=v) for k, v in values.items()])
         wait_until(future.done, timeout, f"the answer to setting {values} on {node_name}")
         return list(future.result().results)
+
+
+@contextmanager
+def closed_first(probe: Probe) -> Iterator[Probe]:
+    """Close `probe` when the block ends, before the processes entered earlier in the same `with`
+    are stopped: `with Probe(d) as probe, NodeProcess(...) as node, closed_first(probe):` (see
+    Probe: its participant is deleted while its peers still run, not just after one was killed)."""
+    try:
+        yield probe
+    finally:
+        probe.close()
 
 
 def reliable(depth: int = 100):

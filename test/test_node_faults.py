@@ -26,8 +26,8 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import (QARM_JOINTS, NodeProcess, Probe, all_finite, counter, describe, joint_state, key_values,
-                         latched, setpoint, values, wait_for_status, wait_matched, wait_until)
+from ros_helpers import (QARM_JOINTS, NodeProcess, Probe, all_finite, closed_first, counter, describe, joint_state,
+                         key_values, latched, setpoint, values, wait_for_status, wait_matched, wait_until)
 
 JOINT = "shoulder_joint"
 SETPOINT = 0.2  # [rad] the reference of the controller tests
@@ -94,9 +94,9 @@ class ControllerBench:
 
     def close(self) -> None:
         try:
-            self.controller.stop()
+            self.probe.close()  # before its peers stop: see ros_helpers.Probe
         finally:
-            self.probe.close()
+            self.controller.stop()
 
     def details(self) -> str:
         return describe(self.controller)
@@ -380,7 +380,8 @@ def best_effort(depth: int = 10):
 def test_a_best_effort_driver_connects_and_an_unlatched_reference_is_explained(tmp_path):
     JointState, JointTrajectory, Float64MultiArray, _ = ros_types()
     domain = 16
-    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, ISOLATED) as controller:
+    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, ISOLATED) as controller, \
+            closed_first(probe):
         commands = probe.record(Float64MultiArray, "joint_pwm_cmd")
         states = probe.publisher(JointState, "joint_states", best_effort())
         unlatched = probe.publisher(JointTrajectory, "reference")  # reliable, volatile: `ros2 topic pub`
@@ -406,7 +407,8 @@ def test_a_reliable_subscription_to_a_best_effort_driver_is_explained(tmp_path):
     JointState, JointTrajectory, _, _ = ros_types()
     domain = 17
     parameters = [*ISOLATED, "state_reliability:=reliable"]
-    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, parameters) as controller:
+    with Probe(domain) as probe, NodeProcess("controller", domain, tmp_path, parameters) as controller, \
+            closed_first(probe):
         states = probe.publisher(JointState, "joint_states", best_effort())
         probe.publisher(JointTrajectory, "reference", latched()).publish(setpoint([JOINT], [SETPOINT], [0.0], [0.0]))
         details = lambda: describe(controller)  # noqa: E731
@@ -514,10 +516,10 @@ class Loop:
 
     def close(self) -> None:
         try:
+            self.probe.close()  # before its peers stop: see ros_helpers.Probe
+        finally:
             self.controller.stop()
             self.plant.stop()
-        finally:
-            self.probe.close()
 
     def details(self) -> str:
         return describe(self.plant, self.controller)
@@ -617,7 +619,7 @@ def test_plant_torque_goes_to_zero_when_the_controller_stops(loop_factory, signu
 def test_plant_refuses_invalid_commands_with_zero_torque_and_counts_them(tmp_path):
     JointState, _, Float64MultiArray, DiagnosticArray = ros_types()
     domain = 8
-    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant:
+    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant, closed_first(probe):
         states = probe.record(JointState, "joint_states")
         diagnostics = probe.record(DiagnosticArray, "/diagnostics")
         command_pub = probe.publisher(Float64MultiArray, "joint_pwm_cmd")
@@ -676,7 +678,7 @@ def test_a_stalled_real_time_plant_keeps_time_with_the_wall_clock(tmp_path):
     state is stamped one stall later, on the 2 ms sample grid, and the skipped samples are counted."""
     JointState, _, _, DiagnosticArray = ros_types()
     domain = 12
-    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant:
+    with Probe(domain) as probe, NodeProcess("plant", domain, tmp_path) as plant, closed_first(probe):
         states = probe.record(JointState, "joint_states")
         diagnostics = probe.record(DiagnosticArray, "/diagnostics")
         wait_until(lambda: len(states) >= 100, 10.0, "joint_states from the plant", lambda: describe(plant))
