@@ -64,8 +64,11 @@ DOMAINS: dict[str, range] = {
     "test_driver_modes": range(80, 88),
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
-    "test_metrics_cli": range(100, 110),
-    "test_probe_teardown": range(110, 111),
+    "test_metrics_cli": range(112, 120),
+    "test_probe_teardown": range(120, 121),
+    # the study's default (`experiment --domain-base 100`, 12 trials): no test or benchmark meets
+    # a study run by hand
+    "experiment": range(100, 112),
     # benchmarks
     "reference_switch": range(121, 122),
     "kill_matrix": range(125, 130),

@@ -13,6 +13,7 @@ from ros_helpers import DOMAINS, check_domain, domains_of
 
 REPO = Path(__file__).resolve().parents[1]
 FILES = sorted([*(REPO / "test").glob("*.py"), *(REPO / "benchmarks").glob("*.py")])
+STUDY = REPO / "rbf_controller" / "study" / "experiment.py"  # its --domain-base default has a row too
 # Callables whose first positional argument is a ROS domain (NodeProcess: its second).
 DOMAIN_ARGUMENT = {"ros_env": 0, "ros_environment": 0, "Probe": 0, "Watcher": 0, "bench_factory": 0,
                    "loop_factory": 0, "ControllerBench": 0, "Loop": 0, "NodeProcess": 1, "check_domain": 0}
@@ -99,10 +100,10 @@ def test_the_table_gives_every_file_its_own_domains_within_0_to_232():
         for domain in row:
             assert domain not in owner, f"ROS_DOMAIN_ID {domain} is in the rows of both {owner[domain]} and {name}"
             owner[domain] = name
-        assert any(path.stem == name for path in FILES), f"DOMAINS has a row for {name}, which is no file"
+        assert any(path.stem == name for path in [*FILES, STUDY]), f"DOMAINS has a row for {name}, which is no file"
 
 
-@pytest.mark.parametrize("path", FILES, ids=lambda path: f"{path.parent.name}/{path.name}")
+@pytest.mark.parametrize("path", [*FILES, STUDY], ids=lambda path: f"{path.parent.name}/{path.name}")
 def test_every_domain_a_file_writes_is_in_its_own_row(path):
     if path.name in ("ros_helpers.py", "test_ros_domains.py"):
         return  # the table itself, and this file's own examples below
