@@ -5,7 +5,7 @@
 
 Each run starts a fresh `plant` (real time, 500 Hz, defaults) and `controller` (defaults: state
 timeout 5 periods = 10 ms) as subprocesses of the venv's executables, in a ROS domain of their own
-(125-129 in turn, discovery on this machine), from a worker process of its own (see
+(its row of test/ros_helpers.DOMAINS in turn, discovery on this machine), from a worker process of its own (see
 run_isolated). The worker's probe publishes a latched setpoint (0.2 rad on shoulder_joint) and
 records joint_states, joint_pwm_cmd, /diagnostics (and controller_state for controller-stall) on
 a lean wait-set loop in a thread. Every time below is the middleware's reception timestamp of a
@@ -269,14 +269,16 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # ros_helpers (why there: its docstring)
+import ros_helpers  # noqa: E402
 
 BIN = Path(sys.executable).parent
 JOINT = "shoulder_joint"
 SETPOINT = 0.2  # [rad]
-DOMAINS = (125, 126, 127, 128, 129)
+DOMAINS = tuple(ros_helpers.domains_of(__file__))  # this benchmark's row of ros_helpers.DOMAINS
 CONTROLLER_STATUS = "rbf controller"
 PLANT_STATUS = "simulated joint"
 SCENARIOS = ("plant-kill", "plant-stop", "controller-kill", "controller-int", "controller-term", "controller-stall")
@@ -285,15 +287,18 @@ MS = 1e-6  # ns -> ms
 
 # -- the probe ---------------------------------------------------------------------------------------
 
-class Probe:
-    """An rclpy node in its own context; a thread takes every message of its subscriptions from a
-    wait set and records (reception timestamp [ns, system clock], message)."""
+class Probe(ros_helpers.Probe):
+    """The tests' probe (test/ros_helpers.py: its own context, a thread, the teardown order), served
+    by a lean loop instead of the executor: the thread takes every message of its subscriptions
+    from a wait set and records (reception timestamp [ns, system clock], message)."""
 
     def __init__(self, domain: int, with_state: bool) -> None:
-        import rclpy
+        self._with_state = with_state
+        super().__init__(domain, "kill_matrix_probe")
+
+    def _prepare(self) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
         from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -301,53 +306,35 @@ class Probe:
         from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, take
 
         self._take = take
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("kill_matrix_probe", context=self.context)
         stream = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=500, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)
         topics = [("joint_states", JointState), ("joint_pwm_cmd", Float64MultiArray), ("/diagnostics", DiagnosticArray)]
-        if with_state:
+        if self._with_state:
             topics.append(("controller_state", Float64MultiArray))
         self.records: dict[str, list] = {name: [] for name, _ in topics}  # (reception time [ns], message)
         self.sources: dict[str, list] = {name: [] for name, _ in topics}  # the publisher's timestamps [ns]
         self._subscriptions = [self.node.create_subscription(t, name, lambda *_: None, stream) for name, t in topics]
         self._names = [name for name, _ in topics]
-        latched = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._reference_pub = self.node.create_publisher(JointTrajectory, "reference", latched)
+        self._reference_pub = self.node.create_publisher(JointTrajectory, "reference", ros_helpers.latched())
         point = JointTrajectoryPoint(positions=[SETPOINT], velocities=[0.0], accelerations=[0.0])
         self._reference_pub.publish(JointTrajectory(joint_names=[JOINT], points=[point]))
         # held with the context while waiting: close() may run on another thread
         self._wait_set = SubscriptionWaitSet(len(self._subscriptions), self.context, hold_context=True)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
 
-    def _spin(self) -> None:
-        subscriptions, wait_set = self._subscriptions, self._wait_set
-        while not self._stop.is_set():
-            for i in wait_set.wait(subscriptions, 50_000_000):
-                subscription, record = subscriptions[i], self.records[self._names[i]]
-                while True:
-                    taken = self._take(subscription)
-                    if taken is None:
-                        break
-                    message, info = taken
-                    record.append((info["received_timestamp"] or time.time_ns(), message))
-                    self.sources[self._names[i]].append(info["source_timestamp"])
+    def _spin_once(self) -> None:
+        subscriptions = self._subscriptions
+        for i in self._wait_set.wait(subscriptions, int(self.SPIN_PERIOD * 1e9)):
+            subscription, record = subscriptions[i], self.records[self._names[i]]
+            while True:
+                taken = self._take(subscription)
+                if taken is None:
+                    break
+                message, info = taken
+                record.append((info["received_timestamp"] or time.time_ns(), message))
+                self.sources[self._names[i]].append(info["source_timestamp"])
 
-    def close(self) -> None:
-        """Stop the thread, then free the wait set, the node and the context, in that order."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
-            return
-        try:
-            self._wait_set.destroy()
-            self.node.destroy_node()
-        finally:
-            self.context.try_shutdown()
+    def _release(self) -> None:
+        self._wait_set.destroy()
 
 
 def is_zero(message) -> bool:
@@ -389,8 +376,7 @@ class Run:
 
     def __init__(self, domain: int, folder: Path, with_state: bool) -> None:
         self.folder = folder
-        self.env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=str(domain),
-                        PYTHONUNBUFFERED="1", ROS_LOG_DIR=str(folder / "ros_log"))
+        self.env = ros_helpers.ros_env(domain, folder / "ros_log")
         self.processes: dict[str, subprocess.Popen] = {}
         self.probe = Probe(domain, with_state)
         try:
@@ -438,6 +424,8 @@ class Run:
 
     def close(self) -> None:
         try:
+            self.probe.close()  # before the nodes are killed: see test/ros_helpers.Probe
+        finally:
             for process in self.processes.values():
                 if process.poll() is None:
                     process.kill()  # SIGKILL ends a stopped process too
@@ -446,8 +434,6 @@ class Run:
                     process.wait(timeout=10.0)
                 except subprocess.TimeoutExpired:
                     pass
-        finally:
-            self.probe.close()
 
 
 def wait_exit(process: subprocess.Popen, timeout: float) -> int | None:
@@ -605,7 +591,9 @@ def measure(run: Run, name: str, args) -> dict[str, float]:
 
 # -- each run in a process of its own ----------------------------------------------------------------
 # A run's probe is a DDS participant created and destroyed in the process; ~100 of them in one
-# process ended twice in a segfault in libc (at probe shutdown or creation). So every run is a worker
+# process ended twice in a segfault in libc (at probe shutdown or creation; the cause of the one at shutdown, a
+# peer killed just before the probe's participant was deleted, is in test/ros_helpers.Probe, and Run.close now
+# closes the probe first). So every run is a worker
 # process in a session of its own: a crash costs one run, and whatever it left behind (its plant
 # and controller) is killed with its process group.
 
@@ -690,7 +678,7 @@ def main() -> None:
     parser.add_argument("--scenarios", default=",".join(SCENARIOS),
                         help=f"comma-separated, of: {', '.join(SCENARIOS)} (default: all)")
     parser.add_argument("--domains", default=",".join(map(str, DOMAINS)),
-                        help="ROS_DOMAIN_IDs used in turn (default 125-129)")
+                        help=f"ROS_DOMAIN_IDs used in turn (default {DOMAINS[0]}-{DOMAINS[-1]})")
     parser.add_argument("--settle", type=float, default=0.3, help="[s] of control before the fault")
     parser.add_argument("--observe", type=float, default=0.5, help="[s] observed after the fault (or SIGCONT)")
     parser.add_argument("--freeze", type=float, default=0.3, help="[s] the plant stays SIGSTOPped")

@@ -1,11 +1,35 @@
-"""Helpers for tests that run real nodes over real DDS.
+"""Helpers for tests and benchmarks that run real nodes over real DDS, or need a small disk.
 
+- `ros_env`: the environment of a ROS process: its own domain, discovery kept on this machine.
 - `NodeProcess`: an executable of this package started as a subprocess in its own ROS domain,
   with discovery kept on this machine, its output going to a file (shown when a test fails), and
   killed when the test ends, whatever happens.
 - `Probe`: the test's own rclpy node, in its own `Context` (so tests do not share DDS state),
   spun by a background thread. It records what arrives (with the monotonic time of arrival) and
-  publishes what the test drives the node under test with.
+  publishes what the test drives the node under test with. benchmarks/kill_matrix.py's probe is
+  a subclass (a lean wait-set loop instead of the executor).
+- `ros_context`: an rclpy context of its own in a domain, shut down after the block.
+- `small_disk`: a tmpfs of a given size, for what a full disk does (test_recorder.py,
+  benchmarks/recorder_faults.py).
+- `DOMAINS`, `domains_of`: which ROS_DOMAIN_IDs each file may use.
+
+ROS domains. Every file (test or benchmark) that starts ROS processes or contexts has its own
+range of ROS_DOMAIN_IDs in `DOMAINS` (the file's name without .py -> range), and takes them from
+there: `DOMAIN = domains_of(__file__)`, then `DOMAIN[0]`, `DOMAIN[1]`, ... (or a number written
+inside its own range, as test_node_faults.py does). test/test_ros_domains.py fails when two rows
+share a domain, when one lies outside 0-232, when a file that uses ROS has no row, or when a
+domain number written in a file (`domain=`, `domain_id=`, `ROS_DOMAIN_ID`, `--domain-base`, the
+first argument of ros_env, Probe, ...) is outside that file's range. To give a new file domains,
+add a row with a free range; to give a file more, widen its row where nothing else lies.
+
+Why this module lives in test/ and how both sides import it: pytest puts test/ on sys.path for
+every test file (rootdir is the repository; test/ has no __init__.py), so tests import it as
+`ros_helpers` with nothing else. A benchmark is run as `python benchmarks/x.py` (sys.path[0] is
+benchmarks/); the few that use it add test/ once, next to the line through which they already
+import the package from the checkout (`sys.path.insert(0, str(REPO / "test"))`, as
+metrics_hostile.py does for test_bag_fuzz). The other way round (a module in benchmarks/) would
+need a path entry in conftest.py for every test run, for helpers that are test instruments first.
+Nothing here imports pytest, so a benchmark does not need it.
 """
 
 from __future__ import annotations
@@ -17,16 +41,59 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
 PROCESS_TIMEOUT = 10.0  # [s] longest wait for a process to exit after a signal
 
+#: ROS_DOMAIN_IDs per file (name without .py); see the module docstring.
+DOMAINS: dict[str, range] = {
+    # tests
+    "test_node_faults": range(1, 31),
+    "test_nodes": range(31, 40),
+    "test_recorder": range(40, 60),
+    "test_colcon": range(60, 61),
+    "test_rclpy_internals": range(61, 62),
+    "test_ros_parameters": range(62, 63),
+    "test_tune": range(63, 64),
+    "test_study": range(64, 65),
+    "test_arm_nodes": range(65, 67),
+    "test_driver_modes": range(80, 88),
+    "test_arm_study": range(88, 90),
+    "test_realtime_options": range(91, 95),
+    "test_metrics_cli": range(112, 120),
+    "test_probe_teardown": range(120, 121),
+    # the study's default (`experiment --domain-base 100`, 12 trials): no test or benchmark meets
+    # a study run by hand
+    "experiment": range(100, 112),
+    # benchmarks
+    "reference_switch": range(121, 122),
+    "kill_matrix": range(125, 130),
+    "recorder_faults": range(140, 150),
+    "realtime": range(150, 160),
+    "lockstep_study": range(160, 200),
+}
+
+
+def domains_of(file: str) -> range:
+    """The ROS_DOMAIN_IDs of the test or benchmark `file` (pass `__file__`)."""
+    return DOMAINS[Path(file).stem]
+
+
+def check_domain(domain: int) -> int:
+    """`domain`, if some file's row in DOMAINS holds it."""
+    assert any(domain in row for row in DOMAINS.values()), f"ROS_DOMAIN_ID {domain} is in no row of DOMAINS"
+    return domain
+
 
 def ros_env(domain: int, log_dir: Path | None = None) -> dict:
-    """The environment of a ROS process of a test: its own domain, discovery on localhost."""
-    assert 1 <= domain <= 30, "this test file uses ROS_DOMAIN_ID 1-30"
+    """The environment of a ROS process of a test: its own domain, discovery on localhost,
+    unbuffered Python output (a log read while the process runs is up to date), and its ROS logs
+    in `log_dir` if given."""
+    check_domain(domain)
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(domain)
@@ -127,33 +194,65 @@ class Recording:
 
 
 class Probe:
-    """The test's node, in its own context and domain, spun by a background thread."""
+    """The test's node, in its own context and domain, spun by a background thread.
+
+    Teardown, and why in this order. close() stops the thread and joins it (bounded by
+    JOIN_TIMEOUT; a thread still running is left with everything it uses, never freed under it:
+    rclpy crashes when a node is destroyed while another thread waits on it), then frees the
+    executor, the node and the context. Close a probe *before* stopping the node processes it
+    talks to (`closed_first`, or a bench's close() that does so). The segfault seen in
+    `Probe.close` -> `destroy_node` (a test teardown, a kill-matrix worker) was not the thread:
+    reproduced (a probe recording a plant, the plant SIGKILLed, the probe closed at once, two busy
+    processes beside: 2 crashes in ~160 rounds), the spin thread had been joined, and the core
+    dump shows the main thread alone in rclpy: destroy_node of the context's last node deletes
+    the DDS participant, whose shared-memory input channel, on release, locks the port's mutex
+    in a shared segment (Fast DDS 2.14 SharedMemChannelResource::release) and faults there: the
+    segment's state was left behind by the peer killed mid-write a few ms before. With the probe
+    closed first and the plant killed after it, 300 rounds ran without a crash.
+
+    Subclasses (the kill-matrix benchmark's lean probe) replace how the thread serves the node:
+    `_prepare` makes what it waits on (here an executor), `_spin_once` waits once (at most
+    SPIN_PERIOD), `_release` frees what `_prepare` made once the thread has stopped.
+    """
+
+    SPIN_PERIOD = 0.05  # [s] longest wait of the thread before it checks whether to stop
+    JOIN_TIMEOUT = 5.0  # [s] longest wait in close() for the thread to stop
 
     def __init__(self, domain: int, name: str = "fault_probe") -> None:
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        assert 1 <= domain <= 30
+        check_domain(domain)
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
         try:
             self.node = rclpy.create_node(name, context=self.context)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
+            self._prepare()
         except Exception:
             self.context.try_shutdown()
             raise
         self._parameter_clients = {}  # node name -> AsyncParameterClient, made on first use
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread = threading.Thread(target=self._spin, name=f"{name} spin", daemon=True)
         self._thread.start()
+
+    def _prepare(self) -> None:
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def _spin_once(self) -> None:
+        self.executor.spin_once(timeout_sec=self.SPIN_PERIOD)
+
+    def _release(self) -> None:
+        self.executor.shutdown(timeout_sec=1.0)
 
     def _spin(self) -> None:
         while not self._stop.is_set() and self.context.ok():
             try:
-                self.executor.spin_once(timeout_sec=0.05)
+                self._spin_once()
             except Exception:  # the context was shut down under us: the test is over
                 if self._stop.is_set() or not self.context.ok():
                     return
@@ -166,10 +265,18 @@ class Probe:
         self.close()
 
     def close(self) -> None:
+        """Stop the thread, then free the executor, the node and the context, in that order
+        (once: later calls do nothing)."""
+        if self._stop.is_set():
+            return
         self._stop.set()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=self.JOIN_TIMEOUT)
+        if self._thread.is_alive():  # never free what a running wait still uses: leak it instead
+            warnings.warn(f"{self._thread.name} still runs {self.JOIN_TIMEOUT:g} s after close(); its node and "
+                          "context are left as they are", RuntimeWarning, stacklevel=2)
+            return
         try:
-            self.executor.shutdown(timeout_sec=1.0)
+            self._release()
             self.node.destroy_node()
         finally:
             self.context.try_shutdown()
@@ -194,6 +301,17 @@ class Probe:
         future = client.set_parameters([rclpy.parameter.Parameter(k, value=v) for k, v in values.items()])
         wait_until(future.done, timeout, f"the answer to setting {values} on {node_name}")
         return list(future.result().results)
+
+
+@contextmanager
+def closed_first(probe: Probe) -> Iterator[Probe]:
+    """Close `probe` when the block ends, before the processes entered earlier in the same `with`
+    are stopped: `with Probe(d) as probe, NodeProcess(...) as node, closed_first(probe):` (see
+    Probe: its participant is deleted while its peers still run, not just after one was killed)."""
+    try:
+        yield probe
+    finally:
+        probe.close()
 
 
 def reliable(depth: int = 100):
@@ -310,3 +428,41 @@ def wait_for_status(recording: Recording, name_part: str, condition: Callable[[o
         return f"{last}\n{details()}"
 
     return wait_until(found, timeout, what, explain, period=0.02)
+
+
+# -- contexts and disks ----------------------------------------------------------------------------
+
+@contextmanager
+def ros_context(domain: int):
+    """An rclpy Context of its own on `domain`, shut down when the block ends."""
+    import rclpy
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain)
+    try:
+        yield context
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+class DiskUnavailable(RuntimeError):
+    """A tmpfs could not be mounted (needs root or CAP_SYS_ADMIN)."""
+
+
+@contextmanager
+def small_disk(mount_point: Path, size: str) -> Iterator[Path]:
+    """A tmpfs of `size` (mount's syntax, e.g. 3m) at `mount_point`, unmounted after the block
+    (lazily if still busy). Raises DiskUnavailable, with mount's reason, if it cannot be mounted:
+    in a test that is a failure, not a skip, so the full-disk behaviour never goes untested unseen."""
+    mount_point.mkdir(parents=True, exist_ok=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        raise DiskUnavailable(f"cannot mount a {size} tmpfs at {mount_point} (needs root or CAP_SYS_ADMIN, as "
+                              f"in CI): {mounted.stderr.strip() or mounted.returncode}")
+    try:
+        yield mount_point
+    finally:
+        if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)

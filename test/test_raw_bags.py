@@ -25,7 +25,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 import test_bag_reader as state_bags
-from test_metrics_cli import _read_csv, _run
+from helpers import read_csv, run_metrics
 from rbf_controller.bags.reader import (
     JOINT_STATE_TYPE,
     JOINT_TRAJECTORY_TYPE,
@@ -387,7 +387,7 @@ def test_malformed_trajectories_are_refused_in_one_line():
 
 
 @pytest.fixture(scope="module")
-def square_trial() -> Trial:
+def ours_square_trial() -> Trial:
     return ours_trial("square", 12.0)
 
 
@@ -396,16 +396,16 @@ def _shifted_pwm(pwm: np.ndarray) -> np.ndarray:
     return np.concatenate(([0.0], pwm[:-1]))
 
 
-def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, square_trial):
+def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, ours_square_trial):
     """Same trial, recorded both ways. RMS_e, IAE and the steps agree exactly (same positions,
     same reference samples, same stamps); RMS_PWM is that of the command in force at each
     state, i.e. shifted by one sample, so it agrees to 1e-3 relative over a 12 s trial."""
-    raw = write_raw_bag(tmp_path / "vendor_style", trial_messages(square_trial), message_compression="zstd")
-    ours = write_controller_state_bag(tmp_path, "ours", square_trial)
+    raw = write_raw_bag(tmp_path / "vendor_style", trial_messages(ours_square_trial), message_compression="zstd")
+    ours = write_controller_state_bag(tmp_path, "ours", ours_square_trial)
     series = _raw(raw)
-    np.testing.assert_array_equal(series["reference"], square_trial.reference)
-    np.testing.assert_array_equal(series["position"], square_trial.position)
-    np.testing.assert_array_equal(series["pwm"], _shifted_pwm(square_trial.pwm))
+    np.testing.assert_array_equal(series["reference"], ours_square_trial.reference)
+    np.testing.assert_array_equal(series["position"], ours_square_trial.position)
+    np.testing.assert_array_equal(series["pwm"], _shifted_pwm(ours_square_trial.pwm))
     assert series.origin.stamp_origin_ns == 0 and series.joint == JOINT and series.origin.joints == QARM_JOINTS
 
     expected = bag_metrics(ours, with_steps=True)
@@ -414,7 +414,7 @@ def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, 
     assert got.rms_error_deg == pytest.approx(expected.rms_error_deg, rel=1e-12)
     assert got.iae_deg_s == pytest.approx(expected.iae_deg_s, rel=1e-12)
     assert got.rms_pwm == pytest.approx(expected.rms_pwm, rel=1e-3)
-    assert got.rms_pwm == metrics.rms(_shifted_pwm(square_trial.pwm))
+    assert got.rms_pwm == metrics.rms(_shifted_pwm(ours_square_trial.pwm))
     assert got.sat_frac == pytest.approx(expected.sat_frac, abs=2 / len(series))
     for name in ("step_times_s", "amplitudes_deg", "overshoot_pct", "settling_time_s"):
         np.testing.assert_array_equal(getattr(got.steps, name), getattr(expected.steps, name))
@@ -423,10 +423,10 @@ def test_a_raw_bag_scores_like_the_controller_state_of_the_same_trial(tmp_path, 
 
 @pytest.mark.parametrize("codec", ["zstd", "lz4"])
 @pytest.mark.parametrize("metadata", [True, False], ids=["metadata", "no_metadata"])
-def test_messages_compressed_one_by_one_are_read(tmp_path, square_trial, codec, metadata):
+def test_messages_compressed_one_by_one_are_read(tmp_path, ours_square_trial, codec, metadata):
     """`ros2 bag record --compression-mode message`: every payload a whole frame. Decided by
     metadata.yaml when there is one, by the frame magic when not."""
-    messages = trial_messages(square_trial)
+    messages = trial_messages(ours_square_trial)
     plain = _raw(write_raw_bag(tmp_path / "plain", messages))
     bag = write_raw_bag(tmp_path / "packed", messages, message_compression=codec, metadata=metadata,
                         chunk_compression="none")
@@ -467,10 +467,10 @@ def test_a_controller_state_bag_compressed_per_message_is_read(tmp_path, metadat
         np.testing.assert_array_equal(series[name], signals[name], err_msg=name)
 
 
-def test_a_payload_that_is_not_plain_cdr_names_compression_as_a_cause(tmp_path, square_trial):
+def test_a_payload_that_is_not_plain_cdr_names_compression_as_a_cause(tmp_path, ours_square_trial):
     import bz2
 
-    messages = trial_messages(square_trial)[:50]
+    messages = trial_messages(ours_square_trial)[:50]
     folder = write_raw_bag(tmp_path / "bz2", messages, metadata=False)
     with pytest.raises(BagError) as caught:
         # a format the reader does not know: rewrite the bag with bz2 payloads
@@ -653,10 +653,10 @@ def test_wall_clock_stamps_give_the_iae_of_stamps_from_zero():
     assert abs(naive.iae_deg_s / exact.iae_deg_s - 1) > 1e-5  # the bias the integer path removes
 
 
-def test_a_wall_clock_stamped_bag_gives_the_iae_of_the_same_bag_stamped_from_zero(tmp_path, square_trial):
+def test_a_wall_clock_stamped_bag_gives_the_iae_of_the_same_bag_stamped_from_zero(tmp_path, ours_square_trial):
     wall = 1_800_000_000_123_456_789
-    from_zero = bag_metrics_raw(write_raw_bag(tmp_path / "zero", trial_messages(square_trial)))
-    from_wall = bag_metrics_raw(write_raw_bag(tmp_path / "wall", trial_messages(square_trial.shifted(wall))))
+    from_zero = bag_metrics_raw(write_raw_bag(tmp_path / "zero", trial_messages(ours_square_trial)))
+    from_wall = bag_metrics_raw(write_raw_bag(tmp_path / "wall", trial_messages(ours_square_trial.shifted(wall))))
     assert from_wall.iae_deg_s == pytest.approx(from_zero.iae_deg_s, rel=1e-12, abs=0)
     assert from_wall.rms_error_deg == from_zero.rms_error_deg
 
@@ -682,12 +682,12 @@ def sine_bags(tmp_path_factory):
 def test_our_bag_and_a_vendor_bag_land_in_one_table_with_imp_against_the_baseline(tmp_path, capsys, sine_bags):
     ours, vendor = sine_bags
     out = tmp_path / "out"
-    code, stdout, stderr = _run([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--baseline", "vendor",
+    code, stdout, stderr = run_metrics([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--baseline", "vendor",
                                  "--out", out], capsys)
     assert code == 0, stderr
     assert f"metrics: {ours}: no {STATE_TOPIC}; scoring its /controller_state instead" in stderr.splitlines()
     assert "Imp relative to vendor" in stdout
-    rows = {row["controller"]: row for row in _read_csv(out / "smooth.csv")}
+    rows = {row["controller"]: row for row in read_csv(out / "smooth.csv")}
     assert list(rows) == ["ours", "vendor"]
     ours_metrics = bag_metrics(ours, with_steps=False)
     vendor_series = _raw(vendor)
@@ -708,10 +708,10 @@ def test_our_bag_and_a_vendor_bag_land_in_one_table_with_imp_against_the_baselin
 def test_without_the_pwm_topic_rms_pwm_is_not_recorded_rather_than_invented(tmp_path, capsys, sine_bags):
     _, vendor = sine_bags
     out = tmp_path / "out"
-    code, stdout, stderr = _run([vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+    code, stdout, stderr = run_metrics([vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
                                  "--joint", JOINT, "--out", out], capsys)
     assert code == 0, stderr
-    (row,) = _read_csv(out / "smooth.csv")
+    (row,) = read_csv(out / "smooth.csv")
     assert row["rms_pwm"] == "NaN" and float(row["rms_e_deg"]) > 0
     table_line = next(line for line in stdout.splitlines() if line.startswith("vendor"))
     assert table_line.split()[-1] == "–"
@@ -719,15 +719,15 @@ def test_without_the_pwm_topic_rms_pwm_is_not_recorded_rather_than_invented(tmp_
     assert "| –" in markdown and "–: not recorded (the bag has no PWM topic)." in markdown
 
 
-def test_steps_writes_the_per_step_table(tmp_path, capsys, square_trial):
-    ours = write_controller_state_bag(tmp_path, "ours", square_trial)
+def test_steps_writes_the_per_step_table(tmp_path, capsys, ours_square_trial):
+    ours = write_controller_state_bag(tmp_path, "ours", ours_square_trial)
     vendor_run = vendor_trial("square", 12.0).shifted(1_765_000_000_000_000_000)  # stamped by the wall clock
     vendor = write_raw_bag(tmp_path / "vendor", trial_messages(vendor_run), message_compression="lz4")
     out = tmp_path / "out"
-    code, stdout, stderr = _run([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--steps", "--out", out], capsys)
+    code, stdout, stderr = run_metrics([ours, vendor, *RAW_OPTIONS, "--joint", JOINT, "--steps", "--out", out], capsys)
     assert code == 0, stderr
     assert "per-step response of square-reference trials" in stdout
-    rows = _read_csv(out / "steps.csv")
+    rows = read_csv(out / "steps.csv")
     assert [column.key for column in STEP_COLUMNS] == list(rows[0])
     assert [(row["trial"], row["step"]) for row in rows] == [("ours", "1"), ("ours", "2"), ("ours", "3"),
                                                              ("vendor", "1"), ("vendor", "2"), ("vendor", "3")]
@@ -741,18 +741,18 @@ def test_steps_writes_the_per_step_table(tmp_path, capsys, square_trial):
     assert "### per-step response" in (out / "metrics.md").read_text()
     # a smooth bag alone: no steps to list, said in one line, no steps.csv
     sine = write_controller_state_bag(tmp_path, "sine", ours_trial("sine", 2.0))
-    code, _, stderr = _run([sine, "--steps", "--out", tmp_path / "smooth"], capsys)
+    code, _, stderr = run_metrics([sine, "--steps", "--out", tmp_path / "smooth"], capsys)
     assert code == 0 and "no square-reference bag, so no per-step table" in stderr
     assert not (tmp_path / "smooth" / "steps.csv").exists()
 
 
-def test_a_missing_raw_topic_is_named_with_the_topics_the_bag_has(tmp_path, capsys, square_trial):
-    messages = trial_messages(square_trial)[:200]
+def test_a_missing_raw_topic_is_named_with_the_topics_the_bag_has(tmp_path, capsys, ours_square_trial):
+    messages = trial_messages(ours_square_trial)[:200]
     no_pwm = write_raw_bag(tmp_path / "no_pwm", [m for m in messages if m.topic != PWM_TOPIC], topic_types=NO_PWM)
-    code, _, stderr = _run([no_pwm, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([no_pwm, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no topic {PWM_TOPIC}", f"{STATE_TOPIC} ({JOINT_STATE_TYPE})",
                      f"{REFERENCE_TOPIC} ({JOINT_TRAJECTORY_TYPE})")
-    code, _, stderr = _run([no_pwm, *RAW_OPTIONS[:2], "--reference-topic", "/qarm/reference",
+    code, _, stderr = run_metrics([no_pwm, *RAW_OPTIONS[:2], "--reference-topic", "/qarm/reference",
                             "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, "no topic /qarm/reference", "did you mean --reference-topic /reference?")
     with pytest.raises(MissingTopic) as caught:
@@ -767,28 +767,28 @@ def test_real_rosbag2_bags_name_the_missing_state_topic_and_list_theirs(name, tm
     bag = FIXTURES / name
     listed = topics(bag)
     assert JOINT_STATE_TYPE not in listed.values()
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no topic {STATE_TOPIC}", *listed)
 
 
-def test_without_joint_the_joints_the_reference_names_are_scored(tmp_path, capsys, square_trial):
+def test_without_joint_the_joints_the_reference_names_are_scored(tmp_path, capsys, ours_square_trial):
     """The QArm's states carry five joints, the reference one: without --joint that one is
     scored (as with --joint); a joint not in the states, or a reference naming none of them,
     is one line."""
-    bag = write_raw_bag(tmp_path / "qarm", trial_messages(square_trial)[:300])
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "all"], capsys)
+    bag = write_raw_bag(tmp_path / "qarm", trial_messages(ours_square_trial)[:300])
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--out", tmp_path / "all"], capsys)
     assert code == 0, stderr
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "one"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--joint", JOINT, "--out", tmp_path / "one"], capsys)
     assert code == 0, stderr
     tables = {path.name: path.read_text() for path in (tmp_path / "all").glob("*.csv")}
     assert tables and tables == {path.name: path.read_text() for path in (tmp_path / "one").glob("*.csv")}
     assert f"| qarm | `{bag}` | {STATE_TOPIC} + {REFERENCE_TOPIC} + {PWM_TOPIC} | smooth | {JOINT} |" in \
         (tmp_path / "all" / "metrics.md").read_text()
-    code, _, stderr = _run([bag, *RAW_OPTIONS, "--joint", "wrist", "--out", tmp_path / "out"], capsys)
+    code, _, stderr = run_metrics([bag, *RAW_OPTIONS, "--joint", "wrist", "--out", tmp_path / "out"], capsys)
     _one_line_exit_2(code, stderr, f"no joint 'wrist' in {STATE_TOPIC}; its joints: {', '.join(QARM_JOINTS)}")
-    other = trial_messages(square_trial)[:300]
+    other = trial_messages(ours_square_trial)[:300]
     other[0] = _reference(other[0].log_time_ns, [0], [0.0], joints=("tool_joint",))
-    code, _, stderr = _run([write_raw_bag(tmp_path / "other", other), *RAW_OPTIONS, "--out", tmp_path / "out"],
+    code, _, stderr = run_metrics([write_raw_bag(tmp_path / "other", other), *RAW_OPTIONS, "--out", tmp_path / "out"],
                            capsys)
     _one_line_exit_2(code, stderr, f"no reference on {REFERENCE_TOPIC} names a joint of {STATE_TOPIC} "
                                    f"({', '.join(QARM_JOINTS)}); choose one with --joint")
@@ -803,9 +803,9 @@ def test_the_raw_options_go_together(tmp_path, capsys):
             (["--state-topic", "/s", "--reference-topic", "/r", "--pwm-joints", "a,b"],
              "--pwm-joints needs --pwm-topic"),
     ):
-        code, _, stderr = _run([bag, *argv], capsys)
+        code, _, stderr = run_metrics([bag, *argv], capsys)
         _one_line_exit_2(code, stderr, needle)
-    code, _, stderr = _run([bag, "--state-topic", "/s", "--reference-topic", "/s"], capsys)
+    code, _, stderr = run_metrics([bag, "--state-topic", "/s", "--reference-topic", "/s"], capsys)
     assert code == 2  # the bag is missing: named first
     with pytest.raises(BagError, match="must differ"):
         read_raw_trial(tmp_path, state_topic="/s", reference_topic="/s")
@@ -814,7 +814,7 @@ def test_the_raw_options_go_together(tmp_path, capsys):
 def test_a_report_of_raw_bags_is_written_also_without_pwm(tmp_path, capsys, sine_bags):
     ours, vendor = sine_bags
     report = tmp_path / "report"
-    code, _, stderr = _run([ours, vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+    code, _, stderr = run_metrics([ours, vendor, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
                             "--joint", JOINT, "--out", tmp_path / "out", "--report", report], capsys)
     assert code == 0, stderr
     assert (report / "report.html").is_file() and any((report / "figures").iterdir())
@@ -909,20 +909,20 @@ def _controller_scores(tmp_path, name, trials: dict[str, Trial]) -> dict[str, me
 
 @pytest.mark.parametrize("evidence", ["controller_state", "commands"])
 def test_an_unstamped_reference_logged_seconds_before_the_first_command_starts_at_it(
-        tmp_path, square_trial, evidence):
+        tmp_path, ours_square_trial, evidence):
     """The reference is logged 2.5 s before the controller's first step (it waited for the
     driver's states). Its start, from the controller state or else from the first command, is
     the state that first step answered: the rebuilt reference is the one the controller used,
     sample for sample, the idle states before are left out, and the score is the controller
     state's. The old rule (the first state logged after the reference) scored it 2.5 s late."""
-    trials = {JOINT: square_trial}
+    trials = {JOINT: ours_square_trial}
     with_steps = evidence == "controller_state"
     messages = late_start_messages(trials, steps=with_steps, commands=not with_steps)
     topic_types = {**NO_PWM, CONTROLLER_STATE_TOPIC_NAME: MULTIARRAY_TYPE} if with_steps else TOPIC_TYPES
     bag = write_with_bag_writer(tmp_path / "late_start", messages, topic_types)
     series = _raw(bag, pwm_topic=PWM_TOPIC if evidence == "commands" else None)
-    np.testing.assert_array_equal(series["reference"], square_trial.reference)
-    np.testing.assert_array_equal(series["position"], square_trial.position)
+    np.testing.assert_array_equal(series["reference"], ours_square_trial.reference)
+    np.testing.assert_array_equal(series["position"], ours_square_trial.position)
     assert series.origin.stamp_origin_ns == START_BASE_NS + IDLE_STATES * DT_NS
     source = "the controller state" if evidence == "controller_state" else "the first command"
     assert f"{REFERENCE_TOPIC}: 1 unstamped reference(s) started at the controller's first step with them (1 from " \
@@ -970,11 +970,11 @@ def test_a_late_recorder_of_a_200_hz_driver_finds_the_start_between_two_points(t
     np.testing.assert_array_equal(series["reference"], reference)
 
 
-def test_every_joint_of_an_arm_starts_where_the_controller_started(tmp_path, square_trial, sine_trial):
+def test_every_joint_of_an_arm_starts_where_the_controller_started(tmp_path, ours_square_trial, sine_trial):
     """Two joints on one reference, the controller starting 2.5 s after it was logged: each
     joint's raw score is its controller-state score (from the controller state, or from the
     first command when the bag has none)."""
-    trials = {"base_joint": square_trial, JOINT: sine_trial}
+    trials = {"base_joint": ours_square_trial, JOINT: sine_trial}
     expected = _controller_scores(tmp_path, "ours", trials)
     with_steps = write_with_bag_writer(tmp_path / "arm_steps", late_start_messages(trials), WITH_STEPS)
     commands_only = write_with_bag_writer(tmp_path / "arm_commands", late_start_messages(trials, steps=False),
@@ -987,53 +987,53 @@ def test_every_joint_of_an_arm_starts_where_the_controller_started(tmp_path, squ
             assert got.rms_error_deg == pytest.approx(expected[joint].rms_error_deg, rel=1e-12), (bag.name, joint)
 
 
-def test_reference_start_gives_the_start_of_another_controllers_bag(tmp_path, square_trial, capsys):
+def test_reference_start_gives_the_start_of_another_controllers_bag(tmp_path, ours_square_trial, capsys):
     """A bag with neither the controller state nor the commands: the start is assumed (and said)
     at the first state after the reference, and --reference-start 2.5 (seconds from the first
     JointState) puts it where the controller started it."""
-    trials = {JOINT: square_trial}
+    trials = {JOINT: ours_square_trial}
     bag = write_with_bag_writer(tmp_path / "vendor", late_start_messages(trials, commands=False, steps=False), NO_PWM)
     expected = _controller_scores(tmp_path, "ours", trials)[JOINT]
     options = ["--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC, "--joint", JOINT]
-    code, _, stderr = _run([bag, *options, "--out", tmp_path / "assumed"], capsys)
+    code, _, stderr = run_metrics([bag, *options, "--out", tmp_path / "assumed"], capsys)
     assert code == 0 and "1 unstamped reference(s) assumed to start at the first state logged after them" in stderr
-    code, _, stderr = _run([bag, *options, "--reference-start", "2.5", "--out", tmp_path / "given"], capsys)
+    code, _, stderr = run_metrics([bag, *options, "--reference-start", "2.5", "--out", tmp_path / "given"], capsys)
     assert code == 0, stderr
-    (row,) = _read_csv(tmp_path / "given" / "square.csv")
+    (row,) = read_csv(tmp_path / "given" / "square.csv")
     assert float(row["rms_e_deg"]) == pytest.approx(expected.rms_error_deg, rel=1e-12)
-    (assumed,) = _read_csv(tmp_path / "assumed" / "square.csv")
+    (assumed,) = read_csv(tmp_path / "assumed" / "square.csv")
     assert float(assumed["rms_e_deg"]) > 2 * expected.rms_error_deg  # 2.5 s late
     with pytest.raises(SystemExit, match="2"):
-        _run([bag, *options, "--reference-start", "nan"], capsys)
+        run_metrics([bag, *options, "--reference-start", "nan"], capsys)
     assert "--reference-start: must be a finite number, got nan" in capsys.readouterr().err
 
 
-def test_a_bag_of_several_joints_is_scored_on_each_and_the_whole_arm(tmp_path, capsys, square_trial, sine_trial):
+def test_a_bag_of_several_joints_is_scored_on_each_and_the_whole_arm(tmp_path, capsys, ours_square_trial, sine_trial):
     """Without --joint the raw topics of a two-joint arm make a table per joint, each row its
     controller-state score, and before them the whole arm's (as the 4-DOF study makes it); the
     Bags table has a row per joint. The same bag scored from its controller state gives the same
     tables."""
-    trials = {"base_joint": square_trial, JOINT: sine_trial}
+    trials = {"base_joint": ours_square_trial, JOINT: sine_trial}
     bag = write_with_bag_writer(tmp_path / "arm", late_start_messages(trials), WITH_STEPS)
     expected = _controller_scores(tmp_path, "ours", trials)
-    code, stdout, stderr = _run([bag, *RAW_OPTIONS, "--out", tmp_path / "raw"], capsys)
+    code, stdout, stderr = run_metrics([bag, *RAW_OPTIONS, "--out", tmp_path / "raw"], capsys)
     assert code == 0, stderr
     assert "smooth reference (sine or triangle), whole arm" in stdout and "smooth reference (sine or triangle), " \
         "base_joint" in stdout
     written = sorted(path.name for path in (tmp_path / "raw").glob("*.csv"))
     assert written == ["smooth_base_joint.csv", "smooth_shoulder_joint.csv", "smooth_whole_arm.csv"]
     for joint in trials:
-        (row,) = _read_csv(tmp_path / "raw" / f"smooth_{joint}.csv")
+        (row,) = read_csv(tmp_path / "raw" / f"smooth_{joint}.csv")
         assert row["controller"] == "arm"
         assert float(row["rms_e_deg"]) == pytest.approx(expected[joint].rms_error_deg, rel=1e-12)
-    (arm,) = _read_csv(tmp_path / "raw" / "smooth_whole_arm.csv")
+    (arm,) = read_csv(tmp_path / "raw" / "smooth_whole_arm.csv")
     assert float(arm["rms_e_deg"]) == pytest.approx(math.hypot(*(m.rms_error_deg for m in expected.values())),
                                                     rel=1e-12)
     markdown = (tmp_path / "raw" / "metrics.md").read_text()
     for joint in trials:
         assert f"| arm | `{bag}` | {STATE_TOPIC} + {REFERENCE_TOPIC} + {PWM_TOPIC} | smooth | {joint} |" in markdown
-    code, _, stderr = _run([bag, "--out", tmp_path / "state"], capsys)
+    code, _, stderr = run_metrics([bag, "--out", tmp_path / "state"], capsys)
     assert code == 0, stderr
     assert sorted(path.name for path in (tmp_path / "state").glob("*.csv")) == written
-    (arm_state,) = _read_csv(tmp_path / "state" / "smooth_whole_arm.csv")
+    (arm_state,) = read_csv(tmp_path / "state" / "smooth_whole_arm.csv")
     assert float(arm_state["rms_e_deg"]) == pytest.approx(float(arm["rms_e_deg"]), rel=1e-9)

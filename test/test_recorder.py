@@ -2,7 +2,7 @@
 
 The bag writer tests are pure (no DDS): they check the format against what rosbag2 writes, using
 the real rosbag2 bags in ../shared/fixtures/rosbag2 as reference. The node tests run real nodes
-over real DDS, each in its own ROS_DOMAIN_ID (40-59) with discovery kept on this machine: the
+over real DDS, each in a ROS_DOMAIN_ID of this file's row of ros_helpers.DOMAINS with discovery kept on this machine: the
 `recorder` executable and a publisher script as separate processes for the start/stop
 behaviour, and recorder nodes inside the test process where the test needs to control exactly
 when messages are taken.
@@ -13,7 +13,6 @@ from __future__ import annotations
 import array
 import inspect
 import itertools
-import os
 import signal
 import subprocess
 import sys
@@ -45,8 +44,9 @@ from rbf_controller.bags.writer import (
 
 REPO = Path(__file__).resolve().parents[1]
 from conftest import FIXTURES  # noqa: E402
+from ros_helpers import domains_of, ros_context, ros_env, small_disk
 RECORDER = Path(sys.executable).parent / "recorder"
-DOMAIN_IDS = itertools.cycle(range(40, 60))  # this test file's share of the ROS domains
+DOMAIN_IDS = itertools.cycle(domains_of(__file__))  # this test file's share of the ROS domains
 # RIHS01 hash of sensor_msgs/msg/JointState as the ROS graph reports it (Jazzy).
 JOINT_STATE_HASH = "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e"
 PROCESS_TIMEOUT = 20.0  # [s] longest wait for a test process; the tests take a few seconds
@@ -161,13 +161,6 @@ def write_publisher_script(folder: Path) -> Path:
 @pytest.fixture
 def domain_id() -> int:
     return next(DOMAIN_IDS)
-
-
-def ros_env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(domain)
-    return env
 
 
 @contextmanager
@@ -586,19 +579,6 @@ def test_bad_parameters_are_refused_with_a_reason(tmp_path, domain_id, parameter
 
 
 @contextmanager
-def ros_context(domain: int):
-    import rclpy
-    from rclpy.context import Context
-
-    context = Context()
-    rclpy.init(context=context, domain_id=domain)
-    try:
-        yield context
-    finally:
-        rclpy.try_shutdown(context=context)
-
-
-@contextmanager
 def sender_and_recorder_context(domain: int):
     """(recorder context, `sender` node in a context of its own, owned): both contexts on
     `domain`; `owned(node)` returns the node and destroys it when the block ends, as the sender."""
@@ -791,25 +771,6 @@ def test_with_sim_time_the_bag_carries_sim_time(tmp_path, domain_id):
 
 # ---------------------------------------------------------------------------------------------
 # Faults: a disk that fills, a recorder that is killed
-
-
-@contextmanager
-def small_disk(mount_point: Path, size: str):
-    """A tmpfs of `size` (mount's syntax, e.g. 3m) at `mount_point`, unmounted after the block.
-
-    Not a skip when it cannot be mounted: the full-disk behaviour would go untested unseen.
-    """
-    mount_point.mkdir(parents=True, exist_ok=True)
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount_point)],
-                             capture_output=True, text=True)
-    if mounted.returncode != 0:
-        pytest.fail(f"cannot mount a {size} tmpfs at {mount_point} for the full-disk test (needs root or "
-                    f"CAP_SYS_ADMIN, as in CI): {mounted.stderr.strip() or mounted.returncode}")
-    try:
-        yield mount_point
-    finally:
-        if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
-            subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)
 
 
 def records_of(mcap_path: Path) -> list:
