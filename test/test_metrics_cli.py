@@ -15,7 +15,7 @@ from helpers import read_csv, run_metrics
 from rbf_controller.bags.reader import BagError
 from rbf_controller.core import metrics
 from rbf_controller.report.tables import SQUARE_COLUMNS
-from rbf_controller.scoring.metrics_cli import bag_metrics, default_out, detect_shape, main
+from rbf_controller.scoring.metrics_cli import bag_metrics, default_out, detect_shape
 from rbf_controller.study.closed_loop import simulate
 from rbf_controller.study.config import StudyConfig
 from rbf_controller.study.experiment import main as experiment

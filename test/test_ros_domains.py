@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from rbf_controller.ros.domain import TEST_DOMAINS
 from ros_helpers import DOMAINS, check_domain, domains_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -20,6 +21,9 @@ DOMAIN_ARGUMENT = {"ros_env": 0, "ros_environment": 0, "Probe": 0, "Watcher": 0,
 # Nodes that take the domain from the environment they are started with (naive_timer_node: by
 # realtime.py, in its domain; gc_pause: the shell's), so they write none.
 FROM_ENVIRONMENT = {"naive_timer_node", "gc_pause"}
+# Files whose domains are refused before a participant is created (the refusal's own tests): they
+# write out-of-range ids on purpose, and DDS never opens one.
+REFUSED_BEFORE_DDS = {"test_domain_id"}
 # What shows that a file talks to DDS (then it needs a row).
 ROS_USES = {"Probe", "NodeProcess", "ros_env", "ros_environment", "run_trial", "ros_context", "domains_of"}
 
@@ -101,12 +105,17 @@ def test_the_table_gives_every_file_its_own_domains_within_0_to_232():
             assert domain not in owner, f"ROS_DOMAIN_ID {domain} is in the rows of both {owner[domain]} and {name}"
             owner[domain] = name
         assert any(path.stem == name for path in [*FILES, STUDY]), f"DOMAINS has a row for {name}, which is no file"
+    first, last = TEST_DOMAINS
+    assert all(first <= row.start and row.stop - 1 <= last for row in DOMAINS.values()), \
+        f"ros.domain.TEST_DOMAINS {TEST_DOMAINS}, which the refusal of a bad ROS_DOMAIN_ID quotes, must hold every row"
 
 
 @pytest.mark.parametrize("path", [*FILES, STUDY], ids=lambda path: f"{path.parent.name}/{path.name}")
 def test_every_domain_a_file_writes_is_in_its_own_row(path):
     if path.name in ("ros_helpers.py", "test_ros_domains.py"):
         return  # the table itself, and this file's own examples below
+    if path.stem in REFUSED_BEFORE_DDS:
+        return
     source = path.read_text()
     written = written_domains(source)
     if written or (uses_ros(source) and path.stem not in FROM_ENVIRONMENT):

@@ -3,7 +3,6 @@ and refuses damaged payloads with MalformedTrajectory (or InputRejected), withou
 from the lengths they claim."""
 
 import struct
-import time
 import tracemalloc
 
 import numpy as np

@@ -14,13 +14,15 @@ from collections.abc import Mapping
 
 DOMAIN_ID_MAX = 232  # the largest domain id whose ports fit in 16 bits (Fast DDS, RTPS port mapping)
 STUDY_DOMAIN_BASE = 100  # experiment through the nodes: trial i runs in domain --domain-base + i
-TEST_DOMAINS = (1, 94)  # the ROS domains the test suite uses, each test file its own
+# The ROS domains the tests and benchmarks use, each file its own range (test/ros_helpers.DOMAINS;
+# test_ros_domains checks they lie inside).
+TEST_DOMAINS = (1, 199)
 
 
 def domain_ids_used() -> str:
     """What the study and the tests use, for a refusal's text."""
     return (f"the study's trials use {STUDY_DOMAIN_BASE} + trial index (experiment --domain-base), "
-            f"the tests {TEST_DOMAINS[0]}-{TEST_DOMAINS[1]}")
+            f"the tests and benchmarks {TEST_DOMAINS[0]}-{TEST_DOMAINS[1]}, each file its own range")
 
 
 def domain_id_refusal(environ: Mapping[str, str] = os.environ) -> str | None:
