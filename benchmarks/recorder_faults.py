@@ -275,7 +275,7 @@ def bag_payloads(folder: Path) -> dict[str, collections.Counter]:
 def stall_run(work: Path, profile: str, stalls_ms: list[float], gap: float) -> None:
     """One run of the stall section with the recorder's Fast DDS profile `profile`."""
     from rbf_controller.paths import config_file
-    from rbf_controller.ros.common import FASTDDS_PROFILE_VARIABLES
+    from rbf_controller.ros.environment import FASTDDS_PROFILE_VARIABLES
 
     domain = next(DOMAINS)
     folder = work / f"stall_{profile}"

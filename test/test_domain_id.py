@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from rbf_controller.ros.domain import DOMAIN_ID_MAX, domain_id_refusal, domain_range_refusal
+from rbf_controller.ros.environment import DOMAIN_ID_MAX, domain_id_refusal, domain_range_refusal
 
 BIN = Path(sys.executable).parent
 

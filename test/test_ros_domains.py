@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from rbf_controller.ros.domain import TEST_DOMAINS
+from rbf_controller.ros.environment import TEST_DOMAINS
 from ros_helpers import DOMAINS, check_domain, domains_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,7 +107,7 @@ def test_the_table_gives_every_file_its_own_domains_within_0_to_232():
         assert any(path.stem == name for path in [*FILES, STUDY]), f"DOMAINS has a row for {name}, which is no file"
     first, last = TEST_DOMAINS
     assert all(first <= row.start and row.stop - 1 <= last for row in DOMAINS.values()), \
-        f"ros.domain.TEST_DOMAINS {TEST_DOMAINS}, which the refusal of a bad ROS_DOMAIN_ID quotes, must hold every row"
+        f"ros.environment.TEST_DOMAINS {TEST_DOMAINS}, which the refusal of a bad ROS_DOMAIN_ID quotes, must hold every row"
 
 
 @pytest.mark.parametrize("path", [*FILES, STUDY], ids=lambda path: f"{path.parent.name}/{path.name}")

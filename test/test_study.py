@@ -207,7 +207,8 @@ def test_trial_nodes_get_the_discovery_profile_unless_the_user_chose_one(monkeyp
     import xml.etree.ElementTree as ElementTree
 
     from rbf_controller.paths import config_file
-    from rbf_controller.study.node_trials import DISCOVERY_PROFILE, PROFILE_VARIABLES, ros_environment
+    from rbf_controller.ros.environment import FASTDDS_PROFILE_VARIABLES as PROFILE_VARIABLES
+    from rbf_controller.study.node_trials import DISCOVERY_PROFILE, ros_environment
 
     for name in PROFILE_VARIABLES:
         monkeypatch.delenv(name, raising=False)

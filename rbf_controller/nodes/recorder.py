@@ -73,7 +73,7 @@ from rbf_controller.bags.writer import (
 from rbf_controller.bags.rosbag2_format import QosOffer, default_bag_name, serialize_offered_qos_profiles, split_type_name
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from rbf_controller.ros.common import FASTDDS_PROFILE_VARIABLES
+from rbf_controller.ros.environment import FASTDDS_PROFILE_VARIABLES, use_default_fastdds_profile
 from rbf_controller.ros.parameters import Param, declare_parameters
 from rbf_controller.ros.rclpy_internals import take
 from rbf_controller.ros.runner import FastPath, StartupError, run
@@ -585,9 +585,7 @@ class Recorder(Node):
 def use_transport_profile(environ) -> None:
     """Make config/fastdds_recorder.xml Fast DDS's profile in `environ` (os.environ: before the
     first participant is created) unless one of FASTDDS_PROFILE_VARIABLES names one already."""
-    if not any(environ.get(name) for name in FASTDDS_PROFILE_VARIABLES):
-        profile = str(config_file(TRANSPORT_PROFILE))
-        environ.update({name: profile for name in FASTDDS_PROFILE_VARIABLES})
+    use_default_fastdds_profile(environ, str(config_file(TRANSPORT_PROFILE)))
 
 
 def transport_profile_note(environ) -> str:

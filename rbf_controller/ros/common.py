@@ -19,10 +19,6 @@ RELIABLE_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliabil
                              durability=DurabilityPolicy.VOLATILE)
 BEST_EFFORT_STREAM = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                                 reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-# The environment variables naming Fast DDS's XML profile file (Fast DDS 2.x reads the first,
-# 3.x the second): a node that brings its own profile sets both, unless the user set either.
-FASTDDS_PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
-
 # A whole reference trajectory is published once and kept for late subscribers, like a latched topic.
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -35,7 +35,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from rbf_controller.core.validation import ConfigError
-from rbf_controller.ros.domain import domain_id_refusal
+from rbf_controller.ros.environment import domain_id_refusal
 from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take, use_quick_logger
 from rbf_controller.ros.realtime import RealtimeRefused, configure_realtime
 
@@ -141,7 +141,7 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         hot_loop_gc: bool = False) -> int:
     """Run the node built by `node_factory` until a signal or `node.done` becomes true.
 
-    A ROS_DOMAIN_ID that DDS cannot use (`ros.domain`) makes it refuse to start (exit code 2), in
+    A ROS_DOMAIN_ID that DDS cannot use (`ros.environment`) makes it refuse to start (exit code 2), in
     one line, before rclpy starts. Once the node is built its real-time options are declared and
     applied (`ros.realtime`:
     thread_priority, cpu_affinity, lock_memory, realtime_required; the report is `node.realtime`);

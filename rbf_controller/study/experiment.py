@@ -23,7 +23,7 @@ from pathlib import Path
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from rbf_controller.ros.domain import DOMAIN_ID_MAX, STUDY_DOMAIN_BASE, domain_range_refusal
+from rbf_controller.ros.environment import DOMAIN_ID_MAX, STUDY_DOMAIN_BASE, domain_range_refusal
 from rbf_controller.study.config import PLANT_MODELS, STUDY_FILES, StudyConfig
 from rbf_controller.study.results import REPORT_FIELDS, Results, study_results
 

@@ -34,7 +34,7 @@ import yaml
 
 from rbf_controller.core.naming import LOGS_FOLDER, bag_folder, parameter_file
 from rbf_controller.paths import config_file
-from rbf_controller.ros.domain import STUDY_DOMAIN_BASE
+from rbf_controller.ros.environment import STUDY_DOMAIN_BASE, use_default_fastdds_profile
 from rbf_controller.study.config import StudyConfig, Trial
 
 # The controller's state holds everything the metrics and figures need (reference, position,
@@ -73,7 +73,6 @@ def executable(name: str) -> str:
 
 
 DISCOVERY_PROFILE = "fastdds_discovery.xml"  # in config/: faster discovery for the trials' nodes
-PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 
 
 def ros_environment(domain_id: int) -> dict:
@@ -83,9 +82,7 @@ def ros_environment(domain_id: int) -> dict:
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["ROS_DOMAIN_ID"] = str(domain_id)
-    if not any(env.get(name) for name in PROFILE_VARIABLES):
-        profile = str(config_file(DISCOVERY_PROFILE))
-        env.update({name: profile for name in PROFILE_VARIABLES})
+    use_default_fastdds_profile(env, str(config_file(DISCOVERY_PROFILE)))
     # Unbuffered output, so a failing node's last words reach its log before it is killed.
     env["PYTHONUNBUFFERED"] = "1"
     return env

@@ -1,16 +1,21 @@
-"""The ROS_DOMAIN_ID a process may use, checked before rclpy starts.
+"""What a ROS process's environment must hold before rclpy starts: a usable ROS_DOMAIN_ID, and
+the Fast DDS profile a node or the study brings. No rclpy import: the study imports it too.
 
 Fast DDS maps domain d to UDP port 7400 + 250 d + offsets (the RTPS default port mapping), which
 stays below 65536 only for d <= 232; above that, rclpy fails with a Fast DDS error line that
 says nothing about the variable. Every executable that starts ROS refuses such a value itself,
 in one line that gives the valid range and the ranges this package uses (`ros.runner.run` for
-the nodes, `experiment` for its trials' domains). No rclpy import: the study imports it too.
+the nodes, `experiment` for its trials' domains).
+
+A profile file is Fast DDS's XML configuration (config/fastdds_*.xml: the recorder's transport,
+the study's discovery); it is given to a process by environment variable, and never over the
+user's own choice.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, MutableMapping
 
 DOMAIN_ID_MAX = 232  # the largest domain id whose ports fit in 16 bits (Fast DDS, RTPS port mapping)
 STUDY_DOMAIN_BASE = 100  # experiment through the nodes: trial i runs in domain --domain-base + i
@@ -44,3 +49,15 @@ def domain_range_refusal(first: int, count: int) -> str | None:
         return None
     return (f"--domain-base {first} gives {count} trial(s) the domains {first}-{last}; they must lie in "
             f"0-{DOMAIN_ID_MAX} ({domain_ids_used()})")
+
+
+# The environment variables naming Fast DDS's XML profile file (Fast DDS 2.x reads the first,
+# 3.x the second): a process that brings its own profile sets both, unless the user set either.
+FASTDDS_PROFILE_VARIABLES = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def use_default_fastdds_profile(environ: MutableMapping[str, str], profile: str) -> None:
+    """Make the file `profile` Fast DDS's profile in `environ` (before the process it is for
+    creates its first participant), unless one of FASTDDS_PROFILE_VARIABLES names one already."""
+    if not any(environ.get(name) for name in FASTDDS_PROFILE_VARIABLES):
+        environ.update({name: profile for name in FASTDDS_PROFILE_VARIABLES})
