@@ -13,8 +13,8 @@ Prints, asserting nothing:
   decoder on the same bags, the reason the reader walks the records by hand;
 - wall time of the `metrics` command on the 12 bags, tables only and with the report (figures
   included); target: under 10 s;
-- peak resident memory of `metrics` on a one-hour bag (1.8 million controller_state messages);
-  target: under 1 GiB.
+- reading speed of the bag reader on a one-hour bag (1.8 million controller_state messages), in
+  MiB/s of file and messages/s, and the peak resident memory of `metrics` on it; target: under 1 GiB.
 
 Synthetic bags are written with the package's BagWriter, as the recorder writes them: one
 serialised Float64MultiArray is used as a template and only its 12 doubles change per message.
@@ -231,6 +231,13 @@ def main() -> None:
         size = sum(f.stat().st_size for f in long_bag.glob("*.mcap"))
         print(f"long bag: {messages:,} messages ({messages * 0.002 / 3600:.2f} h at 500 Hz, "
               f"{size / 2**20:.0f} MiB) written in {time.perf_counter() - started:.1f} s")
+        best = math.inf
+        for _ in range(args.repeat):
+            started = time.perf_counter()
+            read_controller_state(long_bag, fields=("stamp", "reference", "position", "pwm"))
+            best = min(best, time.perf_counter() - started)
+        print(f"bag reader on the long bag, best of {args.repeat}: {best:.2f} s = {size / 2**20 / best:.0f} MiB/s of "
+              f"file, {messages / best:,.0f} msg/s (every chunk decompressed and its CRC checked)")
         wall, memory = timed_metrics([str(long_bag), "--out", str(scratch / "long")])
         print(f"metrics on the long bag: {wall:.1f} s, {messages / wall:,.0f} msg/s, "
               f"peak resident memory {memory:.0f} MiB (target < 1024 MiB)")

@@ -29,6 +29,7 @@ from rbf_controller.bags.reader import (
     read_controller_state,
     topics,
 )
+from rbf_controller.bags.mcap_scan import scan_bag
 from rbf_controller.wire.multiarray_cdr import parse_cdr_layout
 
 STATE_TOPIC = "/controller_state"
@@ -613,6 +614,65 @@ def test_a_topic_of_another_type_is_refused(tmp_path):
     path = write_state_mcap(tmp_path / "b.mcap", as_rows([smooth_trial(0.2)]))
     message = _one_line_bag_error(path, topic="/notes")
     assert "std_msgs/msg/String" in message and STATE_TYPE in message
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    """Where each chunk record of an MCAP file starts [bytes] (its opcode byte)."""
+    position, found = 8, []
+    while position + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, position)
+        if opcode == 0x06:
+            found.append(position)
+        elif opcode == 0x0F:  # data end
+            break
+        position += 9 + length
+    return found
+
+
+def _flip_a_position_bit(data: bytearray, chunk: int, positions: np.ndarray) -> None:
+    """Flip the lowest mantissa bit of a stored position inside the uncompressed chunk at byte
+    `chunk`: a scored value changed, the records still parse."""
+    end = chunk + 9 + struct.unpack_from("<Q", data, chunk + 1)[0]
+    at = next(found for found in (data.find(struct.pack("<d", v), chunk, end) for v in positions if v) if found > 0)
+    data[at] ^= 0x01
+
+
+@pytest.mark.parametrize("crc", ["stored", "zero"])
+def test_a_chunk_that_fails_its_crc_is_refused_naming_the_file_and_chunk(tmp_path, crc):
+    rows = as_rows([smooth_trial(1.0)])
+    path = write_state_mcap(tmp_path / "b.mcap", rows, compression="none")
+    data = bytearray(path.read_bytes())
+    chunk = _chunk_offsets(bytes(data))[1]
+    stored_crc = struct.unpack_from("<I", data, chunk + 9 + 24)[0]
+    assert stored_crc  # the mcap writer computes chunk CRCs, as rosbag2's writer does
+    if crc == "zero":  # 0 means "not computed" (MCAP spec): nothing to check
+        struct.pack_into("<I", data, chunk + 9 + 24, 0)
+    position = fields_of(rows)["position"]
+    _flip_a_position_bit(data, chunk, position)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    if crc == "zero":
+        series = read_controller_state(damaged)  # read; the flipped value is what it holds
+        assert np.count_nonzero(series["position"] != position) == 1
+        return
+    message = _one_line_bag_error(damaged)
+    assert str(damaged) in message and f"record at byte {chunk}" in message and "CRC" in message
+
+
+@pytest.mark.parametrize("name", ["talker", "wbag", "multiple_files", "cdr_test"])
+def test_every_chunk_of_the_real_rosbag2_bags_passes_its_crc(name):
+    # rosbag2's zstd chunks carry a CRC, cdr_test's uncompressed chunk 0 (not computed): all read
+    bag = FIXTURES / name
+    found = topics(bag)
+    received = dict.fromkeys(found, 0)
+
+    def sink(topic):
+        def count(buffer, starts, sizes, log_times, file):
+            received[topic] += starts.size
+        return count
+
+    scan = scan_bag(bag, {topic: sink(topic) for topic in found}, found)
+    assert scan.wanted_counts == received and sum(received.values()) > 0
 
 
 @pytest.mark.parametrize("name", ["talker", "wbag", "multiple_files", "cdr_test"])

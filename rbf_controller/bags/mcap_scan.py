@@ -33,9 +33,17 @@ allocates whatever a record length says):
   the size of the file (a sparse 10 GiB file is refused at once). Records that hold no message
   (indexes, attachments, unknown opcodes, which the MCAP spec lets readers skip) are skipped up
   to MAX_SKIPPED_RECORDS plus one per known channel after each chunk, then refused.
+- Every chunk that carries a CRC (its uncompressed_crc: CRC-32, zlib's, of its decompressed
+  records) is checked before its records are walked: a mismatch is damage, refused naming the
+  file and the chunk's offset (a flipped bit in a stored double would otherwise be scored as
+  another value). A CRC of 0 means "not computed" (MCAP spec) and is not checked. rosbag2's and
+  the mcap library's writers compute chunk CRCs. The cost is zlib.crc32 over the decompressed
+  bytes (`benchmarks/metrics_bags.py` prints the reading speed).
+- Not checked: the data-end record's data_section_crc (rosbag2 and the mcap Python writer leave
+  it 0, and checking it would mean reading the indexes this pass skips) and the footer's
+  summary_crc (the summary is only used to list topics).
 - Left as is: a chunk within the cap is decompressed whole, so a 32 KB file holding a zstd chunk
-  of 1 GiB of zero records takes 1 GiB and about 3 s before it is refused; the chunks' CRCs are
-  not checked (a damaged payload decodes to other values or is refused by the CDR decoders).
+  of 1 GiB of zero records takes 1 GiB and about 3 s before it is refused.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ from __future__ import annotations
 import math
 import os
 import struct
+import zlib
 from array import array
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
@@ -76,6 +85,7 @@ _RECORD_HEAD = struct.Struct("<BQ")  # opcode, content length
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U16_U16 = struct.Struct("<HH")
+_SIZE_CRC = struct.Struct("<QI")  # a chunk's uncompressed_size u64, uncompressed_crc u32
 # Messages outside chunks (an unchunked file) are decoded in batches of this many.
 _LOOSE_BATCH = 8192
 
@@ -330,7 +340,7 @@ class _Scanner:
     def _scan_chunk(self, record: bytes, where: int) -> None:
         # Chunk: start u64, end u64, uncompressed_size u64, uncompressed_crc u32,
         # compression string, records length u64, records.
-        (uncompressed_size,) = struct.unpack_from("<Q", record, 16)
+        uncompressed_size, uncompressed_crc = _SIZE_CRC.unpack_from(record, 16)
         compression, after = _prefixed_string(record, 28, len(record))
         (records_size,) = struct.unpack_from("<Q", record, after)
         if after + 8 + records_size != len(record):
@@ -338,6 +348,11 @@ class _Scanner:
                                              f"{len(record) - after - 8}")
         compressed = record[after + 8 :]
         data = decompress_chunk(compression, compressed, uncompressed_size, self.file)
+        # CRC-32 of the decompressed records (the MCAP spec's uncompressed_crc); 0: not computed.
+        if uncompressed_crc and zlib.crc32(data) != uncompressed_crc:
+            raise _corrupt(self.file, where, f"a chunk whose records fail its CRC (their CRC-32 is "
+                                             f"0x{zlib.crc32(data):08x}, the chunk says 0x{uncompressed_crc:08x}): "
+                                             "damaged data")
         record_head, u16 = _RECORD_HEAD.unpack_from, _U16.unpack_from
         # per wanted topic, the body offsets of its message records in this chunk
         found: dict[str, array] = {topic: array("q") for topic in self.sinks}
