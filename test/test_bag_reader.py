@@ -395,8 +395,9 @@ def test_metadata_order_is_used_and_a_metadata_path_means_its_folder(tmp_path):
     write_metadata(tmp_path, files, rows.shape[0])
     assert bag_files(tmp_path) == files  # the metadata's order, not the names'
     assert bag_files(tmp_path / "metadata.yaml") == files
-    series = read_controller_state(tmp_path / "metadata.yaml")
-    np.testing.assert_array_equal(series.stamp, rows[:, 0, 0])  # sorted by stamp all the same
+    # read in that order, the stamps go back where b_0 begins: not one run, refused
+    message = _one_line_bag_error(tmp_path / "metadata.yaml")
+    assert "stamps go back 1 time(s) in the order recorded, first at sample 251" in message
 
 
 def test_unchunked_file_is_read(tmp_path):
@@ -405,12 +406,20 @@ def test_unchunked_file_is_read(tmp_path):
     np.testing.assert_array_equal(series["position"], rows[:, 0, FIELDS.index("position")])
 
 
-def test_messages_recorded_out_of_order_come_back_sorted_by_stamp(tmp_path):
+def test_stamps_that_go_back_in_recording_order_are_refused(tmp_path):
+    # The controller never steps at a stamp at or before its previous one (SampleClock), so a
+    # topic whose stamps go back is not one run: a restarted clock, or two controllers on one
+    # topic. Sorting by stamp would interleave them and score the mixture.
     rows = as_rows([smooth_trial(1.0)])
-    order = np.random.default_rng(3).permutation(rows.shape[0])
-    series = read_controller_state(write_state_mcap(tmp_path / "shuffled.mcap", rows, order=order))
-    for name, written in fields_of(rows).items():
-        np.testing.assert_array_equal(series[name], written)
+    order = np.r_[np.arange(300, 500), np.arange(0, 300)]  # the second half recorded first
+    message = _one_line_bag_error(write_state_mcap(tmp_path / "restarted.mcap", rows, order=order))
+    assert "restarted.mcap" in message and STATE_TOPIC in message
+    assert "stamps go back 1 time(s) in the order recorded" in message
+    assert f"first at sample 201: {rows[0, 0, 0]:.6f} s after {rows[499, 0, 0]:.6f} s" in message
+    shuffled = np.random.default_rng(3).permutation(rows.shape[0])
+    message = _one_line_bag_error(write_state_mcap(tmp_path / "shuffled.mcap", rows, order=shuffled))
+    decreases = int((np.diff(rows[shuffled, 0, 0]) < 0).sum())
+    assert f"stamps go back {decreases} time(s)" in message
 
 
 # --------------------------------------------------------------------------------------------
@@ -455,8 +464,9 @@ def test_only_the_requested_fields_are_kept(tmp_path):
 
 
 def test_a_layout_change_inside_a_bag_is_decoded_on_both_sides(tmp_path):
-    # e.g. a controller restarted with a newer version that publishes one more field
-    first, second = smooth_trial(1.0), smooth_trial(1.0, t0=13.5, shift=0.5)
+    # e.g. two layouts taking turns (a publisher that adds a field to every other message),
+    # so that every chunk holds both; the stamps increase throughout
+    first, second = smooth_trial(1.0), smooth_trial(1.0, t0=12.5 + DT / 2, shift=0.5)
     second["friction_estimate"] = np.full(second["stamp"].size, 7.0)
     fields_after = (*FIELDS[:3], "friction_estimate", *FIELDS[3:])
     with open(tmp_path / "mixed.mcap", "wb") as stream:
@@ -472,7 +482,7 @@ def test_a_layout_change_inside_a_bag_is_decoded_on_both_sides(tmp_path):
         writer.finish()
     series = read_controller_state(tmp_path / "mixed.mcap", fields=["position", "pwm"])
     for name in ("stamp", "position", "pwm"):
-        np.testing.assert_array_equal(series[name], np.concatenate([first[name], second[name]]))
+        np.testing.assert_array_equal(series[name], np.column_stack([first[name], second[name]]).ravel())
 
 
 def test_data_offset_and_strides_follow_the_multiarray_layout(tmp_path):

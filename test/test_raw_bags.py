@@ -569,6 +569,21 @@ def test_repeated_and_unusable_states_are_left_out_and_said(tmp_path):
                             f"1 without joint {JOINT}",)
 
 
+def test_states_whose_stamps_go_back_are_refused(tmp_path):
+    # the driver's clock stepped back by 1 s after 50 states: sorting would interleave two runs
+    stamps = 2_000_000 * np.arange(100, dtype=np.int64) + 5_000_000_000
+    stamps[50:] -= 1_000_000_000
+    log_times = 5_000_000_000 + 2_000_000 * np.arange(100, dtype=np.int64) + STATE_LATENCY_NS
+    messages = [BagMessage(STATE_TOPIC, int(log), joint_state_message(int(stamp), (JOINT,), [0.1], [0.0]))
+                for stamp, log in zip(stamps, log_times)]
+    messages.append(_reference(0, [0], [0.0]))
+    with pytest.raises(BagError) as refused:
+        _raw(_bag_of(tmp_path, "clock_stepped_back", messages, NO_PWM), pwm_topic=None)
+    message = str(refused.value)
+    assert "clock_stepped_back" in message and STATE_TOPIC in message and "\n" not in message
+    assert "1 time(s)" in message and "JointState 51" in message
+
+
 def test_unstamped_states_are_timed_by_log_time(tmp_path):
     log_times = 1_700_000_000_000_000_000 + 2_000_000 * np.arange(50, dtype=np.int64)
     messages = [BagMessage(STATE_TOPIC, int(t), joint_state_message(0, (JOINT,), [0.1], [0.0])) for t in log_times]

@@ -238,11 +238,10 @@ class _StateCollector:
     def trace(self, files: Sequence[Path], unclosed: Mapping[Path, UnclosedFile]) -> Trace:
         assert self.fields is not None and self.joint is not None
         values = np.concatenate(self.blocks) if len(self.blocks) > 1 else self.blocks[0]
-        stamps = values[:, 0]
         sequence = np.concatenate(self.sequences)
-        if not (np.all(np.diff(sequence) > 0) and np.all(np.diff(stamps) >= 0)):
-            order = np.lexsort((sequence, stamps))
-            values = values[order]
+        if not np.all(np.diff(sequence) > 0):  # layouts interleaved in a chunk: back to recording order
+            values = values[np.argsort(sequence, kind="stable")]
+        refuse_stamps_going_back(values[:, 0], 1.0, f"{self.source}: {self.topic}", "sample")
         arrays = {}
         for k, name in enumerate(self.fields):
             column = np.ascontiguousarray(values[:, k])
@@ -251,6 +250,23 @@ class _StateCollector:
         origin = BagOrigin(source=self.source, topic=self.topic, joints=self.joints,
                            available_fields=self.available_fields, files=tuple(files), unclosed_files=unclosed)
         return Trace(arrays, joint=self.joint, origin=origin)
+
+
+def refuse_stamps_going_back(stamps: np.ndarray, seconds_per_unit: float, where: str, what: str) -> None:
+    """Raise BagError if the stamps (N,), in the order recorded, ever decrease.
+
+    The controller never steps at a stamp before its previous one (`core.inputs.SampleClock`
+    refuses it and restarts its time base), so stamps that go back are not one run: a restarted
+    clock, or two publishers on one topic. Sorting them would interleave the two and score the
+    mixture: refused, with how often and where first (`what` k, counted from 1).
+    seconds_per_unit: 1 for stamps in s, 1e-9 in ns; where: the bag and topic.
+    """
+    back = np.flatnonzero(np.diff(stamps) < 0)
+    if back.size:
+        k = int(back[0]) + 1
+        raise BagError(f"{where}: stamps go back {back.size} time(s) in the order recorded, first at {what} "
+                       f"{k + 1}: {stamps[k] * seconds_per_unit:.6f} s after {stamps[k - 1] * seconds_per_unit:.6f} s; "
+                       "not one run of a clock (restarted, or two publishers on the topic?), so not scored")
 
 
 def _absolute_topic(topic: str) -> str:
@@ -272,12 +288,14 @@ def read_controller_state(
             a single-joint controller)
     fields  the field names to keep (stamp is always kept); default every field of the layout
 
-    Returns a Trace with one (N,) float64 array per kept field, sorted by stamp, `joint` set,
-    label "" (the caller labels it) and a BagOrigin as `origin` (files read, truncation).
+    Returns a Trace with one (N,) float64 array per kept field, in the order recorded (stamps
+    non-decreasing), `joint` set, label "" (the caller labels it) and a BagOrigin as `origin`
+    (files read, truncation).
 
     Raises BagError: the path does not exist, a file is not MCAP or is damaged, the bag holds no
     messages, the topic is missing (the message lists the bag's topics) or has another type, the
-    joint or a field is not in the layout (the message lists what is).
+    joint or a field is not in the layout (the message lists what is), the stamps go back in the
+    order recorded (`refuse_stamps_going_back`).
     """
     source = Path(path)
     topic = _absolute_topic(topic)
@@ -539,12 +557,13 @@ def read_raw_trial(
                      negative if it started before the recording); for bags of another
                      controller; None: found from the bag
 
-    Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, sorted
-    by stamp, and a BagOrigin as `origin`; stamp [s] counts from the first sample
+    Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, in the
+    order recorded, and a BagOrigin as `origin`; stamp [s] counts from the first sample
     (`origin.stamp_origin_ns`):
 
     - stamp: the JointState header stamp, exact in integer ns until the first is subtracted (a
-      bag whose states are all unstamped is timed by log time). A repeated stamp is dropped (the
+      bag whose states are all unstamped is timed by log time). Stamps that go back in the order
+      recorded are refused (`refuse_stamps_going_back`). A repeated stamp is dropped (the
       controller makes no new step for it), as are states without the joint or with arrays of
       mismatched length (the controller refuses them).
     - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`,
@@ -785,8 +804,7 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     if not stamps.any():
         stamps = log_times.copy()
         notes.append(f"{topics.state}: the JointStates are unstamped (zero): timed by log time")
-    order = np.argsort(stamps, kind="stable")  # ties stay in arrival order
-    stamps, log_times, position, velocity = stamps[order], log_times[order], position[order], velocity[order]
+    refuse_stamps_going_back(stamps, 1e-9, f"{source}: {topics.state}", "JointState")
     first_of_stamp = np.concatenate(([True], np.diff(stamps) > 0))
 
     accepted: list[tuple[int, int, SampledTrajectory]] = []  # (log time, header stamp, trajectory)
