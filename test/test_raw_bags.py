@@ -569,6 +569,19 @@ def test_repeated_and_unusable_states_are_left_out_and_said(tmp_path):
                             f"1 without joint {JOINT}",)
 
 
+def test_more_positions_than_names_is_not_called_fewer(tmp_path):
+    stamps = 2_000_000 * np.arange(10, dtype=np.int64)
+    messages = [BagMessage(STATE_TOPIC, int(t) + STATE_LATENCY_NS, joint_state_message(int(t), (JOINT,), [0.1, 0.2],
+                                                                                        [0.0]))
+                for t in stamps]
+    messages.append(_reference(0, [0], [0.0]))
+    with pytest.raises(BagError) as refused:
+        _raw(_bag_of(tmp_path, "more_positions", messages, NO_PWM), pwm_topic=None)
+    message = str(refused.value)
+    assert "fewer" not in message and f"no usable JointState on {STATE_TOPIC}" in message
+    assert "10 length_mismatch (arrays of mismatched length, e.g. 1 names but 2 positions and 1 velocities)" in message
+
+
 def test_states_whose_stamps_go_back_are_refused(tmp_path):
     # the driver's clock stepped back by 1 s after 50 states: sorting would interleave two runs
     stamps = 2_000_000 * np.arange(100, dtype=np.int64) + 5_000_000_000

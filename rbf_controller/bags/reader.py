@@ -349,6 +349,7 @@ class _JointStateCollector:
         self.blocks: list[tuple[np.ndarray, ...]] = []
         self.received = 0
         self.skipped = {"missing_joint": 0, "length_mismatch": 0}
+        self.length_mismatch_example = ""  # the first, e.g. "1 names but 2 positions and 1 velocities"
 
     def _joint_index(self, names: tuple[str, ...]) -> int | None:
         if not self.joints:
@@ -399,6 +400,8 @@ class _JointStateCollector:
                 continue
             if message.position.size != len(names):
                 self.skipped["length_mismatch"] += matching.size
+                self.length_mismatch_example = self.length_mismatch_example or (
+                    f"{len(names)} names but {message.position.size} positions and {message.velocity.size} velocities")
                 continue
             order = "<" if payload[1] == 1 else ">"
             at = starts[matching, None]
@@ -800,7 +803,8 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     if stamps.size == 0:
         if states.skipped["missing_joint"]:
             raise BagError(f"{source}: no joint {joint!r} in {topics.state}; its joints: {', '.join(states.joints)}")
-        raise BagError(f"{source}: no usable JointState on {topics.state}: every one has fewer positions than names")
+        raise BagError(f"{source}: no usable JointState on {topics.state}: {states.skipped['length_mismatch']} "
+                       f"length_mismatch (arrays of mismatched length, e.g. {states.length_mismatch_example})")
     if not stamps.any():
         stamps = log_times.copy()
         notes.append(f"{topics.state}: the JointStates are unstamped (zero): timed by log time")
@@ -878,7 +882,7 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
         "before the first reference started": int(((which < 0) & first_of_stamp).sum()),
         "with a repeated stamp": int((~first_of_stamp).sum()),
         f"without joint {joint}": states.skipped["missing_joint"],
-        "with fewer positions than names": states.skipped["length_mismatch"],
+        f"with arrays of mismatched length (e.g. {states.length_mismatch_example})": states.skipped["length_mismatch"],
     }
     dropped_text = ", ".join(f"{count} {why}" for why, count in dropped.items() if count)
     if dropped_text:
