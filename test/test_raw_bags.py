@@ -569,6 +569,41 @@ def test_repeated_and_unusable_states_are_left_out_and_said(tmp_path):
                             f"1 without joint {JOINT}",)
 
 
+def test_states_the_controller_refuses_are_left_out_and_counted_by_reason(tmp_path, capsys):
+    """JointStates are checked with the controller's own JointSelector: a velocity array of the
+    wrong length, more positions than names, a joint named twice, a NaN position are left out,
+    counted by the controller's reason, in the notes, the printed output and metrics.md."""
+    stamps = 2_000_000 * np.arange(100, dtype=np.int64)
+    messages = _states(stamps, 0.01 * np.arange(100))
+    odd = [  # (stamp between two good states, message)
+        joint_state_message(0, (JOINT, "elbow_joint"), [9.0, 9.0], [0.0]),  # 2 names, 1 velocity
+        joint_state_message(0, (JOINT, "elbow_joint"), [9.0, 9.0], [0.0]),
+        joint_state_message(0, (JOINT,), [9.0, 9.0], [0.0]),  # more positions than names
+        joint_state_message(0, (JOINT, JOINT), [9.0, 9.0], [0.0, 0.0]),  # the joint named twice
+        joint_state_message(0, (JOINT,), [math.nan], [0.0]),  # NaN position
+        joint_state_message(0, (JOINT,), [0.5], [math.inf]),  # inf velocity
+    ]
+    for k, message in enumerate(odd):
+        stamp = int(stamps[10 + 10 * k]) + 1_000_000
+        message["header"]["stamp"] = {"sec": stamp // 1_000_000_000, "nanosec": stamp % 1_000_000_000}
+        messages.append(BagMessage(STATE_TOPIC, stamp + STATE_LATENCY_NS, message))
+    messages.append(_reference(0, [0], [0.0]))
+    bag = _bag_of(tmp_path, "refused_states", messages, NO_PWM)
+    series = _raw(bag, pwm_topic=None)
+    np.testing.assert_array_equal(series["position"], 0.01 * np.arange(100))  # none of the odd ones
+    np.testing.assert_array_equal(series["stamp"], stamps * 1e-9)
+    assert series.origin.notes == (
+        f"{STATE_TOPIC}: scored 100 JointStates; left out 6 the controller refuses: 3 length_mismatch (arrays "
+        "of mismatched length, e.g. 2 names but 2 positions and 1 velocities), 1 duplicate_joint (a joint "
+        "named twice, e.g. message names joint(s) shoulder_joint more than once: shoulder_joint, "
+        "shoulder_joint), 2 non_finite (a NaN or infinite position or velocity, e.g. non-finite position or "
+        "velocity: q = [nan], q' = [0.])",)
+    code, _, stderr = _run([bag, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+                            "--joint", JOINT, "--out", tmp_path / "out"], capsys)
+    assert code == 0 and "left out 6 the controller refuses: 3 length_mismatch" in stderr
+    assert "left out 6 the controller refuses: 3 length_mismatch" in (tmp_path / "out" / "metrics.md").read_text()
+
+
 def test_more_positions_than_names_is_not_called_fewer(tmp_path):
     stamps = 2_000_000 * np.arange(10, dtype=np.int64)
     messages = [BagMessage(STATE_TOPIC, int(t) + STATE_LATENCY_NS, joint_state_message(int(t), (JOINT,), [0.1, 0.2],

@@ -330,13 +330,26 @@ class RawTopics:
         return f"{self.state} + {self.reference} + {pwm}"
 
 
+# What the controller's refusal reasons (`core.inputs.JointSelector.state`) mean, for the notes.
+_STATE_REFUSALS = {"length_mismatch": "arrays of mismatched length", "duplicate_joint": "a joint named twice",
+                   "non_finite": "a NaN or infinite position or velocity"}
+
+
 class _JointStateCollector:
-    """Keeps stamp, log time, position and velocity of one joint from each JointState.
+    """Keeps stamp, log time, position and velocity of one joint from each JointState the
+    controller would take.
 
     JointStateDecoder parses the first message of each layout. A driver sends the same names
     every time, so its messages differ only in the stamp and the float values: the messages of a
     batch with the first one's size and the same bytes everywhere else (names, lengths, padding)
     have its layout, and the joint's values are gathered from all of them at once with numpy.
+
+    Each state is checked as the controller checks it, by the controller's own
+    `JointSelector.state` (for the one joint, without bounds: the bag carries no configuration
+    to take max_position and max_velocity from): once per layout for what the layout fixes
+    (names, array lengths), and for the values of each state whose joint's position or velocity
+    is not finite (the only values it then refuses). A state it refuses is left out and counted
+    by its reason in `refused`, with the controller's message of the first in `examples`.
     """
 
     def __init__(self, source: Path, topic: str, joint: str | None) -> None:
@@ -345,11 +358,12 @@ class _JointStateCollector:
         self.joint = joint
         self.joints: tuple[str, ...] = ()
         self.decoder = JointStateDecoder()
+        self.selector: JointSelector | None = None  # the controller's check, once the joint is known
         # per group of one layout: stamps [ns], log times [ns], position, velocity, arrival order
         self.blocks: list[tuple[np.ndarray, ...]] = []
         self.received = 0
-        self.skipped = {"missing_joint": 0, "length_mismatch": 0}
-        self.length_mismatch_example = ""  # the first, e.g. "1 names but 2 positions and 1 velocities"
+        self.refused: dict[str, int] = {"missing_joint": 0}  # states left out, by the controller's reason
+        self.examples: dict[str, str] = {}  # reason -> the controller's message for the first
 
     def _joint_index(self, names: tuple[str, ...]) -> int | None:
         if not self.joints:
@@ -365,6 +379,10 @@ class _JointStateCollector:
             raise BagError(f"{self.source}: {self.topic} carries {len(self.joints)} joints "
                            f"({', '.join(self.joints) or 'none'}); choose one with --joint")
 
+    def _refuse(self, rejection: InputRejected, count: int) -> None:
+        self.refused[rejection.reason] = self.refused.get(rejection.reason, 0) + count
+        self.examples.setdefault(rejection.reason, str(rejection))
+
     def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
                   file: Path) -> None:
         raw = np.frombuffer(buffer, dtype=np.uint8)
@@ -374,11 +392,7 @@ class _JointStateCollector:
             waiting = np.flatnonzero(pending)
             start, size = int(starts[waiting[0]]), int(sizes[waiting[0]])
             payload = buffer[start : start + size]
-            try:
-                message = self.decoder.decode(payload)
-            except MalformedJointState as error:
-                raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointState: {error}"
-                               f"{not_cdr_hint(payload)}") from None
+            message = self._decode(payload, file)
             # Where the decoder's array views start in the payload [bytes]; the bytes that are
             # neither the stamp nor those values fix the layout.
             base = np.frombuffer(payload, dtype=np.uint8).__array_interface__["data"][0]
@@ -394,27 +408,59 @@ class _JointStateCollector:
             matching = candidates[same]
             pending[matching] = False
             names = message.names
-            index = self._joint_index(names)
-            if index is None:
-                self.skipped["missing_joint"] += matching.size
+            if self._joint_index(names) is None:
+                self.refused["missing_joint"] += matching.size
                 continue
-            if message.position.size != len(names):
-                self.skipped["length_mismatch"] += matching.size
-                self.length_mismatch_example = self.length_mismatch_example or (
-                    f"{len(names)} names but {message.position.size} positions and {message.velocity.size} velocities")
+            if self.selector is None:
+                self.selector = JointSelector([self.joint])
+            # What the layout fixes (names, lengths), by the controller's check with finite values.
+            try:
+                self.selector.state(names, np.zeros(message.position.size), np.zeros(message.velocity.size))
+            except InputRejected as rejection:
+                self._refuse(rejection, matching.size)
                 continue
+            index = int(self.selector.indices(names)[0])
             order = "<" if payload[1] == 1 else ">"
             at = starts[matching, None]
             sec = raw[at + 4 + lane[:4]].view(order + "i4").ravel().astype(np.int64)
             nanosec = raw[at + 8 + lane[:4]].view(order + "u4").ravel().astype(np.int64)
             position = raw[at + offsets[0] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
-            if message.velocity.size == len(names):
+            if message.velocity.size:
                 velocity = raw[at + offsets[1] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
-            else:  # a position-only driver sends no velocities
+                suspect = np.flatnonzero(~(np.isfinite(position) & np.isfinite(velocity)))
+            else:  # a position-only driver sends no velocities (the controller estimates them)
                 velocity = np.full(matching.size, math.nan)
-            self.blocks.append((sec * 1_000_000_000 + nanosec, log_times[matching], position, velocity,
-                                self.received + matching))
+                suspect = np.flatnonzero(~np.isfinite(position))
+            # The values, for the states that can fail on them: the controller's check on each.
+            kept = np.ones(matching.size, dtype=bool)
+            for row in suspect.tolist():
+                state = self._decode(buffer[int(starts[matching[row]]) : int(starts[matching[row]] + sizes[matching[row]])],
+                                     file)
+                try:
+                    self.selector.state(state.names, state.position, state.velocity)
+                except InputRejected as rejection:
+                    self._refuse(rejection, 1)
+                    kept[row] = False
+            self.blocks.append(tuple(column[kept] for column in (
+                sec * 1_000_000_000 + nanosec, log_times[matching], position, velocity, self.received + matching)))
         self.received += starts.size
+
+    def _decode(self, payload: bytes, file: Path):
+        try:
+            return self.decoder.decode(payload)
+        except MalformedJointState as error:
+            raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointState: {error}"
+                           f"{not_cdr_hint(payload)}") from None
+
+    def refusals(self) -> str:
+        """The states the controller refuses, besides those without the joint, by reason, e.g.
+        "2 length_mismatch (arrays of mismatched length, e.g. 2 names but 2 positions and 1
+        velocities)"; "" when there are none."""
+        known = list(_STATE_REFUSALS)
+        reasons = sorted((reason for reason, count in self.refused.items() if reason != "missing_joint" and count),
+                         key=lambda reason: known.index(reason) if reason in known else len(known))
+        return ", ".join(f"{self.refused[reason]} {reason} ({_STATE_REFUSALS.get(reason, reason)}, e.g. "
+                         f"{self.examples[reason]})" for reason in reasons)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """(stamps [ns], log times [ns], position [rad], velocity [rad/s]) in arrival order."""
@@ -567,8 +613,11 @@ def read_raw_trial(
     - stamp: the JointState header stamp, exact in integer ns until the first is subtracted (a
       bag whose states are all unstamped is timed by log time). Stamps that go back in the order
       recorded are refused (`refuse_stamps_going_back`). A repeated stamp is dropped (the
-      controller makes no new step for it), as are states without the joint or with arrays of
-      mismatched length (the controller refuses them).
+      controller makes no new step for it), as are the states the controller refuses, checked
+      by its own `core.inputs.JointSelector.state` for the joint (without the joint, the joint
+      named twice, arrays of mismatched length, a NaN or infinite position or velocity; not its
+      max_position/max_velocity bounds, which are in its configuration, not in the bag): each
+      counted by the controller's reason in `origin.notes`.
     - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`,
       at τ = t − t0; between points the last point at or before τ is held, past the end its
       position at rest (a one-point trajectory is a setpoint). A reference with a header stamp
@@ -801,10 +850,11 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     joint = states.joint
     stamps, log_times, position, velocity = states.arrays()
     if stamps.size == 0:
-        if states.skipped["missing_joint"]:
+        if not states.refusals():
             raise BagError(f"{source}: no joint {joint!r} in {topics.state}; its joints: {', '.join(states.joints)}")
-        raise BagError(f"{source}: no usable JointState on {topics.state}: {states.skipped['length_mismatch']} "
-                       f"length_mismatch (arrays of mismatched length, e.g. {states.length_mismatch_example})")
+        without = states.refused["missing_joint"]
+        raise BagError(f"{source}: no usable JointState on {topics.state}: the controller refuses every one"
+                       f"{f' with joint {joint}' if without else ''}: {states.refusals()}")
     if not stamps.any():
         stamps = log_times.copy()
         notes.append(f"{topics.state}: the JointStates are unstamped (zero): timed by log time")
@@ -881,10 +931,11 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     dropped = {
         "before the first reference started": int(((which < 0) & first_of_stamp).sum()),
         "with a repeated stamp": int((~first_of_stamp).sum()),
-        f"without joint {joint}": states.skipped["missing_joint"],
-        f"with arrays of mismatched length (e.g. {states.length_mismatch_example})": states.skipped["length_mismatch"],
+        f"without joint {joint}": states.refused["missing_joint"],
     }
-    dropped_text = ", ".join(f"{count} {why}" for why, count in dropped.items() if count)
+    refused = sum(count for reason, count in states.refused.items() if reason != "missing_joint")
+    dropped_text = ", ".join([f"{count} {why}" for why, count in dropped.items() if count]
+                             + ([f"{refused} the controller refuses: {states.refusals()}"] if refused else []))
     if dropped_text:
         notes.insert(0, f"{topics.state}: scored {scored.size} JointStates; left out {dropped_text}")
     for column in arrays.values():
