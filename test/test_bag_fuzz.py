@@ -23,6 +23,7 @@ import json
 import os
 import random
 import resource
+import shutil
 import socket
 import struct
 import subprocess
@@ -591,6 +592,43 @@ def test_a_device_a_socket_and_directories_where_files_belong_are_refused(tmp_pa
     (bag / "metadata.yaml").write_text(yaml.safe_dump(_metadata_document("/dev/zero")))
     assert "lists '/dev/zero', which is a character device, not a file" in _one_line_error(bag)
     _assert_refused_in_one_line(_metrics("/dev/zero", cwd=tmp_path), "character device")
+
+
+def test_a_file_that_fails_to_read_is_refused_in_one_line(tmp_path):
+    # /proc/self/mem is a regular file that opens and then fails every read (EIO)
+    assert "/proc/self/mem: cannot read: Input/output error" in _one_line_error(Path("/proc/self/mem"))
+    assert "cannot read: Input/output error" in _one_line_error(Path("/proc/self/mem"), "topics")
+    _assert_refused_in_one_line(_metrics("/proc/self/mem", cwd=tmp_path), "/proc/self/mem: cannot read")
+    (tmp_path / "mem.mcap").symlink_to("/proc/self/mem")
+    _assert_refused_in_one_line(_metrics(tmp_path / "mem.mcap", cwd=tmp_path), "mem.mcap: cannot read")
+
+
+# Runs `metrics` without the capabilities that let root read what its permissions forbid, so
+# the permission checks apply as they do for any user (unprivileged, setpriv is not needed).
+_WITHOUT_OVERRIDE = (["setpriv", "--bounding-set=-dac_override,-dac_read_search"]
+                     if os.geteuid() == 0 and shutil.which("setpriv") else [])
+
+
+@pytest.mark.skipif(os.geteuid() == 0 and not _WITHOUT_OVERRIDE, reason="root without setpriv reads everything")
+@pytest.mark.parametrize("mode", [0o000, 0o311], ids=["no_access", "no_listing"])
+def test_a_folder_or_file_without_permission_is_refused_in_one_line(tmp_path, seeds, mode):
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    (bag / "bag_0.mcap").write_bytes(next(iter(seeds.values()))[0])
+    out = tmp_path / "out"
+    try:
+        bag.chmod(mode)  # 0o311: the folder can be entered but not listed
+        result = subprocess.run([*_WITHOUT_OVERRIDE, METRICS_EXECUTABLE, str(bag), "--out", str(out)],
+                                capture_output=True, text=True, timeout=30, cwd=tmp_path)
+        _assert_refused_in_one_line(result, "Permission denied", str(bag))
+        bag.chmod(0o755)
+        (bag / "bag_0.mcap").chmod(0o000)
+        result = subprocess.run([*_WITHOUT_OVERRIDE, METRICS_EXECUTABLE, str(bag / "bag_0.mcap"), "--out", str(out)],
+                                capture_output=True, text=True, timeout=30, cwd=tmp_path)
+        _assert_refused_in_one_line(result, "bag_0.mcap: cannot read: Permission denied")
+    finally:
+        bag.chmod(0o755)
+        (bag / "bag_0.mcap").chmod(0o644)
 
 
 def test_zero_filled_files_are_refused_at_once_even_10_gib_sparse_ones(tmp_path):

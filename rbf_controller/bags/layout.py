@@ -18,7 +18,8 @@ PyYAML expands aliases and its errors span lines; Python's `open` blocks on a FI
 
 - Only regular files are opened (`open_regular`): the path is stat'ed first (a FIFO, device,
   socket or directory where a file belongs is refused by name), opened non-blocking and checked
-  again by fstat.
+  again by fstat. A file that cannot be opened (permission denied) or read (EIO: a failing
+  disk, /proc/self/mem) and a folder that cannot be listed are refused by name too.
 - metadata.yaml: at most METADATA_MAX_BYTES (4 MiB; rosbag2 writes a few KiB), UTF-8, parsed by
   the safe loader (libyaml's, which caps nesting) with anchors and aliases refused before
   anything is built (a "billion laughs" file cannot expand), every field used checked for its
@@ -30,7 +31,8 @@ from __future__ import annotations
 import os
 import re
 import stat
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -75,13 +77,20 @@ def _stat(path: Path) -> os.stat_result | None:
         raise BagError(f"{path}: cannot read: {getattr(error, 'strerror', None) or error}") from None
 
 
-def open_regular(path: Path) -> BinaryIO:
-    """Open `path` for reading, only if it is a regular file.
+def _cannot_read(path: Path, error: OSError) -> BagError:
+    return BagError(f"{path}: cannot read: {error.strerror or error}")
+
+
+@contextmanager
+def open_regular(path: Path) -> Iterator[BinaryIO]:
+    """Open `path` for reading, only if it is a regular file: `with open_regular(path) as stream`.
 
     Anything else is refused before it is read: a FIFO (open would block until a writer
     comes), a device (/dev/zero never ends), a socket, a directory. The path is stat'ed first
     for a clear reason, opened non-blocking (a FIFO swapped in after the stat cannot block),
-    and the opened descriptor is checked again.
+    and the opened descriptor is checked again. A read that fails inside the `with` (EIO: a
+    failing disk, or /proc/self/mem, a regular file that no read succeeds on) is a BagError
+    naming the file, as is an open that fails (permission denied).
     """
     status = _stat(path)
     if status is None:
@@ -91,16 +100,30 @@ def open_regular(path: Path) -> BinaryIO:
     try:
         descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except OSError as error:
-        raise BagError(f"{path}: cannot read: {error.strerror or error}") from None
+        raise _cannot_read(path, error) from None
     try:
         mode = os.fstat(descriptor).st_mode
         if not stat.S_ISREG(mode):
             raise BagError(f"{path}: {_file_kind(mode)}, not a regular file")
         os.set_blocking(descriptor, True)
-        return os.fdopen(descriptor, "rb")
+        stream = os.fdopen(descriptor, "rb")
     except BaseException:
         os.close(descriptor)
         raise
+    with stream:
+        try:
+            yield stream
+        except OSError as error:
+            raise _cannot_read(path, error) from None
+
+
+def _listing(folder: Path, pattern: str | None = None) -> list[Path]:
+    """The entries of `folder` (those matching `pattern`), or a BagError naming it if it cannot
+    be listed (a folder without read permission)."""
+    try:
+        return list(folder.glob(pattern) if pattern else folder.iterdir())
+    except OSError as error:
+        raise BagError(f"{folder}: cannot list the folder: {error.strerror or error}") from None
 
 
 @dataclass(frozen=True)
@@ -272,7 +295,7 @@ def bag_layout(path: str | Path) -> BagLayout:
     layout = _files_from_metadata(folder, metadata_path) if _stat(metadata_path) is not None else BagLayout([])
     if not layout.files:
         files = []
-        for file in folder.glob("*.mcap"):
+        for file in _listing(folder, "*.mcap"):
             file_status = _stat(file)
             if file_status is None:  # a dangling symlink
                 continue
@@ -281,7 +304,7 @@ def bag_layout(path: str | Path) -> BagLayout:
             files.append(file)
         layout = BagLayout(sorted(files, key=_split_sort_key), layout.message_compression)
     if not layout.files:
-        other = sorted(f.name for f in folder.iterdir() if f.suffix in (".db3", ".zstd"))
+        other = sorted(f.name for f in _listing(folder) if f.suffix in (".db3", ".zstd"))
         hint = f" (found {', '.join(other)}: not MCAP storage)" if other else ""
         raise BagError(f"{folder}: no .mcap files in this folder{hint}")
     return layout
