@@ -38,7 +38,9 @@ allocates whatever a record length says):
   file and the chunk's offset (a flipped bit in a stored double would otherwise be scored as
   another value). A CRC of 0 means "not computed" (MCAP spec) and is not checked. rosbag2's and
   the mcap library's writers compute chunk CRCs. The cost is zlib.crc32 over the decompressed
-  bytes (`benchmarks/metrics_bags.py` prints the reading speed).
+  bytes, 5-7 % of the reading time: the 1-hour bag of `benchmarks/metrics_bags.py` (90 MiB of
+  zstd chunks, 540 MiB decompressed) reads at 35.5 MiB/s of file with the check, 38.1 without;
+  the study's 12 bags at 0.95 times the speed without it.
 - Not checked: the data-end record's data_section_crc (rosbag2 and the mcap Python writer leave
   it 0, and checking it would mean reading the indexes this pass skips) and the footer's
   summary_crc (the summary is only used to list topics).
