@@ -43,8 +43,8 @@ also the figures and report.md / report.html, by the pipeline `experiment` uses 
 An --out or --report folder that exists and is not empty is refused (one line, exit status 2,
 nothing written) unless --force is given, as the recorder refuses an existing bag.
 Bad input gives one line `metrics: <path>: <reason>` on stderr and exit status 2, never a
-traceback, in bounded time and memory whatever the files hold (`bags.reader`'s "Damaged and
-hostile files"); a bag cut short before its first complete message (nothing readable) exit
+traceback, in bounded time and memory whatever the files hold (the "Hostile files" of
+`bags.mcap_scan` and `bags.layout`); a bag cut short before its first complete message (nothing readable) exit
 status 3. A bag whose recorder was killed (a file not closed) is read up to its last complete
 record, with a warning per such file: the messages read and the log time of the last, the bytes
 of a partial record dropped after it, and that what the recorder had not yet written is lost
