@@ -29,6 +29,7 @@ from rbf_controller.bags.reader import (
     read_controller_state,
     topics,
 )
+from rbf_controller.bags.mcap_scan import scan_bag
 from rbf_controller.wire.multiarray_cdr import parse_cdr_layout
 
 STATE_TOPIC = "/controller_state"
@@ -394,8 +395,9 @@ def test_metadata_order_is_used_and_a_metadata_path_means_its_folder(tmp_path):
     write_metadata(tmp_path, files, rows.shape[0])
     assert bag_files(tmp_path) == files  # the metadata's order, not the names'
     assert bag_files(tmp_path / "metadata.yaml") == files
-    series = read_controller_state(tmp_path / "metadata.yaml")
-    np.testing.assert_array_equal(series.stamp, rows[:, 0, 0])  # sorted by stamp all the same
+    # read in that order, the stamps go back where b_0 begins: not one run, refused
+    message = _one_line_bag_error(tmp_path / "metadata.yaml")
+    assert "stamps go back 1 time(s) in the order recorded, first at sample 251" in message
 
 
 def test_unchunked_file_is_read(tmp_path):
@@ -404,12 +406,20 @@ def test_unchunked_file_is_read(tmp_path):
     np.testing.assert_array_equal(series["position"], rows[:, 0, FIELDS.index("position")])
 
 
-def test_messages_recorded_out_of_order_come_back_sorted_by_stamp(tmp_path):
+def test_stamps_that_go_back_in_recording_order_are_refused(tmp_path):
+    # The controller never steps at a stamp at or before its previous one (SampleClock), so a
+    # topic whose stamps go back is not one run: a restarted clock, or two controllers on one
+    # topic. Sorting by stamp would interleave them and score the mixture.
     rows = as_rows([smooth_trial(1.0)])
-    order = np.random.default_rng(3).permutation(rows.shape[0])
-    series = read_controller_state(write_state_mcap(tmp_path / "shuffled.mcap", rows, order=order))
-    for name, written in fields_of(rows).items():
-        np.testing.assert_array_equal(series[name], written)
+    order = np.r_[np.arange(300, 500), np.arange(0, 300)]  # the second half recorded first
+    message = _one_line_bag_error(write_state_mcap(tmp_path / "restarted.mcap", rows, order=order))
+    assert "restarted.mcap" in message and STATE_TOPIC in message
+    assert "stamps go back 1 time(s) in the order recorded" in message
+    assert f"first at sample 201: {rows[0, 0, 0]:.6f} s after {rows[499, 0, 0]:.6f} s" in message
+    shuffled = np.random.default_rng(3).permutation(rows.shape[0])
+    message = _one_line_bag_error(write_state_mcap(tmp_path / "shuffled.mcap", rows, order=shuffled))
+    decreases = int((np.diff(rows[shuffled, 0, 0]) < 0).sum())
+    assert f"stamps go back {decreases} time(s)" in message
 
 
 # --------------------------------------------------------------------------------------------
@@ -454,8 +464,9 @@ def test_only_the_requested_fields_are_kept(tmp_path):
 
 
 def test_a_layout_change_inside_a_bag_is_decoded_on_both_sides(tmp_path):
-    # e.g. a controller restarted with a newer version that publishes one more field
-    first, second = smooth_trial(1.0), smooth_trial(1.0, t0=13.5, shift=0.5)
+    # e.g. two layouts taking turns (a publisher that adds a field to every other message),
+    # so that every chunk holds both; the stamps increase throughout
+    first, second = smooth_trial(1.0), smooth_trial(1.0, t0=12.5 + DT / 2, shift=0.5)
     second["friction_estimate"] = np.full(second["stamp"].size, 7.0)
     fields_after = (*FIELDS[:3], "friction_estimate", *FIELDS[3:])
     with open(tmp_path / "mixed.mcap", "wb") as stream:
@@ -471,7 +482,7 @@ def test_a_layout_change_inside_a_bag_is_decoded_on_both_sides(tmp_path):
         writer.finish()
     series = read_controller_state(tmp_path / "mixed.mcap", fields=["position", "pwm"])
     for name in ("stamp", "position", "pwm"):
-        np.testing.assert_array_equal(series[name], np.concatenate([first[name], second[name]]))
+        np.testing.assert_array_equal(series[name], np.column_stack([first[name], second[name]]).ravel())
 
 
 def test_data_offset_and_strides_follow_the_multiarray_layout(tmp_path):
@@ -613,6 +624,65 @@ def test_a_topic_of_another_type_is_refused(tmp_path):
     path = write_state_mcap(tmp_path / "b.mcap", as_rows([smooth_trial(0.2)]))
     message = _one_line_bag_error(path, topic="/notes")
     assert "std_msgs/msg/String" in message and STATE_TYPE in message
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    """Where each chunk record of an MCAP file starts [bytes] (its opcode byte)."""
+    position, found = 8, []
+    while position + 9 <= len(data):
+        opcode, length = struct.unpack_from("<BQ", data, position)
+        if opcode == 0x06:
+            found.append(position)
+        elif opcode == 0x0F:  # data end
+            break
+        position += 9 + length
+    return found
+
+
+def _flip_a_position_bit(data: bytearray, chunk: int, positions: np.ndarray) -> None:
+    """Flip the lowest mantissa bit of a stored position inside the uncompressed chunk at byte
+    `chunk`: a scored value changed, the records still parse."""
+    end = chunk + 9 + struct.unpack_from("<Q", data, chunk + 1)[0]
+    at = next(found for found in (data.find(struct.pack("<d", v), chunk, end) for v in positions if v) if found > 0)
+    data[at] ^= 0x01
+
+
+@pytest.mark.parametrize("crc", ["stored", "zero"])
+def test_a_chunk_that_fails_its_crc_is_refused_naming_the_file_and_chunk(tmp_path, crc):
+    rows = as_rows([smooth_trial(1.0)])
+    path = write_state_mcap(tmp_path / "b.mcap", rows, compression="none")
+    data = bytearray(path.read_bytes())
+    chunk = _chunk_offsets(bytes(data))[1]
+    stored_crc = struct.unpack_from("<I", data, chunk + 9 + 24)[0]
+    assert stored_crc  # the mcap writer computes chunk CRCs, as rosbag2's writer does
+    if crc == "zero":  # 0 means "not computed" (MCAP spec): nothing to check
+        struct.pack_into("<I", data, chunk + 9 + 24, 0)
+    position = fields_of(rows)["position"]
+    _flip_a_position_bit(data, chunk, position)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    if crc == "zero":
+        series = read_controller_state(damaged)  # read; the flipped value is what it holds
+        assert np.count_nonzero(series["position"] != position) == 1
+        return
+    message = _one_line_bag_error(damaged)
+    assert str(damaged) in message and f"record at byte {chunk}" in message and "CRC" in message
+
+
+@pytest.mark.parametrize("name", ["talker", "wbag", "multiple_files", "cdr_test"])
+def test_every_chunk_of_the_real_rosbag2_bags_passes_its_crc(name):
+    # rosbag2's zstd chunks carry a CRC, cdr_test's uncompressed chunk 0 (not computed): all read
+    bag = FIXTURES / name
+    found = topics(bag)
+    received = dict.fromkeys(found, 0)
+
+    def sink(topic):
+        def count(buffer, starts, sizes, log_times, file):
+            received[topic] += starts.size
+        return count
+
+    scan = scan_bag(bag, {topic: sink(topic) for topic in found}, found)
+    assert scan.wanted_counts == received and sum(received.values()) > 0
 
 
 @pytest.mark.parametrize("name", ["talker", "wbag", "multiple_files", "cdr_test"])

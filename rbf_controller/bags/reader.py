@@ -238,11 +238,10 @@ class _StateCollector:
     def trace(self, files: Sequence[Path], unclosed: Mapping[Path, UnclosedFile]) -> Trace:
         assert self.fields is not None and self.joint is not None
         values = np.concatenate(self.blocks) if len(self.blocks) > 1 else self.blocks[0]
-        stamps = values[:, 0]
         sequence = np.concatenate(self.sequences)
-        if not (np.all(np.diff(sequence) > 0) and np.all(np.diff(stamps) >= 0)):
-            order = np.lexsort((sequence, stamps))
-            values = values[order]
+        if not np.all(np.diff(sequence) > 0):  # layouts interleaved in a chunk: back to recording order
+            values = values[np.argsort(sequence, kind="stable")]
+        refuse_stamps_going_back(values[:, 0], 1.0, f"{self.source}: {self.topic}", "sample")
         arrays = {}
         for k, name in enumerate(self.fields):
             column = np.ascontiguousarray(values[:, k])
@@ -251,6 +250,23 @@ class _StateCollector:
         origin = BagOrigin(source=self.source, topic=self.topic, joints=self.joints,
                            available_fields=self.available_fields, files=tuple(files), unclosed_files=unclosed)
         return Trace(arrays, joint=self.joint, origin=origin)
+
+
+def refuse_stamps_going_back(stamps: np.ndarray, seconds_per_unit: float, where: str, what: str) -> None:
+    """Raise BagError if the stamps (N,), in the order recorded, ever decrease.
+
+    The controller never steps at a stamp before its previous one (`core.inputs.SampleClock`
+    refuses it and restarts its time base), so stamps that go back are not one run: a restarted
+    clock, or two publishers on one topic. Sorting them would interleave the two and score the
+    mixture: refused, with how often and where first (`what` k, counted from 1).
+    seconds_per_unit: 1 for stamps in s, 1e-9 in ns; where: the bag and topic.
+    """
+    back = np.flatnonzero(np.diff(stamps) < 0)
+    if back.size:
+        k = int(back[0]) + 1
+        raise BagError(f"{where}: stamps go back {back.size} time(s) in the order recorded, first at {what} "
+                       f"{k + 1}: {stamps[k] * seconds_per_unit:.6f} s after {stamps[k - 1] * seconds_per_unit:.6f} s; "
+                       "not one run of a clock (restarted, or two publishers on the topic?), so not scored")
 
 
 def _absolute_topic(topic: str) -> str:
@@ -272,12 +288,14 @@ def read_controller_state(
             a single-joint controller)
     fields  the field names to keep (stamp is always kept); default every field of the layout
 
-    Returns a Trace with one (N,) float64 array per kept field, sorted by stamp, `joint` set,
-    label "" (the caller labels it) and a BagOrigin as `origin` (files read, truncation).
+    Returns a Trace with one (N,) float64 array per kept field, in the order recorded (stamps
+    non-decreasing), `joint` set, label "" (the caller labels it) and a BagOrigin as `origin`
+    (files read, truncation).
 
     Raises BagError: the path does not exist, a file is not MCAP or is damaged, the bag holds no
     messages, the topic is missing (the message lists the bag's topics) or has another type, the
-    joint or a field is not in the layout (the message lists what is).
+    joint or a field is not in the layout (the message lists what is), the stamps go back in the
+    order recorded (`refuse_stamps_going_back`).
     """
     source = Path(path)
     topic = _absolute_topic(topic)
@@ -312,13 +330,26 @@ class RawTopics:
         return f"{self.state} + {self.reference} + {pwm}"
 
 
+# What the controller's refusal reasons (`core.inputs.JointSelector.state`) mean, for the notes.
+_STATE_REFUSALS = {"length_mismatch": "arrays of mismatched length", "duplicate_joint": "a joint named twice",
+                   "non_finite": "a NaN or infinite position or velocity"}
+
+
 class _JointStateCollector:
-    """Keeps stamp, log time, position and velocity of one joint from each JointState.
+    """Keeps stamp, log time, position and velocity of one joint from each JointState the
+    controller would take.
 
     JointStateDecoder parses the first message of each layout. A driver sends the same names
     every time, so its messages differ only in the stamp and the float values: the messages of a
     batch with the first one's size and the same bytes everywhere else (names, lengths, padding)
     have its layout, and the joint's values are gathered from all of them at once with numpy.
+
+    Each state is checked as the controller checks it, by the controller's own
+    `JointSelector.state` (for the one joint, without bounds: the bag carries no configuration
+    to take max_position and max_velocity from): once per layout for what the layout fixes
+    (names, array lengths), and for the values of each state whose joint's position or velocity
+    is not finite (the only values it then refuses). A state it refuses is left out and counted
+    by its reason in `refused`, with the controller's message of the first in `examples`.
     """
 
     def __init__(self, source: Path, topic: str, joint: str | None) -> None:
@@ -327,10 +358,12 @@ class _JointStateCollector:
         self.joint = joint
         self.joints: tuple[str, ...] = ()
         self.decoder = JointStateDecoder()
+        self.selector: JointSelector | None = None  # the controller's check, once the joint is known
         # per group of one layout: stamps [ns], log times [ns], position, velocity, arrival order
         self.blocks: list[tuple[np.ndarray, ...]] = []
         self.received = 0
-        self.skipped = {"missing_joint": 0, "length_mismatch": 0}
+        self.refused: dict[str, int] = {"missing_joint": 0}  # states left out, by the controller's reason
+        self.examples: dict[str, str] = {}  # reason -> the controller's message for the first
 
     def _joint_index(self, names: tuple[str, ...]) -> int | None:
         if not self.joints:
@@ -346,6 +379,10 @@ class _JointStateCollector:
             raise BagError(f"{self.source}: {self.topic} carries {len(self.joints)} joints "
                            f"({', '.join(self.joints) or 'none'}); choose one with --joint")
 
+    def _refuse(self, rejection: InputRejected, count: int) -> None:
+        self.refused[rejection.reason] = self.refused.get(rejection.reason, 0) + count
+        self.examples.setdefault(rejection.reason, str(rejection))
+
     def add_batch(self, buffer: bytes, starts: np.ndarray, sizes: np.ndarray, log_times: np.ndarray,
                   file: Path) -> None:
         raw = np.frombuffer(buffer, dtype=np.uint8)
@@ -355,11 +392,7 @@ class _JointStateCollector:
             waiting = np.flatnonzero(pending)
             start, size = int(starts[waiting[0]]), int(sizes[waiting[0]])
             payload = buffer[start : start + size]
-            try:
-                message = self.decoder.decode(payload)
-            except MalformedJointState as error:
-                raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointState: {error}"
-                               f"{not_cdr_hint(payload)}") from None
+            message = self._decode(payload, file)
             # Where the decoder's array views start in the payload [bytes]; the bytes that are
             # neither the stamp nor those values fix the layout.
             base = np.frombuffer(payload, dtype=np.uint8).__array_interface__["data"][0]
@@ -375,25 +408,59 @@ class _JointStateCollector:
             matching = candidates[same]
             pending[matching] = False
             names = message.names
-            index = self._joint_index(names)
-            if index is None:
-                self.skipped["missing_joint"] += matching.size
+            if self._joint_index(names) is None:
+                self.refused["missing_joint"] += matching.size
                 continue
-            if message.position.size != len(names):
-                self.skipped["length_mismatch"] += matching.size
+            if self.selector is None:
+                self.selector = JointSelector([self.joint])
+            # What the layout fixes (names, lengths), by the controller's check with finite values.
+            try:
+                self.selector.state(names, np.zeros(message.position.size), np.zeros(message.velocity.size))
+            except InputRejected as rejection:
+                self._refuse(rejection, matching.size)
                 continue
+            index = int(self.selector.indices(names)[0])
             order = "<" if payload[1] == 1 else ">"
             at = starts[matching, None]
             sec = raw[at + 4 + lane[:4]].view(order + "i4").ravel().astype(np.int64)
             nanosec = raw[at + 8 + lane[:4]].view(order + "u4").ravel().astype(np.int64)
             position = raw[at + offsets[0] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
-            if message.velocity.size == len(names):
+            if message.velocity.size:
                 velocity = raw[at + offsets[1] + 8 * index + lane].view(order + "f8").ravel().astype(np.float64)
-            else:  # a position-only driver sends no velocities
+                suspect = np.flatnonzero(~(np.isfinite(position) & np.isfinite(velocity)))
+            else:  # a position-only driver sends no velocities (the controller estimates them)
                 velocity = np.full(matching.size, math.nan)
-            self.blocks.append((sec * 1_000_000_000 + nanosec, log_times[matching], position, velocity,
-                                self.received + matching))
+                suspect = np.flatnonzero(~np.isfinite(position))
+            # The values, for the states that can fail on them: the controller's check on each.
+            kept = np.ones(matching.size, dtype=bool)
+            for row in suspect.tolist():
+                state = self._decode(buffer[int(starts[matching[row]]) : int(starts[matching[row]] + sizes[matching[row]])],
+                                     file)
+                try:
+                    self.selector.state(state.names, state.position, state.velocity)
+                except InputRejected as rejection:
+                    self._refuse(rejection, 1)
+                    kept[row] = False
+            self.blocks.append(tuple(column[kept] for column in (
+                sec * 1_000_000_000 + nanosec, log_times[matching], position, velocity, self.received + matching)))
         self.received += starts.size
+
+    def _decode(self, payload: bytes, file: Path):
+        try:
+            return self.decoder.decode(payload)
+        except MalformedJointState as error:
+            raise BagError(f"{self.source}: {self.topic} in {file.name}: not a JointState: {error}"
+                           f"{not_cdr_hint(payload)}") from None
+
+    def refusals(self) -> str:
+        """The states the controller refuses, besides those without the joint, by reason, e.g.
+        "2 length_mismatch (arrays of mismatched length, e.g. 2 names but 2 positions and 1
+        velocities)"; "" when there are none."""
+        known = list(_STATE_REFUSALS)
+        reasons = sorted((reason for reason, count in self.refused.items() if reason != "missing_joint" and count),
+                         key=lambda reason: known.index(reason) if reason in known else len(known))
+        return ", ".join(f"{self.refused[reason]} {reason} ({_STATE_REFUSALS.get(reason, reason)}, e.g. "
+                         f"{self.examples[reason]})" for reason in reasons)
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         """(stamps [ns], log times [ns], position [rad], velocity [rad/s]) in arrival order."""
@@ -539,14 +606,18 @@ def read_raw_trial(
                      negative if it started before the recording); for bags of another
                      controller; None: found from the bag
 
-    Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, sorted
-    by stamp, and a BagOrigin as `origin`; stamp [s] counts from the first sample
+    Returns a Trace with RAW_FIELDS (pwm only with pwm_topic), one sample per JointState, in the
+    order recorded, and a BagOrigin as `origin`; stamp [s] counts from the first sample
     (`origin.stamp_origin_ns`):
 
     - stamp: the JointState header stamp, exact in integer ns until the first is subtracted (a
-      bag whose states are all unstamped is timed by log time). A repeated stamp is dropped (the
-      controller makes no new step for it), as are states without the joint or with arrays of
-      mismatched length (the controller refuses them).
+      bag whose states are all unstamped is timed by log time). Stamps that go back in the order
+      recorded are refused (`refuse_stamps_going_back`). A repeated stamp is dropped (the
+      controller makes no new step for it), as are the states the controller refuses, checked
+      by its own `core.inputs.JointSelector.state` for the joint (without the joint, the joint
+      named twice, arrays of mismatched length, a NaN or infinite position or velocity; not its
+      max_position/max_velocity bounds, which are in its configuration, not in the bag): each
+      counted by the controller's reason in `origin.notes`.
     - reference: sampled as the controller samples it, with `core.inputs.SampledTrajectory`,
       at τ = t − t0; between points the last point at or before τ is held, past the end its
       position at rest (a one-point trajectory is a setpoint). A reference with a header stamp
@@ -779,14 +850,15 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     joint = states.joint
     stamps, log_times, position, velocity = states.arrays()
     if stamps.size == 0:
-        if states.skipped["missing_joint"]:
+        if not states.refusals():
             raise BagError(f"{source}: no joint {joint!r} in {topics.state}; its joints: {', '.join(states.joints)}")
-        raise BagError(f"{source}: no usable JointState on {topics.state}: every one has fewer positions than names")
+        without = states.refused["missing_joint"]
+        raise BagError(f"{source}: no usable JointState on {topics.state}: the controller refuses every one"
+                       f"{f' with joint {joint}' if without else ''}: {states.refusals()}")
     if not stamps.any():
         stamps = log_times.copy()
         notes.append(f"{topics.state}: the JointStates are unstamped (zero): timed by log time")
-    order = np.argsort(stamps, kind="stable")  # ties stay in arrival order
-    stamps, log_times, position, velocity = stamps[order], log_times[order], position[order], velocity[order]
+    refuse_stamps_going_back(stamps, 1e-9, f"{source}: {topics.state}", "JointState")
     first_of_stamp = np.concatenate(([True], np.diff(stamps) > 0))
 
     accepted: list[tuple[int, int, SampledTrajectory]] = []  # (log time, header stamp, trajectory)
@@ -859,10 +931,11 @@ def _raw_series(source: Path, topics: RawTopics, scans: BagScan, states: _JointS
     dropped = {
         "before the first reference started": int(((which < 0) & first_of_stamp).sum()),
         "with a repeated stamp": int((~first_of_stamp).sum()),
-        f"without joint {joint}": states.skipped["missing_joint"],
-        "with fewer positions than names": states.skipped["length_mismatch"],
+        f"without joint {joint}": states.refused["missing_joint"],
     }
-    dropped_text = ", ".join(f"{count} {why}" for why, count in dropped.items() if count)
+    refused = sum(count for reason, count in states.refused.items() if reason != "missing_joint")
+    dropped_text = ", ".join([f"{count} {why}" for why, count in dropped.items() if count]
+                             + ([f"{refused} the controller refuses: {states.refusals()}"] if refused else []))
     if dropped_text:
         notes.insert(0, f"{topics.state}: scored {scored.size} JointStates; left out {dropped_text}")
     for column in arrays.values():
