@@ -174,6 +174,9 @@ def _bad_space(tmp_path):
     (("--storage", "postgresql://nobody:secret@127.0.0.1:1/nothing"), 1,
      "cannot open storage postgresql://nobody:***@127.0.0.1:1/nothing: connection to server at \"127.0.0.1\", port 1 failed"),
     (("--storage", "nosuchdb://x"), 1, "cannot open storage nosuchdb://x"),
+    # a file without end is read up to the cap, not until the machine is out of memory
+    (("--space", "/dev/zero"), 2, "tuning file /dev/zero is larger than 4 MiB"),
+    (("--study", "/dev/zero"), 2, "study file /dev/zero is larger than 4 MiB"),
 ])
 def test_bad_input_is_refused_in_one_line_and_writes_nothing(tune, tmp_path, capsys, arguments, code, message):
     out = tmp_path / "out"

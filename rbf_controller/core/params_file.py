@@ -15,13 +15,31 @@ import yaml
 from rbf_controller.core.validation import ConfigError, refuse_unknown_keys
 
 
+# [bytes] the largest configuration file read (config/'s are a few KiB): a larger one, or one
+# without end (/dev/zero, a FIFO fed forever), is refused after this many bytes, not read whole.
+CONFIG_FILE_MAX_BYTES = 4 * 2**20
+
+
 def read_yaml(path: str | Path, kind: str):
     """The YAML document in the file at `path` (None if it is empty); ConfigError in one line,
-    naming the `kind` of file ("parameter file") and the path, if it cannot be read or parsed."""
+    naming the `kind` of file ("parameter file") and the path, if it cannot be read or parsed, is
+    not UTF-8 text, or holds more than CONFIG_FILE_MAX_BYTES (only that many bytes and one are
+    read, so /dev/zero costs 4 MiB, not the machine)."""
     try:
-        return yaml.safe_load(Path(path).read_text())
+        with open(path, "rb") as stream:
+            raw = stream.read(CONFIG_FILE_MAX_BYTES + 1)
     except OSError as error:
         raise ConfigError(f"cannot read {kind} {path}: {error.strerror}") from None
+    if len(raw) > CONFIG_FILE_MAX_BYTES:
+        raise ConfigError(f"{kind} {path} is larger than {CONFIG_FILE_MAX_BYTES // 2**20} MiB, not a configuration "
+                          f"file (those are a few KiB)")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{kind} {path} is not UTF-8 text (byte 0x{raw[error.start]:02x} at offset "
+                          f"{error.start})") from None
+    try:
+        return yaml.safe_load(text)
     except yaml.YAMLError as error:
         raise ConfigError(f"{kind} {path} is not valid YAML: {' '.join(str(error).split())}") from None
 
