@@ -174,6 +174,17 @@ def _bad_space(tmp_path):
     (("--storage", "postgresql://nobody:secret@127.0.0.1:1/nothing"), 1,
      "cannot open storage postgresql://nobody:***@127.0.0.1:1/nothing: connection to server at \"127.0.0.1\", port 1 failed"),
     (("--storage", "nosuchdb://x"), 1, "cannot open storage nosuchdb://x"),
+    # every numeric option within its documented range (--help), refused before any work starts
+    (("--duration", "1e6"), 2, "--duration 1e+06: must be in [1, 86400] s"),  # was OOM-killed at 24 GB
+    (("--duration", "1e300"), 2, "--duration 1e+300: must be in [1, 86400] s"),  # was a ValueError traceback
+    (("--duration", "1e-9"), 2, "--duration 1e-09: must be in [1, 86400] s"),  # was a ValueError traceback
+    (("--duration", "nan"), 2, "--duration nan: must be in [1, 86400] s"),
+    (("--duration", "1"), 2, "--duration 1: the square reference's first step comes at 1 s"),
+    (("--robustness-draws", "1000000000"), 2, "--robustness-draws 1000000000: must be in [0, 100000]"),
+    (("--heartbeat", str(10**20)), 2, "--heartbeat 100000000000000000000: must be in [1, 3600] s"),
+    (("--trials", "2000000"), 2, "--trials 2000000: must be in [1, 1000000]"),
+    (("--workers", "0"), 2, "--workers 0: must be in [1, 64]"),
+    (("--seed", "-1"), 2, "--seed -1: must be in [0, 9223372036854775807]"),
     # a file without end is read up to the cap, not until the machine is out of memory
     (("--space", "/dev/zero"), 2, "tuning file /dev/zero is larger than 4 MiB"),
     (("--study", "/dev/zero"), 2, "study file /dev/zero is larger than 4 MiB"),
@@ -388,3 +399,17 @@ def test_the_controller_starts_with_a_best_params_file(tune, tmp_path):
             process.communicate()
     assert process.returncode == 0, "".join(output) + rest
     assert config.kernel == "laplacian" and "Traceback" not in rest
+
+
+def test_help_gives_the_range_of_every_numeric_option(capsys):
+    from rbf_controller.tuning.cli import ARGUMENT_RANGES, main
+
+    with pytest.raises(SystemExit) as exited:
+        main(["--help"])
+    assert exited.value.code == 0
+    text = " ".join(capsys.readouterr().out.split("options:", 1)[1].split())
+    for name, (low, high) in ARGUMENT_RANGES.items():
+        option = f"--{name.replace('_', '-')}"
+        shown = f"[{low:g}, {high:g}]" if isinstance(low, float) else f"[{low}, {high}]"
+        described = text.split(f"{option} {name.upper()}", 1)[1].split(" --", 1)[0]
+        assert shown in described, (option, described)

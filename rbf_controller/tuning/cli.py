@@ -110,34 +110,57 @@ def parse_weights(text: str | None, defaults: Weights) -> Weights:
     return Weights(**weights)
 
 
+# The range of every numeric option, checked before any work starts (`check_ranges`) and shown in
+# --help: (low, high), both allowed. Counts are bounded where a larger one only ever meant a typo
+# (a million trials per kernel is months of CPU); the robustness draws as the search space's own
+# robustness.draws; --duration by a day, the memory a run needs is bounded apart (memory_estimate).
+ARGUMENT_RANGES = {
+    "trials": (1, 1_000_000),
+    "batch": (1, 4096),
+    "workers": (1, 64),
+    "seed": (0, 2**63 - 1),
+    "heartbeat": (1, 3600),  # [s]
+    "duration": (1.0, 86_400.0),  # [s]
+    "robustness_draws": (0, 100_000),
+}
+
+
+def _range_text(name: str) -> str:
+    low, high = ARGUMENT_RANGES[name]
+    return f"[{low:g}, {high:g}]" if isinstance(low, float) else f"[{low}, {high}]"
+
+
 def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="tune", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--trials", type=int, required=True, help="trials to add per kernel in this run")
+    parser.add_argument("--trials", type=int, required=True, help=f"trials to add per kernel in this run ({_range_text('trials')})")
     parser.add_argument("--out", type=Path, required=True, help="output folder (and the default SQLite store)")
     parser.add_argument("--kernels", type=_names, default=list(TUNED_KERNELS),
                         help="comma-separated kernels to tune (default: gaussian,laplacian,imq)")
     parser.add_argument("--batch", type=int, default=32,
                         help="candidates evaluated together as lanes of the controller bank; NSGA-II's "
-                             "population size (default: 32)")
+                             f"population size ({_range_text('batch')}; default: 32)")
     parser.add_argument("--storage", default=None,
                         help="Optuna storage URL, e.g. postgresql://user@host:5432/db (default: sqlite:///OUT/tune.db)")
     parser.add_argument("--study-name", default=DEFAULT_STUDY_NAME,
                         help=f"prefix of the studies' names, <name>-<kernel> (default: {DEFAULT_STUDY_NAME})")
     parser.add_argument("--space", type=Path, default=None, help="search space file (default: config/tune.yaml)")
     parser.add_argument("--study", type=Path, default=None, help="study file (default: config/study.yaml)")
-    parser.add_argument("--duration", type=float, default=None, help="trial length [s] (default: the study's, 62 s)")
+    parser.add_argument("--duration", type=float, default=None, help=f"trial length [s] ({_range_text('duration')} s, and past the square's first step; "
+                             "default: the study's, 62 s)")
     parser.add_argument("--robustness-draws", type=int, default=None,
-                        help="plants the best point per kernel is re-evaluated on (default: the space's; 0: none)")
+                        help=f"plants the best point per kernel is re-evaluated on ({_range_text('robustness_draws')}; "
+                             "default: the space's; 0: none)")
     parser.add_argument("--weights", default=None,
                         help="weighting for the best point, e.g. tracking=1,overshoot=1,settling=1,effort=1 "
                              "(default: the space's)")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes each batch's lanes are split over (2: one per core of a 2-core machine; "
-                             "default: 1)")
-    parser.add_argument("--seed", type=int, default=0, help="sampler seed (default: 0)")
+                             f"{_range_text('workers')}; default: 1)")
+    parser.add_argument("--seed", type=int, default=0, help=f"sampler seed ({_range_text('seed')}; default: 0)")
     parser.add_argument("--heartbeat", type=int, default=10,
                         help=f"seconds between heartbeats of trials in flight; a trial silent for {STALE_BEATS} "
-                             "beats belonged to a killed worker and is failed and retried (default: 10)")
+                             "beats belonged to a killed worker and is failed and retried "
+                             f"({_range_text('heartbeat')} s; default: 10)")
     parser.add_argument("--quiet", action="store_true", help="no progress or file list on stderr")
     return parser.parse_args(argv)
 
@@ -445,26 +468,25 @@ GATE = InterruptGate()
 # The command
 
 
+def check_ranges(args: argparse.Namespace) -> None:
+    """Refused (exit 2) for a numeric option outside ARGUMENT_RANGES (NaN is outside every range)."""
+    for name, (low, high) in ARGUMENT_RANGES.items():
+        value = getattr(args, name)
+        if value is not None and not low <= value <= high:
+            unit = " s" if name in ("duration", "heartbeat") else ""
+            shown = f"{value:g}" if isinstance(value, float) else str(value)
+            raise Refused(f"--{name.replace('_', '-')} {shown}: must be in {_range_text(name)}{unit}", 2)
+
+
 def load_inputs(args: argparse.Namespace):
     """The search space, the study, the kernels and the weights, or Refused (exit 2)."""
     from rbf_controller.study.config import StudyConfig
 
-    if args.trials < 1:
-        raise Refused(f"--trials {args.trials}: must be >= 1", 2)
-    if args.batch < 1:
-        raise Refused(f"--batch {args.batch}: must be >= 1", 2)
-    if args.workers < 1:
-        raise Refused(f"--workers {args.workers}: must be >= 1", 2)
-    if args.heartbeat < 1:
-        raise Refused(f"--heartbeat {args.heartbeat}: must be >= 1 s", 2)
-    if args.robustness_draws is not None and args.robustness_draws < 0:
-        raise Refused(f"--robustness-draws {args.robustness_draws}: must be >= 0", 2)
+    check_ranges(args)
     unknown = [k for k in args.kernels if k not in TUNED_KERNELS]
     if unknown or not args.kernels:
         raise Refused(f"--kernels: {', '.join(unknown) or 'none given'}; allowed: {', '.join(TUNED_KERNELS)} "
                       "('none' has no estimator to tune)", 2)
-    if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
-        raise Refused(f"--duration {args.duration}: must be > 0 s", 2)
     try:
         space = SearchSpace.from_file(args.space or config_file("tune.yaml"))
         study = StudyConfig.from_file(args.study or config_file("study.yaml"))
@@ -472,6 +494,10 @@ def load_inputs(args: argparse.Namespace):
             study = study.subset(duration=args.duration)
     except (ConfigError, FileNotFoundError) as error:
         raise Refused(str(error), 2) from None
+    first_steps = [r.start_delay for r in study.references.values() if r.shape == "square"]
+    if first_steps and study.duration <= max(first_steps):  # no step to score: no overshoot, no settling
+        raise Refused(f"--duration {study.duration:g}: the square reference's first step comes at "
+                      f"{max(first_steps):g} s; give a longer one", 2)
     weights = parse_weights(args.weights, space.weights)
     return space, study, list(dict.fromkeys(args.kernels)), weights
 
