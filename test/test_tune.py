@@ -413,3 +413,18 @@ def test_help_gives_the_range_of_every_numeric_option(capsys):
         shown = f"[{low:g}, {high:g}]" if isinstance(low, float) else f"[{low}, {high}]"
         described = text.split(f"{option} {name.upper()}", 1)[1].split(" --", 1)[0]
         assert shown in described, (option, described)
+
+
+@pytest.mark.parametrize("arguments, message", [
+    ((), "the following arguments are required: --trials, --out"),
+    (("--trials", "x", "--out", "o"), "argument --trials: invalid int value: 'x'"),
+    (("--trials", "1", "--out", "o", "--bogus"), "unrecognized arguments: --bogus"),
+])
+def test_an_argument_error_is_one_line_with_a_pointer_to_help(capsys, arguments, message):
+    from rbf_controller.tuning.cli import main
+
+    with pytest.raises(SystemExit) as exited:
+        main(list(arguments))
+    assert exited.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"tune: {message} (see tune --help)"]

@@ -130,8 +130,15 @@ def _range_text(name: str) -> str:
     return f"[{low:g}, {high:g}]" if isinstance(low, float) else f"[{low}, {high}]"
 
 
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse's errors in one line (argparse prints the whole usage, six lines, first)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="tune", description=__doc__.split("\n\n")[0])
+    parser = _ArgumentParser(prog="tune", description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", type=int, required=True, help=f"trials to add per kernel in this run ({_range_text('trials')})")
     parser.add_argument("--out", type=Path, required=True, help="output folder (and the default SQLite store)")
     parser.add_argument("--kernels", type=_names, default=list(TUNED_KERNELS),
