@@ -428,3 +428,20 @@ def test_an_argument_error_is_one_line_with_a_pointer_to_help(capsys, arguments,
     assert exited.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines == [f"tune: {message} (see tune --help)"]
+
+
+def test_a_run_that_would_need_more_memory_than_is_available_is_refused_before_any_trial(tune, tmp_path, capsys,
+                                                                                          monkeypatch):
+    from rbf_controller.tuning import cli
+
+    monkeypatch.setattr(cli, "available_memory_bytes", lambda: 2**30)  # 1 GiB left
+    out, store = tmp_path / "out", tmp_path / "store"
+    store.mkdir()
+    url = f"sqlite:///{store / 'tune.db'}"
+    assert tune("--trials", 8, "--out", out, "--storage", url, "--duration", 600, "--batch", 8) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tune: this run needs about 8.0 GiB") and \
+        "but 1.0 GiB are available" in lines[0], lines
+    assert not out.exists() and list(store.iterdir()) == []  # no store, so no trial in it
+    assert tune("--trials", 2, "--out", out, "--storage", url, "--duration", 10, "--batch", 2, "--quiet",
+                "--robustness-draws", 0, "--kernels", "imq") == 0  # a small one fits

@@ -320,3 +320,40 @@ def test_a_ranking_marks_each_neighbouring_pair_separated_or_not():
     text, notes = tuning_report.separated_ranking({"c": 3.0, "a": 1.0, "b": 2.0}, lambda x, y: shares[(x, y)])
     assert text == "a < b ≈ c"
     assert notes == ["a lower than b in 99 % of resamples", "b lower than c in 60 % of resamples"]
+
+
+_MEMORY_PROBE = """
+import resource, sys
+from rbf_controller.paths import config_file
+from rbf_controller.study.config import StudyConfig
+from rbf_controller.tuning import evaluate as evaluation
+from rbf_controller.tuning.robustness import plant_draws
+candidates, draws, duration = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+study = StudyConfig.from_file(config_file("study.yaml")).subset(duration=duration)
+space = evaluation.default_space()
+tuning = space.values_of(study.controller)
+evaluation.evaluate(study, "gaussian", [tuning], None, space, duration=3.0)  # imports and compiling
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+plants = plant_draws(study.plant, space.robustness, draws) if draws else None
+evaluation.evaluate(study, "gaussian", [tuning] * candidates, plants, space)
+print(1024 * (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before))
+"""
+
+
+@pytest.mark.parametrize("candidates, draws, duration", [(32, 0, 10.0), (1, 10, 40.0)])
+def test_tune_s_memory_estimate_covers_what_an_evaluation_takes(candidates, draws, duration):
+    """The traces' part of `tune`'s estimate (the nominal batch, or a robustness evaluation of one
+    point on `draws` plants) is at least the growth of the peak RSS of that evaluation."""
+    import subprocess
+    import sys
+
+    from rbf_controller.tuning.cli import TRACE_BYTES_PER_LANE_SAMPLE, memory_estimate
+
+    growth = int(subprocess.run([sys.executable, "-c", _MEMORY_PROBE, str(candidates), str(draws), str(duration)],
+                                capture_output=True, text=True, check=True).stdout)
+    samples = int(duration * 500)
+    # the nominal batch's lanes with no draws; a robustness evaluation (one point, its baseline) with draws
+    estimate = memory_estimate(samples, 3, candidates if not draws else 0, 1, draws) - memory_estimate(0, 3, 0, 1, 0)
+    lanes = 3 * (candidates + 1) * max(draws, 1)
+    assert growth <= estimate
+    assert estimate <= 1.5 * lanes * samples * TRACE_BYTES_PER_LANE_SAMPLE  # and not far above it

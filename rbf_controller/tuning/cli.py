@@ -509,6 +509,80 @@ def load_inputs(args: argparse.Namespace):
     return space, study, list(dict.fromkeys(args.kernels)), weights
 
 
+# [bytes] per lane and control period of the traces one evaluation holds until it scores them
+# (study.closed_loop.simulate keeps the 12 state fields and the reference's samples, float64):
+# measured 120-136 B as the growth of peak RSS over 15-99 lanes and 5,000-20,000 samples, + 6 %.
+TRACE_BYTES_PER_LANE_SAMPLE = 144
+RUNTIME_BYTES = 320 * 2**20  # [bytes] the interpreter with numpy, numba, optuna, matplotlib (measured 270 MiB)
+
+
+def memory_estimate(samples: int, references: int, batch: int, workers: int, robustness_draws: int) -> int:
+    """[bytes] the peak memory of a run, before it starts:
+
+        RUNTIME_BYTES + TRACE_BYTES_PER_LANE_SAMPLE · samples · max(nominal lanes, robustness lanes)
+
+    samples            duration [s] · rate [Hz], the control periods of a trial
+    nominal lanes      references · (batch + min(workers, batch)): a batch's candidates on every
+                       reference, plus a baseline lane per reference for each worker's group
+    robustness lanes   references · 2 · robustness_draws: one best point and its baseline on every
+                       reference and plant draw (one kernel, one tuning at a time)
+
+    Every evaluation holds its lanes' whole traces until it scores them, so memory grows with the
+    duration: 7 GB per 1,000 s of trial for the default batch of 32 (99 lanes), 14 GB for the
+    default 32 robustness draws (192 lanes). Measured peak RSS of whole runs (kernel imq) against
+    this estimate: 10 s, batch 8, no draws 281 MiB (estimate 339); 62 s, batch 32, no draws
+    664 MiB (741); 200 s, batch 16, no draws 928 MiB (1,020); 62 s, batch 8, 32 draws 1,054 MiB
+    (1,137)."""
+    nominal_lanes = references * (batch + min(workers, batch))
+    robustness_lanes = references * 2 * robustness_draws
+    return RUNTIME_BYTES + TRACE_BYTES_PER_LANE_SAMPLE * samples * max(nominal_lanes, robustness_lanes)
+
+
+def available_memory_bytes() -> int | None:
+    """[bytes] the memory this process may still take: the least of the kernel's MemAvailable, the
+    room left under its cgroup's memory.max (a container's limit) and under its RLIMIT_AS (the
+    address space, e.g. `ulimit -v`); None where none of them can be read."""
+    import resource
+
+    room = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                room.append(int(line.split()[1]) * 1024)
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        cgroup = Path("/proc/self/cgroup").read_text().strip().split("::", 1)[1]
+        folder = Path("/sys/fs/cgroup") / cgroup.lstrip("/")
+        limit = (folder / "memory.max").read_text().strip()
+        if limit != "max":
+            room.append(int(limit) - int((folder / "memory.current").read_text()))
+    except (OSError, ValueError, IndexError):
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        try:
+            status = Path("/proc/self/status").read_text()
+            used = next(int(line.split()[1]) * 1024 for line in status.splitlines() if line.startswith("VmSize:"))
+            room.append(soft - used)
+        except (OSError, ValueError, StopIteration):
+            room.append(soft)
+    return max(0, min(room)) if room else None
+
+
+def check_memory(args: argparse.Namespace, study_config, robustness_draws: int) -> None:
+    """Refused (exit 2) if `memory_estimate` of this run exceeds `available_memory_bytes`."""
+    samples = int(round(study_config.duration * study_config.controller.rate_hz))
+    batch = min(args.batch, args.trials)  # a run of fewer trials never fills a batch
+    needed = memory_estimate(samples, len(study_config.references), batch, args.workers, robustness_draws)
+    available = available_memory_bytes()
+    if available is not None and needed > available:
+        raise Refused(f"this run needs about {needed / 2**30:.1f} GiB ({study_config.duration:g} s trials at "
+                      f"{study_config.controller.rate_hz:g} Hz, batch {args.batch}, {robustness_draws} robustness "
+                      f"draws) but {available / 2**30:.1f} GiB are available: shorten --duration or lower --batch "
+                      f"or --robustness-draws", 2)
+
+
 def _quiet_optuna_warnings() -> None:
     """Optuna's notes that heartbeats, metric names and stale-trial checks are experimental, and
     that heartbeats are meant for Study.optimize (here the CLI records them itself, see
@@ -539,6 +613,8 @@ def _run(args: argparse.Namespace, say) -> int:
     from rbf_controller.tuning.report import write_outputs
 
     space, study_config, kernels, weights = load_inputs(args)
+    robustness_draws = space.robustness.draws if args.robustness_draws is None else args.robustness_draws
+    check_memory(args, study_config, robustness_draws)
     objectives = tuple(evaluation.OBJECTIVES)
     if args.storage is None:
         if args.out.exists() and not args.out.is_dir():
@@ -575,7 +651,6 @@ def _run(args: argparse.Namespace, say) -> int:
     rate = 60.0 * evaluated / elapsed if elapsed > 0 else float("nan")
     say(f"tune: {evaluated} trials in {elapsed:.1f} s ({rate:.0f} trials/min, {len(study_config.references)} "
         f"references of {study_config.duration:g} s each)")
-    robustness_draws = space.robustness.draws if args.robustness_draws is None else args.robustness_draws
     paths = write_outputs(
         args.out, studies=studies, study_config=study_config, space=space, weights=weights, objectives=objectives,
         robustness_draws=robustness_draws, storage_url=url if args.storage is None else _redacted(url),
