@@ -185,6 +185,9 @@ def _bad_space(tmp_path):
     (("--trials", "2000000"), 2, "--trials 2000000: must be in [1, 1000000]"),
     (("--workers", "0"), 2, "--workers 0: must be in [1, 64]"),
     (("--seed", "-1"), 2, "--seed -1: must be in [0, 9223372036854775807]"),
+    # an output folder that cannot be made: refused before the trials (had been 3 tracebacks)
+    (("--out", "/dev/null/x"), 2, "--out /dev/null/x: cannot create the folder: Not a directory"),
+    (("--out", "/proc/no-such-folder/x"), 2, "--out /proc/no-such-folder/x: cannot create the folder: No such file"),
     # a file without end is read up to the cap, not until the machine is out of memory
     (("--space", "/dev/zero"), 2, "tuning file /dev/zero is larger than 4 MiB"),
     (("--study", "/dev/zero"), 2, "study file /dev/zero is larger than 4 MiB"),
@@ -445,3 +448,14 @@ def test_a_run_that_would_need_more_memory_than_is_available_is_refused_before_a
     assert not out.exists() and list(store.iterdir()) == []  # no store, so no trial in it
     assert tune("--trials", 2, "--out", out, "--storage", url, "--duration", 10, "--batch", 2, "--quiet",
                 "--robustness-draws", 0, "--kernels", "imq") == 0  # a small one fits
+
+
+def test_an_out_folder_that_cannot_be_made_is_refused_before_any_trial_with_any_storage(tune, tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'tune.db'}"
+    assert tune("--trials", 2, "--out", "/dev/null/x", "--storage", url) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "tune: --out /dev/null/x: cannot create the folder: Not a directory"]
+    assert sorted(tmp_path.iterdir()) == []  # the store was never opened
+    # the folders made for --out are removed again when the storage is refused
+    assert tune("--trials", 2, "--out", tmp_path / "a" / "b" / "c", "--storage", "nosuchdb://x") == 1
+    assert sorted(tmp_path.iterdir()) == []

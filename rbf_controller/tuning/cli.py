@@ -41,9 +41,11 @@ fronts.csv (each kernel's Pareto front), best_<kernel>.yaml (the best front poin
 `--robustness-draws` > 0), figures/*.png (drawn by `report.tuning_figures`) and report.md (see
 `tuning.report`).
 
-Refusals (one line on stderr, nothing written or overwritten): a bad search space or option
-(exit 2), an unreachable storage (exit 1), a study name that exists with other objectives or
-directions (exit 1).
+Refusals, all before the first trial (one line on stderr, nothing written or overwritten): a bad
+search space or option, a numeric option outside its range (ARGUMENT_RANGES), a configuration
+file over 4 MiB, an --out folder that cannot be made, a run that needs more memory than is
+available (`memory_estimate`) (exit 2); an unreachable storage (exit 1), a study name that exists
+with other objectives or directions (exit 1).
 """
 
 from __future__ import annotations
@@ -583,6 +585,26 @@ def check_memory(args: argparse.Namespace, study_config, robustness_draws: int) 
                       f"or --robustness-draws", 2)
 
 
+def make_out(out: Path) -> list[Path]:
+    """Makes the folder `out` (and its missing parents); returns the folders it created,
+    outermost first. Refused (exit 2) if `out` is not a folder or cannot be made one."""
+    if out.exists() and not out.is_dir():
+        raise Refused(f"--out {out} exists and is not a folder", 2)
+    missing = [folder for folder in (out, *out.parents) if not folder.exists()][::-1]
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        for folder in reversed(missing):  # those this call made before it failed
+            try:
+                folder.rmdir()
+            except OSError:
+                pass
+        raise Refused(f"--out {out}: cannot create the folder: {error.strerror}", 2) from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise Refused(f"--out {out}: the folder is not writable", 2)
+    return missing
+
+
 def _quiet_optuna_warnings() -> None:
     """Optuna's notes that heartbeats, metric names and stale-trial checks are experimental, and
     that heartbeats are meant for Study.optimize (here the CLI records them itself, see
@@ -616,14 +638,21 @@ def _run(args: argparse.Namespace, say) -> int:
     robustness_draws = space.robustness.draws if args.robustness_draws is None else args.robustness_draws
     check_memory(args, study_config, robustness_draws)
     objectives = tuple(evaluation.OBJECTIVES)
-    if args.storage is None:
-        if args.out.exists() and not args.out.is_dir():
-            raise Refused(f"--out {args.out} exists and is not a folder", 2)
-        args.out.mkdir(parents=True, exist_ok=True)  # the store lives in it
+    # The output folder first (the default store lives in it, and a folder that cannot be made is
+    # better refused now than after the trials); removed again if the storage is refused.
+    created = make_out(args.out)
     url = storage_url(args)
-    storage = open_storage(url, args.heartbeat, shown=args.storage)
     names = study_names(args.study_name, kernels)
-    check_existing(storage, names, objectives)
+    try:
+        storage = open_storage(url, args.heartbeat, shown=args.storage)
+        check_existing(storage, names, objectives)
+    except Refused:
+        for folder in reversed(created):
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (a store file SQLite created): left
+                break
+        raise
     studies = open_studies(storage, names, objectives, args.batch, args.seed, shared=args.storage is not None)
 
     def evaluate_batch(kernel, candidates):
