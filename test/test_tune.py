@@ -459,3 +459,36 @@ def test_an_out_folder_that_cannot_be_made_is_refused_before_any_trial_with_any_
     # the folders made for --out are removed again when the storage is refused
     assert tune("--trials", 2, "--out", tmp_path / "a" / "b" / "c", "--storage", "nosuchdb://x") == 1
     assert sorted(tmp_path.iterdir()) == []
+
+
+def _read_only_refusal(tune, capsys, out, writable, url):
+    # a store with trials in it, then the same store read-only
+    assert tune("--trials", 2, "--out", out, "--storage", writable, "--kernels", "imq", "--batch", 2,
+                "--robustness-draws", 0, "--quiet") == 0
+    engine = sqlalchemy.create_engine(writable.replace("postgresql://", "postgresql+psycopg2://"))
+    with engine.connect() as connection:
+        before = connection.execute(sqlalchemy.text("SELECT trial_id, state FROM trials ORDER BY trial_id")).all()
+    capsys.readouterr()
+    assert tune("--trials", 2, "--out", out / "again", "--storage", url, "--kernels", "imq,gaussian") == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"tune: cannot write to storage {url}: "), lines
+    with engine.connect() as connection:
+        after = connection.execute(sqlalchemy.text("SELECT trial_id, state FROM trials ORDER BY trial_id")).all()
+        studies = connection.execute(sqlalchemy.text("SELECT study_name FROM studies")).scalars().all()
+    assert after == before and studies == ["rbf-tune-imq"]  # no trial, no study added
+    assert not (out / "again").exists()
+    return lines[0]
+
+
+def test_a_read_only_sqlite_store_is_refused_in_one_line(tune, tmp_path, capsys):
+    path = tmp_path / "store.db"
+    url = f"sqlite:///file:{path}?mode=ro&uri=true"
+    # (had been 96 lines of StorageInternalError at the first write)
+    line = _read_only_refusal(tune, capsys, tmp_path / "out", f"sqlite:///{path}", url)
+    assert line.endswith("attempt to write a readonly database")
+
+
+def test_a_read_only_postgresql_store_is_refused_in_one_line(tune, postgres_url, tmp_path, capsys):
+    url = f"{postgres_url}?options=-c%20default_transaction_read_only%3Don"
+    line = _read_only_refusal(tune, capsys, tmp_path / "out", postgres_url, url)
+    assert line.endswith("cannot execute UPDATE in a read-only transaction")

@@ -44,7 +44,8 @@ fronts.csv (each kernel's Pareto front), best_<kernel>.yaml (the best front poin
 Refusals, all before the first trial (one line on stderr, nothing written or overwritten): a bad
 search space or option, a numeric option outside its range (ARGUMENT_RANGES), a configuration
 file over 4 MiB, an --out folder that cannot be made, a run that needs more memory than is
-available (`memory_estimate`) (exit 2); an unreachable storage (exit 1), a study name that exists
+available (`memory_estimate`), a store that cannot be written (`check_writable`) (exit 2); an
+unreachable storage (exit 1), a study name that exists
 with other objectives or directions (exit 1).
 """
 
@@ -228,6 +229,24 @@ def open_storage(url: str, heartbeat: int, shown: str | None = None):
             time.sleep(0.5 * (attempt + 1))
         except Exception as error:  # sqlalchemy's OperationalError, ArgumentError, a missing driver, ...
             raise Refused(f"cannot open storage {_redacted(shown or url)}: {_first_line(error)}") from None
+
+
+def check_writable(storage, shown: str) -> None:
+    """Refused (exit 2) if the store cannot be written (a read-only SQLite file or URL, a
+    PostgreSQL role or database that is read-only): Optuna would fail only at the first write,
+    with a StorageInternalError and its traceback. The probe rewrites the schema row with itself
+    in a transaction that is rolled back, so nothing changes."""
+    from sqlalchemy import text
+
+    try:
+        with storage.engine.connect() as connection:
+            transaction = connection.begin()
+            try:
+                connection.execute(text("UPDATE version_info SET schema_version = schema_version"))
+            finally:
+                transaction.rollback()
+    except Exception as error:  # sqlalchemy's OperationalError ("attempt to write a readonly database"), ...
+        raise Refused(f"cannot write to storage {_redacted(shown)}: {_first_line(error)}", 2) from None
 
 
 class _optuna_quiet:
@@ -645,6 +664,7 @@ def _run(args: argparse.Namespace, say) -> int:
     names = study_names(args.study_name, kernels)
     try:
         storage = open_storage(url, args.heartbeat, shown=args.storage)
+        check_writable(storage, args.storage or url)
         check_existing(storage, names, objectives)
     except Refused:
         for folder in reversed(created):
