@@ -215,7 +215,8 @@ def test_a_study_name_that_exists_with_other_objectives_is_refused_and_left_as_i
 
     assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "gaussian,imq") == 1
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and "study 'mine-imq' exists in the storage with other objectives" in lines[0], lines
+    assert len(lines) == 1 and "study 'mine-imq' exists in the storage with other objectives (accuracy (maximize), " \
+        "latency (minimize)); tune's are tracking_deg, overshoot_pct, settling_s, effort_ratio" in lines[0], lines
     assert (out / "report.md").read_text() == "an earlier report\n"
     assert sorted(p.name for p in out.iterdir()) == ["report.md", "tune.db"]
     assert (out / "tune.db").read_bytes() == database  # not even mine-gaussian was created
@@ -492,3 +493,12 @@ def test_a_read_only_postgresql_store_is_refused_in_one_line(tune, postgres_url,
     url = f"{postgres_url}?options=-c%20default_transaction_read_only%3Don"
     line = _read_only_refusal(tune, capsys, tmp_path / "out", postgres_url, url)
     assert line.endswith("cannot execute UPDATE in a read-only transaction")
+
+
+def test_a_study_without_metric_names_is_refused_with_its_directions(tune, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    optuna.create_study(study_name="mine-imq", storage=_sqlite(out), direction="maximize")
+    assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "imq") == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "with other objectives (1 unnamed: maximize); tune's are" in lines[0], lines

@@ -281,9 +281,11 @@ def check_existing(storage, names: dict[str, str], objectives) -> None:
         directions = [d.name.lower() for d in study.directions]
         metric_names = study.metric_names
         if directions != ["minimize"] * len(objectives) or (metric_names is not None and list(metric_names) != list(objectives)):
-            raise Refused(f"study {name!r} exists in the storage with other objectives ({', '.join(metric_names or [])}; "
-                          f"{', '.join(directions)}); tune's are {', '.join(objectives)}, all minimised: choose "
-                          f"another --study-name")
+            # a study made without metric names (Optuna's default) has only its directions to show
+            theirs = (", ".join(f"{n} ({d})" for n, d in zip(metric_names, directions)) if metric_names else
+                      f"{len(directions)} unnamed: {', '.join(directions)}")
+            raise Refused(f"study {name!r} exists in the storage with other objectives ({theirs}); tune's are "
+                          f"{', '.join(objectives)}, all minimised: choose another --study-name")
 
 
 def _sampler_seed(seed: int, name: str, stored_trials: int, shared: bool) -> int:
