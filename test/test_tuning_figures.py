@@ -84,6 +84,21 @@ def test_importances_and_robustness_draw_what_they_are_given(tmp_path):
     assert tuning_figures.tuning_caption(tmp_path / "importances.png").startswith("Parameter importances")
 
 
+def test_the_importances_legend_is_in_the_first_panel_with_bars_and_absent_without_bars():
+    import warnings
+
+    table = {"score": {"eta": 0.7, "gamma": 0.3}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib's "No artists with labels found to put in legend"
+        figure = tuning_figures.build_importance_figure({"gaussian": {}, "imq": table}, ["eta", "gamma"],
+                                                        {"score": "weighted score"})
+        empty = tuning_figures.build_importance_figure({"gaussian": {}, "imq": {}}, ["eta", "gamma"], {})
+    gaussian, imq = figure.axes
+    assert gaussian.get_legend() is None
+    assert [text.get_text() for text in imq.get_legend().get_texts()] == ["weighted score"]
+    assert all(ax.get_legend() is None for ax in empty.axes)
+
+
 def test_the_pareto_axes_zoom_to_the_fronts_and_the_trials_beyond_are_counted(kernels):
     """A trial far off every front (94 % overshoot, 7× the effort) must not set the axes: they
     span the fronts, shared tunings and best points with a margin, and what is left out is said."""

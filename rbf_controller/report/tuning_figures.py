@@ -207,7 +207,11 @@ def build_importance_figure(by_kernel: Mapping[str, Mapping[str, Mapping[str, fl
             ax.set_ylim(0, 1)
             ax.set_title(kernel, color=controller_color(kernel))
             ax.set_ylabel("importance (PED-ANOVA) [-]")
-        axes[0][0].legend(loc="upper right", fontsize=10)
+        # The legend in the first panel with bars: one with "too few trials" has nothing to name
+        # (matplotlib warns "No artists with labels"), and with no bars at all there is none.
+        drawn = [ax for ax, kernel in zip(axes[0], kernels) if by_kernel[kernel]]
+        if drawn:
+            drawn[0].legend(loc="upper right", fontsize=10)
         figure.suptitle("Parameter importances per kernel, per objective and for the weighted score")
     return figure
 
