@@ -213,7 +213,7 @@ def open_storage(url: str, heartbeat: int, shown: str | None = None):
     engine_kwargs = {}
     if url.startswith("postgresql"):
         engine_kwargs = {"connect_args": {"connect_timeout": 10}}  # a dead host: a refusal in 10 s, not a hang
-    from sqlalchemy.exc import IntegrityError, ProgrammingError
+    from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
 
     for attempt in range(5):
         try:
@@ -221,9 +221,12 @@ def open_storage(url: str, heartbeat: int, shown: str | None = None):
                 return RDBStorage(url, engine_kwargs=engine_kwargs, heartbeat_interval=heartbeat,
                                   grace_period=STALE_BEATS * heartbeat,
                                   heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1))
-        except (IntegrityError, ProgrammingError) as error:
+        except (IntegrityError, ProgrammingError, OperationalError) as error:
             # Workers started together on an empty database race to create Optuna's tables; the
-            # loser's CREATE fails on a duplicate. The tables exist then: open it again.
+            # loser's CREATE fails on a duplicate (SQLite: an OperationalError "table ... already
+            # exists"). The tables exist then: open it again. Any other OperationalError is a refusal.
+            if isinstance(error, OperationalError) and "already exists" not in str(error):
+                raise Refused(f"cannot open storage {_redacted(shown or url)}: {_first_line(error)}") from None
             if attempt == 4:
                 raise Refused(f"cannot open storage {_redacted(shown or url)}: {_first_line(error)}") from None
             time.sleep(0.5 * (attempt + 1))
