@@ -502,3 +502,67 @@ def test_a_study_without_metric_names_is_refused_with_its_directions(tune, tmp_p
     assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "imq") == 1
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and "with other objectives (1 unnamed: maximize); tune's are" in lines[0], lines
+
+
+def _running_trial(url, name, delay, *arguments):
+    """A worker started on `name`'s store with `arguments`, once it has a RUNNING trial that
+    names it (its evaluation started: a worker killed before that is found by the age rule)."""
+
+    def named_running():
+        if _count(url, name, TrialState.RUNNING) == 0:
+            return False
+        running = optuna.load_study(study_name=name, storage=url).get_trials(states=(TrialState.RUNNING,))
+        return any("worker" in t.user_attrs for t in running)
+
+    worker = _worker(*arguments, delay=delay)
+    deadline = time.monotonic() + 60
+    while not named_running():
+        assert worker.poll() is None, worker.communicate()
+        assert time.monotonic() < deadline, "the worker did not get going"
+        time.sleep(0.05)
+    return worker
+
+
+def test_a_worker_killed_by_sigkill_is_reaped_by_the_next_run_at_once(tune, tmp_path):
+    """The OOM killer's SIGKILL: the next run, started at once (well within three beats of the
+    default 10 s heartbeat), leaves no trial RUNNING and requeues the killed ones."""
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-imq"
+    arguments = ("--out", out, "--kernels", "imq", "--batch", 2, "--robustness-draws", 0, "--quiet")
+    worker = _running_trial(url, name, 30.0, "--trials", 2, *arguments)
+    worker.send_signal(signal.SIGKILL)
+    worker.wait(10)
+    worker.communicate()
+    killed = _count(url, name, TrialState.RUNNING)
+    assert killed >= 1
+    assert tune("--trials", 1, *arguments) == 0
+    trials = optuna.load_study(study_name=name, storage=url).get_trials(deepcopy=False)
+    states = [t.state for t in trials]
+    assert TrialState.RUNNING not in states and states.count(TrialState.FAIL) == killed
+    assert sum("failed_trial" in t.system_attrs for t in trials) == killed  # queued again
+
+
+def test_a_running_worker_s_heartbeat_reaps_a_dead_worker_s_trials_during_its_batch(tmp_path):
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-imq"
+    arguments = ("--out", out, "--kernels", "imq", "--batch", 1, "--robustness-draws", 0, "--quiet",
+                 "--heartbeat", 1)
+    first = _running_trial(url, name, 30.0, "--trials", 1, *arguments)
+    first.send_signal(signal.SIGKILL)
+    first.wait(10)
+    first.communicate()
+    # the dead worker's trial as one of another machine's: only its silent heartbeat tells
+    storage = optuna.storages.RDBStorage(url)
+    (dead,) = [t for t in storage.get_all_trials(storage.get_study_id_from_name(name)) if t.state == TrialState.RUNNING]
+    storage.set_trial_user_attr(dead._trial_id, "process_space", "elsewhere")
+    second = _worker("--trials", 1, *arguments, delay=20.0)  # one long batch
+    try:
+        deadline = time.monotonic() + 15
+        while _states(url, name)[dead.number] == TrialState.RUNNING:
+            assert second.poll() is None, second.communicate()  # reaped while the batch runs, not at its end
+            assert time.monotonic() < deadline, "the dead worker's trial stayed RUNNING"
+            time.sleep(0.2)
+        assert _states(url, name)[dead.number] == TrialState.FAIL
+    finally:
+        second.kill()
+        second.communicate()

@@ -31,8 +31,10 @@ heartbeat (`--heartbeat` seconds); a trial whose heartbeat is older than three b
 a killed worker: the next batch of any worker (or the end of its run) marks it FAIL and queues
 its parameters again (`RetryHeartbeatStaleTrialCallback`; `fail_dead_trials` also catches one
 killed before its first beat), so a kill loses at most the batch in flight and never counts it as
-complete. A run started within three beats of the kill finds them stale only later (at a
-following batch, or the next run). Ctrl-C (SIGINT) and SIGTERM mark the batch in flight FAIL at
+complete. Every beat of a running worker looks for such trials too, so a long batch does not
+delay the cleanup. A worker on the same machine (and PID namespace) whose process is gone, e.g.
+killed by the OOM killer, has its trials failed and queued again at once, by the next run or the
+next beat of a running one, without waiting for its heartbeat to age. Ctrl-C (SIGINT) and SIGTERM mark the batch in flight FAIL at
 once. A second run of the same command adds `--trials` more trials to the same studies.
 
 **Outputs** (under `--out`, from every complete trial in the store, not only this run's):
@@ -73,6 +75,19 @@ TUNED_KERNELS = tuple(k for k in KERNEL_NAMES if k != "none")  # "none" has no e
 DATABASE = "tune.db"
 DEFAULT_STUDY_NAME = "rbf-tune"
 WORKER = f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _process_space() -> str:
+    """The machine boot and the PID namespace this process runs in: two workers that share it
+    see each other's process ids, so one can tell at once that the other has died."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+        return f"{boot}/{os.readlink('/proc/self/ns/pid')}"
+    except OSError:
+        return ""  # no /proc: dead workers are found by their heartbeats only
+
+
+PROCESS_SPACE = _process_space()
 STALE_BEATS = 3  # a trial whose heartbeat is older than this many beats belongs to a dead worker
 
 
@@ -328,10 +343,14 @@ def distributions(space) -> dict:
 
 
 class Heartbeat:
-    """Records a heartbeat for every trial in flight, every `interval` seconds, in a thread."""
+    """Records a heartbeat for every trial in flight, every `interval` seconds, in a thread, and
+    at each beat reaps the trials of dead workers in `studies` (`fail_dead_trials`), so that a
+    worker killed while this one evaluates a long batch (the OOM killer's SIGKILL leaves no
+    chance to clean up) does not leave its trials RUNNING until this run's next batch."""
 
-    def __init__(self, storage, interval: float) -> None:
+    def __init__(self, storage, interval: float, studies: dict | None = None) -> None:
         self.storage, self.interval = storage, interval
+        self.studies = dict(studies or {})
         self.trial_ids: set[int] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -363,6 +382,13 @@ class Heartbeat:
                     self.storage.record_heartbeat(trial_id)
                 except Exception:  # a storage hiccup: the next beat retries; a dead store ends the run anyway
                     pass
+            for study in self.studies.values():
+                if self._stop.is_set():
+                    break
+                try:
+                    fail_dead_trials(study, STALE_BEATS * self.interval)
+                except Exception:  # as for a beat: the next one retries
+                    pass
 
 
 @dataclass
@@ -379,7 +405,11 @@ def fail_dead_trials(study, grace_seconds: float) -> None:
     worker killed between creating a trial and its first beat leaves one that Optuna never finds
     stale; every live worker names itself on its trial (user attribute "worker") right after
     that first beat, so a RUNNING trial without a name, started more than `grace_seconds` ago
-    (by this machine's clock), is such an orphan."""
+    (by this machine's clock), is such an orphan. A trial of a worker on this machine and in this
+    PID namespace (user attribute "process_space", `PROCESS_SPACE`) whose process no longer exists
+    is failed at once, without waiting for its heartbeat to age: a run started right after an
+    OOM kill cleans up after it. (A process id taken again by another process only delays that
+    to the heartbeat's rule.)"""
     import datetime
 
     import optuna
@@ -390,15 +420,39 @@ def fail_dead_trials(study, grace_seconds: float) -> None:
     now = datetime.datetime.now()
     callback = study._storage.get_heartbeat_stale_trial_callback()
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        if "worker" in trial.user_attrs or trial.datetime_start is None:
-            continue
-        if (now - trial.datetime_start).total_seconds() <= grace_seconds:
+        if "worker" in trial.user_attrs:
+            if not _died_here(trial.user_attrs):
+                continue
+        elif trial.datetime_start is None or (now - trial.datetime_start).total_seconds() <= grace_seconds:
             continue
         try:
             if study._storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL) and callback:
                 callback(study, study._storage.get_trial(trial._trial_id))
         except UpdateFinishedTrialError:  # another worker failed it first
             pass
+
+
+def _died_here(attributes) -> bool:
+    """True if the worker named in a trial's user `attributes` ran in this PROCESS_SPACE and its
+    process is gone."""
+    if not PROCESS_SPACE or attributes.get("process_space") != PROCESS_SPACE:
+        return False
+    try:
+        pid = int(str(attributes["worker"]).rsplit(":", 1)[1])
+    except (IndexError, ValueError):
+        return False
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # alive, another user's
+        return False
+    try:  # a zombie (killed, not yet waited for by its parent) is dead too
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
 
 
 def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch, heartbeat: Heartbeat,
@@ -427,6 +481,7 @@ def run_batches(studies: dict, storage, trials: int, batch: int, evaluate_batch,
                     in_flight.append(trial)
                     heartbeat.add(trial._trial_id)
                     # which machine and process evaluated it; after the first beat (fail_dead_trials)
+                    trial.set_user_attr("process_space", PROCESS_SPACE)  # first: with "worker" it is judged
                     trial.set_user_attr("worker", WORKER)
                 with GATE.evaluation():
                     values = evaluate_batch(kernel, [trial.params for trial in in_flight])
@@ -691,7 +746,7 @@ def _run(args: argparse.Namespace, say) -> int:
     previous = {signum: signal.signal(signum, GATE.handler) for signum in (signal.SIGINT, signal.SIGTERM)}
     started = time.perf_counter()
     try:
-        with Heartbeat(storage, args.heartbeat) as heartbeat:
+        with Heartbeat(storage, args.heartbeat, studies) as heartbeat:
             counts = run_batches(studies, storage, args.trials, args.batch, evaluate_batch, heartbeat, log=say)
     except Interrupted as interruption:
         print(f"tune: interrupted ({interruption}); the trials in flight are marked FAIL, every told one is "
