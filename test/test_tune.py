@@ -444,7 +444,7 @@ def test_a_run_that_would_need_more_memory_than_is_available_is_refused_before_a
     url = f"sqlite:///{store / 'tune.db'}"
     assert tune("--trials", 8, "--out", out, "--storage", url, "--duration", 600, "--batch", 8) == 2
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("tune: this run needs about 8.0 GiB") and \
+    assert len(lines) == 1 and lines[0].startswith("tune: this run needs about 4.2 GiB") and \
         "but 1.0 GiB are available" in lines[0], lines
     assert not out.exists() and list(store.iterdir()) == []  # no store, so no trial in it
     assert tune("--trials", 2, "--out", out, "--storage", url, "--duration", 10, "--batch", 2, "--quiet",

@@ -357,3 +357,18 @@ def test_tune_s_memory_estimate_covers_what_an_evaluation_takes(candidates, draw
     lanes = 3 * (candidates + 1) * max(draws, 1)
     assert growth <= estimate
     assert estimate <= 1.5 * lanes * samples * TRACE_BYTES_PER_LANE_SAMPLE  # and not far above it
+
+
+def test_plants_scored_a_group_at_a_time_give_the_numbers_of_one_bank(study, space, monkeypatch):
+    """Robustness draws are scored PLANTS_PER_BANK at a time (memory bounded whatever the
+    draws): bit for bit the numbers of all the plants in one bank."""
+    from rbf_controller.tuning import evaluate as evaluation
+
+    short = study.subset(duration=4.0)
+    plants = plant_draws(short.plant, space.robustness, 5)
+    candidates = [space.values_of(short.controller)]
+    monkeypatch.setattr(evaluation, "PLANTS_PER_BANK", 5)
+    one_bank = evaluate(short, "imq", candidates, plants, space)
+    monkeypatch.setattr(evaluation, "PLANTS_PER_BANK", 2)
+    assert np.array_equal(evaluate(short, "imq", candidates, plants, space), one_bank)
+    assert one_bank.shape == (1, 5, 4)

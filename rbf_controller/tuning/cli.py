@@ -605,17 +605,20 @@ def memory_estimate(samples: int, references: int, batch: int, workers: int, rob
     samples            duration [s] · rate [Hz], the control periods of a trial
     nominal lanes      references · (batch + min(workers, batch)): a batch's candidates on every
                        reference, plus a baseline lane per reference for each worker's group
-    robustness lanes   references · 2 · robustness_draws: one best point and its baseline on every
-                       reference and plant draw (one kernel, one tuning at a time)
+    robustness lanes   references · 2 · min(robustness_draws, evaluate.PLANTS_PER_BANK): one best
+                       point and its baseline on every reference and plant draw (one kernel, one
+                       tuning and at most PLANTS_PER_BANK draws at a time)
 
     Every evaluation holds its lanes' whole traces until it scores them, so memory grows with the
-    duration: 7 GB per 1,000 s of trial for the default batch of 32 (99 lanes), 14 GB for the
-    default 32 robustness draws (192 lanes). Measured peak RSS of whole runs (kernel imq) against
-    this estimate: 10 s, batch 8, no draws 281 MiB (estimate 339); 62 s, batch 32, no draws
-    664 MiB (741); 200 s, batch 16, no draws 928 MiB (1,020); 62 s, batch 8, 32 draws 1,054 MiB
-    (1,137)."""
+    duration: 7 GB per 1,000 s of trial for the default batch of 32 (99 lanes; the robustness
+    draws' 96 lanes about the same). Measured peak RSS of whole runs (kernel imq) against this
+    estimate: 10 s, batch 8, no draws 281 MiB (estimate 339); 62 s, batch 32, no draws 664 MiB
+    (741); 200 s, batch 16, no draws 928 MiB (1,020); 62 s, batch 8, 32 draws 660 MiB (729);
+    20 s, batch 8, 200 draws 392 MiB (452)."""
     nominal_lanes = references * (batch + min(workers, batch))
-    robustness_lanes = references * 2 * robustness_draws
+    from rbf_controller.tuning.evaluate import PLANTS_PER_BANK
+
+    robustness_lanes = references * 2 * min(robustness_draws, PLANTS_PER_BANK)
     return RUNTIME_BYTES + TRACE_BYTES_PER_LANE_SAMPLE * samples * max(nominal_lanes, robustness_lanes)
 
 

@@ -44,6 +44,10 @@ from rbf_controller.study.results import trace_metrics
 from rbf_controller.tuning.space import SearchSpace
 
 OBJECTIVES = ("tracking_deg", "overshoot_pct", "settling_s", "effort_ratio")
+# Plants scored in one bank at most: more (robustness draws) are scored a group after another, so
+# the traces held at once, and the memory, do not grow with the number of plants. The groups give
+# the same numbers bit for bit: a lane's numbers do not depend on the plants of its neighbours.
+PLANTS_PER_BANK = 16
 SMOOTH_SHAPES = ("sine", "triangle")
 STEP_SHAPE = "square"
 
@@ -68,6 +72,8 @@ def evaluate(study: StudyConfig, kernel: str, candidates: Sequence[Mapping],
     workers    processes to split the lanes over (1: this process; 2: one per core): the
                candidates in contiguous groups, each with its own baseline lanes, or, for fewer
                candidates than workers, the plants
+    In one process the plants are scored PLANTS_PER_BANK at a time (the same numbers), so the
+    memory held is that of at most 16 plants' traces however many are given.
     ConfigError for a candidate the space or the controller refuses, or a study that is not the
     single link's.
     """
@@ -94,7 +100,8 @@ def evaluate(study: StudyConfig, kernel: str, candidates: Sequence[Mapping],
         groups = [g for g in np.array_split(np.arange(len(plants)), min(workers, len(plants))) if len(g)]
         jobs = [(controllers, baseline, references, [plants[i] for i in g], samples) for g in groups]
         return np.concatenate(_in_workers(jobs), axis=1)
-    return _score((controllers, baseline, references, plants, samples))
+    groups = [plants[i:i + PLANTS_PER_BANK] for i in range(0, len(plants), PLANTS_PER_BANK)]
+    return np.concatenate([_score((controllers, baseline, references, group, samples)) for group in groups], axis=1)
 
 
 def evaluate_study_tuning(study: StudyConfig, kernel: str, plants: Sequence[PlantConfig] | None = None,
