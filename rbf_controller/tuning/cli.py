@@ -662,7 +662,7 @@ def check_memory(args: argparse.Namespace, study_config, robustness_draws: int) 
     available = available_memory_bytes()
     if available is not None and needed > available:
         raise Refused(f"this run needs about {needed / 2**30:.1f} GiB ({study_config.duration:g} s trials at "
-                      f"{study_config.controller.rate_hz:g} Hz, batch {args.batch}, {robustness_draws} robustness "
+                      f"{study_config.controller.rate_hz:g} Hz, batch {batch}, {robustness_draws} robustness "
                       f"draws) but {available / 2**30:.1f} GiB are available: shorten --duration or lower --batch "
                       f"or --robustness-draws", 2)
 
