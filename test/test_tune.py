@@ -176,6 +176,23 @@ def _bad_space(tmp_path):
     (("--storage", "postgresql://nobody:secret@127.0.0.1:1/nothing"), 1,
      "cannot open storage postgresql://nobody:***@127.0.0.1:1/nothing: connection to server at \"127.0.0.1\", port 1 failed"),
     (("--storage", "nosuchdb://x"), 1, "cannot open storage nosuchdb://x"),
+    # every numeric option within its documented range (--help), refused before any work starts
+    (("--duration", "1e6"), 2, "--duration 1e+06: must be in [1, 86400] s"),  # was OOM-killed at 24 GB
+    (("--duration", "1e300"), 2, "--duration 1e+300: must be in [1, 86400] s"),  # was a ValueError traceback
+    (("--duration", "1e-9"), 2, "--duration 1e-09: must be in [1, 86400] s"),  # was a ValueError traceback
+    (("--duration", "nan"), 2, "--duration nan: must be in [1, 86400] s"),
+    (("--duration", "1"), 2, "--duration 1: the square reference's first step comes at 1 s"),
+    (("--robustness-draws", "1000000000"), 2, "--robustness-draws 1000000000: must be in [0, 100000]"),
+    (("--heartbeat", str(10**20)), 2, "--heartbeat 100000000000000000000: must be in [1, 3600] s"),
+    (("--trials", "2000000"), 2, "--trials 2000000: must be in [1, 1000000]"),
+    (("--workers", "0"), 2, "--workers 0: must be in [1, 64]"),
+    (("--seed", "-1"), 2, "--seed -1: must be in [0, 9223372036854775807]"),
+    # an output folder that cannot be made: refused before the trials (had been 3 tracebacks)
+    (("--out", "/dev/null/x"), 2, "--out /dev/null/x: cannot create the folder: Not a directory"),
+    (("--out", "/proc/no-such-folder/x"), 2, "--out /proc/no-such-folder/x: cannot create the folder: No such file"),
+    # a file without end is read up to the cap, not until the machine is out of memory
+    (("--space", "/dev/zero"), 2, "tuning file /dev/zero is larger than 4 MiB"),
+    (("--study", "/dev/zero"), 2, "study file /dev/zero is larger than 4 MiB"),
 ])
 def test_bad_input_is_refused_in_one_line_and_writes_nothing(tune, tmp_path, capsys, arguments, code, message):
     out = tmp_path / "out"
@@ -200,7 +217,8 @@ def test_a_study_name_that_exists_with_other_objectives_is_refused_and_left_as_i
 
     assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "gaussian,imq") == 1
     lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and "study 'mine-imq' exists in the storage with other objectives" in lines[0], lines
+    assert len(lines) == 1 and "study 'mine-imq' exists in the storage with other objectives (accuracy (maximize), " \
+        "latency (minimize)); tune's are tracking_deg, overshoot_pct, settling_s, effort_ratio" in lines[0], lines
     assert (out / "report.md").read_text() == "an earlier report\n"
     assert sorted(p.name for p in out.iterdir()) == ["report.md", "tune.db"]
     assert (out / "tune.db").read_bytes() == database  # not even mine-gaussian was created
@@ -387,3 +405,166 @@ def test_the_controller_starts_with_a_best_params_file(tune, tmp_path):
             process.communicate()
     assert process.returncode == 0, "".join(output) + rest
     assert config.kernel == "laplacian" and "Traceback" not in rest
+
+
+def test_help_gives_the_range_of_every_numeric_option(capsys):
+    from rbf_controller.tuning.cli import ARGUMENT_RANGES, main
+
+    with pytest.raises(SystemExit) as exited:
+        main(["--help"])
+    assert exited.value.code == 0
+    text = " ".join(capsys.readouterr().out.split("options:", 1)[1].split())
+    for name, (low, high) in ARGUMENT_RANGES.items():
+        option = f"--{name.replace('_', '-')}"
+        shown = f"[{low:g}, {high:g}]" if isinstance(low, float) else f"[{low}, {high}]"
+        described = text.split(f"{option} {name.upper()}", 1)[1].split(" --", 1)[0]
+        assert shown in described, (option, described)
+
+
+@pytest.mark.parametrize("arguments, message", [
+    ((), "the following arguments are required: --trials, --out"),
+    (("--trials", "x", "--out", "o"), "argument --trials: invalid int value: 'x'"),
+    (("--trials", "1", "--out", "o", "--bogus"), "unrecognized arguments: --bogus"),
+])
+def test_an_argument_error_is_one_line_with_a_pointer_to_help(capsys, arguments, message):
+    from rbf_controller.tuning.cli import main
+
+    with pytest.raises(SystemExit) as exited:
+        main(list(arguments))
+    assert exited.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"tune: {message} (see tune --help)"]
+
+
+def test_a_run_that_would_need_more_memory_than_is_available_is_refused_before_any_trial(tune, tmp_path, capsys,
+                                                                                          monkeypatch):
+    from rbf_controller.tuning import cli
+
+    monkeypatch.setattr(cli, "available_memory_bytes", lambda: 2**30)  # 1 GiB left
+    out, store = tmp_path / "out", tmp_path / "store"
+    store.mkdir()
+    url = f"sqlite:///{store / 'tune.db'}"
+    assert tune("--trials", 8, "--out", out, "--storage", url, "--duration", 600, "--batch", 8) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("tune: this run needs about 4.2 GiB") and \
+        "but 1.0 GiB are available" in lines[0], lines
+    assert not out.exists() and list(store.iterdir()) == []  # no store, so no trial in it
+    assert tune("--trials", 2, "--out", out, "--storage", url, "--duration", 10, "--batch", 2, "--quiet",
+                "--robustness-draws", 0, "--kernels", "imq") == 0  # a small one fits
+
+
+def test_an_out_folder_that_cannot_be_made_is_refused_before_any_trial_with_any_storage(tune, tmp_path, capsys):
+    url = f"sqlite:///{tmp_path / 'tune.db'}"
+    assert tune("--trials", 2, "--out", "/dev/null/x", "--storage", url) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "tune: --out /dev/null/x: cannot create the folder: Not a directory"]
+    assert sorted(tmp_path.iterdir()) == []  # the store was never opened
+    # the folders made for --out are removed again when the storage is refused
+    assert tune("--trials", 2, "--out", tmp_path / "a" / "b" / "c", "--storage", "nosuchdb://x") == 1
+    assert sorted(tmp_path.iterdir()) == []
+
+
+def _read_only_refusal(tune, capsys, out, writable, url):
+    # a store with trials in it, then the same store read-only
+    assert tune("--trials", 2, "--out", out, "--storage", writable, "--kernels", "imq", "--batch", 2,
+                "--robustness-draws", 0, "--quiet") == 0
+    engine = sqlalchemy.create_engine(writable.replace("postgresql://", "postgresql+psycopg2://"))
+    with engine.connect() as connection:
+        before = connection.execute(sqlalchemy.text("SELECT trial_id, state FROM trials ORDER BY trial_id")).all()
+    capsys.readouterr()
+    assert tune("--trials", 2, "--out", out / "again", "--storage", url, "--kernels", "imq,gaussian") == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"tune: cannot write to storage {url}: "), lines
+    with engine.connect() as connection:
+        after = connection.execute(sqlalchemy.text("SELECT trial_id, state FROM trials ORDER BY trial_id")).all()
+        studies = connection.execute(sqlalchemy.text("SELECT study_name FROM studies")).scalars().all()
+    assert after == before and studies == ["rbf-tune-imq"]  # no trial, no study added
+    assert not (out / "again").exists()
+    return lines[0]
+
+
+def test_a_read_only_sqlite_store_is_refused_in_one_line(tune, tmp_path, capsys):
+    path = tmp_path / "store.db"
+    url = f"sqlite:///file:{path}?mode=ro&uri=true"
+    # (had been 96 lines of StorageInternalError at the first write)
+    line = _read_only_refusal(tune, capsys, tmp_path / "out", f"sqlite:///{path}", url)
+    assert line.endswith("attempt to write a readonly database")
+
+
+def test_a_read_only_postgresql_store_is_refused_in_one_line(tune, postgres_url, tmp_path, capsys):
+    url = f"{postgres_url}?options=-c%20default_transaction_read_only%3Don"
+    line = _read_only_refusal(tune, capsys, tmp_path / "out", postgres_url, url)
+    assert line.endswith("cannot execute UPDATE in a read-only transaction")
+
+
+def test_a_study_without_metric_names_is_refused_with_its_directions(tune, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    optuna.create_study(study_name="mine-imq", storage=_sqlite(out), direction="maximize")
+    assert tune("--trials", 2, "--out", out, "--study-name", "mine", "--kernels", "imq") == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "with other objectives (1 unnamed: maximize); tune's are" in lines[0], lines
+
+
+def _running_trial(url, name, delay, *arguments):
+    """A worker started on `name`'s store with `arguments`, once it has a RUNNING trial that
+    names it (its evaluation started: a worker killed before that is found by the age rule)."""
+
+    def named_running():
+        if _count(url, name, TrialState.RUNNING) == 0:
+            return False
+        running = optuna.load_study(study_name=name, storage=url).get_trials(states=(TrialState.RUNNING,))
+        return any("worker" in t.user_attrs for t in running)
+
+    worker = _worker(*arguments, delay=delay)
+    deadline = time.monotonic() + 60
+    while not named_running():
+        assert worker.poll() is None, worker.communicate()
+        assert time.monotonic() < deadline, "the worker did not get going"
+        time.sleep(0.05)
+    return worker
+
+
+def test_a_worker_killed_by_sigkill_is_reaped_by_the_next_run_at_once(tune, tmp_path):
+    """The OOM killer's SIGKILL: the next run, started at once (well within three beats of the
+    default 10 s heartbeat), leaves no trial RUNNING and requeues the killed ones."""
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-imq"
+    arguments = ("--out", out, "--kernels", "imq", "--batch", 2, "--robustness-draws", 0, "--quiet")
+    worker = _running_trial(url, name, 30.0, "--trials", 2, *arguments)
+    worker.send_signal(signal.SIGKILL)
+    worker.wait(10)
+    worker.communicate()
+    killed = _count(url, name, TrialState.RUNNING)
+    assert killed >= 1
+    assert tune("--trials", 1, *arguments) == 0
+    trials = optuna.load_study(study_name=name, storage=url).get_trials(deepcopy=False)
+    states = [t.state for t in trials]
+    assert TrialState.RUNNING not in states and states.count(TrialState.FAIL) == killed
+    assert sum("failed_trial" in t.system_attrs for t in trials) == killed  # queued again
+
+
+def test_a_running_worker_s_heartbeat_reaps_a_dead_worker_s_trials_during_its_batch(tmp_path):
+    out = tmp_path / "out"
+    url, name = _sqlite(out), "rbf-tune-imq"
+    arguments = ("--out", out, "--kernels", "imq", "--batch", 1, "--robustness-draws", 0, "--quiet",
+                 "--heartbeat", 1)
+    first = _running_trial(url, name, 30.0, "--trials", 1, *arguments)
+    first.send_signal(signal.SIGKILL)
+    first.wait(10)
+    first.communicate()
+    # the dead worker's trial as one of another machine's: only its silent heartbeat tells
+    storage = optuna.storages.RDBStorage(url)
+    (dead,) = [t for t in storage.get_all_trials(storage.get_study_id_from_name(name)) if t.state == TrialState.RUNNING]
+    storage.set_trial_user_attr(dead._trial_id, "process_space", "elsewhere")
+    second = _worker("--trials", 1, *arguments, delay=20.0)  # one long batch
+    try:
+        deadline = time.monotonic() + 15
+        while _states(url, name)[dead.number] == TrialState.RUNNING:
+            assert second.poll() is None, second.communicate()  # reaped while the batch runs, not at its end
+            assert time.monotonic() < deadline, "the dead worker's trial stayed RUNNING"
+            time.sleep(0.2)
+        assert _states(url, name)[dead.number] == TrialState.FAIL
+    finally:
+        second.kill()
+        second.communicate()
