@@ -598,7 +598,7 @@ def test_states_the_controller_refuses_are_left_out_and_counted_by_reason(tmp_pa
         "named twice, e.g. message names joint(s) shoulder_joint more than once: shoulder_joint, "
         "shoulder_joint), 2 non_finite (a NaN or infinite position or velocity, e.g. non-finite position or "
         "velocity: q = [nan], q' = [0.])",)
-    code, _, stderr = _run([bag, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
+    code, _, stderr = run_metrics([bag, "--state-topic", STATE_TOPIC, "--reference-topic", REFERENCE_TOPIC,
                             "--joint", JOINT, "--out", tmp_path / "out"], capsys)
     assert code == 0 and "left out 6 the controller refuses: 3 length_mismatch" in stderr
     assert "left out 6 the controller refuses: 3 length_mismatch" in (tmp_path / "out" / "metrics.md").read_text()
