@@ -1082,7 +1082,9 @@ def test_a_recorder_stopped_for_200_steps_still_records_every_message(tmp_path, 
                 time.sleep(STALL_SECONDS)
                 recorder.send_signal(signal.SIGCONT)
                 stalls.append((stopped, time.time_ns()))
-                time.sleep(1.0)
+                # Time to take the backlog before the next stall: on a loaded machine 1 s was not
+                # always enough, and two stalls' backlogs together exceed what the writers keep.
+                time.sleep(3.0)
             for name in ("controller", "reference", "plant", "recorder"):  # the recorder last: it gets all
                 processes[name].send_signal(signal.SIGINT)
                 assert processes[name].wait(timeout=PROCESS_TIMEOUT) == 0, logs[name].read_text()[-2000:]
