@@ -149,6 +149,21 @@ def test_the_reference_node_refuses_bad_phase_lags_in_one_line(arguments, messag
     assert line.startswith("reference: refusing to start: ") and message in line
 
 
+@pytest.mark.parametrize("arguments, message", [
+    (["-p", "joints:=[shoulder_joint,shoulder_joint]"], "joints = ['shoulder_joint', 'shoulder_joint'] must be "
+                                                        "distinct, non-empty names"),
+    (["-p", "joints:=['']"], "joints = [''] must be distinct, non-empty names"),
+    (["-p", "amplitude:=1e300"], "the controller would refuse this reference (out_of_range)"),
+    (["-p", "offset:=1e308"], "the controller would refuse this reference (out_of_range)"),
+    (["-p", "sample_period:=1e300"], "the controller would refuse this reference (empty_reference)"),
+])
+def test_the_reference_node_refuses_in_one_line_what_the_controller_would_refuse(arguments, message):
+    result = _start_refusal("reference", *arguments, domain_id=DOMAIN[8])
+    assert result.returncode == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("reference: refusing to start: ") and message in line
+
+
 @pytest.fixture
 def running_controller():
     """A controller process and a test node that feeds it a reference and joint states."""

@@ -1,9 +1,13 @@
 """Reference waves: levels, timing and consistent derivatives."""
 
+import re
+
 import numpy as np
 import pytest
 
-from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
+from rbf_controller.core.trajectories import (
+    ReferenceConfig, check_published_reference, phase_lagged, sample, wave_samples, widest_bounds,
+)
 from rbf_controller.core.validation import ConfigError
 
 DT = 0.002
@@ -112,3 +116,47 @@ def test_no_lag_is_the_wave_itself():
 def test_bad_phase_lags_are_refused_naming_the_entry_its_value_and_the_range(lags, message):
     with pytest.raises(ConfigError, match=message):
         phase_lagged(_wave("sine"), lags)
+
+
+def test_wave_samples_are_the_waves_at_multiples_of_the_sample_period_in_nanoseconds():
+    waves = phase_lagged(_wave("triangle"), [0.0, 0.5])
+    times_ns, positions, velocities, accelerations = wave_samples(waves, 2.0, 0.5)
+    assert times_ns.tolist() == [0, 500_000_000, 1_000_000_000, 1_500_000_000]
+    for joint, wave in enumerate(waves):
+        for values, expected in zip((positions, velocities, accelerations), sample(wave, [0.0, 0.5, 1.0, 1.5])):
+            np.testing.assert_array_equal(values[:, joint], expected)
+
+
+def test_the_widest_bounds_are_the_top_of_the_controllers_ranges():
+    bounds = widest_bounds()
+    assert (bounds.position, bounds.velocity, bounds.acceleration) == (1e3, 1e4, 1e6)
+
+
+def _published(joints, **wave):
+    check_published_reference(joints, *wave_samples([_wave("sine", **wave)] * len(joints), 4.0, 0.002))
+
+
+@pytest.mark.parametrize("joints, wave, message", [
+    (["a", "a"], {}, re.escape("joints = ['a', 'a'] must be distinct, non-empty names")),
+    ([""], {}, re.escape("joints = [''] must be distinct, non-empty names")),
+    (["a"], {"amplitude": 1e300}, r"refuse this reference \(out_of_range\)"),
+    (["a"], {"offset": 1e308}, r"refuse this reference \(out_of_range\)"),
+    (["a"], {"amplitude": 500.0, "period": 0.1}, r"refuse this reference \(out_of_range\)"),  # 31,416 rad/s
+])
+def test_a_published_reference_is_refused_as_the_controller_refuses_it(joints, wave, message):
+    with pytest.raises(ConfigError, match=message):
+        _published(joints, **wave)
+
+
+def test_a_published_reference_without_joints_is_refused():
+    with pytest.raises(ConfigError, match="joints = \\[\\] must be a non-empty list of joint names"):
+        check_published_reference([], np.zeros(1, dtype=np.int64), *np.zeros((3, 1, 0)))
+
+
+def test_a_published_reference_without_points_is_refused():
+    with pytest.raises(ConfigError, match=r"\(empty_reference\): reference has no points"):
+        check_published_reference(["a"], *wave_samples([_wave("sine")], 62.0, 1e300))
+
+
+def test_a_reference_the_controller_takes_is_published():
+    _published(["a", "b"], amplitude=999.0, offset=-1.0, period=100.0)

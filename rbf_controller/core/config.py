@@ -24,7 +24,9 @@ from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.model import MIN_MODEL_INERTIA, GravityLinks, LinkParameters, link_inertia
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.parameter_table import Param
-from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real, per_joint, refuse_unknown_keys
+from rbf_controller.core.validation import (
+    ConfigError, check_choice, check_int, check_joint_names, check_real, per_joint, refuse_unknown_keys,
+)
 
 if TYPE_CHECKING:
     from rbf_controller.core.rigid_body import RigidBodyArm
@@ -143,12 +145,8 @@ class ControllerConfig:
     nominal_armature: tuple | float = _default("nominal_armature")
 
     def __post_init__(self) -> None:
-        joints = self.joints
-        if isinstance(joints, str) or not isinstance(joints, Sequence) or not joints:
-            raise ConfigError(f"joints = {joints!r} must be a non-empty list of joint names")
-        if not all(isinstance(j, str) and j for j in joints) or len(set(joints)) != len(joints):
-            raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
-        object.__setattr__(self, "joints", tuple(joints))
+        joints = check_joint_names(self.joints)  # the reference node checks its joints with it too
+        object.__setattr__(self, "joints", joints)
         _ROWS["kernel"].checked(self.kernel)
         _ROWS["model"].checked(self.model)
         if not isinstance(self.urdf, str) or not self.urdf:

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
+from rbf_controller.core.inputs import InputBounds, InputRejected, JointSelector, checked_reference
+from rbf_controller.core.validation import ConfigError, check_choice, check_joint_names, check_real, refuse_unknown_keys
 
 SHAPES = ("square", "triangle", "sine")
 PHASE_LAG_LIMITS = dict(low=0.0, high=1.0, high_open=True)  # [periods]
@@ -112,3 +113,43 @@ def phase_lagged(config: ReferenceConfig, lags: Sequence[float]) -> tuple[Refere
     + lags[i] · period [s]), lags as `check_phase_lags` accepts them."""
     return tuple(dataclasses.replace(config, start_delay=config.start_delay + lag * config.period)
                  for lag in check_phase_lags(lags))
+
+
+def wave_samples(configs: Sequence[ReferenceConfig], duration: float, sample_period: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Joint i's wave configs[i] at k · sample_period [s], k = 0 .. round(duration / sample_period) - 1:
+    (times [ns] int64 (M,), positions [rad], velocities [rad/s], accelerations [rad/s²] (M, n))."""
+    samples = int(round(duration / sample_period))
+    times = np.arange(samples) * sample_period
+    waves = [sample(config, times) for config in configs]
+    # (samples, joints) per quantity; with no samples, still one column per joint.
+    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]) if samples else
+                                        np.zeros((0, len(configs))) for k in range(3))
+    return np.round(times * 1e9).astype(np.int64), position, velocity, acceleration
+
+
+def widest_bounds() -> InputBounds:
+    """The largest max_position [rad], max_velocity [rad/s] and max_acceleration [rad/s²] a
+    controller accepts (the upper ends of core.config's ranges): a reference beyond them is
+    refused by every controller, whatever its bounds."""
+    from rbf_controller.core.config import PER_JOINT_PARAMETERS  # the controller's rows; a heavier module
+
+    return InputBounds(*(PER_JOINT_PARAMETERS[field][2]["high"]
+                         for field in ("max_position", "max_velocity", "max_acceleration")))
+
+
+def check_published_reference(joints: Sequence[str], times_ns, positions, velocities, accelerations) -> None:
+    """Refuse a reference for `joints` that a controller of exactly these joints would refuse, as
+    far as a publisher knows: the controller's rule for joint names (check_joint_names) and its
+    check of a reference (core.inputs.checked_reference: points, lengths, finite values, order),
+    against `widest_bounds` (a controller's own bounds are its parameters, unknown here).
+
+    times_ns (M,) [ns]; positions, velocities, accelerations (M, len(joints)). ConfigError
+    naming the controller's reason otherwise.
+    """
+    joints = check_joint_names(list(joints))
+    try:
+        checked_reference(joints, JointSelector(joints, widest_bounds()), times_ns, positions, velocities,
+                          accelerations)
+    except InputRejected as error:
+        raise ConfigError(f"the controller would refuse this reference ({error.reason}): {error}") from None

@@ -88,6 +88,20 @@ def per_joint(name: str, value: Any, n_joints: int, check, **limits) -> tuple:
     return tuple(check(f"{name}[{i}]", item, **limits) for i, item in enumerate(value))
 
 
+def check_joint_names(joints: Any) -> tuple[str, ...]:
+    """`joints` as a tuple of names: a non-empty list of distinct, non-empty strings.
+
+    The one rule for the joints a node drives or references (the controller's `joints`, the
+    reference node's): an empty name matches no joint, and a name given twice would make two
+    values claim one joint. ConfigError naming the list otherwise.
+    """
+    if isinstance(joints, str) or not isinstance(joints, Sequence) or not joints:
+        raise ConfigError(f"joints = {joints!r} must be a non-empty list of joint names")
+    if not all(isinstance(j, str) and j for j in joints) or len(set(joints)) != len(joints):
+        raise ConfigError(f"joints = {list(joints)!r} must be distinct, non-empty names")
+    return tuple(joints)
+
+
 def refuse_unknown_keys(section: str, given: Mapping[str, Any], known: Iterable[str]) -> None:
     """Refuse keys a config section does not have: a misspelt key must not be silently ignored."""
     unknown = sorted(set(given) - set(known))

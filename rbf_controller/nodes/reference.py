@@ -31,8 +31,10 @@ import numpy as np
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, check_phase_lags, phase_lagged, sample
-from rbf_controller.core.validation import ConfigError, check_choice, check_real
+from rbf_controller.core.trajectories import (
+    SHAPES, ReferenceConfig, check_phase_lags, check_published_reference, phase_lagged, sample, wave_samples,
+)
+from rbf_controller.core.validation import ConfigError, check_choice, check_joint_names, check_real
 from rbf_controller.ros.common import LATCHED
 from rbf_controller.ros.parameters import ConfigParameters, Param, Parameter
 from rbf_controller.ros.runner import run
@@ -52,7 +54,8 @@ WAVE_PARAMETERS = (
           limits=dict(low=0.0), read_only=True),
 )
 PUBLISHING_PARAMETERS = (
-    Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty", read_only=True),
+    Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty, distinct names",
+          read_only=True),
     # A typed declaration: an empty list has no ROS type. Not given, it is unset: 0 for every joint.
     Param("phase_lags", Parameter.Type.DOUBLE_ARRAY, "[periods] delay of each joint's wave, one per joint "
           "(not given: 0 for all)", constraints="each in [0, 1); reals ([0.0,0.25], not [0,1])", read_only=True),
@@ -79,9 +82,7 @@ class PublishingConfig:
     sample_period: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "joints", tuple(self.joints))
-        if not self.joints:
-            raise ConfigError("joints is empty; name at least one joint")
+        object.__setattr__(self, "joints", check_joint_names(self.joints))  # the controller's rule
         lags = self.phase_lags if self.phase_lags is not None and len(self.phase_lags) else (0.0,) * len(self.joints)
         if len(lags) != len(self.joints):
             raise ConfigError(f"phase_lags has {len(lags)} entries but joints has {len(self.joints)}; "
@@ -92,20 +93,12 @@ class PublishingConfig:
                 object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
 
 
-def trajectory_message(configs: Sequence[ReferenceConfig], joints: Sequence[str], duration: float,
-                       sample_period: float) -> JointTrajectory:
-    """Joint i's wave configs[i] (e.g. from `phase_lagged`), every joint sampled at
-    k · sample_period [s], k = 0 .. duration / sample_period - 1: one point per k."""
-    if len(configs) != len(joints):
-        raise ValueError(f"{len(configs)} waves for {len(joints)} joints; give one wave per joint")
-    samples = int(round(duration / sample_period))
-    times = np.arange(samples) * sample_period
-    waves = [sample(config, times) for config in configs]
-    # (samples, joints) per quantity, as one list of Python floats per point.
-    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]).tolist() for k in range(3))
-    times_ns = np.round(times * 1e9).astype(np.int64).tolist()
+def trajectory_message(joints: Sequence[str], times_ns, positions, velocities, accelerations) -> JointTrajectory:
+    """One point per row of (M, len(joints)) positions [rad], velocities [rad/s], accelerations
+    [rad/s²], at times_ns (M,) [ns] from the start (e.g. `wave_samples`)."""
     points = []
-    for p, v, a, t in zip(position, velocity, acceleration, times_ns):
+    for p, v, a, t in zip(*(np.asarray(values).tolist() for values in (positions, velocities, accelerations)),
+                          np.asarray(times_ns, dtype=np.int64).tolist()):
         # A point always makes its own time_from_start: setting it costs less than building another.
         point = JointTrajectoryPoint(positions=p, velocities=v, accelerations=a)
         time_from_start = point.time_from_start
@@ -132,7 +125,10 @@ class ReferenceNode(Node):
         lags = "" if not any(publishing.phase_lags) else \
             ", phase lags " + ", ".join(f"{lag:g}" for lag in publishing.phase_lags) + " periods"
         if publishing.mode == "trajectory":
-            message = trajectory_message(self.configs, self.joints, publishing.duration, self.sample_period)
+            samples = wave_samples(self.configs, publishing.duration, self.sample_period)
+            check_published_reference(self.joints, *samples)  # ConfigError: refused, nothing published
+            message = trajectory_message(self.joints, *samples)
+            del samples
             self._publisher.publish(message)
             self.get_logger().info(f"published a {self.config.shape} trajectory of {len(message.points)} points "
                                    f"({publishing.duration:g} s{lags})")
