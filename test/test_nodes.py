@@ -153,9 +153,16 @@ def test_the_reference_node_refuses_bad_phase_lags_in_one_line(arguments, messag
     (["-p", "joints:=[shoulder_joint,shoulder_joint]"], "joints = ['shoulder_joint', 'shoulder_joint'] must be "
                                                         "distinct, non-empty names"),
     (["-p", "joints:=['']"], "joints = [''] must be distinct, non-empty names"),
-    (["-p", "amplitude:=1e300"], "the controller would refuse this reference (out_of_range)"),
-    (["-p", "offset:=1e308"], "the controller would refuse this reference (out_of_range)"),
-    (["-p", "sample_period:=1e300"], "the controller would refuse this reference (empty_reference)"),
+    (["-p", "amplitude:=1e300"], "amplitude = 1e+300 is out of range; allowed: (0, 1000]"),
+    (["-p", "offset:=1e308"], "offset = 1e+308 is out of range; allowed: [-1000, 1000]"),
+    (["-p", "sample_period:=1e300"], "sample_period = 1e+300 is out of range; allowed: [0.0001, 1000]"),
+    (["-p", "amplitude:=999.0", "-p", "offset:=2.0"], "the controller would refuse this reference (out_of_range)"),
+    (["-p", "duration:=0.0001", "-p", "sample_period:=1.0"], "rounds to 0 points; a trajectory needs at least one"),
+    # Sizes: an OverflowError and two ArrayMemoryErrors (3.6 and 451 TiB) had ended in tracebacks.
+    (["-p", "period:=1e-300"], "period = 1e-300 is out of range; allowed: [0.001, 1e+06]"),
+    (["-p", "duration:=1e9"], "duration = 1e+09 is out of range; allowed: (0, 1e+06]"),
+    (["-p", "sample_period:=1e-12"], "sample_period = 1e-12 is out of range; allowed: [0.0001, 1000]"),
+    (["-p", "duration:=1e6"], "= 5e+08 points, more than the 2,000,000 a trajectory may have"),
 ])
 def test_the_reference_node_refuses_in_one_line_what_the_controller_would_refuse(arguments, message):
     result = _start_refusal("reference", *arguments, domain_id=DOMAIN[8])

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from rbf_controller.core.trajectories import (
-    ReferenceConfig, check_published_reference, phase_lagged, sample, wave_samples, widest_bounds,
+    MAX_POSITION, MAX_POINTS, ReferenceConfig, check_published_reference, phase_lagged, point_count, sample,
+    wave_samples, widest_bounds,
 )
 from rbf_controller.core.validation import ConfigError
 
@@ -130,6 +131,7 @@ def test_wave_samples_are_the_waves_at_multiples_of_the_sample_period_in_nanosec
 def test_the_widest_bounds_are_the_top_of_the_controllers_ranges():
     bounds = widest_bounds()
     assert (bounds.position, bounds.velocity, bounds.acceleration) == (1e3, 1e4, 1e6)
+    assert MAX_POSITION == bounds.position  # the waves' amplitude and offset ranges
 
 
 def _published(joints, **wave):
@@ -139,8 +141,7 @@ def _published(joints, **wave):
 @pytest.mark.parametrize("joints, wave, message", [
     (["a", "a"], {}, re.escape("joints = ['a', 'a'] must be distinct, non-empty names")),
     ([""], {}, re.escape("joints = [''] must be distinct, non-empty names")),
-    (["a"], {"amplitude": 1e300}, r"refuse this reference \(out_of_range\)"),
-    (["a"], {"offset": 1e308}, r"refuse this reference \(out_of_range\)"),
+    (["a"], {"amplitude": 999.0, "offset": 1.5}, r"refuse this reference \(out_of_range\)"),
     (["a"], {"amplitude": 500.0, "period": 0.1}, r"refuse this reference \(out_of_range\)"),  # 31,416 rad/s
 ])
 def test_a_published_reference_is_refused_as_the_controller_refuses_it(joints, wave, message):
@@ -155,7 +156,37 @@ def test_a_published_reference_without_joints_is_refused():
 
 def test_a_published_reference_without_points_is_refused():
     with pytest.raises(ConfigError, match=r"\(empty_reference\): reference has no points"):
-        check_published_reference(["a"], *wave_samples([_wave("sine")], 62.0, 1e300))
+        check_published_reference(["a"], np.zeros(0, dtype=np.int64), *np.zeros((3, 0, 1)))
+
+
+@pytest.mark.parametrize("duration, sample_period, message", [
+    (62.0, 1e300, "rounds to 0 points"), (1e-3, 0.002, "rounds to 0 points"),
+    (1e9, 1e-12, "more than the 2,000,000"), (1e300, 1e-300, "more than the 2,000,000"),
+    (4000.002, 0.002, "more than the 2,000,000"), (float("nan"), 1.0, "more than"), (1.0, 0.0, "more than"),
+])
+def test_a_point_count_outside_one_to_the_maximum_is_refused_before_sampling(duration, sample_period, message):
+    with pytest.raises(ConfigError, match=message):
+        point_count(duration, sample_period)
+    with pytest.raises(ConfigError, match=message):  # before np.arange: 1e21 points would not fit in memory
+        wave_samples([_wave("sine")], duration, sample_period)
+
+
+def test_the_largest_point_count_is_accepted():
+    assert point_count(4000.0, 0.002) == MAX_POINTS and point_count(0.0011, 0.002) == 1
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("amplitude", 1e300, "(0, 1000]"), ("offset", 1e308, "[-1000, 1000]"), ("offset", -1000.5, "[-1000, 1000]"),
+    ("period", 1e-300, "[0.001, 1e+06]"), ("period", 2e6, "[0.001, 1e+06]"), ("start_delay", 3e6, "[0, 2e+06]"),
+])
+def test_wave_parameters_beyond_their_ranges_are_refused_with_the_range(field, value, allowed):
+    with pytest.raises(ConfigError, match=re.escape(f"{field} = {value:g} is out of range; allowed: {allowed}")):
+        _wave("sine", **{field: value})
+
+
+def test_the_longest_period_lagged_by_almost_one_period_after_the_longest_delay_is_a_wave():
+    (lagged,) = phase_lagged(_wave("sine", period=1e6, start_delay=1e6), [0.999])
+    assert lagged.start_delay == 1e6 + 0.999e6
 
 
 def test_a_reference_the_controller_takes_is_published():

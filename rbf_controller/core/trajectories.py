@@ -36,11 +36,28 @@ from rbf_controller.core.validation import ConfigError, check_choice, check_join
 
 SHAPES = ("square", "triangle", "sine")
 PHASE_LAG_LIMITS = dict(low=0.0, high=1.0, high_open=True)  # [periods]
+# The waves' ranges (ReferenceConfig; the reference node's parameters). Positions up to the top of
+# the controller's max_position range (1000 rad): a wave beyond it is refused by every controller.
+# Periods from 1 ms (a wave that no 500 Hz loop follows any more) to 10^6 s (11.6 days).
+MAX_POSITION = 1e3  # [rad]; test_references checks it is core.config's top of max_position
+AMPLITUDE_LIMITS = dict(low=0.0, low_open=True, high=MAX_POSITION)  # [rad]
+OFFSET_LIMITS = dict(low=-MAX_POSITION, high=MAX_POSITION)  # [rad]
+PERIOD_LIMITS = dict(low=1e-3, high=1e6)  # [s]
+START_DELAY_LIMITS = dict(low=0.0, high=1e6)  # [s], as given; a phase lag adds up to one period
+# A published trajectory: at most MAX_POINTS points, counted before anything is allocated. The
+# reference node's peak resident memory is ≈1.0 KiB per point for one joint, ≈1.4 KiB for four
+# (measured: 1,044 and 1,473 MiB at 10^6 points), so 2·10^6 points take ≈2 and ≈2.9 GiB; the
+# controller decodes such trajectories off its loop (benchmarks/realtime.py: ~10^6 points).
+MAX_POINTS = 2_000_000
+DURATION_LIMITS = dict(low=0.0, low_open=True, high=1e6)  # [s]
+SAMPLE_PERIOD_LIMITS = dict(low=1e-4, high=1e3)  # [s]; 10 kHz at most, for a trajectory or a stream
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
-    """One reference wave. amplitude [rad] > 0, period [s] > 0, offset [rad], start_delay [s] ≥ 0."""
+    """One reference wave. amplitude [rad] in (0, 1000], period [s] in [10⁻³, 10⁶], offset [rad]
+    in [-1000, 1000], start_delay [s] in [0, 2·10⁶] (up to 10⁶ as given, plus a phase lag of
+    up to one period: `phase_lagged`). The ranges are the *_LIMITS above."""
 
     shape: str
     amplitude: float
@@ -50,10 +67,11 @@ class ReferenceConfig:
 
     def __post_init__(self) -> None:
         check_choice("shape", self.shape, SHAPES)
-        object.__setattr__(self, "amplitude", check_real("amplitude", self.amplitude, low=0.0, low_open=True))
-        object.__setattr__(self, "period", check_real("period", self.period, low=0.0, low_open=True))
-        object.__setattr__(self, "offset", check_real("offset", self.offset))
-        object.__setattr__(self, "start_delay", check_real("start_delay", self.start_delay, low=0.0))
+        object.__setattr__(self, "amplitude", check_real("amplitude", self.amplitude, **AMPLITUDE_LIMITS))
+        object.__setattr__(self, "period", check_real("period", self.period, **PERIOD_LIMITS))
+        object.__setattr__(self, "offset", check_real("offset", self.offset, **OFFSET_LIMITS))
+        object.__setattr__(self, "start_delay", check_real("start_delay", self.start_delay, low=0.0,
+                                                           high=START_DELAY_LIMITS["high"] + PERIOD_LIMITS["high"]))
 
     @classmethod
     def from_mapping(cls, values: dict) -> "ReferenceConfig":
@@ -115,16 +133,31 @@ def phase_lagged(config: ReferenceConfig, lags: Sequence[float]) -> tuple[Refere
                  for lag in check_phase_lags(lags))
 
 
+def point_count(duration: float, sample_period: float) -> int:
+    """The points of a trajectory over `duration` [s] every `sample_period` [s]:
+    round(duration / sample_period), from 1 to MAX_POINTS; ConfigError otherwise. Arithmetic on
+    the two numbers only, so nothing is allocated for a count that is refused."""
+    ratio = duration / sample_period if sample_period > 0 else float("inf")
+    if not ratio < MAX_POINTS + 0.5:  # also inf and NaN
+        raise ConfigError(f"duration / sample_period = {duration:g} s / {sample_period:g} s = {ratio:.4g} points, "
+                          f"more than the {MAX_POINTS:,} a trajectory may have; raise sample_period or lower duration")
+    count = int(round(ratio))
+    if count < 1:
+        raise ConfigError(f"duration / sample_period = {duration:g} s / {sample_period:g} s rounds to 0 points; "
+                          "a trajectory needs at least one: lower sample_period or raise duration")
+    return count
+
+
 def wave_samples(configs: Sequence[ReferenceConfig], duration: float, sample_period: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Joint i's wave configs[i] at k · sample_period [s], k = 0 .. round(duration / sample_period) - 1:
-    (times [ns] int64 (M,), positions [rad], velocities [rad/s], accelerations [rad/s²] (M, n))."""
-    samples = int(round(duration / sample_period))
+    (times [ns] int64 (M,), positions [rad], velocities [rad/s], accelerations [rad/s²] (M, n)).
+    The count is checked first (`point_count`: ConfigError beyond MAX_POINTS or below 1)."""
+    samples = point_count(duration, sample_period)
     times = np.arange(samples) * sample_period
     waves = [sample(config, times) for config in configs]
     # (samples, joints) per quantity; with no samples, still one column per joint.
-    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]) if samples else
-                                        np.zeros((0, len(configs))) for k in range(3))
+    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]) for k in range(3))
     return np.round(times * 1e9).astype(np.int64), position, velocity, acceleration
 
 

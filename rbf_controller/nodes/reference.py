@@ -32,7 +32,9 @@ from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from rbf_controller.core.trajectories import (
-    SHAPES, ReferenceConfig, check_phase_lags, check_published_reference, phase_lagged, sample, wave_samples,
+    AMPLITUDE_LIMITS, DURATION_LIMITS, MAX_POINTS, OFFSET_LIMITS, PERIOD_LIMITS, SAMPLE_PERIOD_LIMITS, SHAPES,
+    START_DELAY_LIMITS, ReferenceConfig, check_phase_lags, check_published_reference, phase_lagged, point_count, sample,
+    wave_samples,
 )
 from rbf_controller.core.validation import ConfigError, check_choice, check_joint_names, check_real
 from rbf_controller.ros.common import LATCHED
@@ -40,18 +42,18 @@ from rbf_controller.ros.parameters import ConfigParameters, Param, Parameter
 from rbf_controller.ros.runner import run
 
 MODES = ("trajectory", "stream")
-POSITIVE = dict(low=0.0, low_open=True)
 
 # The wave (core.trajectories.ReferenceConfig, which checks the same ranges); all read-only: a
 # latched trajectory is published once.
 WAVE_PARAMETERS = (
     Param("shape", "sine", "wave shape", check=check_choice, limits=dict(choices=SHAPES), read_only=True),
-    Param("amplitude", 0.35, "[rad] half the peak-to-peak swing", check=check_real, limits=POSITIVE,
+    Param("amplitude", 0.35, "[rad] half the peak-to-peak swing", check=check_real, limits=AMPLITUDE_LIMITS,
           read_only=True),
-    Param("period", 10.0, "[s] period of the wave", check=check_real, limits=POSITIVE, read_only=True),
-    Param("offset", 0.0, "[rad] centre of the wave, held before it starts", check=check_real, read_only=True),
+    Param("period", 10.0, "[s] period of the wave", check=check_real, limits=PERIOD_LIMITS, read_only=True),
+    Param("offset", 0.0, "[rad] centre of the wave, held before it starts", check=check_real,
+          limits=OFFSET_LIMITS, read_only=True),
     Param("start_delay", 1.0, "[s] time at the offset before the wave starts", check=check_real,
-          limits=dict(low=0.0), read_only=True),
+          limits=START_DELAY_LIMITS, read_only=True),
 )
 PUBLISHING_PARAMETERS = (
     Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty, distinct names",
@@ -61,10 +63,10 @@ PUBLISHING_PARAMETERS = (
           "(not given: 0 for all)", constraints="each in [0, 1); reals ([0.0,0.25], not [0,1])", read_only=True),
     Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
           check=check_choice, limits=dict(choices=MODES), read_only=True),
-    Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=POSITIVE,
-          read_only=True),
+    Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=DURATION_LIMITS,
+          constraints=f"trajectory mode: duration / sample_period rounds to 1 .. {MAX_POINTS:,} points", read_only=True),
     Param("sample_period", 0.002, "[s] spacing of the trajectory points / stream period", check=check_real,
-          limits=POSITIVE, read_only=True),
+          limits=SAMPLE_PERIOD_LIMITS, read_only=True),
 )
 
 
@@ -72,8 +74,8 @@ PUBLISHING_PARAMETERS = (
 class PublishingConfig:
     """How the wave is published: to `joints` (names, at least one), each delayed by its entry of
     `phase_lags` [periods] in [0, 1) (one per joint; None or empty: 0 for all), in `mode`, over
-    `duration` [s] > 0 (trajectory mode), every `sample_period` [s] > 0. Checked by
-    `PUBLISHING_PARAMETERS`."""
+    `duration` [s] (trajectory mode), every `sample_period` [s]: ranges of
+    `PUBLISHING_PARAMETERS`, and in trajectory mode 1 to MAX_POINTS points (`point_count`)."""
 
     joints: tuple[str, ...]
     phase_lags: tuple[float, ...] | None  # as given; a tuple of one per joint once checked
@@ -91,6 +93,8 @@ class PublishingConfig:
         for param in PUBLISHING_PARAMETERS:
             if param.check is not None:
                 object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
+        if self.mode == "trajectory":
+            point_count(self.duration, self.sample_period)  # before anything is allocated
 
 
 def trajectory_message(joints: Sequence[str], times_ns, positions, velocities, accelerations) -> JointTrajectory:
