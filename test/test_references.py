@@ -1,9 +1,18 @@
 """Reference waves: levels, timing and consistent derivatives."""
 
+import math
 import re
+import threading
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from rbf_controller.core.config import ControllerConfig
+from rbf_controller.core.inputs import InputBounds
+from rbf_controller.nodes.reference_loader import ReferenceLoader
+from rbf_controller.wire.trajectory_cdr import serialize_trajectory
 
 from rbf_controller.core.trajectories import (
     MAX_POSITION, MAX_POINTS, ReferenceConfig, check_published_reference, phase_lagged, point_count, sample,
@@ -191,3 +200,81 @@ def test_the_longest_period_lagged_by_almost_one_period_after_the_longest_delay_
 
 def test_a_reference_the_controller_takes_is_published():
     _published(["a", "b"], amplitude=999.0, offset=-1.0, period=100.0)
+
+
+# The reference node's check and the controller's acceptance, compared without ROS: what the node
+# would publish (check_published_reference) against what a controller of the same joints does with
+# the payload on the wire (ControllerConfig's joints rule, then its ReferenceLoader), that
+# controller's bounds at the tops of their ranges: all that the node can know of them.
+DISTINCT_NAMES = st.lists(st.sampled_from(["a", "b", "shoulder_joint"]), min_size=1, max_size=3, unique=True)
+ANY_NAMES = st.lists(st.sampled_from(["a", "b", ""]), min_size=0, max_size=3)  # duplicates, "" and none
+NAMES = st.one_of(DISTINCT_NAMES, DISTINCT_NAMES, ANY_NAMES)
+# Beyond one of the widest bounds (1e3 rad, 1e4 rad/s, 1e6 rad/s²) or not finite, or inside them all.
+SPOILERS = st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1.5e3, 2e4, -2e6, 999.0])
+
+
+def _controller_accepts(joints, times_ns, positions, velocities, accelerations) -> bool:
+    try:
+        config = ControllerConfig(joints=tuple(joints), max_position=1e3, max_velocity=1e4, max_acceleration=1e6)
+    except ConfigError:
+        return False  # no controller drives these joints
+    ready = threading.Event()
+    loader = ReferenceLoader(config.joints, InputBounds.of(config), on_ready=ready.set)
+    try:
+        points = (positions, velocities, accelerations) if len(times_ns) else (None,)  # (0, -1) does not reshape
+        loader.submit(serialize_trajectory(joints, times_ns, *points))
+        assert ready.wait(10.0), "the controller's loader gave no result"
+        result = loader.take()
+    finally:
+        loader.close()
+    assert result.rejection is None or result.rejection.reason not in ("malformed", "decoder_error"), \
+        result.rejection
+    return result.trajectory is not None
+
+
+def _node_accepts(joints, *points) -> bool:
+    try:
+        check_published_reference(joints, *points)
+    except ConfigError:
+        return False
+    return True
+
+
+@st.composite
+def _trajectories(draw):
+    """(joints, times [ns] (M,), positions, velocities, accelerations (M, len(joints))): mostly
+    valid, each with a chance of one spoilt value, times out of order, no points or bad names."""
+    joints = draw(NAMES)
+    count = draw(st.integers(0, 4))
+    times = draw(st.lists(st.integers(0, 10**10), min_size=count, max_size=count))
+    if draw(st.integers(0, 3)):
+        times.sort()
+    values = []
+    for _ in range(3):
+        array = np.array(draw(st.lists(st.floats(-900.0, 900.0), min_size=count * len(joints),
+                                       max_size=count * len(joints)))).reshape(count, len(joints))
+        if array.size and not draw(st.integers(0, 3)):
+            array.flat[draw(st.integers(0, array.size - 1))] = draw(SPOILERS)
+        values.append(array)
+    return joints, np.array(times, dtype=np.int64), *values
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(_trajectories())
+def test_the_reference_node_and_the_controller_accept_the_same_trajectories(trajectory):
+    assert _node_accepts(*trajectory) == _controller_accepts(*trajectory)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(shape=st.sampled_from(["square", "triangle", "sine"]), amplitude=st.floats(1e-3, 1e3),
+       offset=st.floats(-1e3, 1e3), period=st.floats(1e-3, 100.0),
+       joints=st.one_of(DISTINCT_NAMES, ANY_NAMES.filter(len)),  # none: refused by the node's joints row first
+       duration=st.floats(1e-3, 0.2), sample_period=st.floats(1e-3, 0.1))
+def test_the_waves_the_reference_node_publishes_are_those_the_controller_accepts(
+        shape, amplitude, offset, period, joints, duration, sample_period):
+    wave = ReferenceConfig(shape, amplitude, period, offset, start_delay=0.0)
+    try:
+        samples = wave_samples([wave] * len(joints), duration, sample_period)
+    except ConfigError:  # a count of 0 points (this draws no count beyond MAX_POINTS)
+        return
+    assert _node_accepts(joints, *samples) == _controller_accepts(joints, *samples)
