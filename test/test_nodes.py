@@ -157,6 +157,10 @@ def test_the_reference_node_refuses_bad_phase_lags_in_one_line(arguments, messag
     (["-p", "offset:=1e308"], "offset = 1e+308 is out of range; allowed: [-1000, 1000]"),
     (["-p", "sample_period:=1e300"], "sample_period = 1e+300 is out of range; allowed: [0.0001, 1000]"),
     (["-p", "amplitude:=999.0", "-p", "offset:=2.0"], "the controller would refuse this reference (out_of_range)"),
+    (["-p", "mode:=stream", "-p", "amplitude:=999.0", "-p", "offset:=2.0"],
+     "the controller would refuse this reference (out_of_range)"),
+    (["-p", "mode:=stream", "-p", "amplitude:=100.0", "-p", "period:=0.01"],  # 62,832 rad/s
+     "the controller would refuse this reference (out_of_range)"),
     (["-p", "duration:=0.0001", "-p", "sample_period:=1.0"], "rounds to 0 points; a trajectory needs at least one"),
     # Sizes: an OverflowError and two ArrayMemoryErrors (3.6 and 451 TiB) had ended in tracebacks.
     (["-p", "period:=1e-300"], "period = 1e-300 is out of range; allowed: [0.001, 1e+06]"),

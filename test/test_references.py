@@ -16,7 +16,7 @@ from rbf_controller.wire.trajectory_cdr import serialize_trajectory
 
 from rbf_controller.core.trajectories import (
     MAX_POSITION, MAX_POINTS, ReferenceConfig, check_published_reference, phase_lagged, point_count, sample,
-    wave_samples, widest_bounds,
+    wave_peaks, wave_samples, widest_bounds,
 )
 from rbf_controller.core.validation import ConfigError
 
@@ -278,3 +278,12 @@ def test_the_waves_the_reference_node_publishes_are_those_the_controller_accepts
     except ConfigError:  # a count of 0 points (this draws no count beyond MAX_POINTS)
         return
     assert _node_accepts(joints, *samples) == _controller_accepts(joints, *samples)
+
+
+@pytest.mark.parametrize("shape", ["square", "triangle", "sine"])
+def test_wave_peaks_bound_the_samples_and_are_reached(shape):
+    wave = _wave(shape, offset=-0.1, period=2.0)
+    peaks = wave_peaks(wave)
+    sampled = [np.abs(values).max() for values in sample(wave, np.arange(0.0, 10.0, 1e-4))]
+    for peak, value in zip(peaks, sampled):
+        assert value <= peak * (1 + 1e-12) and value == pytest.approx(peak, rel=1e-6)

@@ -112,6 +112,19 @@ def sample(config: ReferenceConfig, t) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return position, velocity, acceleration
 
 
+def wave_peaks(config: ReferenceConfig) -> tuple[float, float, float]:
+    """The largest |position| [rad], |velocity| [rad/s], |acceleration| [rad/s²] the wave reaches
+    (its samples stay within them): |offset| + A; sine A ω and A ω² (ω = 2π / P); triangle 4A / P
+    and 0; square 0 and 0 (its jumps have no derivative fed forward)."""
+    amplitude, omega = config.amplitude, 2.0 * np.pi / config.period
+    position = abs(config.offset) + amplitude
+    if config.shape == "sine":
+        return position, amplitude * omega, amplitude * omega**2
+    if config.shape == "triangle":
+        return position, 4.0 * amplitude / config.period, 0.0
+    return position, 0.0, 0.0
+
+
 def check_phase_lags(lags: Sequence[float]) -> tuple[float, ...]:
     """`lags` [periods] as floats, one per joint: at least one, each finite and in [0, 1).
 

@@ -34,7 +34,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from rbf_controller.core.trajectories import (
     AMPLITUDE_LIMITS, DURATION_LIMITS, MAX_POINTS, OFFSET_LIMITS, PERIOD_LIMITS, SAMPLE_PERIOD_LIMITS, SHAPES,
     START_DELAY_LIMITS, ReferenceConfig, check_phase_lags, check_published_reference, phase_lagged, point_count, sample,
-    wave_samples,
+    wave_peaks, wave_samples,
 )
 from rbf_controller.core.validation import ConfigError, check_choice, check_joint_names, check_real
 from rbf_controller.ros.common import LATCHED
@@ -64,7 +64,8 @@ PUBLISHING_PARAMETERS = (
     Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
           check=check_choice, limits=dict(choices=MODES), read_only=True),
     Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=DURATION_LIMITS,
-          constraints=f"trajectory mode: duration / sample_period rounds to 1 .. {MAX_POINTS:,} points", read_only=True),
+          constraints=f"trajectory mode: duration / sample_period rounds to 1 .. {MAX_POINTS:,} points",
+          read_only=True),
     Param("sample_period", 0.002, "[s] spacing of the trajectory points / stream period", check=check_real,
           limits=SAMPLE_PERIOD_LIMITS, read_only=True),
 )
@@ -137,6 +138,9 @@ class ReferenceNode(Node):
             self.get_logger().info(f"published a {self.config.shape} trajectory of {len(message.points)} points "
                                    f"({publishing.duration:g} s{lags})")
         else:
+            # The setpoints are checked at the wave's peaks, as one point (lags do not change them).
+            peaks = [np.full((1, len(self.joints)), peak) for peak in wave_peaks(self.config)]
+            check_published_reference(self.joints, np.zeros(1, dtype=np.int64), *peaks)
             # Each distinct wave sampled once per setpoint (with no lags: one for every joint).
             self._waves = list(dict.fromkeys(self.configs))
             self._wave_of_joint = [self._waves.index(config) for config in self.configs]
