@@ -1,9 +1,23 @@
 """Reference waves: levels, timing and consistent derivatives."""
 
+import math
+import re
+import threading
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from rbf_controller.core.trajectories import ReferenceConfig, phase_lagged, sample
+from rbf_controller.core.config import ControllerConfig
+from rbf_controller.core.inputs import InputBounds
+from rbf_controller.nodes.reference_loader import ReferenceLoader
+from rbf_controller.wire.trajectory_cdr import serialize_trajectory
+
+from rbf_controller.core.trajectories import (
+    MAX_POSITION, MAX_POINTS, ReferenceConfig, check_published_reference, phase_lagged, point_count, sample,
+    wave_peaks, wave_samples, widest_bounds,
+)
 from rbf_controller.core.validation import ConfigError
 
 DT = 0.002
@@ -112,3 +126,164 @@ def test_no_lag_is_the_wave_itself():
 def test_bad_phase_lags_are_refused_naming_the_entry_its_value_and_the_range(lags, message):
     with pytest.raises(ConfigError, match=message):
         phase_lagged(_wave("sine"), lags)
+
+
+def test_wave_samples_are_the_waves_at_multiples_of_the_sample_period_in_nanoseconds():
+    waves = phase_lagged(_wave("triangle"), [0.0, 0.5])
+    times_ns, positions, velocities, accelerations = wave_samples(waves, 2.0, 0.5)
+    assert times_ns.tolist() == [0, 500_000_000, 1_000_000_000, 1_500_000_000]
+    for joint, wave in enumerate(waves):
+        for values, expected in zip((positions, velocities, accelerations), sample(wave, [0.0, 0.5, 1.0, 1.5])):
+            np.testing.assert_array_equal(values[:, joint], expected)
+
+
+def test_the_widest_bounds_are_the_top_of_the_controllers_ranges():
+    bounds = widest_bounds()
+    assert (bounds.position, bounds.velocity, bounds.acceleration) == (1e3, 1e4, 1e6)
+    assert MAX_POSITION == bounds.position  # the waves' amplitude and offset ranges
+
+
+def _published(joints, **wave):
+    check_published_reference(joints, *wave_samples([_wave("sine", **wave)] * len(joints), 4.0, 0.002))
+
+
+@pytest.mark.parametrize("joints, wave, message", [
+    (["a", "a"], {}, re.escape("joints = ['a', 'a'] must be distinct, non-empty names")),
+    ([""], {}, re.escape("joints = [''] must be distinct, non-empty names")),
+    (["a"], {"amplitude": 999.0, "offset": 1.5}, r"refuse this reference \(out_of_range\)"),
+    (["a"], {"amplitude": 500.0, "period": 0.1}, r"refuse this reference \(out_of_range\)"),  # 31,416 rad/s
+])
+def test_a_published_reference_is_refused_as_the_controller_refuses_it(joints, wave, message):
+    with pytest.raises(ConfigError, match=message):
+        _published(joints, **wave)
+
+
+def test_a_published_reference_without_joints_is_refused():
+    with pytest.raises(ConfigError, match="joints = \\[\\] must be a non-empty list of joint names"):
+        check_published_reference([], np.zeros(1, dtype=np.int64), *np.zeros((3, 1, 0)))
+
+
+def test_a_published_reference_without_points_is_refused():
+    with pytest.raises(ConfigError, match=r"\(empty_reference\): reference has no points"):
+        check_published_reference(["a"], np.zeros(0, dtype=np.int64), *np.zeros((3, 0, 1)))
+
+
+@pytest.mark.parametrize("duration, sample_period, message", [
+    (62.0, 1e300, "rounds to 0 points"), (1e-3, 0.002, "rounds to 0 points"),
+    (1e9, 1e-12, "more than the 2,000,000"), (1e300, 1e-300, "more than the 2,000,000"),
+    (4000.002, 0.002, "more than the 2,000,000"), (float("nan"), 1.0, "more than"), (1.0, 0.0, "more than"),
+])
+def test_a_point_count_outside_one_to_the_maximum_is_refused_before_sampling(duration, sample_period, message):
+    with pytest.raises(ConfigError, match=message):
+        point_count(duration, sample_period)
+    with pytest.raises(ConfigError, match=message):  # before np.arange: 1e21 points would not fit in memory
+        wave_samples([_wave("sine")], duration, sample_period)
+
+
+def test_the_largest_point_count_is_accepted():
+    assert point_count(4000.0, 0.002) == MAX_POINTS and point_count(0.0011, 0.002) == 1
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("amplitude", 1e300, "(0, 1000]"), ("offset", 1e308, "[-1000, 1000]"), ("offset", -1000.5, "[-1000, 1000]"),
+    ("period", 1e-300, "[0.001, 1e+06]"), ("period", 2e6, "[0.001, 1e+06]"), ("start_delay", 3e6, "[0, 2e+06]"),
+])
+def test_wave_parameters_beyond_their_ranges_are_refused_with_the_range(field, value, allowed):
+    with pytest.raises(ConfigError, match=re.escape(f"{field} = {value:g} is out of range; allowed: {allowed}")):
+        _wave("sine", **{field: value})
+
+
+def test_the_longest_period_lagged_by_almost_one_period_after_the_longest_delay_is_a_wave():
+    (lagged,) = phase_lagged(_wave("sine", period=1e6, start_delay=1e6), [0.999])
+    assert lagged.start_delay == 1e6 + 0.999e6
+
+
+def test_a_reference_the_controller_takes_is_published():
+    _published(["a", "b"], amplitude=999.0, offset=-1.0, period=100.0)
+
+
+# The reference node's check and the controller's acceptance, compared without ROS: what the node
+# would publish (check_published_reference) against what a controller of the same joints does with
+# the payload on the wire (ControllerConfig's joints rule, then its ReferenceLoader), that
+# controller's bounds at the tops of their ranges: all that the node can know of them.
+DISTINCT_NAMES = st.lists(st.sampled_from(["a", "b", "shoulder_joint"]), min_size=1, max_size=3, unique=True)
+ANY_NAMES = st.lists(st.sampled_from(["a", "b", ""]), min_size=0, max_size=3)  # duplicates, "" and none
+NAMES = st.one_of(DISTINCT_NAMES, DISTINCT_NAMES, ANY_NAMES)
+# Beyond one of the widest bounds (1e3 rad, 1e4 rad/s, 1e6 rad/s²) or not finite, or inside them all.
+SPOILERS = st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1.5e3, 2e4, -2e6, 999.0])
+
+
+def _controller_accepts(joints, times_ns, positions, velocities, accelerations) -> bool:
+    try:
+        config = ControllerConfig(joints=tuple(joints), max_position=1e3, max_velocity=1e4, max_acceleration=1e6)
+    except ConfigError:
+        return False  # no controller drives these joints
+    ready = threading.Event()
+    loader = ReferenceLoader(config.joints, InputBounds.of(config), on_ready=ready.set)
+    try:
+        points = (positions, velocities, accelerations) if len(times_ns) else (None,)  # (0, -1) does not reshape
+        loader.submit(serialize_trajectory(joints, times_ns, *points))
+        assert ready.wait(10.0), "the controller's loader gave no result"
+        result = loader.take()
+    finally:
+        loader.close()
+    assert result.rejection is None or result.rejection.reason not in ("malformed", "decoder_error"), \
+        result.rejection
+    return result.trajectory is not None
+
+
+def _node_accepts(joints, *points) -> bool:
+    try:
+        check_published_reference(joints, *points)
+    except ConfigError:
+        return False
+    return True
+
+
+@st.composite
+def _trajectories(draw):
+    """(joints, times [ns] (M,), positions, velocities, accelerations (M, len(joints))): mostly
+    valid, each with a chance of one spoilt value, times out of order, no points or bad names."""
+    joints = draw(NAMES)
+    count = draw(st.integers(0, 4))
+    times = draw(st.lists(st.integers(0, 10**10), min_size=count, max_size=count))
+    if draw(st.integers(0, 3)):
+        times.sort()
+    values = []
+    for _ in range(3):
+        array = np.array(draw(st.lists(st.floats(-900.0, 900.0), min_size=count * len(joints),
+                                       max_size=count * len(joints)))).reshape(count, len(joints))
+        if array.size and not draw(st.integers(0, 3)):
+            array.flat[draw(st.integers(0, array.size - 1))] = draw(SPOILERS)
+        values.append(array)
+    return joints, np.array(times, dtype=np.int64), *values
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(_trajectories())
+def test_the_reference_node_and_the_controller_accept_the_same_trajectories(trajectory):
+    assert _node_accepts(*trajectory) == _controller_accepts(*trajectory)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(shape=st.sampled_from(["square", "triangle", "sine"]), amplitude=st.floats(1e-3, 1e3),
+       offset=st.floats(-1e3, 1e3), period=st.floats(1e-3, 100.0),
+       joints=st.one_of(DISTINCT_NAMES, ANY_NAMES.filter(len)),  # none: refused by the node's joints row first
+       duration=st.floats(1e-3, 0.2), sample_period=st.floats(1e-3, 0.1))
+def test_the_waves_the_reference_node_publishes_are_those_the_controller_accepts(
+        shape, amplitude, offset, period, joints, duration, sample_period):
+    wave = ReferenceConfig(shape, amplitude, period, offset, start_delay=0.0)
+    try:
+        samples = wave_samples([wave] * len(joints), duration, sample_period)
+    except ConfigError:  # a count of 0 points (this draws no count beyond MAX_POINTS)
+        return
+    assert _node_accepts(joints, *samples) == _controller_accepts(joints, *samples)
+
+
+@pytest.mark.parametrize("shape", ["square", "triangle", "sine"])
+def test_wave_peaks_bound_the_samples_and_are_reached(shape):
+    wave = _wave(shape, offset=-0.1, period=2.0)
+    peaks = wave_peaks(wave)
+    sampled = [np.abs(values).max() for values in sample(wave, np.arange(0.0, 10.0, 1e-4))]
+    for peak, value in zip(peaks, sampled):
+        assert value <= peak * (1 + 1e-12) and value == pytest.approx(peak, rel=1e-6)

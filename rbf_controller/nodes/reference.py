@@ -31,37 +31,43 @@ import numpy as np
 from rclpy.node import Node
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from rbf_controller.core.trajectories import SHAPES, ReferenceConfig, check_phase_lags, phase_lagged, sample
-from rbf_controller.core.validation import ConfigError, check_choice, check_real
+from rbf_controller.core.trajectories import (
+    AMPLITUDE_LIMITS, DURATION_LIMITS, MAX_POINTS, OFFSET_LIMITS, PERIOD_LIMITS, SAMPLE_PERIOD_LIMITS, SHAPES,
+    START_DELAY_LIMITS, ReferenceConfig, check_phase_lags, check_published_reference, phase_lagged, point_count, sample,
+    wave_peaks, wave_samples,
+)
+from rbf_controller.core.validation import ConfigError, check_choice, check_joint_names, check_real
 from rbf_controller.ros.common import LATCHED
 from rbf_controller.ros.parameters import ConfigParameters, Param, Parameter
 from rbf_controller.ros.runner import run
 
 MODES = ("trajectory", "stream")
-POSITIVE = dict(low=0.0, low_open=True)
 
 # The wave (core.trajectories.ReferenceConfig, which checks the same ranges); all read-only: a
 # latched trajectory is published once.
 WAVE_PARAMETERS = (
     Param("shape", "sine", "wave shape", check=check_choice, limits=dict(choices=SHAPES), read_only=True),
-    Param("amplitude", 0.35, "[rad] half the peak-to-peak swing", check=check_real, limits=POSITIVE,
+    Param("amplitude", 0.35, "[rad] half the peak-to-peak swing", check=check_real, limits=AMPLITUDE_LIMITS,
           read_only=True),
-    Param("period", 10.0, "[s] period of the wave", check=check_real, limits=POSITIVE, read_only=True),
-    Param("offset", 0.0, "[rad] centre of the wave, held before it starts", check=check_real, read_only=True),
+    Param("period", 10.0, "[s] period of the wave", check=check_real, limits=PERIOD_LIMITS, read_only=True),
+    Param("offset", 0.0, "[rad] centre of the wave, held before it starts", check=check_real,
+          limits=OFFSET_LIMITS, read_only=True),
     Param("start_delay", 1.0, "[s] time at the offset before the wave starts", check=check_real,
-          limits=dict(low=0.0), read_only=True),
+          limits=START_DELAY_LIMITS, read_only=True),
 )
 PUBLISHING_PARAMETERS = (
-    Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty", read_only=True),
+    Param("joints", ["shoulder_joint"], "joint names of the reference", constraints="non-empty, distinct names",
+          read_only=True),
     # A typed declaration: an empty list has no ROS type. Not given, it is unset: 0 for every joint.
     Param("phase_lags", Parameter.Type.DOUBLE_ARRAY, "[periods] delay of each joint's wave, one per joint "
           "(not given: 0 for all)", constraints="each in [0, 1); reals ([0.0,0.25], not [0,1])", read_only=True),
     Param("mode", "trajectory", "trajectory: the whole wave once (latched); stream: setpoints",
           check=check_choice, limits=dict(choices=MODES), read_only=True),
-    Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=POSITIVE,
+    Param("duration", 62.0, "[s] length of the published trajectory", check=check_real, limits=DURATION_LIMITS,
+          constraints=f"trajectory mode: duration / sample_period rounds to 1 .. {MAX_POINTS:,} points",
           read_only=True),
     Param("sample_period", 0.002, "[s] spacing of the trajectory points / stream period", check=check_real,
-          limits=POSITIVE, read_only=True),
+          limits=SAMPLE_PERIOD_LIMITS, read_only=True),
 )
 
 
@@ -69,8 +75,8 @@ PUBLISHING_PARAMETERS = (
 class PublishingConfig:
     """How the wave is published: to `joints` (names, at least one), each delayed by its entry of
     `phase_lags` [periods] in [0, 1) (one per joint; None or empty: 0 for all), in `mode`, over
-    `duration` [s] > 0 (trajectory mode), every `sample_period` [s] > 0. Checked by
-    `PUBLISHING_PARAMETERS`."""
+    `duration` [s] (trajectory mode), every `sample_period` [s]: ranges of
+    `PUBLISHING_PARAMETERS`, and in trajectory mode 1 to MAX_POINTS points (`point_count`)."""
 
     joints: tuple[str, ...]
     phase_lags: tuple[float, ...] | None  # as given; a tuple of one per joint once checked
@@ -79,9 +85,7 @@ class PublishingConfig:
     sample_period: float
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "joints", tuple(self.joints))
-        if not self.joints:
-            raise ConfigError("joints is empty; name at least one joint")
+        object.__setattr__(self, "joints", check_joint_names(self.joints))  # the controller's rule
         lags = self.phase_lags if self.phase_lags is not None and len(self.phase_lags) else (0.0,) * len(self.joints)
         if len(lags) != len(self.joints):
             raise ConfigError(f"phase_lags has {len(lags)} entries but joints has {len(self.joints)}; "
@@ -90,22 +94,16 @@ class PublishingConfig:
         for param in PUBLISHING_PARAMETERS:
             if param.check is not None:
                 object.__setattr__(self, param.attribute, param.checked(getattr(self, param.attribute)))
+        if self.mode == "trajectory":
+            point_count(self.duration, self.sample_period)  # before anything is allocated
 
 
-def trajectory_message(configs: Sequence[ReferenceConfig], joints: Sequence[str], duration: float,
-                       sample_period: float) -> JointTrajectory:
-    """Joint i's wave configs[i] (e.g. from `phase_lagged`), every joint sampled at
-    k · sample_period [s], k = 0 .. duration / sample_period - 1: one point per k."""
-    if len(configs) != len(joints):
-        raise ValueError(f"{len(configs)} waves for {len(joints)} joints; give one wave per joint")
-    samples = int(round(duration / sample_period))
-    times = np.arange(samples) * sample_period
-    waves = [sample(config, times) for config in configs]
-    # (samples, joints) per quantity, as one list of Python floats per point.
-    position, velocity, acceleration = (np.column_stack([wave[k] for wave in waves]).tolist() for k in range(3))
-    times_ns = np.round(times * 1e9).astype(np.int64).tolist()
+def trajectory_message(joints: Sequence[str], times_ns, positions, velocities, accelerations) -> JointTrajectory:
+    """One point per row of (M, len(joints)) positions [rad], velocities [rad/s], accelerations
+    [rad/s²], at times_ns (M,) [ns] from the start (e.g. `wave_samples`)."""
     points = []
-    for p, v, a, t in zip(position, velocity, acceleration, times_ns):
+    for p, v, a, t in zip(*(np.asarray(values).tolist() for values in (positions, velocities, accelerations)),
+                          np.asarray(times_ns, dtype=np.int64).tolist()):
         # A point always makes its own time_from_start: setting it costs less than building another.
         point = JointTrajectoryPoint(positions=p, velocities=v, accelerations=a)
         time_from_start = point.time_from_start
@@ -132,11 +130,17 @@ class ReferenceNode(Node):
         lags = "" if not any(publishing.phase_lags) else \
             ", phase lags " + ", ".join(f"{lag:g}" for lag in publishing.phase_lags) + " periods"
         if publishing.mode == "trajectory":
-            message = trajectory_message(self.configs, self.joints, publishing.duration, self.sample_period)
+            samples = wave_samples(self.configs, publishing.duration, self.sample_period)
+            check_published_reference(self.joints, *samples)  # ConfigError: refused, nothing published
+            message = trajectory_message(self.joints, *samples)
+            del samples
             self._publisher.publish(message)
             self.get_logger().info(f"published a {self.config.shape} trajectory of {len(message.points)} points "
                                    f"({publishing.duration:g} s{lags})")
         else:
+            # The setpoints are checked at the wave's peaks, as one point (lags do not change them).
+            peaks = [np.full((1, len(self.joints)), peak) for peak in wave_peaks(self.config)]
+            check_published_reference(self.joints, np.zeros(1, dtype=np.int64), *peaks)
             # Each distinct wave sampled once per setpoint (with no lags: one for every joint).
             self._waves = list(dict.fromkeys(self.configs))
             self._wave_of_joint = [self._waves.index(config) for config in self.configs]
