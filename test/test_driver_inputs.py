@@ -157,6 +157,17 @@ def test_a_velocity_array_of_another_length_is_still_refused():
     assert refused.value.reason == "length_mismatch"
 
 
+def test_an_effort_array_of_another_length_is_refused_and_an_empty_one_allowed():
+    selector = JointSelector(["shoulder_joint"])
+    names = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
+    with pytest.raises(InputRejected) as refused:
+        selector.state(names, [0.0, 0.2, 0.0, 0.0, 0.0], [0.0] * 5, [1.0, 2.0])
+    assert refused.value.reason == "length_mismatch"
+    for effort in ([], [0.5] * 5):
+        q, q_dot = selector.state(names, [0.0, 0.2, 0.0, 0.0, 0.0], [0.0] * 5, effort)
+        assert q.tolist() == [0.2] and q_dot.tolist() == [0.0]
+
+
 def test_arrival_lateness_ignores_a_clock_offset_sees_a_stall_and_forgets_a_clock_step():
     from rbf_controller.core.inputs import ArrivalDelay
 

@@ -185,6 +185,8 @@ INVALID_STATES = [
     ("out_of_range", QARM_JOINTS, [0.0, 3.6, 0.0, 0.0, 0.0], [0.0] * 5),
     ("out_of_range", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, 1e308, 0.0, 0.0, 0.0]),
     ("out_of_range", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0, -25.0, 0.0, 0.0, 0.0]),
+    # (an optional fifth field: the efforts) 2 efforts for 5 names: which joint's are they?
+    ("length_mismatch", QARM_JOINTS, [0.0, 0.19, 0.0, 0.0, 0.0], [0.0] * 5, [1.0, 2.0]),
 ]
 
 
@@ -196,8 +198,8 @@ def test_invalid_joint_states_give_pwm_zero_are_counted_and_leave_the_weights_un
     assert command == pytest.approx([replay.step(0.19, 0.0)], rel=1e-9, abs=1e-12)
     assert command[0] != 0.0
 
-    for reason, names, positions, velocities in INVALID_STATES:
-        command = bench.exchange(bench.state(names, positions, velocities), valid=False)
+    for reason, names, positions, velocities, *efforts in INVALID_STATES:
+        command = bench.exchange(bench.state(names, positions, velocities, *efforts), valid=False)
         assert command == [0.0], f"a JointState refused for {reason} must be answered by exactly PWM 0, got {command}"
     # Bytes that are no JointState at all (the controller decodes the serialized message itself):
     # cut in the middle of the arrays, only a CDR header, not CDR.

@@ -617,6 +617,18 @@ def test_more_positions_than_names_is_not_called_fewer(tmp_path):
     assert "10 length_mismatch (arrays of mismatched length, e.g. 1 names but 2 positions and 1 velocities)" in message
 
 
+def test_states_with_efforts_of_another_length_are_refused_as_the_controller_does(tmp_path):
+    stamps = 2_000_000 * np.arange(10, dtype=np.int64)
+    messages = [BagMessage(STATE_TOPIC, int(t) + STATE_LATENCY_NS,
+                           {**joint_state_message(int(t), (JOINT, "elbow_joint"), [0.1, 0.2], [0.0, 0.0]),
+                            "effort": [1.0]})
+                for t in stamps]
+    messages.append(_reference(0, [0], [0.0]))
+    with pytest.raises(BagError) as refused:
+        _raw(_bag_of(tmp_path, "short_effort", messages, NO_PWM), pwm_topic=None)
+    assert "10 length_mismatch (arrays of mismatched length, e.g. 2 names but 1 efforts)" in str(refused.value)
+
+
 def test_states_whose_stamps_go_back_are_refused(tmp_path):
     # the driver's clock stepped back by 1 s after 50 states: sorting would interleave two runs
     stamps = 2_000_000 * np.arange(100, dtype=np.int64) + 5_000_000_000

@@ -415,7 +415,8 @@ class _JointStateCollector:
                 self.selector = JointSelector([self.joint])
             # What the layout fixes (names, lengths), by the controller's check with finite values.
             try:
-                self.selector.state(names, np.zeros(message.position.size), np.zeros(message.velocity.size))
+                self.selector.state(names, np.zeros(message.position.size), np.zeros(message.velocity.size),
+                                    message.effort)
             except InputRejected as rejection:
                 self._refuse(rejection, matching.size)
                 continue
@@ -437,7 +438,7 @@ class _JointStateCollector:
                 state = self._decode(buffer[int(starts[matching[row]]) : int(starts[matching[row]] + sizes[matching[row]])],
                                      file)
                 try:
-                    self.selector.state(state.names, state.position, state.velocity)
+                    self.selector.state(state.names, state.position, state.velocity, state.effort)
                 except InputRejected as rejection:
                     self._refuse(rejection, 1)
                     kept[row] = False

@@ -91,15 +91,19 @@ class JointSelector:
             self._names, self._index = tuple(names), np.array([position[j] for j in self.joints])
         return self._index
 
-    def state(self, names: Sequence[str], position, velocity) -> tuple[np.ndarray, np.ndarray | None]:
+    def state(self, names: Sequence[str], position, velocity, effort=()) -> tuple[np.ndarray, np.ndarray | None]:
         """(q [rad], q' [rad/s]) of the controlled joints from a JointState's arrays.
 
         An empty `velocity` is allowed (JointState allows it: a position-only driver); q' is then
-        None and the caller estimates it.
+        None and the caller estimates it. `effort` [N·m] is not used, but its length is checked
+        like the others (empty, or one per name): a driver whose arrays disagree in length is
+        not sending what it thinks, and which of its values belong to which joint is unknown.
         """
         if len(position) != len(names) or len(velocity) not in (0, len(names)):
             raise InputRejected("length_mismatch", f"{len(names)} names but {len(position)} positions and "
                                                    f"{len(velocity)} velocities")
+        if len(effort) not in (0, len(names)):
+            raise InputRejected("length_mismatch", f"{len(names)} names but {len(effort)} efforts")
         index = self.indices(names)
         q = np.asarray(position, dtype=float)[index]
         q_dot = np.asarray(velocity, dtype=float)[index] if len(velocity) else None
@@ -191,17 +195,18 @@ class StateMeasurement:
         self.names: Sequence[str] | None = None
         self.velocity_source: str | None = None
 
-    def measure(self, names: Sequence[str], position, velocity, stamp_ns: int
+    def measure(self, names: Sequence[str], position, velocity, stamp_ns: int, effort=()
                 ) -> tuple[np.ndarray, np.ndarray, float | None]:
         """(q [rad], q' [rad/s], interval since the previous state [s] or None for the first) of
-        a state measured at `stamp_ns` [ns]; InputRejected when it cannot be used."""
+        a state measured at `stamp_ns` [ns] (effort: its efforts, length-checked only);
+        InputRejected when it cannot be used."""
         try:
             interval = self.clock.interval(stamp_ns)
         except InputRejected:
             self._filter_ns = None  # the time base restarts: no difference across the jump
             raise
         self.names = names
-        q, q_dot = self.selector.state(names, position, velocity)
+        q, q_dot = self.selector.state(names, position, velocity, effort)
         if self.velocity_mode == "measured" and q_dot is None:
             raise InputRejected("no_velocity", "joint_states carry no velocity and velocity_source is measured")
         if self.velocity_mode == "estimated" or q_dot is None:

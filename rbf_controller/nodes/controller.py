@@ -371,7 +371,7 @@ class ControllerNode(Node):
         measurement = self._input
         names, source = measurement.names, measurement.velocity_source
         try:
-            return measurement.measure(message.names, message.position, message.velocity, stamp_ns)
+            return measurement.measure(message.names, message.position, message.velocity, stamp_ns, message.effort)
         finally:
             if names is not None and measurement.names is not names and measurement.names != names:
                 self.get_logger().info(f"joint_states now carry [{', '.join(measurement.names)}] (were "
