@@ -742,6 +742,45 @@ def test_refused_references_keep_the_previous_one(bench_factory):
     bench.stop_with_sigint()
 
 
+def test_a_bound_lowered_below_the_reference_gives_pwm_zero_for_every_state_until_a_new_reference(bench_factory):
+    """Contract (doc/nodes.md, faults): a max_velocity lowered below the running reference drops
+    it, and every JointState is then answered with PWM 0 (the loop rate) until a reference inside
+    the bounds arrives; then control resumes. (It had sent PWM 0 once, then nothing.)"""
+    bench = bench_factory(24, ISOLATED)
+    replay = CoreReplay()
+    bench.prime(replay)
+    bench.publish_reference(setpoint([JOINT], [SETPOINT], [2.0], [0.0]))  # moving at 2 rad/s
+    wait_until(lambda: bench.exchange(bench.state(), valid=True) and bench.last_state()["reference_velocity"] == 2.0,
+               3.0, "the moving reference taken", bench.details)
+    (lowered,) = bench.probe.set_parameters("controller", max_velocity=1.0)
+    assert lowered.successful, lowered.reason
+    answers = [bench.exchange(bench.state(), valid=False) for _ in range(10)]
+    assert answers == [[0.0]] * 10, f"the states after the drop were answered with {answers}"
+    from diagnostic_msgs.msg import DiagnosticStatus
+    dropped = time.monotonic()
+    status = wait_for_status(bench.diagnostics, CONTROLLER_STATUS,
+                             lambda s: counter(s, "rejected_reference_out_of_range") == 1, timeout=3.0,
+                             what="diagnostics counting the dropped reference", since=dropped, details=bench.details)
+    assert status.level == DiagnosticStatus.ERROR and "reference dropped" in status.message, status.message
+    # A reference inside the lowered bounds: control resumes.
+    bench.publish_reference(setpoint([JOINT], [0.3], [0.5], [0.0]))
+    deadline = time.monotonic() + 3.0
+    while True:
+        commands, states = len(bench.commands), len(bench.states)
+        bench.state_pub.publish(bench.state())
+        wait_until(lambda: len(bench.commands) > commands, 5.0, "the command answering a JointState", bench.details)
+        command = values(bench.commands.messages()[-1])
+        if command != [0.0]:
+            break
+        assert time.monotonic() < deadline, f"control did not resume with a reference inside the bounds\n{bench.details()}"
+        time.sleep(0.05)
+    wait_until(lambda: len(bench.states) > states, 5.0, "controller_state of the resumed step", bench.details)
+    state = bench.last_state()
+    assert (state["reference"], state["reference_velocity"]) == (0.3, 0.5) and state["pwm"] == command[0]
+    assert bench.controller.alive(), bench.details()
+    bench.stop_with_sigint()
+
+
 # -- no reference, stale data ----------------------------------------------------------------------------
 
 def test_without_a_reference_no_command_is_sent_even_when_joint_states_stop(bench_factory):

@@ -275,7 +275,7 @@ class ControllerNode(Node):
         """Steady-clock time [ns] of the next check due (wall clock): the latest JointState's
         expiry or, once expired, the next repetition of PWM 0 (none before a state and a
         reference), or a partial batch's flush, whichever comes first; None for none."""
-        due = None if self._reference.trajectory is None else self._watchdog.alarm_ns()
+        due = self._watchdog.alarm_ns() if self._reference.commanding else None
         flush = self._batch.due_ns()
         return flush if due is None else due if flush is None else min(due, flush)
 
@@ -309,7 +309,7 @@ class ControllerNode(Node):
             message = self._decoder.decode(payload)
         except MalformedJointState as error:
             # Not a measurement at all: treated as an invalid one, it does not refresh the watchdog.
-            self._refuse(InputRejected("malformed", str(error)), command=self._reference.trajectory is not None)
+            self._refuse(InputRejected("malformed", str(error)), command=self._reference.commanding)
             return
         sequence = info.get("publication_sequence_number")
         if sequence is not None:
@@ -323,7 +323,7 @@ class ControllerNode(Node):
         if lateness > self.state_timeout():
             self._refuse(InputRejected("stale", f"a JointState taken {lateness * 1e3:.1f} ms later than "
                                                 f"usual (timeout {self.state_timeout() * 1e3:.1f} ms)"),
-                         command=self._reference.trajectory is not None)
+                         command=self._reference.commanding)
             return
         self._latest_state = message
         self._watchdog.received(message.stamp_ns, lateness)
@@ -387,7 +387,14 @@ class ControllerNode(Node):
     def _step(self) -> None:
         self._take_reference()
         message = self._latest_state
-        if message is None or self._reference.trajectory is None:
+        if message is None:
+            return
+        if self._reference.trajectory is None:
+            if self._reference.dropped and not (self.options.trigger == "timer" and self._watchdog.stale):
+                # The reference was dropped by a lowered bound: PWM 0 at the loop rate (each
+                # JointState, or each timer period) until a reference inside the bounds comes;
+                # a stale state's PWM 0 comes from the watchdog, as with a reference.
+                self._publish_zero()
             return
         started = time.perf_counter()
         stamp_ns = message.stamp_ns
@@ -459,7 +466,7 @@ class ControllerNode(Node):
         """The watchdog's check (the periodic check on sim time, the alarm on the wall clock),
         after `_check_inputs`."""
         self._check_inputs()
-        if self._reference.trajectory is None:
+        if not self._reference.commanding:
             return  # nothing commanded yet: stay silent, as without a reference
         checked = self._watchdog.check()
         if checked is None:
@@ -520,6 +527,8 @@ class ControllerNode(Node):
         rejected = {k: v for k, v in self.counters.items() if k.startswith("rejected")}
         if self._watchdog.stale or self._latest_state is None:
             status.level, status.message = DiagnosticStatus.ERROR, "no joint_states"
+        elif self._reference.dropped:
+            status.level, status.message = DiagnosticStatus.ERROR, "reference dropped (outside lowered bounds): PWM 0"
         elif self._reference.trajectory is None:
             status.level, status.message = DiagnosticStatus.WARN, "no reference"
         elif self._refusing is not None:

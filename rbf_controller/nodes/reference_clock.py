@@ -19,12 +19,21 @@ from rbf_controller.nodes.reference_loader import LoadedReference, ReferenceLoad
 
 class ReferenceClock:
     """`trajectory`: the reference in use (None: none yet, or dropped); `start_ns`: its t0 [ns]
-    (None until the first step that uses an unstamped one)."""
+    (None until the first step that uses an unstamped one); `dropped`: the last reference was
+    dropped (`drop`) and no new one taken since."""
 
     def __init__(self, loader: ReferenceLoader) -> None:
         self.loader = loader
         self.trajectory: SampledTrajectory | None = None
         self.start_ns: int | None = None
+        self.dropped = False
+
+    @property
+    def commanding(self) -> bool:
+        """Whether the joint is commanded: with a reference, or with PWM 0 after one was dropped.
+        Before the first reference nothing is commanded (the driver's own timeout holds the
+        joint); after a drop the joint was being driven, and PWM 0 must keep coming."""
+        return self.trajectory is not None or self.dropped
 
     def take(self, bounds: InputBounds) -> LoadedReference | InputRejected | None:
         """Switch to the reference the loader finished, if any, and return it; the refusal when it
@@ -40,6 +49,7 @@ class ReferenceClock:
         self.loader.retire(self.trajectory)  # a large one is freed off the control thread
         self.trajectory = loaded.trajectory
         self.start_ns = loaded.stamp_ns or None
+        self.dropped = False
         return loaded
 
     def at(self, control_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -50,6 +60,7 @@ class ReferenceClock:
         return self.trajectory.at(control_ns - self.start_ns)
 
     def drop(self) -> None:
-        """No reference any more (it lies outside lowered bounds): no command until a new one."""
+        """No reference any more (it lies outside lowered bounds): PWM 0 until a new one."""
         self.loader.retire(self.trajectory)
         self.trajectory = None
+        self.dropped = True
