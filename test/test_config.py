@@ -15,19 +15,27 @@ from conftest import CONFIG
 @pytest.mark.parametrize(
     "parameter, value, allowed",
     [
-        ("lambda", 0.0, "(0, 10000]"), ("lambda", -30.0, "(0, 10000]"),
+        ("lambda", 0.0, "[0.1, 10000]"), ("lambda", -30.0, "[0.1, 10000]"),
         ("eta", -0.1, "[0, 1e+06]"),
-        ("mu", 0.0, "[1e-06, 1e+06]"), ("mu", -5.0, "[1e-06, 1e+06]"),
+        ("mu", 0.0, "[0.001, 1e+06]"), ("mu", -5.0, "[0.001, 1e+06]"),
         ("neurons", 1, "integers [2, 1000]"), ("neurons", 0, "integers [2, 1000]"),
-        ("gamma", 0.0, "[0.001, 1000]"), ("gamma", -1.0, "[0.001, 1000]"),
-        ("pwm_limit", 0.0, "(0, 1]"), ("pwm_limit", 1.5, "(0, 1]"), ("pwm_limit", -0.5, "(0, 1]"),
-        ("s_scale", 0.0, "[1e-06, 1e+06]"), ("torque_per_pwm", -40.0, "[1e-06, 1e+06]"),
+        ("gamma", 0.0, "[0.01, 100]"), ("gamma", -1.0, "[0.01, 100]"),
+        ("pwm_limit", 0.0, "[0.01, 1]"), ("pwm_limit", 1.5, "[0.01, 1]"), ("pwm_limit", -0.5, "[0.01, 1]"),
+        ("s_scale", 0.0, "[0.001, 1000]"), ("torque_per_pwm", -40.0, "[0.001, 10000]"),
         # Values at the edge of float64 that each made a NaN somewhere in the law.
-        ("s_scale", 5e-324, "[1e-06, 1e+06]"), ("gamma", 5e-324, "[0.001, 1000]"),
-        ("mu", 1e-310, "[1e-06, 1e+06]"), ("eta", 1e308, "[0, 1e+06]"),
-        ("nominal.mass", 1e308, "(0, 10000]"), ("nominal.com_distance", 1e308, "[0, 100]"),
-        ("nominal.link_length", 1e308, "(0, 100]"), ("nominal.inertia", 1e308, "[0, 10000]"),
-        ("max_position", 0.0, "(0, 1000]"), ("max_velocity", 1e308, "(0, 10000]"),
+        ("s_scale", 5e-324, "[0.001, 1000]"), ("gamma", 5e-324, "[0.01, 100]"),
+        ("mu", 1e-310, "[0.001, 1e+06]"), ("eta", 1e308, "[0, 1e+06]"),
+        ("nominal.mass", 1e308, "[0.001, 1000]"), ("nominal.com_distance", 1e308, "[0, 10]"),
+        ("nominal.link_length", 1e308, "[0.001, 10]"), ("nominal.inertia", 1e308, "[0, 1000]"),
+        ("max_position", 0.0, "[0.01, 1000]"), ("max_velocity", 1e308, "[0.01, 10000]"),
+        # Positive but no joint's: they had been accepted (a controller that could never command,
+        # a link of no mass). Each end of each range is physical.
+        ("pwm_limit", 5e-324, "[0.01, 1]"), ("nominal.mass", 1e-300, "[0.001, 1000]"),
+        ("lambda", 1e-300, "[0.1, 10000]"), ("torque_per_pwm", 1e-300, "[0.001, 10000]"),
+        ("max_position", 1e-300, "[0.01, 1000]"), ("max_velocity", 5e-324, "[0.01, 10000]"),
+        ("max_acceleration", 1e-300, "[0.1, 1e+06]"), ("nominal.link_length", 1e-300, "[0.001, 10]"),
+        ("nominal.gravity", 1000.0, "[0, 20]"), ("nominal.payload_mass", 1e4, "[0, 1000]"),
+        ("nominal.armature", 1e4, "[0, 100]"),
     ],
 )
 def test_out_of_range_values_are_refused_with_name_value_and_range(parameter, value, allowed):
@@ -42,7 +50,8 @@ def test_a_zero_model_inertia_is_refused_although_each_parameter_is_allowed_alon
     with pytest.raises(ConfigError, match="model inertia m r² \\+ I \\+ m_p l² = 0 kg·m²; allowed: >= 1e-06"):
         ControllerConfig.from_parameters({"nominal.com_distance": 0.0, "nominal.inertia": 0.0})
     with pytest.raises(ConfigError, match="model inertia"):
-        ControllerConfig.from_parameters({"nominal.mass": 5e-324, "nominal.inertia": 0.0})
+        # the lightest link, its COM 10 µm off the axis: m r² = 1e-13 kg·m²
+        ControllerConfig.from_parameters({"nominal.mass": 1e-3, "nominal.com_distance": 1e-5, "nominal.inertia": 0.0})
     ControllerConfig.from_parameters({"nominal.com_distance": 0.0})  # the inertia about the COM remains
 
 

@@ -102,7 +102,7 @@ def test_pwm_is_the_torque_over_the_gain_saturated_at_the_limit():
 
 def test_control_law_matches_the_formula_for_n_joints():
     config = ControllerConfig(joints=["a", "b", "c"], lam=[10.0, 20.0, 30.0], kernel="none",
-                              nominal_mass=[1.0, 2.0, 3.0], torque_per_pwm=1e6)
+                              nominal_mass=[1.0, 2.0, 3.0], torque_per_pwm=1e4)
     core = build_controller([config])
     q, q_dot = np.array([0.1, -0.2, 0.3]), np.array([0.5, 0.0, -1.0])
     q_ref, qd_ref, qdd_ref = np.array([0.0, 0.1, 0.2]), np.array([0.2, 0.2, 0.2]), np.array([1.0, -1.0, 0.0])

@@ -68,8 +68,11 @@ def _start_refusal(executable, *arguments, domain_id=DOMAIN[2]):
 
 @pytest.mark.parametrize("arguments, message", [
     (["-p", "kernel:=cauchy"], "kernel = 'cauchy' is not valid; allowed: gaussian, laplacian, imq, none"),
-    (["-p", "lambda:=-30.0"], "lambda = -30 is out of range; allowed: (0, 10000]"),
-    (["-p", "pwm_limit:=1.5"], "pwm_limit = 1.5 is out of range; allowed: (0, 1]"),
+    (["-p", "lambda:=-30.0"], "lambda = -30 is out of range; allowed: [0.1, 10000]"),
+    (["-p", "pwm_limit:=1.5"], "pwm_limit = 1.5 is out of range; allowed: [0.01, 1]"),
+    # (rcl's parser reads a subnormal such as 5e-324 as a string: 1e-300 stands for it here)
+    (["-p", "pwm_limit:=1e-300"], "pwm_limit = 1e-300 is out of range; allowed: [0.01, 1]"),
+    (["-p", "nominal.mass:=1e-300"], "nominal.mass = 1e-300 is out of range; allowed: [0.001, 1000]"),
     (["-p", "neurons:=1"], "neurons = 1 is out of range; allowed: integers [2, 1000]"),
     (["-p", "trigger:=sometimes"], "trigger = 'sometimes' is not valid"),
     (["-p", "kernel:=3"], "kernel"),
@@ -233,12 +236,16 @@ def test_a_bad_change_at_run_time_is_refused_and_changes_nothing(running_control
     for change, reason in [({"kernel": "cauchy"}, "kernel = 'cauchy' is not valid"),
                            ({"lambda": -1.0}, "lambda = -1 is out of range"),
                            ({"mu": 0.0}, "mu = 0 is out of range"),
-                           ({"eta": float("nan")}, "eta = nan is not finite")]:
+                           ({"eta": float("nan")}, "eta = nan is not finite"),
+                           # positive, but no joint's (they had been accepted)
+                           ({"pwm_limit": 5e-324}, "pwm_limit = 4.94066e-324 is out of range"),
+                           ({"nominal.mass": 1e-300}, "nominal.mass = 1e-300 is out of range")]:
         (result,) = driver.set(**change)
         assert not result.successful and reason in result.reason
     (result,) = driver.set(rate_hz=100.0)  # read-only
     assert not result.successful
     assert driver.get("kernel") == "gaussian" and driver.get("lambda") == 30.0
+    assert driver.get("pwm_limit") == 1.0 and driver.get("nominal.mass") == 5.0
     after = driver.step()
     assert after["weight_norm"] > before["weight_norm"] > 0  # still adapting, with the old kernel
 

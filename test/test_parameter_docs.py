@@ -66,5 +66,5 @@ def test_the_controllers_table_says_what_the_node_declares():
     read_only = {name for name, line in lines.items() if line.split(" | ")[4] == "yes"}
     assert read_only == {"joints", "rate_hz", "model", "urdf"}
     assert lines["kernel"].startswith("| `kernel` | string | gaussian | one of: gaussian, laplacian, imq, none | no |")
-    assert "| (0, 1] |" in lines["pwm_limit"] and "may only be lowered" in lines["pwm_limit"]
+    assert "| [0.01, 1] |" in lines["pwm_limit"] and "may only be lowered" in lines["pwm_limit"]
     assert lines["neurons"].startswith("| `neurons` | integer or integer[] | 6 | integers [2, 1000] | no |")

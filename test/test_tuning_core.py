@@ -63,9 +63,9 @@ def test_the_default_file_holds_the_study_tuning_inside_every_range(space, study
 
 @pytest.mark.parametrize("path, value, message", [
     (("space", "eta"), {"low": 5.0, "high": 5.0, "log": True}, r"^space\.eta = \[5\.0, 5\.0\] is empty \(low == high\).*allowed: numbers in \[0, 1e\+06\]$"),
-    (("space", "gamma"), {"low": 3.0, "high": 0.5, "log": False}, r"^space\.gamma = \[3\.0, 0\.5\] is reversed \(low > high\); allowed: numbers in \[0\.001, 1000\]$"),
+    (("space", "gamma"), {"low": 3.0, "high": 0.5, "log": False}, r"^space\.gamma = \[3\.0, 0\.5\] is reversed \(low > high\); allowed: numbers in \[0\.01, 100\]$"),
     (("space", "neurons"), {"low": 1, "high": 12, "log": False}, r"^space\.neurons = \[1, 12\] is outside what the controller accepts for neurons: integers in \[2, 1000\]$"),
-    (("space", "mu"), {"low": 1.0, "high": 1e9, "log": True}, r"^space\.mu = \[1\.0, 1000000000\.0\] is outside what the controller accepts for mu: numbers in \[1e-06, 1e\+06\]$"),
+    (("space", "mu"), {"low": 1.0, "high": 1e9, "log": True}, r"^space\.mu = \[1\.0, 1000000000\.0\] is outside what the controller accepts for mu: numbers in \[0\.001, 1e\+06\]$"),
     (("space", "s_scale"), {"low": 0.1, "high": float("nan"), "log": True}, r"^space\.s_scale = \[0\.1, nan\]: low and high must be finite numbers"),
     (("space", "eta"), {"low": 0.0, "high": 10.0, "log": True}, r"^space\.eta = \[0\.0, 10\.0\] with log: true needs low > 0"),
     (("space", "neurons"), {"low": 3.5, "high": 12, "log": False}, r"^space\.neurons = \[3\.5, 12\]: neurons is a count"),
@@ -94,7 +94,7 @@ def test_lambda_is_fixed_unless_asked_and_then_a_variable_checked_like_the_other
     assert tuned.controller_config(study.controller, "imq", {**space.values_of(study.controller),
                                                              "lambda": 40.0}).lam == (40.0,)
     with pytest.raises(ConfigError, match=r"^space\.lambda = \[0\.0, 40\.0\] is outside what the controller "
-                                          r"accepts for lambda: numbers in \(0, 10000\]$"):
+                                          r"accepts for lambda: numbers in \[0\.1, 10000\]$"):
         SearchSpace.from_mapping(_with(_with(tune_document, ("tune_lambda",), True), ("space", "lambda"),
                                        {"low": 0.0, "high": 40.0, "log": False}))
 

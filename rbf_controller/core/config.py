@@ -49,9 +49,15 @@ def _per_joint(name, field, default, limits, description, check=check_real, **fl
 # The ranges of the per-joint values are physical, not float64's: every product the law forms
 # (λ·e, η·s·dt, m·r², u/k_pwm) then stays far inside the float64 range, so no accepted value can
 # make a NaN (a subnormal s_scale made 1/s_scale inf; a 1e308 mass made M^ inf and 0·inf NaN).
-# Each bound is orders of magnitude beyond any joint a user will control. The safety limits
-# (lower_only) protect the motor: a running controller accepts a lower value, never a higher one,
-# so the limits set at start-up hold whatever is changed later.
+# Both ends are physical too: a QArm joint (0.1-5 kg links of 0.1-0.4 m, 5-40 N·m per PWM) or
+# any lab joint (a 10 g finger link on a micro servo to a 1,000 kg, 10 m crane boom) fits with
+# an order of magnitude to spare, and nothing outside describes a joint (pwm_limit 5e-324 and
+# nominal.mass 1e-300 had been accepted). A quantity whose zero means something (η = 0 freezes
+# the weights, no payload, a COM on the axis, a horizontal axis without gravity) keeps 0; one
+# that must be positive gets a positive lower end, not an open 0. The study's configs (config/)
+# and tune's search space (config/tune.yaml) lie well inside. The safety limits (lower_only)
+# protect the motor: a running controller accepts a lower value, never a higher one, so the
+# limits set at start-up hold whatever is changed later.
 CONTROL_PARAMETERS = (
     Param("joints", ["shoulder_joint"], "joints to control, picked by name from joint_states; PWM is published "
           "in this order", constraints="distinct, non-empty names", read_only=True),
@@ -68,36 +74,48 @@ CONTROL_PARAMETERS = (
           "(qarm.urdf) or a path; the joints not controlled are locked at 0. A file that does not load, or a "
           "joint not in it, is refused at start, naming file, element and value",
           constraints="a file name or path", read_only=True),
-    _per_joint("lambda", "lam", 30.0, _range(0.0, 1e4, low_open=True), "Λ: error-dynamics bandwidth λ_i [1/s]"),
+    # λ: from a 10 s error time constant (0.1/s, slower than any use) to the 10 kHz top rate.
+    _per_joint("lambda", "lam", 30.0, _range(0.1, 1e4), "Λ: error-dynamics bandwidth λ_i [1/s]"),
     _per_joint("eta", "eta", 10.0, _range(0.0, 1e6), "η: adaptation gain (0 freezes the weights)"),
-    _per_joint("mu", "mu", 100.0, _range(1e-6, 1e6), "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
+    # μ is an acceleration: 1e-3 rad/s² estimates nothing a joint would feel; 1e6 is beyond any joint's.
+    _per_joint("mu", "mu", 100.0, _range(1e-3, 1e6), "μ: bound on the weight norm ‖w_i‖ [rad/s²]"),
     _per_joint("neurons", "neurons", 6, dict(low=2, high=1000), "n_i: neurons per joint", check=check_int),
-    _per_joint("gamma", "gamma", 1.0, _range(1e-3, 1e3), "γ: RBF width factor, σ = γ·2/(n-1)"),
-    _per_joint("s_scale", "s_scale", 1.0, _range(1e-6, 1e6), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
-    _per_joint("torque_per_pwm", "torque_per_pwm", 40.0, _range(1e-6, 1e6), "estimate of motor torque per unit duty [N·m]"),
-    _per_joint("pwm_limit", "pwm_limit", 1.0, _range(0.0, 1.0, low_open=True), "PWM saturation [-]", lower_only=True),
+    # γ: at 0.01 neighbouring neurons (centres 2/(n-1) apart) do not overlap at all; at 100 all are flat.
+    _per_joint("gamma", "gamma", 1.0, _range(0.01, 100.0), "γ: RBF width factor, σ = γ·2/(n-1)"),
+    # s is a velocity error [rad/s]: 1 mrad/s is below any encoder's resolution over a step, 1e3 beyond any joint.
+    _per_joint("s_scale", "s_scale", 1.0, _range(1e-3, 1e3), "normalisation s̄ = clip(s/s_scale, -1, 1) [rad/s]"),
+    # From a micro servo (1 mN·m per unit duty) to an industrial joint (10 kN·m).
+    _per_joint("torque_per_pwm", "torque_per_pwm", 40.0, _range(1e-3, 1e4), "estimate of motor torque per unit duty [N·m]"),
+    # 1 % duty: below it no motor overcomes its own friction, and the joint is merely unpowered.
+    _per_joint("pwm_limit", "pwm_limit", 1.0, _range(0.01, 1.0), "PWM saturation [-]", lower_only=True),
     # Input bounds: the QArm's widest joint (the base, ±170°) plus 30°; about three times the
-    # fastest motion of the study (6.1 rad/s on a square step); reference accelerations.
-    _per_joint("max_position", "max_position", 3.5, _range(0.0, 1e3, low_open=True),
+    # fastest motion of the study (6.1 rad/s on a square step); reference accelerations. The ranges:
+    # from 0.01 rad (0.6°), 0.01 rad/s, 0.1 rad/s² (a joint barely allowed to move) to a multi-turn
+    # joint's 1,000 rad (160 turns), a spindle's 1e4 rad/s (95,000 rpm), 1e6 rad/s². (The reference
+    # node checks against these tops: core.trajectories.widest_bounds.)
+    _per_joint("max_position", "max_position", 3.5, _range(0.01, 1e3),
                "|q| and |q_ref| beyond this are refused (PWM 0) [rad]: the joint's limits plus a margin (the "
                "default: the QArm's widest joint, ±170°, plus 30°)", lower_only=True),
-    _per_joint("max_velocity", "max_velocity", 20.0, _range(0.0, 1e4, low_open=True),
+    _per_joint("max_velocity", "max_velocity", 20.0, _range(0.01, 1e4),
                "|q'| and |q_ref'| beyond this are refused (PWM 0) [rad/s] (the default: about 3 times the "
                "study's fastest motion, 6.1 rad/s)", lower_only=True),
-    _per_joint("max_acceleration", "max_acceleration", 1000.0, _range(0.0, 1e6, low_open=True),
+    _per_joint("max_acceleration", "max_acceleration", 1000.0, _range(0.1, 1e6),
                "|q_ref''| beyond this is refused [rad/s²]", lower_only=True),
-    _per_joint("nominal.mass", "nominal_mass", 5.0, _range(0.0, 1e4, low_open=True), "nominal link mass m [kg]"),
-    _per_joint("nominal.com_distance", "nominal_com_distance", 0.35, _range(0.0, 100.0),
+    # The nominal link: 1 g to 1 t, 1 mm to 10 m; an inertia about the COM up to 1 t at 1 m (0 for
+    # a point mass); the same payload range as the link (0: none); 0 (a horizontal axis) to 2 g.
+    _per_joint("nominal.mass", "nominal_mass", 5.0, _range(1e-3, 1e3), "nominal link mass m [kg]"),
+    _per_joint("nominal.com_distance", "nominal_com_distance", 0.35, _range(0.0, 10.0),
                "nominal axis-to-COM distance r [m]"),
-    _per_joint("nominal.link_length", "nominal_link_length", 0.7, _range(0.0, 100.0, low_open=True),
+    _per_joint("nominal.link_length", "nominal_link_length", 0.7, _range(1e-3, 10.0),
                "nominal link length l [m]"),
-    _per_joint("nominal.inertia", "nominal_inertia", 0.051, _range(0.0, 1e4), "nominal inertia about the COM I [kg·m²]"),
-    _per_joint("nominal.payload_mass", "nominal_payload_mass", 0.0, _range(0.0, 1e4),
+    _per_joint("nominal.inertia", "nominal_inertia", 0.051, _range(0.0, 1e3), "nominal inertia about the COM I [kg·m²]"),
+    _per_joint("nominal.payload_mass", "nominal_payload_mass", 0.0, _range(0.0, 1e3),
                "nominal payload at the tip m_p [kg]"),
-    _per_joint("nominal.gravity", "gravity", 9.81, _range(0.0, 100.0), "gravity g [m/s²]"),
+    _per_joint("nominal.gravity", "gravity", 9.81, _range(0.0, 20.0), "gravity g [m/s²]"),
     # The motors' reflected rotor inertia J_rotor N² (model urdf only): the URDF holds the links,
     # not the gearmotors, and on the QArm's wrist the armature is most of what the joint moves.
-    _per_joint("nominal.armature", "nominal_armature", 0.0, _range(0.0, 1e4),
+    # Up to 100 kg·m²: a 1e-3 kg·m² rotor behind a 300:1 gear is 90.
+    _per_joint("nominal.armature", "nominal_armature", 0.0, _range(0.0, 100.0),
                "model urdf: rotor inertia reflected to the joint, J_rotor N², added to M^'s diagonal [kg·m²]; "
                "refused with model single_link (add it to nominal.inertia there)"),
 )

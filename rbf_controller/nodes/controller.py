@@ -110,7 +110,8 @@ OPTION_PARAMETERS = (
     _choice("velocity_source", VELOCITY_SOURCES, "auto: the driver's velocity, estimated from positions when "
             "joint_states carry none; measured: refuse states without velocity; estimated: always estimate"),
     Param("velocity_cutoff_hz", _OPTION_DEFAULTS["velocity_cutoff_hz"], "[Hz] cut-off of the low-pass filter of "
-          "the velocity estimate", check=check_real, limits=dict(low=0.0, low_open=True, high=10000.0),
+          "the velocity estimate (0.1 Hz: a 1.6 s lag, slower than any control use)", check=check_real,
+          limits=dict(low=0.1, high=10000.0),
           read_only=True),
     Param("command_joints", [""], "joint order of joint_pwm_cmd, for a driver that takes a value per joint "
           "(others get 0); [\"\"] (not set): the controlled joints",
