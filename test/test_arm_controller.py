@@ -166,3 +166,32 @@ def test_the_nominal_armature_adds_to_the_diagonal_of_the_arm_inertia_only():
 def test_a_nominal_armature_is_refused_for_the_single_link_model():
     with pytest.raises(ConfigError, match="nominal.armature .* applies to model urdf"):
         ControllerConfig(nominal_armature=0.01)
+
+
+def test_a_run_time_change_of_a_gain_does_not_rebuild_the_model_to_validate_it(tmp_path, monkeypatch):
+    """A parameter change validates the whole config again; the URDF's model, checked when the
+    running config was made, is not built again for it (it was 1.0 of the 1.4 ms of a validation
+    on the control thread), but is for a change it depends on (armature, an edited file)."""
+    import rbf_controller.core.rigid_body as rigid_body
+
+    built = []
+
+    class Counted(RigidBodyArm):
+        __slots__ = ()
+
+        def __init__(self, *args, **kwargs):
+            built.append(args[0])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(rigid_body, "RigidBodyArm", Counted)
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(urdf_file("qarm.urdf").read_text())
+    running = arm_config(urdf=str(urdf))
+    assert len(built) == 1
+    changed = ControllerConfig.from_parameters({"eta": 20.0, "lambda": 40.0}, base=running)
+    assert changed.eta == (20.0,) * 4 and len(built) == 1, "a gain change rebuilt the Pinocchio model"
+    ControllerConfig.from_parameters({"nominal.armature": 0.004}, base=running)
+    assert len(built) == 2, "a change of what the model depends on must build it again"
+    urdf.write_text(urdf.read_text().replace("<robot", "<robot_broken", 1))  # the file edited on disk
+    with pytest.raises(ConfigError):
+        ControllerConfig.from_parameters({"eta": 30.0}, base=running)

@@ -19,8 +19,8 @@ STUDY = REPO / "rbf_controller" / "study" / "experiment.py"  # its --domain-base
 DOMAIN_ARGUMENT = {"ros_env": 0, "ros_environment": 0, "Probe": 0, "Watcher": 0, "bench_factory": 0,
                    "loop_factory": 0, "ControllerBench": 0, "Loop": 0, "NodeProcess": 1, "check_domain": 0}
 # Nodes that take the domain from the environment they are started with (naive_timer_node: by
-# realtime.py, in its domain; gc_pause: the shell's), so they write none.
-FROM_ENVIRONMENT = {"naive_timer_node", "gc_pause"}
+# realtime.py, in its domain; gc_pause, parameter_change: the shell's), so they write none.
+FROM_ENVIRONMENT = {"naive_timer_node", "gc_pause", "parameter_change"}
 # Files whose domains are refused before a participant is created (the refusal's own tests): they
 # write out-of-range ids on purpose, and DDS never opens one.
 REFUSED_BEFORE_DDS = {"test_domain_id"}

@@ -174,3 +174,43 @@ def test_several_tables_on_one_node_each_check_their_own_names(make_node):
     assert not result.successful and "period = -1 is out of range" in result.reason
     (result,) = node.set_parameters([Parameter("period", value=2.0)])
     assert result.successful and second.config.period == 2.0 and first.config == Motor()
+
+
+def test_the_controller_takes_an_atomic_change_whole_or_not_at_all_and_builds_it_before_the_step(monkeypatch):
+    """set_parameters_atomically hands the on-set callback all parameters at once: related
+    values are validated together (each alone may be fine), and applied or refused together.
+    The accepted change's core is built in the callback, so the step that applies it only swaps."""
+    from rbf_controller.nodes import controller as controller_module
+
+    rclpy.init(domain_id=DOMAIN_ID)
+    node = None
+    try:
+        node = controller_module.ControllerNode()
+        running = node.config
+        # Each alone is accepted; together they leave the link no inertia: both refused.
+        (refused,) = [node.set_parameters_atomically([Parameter("nominal.com_distance", value=0.0),
+                                                      Parameter("nominal.inertia", value=0.0)])]
+        assert not refused.successful and "model inertia" in refused.reason, refused.reason
+        (refused_too,) = [node.set_parameters_atomically([Parameter("kernel", value="imq"), Parameter("eta", value=20.0),
+                                                          Parameter("mu", value=0.0)])]
+        assert not refused_too.successful and "mu = 0 is out of range" in refused_too.reason
+        assert node.parameters.config is running and node.get_parameter("kernel").value == "gaussian"
+        assert node.get_parameter("nominal.com_distance").value == 0.35 and node.get_parameter("eta").value == 10.0
+
+        (accepted,) = [node.set_parameters_atomically([Parameter("kernel", value="imq"), Parameter("eta", value=20.0),
+                                                       Parameter("mu", value=50.0)])]
+        assert accepted.successful, accepted.reason
+        new = node.parameters.config
+        assert (new.kernel, new.eta, new.mu) == ("imq", (20.0,), (50.0,))
+
+        def no_build(configs):
+            raise AssertionError("the step built a controller")
+
+        monkeypatch.setattr(controller_module, "build_controller", no_build)
+        assert node._apply_config(new)  # what the next step does
+        assert node.config is new and node.core.estimator.kernel_names == ("imq",)
+    finally:
+        if node is not None:
+            node._reference.loader.close()
+            node.destroy_node()
+        rclpy.shutdown()

@@ -175,7 +175,7 @@ class ControllerConfig:
         for field, (name, check, limits, _) in PER_JOINT_PARAMETERS.items():
             object.__setattr__(self, field, per_joint(name, getattr(self, field), len(joints), check, **limits))
         if self.model == "urdf":
-            self.rigid_body_model()  # refuses a file that does not load or lacks a joint, naming it
+            self._check_rigid_body_model()  # refuses a file that does not load or lacks a joint, naming it
         for joint, link in zip(joints, self.nominal_links()):
             inertia = link_inertia(link.mass, link.com_distance, link.inertia, link.payload_mass, link.link_length)
             if not inertia >= MIN_MODEL_INERTIA:
@@ -229,6 +229,25 @@ class ControllerConfig:
                         self.nominal_inertia, self.nominal_payload_mass, self.gravity, strict=True)
         return [LinkParameters(*values) for values in per_joint]
 
+    def _check_rigid_body_model(self) -> None:
+        """Build the URDF's model once for what it depends on (file, joints, armature), to refuse
+        what does not load. A run-time change of a gain validates the whole config again, and
+        rebuilding the Pinocchio model just to check the file it was built from at start-up was
+        1.0 of the 1.4 ms of one validation on the arm (4 joints of qarm.urdf), on the control
+        thread; an edited file (another size or modification time) is checked again."""
+        from rbf_controller.paths import resolve_urdf
+        path = resolve_urdf(self.urdf)
+        try:
+            status = path.stat()
+            key = (str(path), status.st_mtime_ns, status.st_size, self.joints, self.nominal_armature)
+        except OSError:
+            key = None  # no such file: rigid_body_model says so
+        if key is not None and key in _CHECKED_MODELS:
+            return
+        self.rigid_body_model()
+        if key is not None:
+            _CHECKED_MODELS.add(key)
+
     def rigid_body_model(self) -> RigidBodyArm:
         """The URDF's coupled model of `joints` (the file's other joints locked at 0), with the
         motors' `nominal.armature` on M^'s diagonal."""
@@ -236,6 +255,11 @@ class ControllerConfig:
         from rbf_controller.core.rigid_body import RigidBodyArm
         from rbf_controller.paths import resolve_urdf  # where the package's files are: not a core concern
         return RigidBodyArm(resolve_urdf(self.urdf), self.joints, armature=self.nominal_armature)
+
+
+# What `ControllerConfig._check_rigid_body_model` found loadable: (path, mtime_ns, size, joints,
+# armature) keys, a handful per process.
+_CHECKED_MODELS: set = set()
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:

@@ -166,8 +166,11 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("controller")
+        # An accepted change is built into a core in the parameter callback (between steps); the
+        # next step only swaps it in: a step never builds a model (1.2 ms on the arm).
+        self._prepared: tuple[ControllerConfig, object] | None = None  # (config, its core)
         self.parameters = ConfigParameters(self, CONTROL_PARAMETERS, ControllerConfig.from_parameters,
-                                           labels=lambda config: config.joints)
+                                           on_accept=self._prepare_config, labels=lambda config: config.joints)
         self.config = self.parameters.config  # the running one; parameters.config is the latest accepted
         self.options = ConfigParameters(self, OPTION_PARAMETERS, NodeOptions).config
         command_joints, command_index = self.options.command_layout(self.config.joints)
@@ -282,11 +285,18 @@ class ControllerNode(Node):
 
     # -- parameters ---------------------------------------------------------------------------
 
+    def _prepare_config(self, new: ControllerConfig) -> None:
+        """A change was accepted (the parameter callback, between steps): build its core now.
+        A change of several parameters at once (set_parameters_atomically) is one `new`."""
+        self._prepared = new, build_controller([new])
+
     def _apply_config(self, new: ControllerConfig) -> bool:
-        """Switch to the accepted configuration `new`; False when the active reference lies outside
-        its (lowered) bounds and was dropped (PWM 0 sent)."""
+        """Switch to the accepted configuration `new` (its core prepared by `_prepare_config`);
+        False when the active reference lies outside its (lowered) bounds and was dropped (PWM 0
+        sent)."""
         old = self.config
-        core = build_controller([new])
+        prepared, self._prepared = self._prepared, None
+        core = prepared[1] if prepared is not None and prepared[0] is new else build_controller([new])
         self.weights = carried_weights(self.weights, old, new, core.estimator)
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
