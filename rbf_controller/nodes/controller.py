@@ -110,7 +110,8 @@ OPTION_PARAMETERS = (
     _choice("velocity_source", VELOCITY_SOURCES, "auto: the driver's velocity, estimated from positions when "
             "joint_states carry none; measured: refuse states without velocity; estimated: always estimate"),
     Param("velocity_cutoff_hz", _OPTION_DEFAULTS["velocity_cutoff_hz"], "[Hz] cut-off of the low-pass filter of "
-          "the velocity estimate", check=check_real, limits=dict(low=0.0, low_open=True, high=10000.0),
+          "the velocity estimate (0.1 Hz: a 1.6 s lag, slower than any control use)", check=check_real,
+          limits=dict(low=0.1, high=10000.0),
           read_only=True),
     Param("command_joints", [""], "joint order of joint_pwm_cmd, for a driver that takes a value per joint "
           "(others get 0); [\"\"] (not set): the controlled joints",
@@ -165,8 +166,11 @@ class ControllerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("controller")
+        # An accepted change is built into a core in the parameter callback (between steps); the
+        # next step only swaps it in: a step never builds a model (1.2 ms on the arm).
+        self._prepared: tuple[ControllerConfig, object] | None = None  # (config, its core)
         self.parameters = ConfigParameters(self, CONTROL_PARAMETERS, ControllerConfig.from_parameters,
-                                           labels=lambda config: config.joints)
+                                           on_accept=self._prepare_config, labels=lambda config: config.joints)
         self.config = self.parameters.config  # the running one; parameters.config is the latest accepted
         self.options = ConfigParameters(self, OPTION_PARAMETERS, NodeOptions).config
         command_joints, command_index = self.options.command_layout(self.config.joints)
@@ -275,17 +279,24 @@ class ControllerNode(Node):
         """Steady-clock time [ns] of the next check due (wall clock): the latest JointState's
         expiry or, once expired, the next repetition of PWM 0 (none before a state and a
         reference), or a partial batch's flush, whichever comes first; None for none."""
-        due = None if self._reference.trajectory is None else self._watchdog.alarm_ns()
+        due = self._watchdog.alarm_ns() if self._reference.commanding else None
         flush = self._batch.due_ns()
         return flush if due is None else due if flush is None else min(due, flush)
 
     # -- parameters ---------------------------------------------------------------------------
 
+    def _prepare_config(self, new: ControllerConfig) -> None:
+        """A change was accepted (the parameter callback, between steps): build its core now.
+        A change of several parameters at once (set_parameters_atomically) is one `new`."""
+        self._prepared = new, build_controller([new])
+
     def _apply_config(self, new: ControllerConfig) -> bool:
-        """Switch to the accepted configuration `new`; False when the active reference lies outside
-        its (lowered) bounds and was dropped (PWM 0 sent)."""
+        """Switch to the accepted configuration `new` (its core prepared by `_prepare_config`);
+        False when the active reference lies outside its (lowered) bounds and was dropped (PWM 0
+        sent)."""
         old = self.config
-        core = build_controller([new])
+        prepared, self._prepared = self._prepared, None
+        core = prepared[1] if prepared is not None and prepared[0] is new else build_controller([new])
         self.weights = carried_weights(self.weights, old, new, core.estimator)
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
@@ -309,7 +320,7 @@ class ControllerNode(Node):
             message = self._decoder.decode(payload)
         except MalformedJointState as error:
             # Not a measurement at all: treated as an invalid one, it does not refresh the watchdog.
-            self._refuse(InputRejected("malformed", str(error)), command=self._reference.trajectory is not None)
+            self._refuse(InputRejected("malformed", str(error)), command=self._reference.commanding)
             return
         sequence = info.get("publication_sequence_number")
         if sequence is not None:
@@ -323,7 +334,7 @@ class ControllerNode(Node):
         if lateness > self.state_timeout():
             self._refuse(InputRejected("stale", f"a JointState taken {lateness * 1e3:.1f} ms later than "
                                                 f"usual (timeout {self.state_timeout() * 1e3:.1f} ms)"),
-                         command=self._reference.trajectory is not None)
+                         command=self._reference.commanding)
             return
         self._latest_state = message
         self._watchdog.received(message.stamp_ns, lateness)
@@ -371,7 +382,7 @@ class ControllerNode(Node):
         measurement = self._input
         names, source = measurement.names, measurement.velocity_source
         try:
-            return measurement.measure(message.names, message.position, message.velocity, stamp_ns)
+            return measurement.measure(message.names, message.position, message.velocity, stamp_ns, message.effort)
         finally:
             if names is not None and measurement.names is not names and measurement.names != names:
                 self.get_logger().info(f"joint_states now carry [{', '.join(measurement.names)}] (were "
@@ -387,7 +398,14 @@ class ControllerNode(Node):
     def _step(self) -> None:
         self._take_reference()
         message = self._latest_state
-        if message is None or self._reference.trajectory is None:
+        if message is None:
+            return
+        if self._reference.trajectory is None:
+            if self._reference.dropped and not (self.options.trigger == "timer" and self._watchdog.stale):
+                # The reference was dropped by a lowered bound: PWM 0 at the loop rate (each
+                # JointState, or each timer period) until a reference inside the bounds comes;
+                # a stale state's PWM 0 comes from the watchdog, as with a reference.
+                self._publish_zero()
             return
         started = time.perf_counter()
         stamp_ns = message.stamp_ns
@@ -459,7 +477,7 @@ class ControllerNode(Node):
         """The watchdog's check (the periodic check on sim time, the alarm on the wall clock),
         after `_check_inputs`."""
         self._check_inputs()
-        if self._reference.trajectory is None:
+        if not self._reference.commanding:
             return  # nothing commanded yet: stay silent, as without a reference
         checked = self._watchdog.check()
         if checked is None:
@@ -520,6 +538,8 @@ class ControllerNode(Node):
         rejected = {k: v for k, v in self.counters.items() if k.startswith("rejected")}
         if self._watchdog.stale or self._latest_state is None:
             status.level, status.message = DiagnosticStatus.ERROR, "no joint_states"
+        elif self._reference.dropped:
+            status.level, status.message = DiagnosticStatus.ERROR, "reference dropped (outside lowered bounds): PWM 0"
         elif self._reference.trajectory is None:
             status.level, status.message = DiagnosticStatus.WARN, "no reference"
         elif self._refusing is not None:
