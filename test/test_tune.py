@@ -506,15 +506,18 @@ def test_a_study_without_metric_names_is_refused_with_its_directions(tune, tmp_p
     assert len(lines) == 1 and "with other objectives (1 unnamed: maximize); tune's are" in lines[0], lines
 
 
-def _running_trial(url, name, delay, *arguments):
-    """A worker started on `name`'s store with `arguments`, once it has a RUNNING trial that
-    names it (its evaluation started: a worker killed before that is found by the age rule)."""
+def _running_trial(url, name, delay, *arguments, batch: int = 1):
+    """A worker started on `name`'s store with `arguments`, once it has `batch` RUNNING trials
+    that all name it (their evaluation started). A trial killed before it names its worker is
+    left to the age rule, so a test that expects the next run to reap at once must wait for all
+    of the batch: with `any`, the batch's second trial was sometimes created but not yet named
+    when the kill came (seen in the full suite: one trial left RUNNING)."""
 
     def named_running():
-        if _count(url, name, TrialState.RUNNING) == 0:
+        if _count(url, name, TrialState.RUNNING) < batch:
             return False
         running = optuna.load_study(study_name=name, storage=url).get_trials(states=(TrialState.RUNNING,))
-        return any("worker" in t.user_attrs for t in running)
+        return len(running) >= batch and all("worker" in t.user_attrs for t in running)
 
     worker = _worker(*arguments, delay=delay)
     deadline = time.monotonic() + 60
@@ -531,7 +534,7 @@ def test_a_worker_killed_by_sigkill_is_reaped_by_the_next_run_at_once(tune, tmp_
     out = tmp_path / "out"
     url, name = _sqlite(out), "rbf-tune-imq"
     arguments = ("--out", out, "--kernels", "imq", "--batch", 2, "--robustness-draws", 0, "--quiet")
-    worker = _running_trial(url, name, 30.0, "--trials", 2, *arguments)
+    worker = _running_trial(url, name, 30.0, "--trials", 2, *arguments, batch=2)
     worker.send_signal(signal.SIGKILL)
     worker.wait(10)
     worker.communicate()
