@@ -38,7 +38,10 @@ def test_a_domain_base_whose_last_trial_is_out_of_range_is_refused():
     assert f"domains {DOMAIN_ID_MAX - 10}-{DOMAIN_ID_MAX + 1}" in domain_range_refusal(DOMAIN_ID_MAX - 10, 12)
 
 
-def _run(executable: str, *args, domain: str = "233") -> subprocess.CompletedProcess:
+UNUSABLE = str(DOMAIN_ID_MAX + 1)  # the first domain id whose ports do not fit
+
+
+def _run(executable: str, *args, domain: str = UNUSABLE) -> subprocess.CompletedProcess:
     env = {**os.environ, "ROS_DOMAIN_ID": domain, "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     return subprocess.run([str(BIN / executable), *args], env=env, capture_output=True, text=True, timeout=120)
 
@@ -50,12 +53,12 @@ def test_each_node_refuses_a_domain_above_232_in_one_line(executable, args):
     result = _run(executable, *args)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
-    assert lines == [f"{executable}: refusing to start: {domain_id_refusal({'ROS_DOMAIN_ID': '233'})}"]
+    assert lines == [f"{executable}: refusing to start: {domain_id_refusal({'ROS_DOMAIN_ID': UNUSABLE})}"]
 
 
 def test_experiment_refuses_trial_domains_above_232(tmp_path):
-    result = _run("experiment", "--kernels", "none", "--references", "sine", "--domain-base", "233",
+    result = _run("experiment", "--kernels", "none", "--references", "sine", "--domain-base", UNUSABLE,
                   "--out", str(tmp_path / "out"), domain="0")
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == [f"experiment: {domain_range_refusal(233, 1)}"]
+    assert result.stderr.strip().splitlines() == [f"experiment: {domain_range_refusal(DOMAIN_ID_MAX + 1, 1)}"]
     assert not (tmp_path / "out").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from rbf_controller.ros.environment import TEST_DOMAINS
+from rbf_controller.ros.environment import DOMAIN_ID_MAX, TEST_DOMAINS
 from ros_helpers import DOMAINS, check_domain, domains_of
 
 REPO = Path(__file__).resolve().parents[1]
@@ -147,4 +147,4 @@ env = dict(os.environ, ROS_DOMAIN_ID=str(80))
 def test_a_domain_outside_the_table_is_refused_at_run_time():
     assert check_domain(domains_of(__file__.replace("test_ros_domains", "test_nodes"))[0]) in DOMAINS["test_nodes"]
     with pytest.raises(AssertionError, match="in no row"):
-        check_domain(233)
+        check_domain(DOMAIN_ID_MAX + 1)
