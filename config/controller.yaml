@@ -23,6 +23,12 @@ controller:
     max_position: 3.5               # [rad] the QArm's widest joint (base, ±170° = ±2.97 rad) + 30°
     max_velocity: 20.0              # [rad/s] about 3× the fastest motion of the study (6.1 rad/s)
     max_acceleration: 1000.0        # [rad/s²] of a reference
+    # The joint's limits, the shoulder's ±85° (config/plant.yaml): a reference closer than
+    # limit_margin to them is refused, and the joint within the margin is never driven outward
+    # (PWM 0 there, flagged limit_guard in controller_state).
+    position_min: -1.4835298641951802  # [rad]
+    position_max: 1.4835298641951802   # [rad]
+    limit_margin: 0.05              # [rad] (2.9°)
     nominal:                        # the controller's model M^, f^ (the study's values, no payload)
       mass: 5.0                     # [kg]
       com_distance: 0.35            # [m]

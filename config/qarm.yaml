@@ -24,6 +24,12 @@ controller:
     # angle but a fault (a wrong joint, a unit error, a bit flip): refused, PWM 0. The limits can
     # be lowered while running, never raised (restart to raise them).
     max_position: 1.75              # [rad]
+    # The shoulder's limits, ±17π/36 rad (±85°, Quanser's): a reference closer than limit_margin
+    # to them is refused (the previous one is kept), and within the margin the joint is never
+    # driven further outward (PWM 0, flagged limit_guard in controller_state).
+    position_min: -1.4835298641951802  # [rad]
+    position_max: 1.4835298641951802   # [rad]
+    limit_margin: 0.05              # [rad] (2.9°)
     max_velocity: 20.0              # [rad/s]
     pwm_limit: 1.0                  # the driver's duty cycle range; lower it for first trials
     # command_joints: if the driver's PWM mode wants one value per joint, list them in its order,

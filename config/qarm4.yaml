@@ -36,6 +36,10 @@ controller:
     s_scale: 1.0
     # Inputs beyond the widest joint's limit (the base's ±170°) plus 30° are faults, not angles.
     max_position: 3.5               # [rad]
+    # The joint limits are the URDF's (base ±170°, shoulder ±85°, elbow -95°..75°, wrist ±160°);
+    # position_min/position_max could only tighten them. A reference closer than limit_margin to
+    # a limit is refused, and within the margin a joint is never driven further outward.
+    limit_margin: 0.05              # [rad] (2.9°)
 plant:
   ros__parameters:
     # The rigid bodies (masses, inertias, kinematics, joint limits) are the URDF's; this section

@@ -62,9 +62,10 @@ def test_the_controllers_table_says_what_the_node_declares():
     assert table in DOC.read_text(encoding="utf-8")
     lines = {line.split(" | ")[0].strip("| `"): line for line in table.splitlines()[2:]}
     assert list(lines) == [p.name for p in CONTROL_PARAMETERS]
-    # The parameters that cannot change at run time: model and urdf as well as joints and rate_hz.
+    # The parameters that cannot change at run time: model and urdf as well as joints and rate_hz,
+    # and the joint limits (the robot's, not a tuning; max_position may still tighten them).
     read_only = {name for name, line in lines.items() if line.split(" | ")[4] == "yes"}
-    assert read_only == {"joints", "rate_hz", "model", "urdf"}
+    assert read_only == {"joints", "rate_hz", "model", "urdf", "position_min", "position_max", "limit_margin"}
     assert lines["kernel"].startswith("| `kernel` | string | gaussian | one of: gaussian, laplacian, imq, none | no |")
     assert "| [0.01, 1] |" in lines["pwm_limit"] and "may only be lowered" in lines["pwm_limit"]
     assert lines["neurons"].startswith("| `neurons` | integer or integer[] | 6 | integers [2, 1000] | no |")

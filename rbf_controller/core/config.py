@@ -103,6 +103,21 @@ CONTROL_PARAMETERS = (
                "study's fastest motion, 6.1 rad/s)", lower_only=True),
     _per_joint("max_acceleration", "max_acceleration", 1000.0, _range(0.1, 1e6),
                "|q_ref''| beyond this is refused [rad/s²]", lower_only=True),
+    # The joint's position limits (`joint_limits`): a reference must stay inside them less the
+    # margin, and the limit guard cuts an outward command of a joint within the margin. With model
+    # urdf the URDF's <limit> holds and these (and max_position) can only tighten it; otherwise
+    # they are the limits (the defaults, ±1,000 rad, leave ±max_position). The margin: 0.05 rad
+    # (2.9°) takes a joint at the URDF's 6 rad/s 8 ms to cross, 4 periods at 500 Hz after the guard
+    # cut its drive in the first; up to 1 rad, and a joint's range less two margins must stay open.
+    _per_joint("position_min", "position_min", -1e3, _range(-1e3, 1e3),
+               "lower joint limit [rad]: references stay above it plus limit_margin; with model urdf the tighter "
+               "of this and the URDF's", read_only=True),
+    _per_joint("position_max", "position_max", 1e3, _range(-1e3, 1e3),
+               "upper joint limit [rad]: references stay below it less limit_margin; with model urdf the tighter "
+               "of this and the URDF's", read_only=True),
+    _per_joint("limit_margin", "limit_margin", 0.05, _range(0.0, 1.0),
+               "[rad] a reference closer than this to a joint limit is refused, and a joint closer than this "
+               "(or beyond) commanded further outward gets PWM 0 (the limit guard)", read_only=True),
     # The nominal link: 1 g to 1 t, 1 mm to 10 m; an inertia about the COM up to 1 t at 1 m (0 for
     # a point mass); the same payload range as the link (0: none); 0 (a horizontal axis) to 2 g.
     _per_joint("nominal.mass", "nominal_mass", 5.0, _range(1e-3, 1e3), "nominal link mass m [kg]"),
@@ -154,6 +169,9 @@ class ControllerConfig:
     max_position: tuple | float = _default("max_position")
     max_velocity: tuple | float = _default("max_velocity")
     max_acceleration: tuple | float = _default("max_acceleration")
+    position_min: tuple | float = _default("position_min")
+    position_max: tuple | float = _default("position_max")
+    limit_margin: tuple | float = _default("limit_margin")
     nominal_mass: tuple | float = _default("nominal_mass")
     nominal_com_distance: tuple | float = _default("nominal_com_distance")
     nominal_link_length: tuple | float = _default("nominal_link_length")
@@ -181,6 +199,13 @@ class ControllerConfig:
                     f"nominal.mass = {link.mass:g}, nominal.com_distance = {link.com_distance:g}, nominal.inertia = "
                     f"{link.inertia:g} and nominal.payload_mass = {link.payload_mass:g} give {joint} a model inertia "
                     f"m r² + I + m_p l² = {inertia:g} kg·m²; allowed: >= {MIN_MODEL_INERTIA:g}")
+        lower, upper = self.joint_limits()
+        for joint, low, high, margin in zip(joints, lower, upper, self.limit_margin):
+            if not low + margin < high - margin:
+                raise ConfigError(
+                    f"{joint}: the joint limits [{low:g}, {high:g}] rad (position_min, position_max, "
+                    f"{'the URDF, ' if self.model == 'urdf' else ''}±max_position) less limit_margin {margin:g} rad "
+                    "leave no room for a reference")
         if self.model != "urdf" and any(self.nominal_armature):
             raise ConfigError(f"nominal.armature = {list(self.nominal_armature)} applies to model urdf; with model "
                               f"{self.model} add it to nominal.inertia")
@@ -222,14 +247,31 @@ class ControllerConfig:
             values[param.name] = list(value) if isinstance(value, tuple) else value
         return values
 
+    def joint_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) [rad], shape (n_joints,): each joint's position limits, the tightest of
+        position_min/position_max, ±max_position and, with model urdf, the URDF's <limit>."""
+        lower = np.maximum(self.position_min, -np.asarray(self.max_position))
+        upper = np.minimum(self.position_max, self.max_position)
+        if self.model == "urdf":
+            urdf_lower, urdf_upper = self._urdf_limits()
+            lower, upper = np.maximum(lower, urdf_lower), np.minimum(upper, urdf_upper)
+        return lower, upper
+
+    def reference_window(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lowest, highest) [rad], shape (n_joints,): where a reference may go, the joint limits
+        less limit_margin; also where the limit guard starts (`ControllerCore`)."""
+        lower, upper = self.joint_limits()
+        margin = np.asarray(self.limit_margin)
+        return lower + margin, upper - margin
+
     def nominal_links(self) -> list[LinkParameters]:
         per_joint = zip(self.nominal_mass, self.nominal_com_distance, self.nominal_link_length,
                         self.nominal_inertia, self.nominal_payload_mass, self.gravity, strict=True)
         return [LinkParameters(*values) for values in per_joint]
 
-    def _check_rigid_body_model(self) -> None:
+    def _check_rigid_body_model(self) -> tuple[np.ndarray, np.ndarray]:
         """Build the URDF's model once for what it depends on (file, joints, armature), to refuse
-        what does not load. A run-time change of a gain validates the whole config again, and
+        what does not load; returns the joints' URDF position limits (lower, upper) [rad]. A run-time change of a gain validates the whole config again, and
         rebuilding the Pinocchio model just to check the file it was built from at start-up was
         1.0 of the 1.4 ms of one validation on the arm (4 joints of qarm.urdf), on the control
         thread; an edited file (another size or modification time) is checked again."""
@@ -241,10 +283,16 @@ class ControllerConfig:
         except OSError:
             key = None  # no such file: rigid_body_model says so
         if key is not None and key in _CHECKED_MODELS:
-            return
-        self.rigid_body_model()
+            return _CHECKED_MODELS[key]
+        model = self.rigid_body_model()
+        limits = (np.array(model.position_lower), np.array(model.position_upper))
         if key is not None:
-            _CHECKED_MODELS.add(key)
+            _CHECKED_MODELS[key] = limits
+        return limits
+
+    def _urdf_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) [rad] of the joints' URDF <limit>s, read once per file (as its check)."""
+        return self._check_rigid_body_model()
 
     def rigid_body_model(self) -> RigidBodyArm:
         """The URDF's coupled model of `joints` (the file's other joints locked at 0), with the
@@ -256,8 +304,8 @@ class ControllerConfig:
 
 
 # What `ControllerConfig._check_rigid_body_model` found loadable: (path, mtime_ns, size, joints,
-# armature) keys, a handful per process.
-_CHECKED_MODELS: set = set()
+# armature) keys -> the joints' URDF limits (lower, upper), a handful per process.
+_CHECKED_MODELS: dict = {}
 
 
 def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
@@ -284,9 +332,11 @@ def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
         model = configs[0].rigid_body_model()
     else:
         model = GravityLinks([link for c in configs for link in c.nominal_links()])
+    windows = [c.reference_window() for c in configs]
     return ControllerCore(
         model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt,
         max_position=stacked("max_position"), max_velocity=stacked("max_velocity"),
+        position_guard=tuple(np.concatenate([window[side] for window in windows]) for side in (0, 1)),
     )
 
 

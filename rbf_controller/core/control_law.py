@@ -33,6 +33,11 @@ a refused JointState, here as the core's own guarantee). A dt that is NaN, negat
 `torque_to_pwm` saturates ±inf and turns NaN into 0, so the command is always finite and within
 ±pwm_limit, and the weights stay finite in their ball: a valid input afterwards is controlled as
 by a controller that never saw the bad one.
+
+The limit guard, independent of the reference: a joint beyond its guard position (its joint limit
+less the margin, `position_guard`) that the law commands further outward gets PWM 0, and its
+weights do not move (the loop is open there: what the joint does is not the law's doing). Inward
+commands pass, so a joint in the margin is always driven back; `limit_guard` marks the joints cut.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ class ControlStep(NamedTuple):
     weight_norm: np.ndarray  # ‖w‖ after this sample's adaptation [rad/s²]
     torque: np.ndarray  # u before saturation [N·m]
     pwm: np.ndarray  # saturated duty cycle [-]
+    limit_guard: np.ndarray  # 1.0 where the limit guard cut an outward command to PWM 0, else 0.0 [-]
 
 
 def control_torque(model, lam, q, q_dot, qdd_ref, error_rate, combined_error, disturbance_estimate):
@@ -102,11 +108,13 @@ class ControllerCore:
     of them); lam: Λ diagonal [1/s], shape (n,); torque_per_pwm [N·m],
     pwm_limit [-] in (0, 1], shape (n,) or scalar; estimator: RBFEstimator; dt: sample period [s];
     max_position [rad], max_velocity [rad/s]: the input bounds, shape (n,), that bound s (see the
-    module docstring; None: unbounded, only NaN is refused).
+    module docstring; None: unbounded, only NaN is refused). position_guard: (low, high) [rad],
+    shape (n,) each: the limit guard's positions, the joint limits less the margin (module
+    docstring; None: no guard).
     """
 
     def __init__(self, model, lam, torque_per_pwm, pwm_limit, estimator: RBFEstimator, dt: float,
-                 max_position=None, max_velocity=None) -> None:
+                 max_position=None, max_velocity=None, position_guard=None) -> None:
         self.model = model
         self.lam = np.asarray(lam, dtype=float)
         self.s_bound = (np.full(self.lam.shape, np.inf) if max_position is None else
@@ -116,6 +124,11 @@ class ControllerCore:
         self._lowest_pwm = -self.pwm_limit
         self.estimator = estimator
         self.dt = float(dt)
+        low, high = (-np.inf, np.inf) if position_guard is None else position_guard
+        self.guard_low = np.broadcast_to(np.asarray(low, dtype=float), self.lam.shape).copy()
+        self.guard_high = np.broadcast_to(np.asarray(high, dtype=float), self.lam.shape).copy()
+        self._unguarded = np.zeros(self.lam.shape)
+        self._unguarded.flags.writeable = False  # returned by every step that cuts nothing: shared
 
     def step(self, weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt: float | None = None) -> tuple[np.ndarray, ControlStep]:
         """One sample: returns (weights for the next sample, what was computed now).
@@ -136,13 +149,21 @@ class ControllerCore:
         if not 0.0 <= dt <= MAX_STEP_DT:  # NaN fails too
             dt = 0.0
         adapted_error = combined_error
+        limit_guard = self._unguarded
+        # One count for the common case, no joint in its margin (NaN compares False: the s check's).
+        if np.count_nonzero((q > self.guard_high) | (q < self.guard_low)):
+            outward = ((q > self.guard_high) & (pwm > 0.0)) | ((q < self.guard_low) & (pwm < 0.0))
+            if np.count_nonzero(outward):
+                pwm = np.where(outward, 0.0, pwm)
+                adapted_error = np.where(outward, 0.0, combined_error)
+                limit_guard = outward.astype(float)
         bounded = np.abs(combined_error) <= self.s_bound  # NaN compares False
         # One count for both questions (ndarray.all costs as much as the comparison).
         if np.count_nonzero(bounded) != len(bounded):
             if self.model.coupled:
                 bounded[:] = False  # every joint's torque came through M(q) and k(q, q') of that state
             pwm = np.where(bounded, pwm, 0.0)
-            adapted_error = np.where(bounded, combined_error, 0.0)  # s = 0: no adaptation
+            adapted_error = np.where(bounded, adapted_error, 0.0)  # s = 0: no adaptation
         next_weights, weight_norm = self.estimator.adapt(weights, adapted_error, phi, dt)
         return next_weights, ControlStep(error, error_rate, combined_error, disturbance_estimate, weight_norm,
-                                         torque, pwm)
+                                         torque, pwm, limit_guard)

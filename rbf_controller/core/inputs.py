@@ -11,6 +11,7 @@ import bisect
 import statistics
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,22 +33,42 @@ class InputBounds:
     acceleration [rad/s²] (references). A value beyond them is no measurement of a joint this
     controller drives (a bit flip, a unit error, a wrapped counter): refused as `out_of_range`.
     NaN and ±inf fail the same comparison, so one test per array covers both.
+
+    reference_window: (lowest, highest) [rad], shape (n_joints,) each: where a reference's
+    positions must stay, the joint limits less their margin (`ControllerConfig.reference_window`);
+    a reference leaving it is refused as `outside_joint_limits`. None: ±position.
     """
 
-    def __init__(self, position, velocity, acceleration) -> None:
+    def __init__(self, position, velocity, acceleration, reference_window=None) -> None:
         self.position = np.asarray(position, dtype=float)
         self.velocity = np.asarray(velocity, dtype=float)
         self.acceleration = np.asarray(acceleration, dtype=float)
+        low, high = (-self.position, self.position) if reference_window is None else reference_window
+        self.reference_low = np.asarray(low, dtype=float)
+        self.reference_high = np.asarray(high, dtype=float)
 
     @classmethod
     def of(cls, config) -> "InputBounds":
-        """The bounds of a ControllerConfig (its max_position, max_velocity, max_acceleration)."""
-        return cls(config.max_position, config.max_velocity, config.max_acceleration)
+        """The bounds of a ControllerConfig (its max_position, max_velocity, max_acceleration and
+        the joint limits less the margin)."""
+        return cls(config.max_position, config.max_velocity, config.max_acceleration, config.reference_window())
 
-    def admits(self, peaks: "tuple[np.ndarray, np.ndarray, np.ndarray]") -> bool:
-        """Whether per-joint peak magnitudes (position, velocity, acceleration) are all inside."""
-        return all(bool((peak <= bound).all()) for peak, bound in zip(peaks, (self.position, self.velocity,
-                                                                              self.acceleration)))
+    def reference_refusal(self, peaks: "ReferencePeaks") -> "InputRejected | None":
+        """Why a reference with these per-joint peaks is refused (`out_of_range` beyond the
+        magnitudes, `outside_joint_limits` outside the window), or None when it is inside."""
+        magnitude = np.maximum(-peaks.position_low, peaks.position_high)
+        if not ((magnitude <= self.position).all() and (peaks.velocity <= self.velocity).all()
+                and (peaks.acceleration <= self.acceleration).all()):
+            found = [magnitude.tolist(), peaks.velocity.tolist(), peaks.acceleration.tolist()]
+            return InputRejected("out_of_range", f"reference peaks {found} (position rad, velocity rad/s, acceleration "
+                                                 f"rad/s²) beyond max_position {self.position.tolist()}, max_velocity "
+                                                 f"{self.velocity.tolist()}, max_acceleration {self.acceleration.tolist()}")
+        if not ((peaks.position_low >= self.reference_low).all() and (peaks.position_high <= self.reference_high).all()):
+            spans = ", ".join(f"[{low:.6g}, {high:.6g}]" for low, high in zip(peaks.position_low, peaks.position_high))
+            allowed = ", ".join(f"[{low:.6g}, {high:.6g}]" for low, high in zip(self.reference_low, self.reference_high))
+            return InputRejected("outside_joint_limits", f"reference positions span {spans} rad, outside the joint "
+                                                         f"limits less limit_margin: {allowed} rad")
+        return None
 
 
 def _outside(values: np.ndarray, bound: np.ndarray) -> bool:
@@ -249,9 +270,9 @@ class SampledTrajectory:
     def __len__(self) -> int:
         return len(self.times_ns)
 
-    def peaks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per-joint peak |position|, |velocity|, |acceleration| (checked when a limit is lowered)."""
-        return peak_magnitudes(self.positions, self.velocities, self.accelerations)
+    def peaks(self) -> "ReferencePeaks":
+        """Per-joint extremes (checked again when a limit is lowered)."""
+        return reference_peaks(self.positions, self.velocities, self.accelerations)
 
     def at(self, tau_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         index = bisect.bisect_right(self._times, tau_ns) - 1
@@ -262,10 +283,20 @@ class SampledTrajectory:
         return self.positions[index], self.velocities[index], self.accelerations[index]
 
 
-def peak_magnitudes(positions, velocities, accelerations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per joint, the largest |position|, |velocity|, |acceleration| of (M, n) reference samples."""
-    return tuple(np.abs(values).max(axis=0) if len(values) else np.zeros(values.shape[1:])
-                 for values in (positions, velocities, accelerations))
+class ReferencePeaks(NamedTuple):
+    """Per joint, shape (n,): a reference's lowest and highest position [rad] and its largest
+    |velocity| [rad/s] and |acceleration| [rad/s²]."""
+
+    position_low: np.ndarray
+    position_high: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+
+
+def reference_peaks(positions, velocities, accelerations) -> ReferencePeaks:
+    """The `ReferencePeaks` of (M, n) reference samples (M ≥ 1)."""
+    return ReferencePeaks(positions.min(axis=0), positions.max(axis=0), np.abs(velocities).max(axis=0),
+                          np.abs(accelerations).max(axis=0))
 
 
 def trajectory_from_points(joint_names: Sequence[str], selector: JointSelector, times_ns, positions, velocities,
@@ -303,13 +334,10 @@ def checked_reference(joint_names: Sequence[str], selector: JointSelector, times
         columns.append(np.asarray(per_point, dtype=float).reshape(count, width)[:, index])
     if not all(np.isfinite(c).all() for c in columns):
         raise InputRejected("non_finite", "reference has non-finite values")
-    bounds = selector.bounds
-    peaks = peak_magnitudes(*columns) if bounds is not None else None
-    if bounds is not None and not bounds.admits(peaks):
-        raise InputRejected("out_of_range", f"reference peaks {[p.tolist() for p in peaks]} "
-                                            f"(position rad, velocity rad/s, acceleration rad/s²) beyond "
-                                            f"max_position {bounds.position.tolist()}, max_velocity "
-                                            f"{bounds.velocity.tolist()}, max_acceleration {bounds.acceleration.tolist()}")
+    if selector.bounds is not None:
+        refusal = selector.bounds.reference_refusal(reference_peaks(*columns))
+        if refusal is not None:
+            raise refusal
     times = np.asarray(times_ns, dtype=np.int64)
     if (np.diff(times) < 0).any():
         raise InputRejected("unordered", "reference times_from_start decrease")

@@ -16,7 +16,7 @@ Readers look fields up by name, never by position, so fields can be added later.
 """
 
 STATE_FIELDS = ("stamp", "reference", "reference_velocity", "position", "velocity", "error", "error_rate",
-                "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm")
+                "combined_error", "disturbance_estimate", "weight_norm", "torque", "pwm", "limit_guard")
 STAMP_FIELD = STATE_FIELDS[0]
 SAMPLE_DIMENSION = "sample"
 MAX_SAMPLES_PER_MESSAGE = 1000  # bounds the controller's state_batch; readers refuse larger

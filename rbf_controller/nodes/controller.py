@@ -152,6 +152,10 @@ class CommandPayloads:
         return self.last
 
 
+def _intervals(lower, upper) -> str:
+    return ", ".join(f"[{low:.4g}, {high:.4g}]" for low, high in zip(lower, upper))
+
+
 class Counters(dict):
     def bump(self, key: str) -> None:
         self[key] = self.get(key, 0) + 1
@@ -190,6 +194,7 @@ class ControllerNode(Node):
         self._last_sequence: int | None = None  # the driver's publication sequence number
         self._measured: tuple | None = None  # (the latest JointState a step used, (q, q', interval) of it)
         self._refusing: str | None = None  # the reason of the ongoing refusal of joint_states
+        self._guarding: tuple = ()  # the joints the limit guard cut at the latest step
         self.counters = Counters()
         self._compute_times: list[float] = []
         self._logged_rate_hz: float | None = None
@@ -255,7 +260,9 @@ class ControllerNode(Node):
             f"joint_states QoS {self._state_reliability}, velocity {self.options.velocity_source}; commands on "
             f"{self._command_pub.topic_name} for [{', '.join(command_joints)}]; limits (lower only): "
             f"|PWM| <= {list(config.pwm_limit)}, |q| <= {list(config.max_position)} rad, "
-            f"|q'| <= {list(config.max_velocity)} rad/s")
+            f"|q'| <= {list(config.max_velocity)} rad/s; joint limits "
+            f"{_intervals(*config.joint_limits())} rad, references and the limit guard inside "
+            f"{_intervals(*config.reference_window())} rad")
 
     def fast_path(self) -> FastPath:
         """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm
@@ -304,10 +311,12 @@ class ControllerNode(Node):
         if any(getattr(new, f) != getattr(old, f) for f in ("max_position", "max_velocity", "max_acceleration")):
             bounds = InputBounds.of(new)
             self._input.selector.bounds = self._reference.loader.bounds = bounds
-            if self._reference.trajectory is not None and not bounds.admits(self._reference.trajectory.peaks()):
-                self.counters.bump("rejected_reference_out_of_range")
-                self.get_logger().warning("the active reference lies outside the lowered bounds: dropped, PWM 0 "
-                                          "until a reference inside them arrives")
+            refusal = None if self._reference.trajectory is None else \
+                bounds.reference_refusal(self._reference.trajectory.peaks())
+            if refusal is not None:
+                self.counters.bump(f"rejected_reference_{refusal.reason}")
+                self.get_logger().warning(f"the active reference lies outside the lowered bounds ({refusal}): dropped, "
+                                          "PWM 0 until a reference inside them arrives")
                 self._reference.drop()
                 self._publish_zero()
                 return False
@@ -453,9 +462,29 @@ class ControllerNode(Node):
         self.weights = weights
         self._command_pub.publish(self._commands.of(out.pwm))
         self.counters.bump("steps")
+        if np.count_nonzero(out.limit_guard) or self._guarding:
+            self._report_limit_guard(out.limit_guard, q)
         if self._batch.add(time.monotonic_ns(), control_ns * 1e-9, q_ref, qd_ref, q, q_dot, out):
             self._state_pub.publish(bytes(self._state_payload))
         self._compute_times.append(time.perf_counter() - started)
+
+    def _report_limit_guard(self, limit_guard, q) -> None:
+        """Count the steps the limit guard cut, and say when it starts and stops cutting a joint (at
+        most once a second each: a joint held at the margin's edge may be cut every other step)."""
+        guarded = tuple(joint for joint, cut in zip(self.config.joints, limit_guard) if cut)
+        if guarded:
+            self.counters.bump("limit_guard_steps")
+        if guarded != self._guarding:
+            if guarded:
+                lower, upper = self.config.joint_limits()
+                self.get_logger().warning(
+                    "limit guard: PWM 0 on " + ", ".join(
+                        f"{joint} at {q[i]:.4g} rad (limits [{lower[i]:.4g}, {upper[i]:.4g}], margin "
+                        f"{self.config.limit_margin[i]:g})" for i, joint in enumerate(self.config.joints)
+                        if joint in guarded) + ": commanded further outward", throttle_duration_sec=1.0)
+            else:
+                self.get_logger().info("limit guard released: every joint is driven again", throttle_duration_sec=1.0)
+            self._guarding = guarded
 
     def _flush_state(self) -> None:
         """Publish the samples of a batch that is not full (rare: a pause, or shutdown)."""

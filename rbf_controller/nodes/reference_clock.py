@@ -43,9 +43,10 @@ class ReferenceClock:
             return None
         if loaded.rejection is not None:
             return loaded.rejection
-        if loaded.bounds is not bounds and not bounds.admits(loaded.trajectory.peaks()):
+        refusal = None if loaded.bounds is bounds else bounds.reference_refusal(loaded.trajectory.peaks())
+        if refusal is not None:
             self.loader.retire(loaded.trajectory)
-            return InputRejected("out_of_range", "reference beyond the limits lowered while it was decoded")
+            return InputRejected(refusal.reason, f"reference beyond the limits lowered while it was decoded: {refusal}")
         self.loader.retire(self.trajectory)  # a large one is freed off the control thread
         self.trajectory = loaded.trajectory
         self.start_ns = loaded.stamp_ns or None

@@ -280,7 +280,8 @@ def features(k, controller, reference, log, scratch):
 def law(k, controller, reference, state, log, scratch):
     """d^ = w·φ (RBFEstimator.estimate), the torque and the PWM (ControllerCore.step) into
     log[:, k], the raw adaptation step dt·η·s·φ into scratch.increment (none where s is beyond its
-    bound or NaN, which also commands PWM 0); ‖w‖² into scratch.norm_sq. Returns whether a row of
+    bound or NaN, or where the limit guard cuts an outward command, which also command PWM 0);
+    ‖w‖² into scratch.norm_sq. Returns whether a row of
     weights is on its sphere (then adapt projects the step)."""
     c, weights, phi, increment = controller, state.weights, scratch.phi, scratch.increment
     lanes, neurons = weights.shape
@@ -301,6 +302,11 @@ def law(k, controller, reference, state, log, scratch):
             if pwm > c.highest_pwm[i]:
                 pwm = c.highest_pwm[i]
         adapted = s
+        position = log.position[i, k]
+        guarded = (position > c.guard_high[i] and pwm > 0.0) or (position < c.guard_low[i] and pwm < 0.0)
+        if guarded:  # the limit guard: an outward command in the margin, PWM 0 and no adaptation
+            pwm = 0.0
+            adapted = 0.0
         if not abs(s) <= c.s_bound[i]:  # NaN too: PWM 0, no adaptation
             pwm = 0.0
             adapted = 0.0
@@ -312,6 +318,7 @@ def law(k, controller, reference, state, log, scratch):
         log.disturbance_estimate[i, k] = scratch.estimate[i]
         log.torque[i, k] = torque
         log.pwm[i, k] = pwm
+        log.limit_guard[i, k] = 1.0 if guarded else 0.0
     return any_on_sphere
 
 

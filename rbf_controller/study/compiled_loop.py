@@ -100,8 +100,8 @@ class ControllerOperands(NamedTuple):
     """The controller's operands as ControllerCore.step and RBFEstimator compute with them: Λ
     [1/s], 1/s_scale [s/rad], the centres (lanes, n), 1/σ, the active neurons as 1.0/0.0 (lanes,
     n), the kernel codes (KERNEL_CODES, int64), G/M [rad/s²], M [kg·m²], k_pwm [N·m], -PWM_max and
-    PWM_max [-], the bound of |s| [rad/s], dt·η, (μ(1 - 1e-9))², μ(1 - 1e-12), and whether any
-    row is padded."""
+    PWM_max [-], the bound of |s| [rad/s], dt·η, (μ(1 - 1e-9))², μ(1 - 1e-12), whether any
+    row is padded, and the limit guard's positions low and high [rad]."""
 
     lam: np.ndarray
     inverse_s_scale: np.ndarray
@@ -119,6 +119,8 @@ class ControllerOperands(NamedTuple):
     boundary_sq: np.ndarray
     ball_radius: np.ndarray
     padded: bool
+    guard_low: np.ndarray
+    guard_high: np.ndarray
 
 
 class MeasurementNoise(NamedTuple):
@@ -171,6 +173,7 @@ class Log(NamedTuple):
     weight_norm: np.ndarray
     torque: np.ndarray
     pwm: np.ndarray
+    limit_guard: np.ndarray
 
 _state: dict = {}
 
@@ -331,7 +334,7 @@ def _controller_operands(core) -> ControllerOperands | None:
             per_lane(gravity_acceleration_peak), per_lane(core.model.inertia(None)), per_lane(core.torque_per_pwm),
             per_lane(-core.pwm_limit), per_lane(core.pwm_limit), per_lane(core.s_bound),
             per_lane(core.dt * arrays.eta), per_lane(arrays.boundary_sq), per_lane(arrays.ball_radius),
-            not arrays.active.all())
+            not arrays.active.all(), per_lane(core.guard_low), per_lane(core.guard_high))
 
 
 def run(core, plant, reference_position, reference_velocity, reference_acceleration, log: dict,
