@@ -61,6 +61,7 @@ DOMAINS: dict[str, range] = {
     "test_tune": range(63, 64),
     "test_study": range(64, 65),
     "test_arm_nodes": range(65, 67),
+    "test_joint_limits": range(70, 73),
     "test_driver_modes": range(80, 88),
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
