@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import subprocess
-import time
 
 import numpy as np
 import pytest
