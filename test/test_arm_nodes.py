@@ -72,7 +72,6 @@ class Watcher:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray
 
-        from rbf_controller.ros.common import stream_qos
 
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
@@ -140,11 +139,13 @@ def test_the_whole_arm_tracks_a_sine_on_every_joint_in_lock_step(tmp_path):
         for name in ("controller", "reference"):
             assert stop(processes[name]) == 0, details()
     finally:
+        # The watcher's participant is deleted before its peers are killed: deleted just after
+        # a peer died mid-write, it can crash in Fast DDS's shared memory (ros_helpers.Probe).
+        watcher.close()
         for process in processes.values():
             if process.poll() is None:
                 process.kill()
                 process.wait()
-        watcher.close()
     wall = time.perf_counter() - started
 
     rows = watcher.rows
@@ -216,9 +217,9 @@ def test_the_arm_plant_in_real_time_applies_each_joint_s_command_and_stops_witho
         resumed = efforts_for(0.3, pwm)
         silent = efforts_for(timeout + 0.2)
     finally:
+        watcher.close()  # before the plant is killed (see above)
         plant.kill()
         plant.wait()
-        watcher.close()
     expected = np.array(arm.torque_per_pwm) * pwm
     for name, efforts in [("held", held), ("resumed", resumed)]:
         assert len(efforts) > 50, name

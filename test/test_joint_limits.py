@@ -344,12 +344,12 @@ def test_a_shoulder_setpoint_beyond_its_limit_no_longer_drives_the_arm_twin_into
         return "\n".join(f"--- {name} ---\n{path.read_text()[-3000:]}" for name, path in logs.items())
 
     probe = Probe(domain)
-    with closed_first(probe):
-        commands = probe.record(Float64MultiArray, "joint_pwm_cmd", reliable(5000))
-        joint_states = probe.record(JointState, "joint_states", reliable(5000))
-        references = probe.publisher(JointTrajectory, "reference", latched())
-        references.publish(setpoint(ARM_JOINTS, held))
-        try:
+    try:
+        with closed_first(probe):  # closed before the nodes stop (ros_helpers.Probe)
+            commands = probe.record(Float64MultiArray, "joint_pwm_cmd", reliable(5000))
+            joint_states = probe.record(JointState, "joint_states", reliable(5000))
+            references = probe.publisher(JointTrajectory, "reference", latched())
+            references.publish(setpoint(ARM_JOINTS, held))
             launch("controller")
             wait_until(lambda: commands.subscription.get_publisher_count() > 0, 30.0, "the controller", details)
             launch("plant")
@@ -357,21 +357,24 @@ def test_a_shoulder_setpoint_beyond_its_limit_no_longer_drives_the_arm_twin_into
             references.publish(setpoint(ARM_JOINTS, [0.0, 3.4, 0.0, 0.0]))
             wait_until(lambda: processes["plant"].poll() is not None, 90.0, "the lock-step run's end", details)
             assert processes["plant"].returncode == 0, details()
-        finally:
-            for process in processes.values():
-                if process.poll() is None:
-                    process.send_signal(2)
-                    try:
-                        process.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        process.kill()
-                        process.wait()
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.send_signal(2)
+                try:
+                    process.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
     log = logs["controller"].read_text()
     assert "reference refused, keeping the previous one" in log and "outside the joint limits" in log, details()
     pwm = np.array([list(m.data) for m in commands.messages()])
     shoulder = pwm[len(pwm) // 2:, 1]  # the second half: long after the bad setpoint was sent
-    assert len(pwm) > 1000 and np.mean(np.abs(shoulder) >= 0.99) < 0.01, (np.abs(shoulder).max(), details())
     shoulder_position = np.array([m.position[1] for m in joint_states.messages()])
-    assert len(shoulder_position) > 1000 and np.abs(shoulder_position[len(shoulder_position) // 2:] - 0.3).max() < 0.2
+    deviation = np.abs(shoulder_position[len(shoulder_position) // 2:] - held[1]).max()
+    print(f"{len(pwm)} commands; second half: shoulder |PWM| max {np.abs(shoulder).max():.3f}, "
+          f"{100 * np.mean(np.abs(shoulder) >= 0.99):.1f} % at >= 0.99; shoulder within {deviation:.4f} rad of {held[1]}")
+    assert len(pwm) > 1000 and np.mean(np.abs(shoulder) >= 0.99) < 0.01, (np.abs(shoulder).max(), details())
+    assert len(shoulder_position) > 1000 and deviation < 0.2
     plant_log = logs["plant"].read_text()
     assert "Traceback" not in plant_log and "Traceback" not in log
