@@ -7,7 +7,7 @@ PACKAGE = "rbf_controller"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_plant"]),
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "sim_plant", "sim_plant.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
