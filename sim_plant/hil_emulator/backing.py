@@ -200,7 +200,7 @@ class ArmBacking:
             data.qpos[model.jnt_qposadr[model.joint(name).id]] = q
         mujoco.mj_forward(model, data)
         full = np.zeros((model.nv, model.nv))
-        mujoco.mj_fullM(model, full, data.qM)
+        mujoco.mj_fullM(model, data, full)  # MuJoCo 4: (model, data, dst)
         self.servo = PositionServo(np.diag(full)[dofs], self.torque_per_pwm, *servo_settings)
         self._duty = np.zeros(4)
 
