@@ -29,7 +29,7 @@ def load_hil(name: str):
     try:
         module = importlib.import_module("quanser.hardware")
         importlib.import_module("quanser.hardware.enumerations")
-    except ImportError as error:
+    except (ImportError, OSError) as error:  # OSError: installed, but its QUARC runtime library does not load
         raise HilApiUnavailable(
             f"Quanser's Python API (quanser.hardware, from the Quanser SDK) cannot be imported ({error}); install "
             "it for the real QArm, or run on the emulator with -p hil:=emulator") from None

@@ -51,29 +51,34 @@ class Profile:
         self.acceleration_limit = np.zeros(4)
 
     def advance(self, target: np.ndarray, period: float) -> None:
-        target = np.clip(target, JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
-        for j in range(4):
-            v_max, a_max = self.velocity_limit[j], self.acceleration_limit[j]
-            error = target[j] - self.position[j]
+        # Python floats, joint by joint: four joints cost less than the numpy calls would.
+        position, velocity = self.position.tolist(), self.velocity.tolist()
+        for j, (goal, v_max, a_max) in enumerate(zip(target.tolist(), self.velocity_limit.tolist(),
+                                                     self.acceleration_limit.tolist())):
+            goal = min(max(goal, _LOW[j]), _HIGH[j])
+            error = goal - position[j]
+            if error == 0.0 and velocity[j] == 0.0:
+                continue  # at rest on its target
             if v_max == 0.0 and a_max == 0.0:
-                self.velocity[j] = error / period
-                self.position[j] = target[j]
+                velocity[j], position[j] = error / period, goal
                 continue
             # The speed from which the target can still be reached braking at a_max, capped at v_max.
             wanted = abs(error) / period if a_max == 0.0 else math.sqrt(2.0 * a_max * abs(error))
             if v_max > 0.0:
                 wanted = min(wanted, v_max)
-            wanted = math.copysign(wanted, error)
-            change = wanted - self.velocity[j]
+            change = math.copysign(wanted, error) - velocity[j]
             if a_max > 0.0:
                 change = min(max(change, -a_max * period), a_max * period)
-            velocity = self.velocity[j] + change
-            step = velocity * period
-            if abs(step) >= abs(error) and abs(velocity) <= max(a_max * period, abs(error) / period):
-                self.position[j], self.velocity[j] = target[j], 0.0  # arrives within this period
+            speed = velocity[j] + change
+            if abs(speed * period) >= abs(error) and abs(speed) <= max(a_max * period, abs(error) / period):
+                position[j], velocity[j] = goal, 0.0  # arrives within this period
             else:
-                self.position[j] += step
-                self.velocity[j] = velocity
+                position[j] += speed * period
+                velocity[j] = speed
+        self.position[:], self.velocity[:] = position, velocity
+
+
+_LOW, _HIGH = JOINT_LIMITS[:, 0].tolist(), JOINT_LIMITS[:, 1].tolist()
 
 
 class PositionServo:
@@ -174,6 +179,12 @@ class SingleLinkBacking:
     def state(self):
         return self._arrays(float(self._state.position[0]), float(self._state.velocity[0]))
 
+    def torque(self) -> np.ndarray:
+        """[N·m] (4,): the motor torques applied over the last period."""
+        torque = np.zeros(4)
+        torque[self.joint_index] = 0.0 if self._state.torque is None else float(self._state.torque[0])
+        return torque
+
     def measured(self):
         m = self._joint.measure(self._state)
         return self._arrays(float(m.position[0]), float(m.velocity[0]))
@@ -228,6 +239,9 @@ class ArmBacking:
                                           float(self._state.velocity[j]), self.period)
         self._state = self._twin.step(self._state, duty)
         self._duty = self._twin.duty(duty)
+
+    def torque(self) -> np.ndarray:
+        return np.asarray(self._state.torque, dtype=float)
 
     def state(self):
         s = self._state

@@ -163,7 +163,8 @@ class EmulatedBoard:
     and for the driver's own checks: the fault calls (`unplug`, `replug`, `stall_clock`,
     `drop_samples`, `corrupt`, `heat`), `modes`, `led`, `profile_options`, `double_properties`,
     `last_sample_index` / `last_sample_time_ns` (of the last sample task_read returned) and
-    `stats` (samples acquired, read, dropped, overflows; physics periods and their CPU time)."""
+    `stats` (samples acquired, read, dropped, overflows; physics periods and the wall time spent
+    in them, physics_ns)."""
 
     def __init__(self, settings: BoardSettings) -> None:
         self.settings = settings
@@ -323,13 +324,13 @@ class EmulatedBoard:
         """`periods` periods of `period` [s] under the held commands."""
         started = time.perf_counter_ns()
         decay = 1.0 - math.exp(-period / self.settings.thermal_time_constant)
+        ambient, rise = self.settings.ambient_temperature, self.settings.temperature_rise
+        motors = self.temperature[:4]  # a view: the gripper's motor is not simulated (no current)
         for _ in range(periods):
             self.profile.advance(self.position_command, period)
             self.backing.step(self.modes, self.pwm_command, self.profile)
-            _, _, torque, _ = self.backing.state()
-            current = np.append(torque, 0.0) * self._amperes_per_nm
-            steady = self.settings.ambient_temperature + self.settings.temperature_rise * current**2
-            self.temperature += (steady - self.temperature) * decay
+            current = self.backing.torque() * self._amperes_per_nm[:4]
+            motors += (ambient + rise * current * current - motors) * decay
         self.gripper = min(max(self.gripper_command, 0.0), 1.0)
         self.stats["physics_periods"] += periods
         self.stats["physics_ns"] += time.perf_counter_ns() - started
@@ -338,12 +339,13 @@ class EmulatedBoard:
         """The 25 read channels now (channels.SAMPLE_INDEX order); `consume`: this is a task's
         sample, which uses up one sample of each corruption."""
         position, velocity, torque, duty = self.backing.measured()
-        values = np.empty(ch.SAMPLE_SIZE)
-        values[ch.CURRENT] = np.append(torque, 0.0) * self._amperes_per_nm
-        values[ch.POSITION] = np.append(position, self.gripper)
-        values[ch.SPEED] = np.append(velocity, 0.0)
+        values = np.zeros(ch.SAMPLE_SIZE)
+        values[0:4] = torque * self._amperes_per_nm[:4]
+        values[5:9] = position
+        values[9] = self.gripper
+        values[10:14] = velocity
         values[ch.TEMPERATURE] = self.temperature
-        values[ch.MEASURED_PWM] = np.append(duty, 0.0)
+        values[20:24] = duty
         for corruption in self._corruptions:
             values[corruption[0]] = corruption[1]
             if consume:

@@ -122,6 +122,10 @@ def _channels(channels, num, group: str, call: str) -> tuple:
     if channels is None:
         raise HILError(missing, f"{call}: {num} {group} channels but channels None")
     view = memoryview(channels)
+    key = (group, num, view.format, view.itemsize, view.tobytes())
+    picked = _CHECKED.get(key)
+    if picked is not None:
+        return picked
     fmt = view.format.lstrip("@=")
     if fmt not in ("i", "I", "l", "L") or view.itemsize != 4 or view.ndim != 1:
         raise HILError(e.QERR_INVALID_ARGUMENT, f"{call}: {group} channels of element type {view.format!r} "
@@ -133,7 +137,12 @@ def _channels(channels, num, group: str, call: str) -> tuple:
     for c in picked:
         if c not in _ALLOWED[group]:
             raise HILError(invalid, f"{call}: {group} channel {c} is not in the qarm_usb map")
+    if len(_CHECKED) < 256:  # the few channel lists a driver uses, checked once each
+        _CHECKED[key] = picked
     return picked
+
+
+_CHECKED: dict = {}
 
 
 def _buffer(buffer, size: int, group: str, call: str, writable: bool):
@@ -209,9 +218,7 @@ class HIL:
         this way, properties 128-141); the emulator's servo does not use them."""
         board = self._card()
         num = _count(num_properties, "set_double_property: num_properties")
-        codes = np.asarray(properties).ravel()[:num]
-        values = _view(buffer, FLOAT64, "set_double_property: buffer", writable=False) \
-            if not isinstance(buffer, np.ndarray) or buffer.dtype == np.float64 else np.asarray(buffer, dtype=float)
+        codes, values = np.asarray(properties).ravel()[:num], np.asarray(buffer, dtype=float).ravel()
         if len(codes) != num or len(values) < num:
             raise HILError(e.QERR_INVALID_ARGUMENT, f"set_double_property: {num} properties, {len(codes)} codes, "
                                                     f"{len(values)} values")
