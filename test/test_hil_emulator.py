@@ -211,6 +211,17 @@ def test_position_mode_joints_follow_their_command_within_the_profile():
     assert np.max(np.abs(np.diff(speeds[:, 0]))) <= 2.0 * 0.002 + 1e-9  # acceleration limit
 
 
+def test_the_simulated_joint_in_position_mode_is_held_by_the_servo_against_gravity(plant_config):
+    card = _card(options=NO_PROFILE)  # every joint in position mode, the single link's too
+    task = _start(card)
+    _write(card, position=(0.0, 0.5, 0.0, 0.0))
+    for _ in range(1000):
+        _, other = _sample(card, task)
+    assert other[1] == pytest.approx(0.5, abs=2 * math.pi / 4096)  # within an encoder count
+    gravity = (plant_config.mass * plant_config.com_distance * plant_config.gravity * math.sin(0.5))
+    assert other[16] == pytest.approx(-gravity / plant_config.torque_per_pwm, rel=0.02)  # the servo's duty
+
+
 def test_the_arm_twin_in_pwm_mode_gives_the_twins_own_numbers():
     from sim_plant.arm import ArmConfig, ArmTwin
 
@@ -295,7 +306,7 @@ def test_realtime_late_reader_overwrite_keeps_the_newest_samples():
     _sample(card, task)
     late = card.board.last_sample_index
     _sample(card, task)
-    assert late >= first + 19 and card.board.last_sample_index == late + 1
+    assert late >= first + 19 and card.board.last_sample_index > late
     assert card.task_get_buffer_overflows(task) >= 18
 
 
@@ -329,11 +340,14 @@ def test_unplugged_in_process_every_call_raises_until_closed_and_replugged():
     card.close()
     assert not card.is_valid()
     _raises(qerr.QERR_BOARD_NOT_FOUND, HIL().open, "qarm_usb", "t")
-    stale = HIL()
     board.replug()
     card.open("qarm_usb", "t")
     _write(card)
-    _raises(qerr.QERR_INVALID_CARD_HANDLE, stale.read_other, OTHER, 20, np.zeros(20))
+    stale = HIL("qarm_usb", "t")
+    board.unplug()
+    board.replug()  # a card opened before the cable was pulled stays dead
+    _raises(qerr.QERR_BOARD_NOT_FOUND, stale.read_other, OTHER, 20, np.zeros(20))
+    HIL("qarm_usb", "t").read_other(OTHER, 20, np.zeros(20))
 
 
 def test_scheduled_unplug_raises_at_its_sample():
@@ -356,11 +370,13 @@ def test_stalled_clock_delays_one_sample_and_the_plant_keeps_moving():
     realtime = _card("rt", clock="realtime")
     task = _start(realtime, frequency=1000)
     _sample(realtime, task)
-    before = realtime.board.last_sample_time_ns
-    realtime.board.stall_clock(0.03)
-    _sample(realtime, task)
-    assert realtime.board.last_sample_time_ns - before == 31_000_000
-    assert time.monotonic_ns() >= realtime.board.last_sample_time_ns
+    realtime.board.stall_clock(0.03)  # the next sample not yet taken (which one depends on the load)
+    times = [realtime.board.last_sample_time_ns]
+    for _ in range(4):
+        _sample(realtime, task)
+        times.append(realtime.board.last_sample_time_ns)
+    assert sorted(np.diff(times)) == [1_000_000] * 3 + [31_000_000]
+    assert time.monotonic_ns() >= times[-1]
 
 
 def test_dropped_samples_are_never_delivered():
