@@ -124,8 +124,10 @@ def test_sourced_workspace_imports_the_installed_copy(workspace, prefix):
     probe = (
         "import json, sys, importlib.metadata as md\n"
         "import rbf_controller, rbf_controller.nodes.controller as c, sim_plant.plant_node as p\n"
+        "import sim_plant.hil_emulator as h\n"
         "from rbf_controller.paths import config_dir, urdf_file\n"
         "print(json.dumps({'package': rbf_controller.__file__, 'controller': c.__file__, 'plant': p.__file__,\n"
+        "    'hil_emulator': h.__file__,\n"
         "    'config': str(config_dir()), 'urdf': str(urdf_file('qarm.urdf')),\n"
         "    'dist': str(md.distribution('rbf-controller')._path),\n"
         "    'version': list(sys.version_info[:2])}))\n"
@@ -136,7 +138,7 @@ def test_sourced_workspace_imports_the_installed_copy(workspace, prefix):
     found = json.loads(result.stdout.strip().splitlines()[-1])
     site_packages = prefix / "lib" / "python3.12" / "site-packages"
     assert found["version"] == [3, 12]
-    for key in ("package", "controller", "plant", "dist"):
+    for key in ("package", "controller", "plant", "hil_emulator", "dist"):
         assert Path(found[key]).resolve().is_relative_to(site_packages.resolve()), (key, found[key])
     assert Path(found["config"]).resolve() == (prefix / "share" / PACKAGE / "config").resolve()
     assert Path(found["urdf"]).resolve() == (prefix / "share" / PACKAGE / "urdf" / "qarm.urdf").resolve()

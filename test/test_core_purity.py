@@ -14,7 +14,8 @@ PURE_MODULES = sorted(
     f"rbf_controller.{path.parent.name}.{path.stem}"
     for package in PURE_PACKAGES for path in (REPO / "rbf_controller" / package).glob("*.py")
     if path.stem != "__init__"
-) + ["sim_plant.joint", "sim_plant.arm", "rbf_controller.nodes.reference_loader", "rbf_controller.nodes.state_batch",
+) + ["sim_plant.joint", "sim_plant.arm", "sim_plant.hil_api", "sim_plant.hil_emulator",
+     "sim_plant.hil_emulator.backing", "rbf_controller.nodes.reference_loader", "rbf_controller.nodes.state_batch",
      "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
@@ -29,7 +30,8 @@ def test_importing_the_core_loads_no_rclpy():
 
 def test_no_core_source_file_mentions_an_rclpy_import():
     for path in [*(REPO / "rbf_controller" / "core").glob("*.py"), REPO / "sim_plant" / "joint.py",
-                 REPO / "sim_plant" / "arm.py"]:
+                 REPO / "sim_plant" / "arm.py", REPO / "sim_plant" / "hil_api.py",
+                 *(REPO / "sim_plant" / "hil_emulator").glob("*.py")]:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
