@@ -80,8 +80,10 @@ def _raises(code, call, *args):
 def test_the_emulator_module_offers_quanser_hardwares_names():
     hil = load_hil("emulator")
     assert hil is hil_emulator
-    from sim_plant.hil_emulator import HIL as imported_hil, HILError as imported_error  # noqa: F401
+    from sim_plant.hil_emulator import HIL as imported_hil, HILError as imported_error
     from sim_plant.hil_emulator.enumerations import BufferOverflowMode as imported_mode
+
+    assert (imported_hil, imported_error) == (hil.HIL, hil.HILError)
 
     assert hil.Clock.HARDWARE_CLOCK_0 == 0 and hil.Clock.SYSTEM_CLOCK_1 == -1
     assert hil.MAX_STRING_LENGTH == 2147483647

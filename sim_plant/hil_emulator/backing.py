@@ -29,7 +29,7 @@ import numpy as np
 from rbf_controller.core.model import link_inertia
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.paths import config_file
-from sim_plant.joint import JointState, PlantConfig, SimulatedJoint
+from sim_plant.joint import PlantConfig, SimulatedJoint
 
 ARM_JOINTS = ("base_joint", "shoulder_joint", "arm_joint", "wrist_joint")
 # Quanser's joint limits (the issue; urdf/qarm.urdf holds the same): base ±170°, shoulder ±85°,

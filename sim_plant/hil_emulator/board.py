@@ -27,7 +27,7 @@ from collections import deque
 import numpy as np
 
 from sim_plant.hil_emulator import channels as ch
-from sim_plant.hil_emulator.backing import JOINT_LIMITS, POSITION_MODE, PWM_MODE, Profile, build_backing
+from sim_plant.hil_emulator.backing import POSITION_MODE, PWM_MODE, Profile, build_backing
 from sim_plant.hil_emulator.enumerations import BufferOverflowMode
 from sim_plant.hil_emulator.errors import (
     QERR_BOARD_NOT_FOUND, QERR_BUFFER_OVERFLOW, QERR_INVALID_ARGUMENT, QERR_NOT_SUPPORTED, HILError)
@@ -355,4 +355,4 @@ class EmulatedBoard:
         return values
 
 
-__all__ = ["EmulatedBoard", "Task", "INFINITE_SAMPLES", "JOINT_LIMITS"]
+__all__ = ["EmulatedBoard", "Task", "INFINITE_SAMPLES"]

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass, field, fields
 
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
+from sim_plant.hil_emulator.channels import READ_CHANNELS
 
 BACKINGS = ("single_link", "qarm4")
 CLOCKS = ("realtime", "lockstep")
@@ -75,7 +76,6 @@ class Fault:
         if self.kind == "stall" and not self.delay > 0.0:
             raise ConfigError("fault stall: delay [s] must be > 0")
         if self.kind == "corrupt":
-            from sim_plant.hil_emulator.channels import READ_CHANNELS  # no cycle at import time
             if self.channel not in READ_CHANNELS:
                 raise ConfigError(f"fault corrupt: channel {self.channel} is not a read channel; allowed: "
                                   "analog 5-9, other 1000-1004, 3000-3004, 10000-10004, 11000-11004")
