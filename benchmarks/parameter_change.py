@@ -7,8 +7,8 @@
 Builds the controller node in this process (in the shell's ROS domain; it exchanges no message)
 and changes `eta` `--repeats` times, timing the two halves separately: the on-set callback
 (rclpy's set_parameters: validation of the whole config, then `_prepare_config` building its
-core; served by the executor between steps) and `_apply_config` (what the next step does with
-it: swap the core, carry the weights, one log line). Prints median and max [ms] of each, and
+core; served by the executor between steps) and `ControlLoop.apply_config` (what the next step
+does with it: swap the core, carry the weights, one log line). Prints median and max [ms] of each, and
 the first call's. On the arm the validation had rebuilt the Pinocchio model of the URDF
 (1.0 of its 1.4 ms) and the step had built the core again (1.8 ms, inside the step): a step
 now only swaps. It asserts nothing.
@@ -46,12 +46,12 @@ def main() -> None:
         on_set.append(time.perf_counter() - started)
         assert result.successful, result.reason
         started = time.perf_counter()
-        node._apply_config(node.parameters.config)
+        node.loop.apply_config(node.parameters.config)
         step.append(time.perf_counter() - started)
     print(f"{options.params_file} (model {node.config.model}, {node.config.n_joints} joint(s)), {options.repeats} "
           f"changes of eta:\n  on-set callback (validate, build the core): {milliseconds(on_set)}\n"
           f"  applied at the step (swap):                {milliseconds(step)}")
-    node._reference.loader.close()
+    node.loop.close()
     node.destroy_node()
     rclpy.shutdown()
 

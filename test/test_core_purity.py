@@ -15,7 +15,8 @@ PURE_MODULES = sorted(
     for package in PURE_PACKAGES for path in (REPO / "rbf_controller" / package).glob("*.py")
     if path.stem != "__init__"
 ) + ["sim_plant.joint", "sim_plant.arm", "rbf_controller.nodes.reference_loader", "rbf_controller.nodes.state_batch",
-     "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock"]
+     "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock",
+     "rbf_controller.nodes.control_loop"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
 

@@ -180,7 +180,7 @@ def test_the_controller_takes_an_atomic_change_whole_or_not_at_all_and_builds_it
     """set_parameters_atomically hands the on-set callback all parameters at once: related
     values are validated together (each alone may be fine), and applied or refused together.
     The accepted change's core is built in the callback, so the step that applies it only swaps."""
-    from rbf_controller.nodes import controller as controller_module
+    from rbf_controller.nodes import control_loop, controller as controller_module
 
     rclpy.init(domain_id=DOMAIN_ID)
     node = None
@@ -206,11 +206,11 @@ def test_the_controller_takes_an_atomic_change_whole_or_not_at_all_and_builds_it
         def no_build(configs):
             raise AssertionError("the step built a controller")
 
-        monkeypatch.setattr(controller_module, "build_controller", no_build)
-        assert node._apply_config(new)  # what the next step does
+        monkeypatch.setattr(control_loop, "build_controller", no_build)
+        assert node.loop.apply_config(new)  # what the next step does
         assert node.config is new and node.core.estimator.kernel_names == ("imq",)
     finally:
         if node is not None:
-            node._reference.loader.close()
+            node.loop.close()
             node.destroy_node()
         rclpy.shutdown()
