@@ -147,6 +147,10 @@ class CommandPayloads:
         return self.last
 
 
+def _intervals(lower, upper) -> str:
+    return ", ".join(f"[{low:.4g}, {high:.4g}]" for low, high in zip(lower, upper))
+
+
 class Publications:
     """The loop's outputs (`control_loop.Outputs`) on DDS: joint_pwm_cmd and controller_state.
     `state_payload` is the serialized controller_state message whose data the loop's batch
@@ -270,7 +274,9 @@ class ControllerNode(Node):
             f"joint_states QoS {self._state_reliability}, velocity {self.options.velocity_source}; commands on "
             f"{self._command_pub.topic_name} for [{', '.join(command_joints)}]; limits (lower only): "
             f"|PWM| <= {list(config.pwm_limit)}, |q| <= {list(config.max_position)} rad, "
-            f"|q'| <= {list(config.max_velocity)} rad/s")
+            f"|q'| <= {list(config.max_velocity)} rad/s; joint limits "
+            f"{_intervals(*config.joint_limits())} rad, references and the limit guard inside "
+            f"{_intervals(*config.reference_window())} rad")
 
     def fast_path(self) -> FastPath:
         """The runner waits on joint_states alone. On the wall clock the watchdog is an alarm
