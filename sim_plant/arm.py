@@ -39,7 +39,7 @@ implicitfast runs 21 400 periods/s but drifts 0.07 J in the energy test where RK
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
