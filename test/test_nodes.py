@@ -346,3 +346,65 @@ def test_a_real_time_trial_runs_the_whole_trial_and_tracks_like_the_offline_one(
     print(f"real time: {len(recorded)} samples, {lost} lost; RMS error over the first {until}: "
           f"{rms(recorded['error'][:until]):.3g} rad, offline {rms(offline.error[:until]):.3g} rad")
     assert rms(recorded["error"][:until]) == pytest.approx(rms(offline.error[:until]), rel=0.2, abs=1e-9)
+
+
+def test_seven_changes_one_at_a_time_are_all_applied_in_order_and_the_commands_are_the_new_gains(running_controller):
+    """Issue 21's scenario, stepped by the test: seven separate set_parameters calls (lambda, eta,
+    mu, gamma, s_scale, torque_per_pwm, pwm_limit; on the arm they had stalled the loop). Each is
+    accepted; the step after each commands exactly what an offline controller given the same
+    changes in the same order commands (never PWM 0); seven more in a row with no step between
+    them take effect together at the next step. A change that leaves the model's fields as they
+    were keeps the running model, and one of them (nominal.mass) builds a new one: the offline
+    controller builds its own every time, so both are checked."""
+    from rbf_controller.core.config import ControllerConfig, build_controller, carried_weights
+
+    driver = running_controller
+    config = ControllerConfig()  # the fixture's controller runs on the defaults
+    core = build_controller([config])
+    weights = core.estimator.initial_weights()
+    position, reference = 0.17, 0.2  # [rad] the fixture's latched reference is 0.2 rad
+
+    def offline_step() -> float:
+        nonlocal weights
+        weights, out = core.step(weights, np.array([position]), np.zeros(1), np.array([reference]), np.zeros(1),
+                                 np.zeros(1), config.dt)
+        return float(out.pwm[0])
+
+    def offline_change(name, value) -> None:
+        nonlocal config, core, weights
+        new = ControllerConfig.from_parameters({name: value}, config)
+        core = build_controller([new])
+        weights = carried_weights(weights, config, new, core.estimator)
+        config = new
+
+    def check_step() -> None:
+        row, expected = driver.step(position=position), offline_step()
+        assert 0.0 < abs(expected) < config.pwm_limit[0], expected  # a command the gains shape, not the limit
+        assert row["pwm"] == pytest.approx(expected, rel=1e-9, abs=1e-12), (row, expected)
+
+    for _ in range(20):
+        check_step()
+    first = {"lambda": 35.0, "eta": 12.0, "mu": 80.0, "gamma": 1.2, "s_scale": 1.1, "torque_per_pwm": 36.0,
+             "pwm_limit": 0.9}
+    for name, value in first.items():  # one call each, one step after each
+        (result,) = driver.set(**{name: value})
+        assert result.successful, (name, result.reason)
+        offline_change(name, value)
+        check_step()
+    second = {"lambda": 25.0, "eta": 8.0, "mu": 120.0, "gamma": 0.9, "s_scale": 0.8, "torque_per_pwm": 44.0,
+              "pwm_limit": 0.8}
+    for name, value in second.items():  # seven calls in a row, no step between them
+        (result,) = driver.set(**{name: value})
+        assert result.successful, (name, result.reason)
+        offline_change(name, value)
+    assert [driver.get(name) for name in second] == list(second.values())
+    for _ in range(5):
+        check_step()
+    # A change of the model's own fields builds a new model: the commands follow it too.
+    (result,) = driver.set(**{"nominal.mass": 6.0})
+    assert result.successful, result.reason
+    offline_change("nominal.mass", 6.0)
+    for _ in range(3):
+        check_step()
+    assert abs(driver.step(position=-1.0)["pwm"]) == 0.8  # the last pwm_limit holds
+

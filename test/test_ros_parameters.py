@@ -214,3 +214,40 @@ def test_the_controller_takes_an_atomic_change_whole_or_not_at_all_and_builds_it
             node._reference.loader.close()
             node.destroy_node()
         rclpy.shutdown()
+
+
+def test_the_arm_controller_keeps_its_model_across_a_change_of_gains_and_builds_one_for_a_new_armature():
+    """Building the URDF's Pinocchio model is most of a change's cost on the control thread (issue
+    21: seven changes in a row had stalled the arm's loop): a change that leaves the model's
+    fields as they were (gains, limits) keeps the running model; a change of one of them builds
+    the model it asks for."""
+    import numpy as np
+
+    from rbf_controller.nodes.controller import ControllerNode
+    from rbf_controller.paths import config_file
+
+    rclpy.init(args=["test", "--ros-args", "--params-file", str(config_file("qarm4.yaml"))], domain_id=DOMAIN_ID)
+    node = None
+    try:
+        node = ControllerNode()
+        model = node.core.model
+        q, q_dot = np.full(4, 0.1), np.zeros(4)
+        inertia = model.inertia(q)
+        for change in ([Parameter("eta", value=[12.0, 12.0, 12.0, 120.0])], [Parameter("lambda", value=35.0)],
+                       [Parameter("pwm_limit", value=0.9)], [Parameter("torque_per_pwm", value=[9.0, 9.0, 9.0, 4.5])]):
+            (result,) = node.set_parameters(change)
+            assert result.successful, result.reason
+            assert node._apply_config(node.parameters.config)
+            assert node.core.model is model and node.config.eta == (12.0, 12.0, 12.0, 120.0)
+        (result,) = node.set_parameters([Parameter("nominal.armature", value=[0.008, 0.004, 0.004, 0.002])])
+        assert result.successful, result.reason
+        assert node._apply_config(node.parameters.config)
+        assert node.core.model is not model
+        assert node.core.model.inertia(q)[0, 0] == pytest.approx(inertia[0, 0] + 0.004)
+        np.testing.assert_array_equal(node.core.model.inertia(q)[1:, 1:], inertia[1:, 1:])
+        assert np.isfinite(node.core.model.torque(q, q_dot, np.zeros(4))).all()
+    finally:
+        if node is not None:
+            node._reference.loader.close()
+            node.destroy_node()
+        rclpy.shutdown()

@@ -246,6 +246,21 @@ class ControllerConfig:
         if key is not None:
             _CHECKED_MODELS.add(key)
 
+    def model_key(self) -> tuple:
+        """What the nominal model is built from (`MODEL_FIELDS`, and the URDF file's path, size and
+        modification time with model urdf): two configs with equal keys build equal models, so a
+        change of gains can keep the running model (building the URDF's is 1.1 ms on the arm)."""
+        key = tuple(getattr(self, field) for field in MODEL_FIELDS)
+        if self.model != "urdf":
+            return key
+        from rbf_controller.paths import resolve_urdf
+        path = resolve_urdf(self.urdf)
+        try:
+            status = path.stat()
+        except OSError:
+            return (*key, str(path), None)
+        return (*key, str(path), status.st_mtime_ns, status.st_size)
+
     def rigid_body_model(self) -> RigidBodyArm:
         """The URDF's coupled model of `joints` (the file's other joints locked at 0), with the
         motors' `nominal.armature` on M^'s diagonal."""
@@ -255,16 +270,21 @@ class ControllerConfig:
         return RigidBodyArm(resolve_urdf(self.urdf), self.joints, armature=self.nominal_armature)
 
 
+# The fields the nominal model depends on (`rigid_body_model`, `nominal_links`).
+MODEL_FIELDS = ("model", "urdf", "joints", "nominal_mass", "nominal_com_distance", "nominal_link_length",
+                "nominal_inertia", "nominal_payload_mass", "gravity", "nominal_armature")
 # What `ControllerConfig._check_rigid_body_model` found loadable: (path, mtime_ns, size, joints,
 # armature) keys, a handful per process.
 _CHECKED_MODELS: set = set()
 
 
-def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
+def build_controller(configs: Sequence[ControllerConfig], model=None) -> ControllerCore:
     """The controller of the joints of `configs`, side by side (one config is one controller).
 
     Several configs make a bank of independent controllers at one common rate; the offline
     study runs its trials this way, each trial a one-joint config with its own kernel.
+    `model`: a nominal model already built for configs of the same `model_key` (the controller
+    node keeps its running one across a change of gains), used instead of building one.
     """
     rates = {c.rate_hz for c in configs}
     if len(rates) != 1:
@@ -281,8 +301,8 @@ def build_controller(configs: Sequence[ControllerConfig]) -> ControllerCore:
     if any(c.model == "urdf" for c in configs):
         if len(configs) != 1:
             raise ConfigError("a controller with model urdf cannot be stacked with others: its joints are coupled")
-        model = configs[0].rigid_body_model()
-    else:
+        model = configs[0].rigid_body_model() if model is None else model
+    elif model is None:
         model = GravityLinks([link for c in configs for link in c.nominal_links()])
     return ControllerCore(
         model, stacked("lam"), stacked("torque_per_pwm"), stacked("pwm_limit"), estimator, configs[0].dt,

@@ -169,12 +169,16 @@ class ControllerNode(Node):
         # An accepted change is built into a core in the parameter callback (between steps); the
         # next step only swaps it in: a step never builds a model (1.2 ms on the arm).
         self._prepared: tuple[ControllerConfig, object] | None = None  # (config, its core)
+        self._prepare_seconds = 0.0  # [s] the latest accepted change's parameter callback
         self.parameters = ConfigParameters(self, CONTROL_PARAMETERS, ControllerConfig.from_parameters,
                                            on_accept=self._prepare_config, labels=lambda config: config.joints)
         self.config = self.parameters.config  # the running one; parameters.config is the latest accepted
         self.options = ConfigParameters(self, OPTION_PARAMETERS, NodeOptions).config
         command_joints, command_index = self.options.command_layout(self.config.joints)
         self.core = build_controller([self.config])
+        # The latest nominal model built (model_key, model): a change that leaves the model's
+        # fields as they were (gains, limits) keeps it instead of building it again.
+        self._model = self.config.model_key(), self.core.model
         self.weights = self.core.estimator.initial_weights()
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         bounds = InputBounds.of(self.config)
@@ -286,9 +290,17 @@ class ControllerNode(Node):
     # -- parameters ---------------------------------------------------------------------------
 
     def _prepare_config(self, new: ControllerConfig) -> None:
-        """A change was accepted (the parameter callback, between steps): build its core now.
+        """A change was accepted (the parameter callback, between steps): build its core now,
+        with the latest nominal model when the change leaves its fields as they were. The
+        callback runs on the thread that steps, and building the URDF's model (1.1 ms on the
+        arm, 5 ms and more on a loaded machine) had delayed the next JointState's step past
+        the state timeout (issue 21: seven changes in a row, "no joint_states for 14.4 ms").
         A change of several parameters at once (set_parameters_atomically) is one `new`."""
-        self._prepared = new, build_controller([new])
+        key = new.model_key()
+        core = build_controller([new], model=self._model[1] if key == self._model[0] else None)
+        self._model = key, core.model
+        self._prepared = new, core
+        self._prepare_seconds = time.perf_counter() - self.parameters.change_started
 
     def _apply_config(self, new: ControllerConfig) -> bool:
         """Switch to the accepted configuration `new` (its core prepared by `_prepare_config`);
@@ -300,7 +312,8 @@ class ControllerNode(Node):
         self.weights = carried_weights(self.weights, old, new, core.estimator)
         self.core, self.config = core, new
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
-                               f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
+                               f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma} (validated and built "
+                               f"in {self._prepare_seconds * 1e3:.2f} ms, between steps)")
         if any(getattr(new, f) != getattr(old, f) for f in ("max_position", "max_velocity", "max_acceleration")):
             bounds = InputBounds.of(new)
             self._input.selector.bounds = self._reference.loader.bounds = bounds

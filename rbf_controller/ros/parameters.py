@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Generic, TypeVar
 
@@ -157,8 +158,9 @@ class ConfigParameters(Generic[C]):
     table is built over it with `build`; refused (with the reason, logged as a warning, `config`
     unchanged) when the build raises ConfigError or a lower-only parameter would rise; once it
     validated it becomes `config` and is handed to `on_accept(config)`, which may apply it at
-    once or at a time of the node's choosing. `labels(config)` names the entries of per-entry
-    values in refusals (the controller's joints).
+    once or at a time of the node's choosing (`change_started` is when its callback began, on
+    time.perf_counter). `labels(config)` names the entries of per-entry values in refusals (the
+    controller's joints).
     """
 
     def __init__(self, node, params: Sequence[Param], config: type | Callable[[dict, Any], C], *,
@@ -168,6 +170,7 @@ class ConfigParameters(Generic[C]):
         self.names = frozenset(p.name for p in self.params)
         self._build = dataclass_builder(config, self.params) if isinstance(config, type) else config
         self._node, self._on_accept, self._labels = node, on_accept, labels
+        self.change_started = 0.0  # time.perf_counter() [s] when the latest run-time change came in
         self.values = declare_parameters(node, self.params, defaults)
         self.config: C = self._build(dict(self.values), None)
         if not all(p.read_only for p in self.params):
@@ -184,6 +187,7 @@ class ConfigParameters(Generic[C]):
         changes = {p.name: plain(p.value) for p in parameters if p.name in self.names}
         if not changes:
             return SetParametersResult(successful=True)
+        self.change_started = time.perf_counter()  # an on_accept may time the whole callback from here
         try:
             candidate = self.change(changes)
         except ConfigError as error:

@@ -61,7 +61,8 @@ class FastPath:
     `on_alarm()` is due, or None for none (a watchdog: due exactly when the latest input
     expires, rather than found by the next periodic check); it is asked again at every wake-up.
     Everything else (parameter services, rclpy timers, other subscriptions, /clock) is served by
-    the executor every `housekeeping` seconds.
+    the executor every `housekeeping` seconds, right after a hot-path call (then the next one is
+    furthest away), or a period later on its own when none comes.
     """
 
     subscriptions: Sequence | Callable[[], Sequence] = ()
@@ -84,6 +85,12 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
     housekeeping_ns = int(round(fast.housekeeping * 1e9))
     next_housekeeping = now
     wait_set = None
+    # Whether the previous turn of the loop ran a hot-path call. Housekeeping that falls due is
+    # served right after one, when the next message or period is furthest away: a parameter
+    # change's callback (validation, building the core: about 1 ms on the arm) then fits
+    # between two steps instead of delaying the one whose JointState arrives meanwhile. Only
+    # when no hot-path call comes for another `housekeeping` period is it served on its own.
+    after_hot_call = True
     while not stop_requested and not getattr(node, "done", False):
         now = time.monotonic_ns()
         due = next((i for i, deadline in enumerate(deadlines) if now >= deadline), None)
@@ -97,17 +104,22 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
             if now - deadlines[due] > CATCH_UP_LIMIT * periods[due]:
                 fast.overruns += 1
                 deadlines[due] = now + periods[due]
+            after_hot_call = True
             continue
         alarm_ns = fast.alarm() if fast.alarm is not None else None
         if alarm_ns is not None and now >= alarm_ns:
             fast.on_alarm()
+            after_hot_call = True
             continue
-        if now >= next_housekeeping:
+        if now >= next_housekeeping and (after_hot_call or now >= next_housekeeping + housekeeping_ns):
             executor.spin_once(timeout_sec=0)
             next_housekeeping = time.monotonic_ns() + housekeeping_ns
+            after_hot_call = False
             continue
+        after_hot_call = False
         subscriptions = fast.current_subscriptions()
-        deadline = min([next_housekeeping, *deadlines])
+        housekeeping_deadline = next_housekeeping if now < next_housekeeping else next_housekeeping + housekeeping_ns
+        deadline = min([housekeeping_deadline, *deadlines])
         if alarm_ns is not None and alarm_ns < deadline:
             deadline = alarm_ns
         if not subscriptions:  # rcl refuses to wait on an empty wait set
@@ -116,10 +128,13 @@ def _spin_fast(executor, node, fast: FastPath, stop_requested: list) -> None:
         if wait_set is None or wait_set.size != len(subscriptions):
             wait_set = SubscriptionWaitSet(len(subscriptions), node.context)
         if wait_set.size == 1:  # the nodes' usual case, once per message
-            run_callback(subscriptions[0], wait_set.wait_and_take(subscriptions[0], max(0, deadline - now)))
+            taken = wait_set.wait_and_take(subscriptions[0], max(0, deadline - now))
+            run_callback(subscriptions[0], taken)
+            after_hot_call = taken is not None
             continue
         for index in wait_set.wait(subscriptions, max(0, deadline - now)):
             run_callback(subscriptions[index], take(subscriptions[index]))
+            after_hot_call = True
 
 
 def collect_for_hot_loop() -> None:
