@@ -10,6 +10,7 @@ private names.
   step's overshoot and settling time are known exactly (for the metrics and the tables).
 - `run_metrics(argv, capsys)`, `read_csv(path)`: the `metrics` command in this process, and
   what it wrote.
+- `billion_laughs(path)`: a "billion laughs" YAML file (9^9 strings from 600 bytes).
 """
 
 from __future__ import annotations
@@ -91,3 +92,18 @@ def run_metrics(argv, capsys) -> tuple[int, str, str]:
 def read_csv(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as stream:
         return list(csv.DictReader(stream))
+
+
+# -- hostile files ---------------------------------------------------------------------------------
+
+#: A "billion laughs": nine levels of nine aliases of the level below, 9^9 = 387 million strings
+#: once expanded, from about 600 bytes; its first anchor is at line 1, column 4.
+BILLION_LAUGHS = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]'] + [
+    f"{chr(98 + k)}: &{chr(98 + k)} [" + ", ".join([f"*{chr(97 + k)}"] * 9) + "]" for k in range(8)]
+
+
+def billion_laughs(path: Path, heading: str = "", indent: str = "") -> Path:
+    """Write `BILLION_LAUGHS` at `path`, each line after `indent`, after the lines `heading`
+    (e.g. a ROS parameter file's `controller:` / `ros__parameters:`). Returns `path`."""
+    path.write_text(heading + "".join(f"{indent}{line}\n" for line in BILLION_LAUGHS))
+    return path

@@ -124,3 +124,55 @@ def test_a_changed_config_resets_scales_or_keeps_the_weights():
     scaled = carried(mu=1.0)  # a smaller ball: the first joint's weights scaled just inside it
     assert np.linalg.norm(scaled[0]) == pytest.approx(1.0) and np.linalg.norm(scaled[0]) < 1.0
     assert (scaled[1] == weights[1]).all() and scaled[0] / np.linalg.norm(scaled[0]) == pytest.approx(weights[0] / 5.0)
+
+
+def test_a_billion_laughs_config_file_is_refused_in_one_line_before_it_expands(tmp_path):
+    """Every configuration file the package reads goes through core.params_file.read_yaml, which
+    refuses YAML anchors and aliases as metadata.yaml's reader does (one helper): 600 bytes that
+    would expand to 9^9 strings are refused by the parser's events, before anything is built."""
+    from helpers import billion_laughs
+    from rbf_controller.core.params_file import read_yaml
+    from rbf_controller.study.config import StudyConfig
+    from rbf_controller.tuning.space import SearchSpace
+    from sim_plant.arm import ArmConfig
+
+    laughs = billion_laughs(tmp_path / "laughs.yaml")
+    params = billion_laughs(tmp_path / "params.yaml", "controller:\n  ros__parameters:\n", indent="    ")
+    refusal = "YAML anchors and aliases are refused (they can expand a small file to gigabytes)"
+    for load, path, named in [(lambda p: read_yaml(p, "parameter file"), laughs, "parameter file"),
+                              (StudyConfig.from_file, laughs, "study file"),
+                              (SearchSpace.from_file, laughs, "tuning file"),
+                              (ControllerConfig.from_params_file, params, "parameter file"),
+                              (ArmConfig.from_params_file, params, "parameter file")]:
+        with pytest.raises(ConfigError) as refused:
+            load(path)
+        message = str(refused.value)
+        column = 4 if path is laughs else 8
+        assert message.startswith(f"{named} {path}: line {3 if path is params else 1}, column {column}: {refusal}"), message
+        assert "\n" not in message
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in CONFIG.glob("*.yaml")))
+def test_every_shipped_config_file_reads_as_plain_yaml_did(name):
+    """The bounded, alias-free reader gives every file of config/ the document PyYAML's own
+    safe_load gave."""
+    import yaml
+
+    from rbf_controller.core.params_file import read_yaml
+
+    path = CONFIG / name
+    assert read_yaml(path, "parameter file") == yaml.safe_load(path.read_text())
+
+
+def test_the_shipped_config_files_still_build_their_configs():
+    from rbf_controller.study.config import StudyConfig
+    from rbf_controller.tuning.space import SearchSpace
+    from sim_plant.arm import ArmConfig
+
+    assert ControllerConfig.from_params_file(CONFIG / "controller.yaml").joints == ("shoulder_joint",)
+    assert ControllerConfig.from_params_file(CONFIG / "qarm4.yaml").model == "urdf"
+    assert PlantConfig.from_params_file(CONFIG / "plant.yaml").torque_per_pwm > 0
+    assert len(ArmConfig.from_params_file(CONFIG / "qarm4.yaml").joint_names) == 4
+    for study in ("study.yaml", "study_qarm4.yaml"):
+        assert StudyConfig.from_file(CONFIG / study).trials()
+    assert SearchSpace.from_file(CONFIG / "tune.yaml").variables

@@ -408,3 +408,17 @@ def test_seven_changes_one_at_a_time_are_all_applied_in_order_and_the_commands_a
         check_step()
     assert abs(driver.step(position=-1.0)["pwm"]) == 0.8  # the last pwm_limit holds
 
+
+def test_the_controller_refuses_a_params_file_with_yaml_aliases_in_one_line(tmp_path):
+    """rcl parses --params-file itself and will not take YAML aliases (a billion laughs); the
+    node says so in one line of its own with exit 2, as for a bad value (it had been an RCLError
+    traceback, exit 1). rcl's own log line comes before it."""
+    from helpers import billion_laughs
+
+    laughs = billion_laughs(tmp_path / "laughs.yaml", "controller:\n  ros__parameters:\n", indent="    ")
+    result = _start_refusal("controller", "--params-file", str(laughs))
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    ours = [line for line in result.stderr.splitlines() if line.startswith("controller: ")]
+    assert len(ours) == 1 and "refusing to start" in ours[0] and str(laughs) in ours[0] \
+        and "aliasing" in ours[0], result.stderr

@@ -73,6 +73,8 @@ def test_the_private_modules_and_names_exist():
     for dunder in ("__enter__", "__exit__"):
         assert hasattr(_rclpy.WaitSet, dunder), changed("_rclpy.WaitSet as a context manager")
     assert callable(getattr(_rclpy.Subscription, "take_message", None)), changed("_rclpy.Subscription.take_message")
+    assert isinstance(getattr(_rclpy, "RCLError", None), type) and issubclass(_rclpy.RCLError, Exception), \
+        changed("_rclpy.RCLError")
     assert isinstance(inspect.getattr_static(Subscription, "handle", None), property), changed("Subscription.handle")
     assert isinstance(inspect.getattr_static(rclpy.Context, "handle", None), property), changed("Context.handle")
     members = {member.name for member in Subscription.CallbackType}

@@ -26,6 +26,7 @@ from optuna.trial import TrialState
 
 import tune_fake
 from conftest import CONFIG
+from helpers import billion_laughs
 from rbf_controller.core.config import ControllerConfig
 from rbf_controller.study.config import StudyConfig
 from rbf_controller.tuning.evaluate import evaluate
@@ -191,12 +192,16 @@ def _bad_space(tmp_path):
     (("--out", "/dev/null/x"), 2, "--out /dev/null/x: cannot create the folder: Not a directory"),
     (("--out", "/proc/no-such-folder/x"), 2, "--out /proc/no-such-folder/x: cannot create the folder: No such file"),
     # a file without end is read up to the cap, not until the machine is out of memory
-    (("--space", "/dev/zero"), 2, "tuning file /dev/zero is larger than 4 MiB"),
-    (("--study", "/dev/zero"), 2, "study file /dev/zero is larger than 4 MiB"),
+    (("--space", "/dev/zero"), 2, "tuning file /dev/zero: larger than 4 MiB"),
+    (("--study", "/dev/zero"), 2, "study file /dev/zero: larger than 4 MiB"),
+    # a "billion laughs" (9^9 strings from a few hundred bytes) is refused before it is built
+    (("--space", "LAUGHS"), 2, "laughs.yaml: line 1, column 4: YAML anchors and aliases are refused"),
+    (("--study", "LAUGHS"), 2, "laughs.yaml: line 1, column 4: YAML anchors and aliases are refused"),
 ])
 def test_bad_input_is_refused_in_one_line_and_writes_nothing(tune, tmp_path, capsys, arguments, code, message):
     out = tmp_path / "out"
-    arguments = [str(_bad_space(tmp_path)) if a == "BAD_SPACE" else a for a in arguments]
+    arguments = [str(_bad_space(tmp_path)) if a == "BAD_SPACE" else str(billion_laughs(tmp_path / "laughs.yaml"))
+                 if a == "LAUGHS" else a for a in arguments]
     assert tune("--trials", 2, "--out", out, *arguments) == code
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("tune: ") and message in lines[0], lines

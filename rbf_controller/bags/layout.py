@@ -37,17 +37,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-import yaml
-
 from rbf_controller.bags.compression import MESSAGE_CODECS
-from rbf_controller.bags.errors import BagError, one_line
+from rbf_controller.bags.errors import BagError
+from rbf_controller.core.params_file import YamlRefused, load_bounded_yaml
 
 METADATA_MAX_BYTES = 4 * 2**20  # [bytes] a metadata.yaml (rosbag2's are a few KiB)
 MAX_LISTED_FILES = 100_000  # files a metadata.yaml may list
 _FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
                (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-# libyaml's parser when PyYAML has it (fast; nesting capped at 1000 levels), else PyYAML's own.
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _SPLIT_INDEX = re.compile(r"^(?P<stem>.*)_(?P<index>\d+)$")
 
 
@@ -147,52 +144,20 @@ def _yaml_type(value: object) -> str:
 
 
 
-def _yaml_problem(error: yaml.YAMLError) -> str:
-    """A YAML error in one line, with its line and column (PyYAML's own text spans several)."""
-    mark = getattr(error, "problem_mark", None)
-    problem = getattr(error, "problem", None)
-    if mark is None or problem is None:
-        return one_line(error)
-    context = getattr(error, "context", None)
-    return f"line {mark.line + 1}, column {mark.column + 1}: {one_line(problem)}" + (
-        f" ({one_line(context)})" if context else "")
-
-
 def load_metadata(metadata_path: str | Path) -> object:
     """Parse a rosbag2 metadata.yaml, refusing what no rosbag2 writes and what would not be
     bounded: a file over METADATA_MAX_BYTES, text that is not UTF-8, YAML anchors or aliases
     (a "billion laughs" file of a few hundred bytes expands to gigabytes when its values are
-    walked). Returns the parsed document, of whatever type it is; raises BagError (one line,
-    YAML errors with their line and column).
+    walked); the checks are `core.params_file.load_bounded_yaml`'s, which every configuration
+    file goes through too. Returns the parsed document, of whatever type it is; raises BagError
+    (one line, YAML errors with their line and column).
     """
     path = Path(metadata_path)
     with open_regular(path) as stream:
-        raw = stream.read(METADATA_MAX_BYTES + 1)
-    if len(raw) > METADATA_MAX_BYTES:
-        raise BagError(f"{path}: larger than {METADATA_MAX_BYTES // 2**20} MiB, not a rosbag2 metadata file "
-                       f"(those are a few KiB)")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as error:
-        raise BagError(f"{path}: not UTF-8 text (byte 0x{raw[error.start]:02x} at offset {error.start}), "
-                       f"not a rosbag2 metadata file") from None
-    try:
-        # An anchor or alias needs a literal & or *, so text without either needs no event pass.
-        if "&" in text or "*" in text:
-            for event in yaml.parse(text, Loader=_YAML_LOADER):
-                if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
-                    mark = event.start_mark
-                    raise BagError(f"{path}: line {mark.line + 1}, column {mark.column + 1}: YAML anchors and "
-                                   f"aliases are refused (rosbag2 writes none, and they can expand a small "
-                                   f"file to gigabytes)")
-        return yaml.load(text, Loader=_YAML_LOADER)
-    except BagError:
-        raise
-    except yaml.YAMLError as error:
-        raise BagError(f"{path}: not valid YAML: {_yaml_problem(error)}") from None
-    except Exception as error:  # the constructors' own errors: int('9' * 5000), bad !!binary, ...
-        raise BagError(f"{path}: not a rosbag2 metadata file ({type(error).__name__}: "
-                       f"{one_line(error)[:200]})") from None
+        try:
+            return load_bounded_yaml(stream, METADATA_MAX_BYTES, "a rosbag2 metadata file")
+        except YamlRefused as refusal:
+            raise BagError(f"{path}: {refusal}") from None
 
 
 def _text_field(info: Mapping, name: str, metadata_path: Path) -> str:

@@ -14,6 +14,8 @@ directly. rclpy has no public API for that, so this module uses what its executo
   whether the callback takes the info too;
 - `Context.handle`, and every handle as a context manager (held while in use, so that rclpy does
   not destroy it underneath);
+- `_rclpy.RCLError`, what rcl's failures raise (rclpy.init refusing a --params-file: the runner
+  says so in one line);
 - `_rclpy.rclpy_logging_rcutils_log(severity, name, message, function, file, line)`, what
   rclpy's logger calls once it has found its caller, and `Node._logger`, what
   `Node.get_logger()` returns (`QuickLogger`).
@@ -32,6 +34,8 @@ from collections.abc import Sequence
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.logging import LoggingSeverity
 from rclpy.subscription import Subscription
+
+RCLError = _rclpy.RCLError  # rclpy exports no name for it
 
 # The keys of the info dict of a taken message that this package reads.
 MESSAGE_INFO_KEYS = ("source_timestamp", "received_timestamp", "publication_sequence_number",

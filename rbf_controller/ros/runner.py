@@ -36,7 +36,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from rbf_controller.core.validation import ConfigError
 from rbf_controller.ros.environment import domain_id_refusal
-from rbf_controller.ros.rclpy_internals import SubscriptionWaitSet, run_callback, take, use_quick_logger
+from rbf_controller.ros.rclpy_internals import RCLError, SubscriptionWaitSet, run_callback, take, use_quick_logger
 from rbf_controller.ros.realtime import RealtimeRefused, configure_realtime
 
 STOP_LATENCY = 0.1  # [s] longest time between a signal and the start of the shutdown
@@ -175,7 +175,16 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         stop_requested.append(signum)
 
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as error:
+        # rcl's own parsing of the ROS arguments, e.g. a --params-file that is not valid YAML or
+        # holds YAML aliases (rcl "will not support aliasing"): one line, not a traceback.
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        reason = str(error).split("\n")[0].split(", at /")[0].rstrip(", ")
+        print(f"{name}: refusing to start: {reason}", file=sys.stderr, flush=True)
+        return 2
     node = None
     try:
         try:
