@@ -98,10 +98,48 @@ def test_experiment_runs_a_chosen_subset(tmp_path, capsys):
     (["--kernels", "gaussian,cauchy"], "kernel 'cauchy' is not valid"),
     (["--references", "sawtooth"], "sawtooth not in the study"),
     (["--duration", "-1"], "duration = -1 is out of range"),
+    # a reference the reference node would refuse (more than MAX_POINTS = 2,000,000 points at 2 ms)
+    (["--duration", "4000.002"], "duration = 4000.002 s is 2,000,001 reference points at 2 ms, more than the "
+                                 "2,000,000 a reference trajectory may have"),
+    (["--duration", "0.0009"], "duration = 0.0009 s is less than one control period (2 ms)"),
 ])
 def test_experiment_refuses_bad_options_with_a_reason(tmp_path, capsys, arguments, message):
     assert main(["--offline", "--out", str(tmp_path)] + arguments) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_study_whose_reference_would_exceed_max_points_is_refused_up_front(short_study, tmp_path):
+    """The study's trials publish their reference as one trajectory of a point per control
+    period, which the reference node bounds at core.trajectories.MAX_POINTS: a longer study is
+    refused when it is made (study file, subset, --duration), not when its first trial starts.
+    The bound itself (4,000 s at 500 Hz) is a study."""
+    from rbf_controller.core.trajectories import MAX_POINTS, point_count
+
+    longest = MAX_POINTS * short_study.controller.dt  # [s] 4,000 s at 2 ms
+    assert short_study.subset(duration=longest).samples == MAX_POINTS
+    assert point_count(longest, short_study.controller.dt) == MAX_POINTS  # the reference node takes it
+    for duration in (longest + 0.002, 1e6):
+        with pytest.raises(ConfigError, match=r"reference points at 2 ms, more than the 2,000,000 a reference "
+                                              r"trajectory may have .* lower duration"):
+            short_study.subset(duration=duration)
+    with pytest.raises(ConfigError, match="more than the 2,000,000"):
+        StudyConfig.from_file(_study_file(tmp_path, 5000.0))
+
+
+def _study_file(folder, duration: float):
+    """config/study.yaml with another duration in `folder`, beside the controller and plant files it names."""
+    import shutil
+
+    import yaml
+
+    from conftest import CONFIG
+
+    for name in ("controller.yaml", "plant.yaml"):
+        shutil.copy(CONFIG / name, folder)
+    document = yaml.safe_load((CONFIG / "study.yaml").read_text())
+    document["duration"] = duration
+    (folder / "study.yaml").write_text(yaml.safe_dump(document))
+    return folder / "study.yaml"
 
 
 def test_a_reference_outside_the_joint_limits_is_refused(short_study):

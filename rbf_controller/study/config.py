@@ -20,7 +20,7 @@ from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.kernels import KERNEL_NAMES
 from rbf_controller.core.naming import CONTROLLER_ORDER, REFERENCE_ORDER, trial_name
 from rbf_controller.core.params_file import read_yaml
-from rbf_controller.core.trajectories import ReferenceConfig, check_phase_lags, phase_lagged
+from rbf_controller.core.trajectories import MAX_POINTS, ReferenceConfig, check_phase_lags, phase_lagged, point_count
 from rbf_controller.core.validation import ConfigError, check_choice, check_real, refuse_unknown_keys
 
 
@@ -99,6 +99,7 @@ class StudyConfig:
             raise ConfigError(f"controller rate_hz = {self.controller.rate_hz:g} and plant sample_period = "
                               f"{self.plant.sample_period:g} s disagree; the study runs them in lock-step")
         check_real("duration", self.duration, low=0.0, low_open=True)
+        self._check_reference_points()
         if not self.kernels:
             raise ConfigError(f"kernels is empty; choose from {', '.join(KERNEL_NAMES)}")
         for name in self.kernels:
@@ -113,6 +114,23 @@ class StudyConfig:
                     raise ConfigError(
                         f"reference {name} spans [{low:g}, {high:g}] rad, outside the joint limits of {joint} "
                         f"[{position_min:g}, {position_max:g}] rad")
+
+    def _check_reference_points(self) -> None:
+        """Refuse up front a duration whose reference trajectory (one point per control period,
+        what node_trials has the reference node publish) the reference node would refuse, or
+        that has no point: counted as the node counts it (`core.trajectories.point_count`)."""
+        dt = self.controller.dt
+        try:
+            point_count(self.duration, dt)
+        except ConfigError:
+            points = self.duration / dt
+            if points < MAX_POINTS:
+                raise ConfigError(f"duration = {self.duration:g} s is less than one control period "
+                                  f"({dt * 1e3:g} ms): a trial needs at least one sample") from None
+            raise ConfigError(f"duration = {self.duration:.10g} s is {points:,.0f} reference points at {dt * 1e3:g} ms, "
+                              f"more than the {MAX_POINTS:,} a reference trajectory may have "
+                              f"(core.trajectories.MAX_POINTS: {MAX_POINTS * dt:g} s at this rate); lower duration") \
+                from None
 
     def _check_arm(self) -> None:
         from sim_plant.arm import ArmConfig  # MuJoCo only for the arm
