@@ -111,7 +111,11 @@ class ControlLoop:
         # An accepted change is built into a core by `prepare` (between steps); the next step only
         # swaps it in: a step never builds a model (1.2 ms on the arm).
         self._prepared: tuple[ControllerConfig, object] | None = None  # (config, its core)
+        self._prepare_seconds: float | None = None  # [s] the latest accepted change's parameter callback
         self.core = build_controller([self.config])
+        # The latest nominal model built (model_key, model): a change that leaves the model's
+        # fields as they were (gains, limits) keeps it instead of building it again.
+        self._model = self.config.model_key(), self.core.model
         self.weights = self.core.estimator.initial_weights()
         bounds = InputBounds.of(self.config)
         self._input = StateMeasurement(self.config.joints, bounds, self.options.velocity_source,
@@ -171,12 +175,20 @@ class ControlLoop:
 
     # -- parameters ---------------------------------------------------------------------------
 
-    def prepare(self, new: ControllerConfig) -> None:
-        """A change was accepted (the parameter callback, between steps): build its core now; the
-        next step switches to it. A change of several parameters at once
-        (set_parameters_atomically) is one `new`."""
+    def prepare(self, new: ControllerConfig, started: float | None = None) -> None:
+        """A change was accepted (the parameter callback, between steps): build its core now, with
+        the latest nominal model when the change leaves its fields as they were; the next step
+        switches to it. The callback runs on the thread that steps, and building the URDF's model
+        (1.1 ms on the arm, 5 ms and more on a loaded machine) had delayed the next JointState's
+        step past the state timeout (issue 21: seven changes in a row, "no joint_states for
+        14.4 ms"). A change of several parameters at once (set_parameters_atomically) is one
+        `new`. `started`: time.perf_counter() [s] when the change came in, to log its cost."""
         self.accepted = new
-        self._prepared = new, build_controller([new])
+        key = new.model_key()
+        core = build_controller([new], model=self._model[1] if key == self._model[0] else None)
+        self._model = key, core.model
+        self._prepared = new, core
+        self._prepare_seconds = None if started is None else time.perf_counter() - started
 
     def apply_config(self, new: ControllerConfig) -> bool:
         """Switch to the accepted configuration `new` (its core prepared by `prepare`);
@@ -187,8 +199,10 @@ class ControlLoop:
         core = prepared[1] if prepared is not None and prepared[0] is new else build_controller([new])
         self.weights = carried_weights(self.weights, old, new, core.estimator)
         self.core, self.config = core, new
+        cost = "" if self._prepare_seconds is None else \
+            f" (validated and built in {self._prepare_seconds * 1e3:.2f} ms, between steps)"
         self.get_logger().info(f"configuration changed: kernel {new.kernel}, lambda {new.lam}, eta {new.eta}, "
-                               f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}")
+                               f"mu {new.mu}, neurons {new.neurons}, gamma {new.gamma}{cost}")
         if any(getattr(new, f) != getattr(old, f) for f in ("max_position", "max_velocity", "max_acceleration")):
             bounds = InputBounds.of(new)
             self._input.selector.bounds = self._reference.loader.bounds = bounds

@@ -302,7 +302,7 @@ class ControllerNode(Node):
     def _prepare_config(self, new: ControllerConfig) -> None:
         """A change was accepted (the parameter callback, between steps): the loop builds its
         core now and switches to it at its next step."""
-        self.loop.prepare(new)
+        self.loop.prepare(new, self.parameters.change_started)
 
     # -- inputs -------------------------------------------------------------------------------
 
