@@ -8,8 +8,9 @@ import sys
 from conftest import REPO
 
 # The subpackages that never import ROS: the math, the wire formats, the bag tools, the study, the
-# report and the scoring of bags (they run where no ROS is installed), and the nodes' plain parts.
-PURE_PACKAGES = ("core", "wire", "bags", "study", "report", "scoring")
+# report and the scoring of bags (they run where no ROS is installed), the QArm's board session and
+# safety rules (the driver's and the hardware-clocked loop's), and the nodes' plain parts.
+PURE_PACKAGES = ("core", "wire", "bags", "study", "report", "scoring", "hardware")
 PURE_MODULES = sorted(
     f"rbf_controller.{path.parent.name}.{path.stem}"
     for package in PURE_PACKAGES for path in (REPO / "rbf_controller" / package).glob("*.py")
@@ -31,7 +32,8 @@ def test_importing_the_core_loads_no_rclpy():
 def test_no_core_source_file_mentions_an_rclpy_import():
     for path in [*(REPO / "rbf_controller" / "core").glob("*.py"), REPO / "sim_plant" / "joint.py",
                  REPO / "sim_plant" / "arm.py", REPO / "sim_plant" / "hil_api.py",
-                 *(REPO / "sim_plant" / "hil_emulator").glob("*.py")]:
+                 *(REPO / "sim_plant" / "hil_emulator").glob("*.py"),
+                 *(REPO / "rbf_controller" / "hardware").glob("*.py")]:
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
