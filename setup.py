@@ -28,6 +28,7 @@ setup(
             f"experiment = {PACKAGE}.study.experiment:main",
             f"controller = {PACKAGE}.nodes.controller:main",
             f"plant = sim_plant.plant_node:main",
+            f"qarm_driver = {PACKAGE}.nodes.qarm_driver:main",
             f"reference = {PACKAGE}.nodes.reference:main",
             f"recorder = {PACKAGE}.nodes.recorder:main",
             f"metrics = {PACKAGE}.scoring.metrics_cli:main",

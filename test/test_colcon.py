@@ -30,7 +30,7 @@ from ros_helpers import domains_of
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = "rbf_controller"
 PACKAGE_SOURCES = ["package.xml", "setup.py", "setup.cfg", "resource", "config", "urdf", "rbf_controller", "sim_plant"]
-EXECUTABLES = ["controller", "plant", "reference", "recorder", "metrics", "experiment"]
+EXECUTABLES = ["controller", "plant", "qarm_driver", "reference", "recorder", "metrics", "experiment"]
 VENV_BIN = Path(sys.executable).parent
 COLCON = VENV_BIN / "colcon"
 DOMAIN_ID = domains_of(__file__)[0]
