@@ -66,6 +66,16 @@ def _plant_options():
     return OPTION_PARAMETERS
 
 
+def _qarm_driver():
+    from rbf_controller.nodes.qarm_driver import DRIVER_PARAMETERS
+    return DRIVER_PARAMETERS
+
+
+def _qarm_driver_emulator():
+    from rbf_controller.nodes.qarm_driver import EMULATOR_PARAMETERS
+    return EMULATOR_PARAMETERS
+
+
 def _reference():
     from rbf_controller.nodes.reference import PUBLISHING_PARAMETERS, WAVE_PARAMETERS
     return WAVE_PARAMETERS + PUBLISHING_PARAMETERS
@@ -84,6 +94,8 @@ TABLES: dict[str, Callable[[], Sequence]] = {
     "plant.model": _plant_model,
     "plant.joint": _plant_joint,
     "plant.options": _plant_options,
+    "qarm_driver": _qarm_driver,
+    "qarm_driver.emulator": _qarm_driver_emulator,
     "reference": _reference,
     "recorder": _recorder,
 }
