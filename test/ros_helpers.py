@@ -62,6 +62,7 @@ DOMAINS: dict[str, range] = {
     "test_study": range(64, 65),
     "test_arm_nodes": range(65, 67),
     "test_joint_limits": range(70, 73),
+    "test_qarm_driver": range(73, 80),
     "test_driver_modes": range(80, 88),
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
@@ -105,14 +106,18 @@ def ros_env(domain: int, log_dir: Path | None = None) -> dict:
 
 
 class NodeProcess:
-    """`name` (an executable in the venv's bin) with `parameters` as `-p key:=value`."""
+    """`name` (an executable in the venv's bin) with `parameters` as `-p key:=value`, after the
+    `--params-file` `params_file` if given."""
 
-    def __init__(self, name: str, domain: int, folder: Path, parameters: Sequence[str] = ()) -> None:
+    def __init__(self, name: str, domain: int, folder: Path, parameters: Sequence[str] = (),
+                 params_file: Path | None = None) -> None:
         executable = BIN / name
         assert executable.exists(), f"{executable} is missing: install the package (bash scripts/setup.sh test)"
         command = [str(executable)]
-        if parameters:
+        if parameters or params_file is not None:
             command.append("--ros-args")
+            if params_file is not None:
+                command += ["--params-file", str(params_file)]
             for parameter in parameters:
                 command += ["-p", parameter]
         self.name = name
@@ -156,7 +161,8 @@ class NodeProcess:
             self._log.close()
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:  # after stop() the file is complete
+            self._log.flush()
         try:
             return self.log_path.read_text()
         except OSError:
