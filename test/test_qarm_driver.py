@@ -82,10 +82,10 @@ def loop_figures(diagnostics, driver: NodeProcess, seconds: float) -> str:
     return f"driver CPU {100 * cpu:.1f} % of a core; " + ", ".join(f"{k} {values.get(k)}" for k in keys)
 
 
-def stop_all(*processes: NodeProcess) -> None:
+def stop_all(*processes: NodeProcess, signum: int = signal.SIGINT) -> None:
     for process in processes:
         if process.alive():
-            process.signal(signal.SIGINT)
+            process.signal(signum)
     for process in processes:
         process.wait()
 
@@ -276,8 +276,10 @@ def test_a_command_of_the_wrong_length_or_non_finite_gives_pwm_0(tmp_path):
         finally:
             stop.set()
             streamer.join()
-        stop_all(driver)
+        stop_all(driver, signum=signal.SIGTERM)
     assert driver.process.returncode == 0, describe(driver)
+    assert re.fullmatch(r"qarm_driver: stopped after \d+ samples: PWM 0 written, card closed",
+                        driver_lines(driver)[-1]), describe(driver)
     for name, efforts in windows.items():
         assert len(efforts) > 100, (name, len(efforts))
         if name.startswith("valid"):
@@ -296,3 +298,28 @@ def test_without_quanser_s_api_the_driver_exits_2_with_one_line_naming_the_emula
     assert len(lines) == 1, lines
     assert lines[0].startswith("qarm_driver: refusing to start: Quanser's Python API")
     assert "-p hil:=emulator" in lines[0]
+
+
+# -- the options, without ROS processes ----------------------------------------------------------
+
+def test_the_driver_refuses_options_that_cannot_work():
+    from rbf_controller.core.validation import ConfigError
+    from rbf_controller.nodes.qarm_driver import DriverOptions, emulator_settings
+
+    good = dict(hil="emulator", board_identifier="0", pwm_joints=["shoulder_joint"], rate_hz=500.0,
+                command_timeout=0.02, limit_margin=0.05, temperature_limit=70.0, state_reliability="reliable",
+                command_reliability="reliable")
+    assert DriverOptions(**good).pwm_joints == ("shoulder_joint",)
+    for change, words in ((dict(command_timeout=0.002), "not above one period"),
+                          (dict(pwm_joints=["gripper_joint"]), "gripper_joint"),
+                          (dict(hil="usb"), "hil"), (dict(rate_hz=0.0), "rate_hz"),
+                          (dict(board_identifier=""), "board_identifier"), (dict(limit_margin=-0.1), "limit_margin")):
+        with pytest.raises(ConfigError, match=words):
+            DriverOptions(**{**good, **change})
+    settings = emulator_settings({"emulator.backing": "qarm4", "emulator.clock": "lockstep", "emulator.plant_file": "",
+                                  "emulator.single_link_joint": "", "emulator.initial_position": None,
+                                  "emulator.faults": ["unplug at=10"]})
+    assert (settings.backing, settings.clock, settings.initial_position) == ("qarm4", "lockstep", None)
+    assert settings.faults[0].kind == "unplug"
+    with pytest.raises(ConfigError, match="fault"):
+        emulator_settings({"emulator.faults": ["explode at=1"]})
