@@ -324,7 +324,11 @@ class QArmDriverNode(Node):
         if self.fault:
             line = f"{NAME}: {self.fault}; PWM 0 written if the card answered, card closed{failed}"
         else:
-            line = (f"{NAME}: stopped after {self.counters['samples']} samples: PWM 0 written, card closed{failed}")
+            figures = self.latency_figures()
+            loop = (f" ({self.counters['late_samples']} late, {self.counters['lost_samples']} lost; sample -> write "
+                    f"p50 {figures['latency_p50_us']} us, p99 {figures['latency_p99_us']} us, max "
+                    f"{figures['latency_max_us']} us)") if figures else ""
+            line = f"{NAME}: stopped after {self.counters['samples']} samples{loop}: PWM 0 written, card closed{failed}"
         print(line, file=sys.stderr, flush=True)
 
     # -- diagnostics ----------------------------------------------------------------------------
