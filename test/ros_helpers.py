@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -47,6 +48,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
 PROCESS_TIMEOUT = 10.0  # [s] longest wait for a process to exit after a signal
 
 #: ROS_DOMAIN_IDs per file (name without .py); see the module docstring.
@@ -61,6 +63,7 @@ DOMAINS: dict[str, range] = {
     "test_tune": range(63, 64),
     "test_study": range(64, 65),
     "test_arm_nodes": range(65, 67),
+    "test_qarm_recipes": range(67, 70),
     "test_joint_limits": range(70, 73),
     "test_qarm_driver": range(73, 80),
     "test_driver_modes": range(80, 88),
@@ -473,3 +476,49 @@ def small_disk(mount_point: Path, size: str) -> Iterator[Path]:
     finally:
         if subprocess.run(["umount", str(mount_point)], capture_output=True).returncode != 0:
             subprocess.run(["umount", "-l", str(mount_point)], capture_output=True)
+
+
+# -- the README's commands -----------------------------------------------------------------------
+
+# In place of the README's `sleep`: process start-up, discovery and at least 2.5 s of tracking.
+# Discovery is usually done in a second, but a participant whose initial announcements were
+# missed is found at the next periodic one, up to 3 s later (seen in CI: the recorder and the
+# reference met the controller 3 s after it started, leaving 2.2 s of tracking out of 8).
+README_SECONDS = 12
+
+
+def readme_block(marker: str) -> str:
+    """The bash block of README.md that follows `<!-- tested: marker -->`."""
+    text = (REPO / "README.md").read_text()
+    found = re.search(rf"<!-- tested: {re.escape(marker)} -->\s*```bash\n(.*?)```", text, re.S)
+    assert found, f"README.md has no bash block marked 'tested: {marker}'"
+    return found.group(1)
+
+
+def readme_runnable(script: str, seconds: int = README_SECONDS) -> str:
+    """A README block as it runs here: `.venv/bin/` and `config/` made absolute (the test runs in
+    a temporary folder), `sleep N` shortened to `seconds`."""
+    script = script.replace(".venv/bin/", f"{BIN}/").replace(" config/", f" {REPO / 'config'}/")
+    return re.sub(r"\bsleep \d+", f"sleep {seconds}", script)
+
+
+def run_script(script: str, folder: Path, domain: int, timeout: float = 90.0) -> subprocess.CompletedProcess:
+    """Run `script` in bash in `folder`, in its own process group and ROS domain; its output in
+    the result's stdout (also kept in folder/script.log while it runs)."""
+    env = ros_env(domain, folder / "ros_log")
+    log_path = folder / "script.log"
+    # Its own process group, so a failed run leaves no node behind; output to a file, so that a
+    # run that hangs still shows what it printed.
+    with open(log_path, "w") as log:
+        process = subprocess.Popen(["bash", "-c", script], cwd=folder, env=env, stdout=log,
+                                   stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        try:
+            process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            left = subprocess.run(["ps", "-o", "pid,args", "--no-headers", "-g", str(process.pid)],
+                                  capture_output=True, text=True).stdout
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            raise AssertionError(f"the README's commands did not finish within {timeout:g} s; still running:\n"
+                                 f"{left}\n{log_path.read_text()[-6000:]}") from None
+    return subprocess.CompletedProcess(process.args, process.returncode, log_path.read_text(), "")

@@ -1,8 +1,8 @@
 """The README's commands, run as a user pastes them, against the plant standing in for a driver.
 
 The bash blocks of README.md marked `<!-- tested: ... -->` are taken from the README itself and
-run in bash with only three substitutions: `.venv/bin/` and `config/` become absolute paths (the
-test runs in a temporary folder) and `sleep N` is shortened. For the real-QArm recipe the
+run in bash with only three substitutions (ros_helpers.readme_runnable): `.venv/bin/` and
+`config/` become absolute paths (the test runs in a temporary folder) and `sleep N` is shortened. For the real-QArm recipe the
 simulated joint stands in for the driver (the README's own stand-in command), in each mode a
 real driver may have: 200 or 500 Hz, reliable or best-effort QoS, with or without velocity,
 the /qarm topic names, and another joint in another order. The controller's command is the
@@ -16,10 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import re
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -33,49 +30,11 @@ from rbf_controller.study.closed_loop import simulate
 from rbf_controller.study.config import Trial
 from sim_plant.joint import PlantConfig
 
-from conftest import CONFIG, REPO
-from ros_helpers import domains_of, ros_env
+from conftest import CONFIG
+from ros_helpers import domains_of, readme_block, readme_runnable, run_script
 
 BIN = Path(sys.executable).parent
-# In place of the README's `sleep`: process start-up, discovery and at least 2.5 s of tracking.
-# Discovery is usually done in a second, but a participant whose initial announcements were
-# missed is found at the next periodic one, up to 3 s later (seen in CI: the recorder and the
-# reference met the controller 3 s after it started, leaving 2.2 s of tracking out of 8).
-RUN_SECONDS = 12
 START_DELAY = 3.0  # [s] of the QArm recipe's sine, in place of the reference node's default 1 s
-
-
-def readme_block(marker: str) -> str:
-    """The bash block of README.md that follows `<!-- tested: marker -->`."""
-    text = (REPO / "README.md").read_text()
-    found = re.search(rf"<!-- tested: {re.escape(marker)} -->\s*```bash\n(.*?)```", text, re.S)
-    assert found, f"README.md has no bash block marked 'tested: {marker}'"
-    return found.group(1)
-
-
-def runnable(script: str, seconds: int = RUN_SECONDS) -> str:
-    script = script.replace(".venv/bin/", f"{BIN}/").replace(" config/", f" {CONFIG}/")
-    return re.sub(r"\bsleep \d+", f"sleep {seconds}", script)
-
-
-def run_script(script: str, folder: Path, domain: int, timeout: float = 90.0) -> subprocess.CompletedProcess:
-    env = ros_env(domain, folder / "ros_log")
-    log_path = folder / "script.log"
-    # Its own process group, so a failed run leaves no node behind; output to a file, so that a
-    # run that hangs still shows what it printed.
-    with open(log_path, "w") as log:
-        process = subprocess.Popen(["bash", "-c", script], cwd=folder, env=env, stdout=log,
-                                   stderr=subprocess.STDOUT, text=True, start_new_session=True)
-        try:
-            process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            left = subprocess.run(["ps", "-o", "pid,args", "--no-headers", "-g", str(process.pid)],
-                                  capture_output=True, text=True).stdout
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
-            raise AssertionError(f"the README's commands did not finish within {timeout:g} s; still running:\n"
-                                 f"{left}\n{log_path.read_text()[-6000:]}") from None
-    return subprocess.CompletedProcess(process.args, process.returncode, log_path.read_text(), "")
 
 
 def rms_deg(values) -> float:
@@ -154,12 +113,12 @@ def test_the_readme_qarm_recipe_tracks_against_the_driver_stand_in(tmp_path, mod
     stand_in += "".join(f" -p {p}" for p in extra) + " &\n"
     recipe = readme_block("qarm recipe")
     # The wave starts START_DELAY after the controller takes the reference, so that a recorder
-    # that meets the controller late (discovery, see RUN_SECONDS) still records the wave's start,
+    # that meets the controller late (discovery, see ros_helpers.README_SECONDS) still records the wave's start,
     # from which the trajectory time of every sample is found.
     assert "reference --ros-args -p shape:=sine" in recipe
     recipe = recipe.replace("reference --ros-args -p shape:=sine",
                             f"reference --ros-args -p shape:=sine -p start_delay:={START_DELAY}")
-    result = run_script(runnable(stand_in + recipe), tmp_path, domain)
+    result = run_script(readme_runnable(stand_in + recipe), tmp_path, domain)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
     raw_rms, controller_rms = raw_score_against_controller_state(tmp_path / "qarm_run", output)
@@ -203,7 +162,7 @@ def test_another_joint_in_another_order_is_picked_by_name(tmp_path):
     recipe = recipe.replace("-p shape:=sine", "-p shape:=sine -p joints:=[arm_joint]")
     recipe = recipe.replace("--joint shoulder_joint", "--joint arm_joint")
     assert recipe.count("joints:=[arm_joint]") == 2 and "--joint arm_joint" in recipe
-    result = run_script(runnable(stand_in + recipe), tmp_path, 85)
+    result = run_script(readme_runnable(stand_in + recipe), tmp_path, 85)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
     recorded = read_controller_state(tmp_path / "qarm_run")
@@ -215,7 +174,7 @@ def test_another_joint_in_another_order_is_picked_by_name(tmp_path):
 
 
 def test_the_readme_manual_pipeline_runs_as_pasted(tmp_path):
-    result = run_script(runnable(readme_block("manual pipeline")), tmp_path, 86)
+    result = run_script(readme_runnable(readme_block("manual pipeline")), tmp_path, 86)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
     assert "RMS_e" in output and "Overshoot" in output, output[-6000:]
@@ -226,7 +185,7 @@ def test_the_readme_manual_pipeline_runs_as_pasted(tmp_path):
 def test_the_readme_whole_arm_block_runs_as_pasted_and_scores_every_joint(tmp_path):
     """The whole-arm block as pasted: it returns (no node left in the foreground), and `metrics`
     without `--joint` scores the whole arm and each of the four joints."""
-    result = run_script(runnable(readme_block("whole arm")), tmp_path, 87)
+    result = run_script(readme_runnable(readme_block("whole arm")), tmp_path, 87)
     output = result.stdout
     assert result.returncode == 0, output[-6000:]
     rms = {}
