@@ -44,6 +44,11 @@ def _controller_options():
     return OPTION_PARAMETERS
 
 
+def _controller_hardware():
+    from rbf_controller.nodes.controller_hil import HARDWARE_PARAMETERS
+    return HARDWARE_PARAMETERS
+
+
 def _realtime():
     from rbf_controller.ros.realtime import REALTIME_PARAMETERS
     return REALTIME_PARAMETERS
@@ -80,6 +85,7 @@ def _recorder():
 TABLES: dict[str, Callable[[], Sequence]] = {
     "controller.control": _controller_control,
     "controller.options": _controller_options,
+    "controller.hardware": _controller_hardware,
     "realtime": _realtime,
     "plant.model": _plant_model,
     "plant.joint": _plant_joint,

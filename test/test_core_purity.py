@@ -17,7 +17,8 @@ PURE_MODULES = sorted(
     if path.stem != "__init__"
 ) + ["sim_plant.joint", "sim_plant.arm", "sim_plant.hil_api", "sim_plant.hil_emulator",
      "sim_plant.hil_emulator.backing", "rbf_controller.nodes.reference_loader", "rbf_controller.nodes.state_batch",
-     "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock", "rbf_controller.nodes.control_loop"]
+     "rbf_controller.nodes.watchdog", "rbf_controller.nodes.reference_clock", "rbf_controller.nodes.control_loop",
+     "rbf_controller.nodes.hil_loop"]
 ROS_PACKAGES = ("rclpy", "rcl_interfaces", "sensor_msgs", "rosidl_parser", "rosbag2_py")
 
 

@@ -32,6 +32,7 @@ from rbf_controller.core.inputs import VELOCITY_SOURCES
 from rbf_controller.core.state_layout import MAX_SAMPLES_PER_MESSAGE, SAMPLE_DIMENSION, STATE_FIELDS
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.nodes.control_loop import ControlLoop, LoopOptions
+from rbf_controller.nodes.controller_hil import HARDWARES
 from rbf_controller.nodes.reference_loader import RECOMMENDED_SWITCH_INTERVAL
 from rbf_controller.nodes.watchdog import TIMEOUT_PERIODS
 from rbf_controller.ros.common import (LATCHED, QUIET_PUBLISHER, VOLATILE_REFERENCE, IncompatibleQosReport,
@@ -58,6 +59,7 @@ class NodeOptions(LoopOptions):
     loop's (`LoopOptions`: trigger, state_timeout, state_batch, velocity_source,
     velocity_cutoff_hz) and the DDS ones. Checked against `OPTION_PARAMETERS`."""
 
+    hardware: str = "dds"
     state_reliability: str = "auto"
     reference_durability: str = "transient_local"
     command_joints: tuple = ()  # empty: the controlled joints
@@ -90,6 +92,9 @@ def _choice(name: str, choices, description: str) -> Param:
 
 
 OPTION_PARAMETERS = (
+    _choice("hardware", HARDWARES, "dds: joint_states in, joint_pwm_cmd out over DDS (a driver or the plant); "
+            "qarm_hil: the control step inside the QArm's hardware-clocked loop in this process (the hardware "
+            "parameters below; no joint_pwm_cmd)"),
     _choice("trigger", TRIGGERS, "joint_states: one step per JointState; timer: own rate_hz timer on the node clock"),
     Param("state_timeout", _OPTION_DEFAULTS["state_timeout"], f"[s] PWM 0 when no JointState for this long; 0: "
           f"{TIMEOUT_PERIODS} periods of the measured rate", check=check_real, limits=dict(low=0.0, high=10.0),
@@ -199,6 +204,10 @@ class ControllerNode(Node):
         self._peer_warnings: set[str] = set()
         self._commanding_since_ns: int | None = None
         self.realtime = None  # what ros.realtime applied (RealtimeReport), set by the runner before spinning
+        self.hardware = None
+        if self.options.hardware == "qarm_hil":
+            self._start_in_hardware_loop()
+            return
         state_payload, state_data = serialized_float64_data(state_message(config.joints, self.options.state_batch))
         qos = IncompatibleQosReport(self.get_logger())  # the runner makes it quick after the build: rare lines
         self._create_publishers(qos)
@@ -213,6 +222,30 @@ class ControllerNode(Node):
         if self.options.trigger == "timer" and self._sim_time:
             self.create_timer(self.config.dt, self.loop.on_timer)
         self._log_start(command_joints)
+
+    def _start_in_hardware_loop(self) -> None:
+        """hardware:=qarm_hil: the loop is `HilHardware`'s (nodes/controller_hil.py); this node keeps
+        the reference subscription, controller_state and /diagnostics."""
+        from rbf_controller.nodes.controller_hil import PUBLISH_PERIOD, HilHardware
+
+        if self.options.trigger != "joint_states":
+            raise ConfigError("trigger = timer with hardware qarm_hil: the hardware clock paces the loop")
+        if self._sim_time:
+            raise ConfigError("use_sim_time with hardware qarm_hil: the hardware clock is the loop's time")
+        self.done, self.exit_code = False, 0
+        qos = IncompatibleQosReport(self.get_logger())
+        self._state_pub = self.create_publisher(Float64MultiArray, "controller_state", STATE_HISTORY,
+                                                event_callbacks=QUIET_PUBLISHER)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10,
+                                                      event_callbacks=QUIET_PUBLISHER)
+        self.hardware = HilHardware(self, state_message)
+        self.loop = self.hardware.control_loop
+        latched = self.options.reference_durability == "transient_local"
+        self.create_subscription(
+            JointTrajectory, "reference", self.loop.reference.loader.submit, LATCHED if latched else VOLATILE_REFERENCE,
+            event_callbacks=qos.subscription("reference", {}), raw=True)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(PUBLISH_PERIOD, self.hardware.publish)
 
     @property
     def config(self) -> ControllerConfig:
@@ -290,6 +323,9 @@ class ControllerNode(Node):
         fires while the clock stands). In timer mode on the wall clock the control period is an
         absolute deadline too; on sim time the node clock's timer paces the steps."""
         loop = self.loop
+        if self.hardware is not None:
+            self.hardware.start()  # the hardware clock paces the loop thread; the executor publishes
+            return None
         if self._sim_time:
             return FastPath([self._state_sub], [(loop.watchdog.repeat_period(), loop.on_check)])
         timers = [(WALL_CLOCK_CHECK_PERIOD, loop.check_inputs)]
@@ -301,7 +337,11 @@ class ControllerNode(Node):
 
     def _prepare_config(self, new: ControllerConfig) -> None:
         """A change was accepted (the parameter callback, between steps): the loop builds its
-        core now and switches to it at its next step."""
+        core now and switches to it at its next step (with hardware qarm_hil: the loop thread, between
+        two samples)."""
+        if self.hardware is not None:
+            self.hardware.prepare(new)
+            return
         self.loop.prepare(new)
 
     # -- inputs -------------------------------------------------------------------------------
@@ -341,6 +381,11 @@ class ControllerNode(Node):
                 self._peer_warnings.discard(topic)
 
     def _publish_diagnostics(self) -> None:
+        if self.hardware is not None:
+            array = DiagnosticArray(status=[self.hardware.diagnostics()])
+            array.header.stamp = self.get_clock().now().to_msg()
+            self._diagnostics_pub.publish(array)
+            return
         self._check_peers()
         loop = self.loop
         status = DiagnosticStatus(name=f"{self.get_fully_qualified_name()}: rbf controller",
@@ -388,6 +433,10 @@ class ControllerNode(Node):
         every 3 s by default, so the bound is reached unless the heartbeat is shorter; the study's
         trials set 50 ms for controller_state, config/fastdds_discovery.xml).
         """
+        if self.hardware is not None:
+            self.hardware.shutdown()
+            self._state_pub.wait_for_all_acked(Duration(nanoseconds=int(SHUTDOWN_ACK_TIMEOUT * 1e9)))
+            return
         self.loop.finish()
         deadline_ns = time.monotonic_ns() + int(SHUTDOWN_ACK_TIMEOUT * 1e9)
         for publisher in (self._command_pub, self._state_pub):
