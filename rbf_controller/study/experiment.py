@@ -3,6 +3,7 @@
     experiment                                # through the ROS nodes, lock-step, one bag per trial
     experiment --realtime                     # through the nodes at 500 Hz on the wall clock
     experiment --offline                      # core + simulated joint, no ROS
+    experiment --hardware emulator            # the one-process hardware loop on the HIL emulator, no DDS
     experiment --offline --kernels none,imq --references sine --duration 10 --out /tmp/study
     experiment --model qarm4                  # the whole 4-DOF arm (config/study_qarm4.yaml)
 
@@ -28,6 +29,7 @@ from rbf_controller.study.config import PLANT_MODELS, STUDY_FILES, StudyConfig
 from rbf_controller.study.results import REPORT_FIELDS, Results, study_results
 
 TABLES_MARKDOWN = "tables.md"
+HARDWARE_CHOICES = ("emulator",)
 
 
 def _names(text: str) -> list[str]:
@@ -38,6 +40,10 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="experiment", description=__doc__.split("\n\n")[0])
     parser.add_argument("--offline", action="store_true",
                         help="run the study with the pure core and the simulated joint, without ROS")
+    parser.add_argument("--hardware", choices=HARDWARE_CHOICES, default=None,
+                        help="emulator: each trial through the controller inside the hardware-clocked loop "
+                             "(controller hardware:=qarm_hil) on the HIL emulator's lock-step clock, in this "
+                             "process, no DDS (single-link study)")
     parser.add_argument("--model", choices=PLANT_MODELS, default=None,
                         help="the plant: single_link (the source study's joint, config/study.yaml) or qarm4 "
                              "(the whole arm, config/study_qarm4.yaml); default: the study file's")
@@ -109,6 +115,24 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report:
     return results
 
 
+def run_hardware_loop(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> Results:
+    """The study through the one-process hardware loop on the emulator (study.hil_trials)."""
+    from rbf_controller.study.hil_trials import run_trials
+
+    trials = study.trials()
+    if not quiet:
+        print(f"Study through the hardware loop (HIL emulator, lock-step): {len(trials)} trials of "
+              f"{study.duration:g} s in sequence", file=sys.stderr)
+
+    def progress(done: int, total: int, seconds: float) -> None:
+        if not quiet:
+            print(f"  [{done:2d}/{total}] {trials[done - 1].name:20s} ({seconds:5.1f} s)", file=sys.stderr, flush=True)
+
+    results = study_results(study, run_trials(study, quiet, progress))
+    _write(results, out, quiet, with_report)
+    return results
+
+
 def run_nodes(study: StudyConfig, out: Path, *, realtime: bool, parallel: int, domain_base: int,
               quiet: bool = False, with_report: bool = True) -> Results:
     """The study through the nodes, then the tables (and the report) from the bags."""
@@ -173,10 +197,22 @@ def main(argv: list[str] | None = None) -> int:
     if args.offline and args.realtime:
         print("experiment: --offline and --realtime exclude each other", file=sys.stderr)
         return 2
-    out = args.out or Path("results") / (("offline" if args.offline else "nodes")
+    if args.hardware is not None and (args.offline or args.realtime):
+        print("experiment: --hardware runs the loop in process on the emulator's lock-step clock; it excludes "
+              "--offline and --realtime", file=sys.stderr)
+        return 2
+    if args.hardware is not None and study.model != "single_link":
+        print(f"experiment: --hardware emulator runs the single-link study; model {study.model} is not covered",
+              file=sys.stderr)
+        return 2
+    out = args.out or Path("results") / (("offline" if args.offline else "hardware_emulator" if args.hardware
+                                          else "nodes")
                                          + ("" if study.model == "single_link" else f"_{study.model}"))
     if args.offline:
         run_offline(study, out, args.quiet, with_report=not args.no_report)
+        return 0
+    if args.hardware is not None:
+        run_hardware_loop(study, out, args.quiet, with_report=not args.no_report)
         return 0
     from rbf_controller.study.node_trials import TrialFailed  # imported here: the offline path must not need ROS
 

@@ -1,0 +1,153 @@
+"""Benchmark: the controller inside the QArm's hardware-clocked loop (`HilControlLoop`), on the HIL emulator.
+
+    .venv/bin/python benchmarks/hil_loop.py --study                 # the 12-trial study, lock-step (about 90 s)
+    .venv/bin/python benchmarks/hil_loop.py --study --duration 10
+    .venv/bin/python benchmarks/hil_loop.py --cycles 5000           # real time at 500 Hz, RT options off and on
+
+Prints, asserting nothing:
+
+- `--study`: the wall time of the 12 trials of `experiment --hardware emulator` (in this
+  process, one after the other; target < 10 s), the time per sample, the emulator's physics
+  apart (`card.board.stats["physics_ns"]`), and whether its CSVs equal `experiment --offline`'s
+  byte for byte (against --baseline, default: an offline run made here).
+- `--cycles N`: N samples at 500 Hz in real time (the shoulder in PWM mode, the gaussian
+  controller on the sine), without and with the real-time options of ros/realtime.py
+  (SCHED_FIFO `--priority`, `--cpu`, mlockall; refused options are reported, not fatal):
+  sample returned -> write done latency p50 / p99 / p99.9 / max, samples late (returned more
+  than one period after due), the loop's CPU share of a core with the emulator's own physics
+  reported apart, and the peak resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from rbf_controller.hardware.qarm_board import QArmBoard  # noqa: E402
+from rbf_controller.hardware.safety import DriverSafety  # noqa: E402
+from rbf_controller.nodes.control_loop import LoopOptions  # noqa: E402
+from rbf_controller.nodes.hil_loop import HilControlLoop  # noqa: E402
+from rbf_controller.paths import config_file  # noqa: E402
+from rbf_controller.study.config import StudyConfig  # noqa: E402
+from rbf_controller.study.hil_trials import TrialLogger, reference_payload  # noqa: E402
+
+
+def study_figures(duration: float | None, baseline: Path | None) -> None:
+    from rbf_controller.study import experiment, hil_trials
+
+    study = StudyConfig.from_file(config_file("study.yaml")).subset(duration=duration)
+    out = Path(tempfile.mkdtemp(prefix="hil_loop_study_"))
+    physics = [0]
+    original = hil_trials.HilControlLoop.close
+
+    def close(self, *args, **kwargs):  # the emulator's own physics time, trial by trial
+        physics[0] += self.board.card.board.stats["physics_ns"]
+        return original(self, *args, **kwargs)
+
+    hil_trials.HilControlLoop.close = close
+    started = time.perf_counter()
+    cpu = time.process_time()
+    traces = hil_trials.run_trials(study)
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+    hil_trials.HilControlLoop.close = original
+    results = experiment.study_results(study, traces)
+    results.write_tables(out / "hardware", experiment.TABLES_MARKDOWN)
+    samples = len(study.trials()) * study.samples
+    print(f"study through the hardware loop (emulator, lock-step): {len(study.trials())} trials x "
+          f"{study.duration:g} s = {samples} samples in {wall:.1f} s wall, {cpu:.1f} s CPU (target < 10 s)")
+    print(f"  per sample {wall / samples * 1e6:.0f} us, of which the emulator's physics "
+          f"{physics[0] / samples * 1e-3:.0f} us; the loop alone {(wall * 1e9 - physics[0]) / samples * 1e-3:.0f} us")
+    if baseline is None:
+        baseline = out / "offline"
+        experiment.main(["--offline", "--quiet", "--no-report", "--out", str(baseline)]
+                        + (["--duration", str(duration)] if duration is not None else []))
+    for csv in sorted(baseline.glob("*.csv")):
+        same = filecmp.cmp(csv, out / "hardware" / csv.name, shallow=False)
+        print(f"  {csv.name}: {'byte-identical to' if same else 'DIFFERS from'} {csv}")
+
+
+def realtime_run(cycles: int, realtime: bool, priority: int, cpu: int) -> None:
+    from sim_plant.hil_api import load_hil
+
+    label = "real-time options on" if realtime else "real-time options off"
+    if realtime:
+        notes = []
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO {priority}")
+        except OSError as error:
+            notes.append(f"SCHED_FIFO refused ({error.strerror})")
+        try:
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"CPU {cpu}")
+        except OSError as error:
+            notes.append(f"affinity refused ({error.strerror})")
+        try:
+            import ctypes
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            notes.append("mlockall" if libc.mlockall(3) == 0 else "mlockall refused")
+        except OSError:
+            notes.append("mlockall unavailable")
+        label += " (" + ", ".join(notes) + ")"
+    study = StudyConfig.from_file(config_file("study.yaml")).subset(duration=cycles / 500.0 + 1.0)
+    trial = [t for t in study.trials() if t.reference_name == "sine" and t.kernel == "gaussian"][0]
+    hil = load_hil("emulator")
+    hil.register_board("bench", hil.BoardSettings(clock="realtime", plant=study.plant))
+    board = QArmBoard(hil, "bench", pwm_joints=("shoulder_joint",), rate_hz=500.0)
+    safety = DriverSafety.for_qarm(board.pwm_joints, command_timeout=0.02, limit_margin=0.05, temperature_limit=70.0)
+    logger = TrialLogger("bench", quiet=True)
+    loop = HilControlLoop(board, safety, trial.controller, LoopOptions(), lambda: logger)
+    loop.submit_reference(reference_payload(study, trial))
+    loop.wait_for_reference()
+    latency = np.zeros(cycles, dtype=np.int64)
+    board.start()
+    cpu_start, wall_start = time.process_time(), time.perf_counter()
+    physics_start = board.card.board.stats["physics_ns"]
+    for i in range(cycles):
+        loop.run_sample()
+        latency[i] = loop.latency_ns
+    wall, cpu_used = time.perf_counter() - wall_start, time.process_time() - cpu_start
+    physics = (board.card.board.stats["physics_ns"] - physics_start) * 1e-9
+    late = loop.counters["late_samples"]
+    loop.close()
+    us = latency * 1e-3
+    print(f"{label}: {cycles} samples at 500 Hz in {wall:.2f} s")
+    print(f"  sample -> write latency p50 {np.percentile(us, 50):.1f} us, p99 {np.percentile(us, 99):.1f} us, "
+          f"p99.9 {np.percentile(us, 99.9):.1f} us, max {us.max():.1f} us")
+    print(f"  samples late beyond the state timeout: {late}; CPU {cpu_used / wall * 100:.1f} % of a core, of which "
+          f"the emulator's physics {physics / wall * 100:.1f} %: the loop alone {(cpu_used - physics) / wall * 100:.1f} %")
+    print(f"  peak resident memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--study", action="store_true", help="the 12-trial study on the lock-step clock")
+    parser.add_argument("--duration", type=float, default=None, help="--study: trial length [s] (default 62)")
+    parser.add_argument("--baseline", type=Path, default=None, help="--study: a folder of offline CSVs to cmp against")
+    parser.add_argument("--cycles", type=int, default=0, help="real-time samples per condition (0: none)")
+    parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority with the real-time options")
+    parser.add_argument("--cpu", type=int, default=1, help="CPU the loop is pinned to with the real-time options")
+    args = parser.parse_args()
+    if args.study:
+        study_figures(args.duration, args.baseline)
+    if args.cycles:
+        # The options off first: once SCHED_FIFO is set this process keeps it.
+        realtime_run(args.cycles, False, args.priority, args.cpu)
+        realtime_run(args.cycles, True, args.priority, args.cpu)
+    if not args.study and not args.cycles:
+        parser.print_help()
+
+
+if __name__ == "__main__":
+    main()
