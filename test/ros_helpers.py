@@ -65,6 +65,7 @@ DOMAINS: dict[str, range] = {
     "test_driver_modes": range(80, 88),
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
+    "test_hil_node": range(95, 98),
     "test_metrics_cli": range(112, 120),
     "test_probe_teardown": range(120, 121),
     # the study's default (`experiment --domain-base 100`, 12 trials): no test or benchmark meets

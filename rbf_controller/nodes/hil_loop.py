@@ -60,27 +60,45 @@ class TaskClock:
 
     The origin is the return time of sample 0, moved earlier whenever a sample returns before its
     due time (the clock's phase lies at or before every return). A sample returned more than the
-    timeout after its due time is late. When the read of such a late sample had to wait (it was
-    not waiting in the card's buffer), the clock itself came late (a stalled clock whose schedule
-    moved): the origin moves with it, so the samples after it are judged on the new schedule and
-    control resumes by itself. Samples that waited in the buffer (this process stalled) keep the
-    schedule: each is late until the loop has caught up.
+    timeout after its due time is late. Late samples in a row tell a late clock from a late
+    reader: samples that waited in the card's buffer behind a stall of this process come one
+    right after the other, each late, until the loop has caught up (the schedule is kept); when
+    REPHASE_SAMPLES late samples in a row each had to be waited for (each came REPHASE_GAP
+    periods or more after the previous one), the clock itself came late (a stalled clock whose
+    schedule moved): the origin moves with it and the last of them is on time, so control
+    resumes by itself. Several, not one: a single long gap is also what a preemption of this
+    process between two buffered samples looks like.
     """
+
+    REPHASE_GAP = 0.75  # [periods] between two late samples' returns: the second was not waiting in the buffer
+    REPHASE_SAMPLES = 3
 
     def __init__(self, rate_hz: float) -> None:
         self.period_ns = 1e9 / rate_hz
         self.origin_ns: int | None = None
+        self._late_waited = 0  # late samples in a row that had to be waited for
+        self._previous_late = False
+        self._previous_return_ns = 0
 
-    def lateness_ns(self, k: int, read_started_ns: int, returned_ns: int, timeout_ns: int) -> int:
-        """[ns] how much later than due sample k returned (0 when on time)."""
+    def lateness_ns(self, k: int, returned_ns: int, timeout_ns: int) -> int:
+        """[ns] how much later than due sample k returned at `returned_ns` (0 when on time)."""
         if self.origin_ns is None:
             self.origin_ns = returned_ns - round(k * self.period_ns)
         lateness = returned_ns - self.origin_ns - round(k * self.period_ns)
         if lateness < 0:
             self.origin_ns += lateness
-            return 0
-        if lateness > timeout_ns and returned_ns - read_started_ns >= self.period_ns / 2:
-            self.origin_ns += lateness
+            lateness = 0
+        if lateness > timeout_ns:
+            waited = (not self._previous_late
+                      or returned_ns - self._previous_return_ns >= self.REPHASE_GAP * self.period_ns)
+            self._late_waited = self._late_waited + 1 if waited else 0
+            if self._late_waited >= self.REPHASE_SAMPLES:
+                self.origin_ns += lateness
+                lateness = 0
+        if lateness <= timeout_ns:
+            self._late_waited = 0
+        self._previous_late = lateness > timeout_ns
+        self._previous_return_ns = returned_ns
         return lateness
 
     def due_ns(self, k: int) -> int:
@@ -212,7 +230,6 @@ class HilControlLoop:
         """One sample: read, decide, write (module docstring); the PWM written (pwm_joints order,
         a view). TaskEnded when the task delivers no sample; HILError from the card."""
         clock = self._clock
-        read_started = clock()
         sample = self.board.read_sample()
         returned = clock()
         if sample is None:
@@ -224,7 +241,7 @@ class HilControlLoop:
         outputs = self.outputs
         outputs.begin(k)
         timeout_ns = self.timeout_ns
-        lateness = 0 if self.lockstep else self.task_clock.lateness_ns(k, read_started, returned, timeout_ns)
+        lateness = 0 if self.lockstep else self.task_clock.lateness_ns(k, returned, timeout_ns)
         if lateness > timeout_ns:
             self.counters["late_samples"] += 1
             if not self.late:
