@@ -80,26 +80,13 @@ def study_figures(duration: float | None, baseline: Path | None) -> None:
 def realtime_run(cycles: int, realtime: bool, priority: int, cpu: int) -> None:
     from sim_plant.hil_api import load_hil
 
-    label = "real-time options on" if realtime else "real-time options off"
+    label = "real-time options off"
     if realtime:
-        notes = []
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            notes.append(f"SCHED_FIFO {priority}")
-        except OSError as error:
-            notes.append(f"SCHED_FIFO refused ({error.strerror})")
-        try:
-            os.sched_setaffinity(0, {cpu})
-            notes.append(f"CPU {cpu}")
-        except OSError as error:
-            notes.append(f"affinity refused ({error.strerror})")
-        try:
-            import ctypes
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            notes.append("mlockall" if libc.mlockall(3) == 0 else "mlockall refused")
-        except OSError:
-            notes.append("mlockall unavailable")
-        label += " (" + ", ".join(notes) + ")"
+        from rbf_controller.ros.realtime import RealtimeOptions, apply_realtime
+
+        report = apply_realtime(RealtimeOptions(thread_priority=priority, cpu_affinity=(cpu,), lock_memory=True))
+        label = "real-time options on (ros/realtime.py: " + report.summary() + \
+            (f"; refused: {report.refusal()}" if report.refusals else "") + ")"
     study = StudyConfig.from_file(config_file("study.yaml")).subset(duration=cycles / 500.0 + 1.0)
     trial = [t for t in study.trials() if t.reference_name == "sine" and t.kernel == "gaussian"][0]
     hil = load_hil("emulator")

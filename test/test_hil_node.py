@@ -22,12 +22,15 @@ DOMAIN = domains_of(__file__)
 HIL = ["hardware:=qarm_hil", "hil:=emulator", "pwm_joints:=[shoulder_joint]"]
 
 
-def test_joints_not_in_pwm_mode_are_refused_at_start_in_one_line(tmp_path):
-    with NodeProcess("controller", DOMAIN[0], tmp_path, ["hardware:=qarm_hil", "hil:=emulator",
-                                                         "pwm_joints:=[base_joint]"]) as controller:
+@pytest.mark.parametrize("parameters, reason", [
+    (["hil:=emulator", "pwm_joints:=[base_joint]"], "shoulder_joint not among pwm_joints ['base_joint']"),
+    (["pwm_joints:=[shoulder_joint]"], "-p hil:=emulator"),  # hil:=quanser without Quanser's API
+])
+def test_a_controller_that_cannot_drive_the_card_is_refused_at_start_in_one_line(tmp_path, parameters, reason):
+    with NodeProcess("controller", DOMAIN[0], tmp_path, ["hardware:=qarm_hil"] + parameters) as controller:
         assert controller.wait() == 2
         refusal = [line for line in controller.output().splitlines() if "refusing to start" in line]
-        assert len(refusal) == 1 and "shoulder_joint not among pwm_joints ['base_joint']" in refusal[0]
+        assert len(refusal) == 1 and reason in refusal[0], controller.output()
 
 
 def test_the_controller_in_the_hardware_loop_is_recorded_as_a_dds_run_and_stops_with_pwm_0(tmp_path):
