@@ -8,8 +8,9 @@ Prints, asserting nothing:
 
 - `--study`: the wall time of the 12 trials of `experiment --hardware emulator` (in this
   process, one after the other; target < 10 s), the time per sample, the emulator's physics
-  apart (`card.board.stats["physics_ns"]`), and whether its CSVs equal `experiment --offline`'s
-  byte for byte (against --baseline, default: an offline run made here).
+  apart (`card.board.stats["physics_ns"]`), whether its CSVs equal `experiment --offline`'s
+  byte for byte (against --baseline, default: an offline run made here), and the wall time
+  with one worker process per core.
 - `--cycles N`: N samples at 500 Hz in real time (the shoulder in PWM mode, the gaussian
   controller on the sine), without and with the real-time options of ros/realtime.py
   (SCHED_FIFO `--priority`, `--cpu`, mlockall; refused options are reported, not fatal):
@@ -75,6 +76,12 @@ def study_figures(duration: float | None, baseline: Path | None) -> None:
     for csv in sorted(baseline.glob("*.csv")):
         same = filecmp.cmp(csv, out / "hardware" / csv.name, shallow=False)
         print(f"  {csv.name}: {'byte-identical to' if same else 'DIFFERS from'} {csv}")
+    workers = os.cpu_count() or 1
+    if workers > 1:
+        started = time.perf_counter()
+        hil_trials.run_trials(study, workers=workers)
+        print(f"  the same in {workers} worker processes (experiment --hardware emulator's default here): "
+              f"{time.perf_counter() - started:.1f} s wall")
 
 
 def realtime_run(cycles: int, realtime: bool, priority: int, cpu: int) -> None:

@@ -8,10 +8,11 @@ import pytest
 from rbf_controller.study.experiment import main
 
 
-def test_the_hardware_loop_study_writes_the_offline_study_s_tables_byte_for_byte(tmp_path, capsys):
+@pytest.mark.parametrize("processes", [["--parallel", "1"], []])  # in this process; worker processes
+def test_the_hardware_loop_study_writes_the_offline_study_s_tables_byte_for_byte(tmp_path, capsys, processes):
     common = ["--duration", "3", "--quiet", "--no-report"]
     assert main(["--offline", "--out", str(tmp_path / "offline")] + common) == 0
-    assert main(["--hardware", "emulator", "--out", str(tmp_path / "hardware")] + common) == 0
+    assert main(["--hardware", "emulator", "--out", str(tmp_path / "hardware")] + common + processes) == 0
     offline = sorted(path.name for path in (tmp_path / "offline").glob("*.csv"))
     assert offline == ["sine.csv", "square.csv", "triangle.csv"]
     for name in offline + ["tables.md"]:

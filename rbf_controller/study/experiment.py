@@ -18,6 +18,7 @@ computed from the bags by the pipeline the `metrics` command uses (`study.result
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -57,7 +58,8 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--realtime", action="store_true",
                         help="through the nodes at 500 Hz on the wall clock instead of lock-step")
     parser.add_argument("--parallel", type=int, default=3,
-                        help="lock-step trials run at the same time, each in its own ROS domain (default: 3)")
+                        help="lock-step trials run at the same time, each in its own ROS domain (default: 3); with "
+                             "--hardware: worker processes, at most one per core")
     parser.add_argument("--domain-base", type=int, default=STUDY_DOMAIN_BASE,
                         help=f"ROS_DOMAIN_ID of the first trial; trial i uses base + i, all in 0-{DOMAIN_ID_MAX} "
                              f"(default: {STUDY_DOMAIN_BASE})")
@@ -115,20 +117,22 @@ def run_offline(study: StudyConfig, out: Path, quiet: bool = False, with_report:
     return results
 
 
-def run_hardware_loop(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True) -> Results:
-    """The study through the one-process hardware loop on the emulator (study.hil_trials)."""
+def run_hardware_loop(study: StudyConfig, out: Path, quiet: bool = False, with_report: bool = True,
+                      workers: int = 1) -> Results:
+    """The study through the one-process hardware loop on the emulator (study.hil_trials), in
+    `workers` processes."""
     from rbf_controller.study.hil_trials import run_trials
 
     trials = study.trials()
     if not quiet:
         print(f"Study through the hardware loop (HIL emulator, lock-step): {len(trials)} trials of "
-              f"{study.duration:g} s in sequence", file=sys.stderr)
+              f"{study.duration:g} s, {workers} process(es)", file=sys.stderr)
 
     def progress(done: int, total: int, seconds: float) -> None:
         if not quiet:
             print(f"  [{done:2d}/{total}] {trials[done - 1].name:20s} ({seconds:5.1f} s)", file=sys.stderr, flush=True)
 
-    results = study_results(study, run_trials(study, quiet, progress))
+    results = study_results(study, run_trials(study, quiet, progress, workers))
     _write(results, out, quiet, with_report)
     return results
 
@@ -212,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         run_offline(study, out, args.quiet, with_report=not args.no_report)
         return 0
     if args.hardware is not None:
-        run_hardware_loop(study, out, args.quiet, with_report=not args.no_report)
+        workers = max(1, min(args.parallel, os.cpu_count() or 1))
+        run_hardware_loop(study, out, args.quiet, with_report=not args.no_report, workers=workers)
         return 0
     from rbf_controller.study.node_trials import TrialFailed  # imported here: the offline path must not need ROS
 

@@ -1,6 +1,6 @@
 """The kernel study through the one-process hardware loop, on the HIL emulator's lock-step clock.
 
-For each trial, in sequence in this process: a fresh emulated qarm_usb board (the study's plant as
+For each trial, in this process or in worker processes (`run_trials`' workers): a fresh emulated qarm_usb board (the study's plant as
 the single link, lock-step clock), a `QArmBoard` with the controlled joints in PWM mode, the
 driver's `DriverSafety`, and `HilControlLoop` (nodes/hil_loop.py: `ControlLoop` between task_read
 and write). The trial's reference is the `reference` node's trajectory (the same wave samples,
@@ -17,9 +17,12 @@ stamp is k · dt as offline. No ROS import.
 
 from __future__ import annotations
 
+import multiprocessing
 import sys
+import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -69,6 +72,17 @@ def reference_payload(study: StudyConfig, trial: Trial) -> bytes:
 
 def run_trial(study: StudyConfig, trial: Trial, quiet: bool = True) -> list[Trace]:
     """One trial on a fresh emulated board: one Trace per controlled joint."""
+    return _traces(trial, _recorded((study, trial, quiet)))
+
+
+def _traces(trial: Trial, recorded: np.ndarray) -> list[Trace]:
+    return [Trace({name: recorded[:, j, i].copy() for i, name in enumerate(STATE_FIELDS)}, origin=trial,
+                  **trial.trace_labels(j)) for j in range(trial.controller.n_joints)]
+
+
+def _recorded(job) -> np.ndarray:
+    """One trial's controller_state rows, (samples, n_joints, F)."""
+    study, trial, quiet = job
     from sim_plant.hil_api import load_hil
 
     if study.model != "single_link":
@@ -104,19 +118,34 @@ def run_trial(study: StudyConfig, trial: Trial, quiet: bool = True) -> list[Trac
         raise RuntimeError(f"{trial.name}: closing the board failed: {'; '.join(failed)}")
     if filled[0] != samples:
         raise RuntimeError(f"{trial.name}: {filled[0]} of {samples} steps computed ({'; '.join(logger.warnings)})")
-    return [Trace({name: recorded[:, j, i].copy() for i, name in enumerate(STATE_FIELDS)}, origin=trial,
-                  **trial.trace_labels(j)) for j in range(len(joints))]
+    return recorded
 
 
-def run_trials(study: StudyConfig, quiet: bool = True,
-               progress: Callable[[int, int, float], None] | None = None) -> list[Trace]:
-    """Every trial of `study` in sequence (reference-major, as `StudyConfig.trials`), trial-major
-    Traces; `progress(done, total, seconds)` after each."""
+def run_trials(study: StudyConfig, quiet: bool = True, progress: Callable[[int, int, float], None] | None = None,
+               workers: int = 1) -> list[Trace]:
+    """Every trial of `study` (reference-major, as `StudyConfig.trials`): trial-major Traces;
+    `progress(done, total, seconds)` after each. `workers` > 1: that many worker processes, each
+    running whole trials one after the other on its own emulated board (a trial's numbers do not
+    depend on which process ran it); 1: all in this process, in sequence."""
     trials = study.trials()
-    traces: list[Trace] = []
+    workers = max(1, min(workers, len(trials)))
+    jobs = [(study, trial, quiet) for trial in trials]
     started = time.perf_counter()
-    for done, trial in enumerate(trials, 1):
-        traces.extend(run_trial(study, trial, quiet))
-        if progress is not None:
-            progress(done, len(trials), time.perf_counter() - started)
+    if workers == 1:
+        runs = map(_recorded, jobs)
+    else:
+        # Forked workers start with everything imported; a process with other threads is not forked
+        # (fork copies their locks), as study.closed_loop.simulate_arm.
+        start = "fork" if threading.active_count() == 1 else "spawn"
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start))
+        runs = pool.map(_recorded, jobs)
+    traces: list[Trace] = []
+    try:
+        for done, (trial, recorded) in enumerate(zip(trials, runs), 1):
+            traces.extend(_traces(trial, recorded))
+            if progress is not None:
+                progress(done, len(trials), time.perf_counter() - started)
+    finally:
+        if workers > 1:
+            pool.shutdown(cancel_futures=True)
     return traces
