@@ -60,10 +60,11 @@ class Run:
     """A started loop on an emulated board, recording per sample: the PWM written, whether the
     controller computed it, and the PWM the emulator received."""
 
-    def __init__(self, clock="lockstep", faults=(), config=None, pwm_joints=("shoulder_joint",), **settings) -> None:
+    def __init__(self, clock="lockstep", faults=(), config=None, pwm_joints=("shoulder_joint",), buffer=1000,
+                 **settings) -> None:
         self.emulated = HIL.register_board("0", HIL.BoardSettings(clock=clock, plant=STUDY.plant, faults=faults,
                                                                    **settings))
-        self.board = QArmBoard(HIL, "0", pwm_joints=pwm_joints, rate_hz=500.0)
+        self.board = QArmBoard(HIL, "0", pwm_joints=pwm_joints, rate_hz=500.0, task_buffer_samples=buffer)
         self.safety = DriverSafety.for_qarm(pwm_joints, command_timeout=0.02, limit_margin=0.05,
                                             temperature_limit=70.0)
         self.log = Lines()
@@ -144,6 +145,17 @@ def test_samples_that_waited_behind_a_stall_of_this_process_get_pwm_0_until_it_c
     assert late[0] == 150 and len(late) >= 15
     assert all(run.written[k][0] == 0.0 for k in late)
     assert run.computed[-50:].count(True) >= 45  # then on time again
+
+
+def test_samples_the_card_s_buffer_dropped_keep_their_place_on_the_task_clock():
+    run = Run(clock="realtime", buffer=10)
+    run.samples(200, before=lambda k: time.sleep(0.1) if k == 110 else None)
+    run.close()
+    lost = run.loop.counters["lost_samples"]
+    assert lost >= 30  # about 50 samples came during the sleep, 10 fit in the buffer
+    assert run.loop.index == 200 + lost  # the next sample's index counts the lost ones
+    assert run.loop.loop.latest_state.stamp_ns == (199 + lost) * 2_000_000
+    assert sum(run.computed[-40:]) >= 36  # control goes on after the loss
 
 
 def test_the_task_clock_moves_with_a_late_clock_but_not_with_a_late_reader():

@@ -20,7 +20,8 @@ Each sample, in this order (`run_sample`):
 4. `DriverSafety` (hot motor latched, implausible reading, limits, command validity) decides
    the PWM that reaches the motors, and `QArmBoard.write` writes it with the LED.
 5. After the write: `on_sample(k, stamp_ns, sample, pwm)` (the node hands the sample to its
-   publishing thread), and every CHECK_EVERY samples the controller's `check_inputs`.
+   publishing thread), and every CHECK_EVERY samples the controller's `check_inputs` and the
+   card's count of samples its buffer dropped (OVERWRITE_ON_OVERFLOW: k counts them too).
 
 The controller_state rows the loop hands out (`on_state_rows`) are stamped k · (1 / rate_hz) [s]
 (the float grid of the offline study), not stamp_ns · 1e-9: the same sample time, with the
@@ -194,7 +195,8 @@ class HilControlLoop:
                                 state_buffer=rows.reshape(-1))
         self.task_clock = TaskClock(self.rate_hz)
         self.index = 0  # the next sample's index on the hardware clock
-        self.counters = dict(samples=0, late_samples=0, stalled_steps=0, uncommanded_samples=0, computed=0)
+        self.counters = dict(samples=0, late_samples=0, stalled_steps=0, uncommanded_samples=0, computed=0,
+                             lost_samples=0)
         self.late = False  # an ongoing episode of late samples (logged once)
         # Two message buffers, alternately filled, never the one the controller holds as its latest.
         self._slots = [tuple(np.zeros(len(QARM_JOINTS)) for _ in range(3)) for _ in range(2)]
@@ -275,6 +277,12 @@ class HilControlLoop:
             self._on_sample(k, stamp_ns, sample, pwm)
         if k % CHECK_EVERY == 0:
             self.loop.check_inputs()
+            lost = self.board.buffer_overflows()
+            if lost != self.counters["lost_samples"]:
+                # Samples the card's buffer dropped still took their place on the clock: the
+                # next sample's index (its stamp and its due time) counts them.
+                self.index += lost - self.counters["lost_samples"]
+                self.counters["lost_samples"] = lost
         return pwm
 
     def run(self, samples: int | None = None, stop: Callable[[], bool] | None = None) -> None:
