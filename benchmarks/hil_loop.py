@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/hil_loop.py --study                 # the 12-trial study, lock-step (about 90 s)
     .venv/bin/python benchmarks/hil_loop.py --study --duration 10
     .venv/bin/python benchmarks/hil_loop.py --cycles 5000           # real time at 500 Hz, RT options off and on
+    .venv/bin/python benchmarks/hil_loop.py --node 20               # the controller node, hardware:=qarm_hil
 
 Prints, asserting nothing:
 
@@ -17,6 +18,12 @@ Prints, asserting nothing:
   sample returned -> write done latency p50 / p99 / p99.9 / max, samples late (returned more
   than one period after due), the loop's CPU share of a core with the emulator's own physics
   reported apart, and the peak resident memory.
+- `--node SECONDS`: `controller -p hardware:=qarm_hil -p hil:=emulator` as a process (with the
+  reference node), without and with the real-time options (thread_priority 80, cpu_affinity
+  [1], lock_memory): its own diagnostics' sample -> write latency (p50 / p99 over the last 4096
+  samples, max over the run), late samples, and its CPU share from its exit line: the loop
+  thread sharing the interpreter with the executor that publishes joint_states and
+  controller_state. ROS domain: this benchmark's row of test/ros_helpers.DOMAINS.
 """
 
 from __future__ import annotations
@@ -124,12 +131,50 @@ def realtime_run(cycles: int, realtime: bool, priority: int, cpu: int) -> None:
     print(f"  peak resident memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 
+def node_run(seconds: float, realtime: bool, folder: Path) -> None:
+    import re
+    import signal
+
+    sys.path.insert(0, str(REPO / "test"))  # ros_helpers (why there: its docstring)
+    from diagnostic_msgs.msg import DiagnosticArray
+    from ros_helpers import NodeProcess, Probe, domains_of, key_values, reliable, wait_until
+
+    domain = domains_of(__file__)[0]
+    parameters = ["hardware:=qarm_hil", "hil:=emulator", "pwm_joints:=[shoulder_joint]", "kernel:=gaussian"]
+    if realtime:
+        parameters += ["thread_priority:=80", "cpu_affinity:=[1]", "lock_memory:=true", "realtime_required:=false"]
+    folder.mkdir(parents=True, exist_ok=True)
+    with NodeProcess("controller", domain, folder, parameters) as controller, Probe(domain) as probe:
+        diagnostics = probe.record(DiagnosticArray, "/diagnostics", reliable())
+        with NodeProcess("reference", domain, folder, ["shape:=sine", f"duration:={seconds + 30:g}"]):
+            wait_until(lambda: any(int(key_values(m.status[0]).get("computed", 0)) > 0 for m in diagnostics.messages()),
+                       30.0, "the controller's first computed commands", controller.output)
+            time.sleep(seconds)
+            values = key_values(diagnostics.messages()[-1].status[0])
+            controller.signal(signal.SIGINT)
+            code = controller.wait()
+            output = controller.output()
+        probe.close()
+    cpu = re.search(r"stopping: ([\d.]+) s CPU, peak resident memory ([\d.]+) MiB", output)
+    label = "real-time options on" if realtime else "real-time options off"
+    print(f"controller hardware:=qarm_hil, {label} ({values.get('realtime_scheduler')}, CPUs "
+          f"{values.get('realtime_cpus')}{', refused: ' + values['realtime_refused'] if 'realtime_refused' in values else ''}), "
+          f"{seconds:g} s: exit {code}")
+    print(f"  sample -> write latency p50 {values.get('latency_p50_us')} us, p99 {values.get('latency_p99_us')} us "
+          f"(last 4096 samples), max {values.get('latency_max_us')} us; samples {values.get('samples')}, late "
+          f"{values.get('late_samples')}, computed {values.get('computed')}")
+    if cpu:
+        print(f"  process CPU {float(cpu.group(1)):.1f} s over its life, peak resident memory {cpu.group(2)} MiB")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--study", action="store_true", help="the 12-trial study on the lock-step clock")
     parser.add_argument("--duration", type=float, default=None, help="--study: trial length [s] (default 62)")
     parser.add_argument("--baseline", type=Path, default=None, help="--study: a folder of offline CSVs to cmp against")
     parser.add_argument("--cycles", type=int, default=0, help="real-time samples per condition (0: none)")
+    parser.add_argument("--node", type=float, default=0.0, help="seconds of the controller node on the emulator "
+                                                                  "per condition (0: none)")
     parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority with the real-time options")
     parser.add_argument("--cpu", type=int, default=1, help="CPU the loop is pinned to with the real-time options")
     args = parser.parse_args()
@@ -139,7 +184,11 @@ def main() -> None:
         # The options off first: once SCHED_FIFO is set this process keeps it.
         realtime_run(args.cycles, False, args.priority, args.cpu)
         realtime_run(args.cycles, True, args.priority, args.cpu)
-    if not args.study and not args.cycles:
+    if args.node:
+        folder = Path(tempfile.mkdtemp(prefix="hil_loop_node_"))
+        node_run(args.node, False, folder / "off")
+        node_run(args.node, True, folder / "on")
+    if not args.study and not args.cycles and not args.node:
         parser.print_help()
 
 

@@ -76,6 +76,7 @@ DOMAINS: dict[str, range] = {
     "kill_matrix": range(125, 130),
     "recorder_faults": range(140, 150),
     "realtime": range(150, 160),
+    "hil_loop": range(90, 91),
     "lockstep_study": range(160, 200),
 }
 
