@@ -160,7 +160,7 @@ class SampleOutputs:
 class HilControlLoop:
     """`ControlLoop` between task_read and write (see the module docstring).
 
-    board: a QArmBoard (started by the caller, or by `start`); safety: its DriverSafety; config:
+    board: a QArmBoard (the caller starts it after the reference is in, and closes it by `close`); safety: its DriverSafety; config:
     the controller's ControllerConfig (its `joints` among board.pwm_joints); options: LoopOptions
     (trigger joint_states only); logger: a callable returning a logger-like object; lockstep: the
     clock is the emulator's lock-step one (virtual time: no sample is late on the monotonic
@@ -238,8 +238,10 @@ class HilControlLoop:
             raise TaskEnded("the reader task delivered no sample (stopped)")
         k = self.index
         self.index = k + 1
-        stamp_ns = k * 1_000_000_000 // int(self.rate_hz) if self.rate_hz == int(self.rate_hz) \
-            else round(k * 1e9 / self.rate_hz)
+        rate = self.rate_hz
+        # k / rate_hz [ns], rounded, in integers where the rate is one (exact at any k)
+        stamp_ns = (2 * k * 1_000_000_000 + int(rate)) // (2 * int(rate)) if rate == int(rate) \
+            else round(k * 1e9 / rate)
         outputs = self.outputs
         outputs.begin(k)
         timeout_ns = self.timeout_ns
