@@ -58,9 +58,11 @@ HARDWARE_PARAMETERS = tuple(dataclasses.replace(p, read_only=True) for p in (
                             "emulator (sim_plant.hil_emulator, the emulator.* parameters)",
           check=check_choice, limits=dict(choices=("quanser", "emulator"))),
     Param("board_identifier", "0", "hardware qarm_hil: the qarm_usb card's identifier (\"0\": the first arm on USB)"),
-    Param("pwm_joints", list(ARM_JOINTS), "hardware qarm_hil: the joints in PWM mode (the controlled joints must be "
-                                          "among them; the others get PWM 0); the joints in none of them are in "
-                                          "position mode, holding the position read at start",
+    # Not the driver's default (all four): a joint in PWM mode that nobody controls gets PWM 0 and
+    # falls under gravity, so by default only the controlled joints leave position mode.
+    Param("pwm_joints", [""], "hardware qarm_hil: the joints in PWM mode (the controlled joints must be among them; "
+                              "the others get PWM 0); the other arm joints are in position mode, holding the "
+                              "position read at start; [\"\"] (not set): the controlled joints",
           constraints="distinct, among base_joint, shoulder_joint, arm_joint, wrist_joint"),
     Param("command_timeout", 0.02, "hardware qarm_hil: [s] the driver's command watchdog (DriverSafety)",
           check=check_real, limits=SAFETY_LIMITS["command_timeout"], constraints="> 1 / rate_hz"),
@@ -118,7 +120,9 @@ class HilHardware:
         self.node = node
         config = node.parameters.config
         values = ConfigParameters(node, HARDWARE_PARAMETERS, lambda values, base=None: values).config
-        pwm_joints = check_pwm_joints(values["pwm_joints"])
+        # ROS cannot declare an empty string array: [""] is its "not set".
+        pwm_joints = tuple(values["pwm_joints"])
+        pwm_joints = check_pwm_joints(config.joints if pwm_joints in ((), ("",)) else pwm_joints)
         missing = [joint for joint in config.joints if joint not in pwm_joints]
         if missing:
             raise ConfigError(f"joints {list(config.joints)}: {', '.join(missing)} not among pwm_joints "
