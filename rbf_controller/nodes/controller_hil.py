@@ -216,7 +216,7 @@ class HilHardware:
         self._pending_config = new
 
     def start(self) -> None:
-        self._origin_ns = self.node.get_clock().now().nanoseconds
+        self.hil_loop.stamp_origin_ns = self.node.get_clock().now().nanoseconds  # sample 0's stamp
         self._thread = threading.Thread(target=self._run, name="controller hardware loop", daemon=True)
         self._thread.start()
 
@@ -249,11 +249,11 @@ class HilHardware:
         if written - self._samples_published > SAMPLE_RING:
             self.lost["samples"] += written - self._samples_published - SAMPLE_RING
             self._samples_published = written - SAMPLE_RING
-        payload, publish, origin = self._joint_state.payload, self.joint_state_pub.publish, self._origin_ns
+        payload, publish = self._joint_state.payload, self.joint_state_pub.publish
         while self._samples_published < written:
             slot = self._samples_published % SAMPLE_RING
             v = self._samples[slot]
-            stamp = origin + int(self._sample_stamps[slot])
+            stamp = int(self._sample_stamps[slot])
             publish(payload(stamp // 1_000_000_000, stamp % 1_000_000_000, v[5], v[6], v[7], v[8], v[9],
                             v[10], v[11], v[12], v[13], v[14], v[0], v[1], v[2], v[3], v[4]))
             self._samples_published += 1

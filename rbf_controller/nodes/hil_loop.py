@@ -12,8 +12,8 @@ Each sample, in this order (`run_sample`):
 2. Lateness (real time only): sample k is due at origin + k · period on the monotonic clock
    (`TaskClock`); a sample returned later than the state timeout after its due time is no
    measurement of now: PWM 0, and it is not given to the controller.
-3. Otherwise its five joints go to `ControlLoop.on_state` as a decoded JointState stamped k / rate_hz
-   (integer ns since the task start); the controller's decision (a computed command, PWM 0 for
+3. Otherwise its five joints go to `ControlLoop.on_state` as a decoded JointState stamped
+   stamp_origin_ns + k / rate_hz (integer ns; the origin 0, or the node's ROS time at the start); the controller's decision (a computed command, PWM 0 for
    a refusal, the last command again, or nothing before a reference: PWM 0) is captured by
    `SampleOutputs`. A step that finished later than the state timeout after the sample's due
    time gives PWM 0 instead (the process stalled mid-step).
@@ -23,9 +23,10 @@ Each sample, in this order (`run_sample`):
    publishing thread), and every CHECK_EVERY samples the controller's `check_inputs` and the
    card's count of samples its buffer dropped (OVERWRITE_ON_OVERFLOW: k counts them too).
 
-The controller_state rows the loop hands out (`on_state_rows`) are stamped k · (1 / rate_hz) [s]
-(the float grid of the offline study), not stamp_ns · 1e-9: the same sample time, with the
-offline study's rounding, so the study on this loop gives its tables to the last digit.
+The controller_state rows the loop hands out (`on_state_rows`) are stamped as the DDS controller
+stamps them, stamp_ns · 1e-9 [s]; with `stamp_grid` k · (1 / rate_hz) instead (the same sample
+time with the single-link offline study's rounding, so that study on this loop gives its tables
+to the last digit; the arm's offline study stamps as the nodes).
 
 `close()` is the board's close (PWM 0 first if the card answers, task stop and delete, card
 close) and the reference loader's stop. No ROS import: the fault cases are tested in-process
@@ -110,9 +111,10 @@ class SampleOutputs:
     """The controller's decision for one sample (`control_loop.Outputs`): `pwm`, one duty cycle
     per pwm_joints entry (the controlled joints at `command_index`, 0 elsewhere); `decided`: the
     controller answered this sample. Batches of controller_state rows go to `on_rows(rows)`,
-    rows of shape (count, n_joints, F), stamped k · dt by the sample indices of their steps."""
+    rows of shape (count, n_joints, F); with `dt` [s] restamped k · dt by the sample indices of
+    their steps (None: as the controller stamped them)."""
 
-    def __init__(self, n_pwm: int, command_index, dt: float, batch_size: int, on_rows) -> None:
+    def __init__(self, n_pwm: int, command_index, dt: float | None, batch_size: int, on_rows) -> None:
         self.pwm = np.zeros(n_pwm)
         self._index = np.asarray(command_index, dtype=np.intp)
         self.decided = False
@@ -142,8 +144,8 @@ class SampleOutputs:
         self.decided = True
 
     def _stamped(self, rows: np.ndarray) -> np.ndarray:
-        count = len(rows)
-        rows[:, :, _STAMP_COLUMN] = (self._step_indices[:count] * self._dt)[:, None]
+        if self._dt is not None:
+            rows[:, :, _STAMP_COLUMN] = (self._step_indices[:len(rows)] * self._dt)[:, None]
         return rows
 
     def state(self) -> None:
@@ -165,12 +167,13 @@ class HilControlLoop:
     (trigger joint_states only); logger: a callable returning a logger-like object; lockstep: the
     clock is the emulator's lock-step one (virtual time: no sample is late on the monotonic
     clock); on_sample(k, stamp_ns, sample, pwm): after each write; on_state_rows(rows): each batch
-    of controller_state rows; clock: the monotonic clock [ns].
+    of controller_state rows; stamp_grid: those rows stamped k · dt (module docstring); clock: the
+    monotonic clock [ns].
     """
 
     def __init__(self, board: QArmBoard, safety: DriverSafety, config: ControllerConfig, options: LoopOptions,
                  logger: Callable, *, lockstep: bool = False, on_sample=None, on_state_rows=None,
-                 clock: Callable[[], int] = time.monotonic_ns) -> None:
+                 stamp_grid: bool = False, clock: Callable[[], int] = time.monotonic_ns) -> None:
         missing = [joint for joint in config.joints if joint not in board.pwm_joints]
         if missing:
             raise ConfigError(f"joints {list(config.joints)}: {', '.join(missing)} not among pwm_joints "
@@ -186,7 +189,7 @@ class HilControlLoop:
         self._clock = clock
         self._on_sample = on_sample
         self.outputs = SampleOutputs(len(board.pwm_joints), [board.pwm_joints.index(j) for j in config.joints],
-                                     config.dt, options.state_batch, on_state_rows)
+                                     config.dt if stamp_grid else None, options.state_batch, on_state_rows)
         # The node clock of the controller is the task clock: the time of the latest sample.
         self._task_now_ns = 0
         rows = np.zeros((options.state_batch, config.n_joints, len(STATE_FIELDS)))
@@ -195,6 +198,7 @@ class HilControlLoop:
                                 state_buffer=rows.reshape(-1))
         self.task_clock = TaskClock(self.rate_hz)
         self.index = 0  # the next sample's index on the hardware clock
+        self.stamp_origin_ns = 0  # [ns] the stamp of sample 0 (the node: its ROS time at the start)
         self.counters = dict(samples=0, late_samples=0, stalled_steps=0, uncommanded_samples=0, computed=0,
                              lost_samples=0)
         self.late = False  # an ongoing episode of late samples (logged once)
@@ -240,8 +244,8 @@ class HilControlLoop:
         self.index = k + 1
         rate = self.rate_hz
         # k / rate_hz [ns], rounded, in integers where the rate is one (exact at any k)
-        stamp_ns = (2 * k * 1_000_000_000 + int(rate)) // (2 * int(rate)) if rate == int(rate) \
-            else round(k * 1e9 / rate)
+        stamp_ns = self.stamp_origin_ns + ((2 * k * 1_000_000_000 + int(rate)) // (2 * int(rate))
+                                           if rate == int(rate) else round(k * 1e9 / rate))
         outputs = self.outputs
         outputs.begin(k)
         timeout_ns = self.timeout_ns

@@ -43,8 +43,8 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
                         help="run the study with the pure core and the simulated joint, without ROS")
     parser.add_argument("--hardware", choices=HARDWARE_CHOICES, default=None,
                         help="emulator: each trial through the controller inside the hardware-clocked loop "
-                             "(controller hardware:=qarm_hil) on the HIL emulator's lock-step clock, in this "
-                             "process, no DDS (single-link study)")
+                             "(controller hardware:=qarm_hil) on the HIL emulator's lock-step clock, no DDS "
+                             "(the single link or, with --model qarm4, the arm twin)")
     parser.add_argument("--model", choices=PLANT_MODELS, default=None,
                         help="the plant: single_link (the source study's joint, config/study.yaml) or qarm4 "
                              "(the whole arm, config/study_qarm4.yaml); default: the study file's")
@@ -204,10 +204,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.hardware is not None and (args.offline or args.realtime):
         print("experiment: --hardware runs the loop in process on the emulator's lock-step clock; it excludes "
               "--offline and --realtime", file=sys.stderr)
-        return 2
-    if args.hardware is not None and study.model != "single_link":
-        print(f"experiment: --hardware emulator runs the single-link study; model {study.model} is not covered",
-              file=sys.stderr)
         return 2
     out = args.out or Path("results") / (("offline" if args.offline else "hardware_emulator" if args.hardware
                                           else "nodes")

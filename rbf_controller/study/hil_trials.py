@@ -1,7 +1,8 @@
 """The kernel study through the one-process hardware loop, on the HIL emulator's lock-step clock.
 
-For each trial, in this process or in worker processes (`run_trials`' workers): a fresh emulated qarm_usb board (the study's plant as
-the single link, lock-step clock), a `QArmBoard` with the controlled joints in PWM mode, the
+For each trial, in this process or in worker processes (`run_trials`' workers): a fresh emulated
+qarm_usb board (lock-step clock; the study's plant: the single link on its joint, or with model
+qarm4 the arm twin), a `QArmBoard` with the controlled joints in PWM mode, the
 driver's `DriverSafety`, and `HilControlLoop` (nodes/hil_loop.py: `ControlLoop` between task_read
 and write). The trial's reference is the `reference` node's trajectory (the same wave samples,
 serialized as the node publishes it) handed to the controller's reference loader in process; no
@@ -9,10 +10,11 @@ DDS anywhere. The controller_state rows the loop hands out make the trial's Trac
 come from the pipeline of every other study (`study.results`).
 
 What makes the tables equal the offline study's to the last digit: the emulator's sample k is
-the plant code's own numbers (sim_plant.joint, the same noise), the controller is the same
+the plant code's own numbers (sim_plant.joint or sim_plant.arm, the same noise), the controller is the same
 `ControlLoop` step, its stamps are k / rate_hz in integer ns (exact at 500 Hz, so the measured
 interval is the control period and the reference is sampled at its points), and the recorded
-stamp is k · dt as offline. No ROS import.
+stamp is the offline study's: k · dt for the single link, the nodes' integer ns in seconds for
+the arm. No ROS import.
 """
 
 from __future__ import annotations
@@ -85,12 +87,14 @@ def _recorded(job) -> np.ndarray:
     study, trial, quiet = job
     from sim_plant.hil_api import load_hil
 
-    if study.model != "single_link":
-        raise ConfigError("the hardware loop study runs the single-link study (model single_link)")
     hil = load_hil("emulator")
     joints = trial.controller.joints
-    hil.register_board(STUDY_BOARD, hil.BoardSettings(backing="single_link", clock="lockstep", plant=study.plant,
-                                                      single_link_joint=joints[0]))
+    if study.model == "qarm4":
+        settings = hil.BoardSettings(backing="qarm4", clock="lockstep", plant=study.plant)
+    else:
+        settings = hil.BoardSettings(backing="single_link", clock="lockstep", plant=study.plant,
+                                     single_link_joint=joints[0])
+    hil.register_board(STUDY_BOARD, settings)
     board = QArmBoard(hil, STUDY_BOARD, pwm_joints=joints, rate_hz=trial.controller.rate_hz)
     safety = DriverSafety.for_qarm(board.pwm_joints, command_timeout=COMMAND_TIMEOUT, limit_margin=LIMIT_MARGIN,
                                    temperature_limit=TEMPERATURE_LIMIT)
@@ -104,7 +108,7 @@ def _recorded(job) -> np.ndarray:
 
     logger = TrialLogger(trial.name, quiet)
     loop = HilControlLoop(board, safety, trial.controller, LoopOptions(state_batch=STATE_BATCH), lambda: logger,
-                          lockstep=True, on_state_rows=keep)
+                          lockstep=True, on_state_rows=keep, stamp_grid=study.model == "single_link")
     try:
         loop.submit_reference(reference_payload(study, trial))
         if not loop.wait_for_reference():
