@@ -69,6 +69,7 @@ DOMAINS: dict[str, range] = {
     "test_driver_modes": range(80, 88),
     "test_arm_study": range(88, 90),
     "test_realtime_options": range(91, 95),
+    "test_hil_node": range(95, 98),
     "test_metrics_cli": range(112, 120),
     "test_probe_teardown": range(120, 121),
     # the study's default (`experiment --domain-base 100`, 12 trials): no test or benchmark meets
@@ -79,6 +80,7 @@ DOMAINS: dict[str, range] = {
     "kill_matrix": range(125, 130),
     "recorder_faults": range(140, 150),
     "realtime": range(150, 160),
+    "hil_loop": range(90, 91),
     "lockstep_study": range(160, 200),
 }
 
