@@ -322,7 +322,8 @@ def test_without_quanser_s_api_the_driver_exits_2_with_one_line_naming_the_emula
 
 def test_the_driver_refuses_options_that_cannot_work():
     from rbf_controller.core.validation import ConfigError
-    from rbf_controller.nodes.qarm_driver import DriverOptions, emulator_settings
+    from rbf_controller.nodes.qarm_card import emulator_settings
+    from rbf_controller.nodes.qarm_driver import DriverOptions
 
     good = dict(hil="emulator", board_identifier="0", pwm_joints=["shoulder_joint"], rate_hz=500.0,
                 command_timeout=0.02, limit_margin=0.05, temperature_limit=70.0, state_reliability="reliable",

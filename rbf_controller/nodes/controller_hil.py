@@ -23,24 +23,23 @@ the card still answers) and exit 1; one line on stderr either way.
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import threading
-import time
 import traceback
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.parameter import Parameter
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from sensor_msgs.msg import JointState
 
 from rbf_controller.core.parameter_table import Param
 from rbf_controller.core.state_layout import STATE_FIELDS
-from rbf_controller.core.validation import ConfigError, check_choice, check_real
-from rbf_controller.hardware.qarm_board import ARM_JOINTS, QARM_JOINTS, QArmBoard, check_pwm_joints, error_text
+from rbf_controller.core.validation import ConfigError
+from rbf_controller.hardware.qarm_board import ARM_JOINTS, QArmBoard, check_pwm_joints, error_text
 from rbf_controller.hardware.safety import FAULT, LED_FAULT, LED_OFF, RUNNING, SAFETY_LIMITS, DriverSafety
 from rbf_controller.nodes.hil_loop import HilControlLoop, TaskEnded
-from rbf_controller.ros.common import QUIET_PUBLISHER, PayloadTemplate, serialized_float64_data, stream_qos
+from rbf_controller.nodes.qarm_card import (EMULATOR_PARAMETERS, card_rows, emulator_settings, joint_state_template,
+                                            read_only)
+from rbf_controller.ros.common import QUIET_PUBLISHER, serialized_float64_data, stream_qos
 from rbf_controller.ros.parameters import ConfigParameters
 from rbf_controller.ros.runner import StartupError
 
@@ -50,66 +49,21 @@ SAMPLE_RING = 4096  # samples kept for publication (8 s at 500 Hz: a slow execut
 ROW_RING = 256  # batches of controller_state rows kept for publication
 LATENCY_WINDOW = 4096  # samples whose sample -> write latency the diagnostics summarise
 
-# The driver's parameters, the same names, defaults and ranges (nodes/qarm_driver.py's rows), but
+# The driver's parameters, the same rows (nodes/qarm_card.py), but pwm_joints' default (below) and
 # limit_margin: the controller's own (the same meaning and default; DriverSafety takes its smallest
 # value over the controlled joints, at the URDF's limits).
-HARDWARE_PARAMETERS = tuple(dataclasses.replace(p, read_only=True) for p in (
-    Param("hil", "quanser", "hardware qarm_hil: the HIL API, quanser (Quanser's quanser.hardware, the real arm) or "
-                            "emulator (sim_plant.hil_emulator, the emulator.* parameters)",
-          check=check_choice, limits=dict(choices=("quanser", "emulator"))),
-    Param("board_identifier", "0", "hardware qarm_hil: the qarm_usb card's identifier (\"0\": the first arm on USB)"),
+_CARD = card_rows("hardware qarm_hil: ")
+HARDWARE_PARAMETERS = (
+    _CARD["hil"], _CARD["board_identifier"],
     # Not the driver's default (all four): a joint in PWM mode that nobody controls gets PWM 0 and
     # falls under gravity, so by default only the controlled joints leave position mode.
-    Param("pwm_joints", [""], "hardware qarm_hil: the joints in PWM mode (the controlled joints must be among them; "
-                              "the others get PWM 0); the other arm joints are in position mode, holding the "
-                              "position read at start; [\"\"] (not set): the controlled joints",
-          constraints="distinct, among base_joint, shoulder_joint, arm_joint, wrist_joint"),
-    Param("command_timeout", 0.02, "hardware qarm_hil: [s] the driver's command watchdog (DriverSafety)",
-          check=check_real, limits=SAFETY_LIMITS["command_timeout"], constraints="> 1 / rate_hz"),
-    Param("temperature_limit", 70.0, "hardware qarm_hil: [°C] PWM 0 on every PWM joint once a motor is hotter, "
-                                     "latched until restart (ASSUMED default; check the servos' rating)",
-          check=check_real, limits=SAFETY_LIMITS["temperature_limit"]),
-    Param("emulator.backing", "single_link", "hil emulator: single_link (the simulated joint of config/plant.yaml "
-                                             "on one joint, the others ideal position servos) or qarm4 (the "
-                                             "MuJoCo twin, config/qarm4.yaml)",
-          check=check_choice, limits=dict(choices=("single_link", "qarm4"))),
-    Param("emulator.clock", "realtime", "hil emulator: realtime (samples on the monotonic clock) or lockstep "
-                                        "(as fast as the loop reads)",
-          check=check_choice, limits=dict(choices=("realtime", "lockstep"))),
-    Param("emulator.plant_file", "", "hil emulator: the backing's parameter file (its plant: section); \"\" = the "
-                                     "shipped one"),
-    Param("emulator.single_link_joint", "", "hil emulator, single_link: the QArm joint it is; \"\" = the plant "
-                                            "file's joint_name (shoulder_joint)"),
-    Param("emulator.initial_position", Parameter.Type.DOUBLE_ARRAY, "hil emulator: [rad] the four joints at "
-                                                                    "power-up; not set = the plant's home"),
-    Param("emulator.faults", Parameter.Type.STRING_ARRAY, "hil emulator: scheduled faults, e.g. 'unplug at=500', "
-                                                          "'corrupt channel=1001 value=nan count=5 time=2', "
-                                                          "'hot joint=1 temperature=90 time=3' (doc/hil.md)"),
-))
-
-
-def emulator_settings(values: dict):
-    """The emulator's BoardSettings from the emulator.* parameter values (ConfigError if refused)."""
-    from sim_plant.hil_emulator import BoardSettings
-
-    plain = {name.removeprefix("emulator."): value for name, value in values.items()}
-    plain["faults"] = tuple(plain.get("faults") or ())
-    if not plain.get("initial_position"):
-        plain["initial_position"] = None
-    return BoardSettings.from_mapping(plain)
-
-
-def joint_state_template() -> PayloadTemplate:
-    """The JointState of the five QArm joints, serialized once: payload(sec, nanosec, *position(5),
-    *velocity(5), *effort(5)) (the driver's)."""
-    message = JointState(name=list(QARM_JOINTS))
-    for field in ("position", "velocity", "effort"):
-        setattr(message, field, [0.0] * len(QARM_JOINTS))
-    return PayloadTemplate(message, [
-        ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
-        ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
-        *[("d", lambda m, v, field=field, joint=joint: getattr(m, field).__setitem__(joint, v))
-          for field in ("position", "velocity", "effort") for joint in range(len(QARM_JOINTS))]])
+    *read_only((Param("pwm_joints", [""], "hardware qarm_hil: the joints in PWM mode (the controlled joints must be "
+                                          "among them; the others get PWM 0); the other arm joints are in position "
+                                          "mode, holding the position read at start; [\"\"] (not set): the "
+                                          "controlled joints",
+                      constraints="distinct, among base_joint, shoulder_joint, arm_joint, wrist_joint"),)),
+    _CARD["command_timeout"], _CARD["temperature_limit"], *EMULATOR_PARAMETERS,
+)
 
 
 class HilHardware:

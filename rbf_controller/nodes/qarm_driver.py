@@ -39,67 +39,47 @@ import traceback
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.parameter_table import Param
 from rbf_controller.core.validation import ConfigError, check_choice, check_real
-from rbf_controller.hardware.qarm_board import ARM_JOINTS, QARM_JOINTS, QArmBoard, check_pwm_joints, error_text
+from rbf_controller.hardware.qarm_board import ARM_JOINTS, QArmBoard, check_pwm_joints, error_text
 from rbf_controller.hardware.safety import FAULT, LED_FAULT, LED_OFF, RUNNING, SAFETY_LIMITS, WATCHDOG, DriverSafety
-from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, stream_qos
+from rbf_controller.nodes.qarm_card import (EMULATOR_PARAMETERS, card_rows, emulator_settings, joint_state_template,
+                                            read_only)
+from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, stream_qos
 from rbf_controller.ros.parameters import ConfigParameters
 from rbf_controller.ros.runner import FastPath, StartupError, run
 from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
 
 NAME = "qarm_driver"
-HIL_CHOICES = ("quanser", "emulator")
 RELIABILITIES = ("reliable", "best_effort")
 LATENCY_WINDOW = 4096  # samples whose sample -> write latency the diagnostics summarise
 _LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 
-DRIVER_PARAMETERS = tuple(dataclasses.replace(p, read_only=True) for p in (
-    Param("hil", "quanser", "the HIL API: quanser (Quanser's quanser.hardware, the real arm) or emulator "
-                            "(sim_plant.hil_emulator, the emulator.* parameters)",
-          check=check_choice, limits=dict(choices=HIL_CHOICES)),
-    Param("board_identifier", "0", "the qarm_usb card's identifier (\"0\": the first arm on USB)"),
-    Param("pwm_joints", list(ARM_JOINTS), "the joints in PWM mode, in the order of joint_pwm_cmd's values; the "
-                                          "others are in position mode, holding the position read at start",
-          constraints="distinct, among base_joint, shoulder_joint, arm_joint, wrist_joint"),
-    Param("rate_hz", 500.0, "[Hz] the hardware clock's sample rate", check=check_real,
-          limits=dict(low=1.0, high=2000.0)),
-    Param("command_timeout", 0.02, "[s] PWM 0 when the latest valid command is older than this (then at most "
-                                   "command_timeout + one period after the last command)",
-          check=check_real, limits=SAFETY_LIMITS["command_timeout"], constraints="> 1 / rate_hz"),
-    Param("limit_margin", 0.05, "[rad] PWM 0 on a joint this close to its URDF limit (urdf/qarm.urdf) and "
-                                "commanded outward", check=check_real, limits=SAFETY_LIMITS["limit_margin"]),
-    Param("temperature_limit", 70.0, "[°C] PWM 0 on every PWM joint once a motor is hotter, latched until "
-                                     "restart (ASSUMED default; check the servos' rating)",
-          check=check_real, limits=SAFETY_LIMITS["temperature_limit"]),
-    Param("state_reliability", "reliable", "QoS reliability of the joint_states publisher (the plant's default)",
-          check=check_choice, limits=dict(choices=RELIABILITIES)),
-    Param("command_reliability", "reliable", "QoS reliability of the joint_pwm_cmd subscription",
-          check=check_choice, limits=dict(choices=RELIABILITIES)),
-))
-
-EMULATOR_PARAMETERS = tuple(dataclasses.replace(p, read_only=True) for p in (
-    Param("emulator.backing", "single_link", "hil emulator: single_link (the simulated joint of config/plant.yaml "
-                                             "on one joint, the others ideal position servos) or qarm4 (the "
-                                             "MuJoCo twin, config/qarm4.yaml)",
-          check=check_choice, limits=dict(choices=("single_link", "qarm4"))),
-    Param("emulator.clock", "realtime", "hil emulator: realtime (samples on the monotonic clock) or lockstep "
-                                        "(as fast as the loop reads)",
-          check=check_choice, limits=dict(choices=("realtime", "lockstep"))),
-    Param("emulator.plant_file", "", "hil emulator: the backing's parameter file (its plant: section); \"\" = the "
-                                     "shipped one"),
-    Param("emulator.single_link_joint", "", "hil emulator, single_link: the QArm joint it is; \"\" = the plant "
-                                            "file's joint_name (shoulder_joint)"),
-    Param("emulator.initial_position", Parameter.Type.DOUBLE_ARRAY, "hil emulator: [rad] the four joints at "
-                                                                    "power-up; not set = the plant's home"),
-    Param("emulator.faults", Parameter.Type.STRING_ARRAY, "hil emulator: scheduled faults, e.g. 'unplug at=500', "
-                                                          "'corrupt channel=1001 value=nan count=5 time=2', "
-                                                          "'hot joint=1 temperature=90 time=3' (doc/hil.md)"),
-))
+_CARD = card_rows()
+DRIVER_PARAMETERS = (
+    _CARD["hil"], _CARD["board_identifier"],
+    *read_only((
+        Param("pwm_joints", list(ARM_JOINTS), "the joints in PWM mode, in the order of joint_pwm_cmd's values; the "
+                                              "others are in position mode, holding the position read at start",
+              constraints="distinct, among base_joint, shoulder_joint, arm_joint, wrist_joint"),
+        Param("rate_hz", 500.0, "[Hz] the hardware clock's sample rate", check=check_real,
+              limits=dict(low=1.0, high=2000.0)),
+    )),
+    _CARD["command_timeout"],
+    *read_only((Param("limit_margin", 0.05, "[rad] PWM 0 on a joint this close to its URDF limit (urdf/qarm.urdf) "
+                                            "and commanded outward", check=check_real,
+                      limits=SAFETY_LIMITS["limit_margin"]),)),
+    _CARD["temperature_limit"],
+    *read_only((
+        Param("state_reliability", "reliable", "QoS reliability of the joint_states publisher (the plant's default)",
+              check=check_choice, limits=dict(choices=RELIABILITIES)),
+        Param("command_reliability", "reliable", "QoS reliability of the joint_pwm_cmd subscription",
+              check=check_choice, limits=dict(choices=RELIABILITIES)),
+    )),
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,17 +108,6 @@ class DriverOptions:
                               f"(1 / rate_hz = {1.0 / self.rate_hz:g} s): no command would ever be applied")
 
 
-def emulator_settings(values: dict):
-    """The emulator's BoardSettings from the emulator.* parameter values (ConfigError if refused)."""
-    from sim_plant.hil_emulator import BoardSettings
-
-    plain = {name.removeprefix("emulator."): value for name, value in values.items()}
-    plain["faults"] = tuple(plain.get("faults") or ())
-    if not plain.get("initial_position"):
-        plain["initial_position"] = None
-    return BoardSettings.from_mapping(plain)
-
-
 class CommandDecoder:
     """The values of a serialized Float64MultiArray; None unless it is well-formed CDR. The layout is
     parsed once and reused while the messages keep it (same size, same bytes before the data)."""
@@ -156,19 +125,6 @@ class CommandDecoder:
             self._layout = layout
         unpack = (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from
         return [unpack(payload, layout.data_start + 8 * i)[0] for i in range(layout.count)]
-
-
-def state_template() -> PayloadTemplate:
-    """The JointState of the five QArm joints, serialized once: payload(sec, nanosec, *position(5),
-    *velocity(5), *effort(5))."""
-    message = JointState(name=list(QARM_JOINTS))
-    for field in ("position", "velocity", "effort"):
-        setattr(message, field, [0.0] * len(QARM_JOINTS))
-    return PayloadTemplate(message, [
-        ("i", lambda m, v: setattr(m.header.stamp, "sec", v)),
-        ("I", lambda m, v: setattr(m.header.stamp, "nanosec", v)),
-        *[("d", lambda m, v, field=field, joint=joint: getattr(m, field).__setitem__(joint, v))
-          for field in ("position", "velocity", "effort") for joint in range(len(QARM_JOINTS))]])
 
 
 class QArmDriverNode(Node):
@@ -210,7 +166,7 @@ class QArmDriverNode(Node):
         self._last = np.zeros(25)  # the latest sample's values, for diagnostics (copied under the lock)
         self._stop_reason = ""
 
-        self._state_payload = state_template()
+        self._state_payload = joint_state_template()
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options.state_reliability),
                                                 **quiet)

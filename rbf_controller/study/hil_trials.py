@@ -31,7 +31,6 @@ import numpy as np
 from rbf_controller.core.state_layout import STATE_FIELDS
 from rbf_controller.core.trace import Trace
 from rbf_controller.core.trajectories import phase_lagged, wave_samples
-from rbf_controller.core.validation import ConfigError
 from rbf_controller.hardware.qarm_board import QArmBoard
 from rbf_controller.hardware.safety import DriverSafety
 from rbf_controller.nodes.control_loop import LoopOptions
