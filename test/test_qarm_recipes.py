@@ -65,3 +65,14 @@ def test_the_readme_arm_recipe_runs_on_the_emulator_with_all_four_joints_in_pwm_
     print("the arm on the emulator, RMS_e [deg]:", rms)
     # Measured per joint 0.46-0.56 (base), 0.12-3.2 (shoulder), 0.35-2.0 (elbow), 0.18-0.96 (wrist).
     assert all(math.isfinite(value) and value < 10.0 for value in rms.values()), output[-6000:]
+
+
+def test_the_readme_one_process_recipe_runs_the_controller_inside_the_emulated_card_s_loop(tmp_path):
+    result = run_script(on_the_emulator("qarm one process"), tmp_path, DOMAIN[2])
+    output = result.stdout
+    assert result.returncode == 0, output[-6000:]
+    stop = re.search(r"controller: stopped after (\d+) samples.*PWM 0 written, card closed", output)
+    assert stop and int(stop.group(1)) > 2000, output[-6000:]
+    rms = rms_of(output, "one_process_run")
+    print(f"the shoulder with the controller inside the loop, RMS_e {rms:.3f} deg")
+    assert math.isfinite(rms) and rms < 3.0, output[-6000:]
