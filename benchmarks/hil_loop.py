@@ -40,7 +40,8 @@ Prints, asserting nothing:
     answers it, the first command the controller published after the sample's JointState,
     written by the driver at the first sample read after it arrived (dds_condition says how;
     >= one period by construction, since the driver writes only when a sample comes); answered
-    within its period = written with the very next sample. Beside it the driver's own
+    within its period = written with the very next sample. Beside it the controller's reaction
+    (JointState published -> its answer published, the two DDS-side stamps), the driver's own
     diagnostics (sample -> write of the latest command, p50/p99 of the last 4096 samples, max;
     late and lost samples in the window) and the nodes' stop lines. The emulator's physics runs
     inside the driver's process and is not measured apart there: the loop-* figure is its
@@ -343,6 +344,8 @@ def dds_condition(bench, realtime: bool, cycles: int, warmup_s: float, domain: i
     step = np.zeros(len(states), dtype=np.int64)
     step[written] = np.round((states[writer[written], 4] - states[written, 4]) / PERIOD_NS).astype(np.int64)
     answered = written & (step == 1)
+    # the controller's reaction: JointState published -> its answer published (the DDS hop and the step)
+    reaction = command_source[answer[has_answer]] - source[has_answer]
     measured = written | ~has_answer  # the window's last samples (answer after its end) are left out
     measured[-3:] = False
     misses_at = states[measured & ~answered, 0]
@@ -353,6 +356,7 @@ def dds_condition(bench, realtime: bool, cycles: int, warmup_s: float, domain: i
     first = driver[0][1] if driver else {}
     rss = {n: [s[0], s[len(s) // 2], s[-1]] for n, s in window["rss"].items()}
     return dict(condition=name, samples=int(measured.sum()), latency=bench.percentiles_us(latency),
+                reaction=bench.percentiles_us(reaction),
                 answered=int(answered[measured].sum()), misses=int((measured & ~answered).sum()),
                 steal=steal, cpu=window["cpu"], rss_kib=rss, codes=codes, wall_s=window["seconds"],
                 driver={key: last.get(key) for key in ("latency_p50_us", "latency_p99_us", "latency_max_us", "samples")}
@@ -389,6 +393,10 @@ def print_condition(result: dict, loadavg: str) -> None:
         lat = result["latency"]
         print(f"  sample -> write of its answer [us]: p50 {lat['p50']:.1f}, p99 {lat['p99']:.1f}, p99.9 {lat['p99.9']:.1f}, "
               f"max {lat['max']:.1f} (target p99 <= 100 us)")
+    if result.get("reaction"):
+        r = result["reaction"]
+        print(f"  JointState published -> its answer published (the controller's reaction) [us]: p50 {r['p50']:.1f}, "
+              f"p99 {r['p99']:.1f}, p99.9 {r['p99.9']:.1f}, max {r['max']:.1f}")
     if result.get("deviation"):
         dev = result["deviation"]
         print(f"  |period - 2 ms| by publisher stamps [us]: p50 {dev['p50']:.1f}, p99 {dev['p99']:.1f}, "
