@@ -68,7 +68,6 @@ from __future__ import annotations
 import argparse
 import filecmp
 import os
-import resource
 import sys
 import tempfile
 import time
