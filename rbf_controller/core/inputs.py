@@ -73,6 +73,12 @@ class InputBounds:
 
 def _outside(values: np.ndarray, bound: np.ndarray) -> bool:
     """True if any |value| exceeds its bound or is not a number (NaN compares False)."""
+    if values.shape == bound.shape and values.ndim == 1:
+        # Python floats: on the few joints of a step, quicker than three numpy calls
+        for value, limit in zip(values.tolist(), bound.tolist()):
+            if not abs(value) <= limit:
+                return True
+        return False
     return np.count_nonzero(np.abs(values) <= bound) != values.size
 
 

@@ -22,10 +22,13 @@ At each sample, in this order (the first that applies sets `state` and `reason`)
    torque = torque_per_pwm · PWM in the plant models); that joint is counted in `limit_stops`.
 
 The LED (`led`, RGB in [0, 1]) shows the state: green running, yellow watchdog, red fault.
-Every array is preallocated: `decide` allocates nothing per sample.
+`decide` works on the sample as Python floats (cheaper than numpy calls on 25 values) and
+writes into the preallocated `pwm`.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -37,6 +40,7 @@ from rbf_controller.paths import urdf_file
 
 RUNNING, WATCHDOG, FAULT = "running", "watchdog", "fault"
 LED_RUNNING, LED_WATCHDOG, LED_FAULT, LED_OFF = (0.0, 1.0, 0.0), (1.0, 1.0, 0.0), (1.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+_TEMPERATURE_START = TEMPERATURE.start
 LEDS = {RUNNING: LED_RUNNING, WATCHDOG: LED_WATCHDOG, FAULT: LED_FAULT}
 
 # What a reading may be before it is taken for a fault of the sensor or the link rather than a
@@ -86,6 +90,9 @@ class DriverSafety:
         low[TEMPERATURE], high[TEMPERATURE] = PLAUSIBLE_TEMPERATURE
         low[MEASURED_PWM], high[MEASURED_PWM] = -PLAUSIBLE_PWM, PLAUSIBLE_PWM
         self.plausible_low, self.plausible_high = low, high
+        self._low_list, self._high_list = low.tolist(), high.tolist()
+        self._upper_guard_list, self._lower_guard_list = self._upper_guard.tolist(), self._lower_guard.tolist()
+        self._position_sample_indices = [POSITION.start + int(j) for j in self.pwm_indices]
 
         self.command = np.zeros(self.n)     # the latest valid command
         self.command_ns: int | None = None  # when it arrived (monotonic [ns])
@@ -95,9 +102,7 @@ class DriverSafety:
         self.hot_joint: int | None = None   # the motor (0-4) whose temperature latched the fault
         self.counters = dict(commands=0, invalid_commands=0, command_timeouts=0, implausible_samples=0,
                              limit_stops=0, hot_faults=0)
-        self._ok, self._ok2 = np.empty(SAMPLE_SIZE, dtype=bool), np.empty(SAMPLE_SIZE, dtype=bool)
-        self._position = np.empty(self.n)
-        self._stop, self._outward, self._negative = (np.empty(self.n, dtype=bool) for _ in range(3))
+        self._command_floats: list[float] = [0.0] * self.n  # `command` as Python floats
         self._timed_out = False
 
     @classmethod
@@ -114,11 +119,20 @@ class DriverSafety:
         """Take a command (one duty cycle per PWM joint); False (PWM 0 until a valid one comes)
         when it has the wrong length or a non-finite value."""
         self.counters["commands"] += 1
-        if values is None or len(values) != self.n or not np.isfinite(values).all():
+        # A float array (the one-process loop's, each sample): its few values as Python floats,
+        # which check quicker than a numpy call on them; anything else through numpy as given.
+        if type(values) is np.ndarray and values.dtype == np.float64 and values.ndim == 1:
+            floats = values.tolist()
+            finite = len(floats) == self.n and all(map(math.isfinite, floats))
+        else:
+            floats = None
+            finite = values is not None and len(values) == self.n and bool(np.isfinite(values).all())
+        if not finite:
             self.counters["invalid_commands"] += 1
             self.command_valid = False
             return False
         self.command[:] = values
+        self._command_floats = floats if floats is not None else self.command.tolist()
         self.command_ns = now_ns
         self.command_valid = True
         self._timed_out = False
@@ -133,15 +147,18 @@ class DriverSafety:
     def decide(self, sample: Sample, now_ns: int) -> np.ndarray:
         """The PWM to write for `sample` at `now_ns` (monotonic [ns]): shape (n,), pwm_joints order
         (the array `pwm`, overwritten by the next call)."""
-        values, pwm = sample.values, self.pwm
-        np.less_equal(self.plausible_low, values, out=self._ok)
-        np.less_equal(values, self.plausible_high, out=self._ok2)
-        np.logical_and(self._ok, self._ok2, out=self._ok)  # NaN fails both comparisons
-        plausible = bool(self._ok.all())
+        # Python floats: 25 comparisons and a few joints cost less than the numpy calls on them.
+        values = sample.values.tolist()
+        plausible = True
+        for low, value, high in zip(self._low_list, values, self._high_list):
+            if not low <= value <= high:  # NaN fails both comparisons
+                plausible = False
+                break
         if plausible and self.hot_joint is None:
-            hottest = int(sample.temperature.argmax())
-            if sample.temperature[hottest] > self.temperature_limit:
-                self.hot_joint = hottest
+            temperatures = values[_TEMPERATURE_START:_TEMPERATURE_START + 5]
+            hottest_temperature = max(temperatures)
+            if hottest_temperature > self.temperature_limit:
+                self.hot_joint = temperatures.index(hottest_temperature)  # the first of the hottest
                 self.counters["hot_faults"] += 1
         if self.hot_joint is not None:
             return self._zero(FAULT, f"motor {self.hot_joint} above temperature_limit {self.temperature_limit:g} "
@@ -156,18 +173,17 @@ class DriverSafety:
                 self._timed_out = True
                 self.counters["command_timeouts"] += 1
             return self._zero(WATCHDOG, "command older than command_timeout")
-        pwm[:] = self.command
         # Within the margin of a limit and commanded outward: PWM 0 on that joint.
-        np.take(sample.position, self.pwm_indices, out=self._position)
-        np.greater_equal(self._position, self._upper_guard, out=self._stop)
-        np.greater(pwm, 0.0, out=self._outward)
-        np.logical_and(self._stop, self._outward, out=self._stop)
-        np.less_equal(self._position, self._lower_guard, out=self._outward)
-        np.less(pwm, 0.0, out=self._negative)
-        np.logical_and(self._outward, self._negative, out=self._outward)
-        np.logical_or(self._stop, self._outward, out=self._stop)
-        if self._stop.any():
-            np.putmask(pwm, self._stop, 0.0)
+        pwm = self.pwm
+        stopped = False
+        for i, (command, sample_index, upper_guard, lower_guard) in enumerate(zip(
+                self._command_floats, self._position_sample_indices, self._upper_guard_list, self._lower_guard_list)):
+            position = values[sample_index]
+            if (position >= upper_guard and command > 0.0) or (position <= lower_guard and command < 0.0):
+                command = 0.0
+                stopped = True
+            pwm[i] = command
+        if stopped:
             self.counters["limit_stops"] += 1
         self.state, self.reason = RUNNING, ""
         return pwm

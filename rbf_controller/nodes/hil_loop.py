@@ -43,7 +43,7 @@ import numpy as np
 from rbf_controller.core.config import ControllerConfig
 from rbf_controller.core.state_layout import STAMP_FIELD, STATE_FIELDS
 from rbf_controller.core.validation import ConfigError
-from rbf_controller.hardware.qarm_board import QARM_JOINTS, QArmBoard, Sample
+from rbf_controller.hardware.qarm_board import CURRENT, POSITION, QARM_JOINTS, SPEED, QArmBoard, Sample
 from rbf_controller.hardware.safety import DriverSafety
 from rbf_controller.nodes.control_loop import ControlLoop, LoopOptions
 from rbf_controller.wire.joint_state_cdr import DecodedJointState
@@ -202,8 +202,12 @@ class HilControlLoop:
         self.counters = dict(samples=0, late_samples=0, stalled_steps=0, uncommanded_samples=0, computed=0,
                              lost_samples=0)
         self.late = False  # an ongoing episode of late samples (logged once)
-        # Two message buffers, alternately filled, never the one the controller holds as its latest.
-        self._slots = [tuple(np.zeros(len(QARM_JOINTS)) for _ in range(3)) for _ in range(2)]
+        # Two message buffers, alternately filled, never the one the controller holds as its latest:
+        # each a copy of the whole sample (one copy per sample) and its position, speed and current views.
+        self._slots = []
+        for _ in range(2):
+            values = np.zeros_like(board.sample.values)
+            self._slots.append((values, values[POSITION], values[SPEED], values[CURRENT]))
         self.latency_ns = 0  # sample returned -> write done, of the latest sample
 
     @property
@@ -225,11 +229,9 @@ class HilControlLoop:
 
     def _message(self, sample: Sample, stamp_ns: int) -> DecodedJointState:
         held = self.loop.latest_state
-        slot = self._slots[0] if held is None or held.position is not self._slots[0][0] else self._slots[1]
-        position, velocity, effort = slot
-        np.copyto(position, sample.position)
-        np.copyto(velocity, sample.speed)
-        np.copyto(effort, sample.current)
+        slot = self._slots[0] if held is None or held.position is not self._slots[0][1] else self._slots[1]
+        values, position, velocity, effort = slot
+        np.copyto(values, sample.values)
         return DecodedJointState(stamp_ns, QARM_JOINTS, position, velocity, effort)
 
     def run_sample(self) -> np.ndarray:

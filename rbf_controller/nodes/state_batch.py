@@ -22,6 +22,20 @@ _STAMP, _REFERENCE, _REFERENCE_VELOCITY, _POSITION, _VELOCITY = (
     FIELD_INDEX[name] for name in ("stamp", "reference", "reference_velocity", "position", "velocity"))
 
 
+def _row_sources() -> tuple[int, ...] | None:
+    """For each column, where `add` takes its value: -1 the stamp, 0-3 reference, reference
+    velocity, position, velocity, 4 + i the ControlStep's field i; None when a column has no
+    source (then `add` writes column by column, leaving it as it is)."""
+    sources = {_STAMP: -1, _REFERENCE: 0, _REFERENCE_VELOCITY: 1, _POSITION: 2, _VELOCITY: 3}
+    sources.update({column: 4 + position_in_step for position_in_step, column in _STEP_COLUMNS})
+    if sorted(sources) != list(range(len(STATE_FIELDS))):
+        return None
+    return tuple(sources[column] for column in range(len(STATE_FIELDS)))
+
+
+_ROW_SOURCES = _row_sources()
+
+
 class StateBatch:
     """`size` steps of rows for `n_joints` joints: `samples` has shape (size, n_joints, F).
 
@@ -42,13 +56,20 @@ class StateBatch:
         """Write one step's rows (stamp [s]; arrays of shape (n_joints,)); True when the batch is
         full: `samples` then holds it, and the next `add` starts a new one."""
         rows = self.samples[self.count]
-        rows[:, _STAMP] = stamp_s
-        rows[:, _REFERENCE] = reference
-        rows[:, _REFERENCE_VELOCITY] = reference_velocity
-        rows[:, _POSITION] = position
-        rows[:, _VELOCITY] = velocity
-        for position_in_step, column in _STEP_COLUMNS:
-            rows[:, column] = step[position_in_step]
+        if _ROW_SOURCES is not None and len(rows) == 1:
+            # One joint (the single link, each step): the row as one list of Python floats, one write
+            # (a dozen column writes of one value each cost more than the values).
+            sources = (reference, reference_velocity, position, velocity) + tuple(step)
+            values = [float(sources[source][0]) if source >= 0 else stamp_s for source in _ROW_SOURCES]
+            rows[0] = values
+        else:
+            rows[:, _STAMP] = stamp_s
+            rows[:, _REFERENCE] = reference
+            rows[:, _REFERENCE_VELOCITY] = reference_velocity
+            rows[:, _POSITION] = position
+            rows[:, _VELOCITY] = velocity
+            for position_in_step, column in _STEP_COLUMNS:
+                rows[:, column] = step[position_in_step]
         self.last_ns = now_ns
         self.count += 1
         if self.count == len(self.samples):

@@ -189,6 +189,23 @@ class SingleLinkBacking:
         m = self._joint.measure(self._state)
         return self._arrays(float(m.position[0]), float(m.velocity[0]))
 
+    def measured_lists(self):
+        """`measured` as four lists of 4 Python floats (the board builds each sample from them)."""
+        m = self._joint.measure(self._state)
+        j = self.joint_index
+        position, velocity = self._kinematic.tolist(), self._kinematic_velocity.tolist()
+        position[j], velocity[j] = float(m.position[0]), float(m.velocity[0])
+        torque, duty = [0.0] * 4, [0.0] * 4
+        torque[j] = 0.0 if self._state.torque is None else float(self._state.torque[0])
+        duty[j] = self._duty
+        return position, velocity, torque, duty
+
+    def torque_list(self) -> list[float]:
+        """`torque` as 4 Python floats."""
+        torque = [0.0] * 4
+        torque[self.joint_index] = 0.0 if self._state.torque is None else float(self._state.torque[0])
+        return torque
+
 
 class ArmBacking:
     """sim_plant.arm.ArmTwin for the four joints; see the module docstring."""
@@ -250,6 +267,13 @@ class ArmBacking:
     def measured(self):
         m = self._twin.measure(self._state)
         return m.position, m.velocity, np.array(m.effort, dtype=float), self._duty.copy()
+
+    def measured_lists(self):
+        """`measured` as four lists of 4 Python floats."""
+        return tuple(np.asarray(values, dtype=float).tolist() for values in self.measured())
+
+    def torque_list(self) -> list[float]:
+        return self.torque().tolist()
 
 
 def build_backing(settings):

@@ -44,6 +44,8 @@ class Task:
         self.samples_in_buffer = samples_in_buffer
         self.analog_channels, self.other_channels = tuple(analog), tuple(other)
         self._pick = np.array([ch.SAMPLE_INDEX[c] for c in self.analog_channels + self.other_channels], dtype=np.intp)
+        # The task reads all 25 channels in the sample's order (the driver's task): the sample as it is.
+        self._pick_all = self._pick.tolist() == list(range(ch.SAMPLE_SIZE))
         self.overflow_mode = BufferOverflowMode.ERROR_ON_OVERFLOW
         self.deleted = False
         self.running = False
@@ -115,7 +117,7 @@ class Task:
             else:
                 self._overflowed = True
                 return
-        self._buffer.append((k, due_ns, sample[self._pick]))
+        self._buffer.append((k, due_ns, sample if self._pick_all else sample[self._pick]))
 
     def catch_up(self) -> None:
         """Realtime: acquire every sample whose time has come (commands written so far apply)."""
@@ -183,6 +185,7 @@ class EmulatedBoard:
         per_pwm = np.append(self.backing.torque_per_pwm, 0.0)
         # current [A] = torque [N·m] · amperes_per_newton_metre (0 on joints without physics)
         self._amperes_per_nm = np.divide(stall, per_pwm, out=np.zeros(5), where=per_pwm > 0)
+        self._amperes_per_nm_list = self._amperes_per_nm[:4].tolist()
         self.double_properties = {}
         self.unplugged = False
         self.generation = 0  # counts replugs: a card opened before one is dead
@@ -325,12 +328,16 @@ class EmulatedBoard:
         started = time.perf_counter_ns()
         decay = 1.0 - math.exp(-period / self.settings.thermal_time_constant)
         ambient, rise = self.settings.ambient_temperature, self.settings.temperature_rise
-        motors = self.temperature[:4]  # a view: the gripper's motor is not simulated (no current)
+        # Python floats, motor by motor (the same operations, in the same order, as on arrays of 4)
+        amperes_per_nm = self._amperes_per_nm_list
+        motors = self.temperature[:4].tolist()  # the gripper's motor is not simulated (no current)
         for _ in range(periods):
             self.profile.advance(self.position_command, period)
             self.backing.step(self.modes, self.pwm_command, self.profile)
-            current = self.backing.torque() * self._amperes_per_nm[:4]
-            motors += (ambient + rise * current * current - motors) * decay
+            for j, torque in enumerate(self.backing.torque_list()):
+                current = torque * amperes_per_nm[j]
+                motors[j] = motors[j] + (ambient + rise * current * current - motors[j]) * decay
+        self.temperature[:4] = motors
         self.gripper = min(max(self.gripper_command, 0.0), 1.0)
         self.stats["physics_periods"] += periods
         self.stats["physics_ns"] += time.perf_counter_ns() - started
@@ -338,21 +345,26 @@ class EmulatedBoard:
     def sample(self, consume: bool = False) -> np.ndarray:
         """The 25 read channels now (channels.SAMPLE_INDEX order); `consume`: this is a task's
         sample, which uses up one sample of each corruption."""
-        position, velocity, torque, duty = self.backing.measured()
-        values = np.zeros(ch.SAMPLE_SIZE)
-        values[0:4] = torque * self._amperes_per_nm[:4]
-        values[5:9] = position
-        values[9] = self.gripper
-        values[10:14] = velocity
-        values[ch.TEMPERATURE] = self.temperature
-        values[20:24] = duty
-        for corruption in self._corruptions:
-            values[corruption[0]] = corruption[1]
+        # Built as a list of Python floats, one array at the end (cheaper than seven slice writes).
+        position, velocity, torque, duty = self.backing.measured_lists()
+        amperes_per_nm = self._amperes_per_nm_list
+        values = [torque[0] * amperes_per_nm[0], torque[1] * amperes_per_nm[1], torque[2] * amperes_per_nm[2],
+                  torque[3] * amperes_per_nm[3], 0.0]
+        values += position
+        values.append(float(self.gripper))
+        values += velocity
+        values.append(0.0)
+        values += self.temperature.tolist()
+        values += duty
+        values.append(0.0)
+        if self._corruptions:
+            for corruption in self._corruptions:
+                values[corruption[0]] = corruption[1]
+                if consume:
+                    corruption[2] -= 1
             if consume:
-                corruption[2] -= 1
-        if consume:
-            self._corruptions = [c for c in self._corruptions if c[2] > 0]
-        return values
+                self._corruptions = [c for c in self._corruptions if c[2] > 0]
+        return np.array(values)
 
 
 __all__ = ["EmulatedBoard", "Task", "INFINITE_SAMPLES"]

@@ -143,10 +143,17 @@ def _channels(channels, num, group: str, call: str) -> tuple:
 
 
 _CHECKED: dict = {}
+_FLOAT64_GROUPS = frozenset(group for group, spec in _GROUPS.items() if spec[4] is FLOAT64)
 
 
 def _buffer(buffer, size: int, group: str, call: str, writable: bool):
     """A buffer of exactly `size` values of `group`'s type (None when size is 0 and none is given)."""
+    # The driver's case, each sample: a 1-D contiguous native float64 numpy array of the right
+    # length is its own view (what `_view` would build); anything else goes through every check.
+    if (type(buffer) is np.ndarray and buffer.ndim == 1 and len(buffer) == size and buffer.dtype.char == "d"
+            and group in _FLOAT64_GROUPS and buffer.dtype.isnative and buffer.flags.c_contiguous
+            and (not writable or buffer.flags.writeable)):
+        return buffer
     _, _, _, missing, formats = _GROUPS[group]
     if size == 0 and buffer is None:
         return None
