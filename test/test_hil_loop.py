@@ -133,7 +133,7 @@ def test_a_clock_stalled_50_ms_gets_pwm_0_for_the_late_sample_and_control_resume
     resumed = next(k for k in range(151, 400) if run.computed[k])
     assert resumed <= 157  # three late samples in a row that were waited for move the schedule
     assert sum(run.computed[resumed:]) >= 0.95 * (400 - resumed)
-    assert run.loop.loop.counters["steps"] == sum(run.computed) + run.loop.counters["stalled_steps"]
+    assert run.loop.loop.counters["steps"] == sum(run.computed)  # a stalled step is no step
 
 
 def test_samples_that_waited_behind_a_stall_of_this_process_get_pwm_0_until_it_caught_up():
@@ -145,6 +145,31 @@ def test_samples_that_waited_behind_a_stall_of_this_process_get_pwm_0_until_it_c
     assert late[0] == 150 and len(late) >= 15
     assert all(run.written[k][0] == 0.0 for k in late)
     assert run.computed[-50:].count(True) >= 45  # then on time again
+
+
+def test_a_step_that_finishes_too_late_writes_pwm_0_and_leaves_the_weights_unmoved():
+    run = Run(clock="realtime")
+    control = run.loop.loop
+    step = control.core.step
+    stall = [False]
+
+    def slow_step(*args):
+        result = step(*args)
+        if stall[0]:
+            time.sleep(0.03)  # this process stalled mid-step, past the 10 ms state timeout
+        return result
+
+    control.core.step = slow_step
+    run.samples(150)
+    stalled, refused, weights = run.loop.counters["stalled_steps"], control.counters.get("rejected_state_stale", 0), \
+        control.weights.copy()
+    stall[0] = True
+    run.sample()
+    run.close()
+    assert run.loop.counters["stalled_steps"] == stalled + 1
+    assert control.counters["rejected_state_stale"] == refused + 1
+    assert run.written[-1][0] == 0.0 and not run.computed[-1]
+    assert np.array_equal(control.weights, weights)  # as over DDS: the discarded step did not adapt
 
 
 def test_samples_the_card_s_buffer_dropped_keep_their_place_on_the_task_clock():

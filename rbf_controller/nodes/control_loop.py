@@ -95,12 +95,16 @@ class ControlLoop:
     config: the starting configuration; options: a `LoopOptions` (or the node's `NodeOptions`);
     outputs: an `Outputs`; logger: a callable returning a logger-like object; node_now_ns: the
     node clock [ns]; sim_time: the node clock is /clock; state_buffer: flat float64 storage for
-    the batch of controller_state rows (the serialized message's data; None: its own).
+    the batch of controller_state rows (the serialized message's data; None: its own); step_stalled: an
+    extra stall check, called after each computed step (the hardware loop's task clock: True
+    when the step finished later than the state timeout after its sample's due time); a stalled
+    step gives PWM 0 and leaves the weights unmoved, as the watchdog's own check.
     """
 
     def __init__(self, config: ControllerConfig, options: LoopOptions, outputs: Outputs, logger: Callable,
                  node_now_ns: Callable[[], int], *, sim_time: bool, state_buffer=None,
-                 steady_ns: Callable[[], int] = time.monotonic_ns, wall_ns: Callable[[], int] = time.time_ns) -> None:
+                 steady_ns: Callable[[], int] = time.monotonic_ns, wall_ns: Callable[[], int] = time.time_ns,
+                 step_stalled: Callable[[], bool] | None = None) -> None:
         self.config = config  # the running one; `accepted` is the latest accepted
         self.accepted = config
         self.options = options
@@ -108,6 +112,9 @@ class ControlLoop:
         self._out = outputs
         self._sim_time = sim_time
         self._node_now_ns, self._steady_ns = node_now_ns, steady_ns
+        # Another view of the stall check than the watchdog's (the hardware loop's task clock,
+        # whose node clock is sim time): True when the step now ending answers an old measurement.
+        self._step_stalled = step_stalled
         # An accepted change is built into a core by `prepare` (between steps); the next step only
         # swaps it in: a step never builds a model (1.2 ms on the arm).
         self._prepared: tuple[ControllerConfig, object] | None = None  # (config, its core)
@@ -353,7 +360,7 @@ class ControlLoop:
             else min(interval, self.state_timeout())
         q_ref, qd_ref, qdd_ref = self._reference.at(control_ns)
         weights, out = self.core.step(self.weights, q, q_dot, q_ref, qd_ref, qdd_ref, dt)
-        if self._watchdog.stalled():
+        if self._watchdog.stalled() or (self._step_stalled is not None and self._step_stalled()):
             # The process stalled between taking the JointState and now (seen with SIGSTOP
             # mid-step): the command would answer an old measurement. PWM 0, weights unmoved.
             self._refuse(InputRejected("stale", "the step finished later than the state timeout after its "

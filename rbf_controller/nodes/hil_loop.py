@@ -16,7 +16,8 @@ Each sample, in this order (`run_sample`):
    stamp_origin_ns + k / rate_hz (integer ns; the origin 0, or the node's ROS time at the start); the controller's decision (a computed command, PWM 0 for
    a refusal, the last command again, or nothing before a reference: PWM 0) is captured by
    `SampleOutputs`. A step that finished later than the state timeout after the sample's due
-   time gives PWM 0 instead (the process stalled mid-step).
+   time (the process stalled mid-step) gives PWM 0 instead and leaves the weights unmoved:
+   ControlLoop's stall check, given the task clock's view (`step_stalled`), as over DDS.
 4. `DriverSafety` (hot motor latched, implausible reading, limits, command validity) decides
    the PWM that reaches the motors, and `QArmBoard.write` writes it with the LED.
 5. After the write: `on_sample(k, stamp_ns, sample, pwm)` (the node hands the sample to its
@@ -195,13 +196,14 @@ class HilControlLoop:
         rows = np.zeros((options.state_batch, config.n_joints, len(STATE_FIELDS)))
         self.outputs.rows = rows
         self.loop = ControlLoop(config, options, self.outputs, logger, lambda: self._task_now_ns, sim_time=True,
-                                state_buffer=rows.reshape(-1))
+                                state_buffer=rows.reshape(-1), step_stalled=None if lockstep else self._step_stalled)
         self.task_clock = TaskClock(self.rate_hz)
         self.index = 0  # the next sample's index on the hardware clock
         self.stamp_origin_ns = 0  # [ns] the stamp of sample 0 (the node: its ROS time at the start)
         self.counters = dict(samples=0, late_samples=0, stalled_steps=0, uncommanded_samples=0, computed=0,
                              lost_samples=0)
         self.late = False  # an ongoing episode of late samples (logged once)
+        self._sample_index, self._sample_timeout_ns = 0, 0  # of the sample being decided
         # Two message buffers, alternately filled, never the one the controller holds as its latest:
         # each a copy of the whole sample (one copy per sample) and its position, speed and current views.
         self._slots = []
@@ -234,6 +236,15 @@ class HilControlLoop:
         np.copyto(values, sample.values)
         return DecodedJointState(stamp_ns, QARM_JOINTS, position, velocity, effort)
 
+    def _step_stalled(self) -> bool:
+        """ControlLoop's stall check by the task clock (real time only): the step of sample k
+        finished later than the state timeout after k's due time, so it answers an old
+        measurement; ControlLoop then commands PWM 0 and keeps its weights unmoved."""
+        if self._clock() - self.task_clock.due_ns(self._sample_index) > self._sample_timeout_ns:
+            self.counters["stalled_steps"] += 1
+            return True
+        return False
+
     def run_sample(self) -> np.ndarray:
         """One sample: read, decide, write (module docstring); the PWM written (pwm_joints order,
         a view). TaskEnded when the task delivers no sample; HILError from the card."""
@@ -251,6 +262,7 @@ class HilControlLoop:
         outputs = self.outputs
         outputs.begin(k)
         timeout_ns = self.timeout_ns
+        self._sample_index, self._sample_timeout_ns = k, timeout_ns  # for `_step_stalled`
         lateness = 0 if self.lockstep else self.task_clock.lateness_ns(k, returned, timeout_ns)
         if lateness > timeout_ns:
             self.counters["late_samples"] += 1
@@ -269,12 +281,7 @@ class HilControlLoop:
                 outputs.pwm[:] = 0.0  # no reference yet (or none after a drop): nothing commanded
                 self.counters["uncommanded_samples"] += 1
             elif outputs.computed:
-                if not self.lockstep and clock() - self.task_clock.due_ns(k) > timeout_ns:
-                    # The step finished later than the timeout after its sample: an old measurement.
-                    self.counters["stalled_steps"] += 1
-                    outputs.pwm[:] = 0.0
-                else:
-                    self.counters["computed"] += 1
+                self.counters["computed"] += 1
         safety = self.safety
         safety.accept_command(outputs.pwm, returned)
         pwm = safety.decide(sample, returned)
