@@ -33,6 +33,17 @@ def test_a_controller_that_cannot_drive_the_card_is_refused_at_start_in_one_line
         assert len(refusal) == 1 and reason in refusal[0], controller.output()
 
 
+def test_a_refused_real_time_option_stops_the_start_before_the_card_is_opened(tmp_path):
+    # The runner's real-time checks come after the node's build: the card must not be open by then,
+    # or the exit 2 would leave it without its close.
+    with NodeProcess("controller", DOMAIN[0], tmp_path, HIL + ["cpu_affinity:=[64]"]) as controller:
+        assert controller.wait() == 2
+        output = controller.output()
+        refusal = [line for line in output.splitlines() if "refusing to start" in line]
+        assert len(refusal) == 1 and "cpu_affinity [64]" in refusal[0], output
+        assert "hardware qarm_hil: qarm_usb" not in output, output  # the card's start line: never reached
+
+
 def test_the_controller_in_the_hardware_loop_is_recorded_as_a_dds_run_and_stops_with_pwm_0(tmp_path):
     bag = tmp_path / "bag"
     with NodeProcess("controller", DOMAIN[1], tmp_path, HIL) as controller, \

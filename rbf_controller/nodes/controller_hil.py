@@ -132,20 +132,9 @@ class HilHardware:
         self._state_message = state_message
         quiet = dict(event_callbacks=QUIET_PUBLISHER)
         self.joint_state_pub = node.create_publisher(JointState, "joint_states", stream_qos("reliable"), **quiet)
-        try:
-            self.board.start()
-        except hil.HILError as error:
-            failed = self.board.close(LED_FAULT)
-            self.control_loop.close()
-            raise StartupError(f"the qarm_usb card {identifier!r} did not start: {error_text(error)}"
-                               + (f" (then {'; '.join(failed)})" if failed else "")) from None
-        held = [name for name in ARM_JOINTS if name not in pwm_joints]
-        node.get_logger().info(
-            f"hardware qarm_hil: qarm_usb {identifier!r} on {values['hil']}"
-            + (" (lock-step clock)" if self.lockstep else "") + f", PWM mode {list(pwm_joints)}"
-            + (f", holding {held}" if held else "") + f", {config.rate_hz:g} Hz hardware clock; the control step "
-            f"runs between task_read and write in this process; {self.joint_state_pub.topic_name} published "
-            f"every {PUBLISH_PERIOD * 1e3:g} ms")
+        # The card is opened by `start`, after the runner's checks (a refused real-time option
+        # exits before it: no card is left open without its close).
+        self._hil_name = values["hil"]
 
     # -- the loop thread ----------------------------------------------------------------------
 
@@ -170,6 +159,24 @@ class HilHardware:
         self._pending_config = new
 
     def start(self) -> None:
+        """Open and start the card (StartupError if it does not start, closed again), then the
+        loop thread. Called by the node's `fast_path`, after the runner applied the real-time
+        options."""
+        board, node, config = self.board, self.node, self.node.config
+        try:
+            board.start()
+        except self.hil.HILError as error:
+            failed = board.close(LED_FAULT)
+            self.control_loop.close()
+            raise StartupError(f"the qarm_usb card {self.identifier!r} did not start: {error_text(error)}"
+                               + (f" (then {'; '.join(failed)})" if failed else "")) from None
+        held = [name for name in ARM_JOINTS if name not in board.pwm_joints]
+        node.get_logger().info(
+            f"hardware qarm_hil: qarm_usb {self.identifier!r} on {self._hil_name}"
+            + (" (lock-step clock)" if self.lockstep else "") + f", PWM mode {list(board.pwm_joints)}"
+            + (f", holding {held}" if held else "") + f", {config.rate_hz:g} Hz hardware clock; the control step "
+            f"runs between task_read and write in this process; {self.joint_state_pub.topic_name} published "
+            f"every {PUBLISH_PERIOD * 1e3:g} ms")
         self.hil_loop.stamp_origin_ns = self.node.get_clock().now().nanoseconds  # sample 0's stamp
         self._thread = threading.Thread(target=self._run, name="controller hardware loop", daemon=True)
         self._thread.start()

@@ -199,7 +199,12 @@ def run(name: str, node_factory: Callable[[], "rclpy.node.Node"], args: list[str
         executor.add_node(node)
         if hot_loop_gc:
             collect_for_hot_loop()
-        fast = node.fast_path() if hasattr(node, "fast_path") else None
+        try:
+            # May open hardware (the controller's hardware:=qarm_hil card): after the checks above.
+            fast = node.fast_path() if hasattr(node, "fast_path") else None
+        except (ConfigError, StartupError) as error:
+            print(f"{name}: refusing to start: {error}", file=sys.stderr, flush=True)
+            return 2
         exit_code = 0
         try:
             if fast is not None:
