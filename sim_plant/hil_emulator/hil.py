@@ -261,7 +261,7 @@ class HIL:
         other = _channels(other_channels, num_other_channels, "other output", "write")
         values = _buffer(other_buffer, len(other), "other output", "write", writable=False)
         if other:
-            board.write_other(other, values.copy())
+            board.write_other(other, values.tolist())  # a copy, as Python floats
             board.check_plugged()
 
     def read_analog(self, channels, num_channels, buffer) -> None:
