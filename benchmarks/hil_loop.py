@@ -24,6 +24,40 @@ Prints, asserting nothing:
   samples, max over the run), late samples, and its CPU share from its exit line: the loop
   thread sharing the interpreter with the executor that publishes joint_states and
   controller_state. ROS domain: this benchmark's row of test/ros_helpers.DOMAINS.
+
+Figures (this 2-core machine, shared with other work: p99s and wall times move by tens of per
+cent from run to run). Before: main at ab4eea6; after: the plain-float paths of issue 22's
+follow-up (DriverSafety.decide, the emulator's sample and buffer checks, StateBatch.add for one
+joint, the measurement's bound check, one copy per message); ControllerCore.step unchanged.
+
+Per sample on the lock-step single-link board, 5000 samples after 200, perf_counter_ns around
+each stage, three runs each alternating before and after (µs, p50 / p99, the range of the runs):
+
+    stage                                   before               after
+    task_read (emulator, physics in it)     61-67 / 90-111       49-51 / 96-116
+    ControlLoop.on_state                    65-71 / 96-118       62-66 / 122-145
+      of which ControllerCore.step          37-40 / 58-74        38-40 / 78-92   (the same code)
+    DriverSafety.decide                     20-22 / 40-46        5.9-6.3 / 11-12
+    QArmBoard.write (emulator)              18-20 / 37-42        13-14 / 33-36
+    whole sample                            180-197 / 230-305    144-152 / 256-311
+    CPU per sample                          182-204              141-144
+      of which the emulator's physics       33-37                25-26
+
+`--cycles 5000` (real time, 500 Hz; before / after): sample -> write p50 244 / 200 µs, p99
+363 / 275 µs, max 1.1 / 2.1 ms, none late, the loop alone 17.5 / 14.9 % of a core (physics
+4.9 / 3.3 % apart) without the real-time options; with SCHED_FIFO 80, one CPU, locked memory
+p50 262 / 192 µs, p99 367 / 290 µs, max 1.1 ms / 442 µs, the loop 18.6 / 14.2 %. After a 2 ms
+sleep the same Python costs about twice the lock-step figures (cold caches), so real time stays
+above the lock-step's 85 µs p50 from sample to write.
+
+`experiment --hardware emulator` (12 trials x 62 s = 372,000 samples; before / after):
+--parallel 2 51.4 / 32.6 s wall (76.2 / 55.8 s CPU); --parallel 1 70.4 / 54.1 s (189 / 145 µs
+per sample); CSVs byte-identical to experiment --offline's.
+
+Issue 22's targets are still not met: p99 <= 100 µs, <= 10 % of a core, the study < 10 s. What
+is left per sample is the law itself (ControllerCore.step, ~38 µs, numpy on 1-element arrays),
+ControlLoop's checks around it (~25 µs) and the emulator's Python (~45 µs with its physics); a
+compiled single-sample step (bit-identical, as study/_compiled_kernels.py) would be the next cut.
 """
 
 from __future__ import annotations
