@@ -4,7 +4,8 @@
     controller --ros-args -p hardware:=qarm_hil -p hil:=emulator -p pwm_joints:=[shoulder_joint]
 
 The ROS side of `HilControlLoop` (nodes/hil_loop.py): the controller node opens the qarm_usb card
-itself (the parameters `hil`, `board_identifier`, `pwm_joints`, `rate_hz`, `command_timeout`,
+itself, when it starts spinning (`start`, from the node's fast_path: after the runner applied the
+real-time options, so a refused start leaves no card open) (the parameters `hil`, `board_identifier`, `pwm_joints`, `rate_hz`, `command_timeout`,
 `temperature_limit` and `emulator.*`, named as `qarm_driver`'s; `limit_margin` is the controller's own), and a thread of
 its own runs read -> ControlLoop -> DriverSafety -> write for every sample: no DDS on the control
 path. References still arrive on `reference` through the controller's loader. The loop thread
