@@ -15,9 +15,14 @@ from __future__ import annotations
 import math
 import re
 
-from ros_helpers import domains_of, readme_block, readme_runnable, run_script
+import numpy as np
+
+from rbf_controller.bags.reader import read_controller_state
+
+from ros_helpers import QARM_JOINTS, domains_of, readme_block, readme_runnable, run_script
 
 DOMAIN = domains_of(__file__)
+ARM_JOINTS = QARM_JOINTS[:4]
 HIL_LINE = re.compile(r'^hil="-p hil:=quanser"\s+# without the robot: (hil=".*")$', re.M)
 
 
@@ -62,9 +67,19 @@ def test_the_readme_arm_recipe_runs_on_the_emulator_with_all_four_joints_in_pwm_
     assert_driver_stopped_cleanly(output)
     rms = {joint: rms_of(output, "arm_hw_run", joint)
            for joint in ("whole arm", "base_joint", "shoulder_joint", "arm_joint", "wrist_joint")}
-    print("the arm on the emulator, RMS_e [deg]:", rms)
-    # Measured per joint 0.46-0.56 (base), 0.12-3.2 (shoulder), 0.35-2.0 (elbow), 0.18-0.96 (wrist).
-    assert all(math.isfinite(value) and value < 10.0 for value in rms.values()), output[-6000:]
+    settled = {joint: settled_rms(tmp_path / "arm_hw_run", joint) for joint in ARM_JOINTS}
+    print("the arm on the emulator, RMS_e [deg]:", rms, "; over the second half:", settled)
+    assert all(math.isfinite(value) for value in rms.values()), output[-6000:]
+    # The whole run's score holds the sag while discovery delays the first command (the arm
+    # unpowered in PWM mode: whole arm 0.5-1.8 deg, 12 deg once on a loaded machine); once the
+    # commands flow every joint tracks (measured 0.1-0.6 deg).
+    assert all(value < 3.0 for value in settled.values()), output[-6000:]
+
+
+def settled_rms(bag, joint: str) -> float:
+    """RMS error [deg] of `joint` over the second half of the bag's controller_state."""
+    error = read_controller_state(bag, joint=joint)["error"]
+    return float(np.degrees(np.sqrt(np.mean(np.square(error[len(error) // 2:])))))
 
 
 def test_the_readme_one_process_recipe_runs_the_controller_inside_the_emulated_card_s_loop(tmp_path):
