@@ -1040,11 +1040,12 @@ def test_a_recorder_stopped_for_200_steps_still_records_every_message(tmp_path, 
     rclpy.init(context=context, domain_id=domain_id)
     node = rclpy.create_node("stall_witness", context=context)
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-    for topic in STALLED_TOPICS:
-        node.create_subscription(JointState if topic == "joint_states" else Float64MultiArray, topic,
-                                 lambda data, info, into=received[topic]: into.append(
-                                     (info["source_timestamp"], info["publication_sequence_number"], data)),
-                                 qos, raw=True)
+    witnesses = [node.create_subscription(JointState if topic == "joint_states" else Float64MultiArray, topic,
+                                          lambda data, info, into=received[topic]: into.append(
+                                              (info["source_timestamp"], info["publication_sequence_number"],
+                                               data)),
+                                          qos, raw=True)
+                 for topic in STALLED_TOPICS]
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     stop_spinning = threading.Event()
@@ -1074,6 +1075,10 @@ def test_a_recorder_stopped_for_200_steps_still_records_every_message(tmp_path, 
                          "controller": start("controller", "kernel:=gaussian")}
             wait_for(lambda: all(f"matched on /{t}" in logs["recorder"].read_text() for t in STALLED_TOPICS),
                      "the recorder did not match every topic")
+            # The witness too, before the reference starts the commands: it must hold every one
+            # from the first (seen once on a loaded machine: it matched 183 commands late).
+            wait_for(lambda: all(w.get_publisher_count() > 0 for w in witnesses), "the witness did not match every topic")
+            time.sleep(0.3)  # the writers' side of the match (ros_helpers.wait_matched's settle)
             processes["reference"] = start("reference", "shape:=sine", "duration:=60.0")
             wait_for(lambda: len(received["joint_pwm_cmd"]) > STALL_RATE_HZ / 2, "no commands")
             for _ in range(2):
