@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import struct
 import sys
 import time
 from typing import NamedTuple
@@ -79,11 +78,10 @@ from rbf_controller.paths import config_file
 from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, set_time, stream_qos
 from rbf_controller.ros.parameters import ConfigParameters, Param
 from rbf_controller.ros.runner import FastPath, run
-from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
+from rbf_controller.wire.multiarray_cdr import CommandValues
 
 from sim_plant.joint import PLANT_DESCRIPTIONS, PLANT_LIMITS, PlantConfig, SimulatedJoint
 
-_LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 QARM_JOINTS = ["base_joint", "shoulder_joint", "arm_joint", "wrist_joint", "gripper_joint"]
 RELIABILITIES = ("reliable", "best_effort")
 MODELS = ("single_link", "qarm4")
@@ -306,7 +304,7 @@ class PlantNode(Node):
         self._command_sub = self.create_subscription(
             Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options.command_reliability),
             event_callbacks=QUIET_SUBSCRIPTION, raw=True)
-        self._command_layout: CdrLayout | None = None
+        self._commands = CommandValues()
         # Lock-step always waits for its controller; real time only when asked (a trial must not
         # run its first seconds before the controller has discovered the plant).
         self._started = not (self.lockstep or options.wait_for_controller)
@@ -339,23 +337,11 @@ class PlantNode(Node):
 
     def _command_values(self, payload: bytes) -> list[float] | None:
         """The simulated joints' duties from a serialized command; None unless it holds one value
-        per command joint.
-
-        Decoded here rather than by rclpy: a command arrives every sample and differs from the
-        previous one only in its values, so once its layout is known (same size, same bytes
-        before the data) the value is read at its offset.
-        """
-        layout = self._command_layout
-        if layout is None or len(payload) != layout.payload_size or not payload.startswith(layout.prefix):
-            try:
-                layout = parse_cdr_layout(payload, 0, len(payload))
-            except MalformedMultiArray:
-                return None
-            self._command_layout = layout
-        if layout.count != self._command_width:
+        per command joint (decoded here rather than by rclpy: `wire.multiarray_cdr.CommandValues`)."""
+        values = self._commands.values(payload)
+        if values is None or len(values) != self._command_width:
             return None
-        unpack, start = (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from, layout.data_start
-        return [unpack(payload, start + 8 * index)[0] for index in self._command_indices]
+        return [values[index] for index in self._command_indices]
 
     def _on_command(self, payload: bytes, info: dict) -> None:
         self.counters["commands"] += 1

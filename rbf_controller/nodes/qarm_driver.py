@@ -30,7 +30,6 @@ Quanser's Python API (`hil:=quanser` on a machine without it) it refuses to star
 from __future__ import annotations
 
 import dataclasses
-import struct
 import sys
 import threading
 import time
@@ -51,12 +50,11 @@ from rbf_controller.nodes.qarm_card import (EMULATOR_PARAMETERS, card_rows, emul
 from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, stream_qos
 from rbf_controller.ros.parameters import ConfigParameters
 from rbf_controller.ros.runner import FastPath, StartupError, run
-from rbf_controller.wire.multiarray_cdr import CdrLayout, MalformedMultiArray, parse_cdr_layout
+from rbf_controller.wire.multiarray_cdr import CommandValues
 
 NAME = "qarm_driver"
 RELIABILITIES = ("reliable", "best_effort")
 LATENCY_WINDOW = 4096  # samples whose sample -> write latency the diagnostics summarise
-_LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
 
 _CARD = card_rows()
 DRIVER_PARAMETERS = (
@@ -108,25 +106,6 @@ class DriverOptions:
                               f"(1 / rate_hz = {1.0 / self.rate_hz:g} s): no command would ever be applied")
 
 
-class CommandDecoder:
-    """The values of a serialized Float64MultiArray; None unless it is well-formed CDR. The layout is
-    parsed once and reused while the messages keep it (same size, same bytes before the data)."""
-
-    def __init__(self) -> None:
-        self._layout: CdrLayout | None = None
-
-    def values(self, payload: bytes) -> list[float] | None:
-        layout = self._layout
-        if layout is None or len(payload) != layout.payload_size or not payload.startswith(layout.prefix):
-            try:
-                layout = parse_cdr_layout(payload, 0, len(payload))
-            except MalformedMultiArray:
-                return None
-            self._layout = layout
-        unpack = (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from
-        return [unpack(payload, layout.data_start + 8 * i)[0] for i in range(layout.count)]
-
-
 class QArmDriverNode(Node):
     def __init__(self) -> None:
         super().__init__(NAME)
@@ -157,7 +136,7 @@ class QArmDriverNode(Node):
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._decoder = CommandDecoder()
+        self._decoder = CommandValues()
         self._period_ns = 1e9 / options.rate_hz
         self.counters = dict(samples=0, late_samples=0, lost_samples=0)
         self._latency_ns = np.zeros(LATENCY_WINDOW, dtype=np.int64)

@@ -1,8 +1,8 @@
 """Parse the layout of a serialized std_msgs/msg/Float64MultiArray (plain CDR), without rclpy.
 
 Shared by the bag reader, which gathers whole chunks of controller states at once, and the
-plant, which reads one command per sample: both need the byte offset of the data and the layout,
-not Python objects for every message.
+plant and the QArm driver, which read one command per sample (`CommandValues`): they need the
+byte offset of the data and the layout, not Python objects for every message.
 """
 
 from __future__ import annotations
@@ -107,3 +107,28 @@ def parse_cdr_layout(buffer: bytes | memoryview, start: int, size: int) -> CdrLa
         payload_size=size,
         prefix=bytes(buffer[start : start + data_start]),
     )
+
+
+_LITTLE_DOUBLE, _BIG_DOUBLE = struct.Struct("<d"), struct.Struct(">d")
+
+
+class CommandValues:
+    """The values of serialized Float64MultiArray commands, one message at a time; None for one
+    that is not well-formed CDR. A command arrives every sample and differs from the previous one
+    only in its values, so the layout is parsed once and reused while the messages keep it (same
+    size, same bytes before the data); then each value is read at its offset."""
+
+    def __init__(self) -> None:
+        self._layout: CdrLayout | None = None
+
+    def values(self, payload: bytes) -> list[float] | None:
+        layout = self._layout
+        if layout is None or len(payload) != layout.payload_size or not payload.startswith(layout.prefix):
+            try:
+                layout = parse_cdr_layout(payload, 0, len(payload))
+            except MalformedMultiArray:
+                return None
+            self._layout = layout
+        unpack = (_LITTLE_DOUBLE if layout.little_endian else _BIG_DOUBLE).unpack_from
+        start = layout.data_start
+        return [unpack(payload, start + 8 * i)[0] for i in range(layout.count)]
