@@ -6,6 +6,7 @@ the same promises over DDS; these check each decision exactly, command by comman
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 
 import numpy as np
@@ -378,6 +379,21 @@ def test_commands_are_finite_within_pwm_limit_and_every_step_is_recorded_in_batc
     b.loop.check_inputs()  # ...then its two steps are sent
     partial = b.sent.states[-1]
     assert partial[0] == "partial" and list(partial[1][:, 0, FIELD_INDEX["pwm"]]) == [p[0] for p in pwm[8:]]
+
+
+def test_the_step_times_are_summarised_in_constant_memory_whoever_asks_for_them(bench):
+    """Diagnostics take the mean and the longest step time once a second; a loop nobody asks (the
+    hardware study, a benchmark) must not keep one entry per step (a 10^6-cycle run grew 46 MiB)."""
+    b = bench()
+    b.reference()
+    b.run(50)
+    mean, longest = b.loop.take_compute_times()
+    assert 0.0 < mean <= longest
+    assert b.loop.take_compute_times() == (0.0, 0.0)  # taken: the next summary starts afresh
+    before = sys.getsizeof(vars(b.loop)) + sum(sys.getsizeof(v) for v in vars(b.loop).values())
+    b.run(2000)
+    after = sys.getsizeof(vars(b.loop)) + sum(sys.getsizeof(v) for v in vars(b.loop).values())
+    assert after == before
 
 
 def test_finish_leaves_the_joint_at_pwm_zero_and_sends_the_batched_steps(bench):

@@ -138,7 +138,9 @@ class ControlLoop:
         self._refusing: str | None = None  # the reason of the ongoing refusal of joint_states
         self._guarding: tuple = ()  # the joints the limit guard cut at the latest step
         self.counters = Counters()
-        self._compute_times: list[float] = []
+        # The steps' durations since the last take_compute_times [s]: count, sum, max (not a list: a
+        # loop nobody asks, the hardware study's, would grow one float per step).
+        self._compute_count, self._compute_sum, self._compute_max = 0, 0.0, 0.0
         self._logged_rate_hz: float | None = None
         self._batch = StateBatch(self.config.n_joints, self.options.state_batch, buffer=state_buffer)
 
@@ -167,10 +169,11 @@ class ControlLoop:
         """The reason of the ongoing refusal of joint_states; None while they are used."""
         return self._refusing
 
-    def take_compute_times(self) -> list[float]:
-        """[s] the duration of every computed step since the last call."""
-        times, self._compute_times = self._compute_times, []
-        return times
+    def take_compute_times(self) -> tuple[float, float]:
+        """(mean, max) [s] of the computed steps' durations since the last call (0, 0 for none)."""
+        count, total, longest = self._compute_count, self._compute_sum, self._compute_max
+        self._compute_count, self._compute_sum, self._compute_max = 0, 0.0, 0.0
+        return (total / count if count else 0.0), longest
 
     def state_timeout(self) -> float:
         """[s] the age of the latest JointState at which the joint is commanded PWM 0."""
@@ -373,7 +376,11 @@ class ControlLoop:
             self._report_limit_guard(out.limit_guard, q)
         if self._batch.add(self._steady_ns(), control_ns * 1e-9, q_ref, qd_ref, q, q_dot, out):
             self._out.state()
-        self._compute_times.append(time.perf_counter() - started)
+        elapsed = time.perf_counter() - started
+        self._compute_count += 1
+        self._compute_sum += elapsed
+        if elapsed > self._compute_max:
+            self._compute_max = elapsed
 
     def _report_limit_guard(self, limit_guard, q) -> None:
         """Count the steps the limit guard cut, and say when it starts and stops cutting a joint (at

@@ -404,10 +404,10 @@ class ControllerNode(Node):
                 f"{k} {v}" for k, v in sorted(rejected.items()))
         else:
             status.level, status.message = DiagnosticStatus.OK, "controlling"
-        times = np.array(loop.take_compute_times() or [0.0]) * 1e6
+        mean_s, max_s = loop.take_compute_times()
         rate = loop.measured_rate_hz()
-        values = {"kernel": self.config.kernel, "compute_time_us_mean": f"{times.mean():.1f}",
-                  "compute_time_us_max": f"{times.max():.1f}",
+        values = {"kernel": self.config.kernel, "compute_time_us_mean": f"{mean_s * 1e6:.1f}",
+                  "compute_time_us_max": f"{max_s * 1e6:.1f}",
                   "weight_norm": ",".join(f"{v:.4g}" for v in np.linalg.norm(loop.weights, axis=1)),
                   "measured_rate_hz": f"{rate:.2f}" if rate else "unknown",
                   "state_timeout_ms": f"{loop.state_timeout() * 1e3:.1f}",

@@ -265,9 +265,9 @@ class HilHardware:
         else:
             level, message = DiagnosticStatus.OK, "controlling (hardware qarm_hil)"
         last = self._samples[(self._samples_written - 1) % SAMPLE_RING]
-        times = np.array(loop.take_compute_times() or [0.0]) * 1e6
+        mean_s, max_s = loop.take_compute_times()
         values = {"kernel": node.config.kernel, "hardware": "qarm_hil", "board": f"qarm_usb {self.identifier}",
-                  "compute_time_us_mean": f"{times.mean():.1f}", "compute_time_us_max": f"{times.max():.1f}",
+                  "compute_time_us_mean": f"{mean_s * 1e6:.1f}", "compute_time_us_max": f"{max_s * 1e6:.1f}",
                   "weight_norm": ",".join(f"{v:.4g}" for v in np.linalg.norm(loop.weights, axis=1)),
                   "state_timeout_ms": f"{loop.state_timeout() * 1e3:.1f}",
                   "currents_A": str(np.round(last[0:5], 4).tolist()),
