@@ -69,13 +69,12 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.inputs import ArrivalDelay
 from rbf_controller.core.params_file import node_parameters
 from rbf_controller.core.validation import ConfigError, check_choice, check_int, check_real
 from rbf_controller.paths import config_file
-from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, PayloadTemplate, set_time, stream_qos
+from rbf_controller.ros.common import QUIET_PUBLISHER, PayloadTemplate, driver_endpoints, set_time
 from rbf_controller.ros.parameters import ConfigParameters, Param
 from rbf_controller.ros.runner import FastPath, run
 from rbf_controller.wire.multiarray_cdr import CommandValues
@@ -297,20 +296,15 @@ class PlantNode(Node):
 
         self._publish_velocity = options.publish_velocity
         self._state_payload = state_template(options.published_joints, self.joint_names, self._publish_velocity)
-        quiet = dict(event_callbacks=QUIET_PUBLISHER)
-        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options.state_reliability),
-                                                **quiet)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
-        self._command_sub = self.create_subscription(
-            Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options.command_reliability),
-            event_callbacks=QUIET_SUBSCRIPTION, raw=True)
+        self._state_pub, self._diagnostics_pub, self._command_sub = driver_endpoints(
+            self, self._on_command, options.state_reliability, options.command_reliability)
         self._commands = CommandValues()
         # Lock-step always waits for its controller; real time only when asked (a trial must not
         # run its first seconds before the controller has discovered the plant).
         self._started = not (self.lockstep or options.wait_for_controller)
         self._ready_since: int | None = None
         if self.lockstep:
-            self._clock_pub = self.create_publisher(ClockMessage, "/clock", 10, **quiet)
+            self._clock_pub = self.create_publisher(ClockMessage, "/clock", 10, event_callbacks=QUIET_PUBLISHER)
             self._clock_message = ClockMessage()
             self._last_progress_ns = 0
             self._next_clock_ns = 0

@@ -38,8 +38,6 @@ import traceback
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 
 from rbf_controller.core.parameter_table import Param
 from rbf_controller.core.validation import ConfigError, check_choice, check_real
@@ -47,7 +45,7 @@ from rbf_controller.hardware.qarm_board import ARM_JOINTS, QArmBoard, check_pwm_
 from rbf_controller.hardware.safety import FAULT, LED_FAULT, LED_OFF, RUNNING, SAFETY_LIMITS, WATCHDOG, DriverSafety
 from rbf_controller.nodes.qarm_card import (EMULATOR_PARAMETERS, card_rows, emulator_settings, joint_state_template,
                                             read_only)
-from rbf_controller.ros.common import QUIET_PUBLISHER, QUIET_SUBSCRIPTION, stream_qos
+from rbf_controller.ros.common import driver_endpoints
 from rbf_controller.ros.parameters import ConfigParameters
 from rbf_controller.ros.runner import FastPath, StartupError, run
 from rbf_controller.wire.multiarray_cdr import CommandValues
@@ -146,13 +144,8 @@ class QArmDriverNode(Node):
         self._stop_reason = ""
 
         self._state_payload = joint_state_template()
-        quiet = dict(event_callbacks=QUIET_PUBLISHER)
-        self._state_pub = self.create_publisher(JointState, "joint_states", stream_qos(options.state_reliability),
-                                                **quiet)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10, **quiet)
-        self._command_sub = self.create_subscription(
-            Float64MultiArray, "joint_pwm_cmd", self._on_command, stream_qos(options.command_reliability),
-            event_callbacks=QUIET_SUBSCRIPTION, raw=True)
+        self._state_pub, self._diagnostics_pub, self._command_sub = driver_endpoints(
+            self, self._on_command, options.state_reliability, options.command_reliability)
         self.create_timer(1.0, self._publish_diagnostics)
         held = [name for name in ARM_JOINTS if name not in options.pwm_joints]
         self.get_logger().info(

@@ -35,6 +35,25 @@ QUIET_PUBLISHER = PublisherEventCallbacks(use_default_callbacks=False)
 QUIET_SUBSCRIPTION = SubscriptionEventCallbacks(use_default_callbacks=False)
 
 
+def driver_endpoints(node, on_command, state_reliability: str, command_reliability: str):
+    """The driver side of the joint interface, one definition for the simulated plant and the
+    QArm driver (which replaces it with no remap): the `joint_states` and `/diagnostics`
+    publishers and the raw `joint_pwm_cmd` subscription (`on_command(payload, info)`), with the
+    stream QoS of the given reliabilities and no QoS-event handlers. Returns (state publisher,
+    diagnostics publisher, command subscription)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+
+    states = node.create_publisher(JointState, "joint_states", stream_qos(state_reliability),
+                                   event_callbacks=QUIET_PUBLISHER)
+    diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10, event_callbacks=QUIET_PUBLISHER)
+    commands = node.create_subscription(Float64MultiArray, "joint_pwm_cmd", on_command,
+                                        stream_qos(command_reliability), event_callbacks=QUIET_SUBSCRIPTION,
+                                        raw=True)
+    return states, diagnostics, commands
+
+
 def stream_qos(reliability: str, depth: int | None = None) -> QoSProfile:
     """The stream profile of `reliability` ("reliable" or "best_effort"), with `depth` if given."""
     profile = RELIABLE_STREAM if reliability == "reliable" else BEST_EFFORT_STREAM
