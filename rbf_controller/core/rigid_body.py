@@ -44,6 +44,7 @@ from types import MappingProxyType
 import numpy as np
 import pinocchio as pin
 
+from rbf_controller.core.urdf_limits import read_robot
 from rbf_controller.core.validation import ConfigError, check_real
 
 # URDF joint types with one coordinate that can be locked at a position [rad or m]; a continuous
@@ -145,12 +146,7 @@ def _check_joint(source: Path, joint, links: set[str]) -> None:
 
 def _read_urdf(source: Path) -> dict[str, ElementTree.Element]:
     """Check the whole file; return its joints by name, in file order."""
-    if not source.is_file():
-        raise ConfigError(f"{source}: no such file")
-    try:
-        robot = ElementTree.parse(source).getroot()
-    except ElementTree.ParseError as error:
-        raise ConfigError(f"{source}: not XML ({error})") from None
+    robot = read_robot(source)
     if robot.tag != "robot":
         raise ConfigError(f"{source}: the root element is <{robot.tag}>, not <robot>")
     links = set()

@@ -20,16 +20,22 @@ import numpy as np
 from rbf_controller.core.validation import ConfigError
 
 
+def read_robot(source: Path) -> ElementTree.Element:
+    """The root element of the URDF file `source` (ConfigError for a missing file or bad XML); the
+    one reader of the file for these limits and for `core.rigid_body`'s whole-model check."""
+    if not source.is_file():
+        raise ConfigError(f"{source}: no such file")
+    try:
+        return ElementTree.parse(source).getroot()
+    except ElementTree.ParseError as error:
+        raise ConfigError(f"{source}: not XML ({error})") from None
+
+
 def joint_limits(urdf: str | Path, joints: Sequence[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(lower [rad], upper [rad], velocity [rad/s]) of `joints`, shape (n,) each, in that order,
     from their <limit> elements in `urdf`."""
     source = Path(urdf)
-    if not source.is_file():
-        raise ConfigError(f"{source}: no such file")
-    try:
-        robot = ElementTree.parse(source).getroot()
-    except ElementTree.ParseError as error:
-        raise ConfigError(f"{source}: not XML ({error})") from None
+    robot = read_robot(source)
     found = {joint.get("name"): joint for joint in robot.findall("joint")}
     lower, upper, velocity = [], [], []
     for name in joints:
@@ -57,4 +63,4 @@ def joint_limits(urdf: str | Path, joints: Sequence[str]) -> tuple[np.ndarray, n
     return np.array(lower), np.array(upper), np.array(velocity)
 
 
-__all__ = ["joint_limits"]
+__all__ = ["joint_limits", "read_robot"]
